@@ -1,0 +1,223 @@
+"""The field base class, superposition (Gates 1994, eq. 4.18-4.20) and differential operators."""
+
+import abc
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, ArrayLike, Float
+
+from .._custom_types import Param, Point, Points, Scalar, TimeLike, Vector
+from .._misc import as_param, at_time
+
+
+def as_point(x: ArrayLike, owner: str = "field") -> Point:
+    """Check and convert the point argument of `field(x, t)` at trace time."""
+    x = jnp.asarray(x)
+    if x.shape != (3,):
+        raise ValueError(
+            f"{owner}: the point `x` must have shape (3,), got {x.shape}. "
+            "Batch with `jax.vmap` or `flowjax.sample`."
+        )
+    if not jnp.issubdtype(x.dtype, jnp.floating):
+        x = x.astype(jnp.result_type(float))
+    return x
+
+
+class AbstractField(eqx.Module):
+    """A velocity field `v(x, t)`: the base class of every flow primitive.
+
+    A field is an `equinox.Module`, so it is a pytree whose array leaves are its
+    parameters: `eqx.partition(field, eqx.is_inexact_array)` yields the trainable leaves.
+    Fields that satisfy the continuity equation for incompressible flow (Gates 1994,
+    eq. 3.10, `div v = 0`) can be scaled and summed freely (section 4.2, the principle of
+    superposition), and the algebra below does exactly that:
+
+    - `f + g`, `f - g`, `-f` and `a * f` build a [`flowjax.Superposition`][].
+
+    **Arguments of `__call__`:**
+
+    - `x`: one point, shape `(3,)`. Batch with `jax.vmap` or [`flowjax.sample`][].
+    - `t`: the time, a scalar (scene seconds).
+
+    **Returns:** the velocity at `x`, shape `(3,)` (scene units per second).
+    """
+
+    @abc.abstractmethod
+    def __call__(self, x: Point, t: TimeLike = 0.0) -> Vector:
+        raise NotImplementedError
+
+    def __add__(self, other: "AbstractField") -> "Superposition":
+        if not isinstance(other, AbstractField):
+            return NotImplemented
+        return Superposition(_terms(self)[0] + _terms(other)[0], _terms(self)[1] + _terms(other)[1])
+
+    def __radd__(self, other: Any) -> "AbstractField":
+        # Lets `sum(fields)` start from 0.
+        if isinstance(other, int | float) and other == 0:
+            return self
+        return NotImplemented
+
+    def __sub__(self, other: "AbstractField") -> "Superposition":
+        if not isinstance(other, AbstractField):
+            return NotImplemented
+        return self + (-other)
+
+    def __neg__(self) -> "Superposition":
+        return Superposition((self,), (-1.0,))
+
+    def __mul__(self, weight: Any) -> "Superposition":
+        if isinstance(weight, AbstractField):
+            raise TypeError("The product of two fields is not divergence-free; scale by a number.")
+        if not (callable(weight) or jnp.shape(weight) == ()):
+            raise ValueError(
+                f"A field can only be scaled by a scalar or a function of time, got shape "
+                f"{jnp.shape(weight)}."
+            )
+        return Superposition((self,), (weight,))
+
+    def __rmul__(self, weight: Any) -> "Superposition":
+        return self.__mul__(weight)
+
+
+def _terms(field: AbstractField) -> tuple[tuple, tuple]:
+    # Flatten only unweighted nesting that we created ourselves, so `a + b + c` is one sum.
+    if isinstance(field, Superposition):
+        return tuple(field.fields), tuple(field.weights)
+    return (field,), (1.0,)
+
+
+class Superposition(AbstractField):
+    """A weighted sum of fields, `v(x, t) = sum_i c_i(t) v_i(x, t)`.
+
+    Gates (1994), eq. 4.18-4.19. Each weight is a constant or any function of time (for
+    example a [`flowjax.Keyframes`][]); since each `v_i` is divergence-free, so is the sum
+    (eq. 4.20), whatever the weights. `dc_i/dt` is directly related to a force on the fluid.
+
+    **Arguments:**
+
+    - `fields`: a sequence of fields.
+    - `weights`: a sequence of the same length of scalars or functions `t -> scalar`;
+      defaults to all ones. Constant weights are stored as arrays (trainable leaves).
+
+    ```python
+    v = flowjax.Superposition(
+        [designed, simulated, turbulence],
+        [1.0, lambda t: jnp.clip(t / 2.0, 0.0, 1.0), 0.3],
+    )
+    ```
+    """
+
+    fields: tuple[AbstractField, ...]
+    weights: tuple[Param, ...]
+
+    def __init__(
+        self,
+        fields: Sequence[AbstractField],
+        weights: Sequence[float | Float[ArrayLike, ""] | Callable[[Scalar], Scalar]] | None = None,
+    ):
+        fields = tuple(fields)
+        for i, f in enumerate(fields):
+            if not isinstance(f, AbstractField):
+                raise ValueError(
+                    f"Superposition: `fields[{i}]` must be a flowjax field, got {type(f).__name__}."
+                )
+        if weights is None:
+            weights = (1.0,) * len(fields)
+        weights = tuple(weights)
+        if len(weights) != len(fields):
+            raise ValueError(
+                f"Superposition: got {len(fields)} fields but {len(weights)} weights."
+            )
+        converted = []
+        for i, w in enumerate(weights):
+            w = as_param(w)
+            if not callable(w) and jnp.shape(w) != ():
+                raise ValueError(
+                    f"Superposition: `weights[{i}]` must be a scalar or a function of time, "
+                    f"got shape {jnp.shape(w)}."
+                )
+            converted.append(w)
+        self.fields = fields
+        self.weights = tuple(converted)
+
+    def __call__(self, x: Point, t: TimeLike = 0.0) -> Vector:
+        x = as_point(x, "Superposition")
+        out = jnp.zeros_like(x)
+        for f, w in zip(self.fields, self.weights):
+            out = out + at_time(w, t) * f(x, t)
+        return out
+
+
+def _flat_call(field: AbstractField, points: Float[Array, "n 3"], t: Array, chunk_size: int):
+    fn = jax.vmap(lambda p: field(p, t))
+    if points.shape[0] <= chunk_size:
+        return fn(points)
+    return jax.lax.map(lambda p: field(p, t), points, batch_size=chunk_size)
+
+
+@eqx.filter_jit
+def _sample(field, points, t, chunk_size):
+    return _flat_call(field, points, t, chunk_size)
+
+
+def sample(
+    field: AbstractField, points: Points, t: TimeLike = 0.0, *, chunk_size: int = 65536
+) -> Points:
+    """Evaluate a field at many points.
+
+    jit-compiled and batched; points are evaluated in chunks of `chunk_size`, so memory
+    stays bounded however many points are asked for (10^7 points need only the output
+    array and one chunk of temporaries).
+
+    **Arguments:**
+
+    - `field`: any [`flowjax.AbstractField`][].
+    - `points`: an array of shape `(..., 3)`.
+    - `t`: the time.
+    - `chunk_size`: points evaluated together.
+
+    **Returns:** the velocities, shape `(..., 3)`.
+
+    ```python
+    xs = jnp.stack(jnp.meshgrid(*[jnp.linspace(-1, 1, 64)] * 3, indexing="ij"), -1)
+    v = flowjax.sample(field, xs, t=0.0)  # (64, 64, 64, 3)
+    ```
+    """
+    if not isinstance(field, AbstractField):
+        raise ValueError(f"sample: `field` must be a flowjax field, got {type(field).__name__}.")
+    points = jnp.asarray(points)
+    if points.ndim == 0 or points.shape[-1] != 3:
+        raise ValueError(f"sample: `points` must have shape (..., 3), got {points.shape}.")
+    if not jnp.issubdtype(points.dtype, jnp.floating):
+        points = points.astype(jnp.result_type(float))
+    if chunk_size < 1:
+        raise ValueError(f"sample: `chunk_size` must be positive, got {chunk_size}.")
+    batch = points.shape[:-1]
+    flat = points.reshape(-1, 3)
+    if flat.shape[0] == 0:
+        return jnp.zeros(points.shape, points.dtype)
+    out = _sample(field, flat, jnp.asarray(t, dtype=points.dtype), chunk_size)
+    return out.reshape(*batch, 3)
+
+
+def jacobian(field: AbstractField, x: Point, t: TimeLike = 0.0) -> Float[Array, "3 3"]:
+    """The velocity gradient `J[i, j] = d v_i / d x_j` at `x`, by forward-mode autodiff."""
+    x = as_point(x, "jacobian")
+    return jax.jacfwd(lambda p: field(p, t))(x)
+
+
+def divergence(field: AbstractField, x: Point, t: TimeLike = 0.0) -> Scalar:
+    """`div v` at `x` (the trace of the Jacobian), by autodiff.
+
+    Zero for every incompressible field: Gates (1994), eq. 3.10 and 4.20.
+    """
+    return jnp.trace(jacobian(field, x, t))
+
+
+def curl(field: AbstractField, x: Point, t: TimeLike = 0.0) -> Vector:
+    """The vorticity `curl v` at `x`, by autodiff."""
+    j = jacobian(field, x, t)
+    return jnp.stack([j[2, 1] - j[1, 2], j[0, 2] - j[2, 0], j[1, 0] - j[0, 1]])

@@ -1,0 +1,120 @@
+"""The directed flow primitive of Gates (1994), section 4.4.2, and a smooth variant."""
+
+from typing import Literal
+
+import equinox as eqx
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+from .._custom_types import Param, Point, Scalar, TimeLike, Vector
+from .._misc import as_param, at_time, check_finite, check_shape, safe_normalize, tiny, where_safe
+from ._base import AbstractField, as_point
+
+Profile = Literal["smooth", "gates"]
+
+
+def directed_velocity(
+    r: Float[Array, "3"],
+    direction: Float[Array, "3"],
+    a: Scalar,
+    b: Scalar,
+    c: Scalar,
+    profile: Profile,
+) -> Float[Array, "3"]:
+    """Velocity of a directed flow primitive at offset `r = x - p`; `direction` is a unit vector.
+
+    See [`flowjax.DirectedFlow`][] for the formulas. Used by the spline primitive too.
+    """
+    z = jnp.dot(r, direction)
+    r_perp = r - z * direction
+    rho2 = jnp.sum(r_perp * r_perp)
+    if profile == "smooth":
+        a2, b2 = a * a, b * b
+        e = jnp.exp(-rho2 / b2 - z * z / a2)
+        return c * e * ((z / a2) * r_perp + (1.0 - rho2 / b2) * direction)
+    # Gates (1994), eq. 4.4-4.6 with f(r) = 0. Both terms are singular on the axis
+    # (rho = 0): v_z ~ c / (2 a b rho) and r-hat is undefined. The axis returns zero.
+    ok = rho2 > tiny(rho2.dtype)
+    rho = where_safe(ok, jnp.sqrt, rho2)
+    inv_rho = where_safe(ok, lambda s: 1.0 / jnp.sqrt(s), rho2)
+    q = b + rho2
+    az = a + z * z
+    v_r_over_rho = c * z / (az * az * q) * inv_rho
+    v_z = c / (2.0 * az) * (inv_rho / q - 2.0 * rho / (q * q))
+    return v_r_over_rho * r_perp + jnp.where(ok, v_z, 0.0) * direction
+
+
+class DirectedFlow(AbstractField):
+    """The directed flow primitive: a localized jet along `direction` (Gates 1994, section 4.4.2).
+
+    In the local frame whose `z` axis is `direction` (cylindrical `(rho, theta, z)` about
+    `position`), two profiles are offered, both exactly divergence-free and with no swirl
+    (`v_theta = 0`).
+
+    **`profile="smooth"` (the default).** Derived from the Stokes stream function
+
+    `psi(rho, z) = (c / 2) rho^2 exp(-rho^2 / b^2 - z^2 / a^2)`,
+
+    for which `v_rho = -(1/rho) d psi / dz` and `v_z = (1/rho) d psi / d rho` satisfy
+    the continuity equation in cylindrical coordinates (eq. 4.7) identically. This gives
+
+    - `v_rho = c rho z / a^2 exp(-rho^2 / b^2 - z^2 / a^2)`,
+    - `v_z = c (1 - rho^2 / b^2) exp(-rho^2 / b^2 - z^2 / a^2)`,
+
+    i.e. in Cartesian form `v = c E ((z / a^2) r_perp + (1 - rho^2 / b^2) d)`, which is
+    smooth everywhere (it depends on `rho^2`, not `rho`). The speed is `c` at the
+    origin and is largest there whenever `b <= 6 a` (beyond that, a weak off-axis
+    maximum of the radial part can exceed it); it decays like a Gaussian along (`a`,
+    a length: the axial extent) and across (`b`, a length: the radius) the axis. Since
+    the stream function vanishes far away, the net flux through any plane is zero: the
+    flow returns outside `rho = b` (where `v_z < 0`), as any localized incompressible
+    jet must.
+
+    **`profile="gates"`.** Eq. 4.4-4.6 exactly, with `f(r) = 0`:
+
+    - `v_r = c z / ((a + z^2)^2 (b + r^2))`,
+    - `v_z = c / (2 (a + z^2)) (1 / (r (b + r^2)) - 2 r / (b + r^2)^2)`,
+
+    where `a` and `b` have units of length squared. Its stream function is
+    `psi = c r / (2 (a + z^2)(b + r^2))`, which grows like `r` (not `r^2`) off the
+    axis, so `v_z` grows like `c / (2 a b r)` near the axis: the velocity is *not*
+    largest at the origin, as the thesis says, but unbounded along the whole axis. The
+    axis itself returns zero, so no NaN reaches the user; use the smooth profile where
+    particles pass close to the axis.
+
+    **Arguments:**
+
+    - `position`: the origin `p`, shape `(3,)`.
+    - `direction`: the jet direction, shape `(3,)` (normalized internally).
+    - `a`, `b`, `c`: the profile constants above (scalars, positive `a` and `b`).
+    - `profile`: `"smooth"` or `"gates"`.
+    """
+
+    position: Param = eqx.field(converter=as_param)
+    direction: Param = eqx.field(converter=as_param)
+    a: Param = eqx.field(default=1.0, converter=as_param)
+    b: Param = eqx.field(default=1.0, converter=as_param)
+    c: Param = eqx.field(default=1.0, converter=as_param)
+    profile: Profile = eqx.field(default="smooth", static=True)
+
+    def __check_init__(self):
+        check_shape("position", self.position, (3,), "DirectedFlow")
+        check_shape("direction", self.direction, (3,), "DirectedFlow")
+        for name in ("a", "b", "c"):
+            check_shape(name, getattr(self, name), (), "DirectedFlow")
+        if self.profile not in ("smooth", "gates"):
+            raise ValueError(
+                f"DirectedFlow: `profile` must be 'smooth' or 'gates', got {self.profile!r}."
+            )
+
+    def __call__(self, x: Point, t: TimeLike = 0.0) -> Vector:
+        x = as_point(x, "DirectedFlow")
+        p = check_finite(at_time(self.position, t), "position", "DirectedFlow")
+        d = check_finite(at_time(self.direction, t), "direction", "DirectedFlow")
+        d2 = jnp.sum(d * d)
+        d = eqx.error_if(d, d2 <= tiny(d2.dtype), "DirectedFlow: `direction` must be nonzero.")
+        a, b = at_time(self.a, t), at_time(self.b, t)
+        a = eqx.error_if(a, ~(a > 0), "DirectedFlow: `a` must be finite and positive.")
+        b = eqx.error_if(b, ~(b > 0), "DirectedFlow: `b` must be finite and positive.")
+        c = check_finite(at_time(self.c, t), "c", "DirectedFlow")
+        return directed_velocity(x - p, safe_normalize(d), a, b, c, self.profile)
