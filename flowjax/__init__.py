@@ -8,23 +8,25 @@ import importlib.metadata
 
 from ._field import (
     AbstractField as AbstractField,
-    curl as curl,
     Dipole as Dipole,
     DirectedFlow as DirectedFlow,
-    divergence as divergence,
     GeneralizedUniform as GeneralizedUniform,
-    jacobian as jacobian,
     LineVortex as LineVortex,
     RigidMotion as RigidMotion,
-    rotate as rotate,
-    rotation_matrix as rotation_matrix,
-    sample as sample,
     Sink as Sink,
     Source as Source,
     Superposition as Superposition,
-    translate as translate,
     Uniform as Uniform,
+    curl as curl,
+    divergence as divergence,
+    jacobian as jacobian,
+    rotate as rotate,
+    rotation_matrix as rotation_matrix,
+    sample as sample,
+    translate as translate,
 )
+from ._spline import BSpline as BSpline, SplineFlow as SplineFlow
+from ._time import Keyframes as Keyframes
 
 try:
     __version__ = importlib.metadata.version("flowjax-design")

@@ -1,7 +1,7 @@
 """Type aliases used across flowjax (in one place, as `diffrax/_custom_types.py`)."""
 
 from collections.abc import Callable
-from typing import TypeAlias, Union
+from typing import TypeAlias
 
 from jaxtyping import Array, ArrayLike, Float
 
@@ -17,12 +17,12 @@ Points: TypeAlias = Float[Array, "*batch 3"]
 Scalar: TypeAlias = Float[Array, ""]
 """A scalar array."""
 
-ScalarLike: TypeAlias = Union[float, int, Float[ArrayLike, ""]]
+ScalarLike: TypeAlias = float | int | Float[ArrayLike, ""]
 """Anything that converts to a scalar array."""
 
-TimeLike: TypeAlias = Union[float, int, Float[ArrayLike, ""]]
+TimeLike: TypeAlias = float | int | Float[ArrayLike, ""]
 """A time, in scene seconds."""
 
-Param: TypeAlias = Union[Float[Array, "..."], Callable[[Scalar], Float[Array, "..."]]]
+Param: TypeAlias = Float[Array, "..."] | Callable[[Scalar], Float[Array, "..."]]
 """A primitive parameter: an array, or a function of time `t -> array` (for example a
 [`flowjax.Keyframes`][]) for parameters that vary in time."""

@@ -86,3 +86,16 @@ def where_safe(
 ) -> Array:
     """`where(cond, fn(x), 0)` with the double-`where` trick, so gradients stay finite."""
     return jnp.where(cond, fn(jnp.where(cond, x, safe_value)), 0.0)
+
+
+def is_concrete(x: Any) -> bool:
+    """Whether `x` holds values now (not a tracer inside `jit`)."""
+    return not isinstance(x, jax.core.Tracer)
+
+
+def gauss_legendre(order: int) -> tuple[np.ndarray, np.ndarray]:
+    """Gauss-Legendre nodes and weights on `[0, 1]` (static, computed at trace time)."""
+    if not isinstance(order, int) or order < 1:
+        raise ValueError(f"quadrature `order` must be a positive integer, got {order!r}.")
+    x, w = np.polynomial.legendre.leggauss(order)
+    return (x + 1.0) / 2.0, w / 2.0

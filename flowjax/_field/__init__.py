@@ -1,11 +1,11 @@
 from ._base import (
     AbstractField as AbstractField,
+    Superposition as Superposition,
     as_point as as_point,
     curl as curl,
     divergence as divergence,
     jacobian as jacobian,
     sample as sample,
-    Superposition as Superposition,
 )
 from ._directed import DirectedFlow as DirectedFlow, directed_velocity as directed_velocity
 from ._motion import RigidMotion as RigidMotion, rotate as rotate, translate as translate
@@ -13,8 +13,8 @@ from ._point import (
     Dipole as Dipole,
     GeneralizedUniform as GeneralizedUniform,
     LineVortex as LineVortex,
-    rotation_matrix as rotation_matrix,
     Sink as Sink,
     Source as Source,
     Uniform as Uniform,
+    rotation_matrix as rotation_matrix,
 )

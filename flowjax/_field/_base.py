@@ -128,9 +128,7 @@ class Superposition(AbstractField):
             weights = (1.0,) * len(fields)
         weights = tuple(weights)
         if len(weights) != len(fields):
-            raise ValueError(
-                f"Superposition: got {len(fields)} fields but {len(weights)} weights."
-            )
+            raise ValueError(f"Superposition: got {len(fields)} fields but {len(weights)} weights.")
         converted = []
         for i, w in enumerate(weights):
             w = as_param(w)

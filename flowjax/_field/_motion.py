@@ -62,5 +62,3 @@ def rotate(
 ) -> RigidMotion:
     """Turn `field` by `angle` radians about `axis` through `center` (each may vary in time)."""
     return RigidMotion(field, axis=axis, angle=angle, center=center)
-
-

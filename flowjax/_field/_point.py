@@ -254,7 +254,9 @@ class LineVortex(AbstractField):
         return k * swirl * factor
 
 
-def rotation_matrix(axis: Float[ArrayLike, "3"], angle: Float[ArrayLike, ""]) -> Float[Array, "3 3"]:
+def rotation_matrix(
+    axis: Float[ArrayLike, "3"], angle: Float[ArrayLike, ""]
+) -> Float[Array, "3 3"]:
     """The rotation by `angle` radians about `axis` (right-handed), by Rodrigues' formula."""
     axis = jnp.asarray(axis)
     if axis.shape != (3,):

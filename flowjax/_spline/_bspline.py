@@ -1,0 +1,238 @@
+"""Cubic B-spline curves: uniform (Gates 1994, eq. 4.8-4.11) and non-uniform (eq. 4.12-4.16)."""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, ArrayLike, Float, Int
+
+from .._misc import gauss_legendre, is_concrete, safe_norm
+
+DEGREE = 3
+
+
+def _uniform_knots(n: int, dtype) -> Float[Array, " n+4"]:
+    # Unit spacing with the domain starting at 0: segments are [j, j + 1] for j < n - 3.
+    return jnp.arange(-DEGREE, n + 1, dtype=dtype)
+
+
+def _clamped_knots(n: int, dtype) -> Float[Array, " n+4"]:
+    inner = np.arange(1, n - DEGREE)
+    k = np.concatenate([np.zeros(DEGREE + 1), inner, np.full(DEGREE + 1, n - DEGREE)])
+    return jnp.asarray(k, dtype=dtype)
+
+
+def basis_functions(
+    knots: Float[Array, " m+4"], span: Int[Array, ""], u: Float[Array, ""]
+) -> Float[Array, "4"]:
+    """The four nonzero cubic basis functions `B_{span-3..span, 4}(u)` (eq. 4.13-4.16).
+
+    Computed with the triangular Cox-de Boor scheme (Piegl and Tiller, algorithm A2.2),
+    which needs no division by zero on a non-degenerate span; degenerate spans (repeated
+    knots) give zeros rather than NaN.
+    """
+    left = [jnp.zeros_like(u)] * (DEGREE + 1)
+    right = [jnp.zeros_like(u)] * (DEGREE + 1)
+    n = [jnp.ones_like(u)] + [jnp.zeros_like(u)] * DEGREE
+    for j in range(1, DEGREE + 1):
+        left[j] = u - knots[span + 1 - j]
+        right[j] = knots[span + j] - u
+        saved = jnp.zeros_like(u)
+        for r in range(j):
+            den = right[r + 1] + left[j - r]
+            ok = den != 0
+            temp = jnp.where(ok, n[r] / jnp.where(ok, den, 1.0), 0.0)
+            n[r] = saved + right[r + 1] * temp
+            saved = left[j - r] * temp
+        n[j] = saved
+    return jnp.stack(n)
+
+
+class BSpline(eqx.Module):
+    """A cubic B-spline curve in 3D.
+
+    **Uniform** (`knots=None`): Gates (1994), eq. 4.8-4.11, with unit knot spacing and
+    parameter domain `[0, n - 3]` for `n` control points (`n - 3` segments). As printed,
+    the first row of the basis matrix of eq. 4.9 and the third basis function of eq.
+    4.11 carry sign errors; the correct ones are `[-1, 3, -3, 1] / 6` and
+    `(-3t^3 + 3t^2 + 3t + 1) / 6`. This class is tested against
+    `scipy.interpolate.BSpline` and an independent Cox-de Boor recursion, not the page.
+
+    **Non-uniform** (`knots` given): eq. 4.12-4.16, in the convention of
+    `scipy.interpolate.BSpline`: `len(knots) == n + 4` and the parameter domain is
+    `[knots[3], knots[n]]`. Knots must be non-decreasing.
+
+    **Variants:** `clamped=True` repeats the end knots four times so the curve starts at
+    the first control point and ends at the last; `closed=True` makes a periodic loop
+    (C^2 everywhere, domain `[0, n]`), for flows that circulate.
+
+    Outside its domain the curve continues the polynomial of its end segment (as scipy
+    does with `extrapolate=True`).
+
+    **Arguments:**
+
+    - `control_points`: shape `(n, 3)`, `n >= 4`.
+    - `knots`: optional, shape `(n + 4,)`.
+    - `clamped`, `closed`: the variants above (neither takes explicit `knots`).
+
+    ```python
+    spline = flowjax.BSpline(jnp.array([[0, 0, 0], [1, 0, 0], [2, 1, 0], [3, 1, 0.]]))
+    spline.evaluate(0.5), spline.derivative(0.5), spline.arc_length()
+    ```
+    """
+
+    control_points: Float[Array, "n 3"]
+    knots: Float[Array, " m+4"]
+    closed: bool = eqx.field(static=True)
+
+    def __init__(
+        self,
+        control_points: Float[ArrayLike, "n 3"],
+        knots: Float[ArrayLike, " n+4"] | None = None,
+        *,
+        clamped: bool = False,
+        closed: bool = False,
+    ):
+        cp = jnp.asarray(control_points)
+        if not jnp.issubdtype(cp.dtype, jnp.inexact):
+            cp = cp.astype(jnp.result_type(float))
+        if cp.ndim != 2 or cp.shape[1] != 3:
+            raise ValueError(f"BSpline: `control_points` must have shape (n, 3), got {cp.shape}.")
+        n = cp.shape[0]
+        if n < 4:
+            raise ValueError(f"BSpline: a cubic B-spline needs at least 4 control points, got {n}.")
+        if closed and (clamped or knots is not None):
+            raise ValueError("BSpline: `closed=True` takes neither `knots` nor `clamped=True`.")
+        if clamped and knots is not None:
+            raise ValueError("BSpline: give either `knots` or `clamped=True`, not both.")
+        if is_concrete(cp) and not np.all(np.isfinite(np.asarray(cp))):
+            raise ValueError("BSpline: `control_points` hold NaN or inf.")
+        if closed:
+            k = _uniform_knots(n + DEGREE, cp.dtype)
+        elif clamped:
+            k = _clamped_knots(n, cp.dtype)
+        elif knots is None:
+            k = _uniform_knots(n, cp.dtype)
+        else:
+            k = jnp.asarray(knots, dtype=cp.dtype)
+            if k.shape != (n + 4,):
+                raise ValueError(
+                    f"BSpline: `knots` must have shape (n + 4,) = ({n + 4},) for {n} control "
+                    f"points, got {k.shape}."
+                )
+            if is_concrete(k):
+                kn = np.asarray(k)
+                if not np.all(np.isfinite(kn)):
+                    raise ValueError("BSpline: `knots` hold NaN or inf.")
+                if np.any(np.diff(kn) < 0):
+                    i = int(np.argmax(np.diff(kn) < 0))
+                    raise ValueError(
+                        f"BSpline: `knots` must be non-decreasing, but knots[{i + 1}] = "
+                        f"{kn[i + 1]} < knots[{i}] = {kn[i]}."
+                    )
+                if not kn[n] > kn[DEGREE]:
+                    raise ValueError(
+                        f"BSpline: the parameter domain [knots[3], knots[{n}]] = "
+                        f"[{kn[DEGREE]}, {kn[n]}] is empty."
+                    )
+        self.control_points = cp
+        self.knots = k
+        self.closed = closed
+
+    # -- structure (static) -------------------------------------------------------------
+
+    @property
+    def num_control_points(self) -> int:
+        """`n`, the number of control points given."""
+        return self.control_points.shape[0]
+
+    @property
+    def num_segments(self) -> int:
+        """The number of polynomial segments (knot spans in the domain)."""
+        return self.knots.shape[0] - 2 * DEGREE - 1
+
+    def _points(self) -> Float[Array, "m 3"]:
+        return self.extend(self.control_points)
+
+    def extend(self, values: Float[Array, "n ..."]) -> Float[Array, "m ..."]:
+        """Per-control-point values as the basis sees them (wrapped round for closed loops)."""
+        if self.closed:
+            return jnp.concatenate([values, values[:DEGREE]], axis=0)
+        return values
+
+    @property
+    def domain(self) -> tuple[Float[Array, ""], Float[Array, ""]]:
+        """The parameter interval `(u_start, u_end)` the curve is defined on."""
+        m = self.knots.shape[0] - DEGREE - 1
+        return self.knots[DEGREE], self.knots[m]
+
+    # -- evaluation ---------------------------------------------------------------------
+
+    def _checked_knots(self) -> Float[Array, " m+4"]:
+        k = self.knots
+        return eqx.error_if(k, jnp.any(jnp.diff(k) < 0), "BSpline: `knots` must be non-decreasing.")
+
+    def span(self, u: Float[Array, ""]) -> Int[Array, ""]:
+        """The index `i` with `knots[i] <= u < knots[i + 1]`, clipped to the domain's spans."""
+        m = self.knots.shape[0] - DEGREE - 1
+        i = jnp.searchsorted(self.knots, u, side="right") - 1
+        return jnp.clip(i, DEGREE, m - 1)
+
+    def basis(self, u: Float[ArrayLike, ""]) -> tuple[Int[Array, ""], Float[Array, "4"]]:
+        """`(i, B)`: the curve at `u` is `sum_j B[j] P[i - 3 + j]` (eq. 4.12)."""
+        u = jnp.asarray(u, dtype=self.knots.dtype)
+        knots = self._checked_knots()
+        i = self.span(jax.lax.stop_gradient(u))
+        return i, basis_functions(knots, i, u)
+
+    def interpolate(self, values: Float[Array, "n ..."], u: Float[ArrayLike, ""]) -> Array:
+        """Blend per-control-point `values` with the curve's own basis at parameter `u`.
+
+        Used for strength and radius given per control point.
+        """
+        i, b = self.basis(u)
+        vals = jax.lax.dynamic_slice_in_dim(self.extend(values), i - DEGREE, DEGREE + 1, 0)
+        return jnp.tensordot(b, vals, axes=1)
+
+    def _evaluate_one(self, u: Float[Array, ""]) -> Float[Array, "3"]:
+        cp = eqx.error_if(
+            self.control_points,
+            ~jnp.all(jnp.isfinite(self.control_points)),
+            "BSpline: `control_points` hold NaN or inf.",
+        )
+        return self.interpolate(cp, u)
+
+    def evaluate(self, u: Float[ArrayLike, "*batch"]) -> Float[Array, "*batch 3"]:
+        """The point on the curve at parameter(s) `u`; returns shape `u.shape + (3,)`."""
+        u = jnp.asarray(u, dtype=self.knots.dtype)
+        flat = u.reshape(-1)
+        out = jax.vmap(self._evaluate_one)(flat)
+        return out.reshape(*u.shape, 3)
+
+    def derivative(self, u: Float[ArrayLike, "*batch"], order: int = 1) -> Float[Array, "*batch 3"]:
+        """The `order`-th derivative with respect to the parameter at `u` (autodiff, exact)."""
+        if not isinstance(order, int) or order < 0:
+            raise ValueError(f"BSpline.derivative: `order` must be an integer >= 0, got {order!r}.")
+        fn = self._evaluate_one
+        for _ in range(order):
+            fn = jax.jacfwd(fn)
+        u = jnp.asarray(u, dtype=self.knots.dtype)
+        flat = u.reshape(-1)
+        return jax.vmap(fn)(flat).reshape(*u.shape, 3)
+
+    def quadrature(self, order: int) -> tuple[Float[Array, " q"], Float[Array, " q"]]:
+        """Gauss-Legendre nodes `u_q` and weights `w_q` with `order` nodes per segment.
+
+        `sum_q w_q f(u_q)` approximates the integral of `f` over the whole domain.
+        """
+        xi, wi = gauss_legendre(order)
+        lo = self.knots[DEGREE : DEGREE + self.num_segments]
+        hi = self.knots[DEGREE + 1 : DEGREE + 1 + self.num_segments]
+        u = lo[:, None] + (hi - lo)[:, None] * jnp.asarray(xi, self.knots.dtype)
+        w = (hi - lo)[:, None] * jnp.asarray(wi, self.knots.dtype)
+        return u.reshape(-1), w.reshape(-1)
+
+    def arc_length(self, order: int = 16) -> Float[Array, ""]:
+        """The curve's length, `int |dQ/du| du` over the domain, by Gauss-Legendre quadrature."""
+        u, w = self.quadrature(order)
+        return jnp.sum(w * safe_norm(self.derivative(u)))

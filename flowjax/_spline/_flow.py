@@ -1,0 +1,149 @@
+"""The spline flow primitive: directed flow distributed along a cubic B-spline (eq. 4.17)."""
+
+import math
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, ArrayLike, Float
+
+from .._custom_types import Point, TimeLike, Vector
+from .._field._base import AbstractField, as_point
+from .._field._directed import Profile, directed_velocity
+from .._misc import safe_norm, safe_normalize
+from ._bspline import BSpline
+
+
+def _per_point(name: str, value, n: int, dtype) -> Float[Array, "..."]:
+    arr = jnp.asarray(value, dtype=dtype)
+    if arr.shape not in ((), (n,)):
+        raise ValueError(
+            f"SplineFlow: `{name}` must be a scalar or have one value per control point, shape "
+            f"({n},), got shape {arr.shape}."
+        )
+    return arr
+
+
+class SplineFlow(AbstractField):
+    """A flow whose streamlines follow a cubic B-spline: Gates (1994), section 4.4.3, eq. 4.17.
+
+    Directed flow primitives ([`flowjax.DirectedFlow`][]) are distributed along the
+    curve `Q(u)`, each oriented along the unit tangent and weighted by the arc-length
+    element `ds = |dQ/du| du`:
+
+    `v(x) = int c(u) v_dir(x - Q(u); T(u), a(u), b(u)) |dQ/du| du`,
+
+    and the integral is approximated by Gauss-Legendre quadrature with `order` nodes per
+    segment. The result is a finite sum of divergence-free fields, so the *discrete*
+    field is exactly divergence-free too, at any order.
+
+    With the default smooth profile, each node's primitive is normalized by
+    `a sqrt(pi)` (the integral of its axial Gaussian), so along a straight spline
+    `strength` is the flow speed on the curve itself; `radius` is the distance from the
+    curve at which the along-curve speed has fallen to zero (with a gentle return flow
+    outside), and `axial_extent` (default: `radius`) sets how far each node's influence
+    reaches along the curve. The quadrature resolves the curve when the node spacing,
+    about `segment length / order`, is below `axial_extent`.
+
+    With `profile="gates"`, the thesis's own primitive (eq. 4.4-4.6) is integrated
+    without normalization, with `a = axial_extent^2`, `b = radius^2` and
+    `c = strength`; its speed is unbounded on the curve.
+
+    Strength, radius and axial extent may be given per control point: they are
+    interpolated along the curve with the spline's own basis, so the animator controls
+    the speed at each point of the curve. Where the tangent vanishes (coincident control
+    points) the node contributes nothing, and no NaN appears.
+
+    **Arguments:**
+
+    - `spline`: a [`flowjax.BSpline`][].
+    - `strength`: scalar or shape `(n,)`; speed on the curve (scene units per second).
+    - `radius`: scalar or shape `(n,)`, positive; radius of influence (scene units).
+    - `axial_extent`: scalar, shape `(n,)`, or `None` (same as `radius`).
+    - `order`: Gauss-Legendre nodes per segment.
+    - `profile`: `"smooth"` or `"gates"`.
+
+    ```python
+    spline = flowjax.BSpline(jnp.array([[0, 0, 0], [1, 0, 0], [2, 1, 0], [3, 1, 0.]]))
+    flow = flowjax.SplineFlow(spline, strength=1.0, radius=0.5)
+    flow(jnp.array([1.5, 0.5, 0.0]), 0.0)
+    ```
+    """
+
+    spline: BSpline
+    strength: Float[Array, "..."]
+    radius: Float[Array, "..."]
+    axial_extent: Float[Array, "..."]
+    order: int = eqx.field(static=True)
+    profile: Profile = eqx.field(static=True)
+
+    def __init__(
+        self,
+        spline: BSpline,
+        strength: Float[ArrayLike, "..."] = 1.0,
+        radius: Float[ArrayLike, "..."] = 1.0,
+        axial_extent: Float[ArrayLike, "..."] | None = None,
+        order: int = 4,
+        profile: Profile = "smooth",
+    ):
+        if not isinstance(spline, BSpline):
+            raise ValueError(
+                f"SplineFlow: `spline` must be a BSpline, got {type(spline).__name__}."
+            )
+        if not isinstance(order, int) or order < 1:
+            raise ValueError(f"SplineFlow: `order` must be a positive integer, got {order!r}.")
+        if profile not in ("smooth", "gates"):
+            raise ValueError(f"SplineFlow: `profile` must be 'smooth' or 'gates', got {profile!r}.")
+        n = spline.num_control_points
+        dtype = spline.control_points.dtype
+        self.spline = spline
+        self.strength = _per_point("strength", strength, n, dtype)
+        self.radius = _per_point("radius", radius, n, dtype)
+        self.axial_extent = _per_point(
+            "axial_extent", radius if axial_extent is None else axial_extent, n, dtype
+        )
+        self.order = order
+        self.profile = profile
+
+    def _along(self, values: Array, u: Array) -> Array:
+        if values.ndim == 0:
+            return jnp.broadcast_to(values, u.shape)
+        return jax.vmap(lambda ui: self.spline.interpolate(values, ui))(u)
+
+    def nodes(
+        self,
+    ) -> tuple[Float[Array, "q 3"], Float[Array, "q 3"], Float[Array, " q"], Array, Array]:
+        """The quadrature nodes: positions, unit tangents, weights (strength times `ds`,
+        normalized for the smooth profile), and the profile constants `a` and `b`.
+
+        Independent of the evaluation point, so under `jax.vmap` over points these are
+        computed once.
+        """
+        u, w = self.spline.quadrature(self.order)
+        pos = self.spline.evaluate(u)
+        tangent = self.spline.derivative(u)
+        speed = safe_norm(tangent)
+        direction = safe_normalize(tangent)
+        c = self._along(self.strength, u)
+        radius = self._along(self.radius, u)
+        extent = self._along(self.axial_extent, u)
+        radius = eqx.error_if(
+            radius, ~jnp.all(radius > 0), "SplineFlow: `radius` must be positive."
+        )
+        extent = eqx.error_if(
+            extent, ~jnp.all(extent > 0), "SplineFlow: `axial_extent` must be positive."
+        )
+        c = eqx.error_if(c, ~jnp.all(jnp.isfinite(c)), "SplineFlow: `strength` holds NaN or inf.")
+        if self.profile == "smooth":
+            weight = w * speed * c / (extent * math.sqrt(math.pi))
+            return pos, direction, weight, extent, radius
+        return pos, direction, w * speed * c, extent**2, radius**2
+
+    def __call__(self, x: Point, t: TimeLike = 0.0) -> Vector:
+        x = as_point(x, "SplineFlow")
+        pos, direction, weight, a, b = self.nodes()
+        one = jnp.ones((), weight.dtype)
+        per_node = jax.vmap(
+            lambda p, d, ai, bi: directed_velocity(x - p, d, ai, bi, one, self.profile)
+        )(pos, direction, a, b)
+        return jnp.tensordot(weight, per_node, axes=1)

@@ -1,0 +1,80 @@
+site_name: flowjax
+site_description: Differentiable design and control of incompressible flow fields for computer animation, in JAX.
+repo_name: flowjax
+strict: true
+exclude_docs: |
+  _griffe/
+
+theme:
+  name: material
+  features:
+    - navigation.sections
+    - navigation.top
+    - content.code.copy
+    - toc.follow
+  palette:
+    - scheme: default
+      primary: indigo
+      toggle:
+        icon: material/weather-night
+        name: Switch to dark mode
+    - scheme: slate
+      primary: indigo
+      toggle:
+        icon: material/weather-sunny
+        name: Switch to light mode
+
+nav:
+  - Overview: index.md
+  - Getting started: getting-started.md
+  - Concepts: concepts.md
+  - Thesis map: thesis-map.md
+  - API:
+      - Fields and operators: api/fields.md
+      - Point primitives: api/primitives.md
+      - Rigid motion: api/motion.md
+      - Splines: api/splines.md
+      - Time: api/time.md
+
+markdown_extensions:
+  - admonition
+  - attr_list
+  - tables
+  - toc:
+      permalink: true
+  - pymdownx.details
+  - pymdownx.superfences
+  - pymdownx.highlight:
+      anchor_linenums: true
+  - pymdownx.inlinehilite
+  - pymdownx.arithmatex:
+      generic: true
+
+extra_javascript:
+  - javascripts/mathjax.js
+  - https://unpkg.com/mathjax@3/es5/tex-mml-chtml.js
+
+plugins:
+  - search
+  - autorefs
+  - mkdocstrings:
+      default_handler: python
+      handlers:
+        python:
+          paths: [.]
+          options:
+            extensions:
+              - docs/_griffe/equinox_init.py:EquinoxInit
+            # Docstrings are Markdown in the equinox style (`**Arguments:**` lists),
+            # so they are passed through unparsed.
+            docstring_style: null
+            show_root_heading: true
+            show_root_full_path: true
+            show_source: false
+            show_bases: false
+            members: false
+            members_order: source
+            heading_level: 3
+            show_signature_annotations: true
+            separate_signature: true
+            merge_init_into_class: true
