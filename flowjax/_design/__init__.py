@@ -1,0 +1,17 @@
+from ._fit import (
+    fit as fit,
+    FitSolution as FitSolution,
+    parameter_spec as parameter_spec,
+    TargetError as TargetError,
+)
+from ._regions import AbstractRegion as AbstractRegion, Box as Box, Sphere as Sphere
+from ._targets import (
+    AbstractRegularizer as AbstractRegularizer,
+    AbstractTarget as AbstractTarget,
+    AvoidTarget as AvoidTarget,
+    KineticEnergy as KineticEnergy,
+    Magnitude as Magnitude,
+    PathTarget as PathTarget,
+    ReachTarget as ReachTarget,
+    Smoothness as Smoothness,
+)

@@ -1,0 +1,597 @@
+"""`flowjax.fit`: find the flow that takes particles where the animator says (inverse design).
+
+The fit is a Python loop around one jit-compiled solver step, so it can report progress,
+keep the loss history, stop on NaN with the last good parameters, checkpoint, and be
+interrupted and resumed, while compiling once.
+"""
+
+import math
+import time
+import warnings
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any, Literal
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, PyTree
+
+from .._field._base import AbstractField
+from ._targets import AbstractRegularizer, AbstractTarget
+
+Solver = Literal[
+    "levenberg-marquardt",
+    "gauss-newton",
+    "dogleg",
+    "bfgs",
+    "adam",
+    "lbfgs",
+    "lbfgsb",
+    "projected-gradient",
+]
+LEAST_SQUARES = ("levenberg-marquardt", "gauss-newton", "dogleg")
+OPTIMISTIX_MINIMISERS = ("bfgs", "adam")
+JAXOPT = ("lbfgs", "lbfgsb", "projected-gradient")
+SOLVERS = LEAST_SQUARES + OPTIMISTIX_MINIMISERS + JAXOPT
+BOUNDED_NATIVELY = ("lbfgsb", "projected-gradient")
+
+RESULTS = {
+    "success": "every target reached within the tolerance",
+    "targets_not_reached": "the solver stopped but some target's relative error exceeds the "
+    "tolerance",
+    "max_steps": "the step limit was reached before the targets were",
+    "nan": "a step produced NaN or inf; the fit stopped with the last good parameters",
+    "cancelled": "interrupted; the best parameters so far are kept (and checkpointed)",
+}
+
+Bound = tuple[Callable[[Any], Any], float | None, float | None]
+
+
+class TargetError(eqx.Module):
+    """The errors of one target after a fit, in scene units."""
+
+    name: str
+    rms_error: float
+    max_error: float
+    target_size: float
+    relative_rms_error: float
+
+
+class FitSolution(eqx.Module):
+    """What [`flowjax.fit`][] returns.
+
+    - `field`: the fitted field (the whole scene, fixed parts included).
+    - `loss_history`: the loss after each accepted step (the first entry is the start).
+    - `targets`: a [`flowjax.TargetError`][] per target.
+    - `rms_error`, `max_error`: over all targets' distances (scene units).
+    - `target_size`: the size used to make errors relative (the largest target's).
+    - `relative_rms_error`: the largest per-target `rms_error / target_size`.
+    - `iterations`, `wall_seconds`, `solver`.
+    - `result`: one of `success`, `targets_not_reached`, `max_steps`, `nan`,
+      `cancelled` (see `message`). Only `success` means the targets were reached.
+    """
+
+    field: AbstractField
+    loss_history: np.ndarray
+    targets: tuple[TargetError, ...]
+    rms_error: float
+    max_error: float
+    target_size: float
+    relative_rms_error: float
+    iterations: int
+    wall_seconds: float
+    solver: str
+    result: str
+    message: str
+
+    @property
+    def success(self) -> bool:
+        return self.result == "success"
+
+    def report(self) -> dict[str, Any]:
+        """A JSON-ready summary (what `flowjax fit` writes as `report.json`)."""
+        return {
+            "result": self.result,
+            "message": self.message,
+            "solver": self.solver,
+            "iterations": self.iterations,
+            "wall_seconds": self.wall_seconds,
+            "rms_error": self.rms_error,
+            "max_error": self.max_error,
+            "target_size": self.target_size,
+            "relative_rms_error": self.relative_rms_error,
+            "final_loss": float(self.loss_history[-1]),
+            "loss_history": [float(x) for x in self.loss_history],
+            "targets": [
+                {
+                    "name": t.name,
+                    "rms_error": t.rms_error,
+                    "max_error": t.max_error,
+                    "target_size": t.target_size,
+                    "relative_rms_error": t.relative_rms_error,
+                }
+                for t in self.targets
+            ],
+        }
+
+
+# -- parameter selection and bounds --------------------------------------------------------
+
+
+def parameter_spec(field: AbstractField, params: Any = None) -> PyTree[bool]:
+    """The equinox filter spec of the parameters to fit.
+
+    **Arguments:**
+
+    - `field`: the scene.
+    - `params`: `None` (every inexact array), a filter spec (a pytree of bools
+      matching `field`, or a prefix of it), or a function `where(field)` returning the
+      leaves or sub-trees to fit (a tuple for several), as for `eqx.tree_at`.
+
+    **Returns:** a pytree of bools matching `field`, `True` at the fitted arrays.
+    """
+    if params is None:
+        return jax.tree.map(eqx.is_inexact_array, field)
+    if callable(params) and not isinstance(params, eqx.Module):
+        base = jax.tree.map(lambda _: False, field)
+        try:
+            picked = params(base)
+        except Exception as e:
+            raise ValueError(f"fit: `params` could not select from the scene: {e}") from e
+        replace = tuple(True for _ in picked) if isinstance(picked, tuple | list) else True
+        spec = eqx.tree_at(params, base, replace=replace)
+    else:
+        spec = params
+    try:
+        full = jax.tree.map(
+            lambda s, sub: jax.tree.map(lambda x: bool(s) and eqx.is_inexact_array(x), sub),
+            spec,
+            field,
+            is_leaf=lambda x: isinstance(x, bool),
+        )
+    except ValueError as e:
+        raise ValueError(f"fit: `params` does not match the structure of the scene: {e}") from e
+    if not any(jax.tree.leaves(full)):
+        raise ValueError("fit: `params` selects no inexact array: there is nothing to fit.")
+    return full
+
+
+def _bound_trees(params: PyTree, bounds: Sequence[Bound]) -> tuple[PyTree, PyTree]:
+    lower = jax.tree.map(lambda x: jnp.full_like(x, -jnp.inf), params)
+    upper = jax.tree.map(lambda x: jnp.full_like(x, jnp.inf), params)
+    for i, b in enumerate(bounds):
+        if not (isinstance(b, tuple | list) and len(b) == 3 and callable(b[0])):
+            raise ValueError(f"fit: `bounds[{i}]` must be (where, lower, upper), got {b!r}.")
+        where, lo, hi = b
+        try:
+            leaf = where(params)
+        except Exception as e:
+            raise ValueError(f"fit: `bounds[{i}]` could not select from the scene: {e}") from e
+        if leaf is None or not eqx.is_inexact_array(leaf):
+            raise ValueError(f"fit: `bounds[{i}]` selects something that is not being fitted.")
+        lo = -np.inf if lo is None else float(lo)
+        hi = np.inf if hi is None else float(hi)
+        if not lo < hi:
+            raise ValueError(f"fit: `bounds[{i}]` needs lower < upper, got {lo} and {hi}.")
+        if np.any(np.asarray(leaf) < lo) or np.any(np.asarray(leaf) > hi):
+            raise ValueError(
+                f"fit: the initial value selected by `bounds[{i}]` lies outside [{lo}, {hi}]."
+            )
+        lower = eqx.tree_at(where, lower, jnp.full_like(leaf, lo))
+        upper = eqx.tree_at(where, upper, jnp.full_like(leaf, hi))
+    return lower, upper
+
+
+def _to_bounded(z, lo, hi):
+    both = jnp.isfinite(lo) & jnp.isfinite(hi)
+    lo_only = jnp.isfinite(lo) & ~jnp.isfinite(hi)
+    hi_only = ~jnp.isfinite(lo) & jnp.isfinite(hi)
+    safe_lo = jnp.where(jnp.isfinite(lo), lo, 0.0)
+    safe_hi = jnp.where(jnp.isfinite(hi), hi, 0.0)
+    return jnp.where(
+        both,
+        safe_lo + (safe_hi - safe_lo) * jax.nn.sigmoid(z),
+        jnp.where(
+            lo_only,
+            safe_lo + jax.nn.softplus(z),
+            jnp.where(hi_only, safe_hi - jax.nn.softplus(-z), z),
+        ),
+    )
+
+
+def _from_bounded(y, lo, hi):
+    y, lo, hi = np.asarray(y, float), np.asarray(lo, float), np.asarray(hi, float)
+    width = np.where(np.isfinite(hi - lo), hi - lo, 1.0)
+    eps = 1e-6 * np.maximum(width, 1.0)
+    yc = np.clip(y, lo + eps, hi - eps)
+    with np.errstate(all="ignore"):
+        frac = (yc - lo) / width
+        logit = np.log(frac) - np.log1p(-frac)
+        sp_inv_lo = np.log(np.expm1(np.maximum(yc - lo, 1e-12)))
+        sp_inv_hi = -np.log(np.expm1(np.maximum(hi - yc, 1e-12)))
+    out = np.where(
+        np.isfinite(lo) & np.isfinite(hi),
+        logit,
+        np.where(np.isfinite(lo), sp_inv_lo, np.where(np.isfinite(hi), sp_inv_hi, y)),
+    )
+    return jnp.asarray(out)
+
+
+# -- the problem -----------------------------------------------------------------------------
+
+
+class _Problem(eqx.Module):
+    static: PyTree
+    targets: tuple[AbstractTarget, ...]
+    regularizers: tuple[AbstractRegularizer, ...]
+    lower: PyTree
+    upper: PyTree
+    t0: float = eqx.field(static=True)
+    dt: float = eqx.field(static=True)
+    n_steps: int = eqx.field(static=True)
+    reparameterize: bool = eqx.field(static=True)
+    # Forward-mode Jacobians cannot pass a checkpointed scan; reverse mode wants one.
+    checkpoint: bool = eqx.field(static=True)
+
+    def params(self, z: PyTree) -> PyTree:
+        if not self.reparameterize:
+            return z
+        return jax.tree.map(_to_bounded, z, self.lower, self.upper)
+
+    def field(self, z: PyTree) -> AbstractField:
+        return eqx.combine(self.params(z), self.static)
+
+    def frame_times(self, dtype) -> Array:
+        return self.t0 + self.dt * jnp.arange(self.n_steps + 1, dtype=dtype)
+
+    def offsets(self, field: AbstractField) -> list[Array]:
+        from .._advect import advect
+
+        out = []
+        for tgt in self.targets:
+            traj = advect(
+                field, tgt.seeds, self.t0, self.dt, self.n_steps, checkpoint=self.checkpoint
+            )
+            out.append(tgt.offsets(traj, self.frame_times(traj.dtype)))
+        return out
+
+    def residuals(self, z: PyTree) -> Array:
+        field = self.field(z)
+        parts = []
+        for tgt, off in zip(self.targets, self.offsets(field)):
+            # weight * mean over distances of distance^2 = sum of these squared.
+            parts.append(math.sqrt(tgt.weight / off.shape[0]) * off.reshape(-1))
+        for reg in self.regularizers:
+            r = reg.residuals(field)
+            parts.append(math.sqrt(reg.weight / max(r.size, 1)) * r)
+        return jnp.concatenate(parts)
+
+    def loss(self, z: PyTree) -> Array:
+        r = self.residuals(z)
+        return jnp.sum(r * r)
+
+
+def _optimistix_solver(name: str, rtol: float, atol: float, learning_rate: float, matrix_free):
+    import lineax as lx
+    import optimistix as optx
+
+    if name == "levenberg-marquardt":
+        if matrix_free:
+            return optx.LevenbergMarquardt(rtol, atol, linear_solver=lx.Normal(lx.CG(rtol, atol)))
+        return optx.LevenbergMarquardt(rtol, atol)
+    if name == "gauss-newton":
+        ls = lx.LSMR(rtol, atol) if matrix_free else lx.AutoLinearSolver(well_posed=None)
+        return optx.GaussNewton(rtol, atol, linear_solver=ls)
+    if name == "dogleg":
+        return optx.Dogleg(rtol, atol)
+    if name == "bfgs":
+        return optx.BFGS(rtol, atol)
+    if name == "adam":
+        import optax
+
+        return optx.OptaxMinimiser(optax.adam(learning_rate), rtol, atol)
+    raise AssertionError(name)
+
+
+def _import_jaxopt():
+    with warnings.catch_warnings():
+        # jaxopt announces at import that it is no longer developed; it still works.
+        warnings.simplefilter("ignore", DeprecationWarning)
+        import jaxopt
+        import jaxopt.projection
+    return jaxopt
+
+
+class _Stepper:
+    """One solver behind a uniform `init / step / done` interface (not a pytree)."""
+
+    def __init__(self, name, problem, z0, *, rtol, atol, learning_rate, jacobian, max_steps):
+        self.name = name
+        if name in LEAST_SQUARES or name in OPTIMISTIX_MINIMISERS:
+            matrix_free = jacobian == "matrix-free"
+            solver = _optimistix_solver(name, rtol, atol, learning_rate, matrix_free)
+            if name in LEAST_SQUARES:
+                fn = lambda z, args: (problem.residuals(z), None)  # noqa: E731
+                options = {"jac": "bwd" if jacobian == "bwd" else "fwd"}
+            else:
+                fn = lambda z, args: (problem.loss(z), None)  # noqa: E731
+                options = {}
+            f_struct = jax.eval_shape(lambda z: fn(z, None)[0], z0)
+            tags = frozenset()
+
+            @eqx.filter_jit
+            def init(z):
+                return solver.init(fn, z, None, options, f_struct, None, tags)
+
+            @eqx.filter_jit
+            def step(z, state):
+                z, state, _ = solver.step(fn, z, None, options, state, tags)
+                done, result = solver.terminate(fn, z, None, options, state, tags)
+                return z, state, done
+
+            self._init, self._step = init, step
+        else:
+            jaxopt = _import_jaxopt()
+            kw: dict[str, Any] = {}
+            if name == "lbfgs":
+                solver = jaxopt.LBFGS(fun=problem.loss, maxiter=max_steps, tol=atol)
+            elif name == "lbfgsb":
+                solver = jaxopt.LBFGSB(fun=problem.loss, maxiter=max_steps, tol=atol)
+                kw = {"bounds": (problem.lower, problem.upper)}
+            else:
+                solver = jaxopt.ProjectedGradient(
+                    fun=problem.loss,
+                    projection=jaxopt.projection.projection_box,
+                    maxiter=max_steps,
+                    tol=atol,
+                    stepsize=-learning_rate if learning_rate > 0 else 0.0,
+                )
+                kw = {"hyperparams_proj": (problem.lower, problem.upper)}
+
+            @eqx.filter_jit
+            def init(z):
+                return solver.init_state(z, **kw)
+
+            @eqx.filter_jit
+            def step(z, state):
+                z, state = solver.update(z, state, **kw)
+                return z, state, state.error <= atol
+
+            self._init, self._step = init, step
+
+    def init(self, z):
+        return self._init(z)
+
+    def step(self, z, state):
+        return self._step(z, state)
+
+
+def _leaves(tree) -> list[np.ndarray]:
+    return [np.asarray(x) for x in jax.tree.leaves(eqx.filter(tree, eqx.is_array))]
+
+
+def _restore(tree, leaves: list[np.ndarray], what: str):
+    dyn, static = eqx.partition(tree, eqx.is_array)
+    old = jax.tree.leaves(dyn)
+    if len(old) != len(leaves) or any(a.shape != b.shape for a, b in zip(old, leaves)):
+        raise ValueError(f"fit: the checkpoint's {what} does not match this problem.")
+    treedef = jax.tree.structure(dyn)
+    new = jax.tree.unflatten(treedef, [jnp.asarray(b, a.dtype) for a, b in zip(old, leaves)])
+    return eqx.combine(new, static)
+
+
+def fit(
+    field: AbstractField,
+    targets: Sequence[AbstractTarget],
+    *,
+    n_steps: int | None = None,
+    t0: float = 0.0,
+    dt: float = 1.0 / 30.0,
+    params: Any = None,
+    bounds: Sequence[Bound] = (),
+    regularizers: Sequence[AbstractRegularizer] = (),
+    solver: Solver = "levenberg-marquardt",
+    max_steps: int = 100,
+    rtol: float = 1e-6,
+    atol: float = 1e-8,
+    learning_rate: float = 1e-2,
+    jacobian: Literal["auto", "fwd", "bwd", "matrix-free"] = "auto",
+    tolerance: float = 0.02,
+    callback: Callable[[int, float], None] | None = None,
+    checkpoint: str | Path | None = None,
+    checkpoint_every: int = 5,
+    resume: bool = False,
+) -> FitSolution:
+    """Fit the chosen parameters of `field` so particles meet the animator's targets.
+
+    Thesis section 4.1 names the problem this solves (water from a hose making a loop and
+    landing in a bucket is hard to get with forces); here the animator draws the path and
+    the fit finds control points, strengths, radii or weights of the flow primitives.
+    Particles are advected with fixed-step RK4 from each target's seeds over
+    `n_steps` frames of `dt`, and the loss is `sum_targets weight * mean(distance^2)`
+    plus the regularizers.
+
+    **Arguments:**
+
+    - `field`: the scene. Parts not selected by `params` stay fixed (for example a wind
+      from a simulation, or an imported field, blended in a [`flowjax.Superposition`][]).
+    - `targets`: [`flowjax.PathTarget`][], [`flowjax.ReachTarget`][],
+      [`flowjax.AvoidTarget`][] objects.
+    - `n_steps`: frames to simulate; default: enough for the latest target time.
+    - `t0`, `dt`: start time and frame step (seconds).
+    - `params`: what to fit (see [`flowjax.parameter_spec`][]); default every array.
+    - `bounds`: `(where, lower, upper)` triples (either bound may be `None`): by
+      reparameterization for the optimistix solvers and `lbfgs`, natively for
+      `lbfgsb` and `projected-gradient`.
+    - `regularizers`: [`flowjax.Smoothness`][], [`flowjax.Magnitude`][],
+      [`flowjax.KineticEnergy`][].
+    - `solver`: optimistix least squares (`levenberg-marquardt`, `gauss-newton`,
+      `dogleg`), optimistix minimisers (`bfgs`, `adam` through
+      `optimistix.OptaxMinimiser`), or jaxopt (`lbfgs`, `lbfgsb`,
+      `projected-gradient`).
+    - `max_steps`, `rtol`, `atol`: solver limits and tolerances.
+    - `learning_rate`: for `adam` and `projected-gradient`.
+    - `jacobian`: for the least-squares solvers. `fwd` builds the Jacobian with one
+      forward-mode pass per parameter (best when parameters are fewer than residuals,
+      the usual case); `bwd` with one reverse pass per residual; `matrix-free` never
+      forms it and solves each step with conjugate gradients on the normal equations
+      (Levenberg-Marquardt) or LSMR (Gauss-Newton), using only Jacobian-vector
+      products, for residual counts in the many thousands with many parameters.
+      `auto` picks `fwd` or `bwd` by counting.
+    - `tolerance`: the relative rms error (rms distance / target size) below which every
+      target counts as reached; `result` is `success` only then.
+    - `callback`: called as `callback(step, loss)` after every step.
+    - `checkpoint`: a file to save progress to every `checkpoint_every` steps and on
+      interruption; with `resume=True` the fit continues from it, and reaches the same
+      result as an uninterrupted run.
+
+    **Returns:** a [`flowjax.FitSolution`][].
+    """
+    from .._io._checkpoint import load_checkpoint, save_checkpoint
+
+    start = time.perf_counter()
+    if not isinstance(field, AbstractField):
+        raise ValueError(f"fit: `field` must be a flowjax field, got {type(field).__name__}.")
+    targets = tuple(targets)
+    if not targets:
+        raise ValueError("fit: give at least one target.")
+    for i, tgt in enumerate(targets):
+        if not isinstance(tgt, AbstractTarget):
+            raise ValueError(f"fit: `targets[{i}]` is not a target: {type(tgt).__name__}.")
+    for i, reg in enumerate(regularizers):
+        if not isinstance(reg, AbstractRegularizer):
+            raise ValueError(f"fit: `regularizers[{i}]` is not a regularizer.")
+    if solver not in SOLVERS:
+        raise ValueError(f"fit: unknown `solver` {solver!r}; choose one of {', '.join(SOLVERS)}.")
+    if jacobian not in ("auto", "fwd", "bwd", "matrix-free"):
+        raise ValueError(f"fit: unknown `jacobian` {jacobian!r}.")
+    if not (dt > 0 and math.isfinite(dt)):
+        raise ValueError(f"fit: `dt` must be positive, got {dt}.")
+    if max_steps < 0:
+        raise ValueError(f"fit: `max_steps` must be >= 0, got {max_steps}.")
+    if n_steps is None:
+        last = [t.last_time() for t in targets if t.last_time() is not None]
+        if not last:
+            raise ValueError("fit: give `n_steps`: no target fixes how long to simulate.")
+        n_steps = max(1, math.ceil((max(last) - t0) / dt - 1e-9))
+    t_end = t0 + n_steps * dt
+    for tgt in targets:
+        lt = tgt.last_time()
+        if lt is not None and lt > t_end + 1e-9:
+            raise ValueError(
+                f"fit: target {tgt.name!r} needs time {lt}, beyond the simulated {t_end}."
+            )
+
+    spec = parameter_spec(field, params)
+    dyn, static = eqx.partition(field, spec)
+    lower, upper = _bound_trees(dyn, bounds)
+    reparameterize = bool(bounds) and solver not in BOUNDED_NATIVELY
+    def make_problem(checkpoint: bool) -> _Problem:
+        return _Problem(
+            static, targets, tuple(regularizers), lower, upper, t0, dt, int(n_steps),
+            reparameterize, checkpoint,
+        )
+
+    problem = make_problem(checkpoint=False)
+    z = jax.tree.map(_from_bounded, dyn, lower, upper) if reparameterize else dyn
+
+    if solver in LEAST_SQUARES and jacobian == "auto":
+        n_res = jax.eval_shape(problem.residuals, z).shape[0]
+        n_par = sum(x.size for x in jax.tree.leaves(z))
+        jacobian = "fwd" if n_par <= n_res else "bwd"
+    forward = solver in LEAST_SQUARES and jacobian in ("fwd", "matrix-free")
+    problem = make_problem(checkpoint=not forward)
+    stepper = _Stepper(
+        solver,
+        problem,
+        z,
+        rtol=rtol,
+        atol=atol,
+        learning_rate=learning_rate,
+        jacobian=jacobian,
+        max_steps=max_steps,
+    )
+    loss_fn = eqx.filter_jit(problem.loss)
+    state = stepper.init(z)
+    history = [float(loss_fn(z))]
+    if not math.isfinite(history[0]):
+        raise ValueError("fit: the loss is NaN or inf at the starting parameters.")
+    step = 0
+    if resume and checkpoint is not None and Path(checkpoint).exists():
+        ck = load_checkpoint(checkpoint)
+        if ck["solver"] != solver:
+            raise ValueError(
+                f"fit: checkpoint {checkpoint} was written by solver {ck['solver']!r}, not "
+                f"{solver!r}."
+            )
+        z = _restore(z, ck["params"], "parameters")
+        state = _restore(state, ck["state"], "solver state")
+        history, step = list(ck["history"]), int(ck["step"])
+
+    def save():
+        if checkpoint is not None:
+            save_checkpoint(
+                checkpoint,
+                solver=solver,
+                step=step,
+                params=_leaves(z),
+                state=_leaves(state),
+                history=np.asarray(history),
+            )
+
+    result = "max_steps"
+    done = False
+    try:
+        while step < max_steps and not done:
+            try:
+                z_new, state_new, done = stepper.step(z, state)
+                loss = float(loss_fn(z_new))
+            except eqx.EquinoxRuntimeError:  # a trajectory went non-finite inside the step
+                loss = math.nan
+            if not math.isfinite(loss):
+                result = "nan"
+                break
+            z, state, done = z_new, state_new, bool(done)
+            step += 1
+            history.append(loss)
+            if callback is not None:
+                callback(step, loss)
+            if checkpoint is not None and step % checkpoint_every == 0:
+                save()
+    except KeyboardInterrupt:
+        result = "cancelled"
+    save()
+
+    final = problem.field(z)
+    errors = []
+    all_d = []
+    for tgt, off in zip(targets, problem.offsets(final)):
+        d = np.linalg.norm(np.asarray(off, dtype=float), axis=-1)
+        all_d.append(d)
+        rms = float(np.sqrt(np.mean(d * d)))
+        size = tgt.size if tgt.size > 0 else 1.0
+        errors.append(TargetError(tgt.name, rms, float(np.max(d)), size, rms / size))
+    cat = np.concatenate(all_d)
+    worst = max(errors, key=lambda e: e.relative_rms_error)
+    reached = all(e.relative_rms_error <= tolerance for e in errors)
+    if result not in ("nan", "cancelled"):
+        if reached:
+            result = "success"
+        elif done:
+            result = "targets_not_reached"
+    return FitSolution(
+        field=final,
+        loss_history=np.asarray(history),
+        targets=tuple(errors),
+        rms_error=float(np.sqrt(np.mean(cat * cat))),
+        max_error=float(np.max(cat)),
+        target_size=max(e.target_size for e in errors),
+        relative_rms_error=worst.relative_rms_error,
+        iterations=step,
+        wall_seconds=time.perf_counter() - start,
+        solver=solver,
+        result=result,
+        message=RESULTS[result],
+    )
