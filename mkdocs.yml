@@ -5,6 +5,12 @@ strict: true
 exclude_docs: |
   _griffe/
 
+validation:
+  omitted_files: warn
+  absolute_links: warn
+  unrecognized_links: warn
+  anchors: warn
+
 theme:
   name: material
   features:
@@ -77,4 +83,5 @@ plugins:
             heading_level: 3
             show_signature_annotations: true
             separate_signature: true
+            signature_crossrefs: true
             merge_init_into_class: true

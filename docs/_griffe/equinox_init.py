@@ -1,10 +1,10 @@
 """Griffe extension: constructor signatures for `equinox.Module` classes.
 
 Equinox modules are dataclasses created at class-creation time, so static analysis
-sees no `__init__` and the API pages would show no signature. For every class whose
-runtime object is a dataclass and which defines no `__init__` of its own in the source,
-this builds one from `dataclasses.fields` (abstract classes are skipped), with the annotations as written in the
-source (so `Param` stays `Param`, not its expansion).
+sees no `__init__` and the API pages would show no signature. For every concrete class
+whose runtime object is a dataclass and which defines no `__init__` of its own in the
+source, this builds one from `dataclasses.fields`, with the annotations as written in
+the source (so `Param` stays `Param`, not its expansion).
 """
 
 import dataclasses

@@ -147,7 +147,13 @@ class Sink(_AbstractSourceLike):
 
     `v = -strength * (x - p) / |x - p|^3`; Gates (1994), section 4.3.2. The flow through
     any closed surface around `p` is `-4 pi strength`.
+
+    **Arguments:** as [`flowjax.Source`][]; a positive `strength` draws fluid in.
     """
+
+    position: Param = eqx.field(converter=as_param)
+    strength: Param = eqx.field(converter=as_param)
+    core_radius: Param = eqx.field(default=0.0, converter=as_param)
 
     def _signed_strength(self, t) -> Scalar:
         return -at_time(self.strength, t)
