@@ -35,12 +35,15 @@ nav:
   - Getting started: getting-started.md
   - Concepts: concepts.md
   - Thesis map: thesis-map.md
+  - Scene files: scene-format.md
   - API:
       - Fields and operators: api/fields.md
       - Point primitives: api/primitives.md
       - Rigid motion: api/motion.md
       - Splines: api/splines.md
       - Time: api/time.md
+      - Inverse design: api/design.md
+      - Scene files: api/scene.md
 
 markdown_extensions:
   - admonition

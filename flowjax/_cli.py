@@ -1,0 +1,638 @@
+"""The `flowjax` command line. Thin: it parses, validates, calls the library and reports."""
+
+import argparse
+import math
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any, TextIO
+
+_DESCRIPTION = """\
+flowjax designs incompressible flow fields for computer animation (Gates 1994).
+
+A scene file (TOML) describes the flow primitives, the targets the particles should meet
+(paths to follow, regions to reach or avoid), what to fit and how to render. See
+docs/scene-format.md for the format; `flowjax demo` runs the built-in example.
+
+Commands:
+  demo     fit the built-in hose/loop/bucket example and write its pictures
+  check    validate a scene file and list every problem in it
+  fit      fit a scene's parameters so the particles meet its targets
+  render   advect a scene's particles and write plots and frames
+  figures  write the thesis figures
+
+Examples:
+  flowjax demo --out out/demo
+  flowjax check hose.toml
+  flowjax fit hose.toml --out out/hose
+  flowjax fit hose.toml --out out/hose --resume     (after Ctrl-C)
+  flowjax render out/hose/scene.toml --out out/hose-render
+
+Exit codes: 0 success; 1 invalid scene or output error; 2 bad command line;
+3 the fit ended without reaching its targets; 130 interrupted (Ctrl-C).
+"""
+
+EXIT_OK, EXIT_INVALID, EXIT_USAGE, EXIT_NOT_REACHED, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
+RMS_GOAL = 0.02
+TIME_GOAL = 30.0
+
+
+class Progress:
+    """A one-line progress bar with elapsed time and ETA, on stderr."""
+
+    def __init__(self, total: int, label: str, stream: TextIO | None = None, width: int = 24):
+        self.total = max(int(total), 1)
+        self.label = label
+        self.stream = sys.stderr if stream is None else stream
+        self.width = width
+        self.start = time.perf_counter()
+        self.first: float | None = None
+        self.count = 0
+        self._tty = bool(getattr(self.stream, "isatty", lambda: False)())
+        self._last_print = -math.inf
+        self._shown = False
+
+    def update(self, count: int, info: str = "") -> None:
+        now = time.perf_counter()
+        if self.first is None:
+            # The first step includes compilation: leave it out of the ETA.
+            self.first = now
+            self._first_count = count
+        self.count = count
+        done = min(count / self.total, 1.0)
+        bar = "#" * int(round(done * self.width))
+        elapsed = now - self.start
+        eta = ""
+        if count > self._first_count and count < self.total:
+            rate = (now - self.first) / (count - self._first_count)
+            eta = f" eta {_seconds(rate * (self.total - count))}"
+        line = (
+            f"{self.label} [{bar:<{self.width}}] {count}/{self.total} "
+            f"{elapsed:.1f}s{eta}{'  ' + info if info else ''}"
+        )
+        # On a terminal, redraw in place; in a log, one line every few seconds at most.
+        if self._tty:
+            self.stream.write("\r" + line + "\033[K")
+            self._shown = True
+        elif now - self._last_print >= 5.0 or count >= self.total:
+            self.stream.write(line + "\n")
+            self._last_print = now
+        self.stream.flush()
+
+    def close(self) -> None:
+        if self._shown:
+            self.stream.write("\n")
+            self.stream.flush()
+            self._shown = False
+
+
+def _seconds(s: float) -> str:
+    return f"{s:.0f}s" if s < 120 else f"{s / 60:.1f}min"
+
+
+def _error(message: str) -> None:
+    print(f"flowjax: error: {message}", file=sys.stderr)
+
+
+def _load(path: str):
+    from ._scene import load_scene
+
+    return load_scene(path)
+
+
+def _scene_or_exit(path: str):
+    from ._scene import SceneError
+
+    try:
+        return _load(path), None
+    except SceneError as e:
+        print(str(e), file=sys.stderr)
+        return None, EXIT_INVALID
+
+
+def _fit_problems(scene) -> list[str]:
+    label = str(scene.path)
+    out = []
+    if not scene.fit.parameters:
+        out.append(
+            f"{label}:primitives: nothing to fit: no primitive has a `fit` list (for example "
+            '`fit = ["control_points", "strength"]`)'
+        )
+    if not scene.targets:
+        out.append(f"{label}:targets: nothing to fit to: the scene has no [[targets]]")
+    return out
+
+
+# -- check -------------------------------------------------------------------------------------
+
+
+def _cmd_check(args: argparse.Namespace) -> int:
+    from ._scene import SceneError
+
+    try:
+        scene = _load(args.scene)
+    except SceneError as e:
+        print(str(e))
+        return EXIT_INVALID
+    parts = ", ".join(f"{n} ({k})" for n, k in zip(scene.primitives, scene.kinds))
+    fitted = ", ".join(f"{a}.{b}" for a, b in scene.fit.parameters) or "nothing"
+    print(f"{args.scene}: OK")
+    print(f"  primitives: {parts}")
+    print(f"  targets: {', '.join(t.name for t in scene.targets) or 'none'}")
+    print(f"  fits: {fitted}")
+    print(f"  frames: {scene.n_steps} at dt = {scene.dt:g} s from t0 = {scene.t0:g} s")
+    return EXIT_OK
+
+
+# -- fit ---------------------------------------------------------------------------------------
+
+
+def _advect_targets(field, scene, frames: int | None = None, dt: float | None = None):
+    from ._advect import advect_particles
+
+    frames = scene.n_steps if frames is None else frames
+    dt = scene.dt if dt is None else dt
+    out = advect_particles(field, scene.seeds, scene.t0, dt, frames)
+    import numpy as np
+
+    return np.asarray(out.positions), np.asarray(out.times), np.asarray(out.alive)
+
+
+def run_fit(
+    scene,
+    out: Path,
+    *,
+    resume: bool,
+    max_steps: int | None,
+    solver: str | None,
+    plots: bool,
+    demo: bool = False,
+) -> int:
+    from . import __version__
+    from ._design import fit
+    from ._io._files import write_json
+    from ._scene import save_scene
+
+    checkpoint = out / "checkpoint.npz"
+    overrides: dict[str, Any] = {}
+    if max_steps is not None:
+        overrides["max_steps"] = max_steps
+    if solver is not None:
+        overrides["solver"] = solver
+    kwargs = scene.fit_arguments(**overrides)
+    if resume and not checkpoint.exists():
+        print(
+            f"flowjax: no checkpoint at {checkpoint}; starting from the scene's values",
+            file=sys.stderr,
+        )
+    elif resume:
+        print(f"flowjax: resuming from {checkpoint}", file=sys.stderr)
+
+    before = None
+    if plots:
+        before = _advect_targets(scene.field, scene)
+
+    bar = Progress(kwargs["max_steps"], f"fit {kwargs['solver']}")
+    try:
+        sol = fit(
+            scene.field,
+            scene.targets,
+            callback=lambda step, loss: bar.update(step, f"loss {loss:.3e}"),
+            checkpoint=checkpoint,
+            resume=resume,
+            **kwargs,
+        )
+    except KeyboardInterrupt:
+        # Before the first step finished (while compiling): there is no progress to keep.
+        bar.close()
+        print(
+            "flowjax: interrupted before the first solver step; nothing to resume", file=sys.stderr
+        )
+        return EXIT_INTERRUPTED
+    except RuntimeError as e:
+        # A runtime check inside the solver step failed (a NaN or inf trajectory, a radius
+        # driven negative): report it, and where the last good parameters are.
+        bar.close()
+        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        _error(f"the fit failed: {first}")
+        if checkpoint.exists():
+            print(
+                f"  the last good parameters are in {checkpoint}; continue from them with "
+                f"--resume (after fixing the scene), or inspect them",
+                file=sys.stderr,
+            )
+        return EXIT_INVALID
+    finally:
+        bar.close()
+
+    report = sol.report()
+    report.update(
+        {
+            "scene": str(scene.path),
+            "scene_name": scene.name,
+            "flowjax_version": __version__,
+            "checkpoint": str(checkpoint),
+            "goal": {
+                "relative_rms_error": RMS_GOAL,
+                "relative_rms_error_met": sol.relative_rms_error <= RMS_GOAL,
+                "wall_seconds": TIME_GOAL,
+                "wall_seconds_met": sol.wall_seconds <= TIME_GOAL,
+            },
+        }
+    )
+    write_json(out / "report.json", report)
+    if sol.result == "cancelled":
+        print(
+            f"flowjax: interrupted after {sol.iterations} steps; progress saved in {checkpoint}",
+            file=sys.stderr,
+        )
+        cmd = "flowjax demo" if demo else f"flowjax fit {scene.path}"
+        print(f"  resume with: {cmd} --out {out} --resume", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    fitted = scene.with_field(sol.field)
+    save_scene(fitted, out / "scene.toml")
+    files = [out / "report.json", out / "scene.toml"]
+    if plots:
+        from ._io._plot import plot_trajectories
+
+        after = _advect_targets(sol.field, scene)
+        view = scene.output.view
+        dpi = scene.output.dpi
+        files.append(
+            plot_trajectories(
+                out / "before.png",
+                {"before the fit": before[0]},
+                scene.targets,
+                title=f"{scene.name or 'scene'}: before the fit",
+                view=view,
+                dpi=dpi,
+            )
+        )
+        files.append(
+            plot_trajectories(
+                out / "after.png",
+                {"after the fit": after[0]},
+                scene.targets,
+                title=f"{scene.name or 'scene'}: after {sol.iterations} steps "
+                f"({100 * sol.relative_rms_error:.2f}% rms error)",
+                view=view,
+                dpi=dpi,
+            )
+        )
+
+    print(f"fit: {sol.result} ({sol.message})")
+    for t in sol.targets:
+        print(
+            f"  {t.name}: rms error {t.rms_error:.4g} ({100 * t.relative_rms_error:.2f}% of "
+            f"{t.target_size:g}), max {t.max_error:.4g}"
+        )
+    print(f"  {sol.iterations} steps of {sol.solver} in {sol.wall_seconds:.1f} s")
+    rms_ok = "met" if sol.relative_rms_error <= RMS_GOAL else "NOT met"
+    time_ok = "met" if sol.wall_seconds <= TIME_GOAL else "NOT met"
+    print(
+        f"goal: relative rms error {100 * sol.relative_rms_error:.2f}% (goal "
+        f"{100 * RMS_GOAL:g}%: {rms_ok}); fit wall time {sol.wall_seconds:.1f} s (goal "
+        f"{TIME_GOAL:g} s: {time_ok})"
+    )
+    if sol.result == "nan":
+        print(
+            f"flowjax: the fit stopped at a NaN; the last good parameters are in {checkpoint} "
+            f"and {out / 'scene.toml'}",
+            file=sys.stderr,
+        )
+    print("wrote:")
+    for f in files:
+        print(f"  {f}")
+    return EXIT_OK if sol.result == "success" else EXIT_NOT_REACHED
+
+
+def _prepare_out(out: str) -> Path | None:
+    from ._io._files import ensure_writable_dir
+
+    try:
+        return ensure_writable_dir(out)
+    except ValueError as e:
+        _error(str(e))
+        return None
+
+
+def _cmd_fit(args: argparse.Namespace) -> int:
+    from ._design._fit import SOLVERS
+
+    if args.solver is not None and args.solver not in SOLVERS:
+        _error(f"unknown --solver {args.solver!r}; choose one of {', '.join(SOLVERS)}")
+        return EXIT_USAGE
+    if args.max_steps is not None and args.max_steps < 0:
+        _error(f"--max-steps must be >= 0, got {args.max_steps}")
+        return EXIT_USAGE
+    scene, code = _scene_or_exit(args.scene)
+    if scene is None:
+        return code
+    problems = _fit_problems(scene)
+    if problems:
+        print("\n".join(problems), file=sys.stderr)
+        return EXIT_INVALID
+    out = _prepare_out(args.out)
+    if out is None:
+        return EXIT_INVALID
+    return run_fit(
+        scene,
+        out,
+        resume=args.resume,
+        max_steps=args.max_steps,
+        solver=args.solver,
+        plots=not args.no_plots,
+    )
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    from ._scene import example_scene
+
+    scene = _load(str(example_scene("hose")))
+    out = _prepare_out(args.out)
+    if out is None:
+        return EXIT_INVALID
+    print(f"flowjax demo: fitting {scene.path.name}: {scene.description}")
+    return run_fit(
+        scene, out, resume=args.resume, max_steps=args.max_steps, solver=None, plots=True, demo=True
+    )
+
+
+# -- render ------------------------------------------------------------------------------------
+
+
+def _cmd_render(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from ._io._files import write_json
+    from ._io._plot import plot_trajectories, render_frames, write_gif
+
+    scene, code = _scene_or_exit(args.scene)
+    if scene is None:
+        return code
+    out = _prepare_out(args.out)
+    if out is None:
+        return EXIT_INVALID
+    o = scene.output
+    frames = o.frames if args.frames is None else args.frames
+    render = set(o.render) if args.what is None else set(args.what)
+    if scene.seeds.shape[0] == 0 and not scene.emitters:
+        _error(f"{scene.path}: nothing to render: the scene has no seeds and no emitters")
+        return EXIT_INVALID
+    start = time.perf_counter()
+    print(
+        f"render: advecting {scene.seeds.shape[0]} seeds and {len(scene.emitters)} "
+        f"emitters for {frames} frames (dt = {o.dt:g} s)",
+        file=sys.stderr,
+    )
+    positions, times, alive = _advect_targets(scene.field, scene, frames, o.dt)
+    traced = positions
+    if scene.emitters:
+        import jax.random as jr
+
+        from ._advect import simulate_particles
+
+        buf = simulate_particles(
+            scene.field,
+            list(scene.emitters),
+            jr.PRNGKey(o.seed),
+            scene.t0,
+            o.dt,
+            frames,
+            o.capacity,
+        )
+        positions = np.concatenate([positions, np.asarray(buf.positions)], axis=1)
+        alive = np.concatenate([alive, np.asarray(buf.alive)], axis=1)
+        dropped = int(np.asarray(buf.dropped)[-1])
+        if dropped:
+            print(
+                f"render: {dropped} emitted particles found no free slot; raise [output] capacity",
+                file=sys.stderr,
+            )
+    files = []
+    if "trajectories" in render and traced.shape[1]:
+        files.append(
+            plot_trajectories(
+                out / "trajectories.png",
+                {"particles": traced},
+                scene.targets,
+                title=f"{scene.name or 'scene'}: {frames} frames",
+                view=o.view,
+                dpi=o.dpi,
+            )
+        )
+    frame_files: list[Path] = []
+    if "frames" in render or "animation" in render:
+        bar = Progress(positions.shape[0], "render frames")
+        try:
+            frame_files = render_frames(
+                out / "frames",
+                positions,
+                times,
+                scene.targets,
+                alive=alive,
+                view=o.view,
+                dpi=o.dpi,
+                progress=bar.update,
+            )
+        finally:
+            bar.close()
+        files.append(out / "frames" / "frame_*.png")
+    if "animation" in render:
+        files.append(write_gif(out / "animation.gif", frame_files, 1.0 / o.dt))
+    summary = {
+        "scene": str(scene.path),
+        "frames": int(frames),
+        "dt": o.dt,
+        "seeds": int(traced.shape[1]),
+        "emitters": len(scene.emitters),
+        "particles_alive_at_end": int(np.sum(alive[-1])),
+        "wall_seconds": time.perf_counter() - start,
+        "files": [str(f) for f in files],
+    }
+    write_json(out / "render.json", summary)
+    print(
+        f"render: {frames + 1} frames, {summary['particles_alive_at_end']} particles alive at "
+        f"the end, in {summary['wall_seconds']:.1f} s; wrote:"
+    )
+    for f in [*files, out / "render.json"]:
+        print(f"  {f}")
+    return EXIT_OK
+
+
+# -- figures -----------------------------------------------------------------------------------
+
+
+def _cmd_figures(args: argparse.Namespace) -> int:
+    try:
+        from ._viz._figures import make_thesis_figures
+    except ImportError as e:
+        _error(f"the thesis figures are not available in this installation: {e}")
+        return EXIT_INVALID
+    out = _prepare_out(args.out)
+    if out is None:
+        return EXIT_INVALID
+    start = time.perf_counter()
+    paths = make_thesis_figures(out)
+    seconds = time.perf_counter() - start
+    print(f"flowjax figures: wrote {len(paths)} figures to {out} in {seconds:.1f} s")
+    for p in paths:
+        print(f"  {p}")
+    return EXIT_OK
+
+
+# -- the parser --------------------------------------------------------------------------------
+
+
+def build_parser() -> argparse.ArgumentParser:
+    fmt = argparse.RawDescriptionHelpFormatter
+    parser = argparse.ArgumentParser(prog="flowjax", description=_DESCRIPTION, formatter_class=fmt)
+    parser.add_argument("--version", action="store_true", help="print the version and exit")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+
+    demo = sub.add_parser(
+        "demo",
+        help="fit the built-in hose/loop/bucket example and write its pictures",
+        formatter_class=fmt,
+        description=(
+            "Fit the built-in example end to end: water from a hose nozzle should make a loop\n"
+            "and land in a bucket (Gates 1994, section 4.1). Writes report.json, the fitted\n"
+            "scene.toml and before/after plots to --out, and prints the error and time\n"
+            "against the goals (2% relative rms error, 30 s).\n\n"
+            "example:\n  flowjax demo --out out/demo"
+        ),
+    )
+    demo.add_argument("--out", default="out/demo", help="output directory (default: out/demo)")
+    demo.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue an interrupted demo from --out/checkpoint.npz",
+    )
+    demo.add_argument(
+        "--max-steps",
+        type=int,
+        default=None,
+        metavar="N",
+        help="solver steps (default: the example's)",
+    )
+    demo.set_defaults(func=_cmd_demo)
+
+    check = sub.add_parser(
+        "check",
+        help="validate a scene file and list every problem",
+        formatter_class=fmt,
+        description=(
+            "Validate a scene file without running anything. Prints OK and a summary, or every\n"
+            "problem as file:key.path: what was expected, what was found; exits 1 on problems.\n\n"
+            "example:\n  flowjax check hose.toml"
+        ),
+    )
+    check.add_argument("scene", help="the scene file (.toml)")
+    check.set_defaults(func=_cmd_check)
+
+    fitp = sub.add_parser(
+        "fit",
+        help="fit a scene's parameters to its targets",
+        formatter_class=fmt,
+        description=(
+            "Fit the parameters a scene marks with `fit = [...]` so that particles meet its\n"
+            "targets. Writes to --out: report.json (errors, iterations, time, result),\n"
+            "scene.toml (the fitted scene, loadable again), before.png and after.png, and\n"
+            "checkpoint.npz (progress). Ctrl-C stops cleanly; --resume continues from the\n"
+            "checkpoint to the same result as an uninterrupted run.\n\n"
+            "examples:\n"
+            "  flowjax fit hose.toml --out out/hose\n"
+            "  flowjax fit hose.toml --out out/hose --max-steps 10 --solver gauss-newton\n"
+            "  flowjax fit hose.toml --out out/hose --resume"
+        ),
+    )
+    fitp.add_argument("scene", help="the scene file (.toml)")
+    fitp.add_argument("--out", required=True, help="output directory")
+    fitp.add_argument("--resume", action="store_true", help="continue from --out/checkpoint.npz")
+    fitp.add_argument(
+        "--max-steps",
+        type=int,
+        default=None,
+        metavar="N",
+        help="solver steps (default: the scene's [solver] max_steps)",
+    )
+    fitp.add_argument(
+        "--solver",
+        default=None,
+        metavar="NAME",
+        help="solver (default: the scene's): levenberg-marquardt, gauss-newton, "
+        "dogleg, bfgs, adam, lbfgs, lbfgsb, projected-gradient",
+    )
+    fitp.add_argument("--no-plots", action="store_true", help="skip before/after plots")
+    fitp.set_defaults(func=_cmd_fit)
+
+    render = sub.add_parser(
+        "render",
+        help="advect a scene's particles and write plots and frames",
+        formatter_class=fmt,
+        description=(
+            "Advect the particles of a scene (its targets' seeds) and write what its [output]\n"
+            "table asks for: trajectories.png (paths against the targets), frames/ (one PNG\n"
+            "per frame) and animation.gif, plus render.json.\n\n"
+            "example:\n  flowjax render out/hose/scene.toml --out out/hose-render"
+        ),
+    )
+    render.add_argument("scene", help="the scene file (.toml)")
+    render.add_argument("--out", required=True, help="output directory")
+    render.add_argument(
+        "--frames",
+        type=int,
+        default=None,
+        metavar="N",
+        help="frames to render (default: the scene's)",
+    )
+    render.add_argument(
+        "--what",
+        nargs="+",
+        default=None,
+        choices=("trajectories", "frames", "animation"),
+        help="what to render (default: the scene's [output] render)",
+    )
+    render.set_defaults(func=_cmd_render)
+
+    figures = sub.add_parser(
+        "figures",
+        help="write the thesis figures",
+        formatter_class=fmt,
+        description="Write the figures of the thesis reproduction.\n\n"
+        "example:\n  flowjax figures --out out/figures",
+    )
+    figures.add_argument(
+        "--out", default="out/figures", help="output directory (default: out/figures)"
+    )
+    figures.set_defaults(func=_cmd_figures)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as e:  # argparse exits on --help and on bad usage
+        return int(e.code or 0)
+    if args.version:
+        from . import __version__
+
+        print(__version__)
+        return EXIT_OK
+    if args.command is None:
+        parser.print_help()
+        return EXIT_USAGE
+    try:
+        return args.func(args)
+    except KeyboardInterrupt:
+        print("flowjax: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except ValueError as e:  # unwritable outputs and other bad input, named by the library
+        _error(str(e))
+        return EXIT_INVALID
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,696 @@
+"""The registry of primitive kinds: for each `kind` string, a reader, a builder and a saver.
+
+A new primitive slots into the scene format by adding one [`Kind`][] to `KINDS`: its
+`read` checks a `[[primitives]]` table and returns a normalized spec (or `BAD`), `build`
+makes the field, `save` writes a field of that kind back as a table, and `fittable` maps
+the names a scene's `fit = [...]` list may use to the parameter of the built primitive.
+Nothing is ever looked up by a name taken from a file except through this fixed table.
+"""
+
+import os
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import jax.numpy as jnp
+import numpy as np
+
+from .._field._base import AbstractField, Superposition
+from .._field._directed import DirectedFlow
+from .._field._point import Dipole, LineVortex, Sink, Source, Uniform
+from .._spline._bspline import BSpline
+from .._spline._flow import SplineFlow
+from .._time import Keyframes
+from .._turbulence._blob import VortexBlob
+from ._read import BAD, KeyframeSpec, Reader, is_bad, join
+from ._toml import Inline
+
+# -- conversions between read values, parameters and TOML ------------------------------------
+
+
+def float_dtype():
+    """The dtype a scene's numbers become: float32, or float64 with x64 enabled."""
+    return jnp.result_type(float)
+
+
+def to_param(value: Any) -> Any:
+    """A read value (array or keyframe table) as a primitive parameter."""
+    if isinstance(value, KeyframeSpec):
+        return Keyframes(
+            jnp.asarray(value.times, float_dtype()),
+            jnp.asarray(value.values, float_dtype()),
+            value.interpolation,
+        )
+    return jnp.asarray(value, float_dtype())
+
+
+def to_toml(value: Any) -> Any:
+    """A parameter (array or keyframes) as a TOML value, exactly in its own dtype."""
+    if isinstance(value, Keyframes):
+        return Inline(
+            times=np.asarray(value.times),
+            values=np.asarray(value.values),
+            interpolation=value.interpolation,
+        )
+    if callable(value):
+        raise ValueError(
+            "a parameter that is a Python function of time cannot be written to a scene file; "
+            "use flowjax.Keyframes"
+        )
+    return np.asarray(value)
+
+
+def leaf(param: Any) -> Any:
+    """The array that fitting a parameter changes: a keyframe table's values."""
+    return param.values if isinstance(param, Keyframes) else param
+
+
+# -- kinds -----------------------------------------------------------------------------------
+
+
+@dataclass
+class BuildContext:
+    folder: Path
+    t0: float
+    dt: float
+    n_steps: int
+    mean_field: AbstractField | None = None
+
+
+@dataclass
+class SaveContext:
+    folder: Path
+
+
+@dataclass(frozen=True)
+class Kind:
+    """One primitive kind of the scene format."""
+
+    name: str
+    cls: tuple[type, ...]
+    keys: tuple[str, ...]
+    read: Callable[[Reader, dict, str, BuildContext], Any]
+    build: Callable[[Any, BuildContext], AbstractField]
+    save: Callable[[AbstractField, Any, SaveContext], dict]
+    fittable: dict[str, Callable[[Any], Any]] = field(default_factory=dict)
+    # Built after the others, from their sum (turbulence is carried by the mean flow).
+    needs_mean: bool = False
+
+
+@dataclass(frozen=True)
+class Param:
+    """A parameter of a point primitive: its shape, default and sign constraint."""
+
+    name: str
+    shape: tuple[int, ...]
+    required: bool = True
+    positive: bool = False
+    nonnegative: bool = False
+
+
+@dataclass(frozen=True)
+class Choice:
+    """A static string option of a primitive (a profile, a core model)."""
+
+    name: str
+    choices: tuple[str, ...]
+
+
+def _point_kind(name: str, cls: type, decls: tuple[Param | Choice, ...]) -> Kind:
+    def read(r: Reader, t: dict, path: str, ctx: BuildContext):
+        spec, ok = {}, True
+        for d in decls:
+            if d.name not in t:
+                if isinstance(d, Param) and d.required:
+                    r.problem(join(path, d.name), "missing (required)")
+                    ok = False
+                continue
+            p = join(path, d.name)
+            if isinstance(d, Choice):
+                v = r.choice(t[d.name], p, d.choices)
+            else:
+                v = r.param(t[d.name], p, d.shape, positive=d.positive, nonnegative=d.nonnegative)
+            ok = ok and v is not BAD
+            spec[d.name] = v
+        return spec if ok else BAD
+
+    def build(spec, ctx):
+        kwargs = {k: (v if isinstance(v, str) else to_param(v)) for k, v in spec.items()}
+        return cls(**kwargs)
+
+    def save(obj, spec, ctx):
+        out = {}
+        for d in decls:
+            v = getattr(obj, d.name)
+            out[d.name] = v if isinstance(d, Choice) else to_toml(v)
+        return out
+
+    fittable = {
+        d.name: (lambda n: lambda p: getattr(p, n))(d.name) for d in decls if isinstance(d, Param)
+    }
+    return Kind(name, (cls,), tuple(d.name for d in decls), read, build, save, fittable)
+
+
+def _v(name, **kw):
+    return Param(name, (3,), **kw)
+
+
+def _s(name, **kw):
+    return Param(name, (), **kw)
+
+
+# -- the spline flow -------------------------------------------------------------------------
+
+_SPLINE_KEYS = ("control_points", "knots", "clamped", "closed")
+_SPLINE_FLOW_KEYS = ("spline", "strength", "radius", "axial_extent", "order", "profile")
+
+
+def read_spline(r: Reader, value: Any, path: str) -> dict | Any:
+    """A `BSpline` table: control points and one of `knots`, `clamped`, `closed`."""
+    t = r.table(value, path, _SPLINE_KEYS, ("control_points",), what="a spline table")
+    if t is BAD:
+        return BAD
+    n0 = len(r.problems)
+    cp = BAD
+    if "control_points" in t:
+        cp = r.array(t["control_points"], join(path, "control_points"), (None, 3), min_rows=4)
+    clamped = r.boolean(t.get("clamped", False), join(path, "clamped"))
+    closed = r.boolean(t.get("closed", False), join(path, "closed"))
+    knots = None
+    if "knots" in t:
+        knots = r.array(t["knots"], join(path, "knots"), (None,))
+        if knots is not BAD and cp is not BAD and knots.shape[0] != cp.shape[0] + 4:
+            knots = r.problem(
+                join(path, "knots"),
+                f"expected {cp.shape[0] + 4} knots (number of control points + 4), got "
+                f"{knots.shape[0]}",
+            )
+        if knots is not BAD and np.any(np.diff(knots) < 0):
+            i = int(np.argmax(np.diff(knots) < 0))
+            knots = r.problem(
+                join(path, "knots"),
+                f"expected non-decreasing knots, got knots[{i + 1}] = {knots[i + 1]:g} after "
+                f"knots[{i}] = {knots[i]:g}",
+            )
+        if knots is not BAD and cp is not BAD and not knots[cp.shape[0]] > knots[3]:
+            knots = r.problem(
+                join(path, "knots"),
+                f"expected a non-empty parameter domain [knots[3], knots[{cp.shape[0]}]], got "
+                f"[{knots[3]:g}, {knots[cp.shape[0]]:g}]",
+            )
+    modes = [k for k in ("knots", "clamped", "closed") if k in t and t[k] is not False]
+    if len(modes) > 1:
+        r.problem(
+            path, f"expected at most one of knots, clamped = true, closed = true, got {modes}"
+        )
+    if len(r.problems) > n0:
+        return BAD
+    mode = "knots" if knots is not None else "clamped" if clamped else "closed" if closed else None
+    return {"control_points": cp, "knots": knots, "mode": mode}
+
+
+def build_spline(spec: dict) -> BSpline:
+    cp = jnp.asarray(spec["control_points"], float_dtype())
+    if spec["mode"] == "knots":
+        return BSpline(cp, jnp.asarray(spec["knots"], float_dtype()))
+    return BSpline(cp, clamped=spec["mode"] == "clamped", closed=spec["mode"] == "closed")
+
+
+def save_spline(spline: BSpline, mode: str | None) -> dict:
+    out: dict[str, Any] = {"control_points": np.asarray(spline.control_points)}
+    if mode == "knots":
+        out["knots"] = np.asarray(spline.knots)
+    elif mode == "clamped":
+        out["clamped"] = True
+    elif mode == "closed":
+        out["closed"] = True
+    return out
+
+
+def _per_point(r: Reader, t: dict, key: str, path: str, n: int | None, default=None):
+    if key not in t:
+        if default is None:
+            return None
+        return np.asarray(default)
+    v = t[key]
+    p = join(path, key)
+    if isinstance(v, list):
+        shape = (None,) if n is None else (n,)
+        arr = r.array(v, p, shape, what=f"a number or one number per control point ({n})")
+    else:
+        arr = r.number(v, p, what="a number or one number per control point")
+        arr = arr if arr is BAD else np.asarray(arr)
+    return arr
+
+
+def _read_spline_flow(r: Reader, t: dict, path: str, ctx: BuildContext):
+    n0 = len(r.problems)
+    spline = BAD
+    if "spline" not in t:
+        r.problem(join(path, "spline"), "missing (required): a table with control_points")
+    else:
+        spline = read_spline(r, t["spline"], join(path, "spline"))
+    n = None if spline is BAD else spline["control_points"].shape[0]
+    strength = _per_point(r, t, "strength", path, n, default=1.0)
+    radius = _per_point(r, t, "radius", path, n, default=1.0)
+    extent = _per_point(r, t, "axial_extent", path, n)
+    for key, v in (("radius", radius), ("axial_extent", extent)):
+        if v is not None and v is not BAD and not np.all(v > 0):
+            r.problem(join(path, key), f"expected positive values, got {v.tolist()}")
+    order = r.integer(t.get("order", 4), join(path, "order"), minimum=1)
+    profile = r.choice(t.get("profile", "smooth"), join(path, "profile"), ("smooth", "gates"))
+    if len(r.problems) > n0:
+        return BAD
+    return {
+        "spline": spline,
+        "strength": strength,
+        "radius": radius,
+        "axial_extent": extent,
+        "order": order,
+        "profile": profile,
+    }
+
+
+def _build_spline_flow(spec, ctx):
+    dtype = float_dtype()
+    extent = spec["axial_extent"]
+    return SplineFlow(
+        build_spline(spec["spline"]),
+        strength=jnp.asarray(spec["strength"], dtype),
+        radius=jnp.asarray(spec["radius"], dtype),
+        axial_extent=None if extent is None else jnp.asarray(extent, dtype),
+        order=spec["order"],
+        profile=spec["profile"],
+    )
+
+
+def _save_spline_flow(obj: SplineFlow, spec, ctx):
+    out: dict[str, Any] = {
+        "strength": np.asarray(obj.strength),
+        "radius": np.asarray(obj.radius),
+    }
+    radius, extent = np.asarray(obj.radius), np.asarray(obj.axial_extent)
+    # Left out when it equals the radius, which is what an omitted axial_extent means.
+    if radius.shape != extent.shape or not np.array_equal(radius, extent):
+        out["axial_extent"] = extent
+    out["order"] = obj.order
+    out["profile"] = obj.profile
+    out["spline"] = save_spline(obj.spline, spec["spline"]["mode"])
+    return out
+
+
+# -- imported lattices -----------------------------------------------------------------------
+
+_OUTSIDE = ("clamp", "zero", "periodic")
+
+
+def resolve(folder: Path, text: str) -> Path:
+    """A path from a scene file: relative ones are relative to the scene's folder."""
+    p = Path(text).expanduser()
+    return p if p.is_absolute() else folder / p
+
+
+def relative_to(folder: Path, target: Path, original: str) -> str:
+    """How to write `target` in a scene file saved in `folder`."""
+    if Path(original).expanduser().is_absolute():
+        return original
+    try:
+        return Path(os.path.relpath(target.resolve(), folder.resolve())).as_posix()
+    except ValueError:  # another drive on Windows
+        return str(target.resolve())
+
+
+def _read_imported(r: Reader, t: dict, path: str, ctx: BuildContext):
+    from .._io._npz import read_velocity_npz
+
+    n0 = len(r.problems)
+    file = None
+    if "file" not in t:
+        r.problem(join(path, "file"), "missing (required): the .npz file with the lattice")
+    else:
+        file = r.string(t["file"], join(path, "file"), "a file name (a string)")
+    outside = r.choice(t.get("outside", "clamp"), join(path, "outside"), _OUTSIDE)
+    if len(r.problems) > n0:
+        return BAD
+    resolved = resolve(ctx.folder, file)
+    lattice, problems = read_velocity_npz(resolved)
+    for p in problems:
+        r.problem(join(path, "file"), p)
+    if lattice is None:
+        return BAD
+    return {"file": file, "resolved": resolved, "outside": outside, "lattice": lattice}
+
+
+def _build_imported(spec, ctx):
+    from .._grid._field import GridField
+    from .._grid._lattice import Grid
+
+    lat = spec["lattice"]
+    dtype = float_dtype()
+    grid = Grid(
+        jnp.asarray(lat.lower, dtype), jnp.asarray(lat.upper, dtype), lat.velocity.shape[-4:-1]
+    )
+    if lat.times is None:
+        return GridField(grid, jnp.asarray(lat.velocity, dtype), outside=spec["outside"])
+    # One lattice per time, blended linearly in time: weight j is the hat function that is
+    # 1 at times[j] and 0 at the other keys (eq. 4.19 with c_j(t) piecewise linear).
+    frames = [GridField(grid, jnp.asarray(v, dtype), outside=spec["outside"]) for v in lat.velocity]
+    eye = np.eye(len(frames))
+    weights = [
+        Keyframes(jnp.asarray(lat.times, dtype), jnp.asarray(eye[j], dtype), "linear")
+        for j in range(len(frames))
+    ]
+    return Superposition(frames, weights)
+
+
+def _save_imported(obj, spec, ctx: SaveContext):
+    return {
+        "file": relative_to(ctx.folder, spec["resolved"], spec["file"]),
+        "outside": spec["outside"],
+    }
+
+
+# -- turbulence ------------------------------------------------------------------------------
+
+_SOURCE_KEYS = (
+    "region",
+    "rate",
+    "lifetime",
+    "radius",
+    "strength",
+    "spectrum",
+    "axis",
+    "growth",
+    "fade_in",
+    "fade_out",
+    "start",
+    "stop",
+)
+
+
+def _read_distribution(r: Reader, v: Any, path: str, positive: bool):
+    if not isinstance(v, dict):
+        return r.number(
+            v,
+            path,
+            positive=positive,
+            what=(
+                "a positive number or a distribution table"
+                if positive
+                else "a number or a distribution table"
+            ),
+        )
+    kind = v.get("kind")
+    if kind == "uniform":
+        t = r.table(v, path, ("kind", "low", "high"), ("low", "high"))
+        if t is BAD:
+            return BAD
+        lo = r.number(t.get("low"), join(path, "low")) if "low" in t else BAD
+        hi = r.number(t.get("high"), join(path, "high")) if "high" in t else BAD
+        if lo is not BAD and hi is not BAD and not lo <= hi:
+            return r.problem(path, f"expected low <= high, got low = {lo:g}, high = {hi:g}")
+        if lo is not BAD and positive and not lo > 0:
+            return r.expected(join(path, "low"), "a positive number", t["low"])
+        return BAD if is_bad(lo, hi) else ("uniform", lo, hi)
+    if kind == "lognormal":
+        t = r.table(v, path, ("kind", "median", "sigma"), ("median", "sigma"))
+        if t is BAD:
+            return BAD
+        med = r.number(t["median"], join(path, "median"), positive=True) if "median" in t else BAD
+        sig = r.number(t["sigma"], join(path, "sigma"), nonnegative=True) if "sigma" in t else BAD
+        return BAD if is_bad(med, sig) else ("lognormal", med, sig)
+    return r.expected(join(path, "kind"), '"uniform" or "lognormal"', kind)
+
+
+def _read_region(r: Reader, v: Any, path: str):
+    if not isinstance(v, dict):
+        return r.expected(path, 'a region table { kind = "point" | "sphere" | "box", ... }', v)
+    kind = r.choice(v.get("kind"), join(path, "kind"), ("point", "sphere", "box"))
+    if kind is BAD:
+        return BAD
+    keys = {"point": ("position",), "sphere": ("center", "radius"), "box": ("lower", "upper")}
+    t = r.table(v, path, ("kind", *keys[kind]), keys[kind])
+    if t is BAD:
+        return BAD
+    out = {"kind": kind}
+    for k in keys[kind]:
+        if k not in t:
+            return BAD
+        if k == "radius":
+            out[k] = r.number(t[k], join(path, k), positive=True)
+        else:
+            out[k] = r.array(t[k], join(path, k), (3,))
+    if any(x is BAD for x in out.values()):
+        return BAD
+    if kind == "box" and not np.all(out["lower"] < out["upper"]):
+        return r.problem(
+            path,
+            f"expected lower < upper on every axis, got lower "
+            f"{out['lower'].tolist()} and upper {out['upper'].tolist()}",
+        )
+    return out
+
+
+def _read_source(r: Reader, v: Any, path: str):
+    t = r.table(v, path, _SOURCE_KEYS, ("region", "rate"), what="a turbulent source table")
+    if t is BAD:
+        return BAD
+    n0 = len(r.problems)
+    spec: dict[str, Any] = {}
+    if "region" in t:
+        spec["region"] = _read_region(r, t["region"], join(path, "region"))
+    if "rate" in t:
+        spec["rate"] = r.param(t["rate"], join(path, "rate"), (), nonnegative=True)
+    spec["lifetime"] = _read_distribution(r, t.get("lifetime", 1.0), join(path, "lifetime"), True)
+    if "spectrum" in t:
+        st = r.table(
+            t["spectrum"],
+            join(path, "spectrum"),
+            ("k_min", "k_max", "velocity", "exponent"),
+            ("k_min", "k_max"),
+        )
+        if st is not BAD:
+            spectrum = {
+                k: r.number(st[k], join(join(path, "spectrum"), k), positive=k != "exponent")
+                for k in ("k_min", "k_max", "velocity", "exponent")
+                if k in st
+            }
+            spec["spectrum"] = spectrum
+        if "radius" in t or "strength" in t:
+            r.problem(path, "expected either spectrum or radius and strength, got both")
+    else:
+        for k in ("radius", "strength"):
+            if k not in t:
+                r.problem(join(path, k), "missing (required unless a spectrum is given)")
+            else:
+                spec[k] = _read_distribution(r, t[k], join(path, k), k == "radius")
+    if "axis" in t:
+        a = t["axis"]
+        if isinstance(a, dict):
+            at = r.table(a, join(path, "axis"), ("mean", "concentration", "symmetric"))
+            if at is not BAD:
+                if "mean" in at:
+                    r.array(at["mean"], join(path, "axis.mean"), (3,))
+                if "concentration" in at:
+                    r.number(
+                        at["concentration"], join(path, "axis.concentration"), nonnegative=True
+                    )
+                if "symmetric" in at:
+                    r.boolean(at["symmetric"], join(path, "axis.symmetric"))
+        else:
+            r.array(a, join(path, "axis"), (3,), what="a vector [x, y, z] or an axis table")
+    for k, kw in (
+        ("growth", {"positive": True}),
+        ("fade_in", {"nonnegative": True}),
+        ("fade_out", {"nonnegative": True}),
+        ("start", {}),
+        ("stop", {"allow_inf": True}),
+    ):
+        if k in t:
+            r.number(t[k], join(path, k), **kw)
+    if len(r.problems) > n0:
+        return BAD
+    return t
+
+
+def _make_distribution(v):
+    import flowjax
+
+    if isinstance(v, tuple):
+        kind, a, b = v
+        return flowjax.UniformRange(a, b) if kind == "uniform" else flowjax.LogNormal(a, b)
+    return v
+
+
+def _make_source(t: dict):
+    # Through the public namespace: the turbulence family's own modules may be reorganized.
+    import flowjax
+
+    dtype = float_dtype()
+    r = Reader("")
+    reg = _read_region(r, t["region"], "region")
+    if reg["kind"] == "point":
+        region = jnp.asarray(reg["position"], dtype)
+    elif reg["kind"] == "sphere":
+        region = flowjax.Sphere(
+            jnp.asarray(reg["center"], dtype), jnp.asarray(reg["radius"], dtype)
+        )
+    else:
+        region = flowjax.Box(jnp.asarray(reg["lower"], dtype), jnp.asarray(reg["upper"], dtype))
+    kw: dict[str, Any] = {}
+    if "spectrum" in t:
+        kw["spectrum"] = flowjax.KolmogorovSpectrum(
+            **{k: float(v) for k, v in t["spectrum"].items()}
+        )
+    else:
+        kw["radius"] = _make_distribution(_read_distribution(r, t["radius"], "", True))
+        kw["strength"] = _make_distribution(_read_distribution(r, t["strength"], "", False))
+    if "axis" in t:
+        a = t["axis"]
+        kw["axis"] = flowjax.AxisDistribution(**a) if isinstance(a, dict) else jnp.asarray(a, dtype)
+    for k in ("growth", "fade_in", "fade_out", "start", "stop"):
+        if k in t:
+            kw[k] = float(t[k])
+    rate = r.param(t["rate"], "rate", ())
+    lifetime = _make_distribution(_read_distribution(r, t.get("lifetime", 1.0), "", True))
+    return flowjax.TurbulentSource(region, to_param(rate), lifetime, **kw)
+
+
+_TURBULENCE_KEYS = ("sources", "seed", "capacity", "carried", "interpolate")
+
+
+def _read_turbulence(r: Reader, t: dict, path: str, ctx: BuildContext):
+    n0 = len(r.problems)
+    sources = t.get("sources")
+    if sources is None:
+        r.problem(join(path, "sources"), "missing (required): a list of turbulent sources")
+    elif not isinstance(sources, list) or not sources:
+        r.expected(join(path, "sources"), "a non-empty list of source tables", sources)
+    else:
+        for j, s in enumerate(sources):
+            _read_source(r, s, join(join(path, "sources"), j))
+    r.integer(t.get("seed", 0), join(path, "seed"), minimum=0)
+    r.integer(t.get("capacity", 256), join(path, "capacity"), minimum=1)
+    r.boolean(t.get("carried", True), join(path, "carried"))
+    r.boolean(t.get("interpolate", True), join(path, "interpolate"))
+    if len(r.problems) > n0:
+        return BAD
+    return {k: t[k] for k in _TURBULENCE_KEYS if k in t}
+
+
+def _build_turbulence(spec, ctx: BuildContext):
+    import jax.random as jr
+
+    from flowjax import TurbulentFlow, simulate_turbulence
+
+    sources = [_make_source(s) for s in spec["sources"]]
+    mean = ctx.mean_field if spec.get("carried", True) else None
+    states = simulate_turbulence(
+        sources,
+        mean,
+        jr.PRNGKey(int(spec.get("seed", 0))),
+        ctx.t0,
+        ctx.dt,
+        max(int(ctx.n_steps), 1),
+        capacity=int(spec.get("capacity", 256)),
+    )
+    return TurbulentFlow(states, interpolate=bool(spec.get("interpolate", True)))
+
+
+def _inline(v):
+    if isinstance(v, dict):
+        return Inline({k: _inline(x) for k, x in v.items()})
+    if isinstance(v, list):
+        return [_inline(x) for x in v]
+    return v
+
+
+def _save_turbulence(obj, spec, ctx):
+    out = {k: v for k, v in spec.items() if k != "sources"}
+    out["sources"] = [{k: _inline(v) for k, v in s.items()} for s in spec["sources"]]
+    return out
+
+
+# -- the registry ----------------------------------------------------------------------------
+
+
+def _registry() -> dict[str, Kind]:
+    kinds = [
+        _point_kind("uniform", Uniform, (_v("velocity"),)),
+        _point_kind(
+            "source",
+            Source,
+            (
+                _v("position"),
+                _s("strength"),
+                _s("core_radius", required=False, nonnegative=True),
+            ),
+        ),
+        _point_kind(
+            "sink",
+            Sink,
+            (
+                _v("position"),
+                _s("strength"),
+                _s("core_radius", required=False, nonnegative=True),
+            ),
+        ),
+        _point_kind("dipole", Dipole, (_v("position"), _v("moment"))),
+        _point_kind(
+            "line_vortex",
+            LineVortex,
+            (
+                _v("position"),
+                _v("axis"),
+                _s("strength"),
+                _s("core_radius", required=False, nonnegative=True),
+                Choice("core", ("rankine", "lamb-oseen")),
+            ),
+        ),
+        _point_kind(
+            "directed_flow",
+            DirectedFlow,
+            (
+                _v("position"),
+                _v("direction"),
+                _s("a", required=False, positive=True),
+                _s("b", required=False, positive=True),
+                _s("c", required=False),
+                Choice("profile", ("smooth", "gates")),
+            ),
+        ),
+        Kind(
+            "spline_flow",
+            (SplineFlow,),
+            _SPLINE_FLOW_KEYS,
+            _read_spline_flow,
+            _build_spline_flow,
+            _save_spline_flow,
+            {
+                "control_points": lambda p: p.spline.control_points,
+                "strength": lambda p: p.strength,
+                "radius": lambda p: p.radius,
+                "axial_extent": lambda p: p.axial_extent,
+            },
+        ),
+        Kind("imported", (), ("file", "outside"), _read_imported, _build_imported, _save_imported),
+        _point_kind(
+            "vortex_blob",
+            VortexBlob,
+            (_v("position"), _v("axis"), _s("radius", positive=True), _s("strength")),
+        ),
+        Kind(
+            "turbulence",
+            (),
+            _TURBULENCE_KEYS,
+            _read_turbulence,
+            _build_turbulence,
+            _save_turbulence,
+            needs_mean=True,
+        ),
+    ]
+    return {k.name: k for k in kinds}
+
+
+KINDS: dict[str, Kind] = _registry()
