@@ -42,6 +42,7 @@ nav:
       - Rigid motion: api/motion.md
       - Splines: api/splines.md
       - Time: api/time.md
+      - Turbulence: api/turbulence.md
       - Inverse design: api/design.md
       - Scene files: api/scene.md
 

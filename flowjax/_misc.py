@@ -26,7 +26,9 @@ def as_param(x: Any) -> Any:
         arr = jnp.asarray(x)
         if not jnp.issubdtype(arr.dtype, jnp.inexact):
             arr = arr.astype(jnp.result_type(float))
-        return arr
+        # Drop JAX's weak type: `jnp.asarray(1.0)` is weakly typed and `jit` traces it
+        # apart from a strong float32, so `rate=5` then `rate=5.5` would compile twice.
+        return jnp.asarray(arr, dtype=arr.dtype)
     return x
 
 

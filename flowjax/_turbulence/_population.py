@@ -1,0 +1,482 @@
+"""The vortex population: a fixed-capacity pytree stepped with the mean flow (section 4.5)."""
+
+import math
+import warnings
+from collections.abc import Sequence
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import jax.random as jr
+import numpy as np
+import scipy.special
+from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
+
+from .._advect import rk4_step
+from .._custom_types import Point, TimeLike, Vector
+from .._field._base import AbstractField, as_point
+from .._misc import is_concrete
+from ._blob import blob_velocities
+from ._source import NUM_UNIFORMS, TurbulentSource
+
+# The per-vortex attributes a source draws at birth (see `TurbulentSource.sample_vortices`).
+_BIRTH_FIELDS = (
+    "position",
+    "axis",
+    "radius",
+    "strength",
+    "lifetime",
+    "growth",
+    "fade_in",
+    "fade_out",
+)
+
+
+class TurbulenceState(eqx.Module):
+    """The vortices alive at one time: a fixed-capacity population with an alive mask.
+
+    Every array has a leading axis of size `capacity` (one slot per possible vortex), so
+    the state has fixed shapes and steps inside `jit` and `jax.lax.scan`. Each vortex is a
+    [`flowjax.VortexBlob`][] at `position` with unit `axis`, whose radius and strength
+    evolve with its `age` as [`flowjax.TurbulentSource`][] describes. A dead slot keeps
+    the values of the vortex that last used it (its final position included), with
+    `alive = False`. [`flowjax.simulate_turbulence`][] returns this class with one more
+    leading axis, over frames.
+
+    **Fields:**
+
+    - `time`: the time of this state.
+    - `position`, `axis`: shape `(capacity, 3)`.
+    - `radius`, `strength`, `lifetime`, `growth`, `fade_in`, `fade_out`, `age`: shape
+      `(capacity,)`; `radius` and `strength` are the values at birth and at full strength.
+    - `alive`: boolean, shape `(capacity,)`.
+    - `source`: the index of the emitting source, shape `(capacity,)`.
+    - `spawned`: the number of vortices born so far.
+    - `overflow`: the number of births dropped so far because every slot was taken (raise
+      the capacity if it is nonzero).
+    """
+
+    # `*f`: the frame axis of stacked states (none for a single state).
+    time: Float[Array, "*f"]
+    position: Float[Array, "*f c 3"]
+    axis: Float[Array, "*f c 3"]
+    radius: Float[Array, "*f c"]
+    strength: Float[Array, "*f c"]
+    lifetime: Float[Array, "*f c"]
+    growth: Float[Array, "*f c"]
+    fade_in: Float[Array, "*f c"]
+    fade_out: Float[Array, "*f c"]
+    age: Float[Array, "*f c"]
+    alive: Bool[Array, "*f c"]
+    source: Int[Array, "*f c"]
+    spawned: Int[Array, "*f"]
+    overflow: Int[Array, "*f"]
+
+    @property
+    def capacity(self) -> int:
+        """The number of slots."""
+        return self.position.shape[-2]
+
+    def current_radius(self) -> Float[Array, "*f c"]:
+        """The support radius of each vortex now, `R0 (1 + (growth - 1) age / lifetime)`,
+        and 0 for dead slots: the turbulent velocity is exactly zero farther than this
+        from every vortex (what spatial culling needs)."""
+        return jnp.where(self.alive, _radius_at(self, self.age), 0.0)
+
+    def num_alive(self) -> Int[Array, "*f"]:
+        """The number of vortices alive."""
+        return jnp.sum(self.alive, axis=-1, dtype=jnp.int32)
+
+
+def _max_count(capacity: int) -> int:
+    # Births per step are counted exactly up to this many; more than twice the capacity in
+    # one step overflows anyway.
+    return 2 * capacity + 16
+
+
+def _poisson_quantile(u: Array, lam: Array, max_count: int) -> Int[Array, ""]:
+    """A Poisson(`lam`) draw by inverting its CDF at the uniform number `u`.
+
+    `N = #{k : F(k) <= u}` over `k < max_count` (so the result saturates at `max_count`).
+    The probabilities are summed from log space, `log p_k = k log(lam) - lam - log k!`,
+    which neither underflows for large `lam` nor needs a rejection loop. The CDF is
+    divided by its last value so that it ends at exactly 1: otherwise a `u` within
+    round-off of 1 could exceed every rounded `F(k)` and give `max_count` births.
+    """
+    k = np.arange(max_count)
+    log_fact = jnp.asarray(scipy.special.gammaln(k + 1.0), lam.dtype)
+    safe = jnp.where(lam > 0, lam, 1.0)
+    pmf = jnp.exp(jnp.asarray(k, lam.dtype) * jnp.log(safe) - safe - log_fact)
+    cdf = jnp.cumsum(pmf)
+    cdf = cdf / cdf[-1]
+    n = jnp.sum(cdf <= u, dtype=jnp.int32)
+    return jnp.where(lam > 0, n, 0)
+
+
+def _ramp(u: Array) -> Array:
+    return jnp.sin(0.5 * math.pi * jnp.clip(u, 0.0, 1.0)) ** 2
+
+
+def envelope(age: Array, lifetime: Array, fade_in: Array, fade_out: Array) -> Array:
+    """`ramp(s / fade_in) ramp((1 - s) / fade_out)` with `s = age / lifetime`; zero outside
+    `[0, lifetime)` (see [`flowjax.TurbulentSource`][])."""
+    s = age / lifetime
+    up = jnp.where(fade_in > 0, _ramp(s / jnp.where(fade_in > 0, fade_in, 1.0)), s >= 0)
+    down = jnp.where(fade_out > 0, _ramp((1.0 - s) / jnp.where(fade_out > 0, fade_out, 1.0)), s < 1)
+    return up * down
+
+
+def _radius_at(state: TurbulenceState, age: Array) -> Array:
+    s = jnp.clip(age / state.lifetime, 0.0, 1.0)
+    return state.radius * (1.0 + (state.growth - 1.0) * s)
+
+
+def _velocity(state: TurbulenceState, x: Point, age: Array, position: Array) -> Vector:
+    """The sum of every alive vortex at `x`, vectorized over the slots and masked."""
+    alive = state.alive
+    weight = jnp.where(
+        alive, state.strength * envelope(age, state.lifetime, state.fade_in, state.fade_out), 0.0
+    )
+    # Dead slots get a unit radius so that no 0 / 0 appears; their weight is zero.
+    radius = jnp.where(alive, _radius_at(state, age), 1.0)
+    per_vortex = blob_velocities(x - position, state.axis, radius, weight)
+    return jnp.sum(per_vortex, axis=0)
+
+
+def _check_state(state, owner: str, stacked: bool) -> None:
+    if not isinstance(state, TurbulenceState):
+        raise ValueError(f"{owner}: expected a TurbulenceState, got {type(state).__name__}.")
+    want = 1 if stacked else 0
+    if jnp.ndim(state.time) != want:
+        if stacked:
+            raise ValueError(
+                f"{owner}: `states` must be stacked over frames (as simulate_turbulence "
+                f"returns them), got `time` of shape {jnp.shape(state.time)}; use "
+                "TurbulentField for a single state."
+            )
+        raise ValueError(
+            f"{owner}: `state` must be a single state, got `time` of shape "
+            f"{jnp.shape(state.time)}; use TurbulentFlow for stacked frames."
+        )
+
+
+class TurbulentField(AbstractField):
+    """The turbulent velocity of one population of vortices, frozen at its time.
+
+    `v_t(x) = sum_i envelope_i strength_i (a_i x r_i) phi(|r_i| / R_i)` over the alive
+    vortices `i` (each a [`flowjax.VortexBlob`][] with its current radius and envelope),
+    a continuous function of `x`: no grid, any resolution (Gates 1994, section 4.6: "the
+    turbulent flow is described by continuous functions for detail at small scales").
+    Exactly divergence-free, and exactly zero farther than `state.current_radius()` from
+    every vortex. The time argument is ignored; for a field that evolves use
+    [`flowjax.TurbulentFlow`][].
+
+    **Arguments:**
+
+    - `state`: a [`flowjax.TurbulenceState`][].
+    """
+
+    state: TurbulenceState
+
+    def __check_init__(self):
+        _check_state(self.state, "TurbulentField", stacked=False)
+
+    def __call__(self, x: Point, t: TimeLike = 0.0) -> Vector:
+        del t
+        x = as_point(x, "TurbulentField")
+        state = self.state
+        out = _velocity(state, x.astype(state.position.dtype), state.age, state.position)
+        return out.astype(jnp.result_type(x, out))
+
+
+class TurbulentFlow(AbstractField):
+    """The turbulent field `v_t(x, t)` of a precomputed vortex history (Gates 1994, eq. 4.19).
+
+    Looks up the frame of `states` (from [`flowjax.simulate_turbulence`][]) for time `t`.
+    With `interpolate=True` (the default), between frames `i` and `i + 1` each vortex alive
+    at frame `i` moves linearly from its position there to its position at `i + 1`, and
+    its age, radius and envelope follow continuously, so the velocity is continuous in
+    `t` as well as in `x`: vortices born during the step have zero envelope at birth and
+    those dying in it fade out to exactly zero. With `interpolate=False` it is piecewise
+    constant (the latest frame at or before `t`). Before the first frame and after the
+    last, the first and last frames are held.
+
+    Divergence-free for every `t` (a sum of vortex blobs), so it superposes with any other
+    field, weighted by `c_t` (eq. 4.19): `mean + c_t * flowjax.TurbulentFlow(states)`.
+
+    **Arguments:**
+
+    - `states`: a [`flowjax.TurbulenceState`][] stacked over frames (shape `(frames, ...)`),
+      with strictly increasing `time`.
+    - `interpolate`: see above.
+    """
+
+    states: TurbulenceState
+    interpolate: bool = eqx.field(default=True, static=True)
+
+    def __check_init__(self):
+        _check_state(self.states, "TurbulentFlow", stacked=True)
+        times = self.states.time
+        if times.shape[0] < 1:
+            raise ValueError("TurbulentFlow: `states` must hold at least one frame.")
+        if is_concrete(times) and np.any(np.diff(np.asarray(times)) <= 0):
+            raise ValueError("TurbulentFlow: `states.time` must be strictly increasing.")
+
+    def __call__(self, x: Point, t: TimeLike = 0.0) -> Vector:
+        x = as_point(x, "TurbulentFlow")
+        states = self.states
+        x = x.astype(states.position.dtype)
+        times = states.time
+        n = times.shape[0]
+        if n == 1:
+            frame = jax.tree.map(lambda a: a[0], states)
+            return _velocity(frame, x, frame.age, frame.position)
+        t = jnp.asarray(t, times.dtype)
+        tc = jnp.clip(t, times[0], times[-1])
+        i = jnp.clip(jnp.searchsorted(times, tc, side="right") - 1, 0, n - 2)
+        h = times[i + 1] - times[i]
+        s = jnp.clip((tc - times[i]) / h, 0.0, 1.0)
+        if not self.interpolate:
+            j = jnp.where(s >= 1.0, i + 1, i)
+            frame = jax.tree.map(lambda a: a[j], states)
+            return _velocity(frame, x, frame.age, frame.position)
+        # Slots alive at frame i are never reused during step i -> i + 1 (births only take
+        # slots that were free at its start), so frame i + 1 holds the same vortex there.
+        frame = jax.tree.map(lambda a: a[i], states)
+        position = (1.0 - s) * frame.position + s * states.position[i + 1]
+        return _velocity(frame, x, frame.age + s * h, position)
+
+
+class Turbulence(eqx.Module):
+    """A population of stochastic vortices emitted by turbulent sources and carried by the
+    mean flow: Gates (1994), section 4.5 and figure 4.9.
+
+    The population has a fixed `capacity` (array shapes never change, so it steps inside
+    `jit` and `jax.lax.scan`, and changing any parameter value never retraces). One step
+    from `t` to `t + dt`:
+
+    1. every alive vortex is carried by `mean_field`, one RK4 step (`dx/dt = v(x, t)`),
+       and ages by `dt`;
+    2. vortices whose age reaches their lifetime die (their envelope is zero by then);
+    3. each source draws `N ~ Poisson(expected_count(t, dt))` births, placed in slots that
+       were free at the start of the step; births beyond the free slots are counted in
+       `overflow`. Newborns have age 0 at `t + dt`.
+
+    The result is deterministic for a given PRNG key.
+
+    **Arguments:**
+
+    - `sources`: a [`flowjax.TurbulentSource`][] or a sequence of them.
+    - `capacity`: the number of vortex slots, shared by all sources. In steady state a
+      source holds about `rate * mean lifetime` vortices; leave headroom for the Poisson
+      fluctuations (a few times the square root of that).
+
+    ```python
+    turb = flowjax.Turbulence(source, capacity=128)
+    state = turb.init(t0=0.0)
+    for k in jax.random.split(key, 100):
+        state = turb.step(state, mean_field, 1 / 24, k)
+    v_t = turb.field(state)  # a TurbulentField
+    ```
+    """
+
+    sources: tuple[TurbulentSource, ...]
+    capacity: int = eqx.field(static=True)
+
+    def __init__(self, sources: TurbulentSource | Sequence[TurbulentSource], capacity: int = 256):
+        if isinstance(sources, TurbulentSource):
+            sources = (sources,)
+        sources = tuple(sources)
+        if not sources:
+            raise ValueError("Turbulence: `sources` must hold at least one TurbulentSource.")
+        for i, src in enumerate(sources):
+            if not isinstance(src, TurbulentSource):
+                raise ValueError(
+                    f"Turbulence: `sources[{i}]` must be a TurbulentSource, got "
+                    f"{type(src).__name__}."
+                )
+        if not isinstance(capacity, int) or isinstance(capacity, bool) or capacity < 1:
+            raise ValueError(
+                f"Turbulence: `capacity` must be a positive integer, got {capacity!r}."
+            )
+        self.sources = sources
+        self.capacity = capacity
+
+    def init(self, t0: TimeLike = 0.0) -> TurbulenceState:
+        """The empty population at time `t0`."""
+        dtype = jnp.result_type(float)
+        c = self.capacity
+        zeros = jnp.zeros((c,), dtype)
+        return TurbulenceState(
+            time=jnp.asarray(t0, dtype),
+            position=jnp.zeros((c, 3), dtype),
+            axis=jnp.zeros((c, 3), dtype).at[:, 2].set(1.0),
+            radius=jnp.ones((c,), dtype),
+            strength=zeros,
+            lifetime=jnp.ones((c,), dtype),
+            growth=jnp.ones((c,), dtype),
+            fade_in=zeros,
+            fade_out=zeros,
+            age=zeros,
+            alive=jnp.zeros((c,), bool),
+            source=jnp.zeros((c,), jnp.int32),
+            spawned=jnp.zeros((), jnp.int32),
+            overflow=jnp.zeros((), jnp.int32),
+        )
+
+    def step(
+        self,
+        state: TurbulenceState,
+        mean_field: AbstractField | None,
+        dt: TimeLike,
+        key: PRNGKeyArray,
+    ) -> TurbulenceState:
+        """Advance `state` from `state.time` to `state.time + dt`.
+
+        **Arguments:**
+
+        - `state`: a [`flowjax.TurbulenceState`][] of this population's capacity.
+        - `mean_field`: the mean flow that carries the vortices (any
+          [`flowjax.AbstractField`][]), or `None` to leave them in place.
+        - `dt`: the time step, `> 0`.
+        - `key`: a `jax.random` key.
+
+        **Returns:** the new state.
+        """
+        _check_state(state, "Turbulence.step", stacked=False)
+        if state.capacity != self.capacity:
+            raise ValueError(
+                f"Turbulence.step: `state` has capacity {state.capacity}, this population "
+                f"{self.capacity}."
+            )
+        if mean_field is not None and not isinstance(mean_field, AbstractField):
+            raise ValueError(
+                "Turbulence.step: `mean_field` must be a flowjax field or None, got "
+                f"{type(mean_field).__name__}."
+            )
+        dtype = state.position.dtype
+        t = state.time
+        dt = jnp.asarray(dt, dtype)
+        dt = eqx.error_if(dt, ~(dt > 0), "Turbulence.step: `dt` must be positive.")
+        was_alive = state.alive
+        if mean_field is None:
+            position = state.position
+        else:
+            moved = jax.vmap(lambda p: rk4_step(mean_field, p, t, dt))(state.position)
+            position = jnp.where(was_alive[:, None], moved.astype(dtype), state.position)
+        age = jnp.where(was_alive, state.age + dt, state.age)
+        alive = was_alive & (age < state.lifetime)
+        attrs = {name: getattr(state, name) for name in _BIRTH_FIELDS}
+        attrs["position"] = position
+        source = state.source
+        spawned, overflow = state.spawned, state.overflow
+        free = ~was_alive
+        c = self.capacity
+        # All the randomness of the step in one PRNG call (see `_sampling`): per source, one
+        # uniform for the number of births and one row of uniforms per slot.
+        u_all = jr.uniform(key, (len(self.sources), 1 + c * NUM_UNIFORMS), dtype=dtype)
+        for index, src in enumerate(self.sources):
+            lam = src.expected_count(t, dt).astype(dtype)
+            n = _poisson_quantile(u_all[index, 0], lam, _max_count(c))
+            rank = jnp.cumsum(free, dtype=jnp.int32) - 1
+            take = free & (rank < n)
+            n_free = jnp.sum(free, dtype=jnp.int32)
+            spawned = spawned + jnp.minimum(n, n_free)
+            overflow = overflow + jnp.maximum(n - n_free, 0)
+            # One independent draw per slot: taking the draw of the slot a vortex lands in
+            # has the same distribution as drawing per vortex, and keeps shapes fixed.
+            born = src.vortices_from_uniform(u_all[index, 1:].reshape(c, NUM_UNIFORMS), t + dt)
+            for name in _BIRTH_FIELDS:
+                mask = take[:, None] if attrs[name].ndim == 2 else take
+                attrs[name] = jnp.where(mask, born[name].astype(dtype), attrs[name])
+            age = jnp.where(take, 0.0, age)
+            source = jnp.where(take, index, source)
+            alive = alive | take
+            free = free & ~take
+        return TurbulenceState(
+            time=t + dt,
+            age=age,
+            alive=alive,
+            source=source,
+            spawned=spawned,
+            overflow=overflow,
+            **attrs,
+        )
+
+    def field(self, state: TurbulenceState) -> TurbulentField:
+        """The turbulent velocity field of `state`: a [`flowjax.TurbulentField`][]."""
+        return TurbulentField(state)
+
+
+@eqx.filter_jit
+def _simulate(turbulence, mean_field, key, t0, dt, n_steps):
+    init = turbulence.init(t0)
+
+    def body(state, k):
+        new = turbulence.step(state, mean_field, dt, k)
+        return new, new
+
+    _, frames = jax.lax.scan(body, init, jr.split(key, n_steps))
+    return jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), init, frames)
+
+
+def simulate_turbulence(
+    turbulence: Turbulence | TurbulentSource | Sequence[TurbulentSource],
+    mean_field: AbstractField | None,
+    key: PRNGKeyArray,
+    t0: TimeLike,
+    dt: TimeLike,
+    n_steps: int,
+    *,
+    capacity: int = 256,
+) -> TurbulenceState:
+    """Precompute a whole animation's vortex history with `jax.lax.scan`.
+
+    Steps a [`flowjax.Turbulence`][] population `n_steps` times from the empty state at
+    `t0` (Gates 1994, section 4.5: the vortices are advected with the mean flow). Wrap the
+    result in a [`flowjax.TurbulentFlow`][] for the field `v_t(x, t)` of eq. 4.19. A
+    warning is raised (outside `jit`) if any birth was dropped for lack of capacity.
+
+    **Arguments:**
+
+    - `turbulence`: a [`flowjax.Turbulence`][], or source(s) to build one with `capacity`.
+    - `mean_field`: the mean flow carrying the vortices, or `None`.
+    - `key`: a `jax.random` key; the same key gives the same history.
+    - `t0`: the start time. `dt`: the step, `> 0`. `n_steps`: the number of steps.
+    - `capacity`: the number of vortex slots, when `turbulence` is not a `Turbulence`.
+
+    **Returns:** a [`flowjax.TurbulenceState`][] stacked over `n_steps + 1` frames, at
+    times `t0 + k dt`, `k = 0 .. n_steps` (frame 0 is the empty initial state).
+
+    ```python
+    states = flowjax.simulate_turbulence(source, mean, jax.random.key(0), 0.0, 1 / 24, 240)
+    flow = mean + 0.8 * flowjax.TurbulentFlow(states)
+    ```
+    """
+    if not isinstance(turbulence, Turbulence):
+        turbulence = Turbulence(turbulence, capacity)
+    if not isinstance(n_steps, int) or isinstance(n_steps, bool) or n_steps < 1:
+        raise ValueError(
+            f"simulate_turbulence: `n_steps` must be a positive integer, got {n_steps!r}."
+        )
+    if mean_field is not None and not isinstance(mean_field, AbstractField):
+        raise ValueError(
+            "simulate_turbulence: `mean_field` must be a flowjax field or None, got "
+            f"{type(mean_field).__name__}."
+        )
+    dtype = jnp.result_type(float)
+    if is_concrete(dt) and not float(dt) > 0:
+        raise ValueError(f"simulate_turbulence: `dt` must be positive, got {float(dt)}.")
+    # Arrays, not Python floats, so that new values of t0 and dt do not retrace.
+    states = _simulate(
+        turbulence, mean_field, key, jnp.asarray(t0, dtype), jnp.asarray(dt, dtype), n_steps
+    )
+    if is_concrete(states.overflow):
+        dropped = int(states.overflow[-1])
+        if dropped > 0:
+            warnings.warn(
+                f"simulate_turbulence: {dropped} vortex births were dropped because all "
+                f"{turbulence.capacity} slots were taken; raise `capacity`.",
+                stacklevel=2,
+            )
+    return states

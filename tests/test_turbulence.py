@@ -1,0 +1,527 @@
+"""Turbulence as stochastic vortices carried by the mean flow (Gates 1994, section 4.5).
+
+References are independent of the code: the vortex blob's velocity and circulation are
+computed here from the formula in NumPy; spawn counts are compared with Poisson
+statistics, sampled wavenumbers with the analytic CDF of `k^-5/3`, axes with the mean
+cosine of the von Mises-Fisher distribution, and advection by a uniform flow with `U t`.
+"""
+
+import math
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import jax.random as jr
+import numpy as np
+import pytest
+import scipy.stats
+
+import flowjax
+
+from .helpers import DIV_RTOL, default_float
+
+DT = 0.05
+N_STEPS = 40
+CAPACITY = 64
+U = np.array([0.1, -0.2, 0.5])
+R_LOW, R_HIGH, GROWTH = 0.1, 0.3, 1.5
+LIFE_LOW, LIFE_HIGH = 0.5, 1.0
+
+
+@pytest.fixture(params=["float32", "float64"])
+def precision(request):
+    """Run a test once in float32 and once in float64 (via the `x64` fixture)."""
+    if request.param == "float64":
+        request.getfixturevalue("x64")
+    return jnp.dtype(request.param)
+
+
+def make_source(
+    rate=30.0,
+    start=0.0,
+    stop=math.inf,
+    strength=(-4.0, 4.0),
+    lifetime=(LIFE_LOW, LIFE_HIGH),
+    radius=(R_LOW, R_HIGH),
+    axis=None,
+    center=(0.0, 0.0, 0.0),
+    region_radius=0.3,
+):
+    # One structure for every test (only values change), so the simulation compiles once.
+    return flowjax.TurbulentSource(
+        flowjax.Sphere(center=list(center), radius=region_radius),
+        rate=rate,
+        lifetime=flowjax.UniformRange(*lifetime),
+        radius=flowjax.UniformRange(*radius),
+        strength=flowjax.UniformRange(*strength),
+        axis=flowjax.AxisDistribution() if axis is None else axis,
+        growth=GROWTH,
+        start=start,
+        stop=stop,
+    )
+
+
+def simulate(source=None, key=0, mean=None, n_steps=N_STEPS, capacity=CAPACITY):
+    source = make_source() if source is None else source
+    mean = flowjax.Uniform(U) if mean is None else mean
+    return flowjax.simulate_turbulence(
+        source, mean, jr.key(key), 0.0, DT, n_steps, capacity=capacity
+    )
+
+
+@pytest.fixture(scope="module")
+def history():
+    return simulate()
+
+
+def frame(states, i):
+    return jax.tree.map(lambda a: np.asarray(a[i]), states)
+
+
+def blob_reference(x, p, axis, radius, strength):
+    """The blob velocity `s (e x r) (1 - |r|^2/R^2)^3` (zero outside), in float64 NumPy."""
+    e = np.asarray(axis, np.float64) / np.linalg.norm(axis)
+    r = np.asarray(x, np.float64) - np.asarray(p, np.float64)
+    q2 = np.sum(r * r, axis=-1) / radius**2
+    phi = np.where(q2 < 1.0, (1.0 - np.minimum(q2, 1.0)) ** 3, 0.0)
+    return strength * phi[..., None] * np.cross(e, r)
+
+
+@eqx.filter_jit
+def jacobians(field, pts, t):
+    """`J = dv/dx` at each point by forward-mode autodiff, compiled once per structure
+    (calling a field op by op outside `jit` is slow for a whole vortex population)."""
+    return jax.vmap(lambda x: jax.jacfwd(lambda y: field(y, t))(x))(pts)
+
+
+@eqx.filter_jit
+def evaluate(field, pts, ts):
+    """The velocity at each point `pts[i]` and time `ts[i]`."""
+    return jax.vmap(field)(pts, ts)
+
+
+def assert_divergence_free(field, pts, t=0.0):
+    """`|tr J| <= rtol |J|_F` at every point, with `rtol` a few ulps of the dtype."""
+    jac = np.asarray(jacobians(field, pts, t), np.float64)
+    div = np.abs(np.trace(jac, axis1=-2, axis2=-1))
+    scale = np.linalg.norm(jac, axis=(-2, -1))
+    assert np.all(np.isfinite(jac))
+    assert np.all(div <= DIV_RTOL[jnp.dtype(pts.dtype)] * scale), (div / (scale + 1e-300)).max()
+
+
+# ---------------------------------------------------------------------------------------
+# The vortex blob.
+
+
+def test_blob_velocity_matches_formula(getkey):
+    p, axis, radius, s = np.array([0.3, -0.2, 1.0]), np.array([1.0, 2.0, -0.5]), 0.7, -2.5
+    blob = flowjax.VortexBlob(p, axis, radius, s)
+    xs = p + np.asarray(jr.uniform(getkey(), (64, 3), minval=-1.0, maxval=1.0))
+    got = np.asarray(flowjax.sample(blob, jnp.asarray(xs, jnp.float32)))
+    want = blob_reference(xs.astype(np.float32), p, axis, radius, s)
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6)
+    # The blob turns right-handedly about its axis: at p + d (d normal to the axis), the
+    # velocity is along axis x d.
+    e = axis / np.linalg.norm(axis)
+    d = np.cross(e, [0.0, 0.0, 1.0])
+    d = 0.2 * d / np.linalg.norm(d)
+    v = np.asarray(flowjax.sample(blob, jnp.asarray(p + d, jnp.float32)))
+    assert np.dot(v, np.cross(e, d)) * s > 0
+
+
+def test_blob_circulation_and_vorticity(x64):
+    p, axis, radius, s = np.array([0.1, 0.2, -0.3]), np.array([0.3, -1.0, 0.6]), 1.2, 1.7
+    blob = flowjax.VortexBlob(p, axis, radius, s)
+    e = axis / np.linalg.norm(axis)
+    e1 = np.cross(e, [1.0, 0.0, 0.0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(e, e1)
+    theta = np.linspace(0.0, 2 * np.pi, 400, endpoint=False)
+    for rho, h in [(0.3, 0.0), (0.5, 0.4), (0.9, -0.6), (1.1, 0.7)]:
+        pts = p + h * e + rho * (np.cos(theta)[:, None] * e1 + np.sin(theta)[:, None] * e2)
+        tangent = rho * (-np.sin(theta)[:, None] * e1 + np.cos(theta)[:, None] * e2)
+        v = np.asarray(flowjax.sample(blob, jnp.asarray(pts)))
+        # The trapezoid rule is spectrally accurate for a smooth periodic integrand.
+        circulation = np.sum(v * tangent) * (2 * np.pi / theta.size)
+        q2 = (rho**2 + h**2) / radius**2
+        want = 2 * np.pi * s * rho**2 * max(1.0 - q2, 0.0) ** 3
+        np.testing.assert_allclose(circulation, want, rtol=1e-10, atol=1e-12)
+    # Solid-body rotation at the centre: vorticity 2 s e.
+    np.testing.assert_allclose(flowjax.curl(blob, jnp.asarray(p)), 2 * s * e, rtol=1e-12)
+
+
+def test_blob_peak_speed():
+    radius, s = 0.8, 3.0
+    blob = flowjax.VortexBlob([0.0, 0.0, 0.0], [0.0, 0.0, 1.0], radius, s)
+    rho = np.linspace(0.0, radius, 4001)
+    pts = np.stack([rho, np.zeros_like(rho), np.zeros_like(rho)], -1)
+    speed = np.linalg.norm(np.asarray(flowjax.sample(blob, jnp.asarray(pts, jnp.float32))), axis=-1)
+    # max_q q (1 - q^2)^3 at q = 1/sqrt(7), from d/dq = (1 - q^2)^2 (1 - 7 q^2) = 0.
+    q = 1 / np.sqrt(7)
+    np.testing.assert_allclose(speed.max(), s * radius * q * (1 - q * q) ** 3, rtol=1e-5)
+    np.testing.assert_allclose(rho[np.argmax(speed)], radius * q, atol=2 * radius / 4000)
+
+
+def test_blob_divergence_free(precision, getkey):
+    blob = flowjax.VortexBlob([0.2, 0.1, -0.4], [1.0, 1.0, 0.3], 0.6, 5.0)
+    assert default_float() == precision
+    # Points inside the ball, at the centre and just inside the edge.
+    d = np.array(jr.normal(getkey(), (32, 3)))
+    d /= np.linalg.norm(d, axis=-1, keepdims=True)
+    scale = np.concatenate([np.linspace(0.0, 0.999, 30), [1e-6, 0.9999]])[:, None]
+    pts = jnp.asarray(np.array([0.2, 0.1, -0.4]) + 0.6 * scale * d, precision)
+    assert flowjax.sample(blob, pts).dtype == precision
+    assert_divergence_free(blob, pts)
+
+
+def test_blob_compact_support(getkey):
+    p, radius = np.array([1.0, -1.0, 0.5]), 0.4
+    blob = flowjax.VortexBlob(p, [0.0, 1.0, 1.0], radius, 10.0)
+    d = np.array(jr.normal(getkey(), (200, 3)))
+    d /= np.linalg.norm(d, axis=-1, keepdims=True)
+    dist = radius * np.asarray(jr.uniform(getkey(), (200, 1), minval=1.0, maxval=3.0))
+    pts = jnp.asarray(p + dist * d * (1 + 1e-6), jnp.float32)
+    assert np.all(np.asarray(flowjax.sample(blob, pts)) == 0.0)
+    assert np.all(np.asarray(jacobians(blob, pts[:32], 0.0)) == 0.0)
+
+
+def test_blob_bad_input():
+    with pytest.raises(ValueError, match="radius"):
+        flowjax.VortexBlob([0.0, 0.0, 0.0], [0.0, 0.0, 1.0], [1.0, 2.0], 1.0)
+    with pytest.raises(ValueError, match="axis"):
+        flowjax.VortexBlob([0.0, 0.0, 0.0], [0.0, 1.0], 1.0, 1.0)
+    with pytest.raises(Exception, match="radius"):
+        flowjax.VortexBlob([0.0, 0.0, 0.0], [0.0, 0.0, 1.0], 0.0, 1.0)(jnp.zeros(3))
+    with pytest.raises(Exception, match="axis"):
+        flowjax.VortexBlob([0.0, 0.0, 0.0], [0.0, 0.0, 0.0], 1.0, 1.0)(jnp.ones(3))
+
+
+# ---------------------------------------------------------------------------------------
+# Samplers.
+
+
+def test_kolmogorov_wavenumbers_match_cdf():
+    k_min, k_max, n = 2.0, 50.0, 20000
+    spectrum = flowjax.KolmogorovSpectrum(k_min, k_max, velocity=0.7)
+    k = np.asarray(spectrum.wavenumbers(jr.key(0), (n,)), np.float64)
+    assert k.min() >= k_min * (1 - 1e-6) and k.max() <= k_max * (1 + 1e-6)
+
+    # The density is proportional to k^(-5/3), so the CDF is
+    # (k^(-2/3) - k_min^(-2/3)) / (k_max^(-2/3) - k_min^(-2/3)).
+    def cdf(x):
+        x = np.clip(x, k_min, k_max)
+        return (x ** (-2 / 3) - k_min ** (-2 / 3)) / (k_max ** (-2 / 3) - k_min ** (-2 / 3))
+
+    result = scipy.stats.kstest(k, cdf)
+    # The 1% critical value of the KS statistic is 1.63 / sqrt(n).
+    assert result.statistic < 1.63 / np.sqrt(n), result
+    # The inverted CDF is not the wrong power law: k^-1 and k^-2 are rejected.
+    for p in (-1.0, -2.0):
+        wrong = scipy.stats.kstest(k, lambda x: _power_cdf(x, p, k_min, k_max))
+        assert wrong.statistic > 5 / np.sqrt(n)
+
+
+def _power_cdf(x, p, k_min, k_max):
+    x = np.clip(x, k_min, k_max)
+    if p == -1.0:
+        return np.log(x / k_min) / np.log(k_max / k_min)
+    q = p + 1
+    return (x**q - k_min**q) / (k_max**q - k_min**q)
+
+
+def test_log_uniform_spectrum_limit():
+    spectrum = flowjax.KolmogorovSpectrum(1.0, 100.0, exponent=-1.0)
+    k = np.asarray(spectrum.wavenumbers(jr.key(1), (5000,)), np.float64)
+    result = scipy.stats.kstest(k, lambda x: _power_cdf(x, -1.0, 1.0, 100.0))
+    assert result.statistic < 1.63 / np.sqrt(k.size)
+
+
+def test_kolmogorov_radius_and_peak_speed():
+    k_min, u0 = 2.0, 0.7
+    spectrum = flowjax.KolmogorovSpectrum(k_min, 50.0, velocity=u0)
+    radius, strength = (np.asarray(a) for a in spectrum.sample(jr.key(2), (6,)))
+    for r, s in zip(radius, strength):
+        blob = flowjax.VortexBlob([0.0, 0.0, 0.0], [0.0, 0.0, 1.0], r, s)
+        rho = np.linspace(0.0, r, 2001)
+        pts = np.stack([rho, np.zeros_like(rho), np.zeros_like(rho)], -1)
+        v = np.asarray(flowjax.sample(blob, jnp.asarray(pts, jnp.float32)))
+        speed = np.linalg.norm(v, axis=-1)
+        # u(k) ~ (k E(k))^(1/2) = k^(-1/3), with u(k_min) = velocity and k = 1 / radius.
+        np.testing.assert_allclose(speed.max(), u0 * (1 / r / k_min) ** (-1 / 3), rtol=1e-4)
+
+
+def test_axis_distribution():
+    n = 20000
+    iso = np.asarray(flowjax.AxisDistribution().sample(jr.key(3), n), np.float64)
+    np.testing.assert_allclose(np.linalg.norm(iso, axis=-1), 1.0, atol=1e-6)
+    # Uniform on the sphere: zero mean, second moments I / 3 (standard error ~ 0.3/sqrt(n)).
+    np.testing.assert_allclose(iso.mean(0), 0.0, atol=5 / np.sqrt(3 * n))
+    np.testing.assert_allclose(iso.T @ iso / n, np.eye(3) / 3, atol=5 * 0.3 / np.sqrt(n))
+    mean = np.array([1.0, 1.0, 0.0]) / np.sqrt(2)
+    for kappa in (0.5, 4.0, 50.0):
+        axes = flowjax.AxisDistribution(2 * mean, kappa).sample(jr.key(4), n)
+        cos = np.asarray(axes, np.float64) @ mean
+        # von Mises-Fisher in 3D: E[cos] = coth(kappa) - 1/kappa.
+        want = 1 / np.tanh(kappa) - 1 / kappa
+        assert abs(cos.mean() - want) < 5 * cos.std() / np.sqrt(n)
+    sym = np.asarray(flowjax.AxisDistribution(mean, 50.0, symmetric=True).sample(jr.key(5), n))
+    frac = np.mean(sym @ mean > 0)
+    assert abs(frac - 0.5) < 5 * 0.5 / np.sqrt(n)
+
+
+def test_scalar_distributions():
+    u = np.asarray(flowjax.UniformRange(-1.0, 3.0).sample(jr.key(6), (20000,)), np.float64)
+    assert scipy.stats.kstest(u, scipy.stats.uniform(-1.0, 4.0).cdf).statistic < 0.0115
+    ln = np.asarray(flowjax.LogNormal(0.3, 0.5).sample(jr.key(7), (20000,)), np.float64)
+    ref = scipy.stats.lognorm(s=0.5, scale=0.3)
+    assert scipy.stats.kstest(ln, ref.cdf).statistic < 0.0115
+    with pytest.raises(ValueError, match="low <= high"):
+        flowjax.UniformRange(2.0, 1.0)
+    with pytest.raises(ValueError, match="median"):
+        flowjax.LogNormal(-1.0, 0.5)
+
+
+# ---------------------------------------------------------------------------------------
+# The population.
+
+
+def test_divergence_free_turbulence(precision):
+    assert default_float() == precision
+    states = simulate()
+    assert states.position.dtype == precision
+    i = int(np.argmax(np.asarray(states.num_alive())))
+    f = frame(states, i)
+    centres = f.position[f.alive]
+    assert centres.shape[0] >= 5
+    rng = np.random.default_rng(0)
+    pts = centres[:8, None, :] + rng.uniform(-0.2, 0.2, (min(8, centres.shape[0]), 4, 3))
+    pts = jnp.asarray(pts.reshape(-1, 3), precision)
+    # Between frames (interpolated), frozen at one frame, and superposed with the mean.
+    flow = flowjax.TurbulentFlow(states)
+    t = float(f.time) - 0.4 * DT
+    v = flowjax.sample(flow, pts, t)
+    assert v.dtype == precision and np.any(np.asarray(v) != 0.0)
+    assert_divergence_free(flow, pts, t)
+    assert_divergence_free(flowjax.TurbulentField(jax.tree.map(lambda a: a[i], states)), pts)
+    assert_divergence_free(flowjax.Uniform(U) + 0.5 * flow, pts, t)
+
+
+def test_localized_in_space(history):
+    flow = flowjax.TurbulentFlow(history)
+    reach = R_HIGH * GROWTH  # the largest support radius any vortex can have
+    rng = np.random.default_rng(1)
+    checked = 0
+    for i in (10, 25, 40):
+        f = frame(history, i)
+        centres = f.position[f.alive]
+        pts = rng.uniform(-1.5, 1.5, (4000, 3)) + np.array([0.0, 0.0, 0.8])
+        dist = np.linalg.norm(pts[:, None, :] - centres[None], axis=-1).min(axis=1)
+        v = np.asarray(flowjax.sample(flow, jnp.asarray(pts, jnp.float32), float(f.time)))
+        far = dist > reach * (1 + 1e-5)
+        assert np.all(v[far] == 0.0)
+        assert np.any(v[~far] != 0.0)
+        # The state's own bound agrees with (and is no looser than) the source's.
+        assert np.all(np.asarray(history.current_radius()[i]) <= reach * (1 + 1e-6))
+        checked += int(far.sum())
+    assert checked > 1000
+
+
+def test_localized_in_time():
+    start, stop = 0.5, 1.0
+    states = simulate(make_source(rate=60.0, start=start, stop=stop))
+    flow = flowjax.TurbulentFlow(states)
+    rng = np.random.default_rng(2)
+    pts = jnp.asarray(rng.uniform(-0.6, 0.6, (600, 3)) + np.array([0.0, 0.0, 0.5]), jnp.float32)
+    for t in np.arange(0.0, start + 1e-6, DT / 3):
+        assert np.all(np.asarray(flowjax.sample(flow, pts, float(t))) == 0.0), t
+    # After the last birth (at most at `stop`, rounded up to a step) plus the lifetime.
+    last = stop + DT + LIFE_HIGH
+    for t in np.arange(last, 2.0, DT / 3):
+        assert np.all(np.asarray(flowjax.sample(flow, pts, float(t))) == 0.0), t
+    alive = np.asarray(states.num_alive())
+    times = np.asarray(states.time)
+    assert np.all(alive[times <= start + 1e-6] == 0)
+    assert np.all(alive[times > last] == 0)
+    assert np.asarray(flowjax.sample(flow, pts, 1.0)).any()
+
+
+def test_deterministic_for_a_key(history):
+    again = simulate(key=0)
+    other = simulate(key=1)
+    for a, b in zip(jax.tree.leaves(history), jax.tree.leaves(again)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert not np.array_equal(np.asarray(history.position), np.asarray(other.position))
+    pts = jnp.asarray(np.random.default_rng(4).uniform(-0.5, 0.5, (64, 3)) + [0, 0, 0.5])
+    assert not np.array_equal(
+        np.asarray(flowjax.sample(flowjax.TurbulentFlow(history), pts, 1.0)),
+        np.asarray(flowjax.sample(flowjax.TurbulentFlow(other), pts, 1.0)),
+    )
+
+
+def test_poisson_counts():
+    rate, runs = 40.0, 10
+    source = make_source(rate=rate, lifetime=(0.1, 0.1))
+    births = []
+    for key in range(runs):
+        states = simulate(source, key=100 + key)
+        assert int(states.overflow[-1]) == 0
+        # Births are the slots alive with age 0, counted frame by frame.
+        born = np.sum(np.asarray(states.alive) & (np.asarray(states.age) == 0.0), axis=1)[1:]
+        assert born.sum() == int(states.spawned[-1])
+        births.append(born)
+    births = np.concatenate(births)
+    n_steps = births.size
+    lam = rate * DT
+    total_mean = lam * n_steps
+    assert abs(births.sum() - total_mean) < 4 * np.sqrt(total_mean)
+    # The counts per step follow Poisson(rate dt): a chi-square test over 0..5+.
+    edges = np.arange(7)
+    observed = np.array([np.sum(births == k) for k in edges[:-1]] + [np.sum(births >= 6)])
+    pmf = scipy.stats.poisson(lam).pmf(edges[:-1])
+    expected = n_steps * np.append(pmf, 1 - pmf.sum())
+    assert scipy.stats.chisquare(observed, expected).pvalue > 1e-3
+
+
+def test_carried_by_uniform_flow_exactly(history):
+    pos = np.asarray(history.position, np.float64)
+    age = np.asarray(history.age, np.float64)
+    alive = np.asarray(history.alive)
+    times = np.asarray(history.time, np.float64)
+    tracked = 0
+    for i, j in [(5, 13), (15, 23), (25, 33), (30, 38)]:
+        # The same vortex: alive from frame i to j, ageing by the elapsed time.
+        same = np.all(alive[i : j + 1], axis=0) & np.isclose(
+            age[j] - age[i], times[j] - times[i], atol=1e-5
+        )
+        np.testing.assert_allclose(
+            pos[j, same] - pos[i, same],
+            np.outer(np.ones(same.sum()), U) * (times[j] - times[i]),
+            atol=2e-6,
+        )
+        tracked += int(same.sum())
+    assert tracked >= 10
+
+
+def test_envelope_and_growth_of_one_vortex():
+    # Births in the first step only, all identical: at one point (a tiny ball), with one
+    # axis, radius, strength and lifetime. Their sum is `spawned` times one vortex.
+    p0, lifetime, radius, strength = np.array([0.2, 0.0, -0.1]), 0.5, 0.3, 3.0
+    source = make_source(
+        rate=40.0,
+        stop=DT,
+        strength=(strength, strength),
+        lifetime=(lifetime, lifetime),
+        radius=(radius, radius),
+        axis=[0.0, 0.0, 1.0],
+        center=p0,
+        region_radius=1e-9,
+    )
+    states = simulate(source, key=5)
+    count = int(states.spawned[-1])
+    assert count >= 1 and int(states.num_alive()[1]) == count
+    flow = flowjax.TurbulentFlow(states)
+    born = DT  # the vortex appears, with age 0, at the end of the first step
+    offset = np.array([0.1, 0.05, 0.02])
+    age = np.linspace(0.0, lifetime, 23)
+    centre = p0 + U * age[:, None]
+    env = np.sin(np.pi * age / lifetime) ** 2
+    r_now = radius * (1 + (GROWTH - 1) * age / lifetime)
+    want = np.stack(
+        [
+            count * e * blob_reference(c + offset, c, [0, 0, 1], r, strength)
+            for e, c, r in zip(env, centre, r_now)
+        ]
+    )
+    pts = jnp.asarray(centre + offset, jnp.float32)
+    got = np.asarray(evaluate(flow, pts, jnp.asarray(born + age, jnp.float32)))
+    np.testing.assert_allclose(got, want, atol=2e-5 * count)
+    assert np.abs(want).max() > 0.1
+    # Exactly zero at the end of life and after.
+    t = born + np.linspace(lifetime, 2 * lifetime, 23)
+    pts = jnp.asarray(p0 + U * (t - born)[:, None] + offset, jnp.float32)
+    assert np.all(np.asarray(evaluate(flow, pts, jnp.asarray(t, jnp.float32))) == 0.0)
+
+
+def test_overflow_is_counted():
+    rate = 2000.0
+    with pytest.warns(UserWarning, match="dropped"):
+        states = simulate(make_source(rate=rate))
+    assert np.all(np.asarray(states.num_alive()) <= CAPACITY)
+    assert int(states.num_alive().max()) == CAPACITY
+    assert int(states.overflow[-1]) > 0
+    # Births plus drops: about rate * T, since all are Poisson draws.
+    total = int(states.spawned[-1]) + int(states.overflow[-1])
+    expected = rate * N_STEPS * DT
+    assert abs(total - expected) < 4 * np.sqrt(expected)
+
+
+def test_step_api_matches_simulation(history):
+    turb = flowjax.Turbulence(make_source(), capacity=CAPACITY)
+    state = turb.init(0.0)
+    step = eqx.filter_jit(turb.step)
+    for k in jr.split(jr.key(0), N_STEPS)[:5]:
+        state = step(state, flowjax.Uniform(U), DT, k)
+    # The same draws; positions to round-off (the scan may fuse arithmetic differently).
+    for a, b in zip(jax.tree.leaves(state), jax.tree.leaves(frame(history, 5))):
+        np.testing.assert_allclose(np.asarray(a), b, rtol=1e-6, atol=1e-6)
+    pts = jnp.asarray(frame(history, 5).position[frame(history, 5).alive] + 0.05)
+    np.testing.assert_allclose(
+        np.asarray(flowjax.sample(turb.field(state), pts)),
+        np.asarray(flowjax.sample(flowjax.TurbulentFlow(history), pts, 5 * DT)),
+        rtol=1e-5,
+        atol=1e-6,
+    )
+
+
+def test_no_retrace_on_new_values():
+    @eqx.filter_jit
+    @eqx.debug.assert_max_traces(max_traces=1)
+    def run(source, mean, key, t0, dt):
+        return flowjax.simulate_turbulence(source, mean, key, t0, dt, 8, capacity=16)
+
+    for i, (rate, strength, u) in enumerate([(10.0, 1.0, 0.5), (20.0, 2.0, -0.3), (5, 3, 1)]):
+        states = run(
+            make_source(rate=rate, strength=(-strength, strength)),
+            flowjax.Uniform([0.0, 0.0, u]),
+            jr.key(i),
+            jnp.asarray(0.1 * i),
+            jnp.asarray(DT * (1 + i)),
+        )
+        assert states.position.shape == (9, 16, 3)
+
+
+def test_bad_input():
+    sphere = flowjax.Sphere([0.0, 0.0, 0.0], 0.5)
+    with pytest.raises(ValueError, match="spectrum"):
+        flowjax.TurbulentSource(sphere, rate=1.0, radius=0.2)
+    with pytest.raises(ValueError, match="not both"):
+        flowjax.TurbulentSource(
+            sphere,
+            rate=1.0,
+            radius=0.2,
+            strength=1.0,
+            spectrum=flowjax.KolmogorovSpectrum(1.0, 2.0),
+        )
+    with pytest.raises(ValueError, match="rate"):
+        flowjax.TurbulentSource(sphere, rate=-1.0, radius=0.2, strength=1.0)
+    with pytest.raises(ValueError, match="fade_in"):
+        flowjax.TurbulentSource(sphere, 1.0, radius=0.2, strength=1.0, fade_in=0.8, fade_out=0.5)
+    with pytest.raises(ValueError, match="radius"):
+        flowjax.TurbulentSource(sphere, 1.0, radius=0.0, strength=1.0)
+    with pytest.raises(ValueError, match="lifetime"):
+        flowjax.TurbulentSource(sphere, 1.0, lifetime=-1.0, radius=0.1, strength=1.0)
+    with pytest.raises(ValueError, match="region"):
+        flowjax.TurbulentSource([0.0, 1.0], 1.0, radius=0.1, strength=1.0)
+    with pytest.raises(ValueError, match="k_min"):
+        flowjax.KolmogorovSpectrum(3.0, 2.0)
+    with pytest.raises(ValueError, match="capacity"):
+        flowjax.Turbulence(make_source(), capacity=0)
+    with pytest.raises(ValueError, match="n_steps"):
+        flowjax.simulate_turbulence(make_source(), None, jr.key(0), 0.0, DT, 0)
+    with pytest.raises(ValueError, match="dt"):
+        flowjax.simulate_turbulence(make_source(), None, jr.key(0), 0.0, -DT, 3)
+    turb = flowjax.Turbulence(make_source(), capacity=8)
+    with pytest.raises(ValueError, match="stacked"):
+        flowjax.TurbulentFlow(turb.init())
+    with pytest.raises(ValueError, match="shape"):
+        turb.field(turb.init())(jnp.zeros(2))
