@@ -100,7 +100,10 @@ class BSpline(eqx.Module):
             raise ValueError(f"BSpline: `control_points` must have shape (n, 3), got {cp.shape}.")
         n = cp.shape[0]
         if n < 4:
-            raise ValueError(f"BSpline: a cubic B-spline needs at least 4 control points, got {n}.")
+            raise ValueError(
+                f"BSpline: `control_points` must hold at least 4 points for a cubic B-spline, "
+                f"got {n}."
+            )
         if closed and (clamped or knots is not None):
             raise ValueError("BSpline: `closed=True` takes neither `knots` nor `clamped=True`.")
         if clamped and knots is not None:
@@ -173,10 +176,18 @@ class BSpline(eqx.Module):
         return eqx.error_if(k, jnp.any(jnp.diff(k) < 0), "BSpline: `knots` must be non-decreasing.")
 
     def span(self, u: Float[Array, ""]) -> Int[Array, ""]:
-        """The index `i` with `knots[i] <= u < knots[i + 1]`, clipped to the domain's spans."""
-        m = self.knots.shape[0] - DEGREE - 1
-        i = jnp.searchsorted(self.knots, u, side="right") - 1
-        return jnp.clip(i, DEGREE, m - 1)
+        """The index `i` with `knots[i] <= u < knots[i + 1]`, clipped to the domain's spans.
+
+        At and beyond the ends of the domain this is the first or last span of nonzero
+        length, so a repeated knot at an end of the domain never selects an empty span
+        (whose basis functions are all zero).
+        """
+        k = self.knots
+        m = k.shape[0] - DEGREE - 1
+        i = jnp.searchsorted(k, u, side="right") - 1
+        first = jnp.searchsorted(k, k[DEGREE], side="right") - 1
+        last = jnp.searchsorted(k, k[m], side="left") - 1
+        return jnp.clip(i, first, last)
 
     def basis(self, u: Float[ArrayLike, ""]) -> tuple[Int[Array, ""], Float[Array, "4"]]:
         """`(i, B)`: the curve at `u` is `sum_j B[j] P[i - 3 + j]` (eq. 4.12)."""

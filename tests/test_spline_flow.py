@@ -1,0 +1,355 @@
+"""`flowjax.SplineFlow` (Gates 1994, eq. 4.17): divergence-free at any quadrature order,
+flow along the curve at the requested speed, convergence in the order, streamlines that
+follow the curve, gradients against finite differences, and no NaN on degenerate curves."""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import scipy.interpolate
+
+import flowjax
+
+from .helpers import DIV_RTOL, central_difference_gradient, default_float
+
+
+def _random_spline(rng, n=6, closed=False):
+    # A wandering curve: steps of about unit length in random directions.
+    steps = rng.normal(size=(n, 3))
+    steps /= np.linalg.norm(steps, axis=1, keepdims=True)
+    return flowjax.BSpline(jnp.asarray(np.cumsum(steps, axis=0)), closed=closed)
+
+
+def _arc_points(n=9, radius=2.0, sweep=1.5 * np.pi):
+    angle = np.linspace(0.0, sweep, n)
+    return radius * np.stack([np.cos(angle), np.sin(angle), np.zeros(n)], 1)
+
+
+def _loop_points(n=12, radius=2.0):
+    angle = 2 * np.pi * np.arange(n) / n
+    return radius * np.stack([np.cos(angle), np.sin(angle), np.zeros(n)], 1)
+
+
+@eqx.filter_jit
+def _sample(field, points):
+    return jax.vmap(field)(points)
+
+
+@eqx.filter_jit
+def _relative_divergence(field, points):
+    # |tr J| / |J|_F: round-off in the trace is measured against the size of the entries.
+    def one(x):
+        jac = jax.jacfwd(field)(x)
+        return jnp.abs(jnp.trace(jac)) / (jnp.linalg.norm(jac) + 1e-30)
+
+    return jax.vmap(one)(points)
+
+
+@eqx.filter_jit
+def _curve(spline, u):
+    return spline.evaluate(u), spline.derivative(u)
+
+
+def _distance_to_curve(spline, points, samples=4000):
+    # Dense samples of the curve from scipy (no compilation, and an independent evaluation).
+    cp = np.asarray(spline.control_points)
+    if spline.closed:
+        cp = np.concatenate([cp, cp[:3]])
+    lo, hi = (float(d) for d in spline.domain)
+    curve = scipy.interpolate.BSpline(np.asarray(spline.knots), cp, 3)(np.linspace(lo, hi, samples))
+    diff = np.asarray(points)[:, None, :] - curve[None, :, :]
+    return np.min(np.linalg.norm(diff, axis=-1), axis=1)
+
+
+# ---------------------------------------------------------------------------------------
+# Divergence.
+
+
+@pytest.mark.parametrize(
+    "profile, order, dtype",
+    [
+        ("smooth", 1, "float32"),
+        ("smooth", 5, "float64"),
+        ("gates", 1, "float64"),
+        ("gates", 5, "float32"),
+        pytest.param("smooth", 5, "float32", marks=pytest.mark.slow),
+        pytest.param("smooth", 1, "float64", marks=pytest.mark.slow),
+        pytest.param("gates", 5, "float64", marks=pytest.mark.slow),
+        pytest.param("gates", 1, "float32", marks=pytest.mark.slow),
+    ],
+)
+def test_divergence_free_at_any_order(request, profile, order, dtype):
+    # The discrete field is a finite sum of divergence-free directed flows, so it is exactly
+    # divergence-free at every order, however poorly the quadrature resolves the curve.
+    if dtype == "float64":
+        request.getfixturevalue("x64")
+    precision = jnp.dtype(dtype)
+    rng = np.random.default_rng(order + 10 * (profile == "gates"))
+    n = 6
+    spline = _random_spline(rng, n)
+    flow = flowjax.SplineFlow(
+        spline,
+        strength=rng.uniform(0.5, 2.0, n),
+        radius=rng.uniform(0.3, 1.0, n),
+        axial_extent=rng.uniform(0.3, 1.0, n),
+        order=order,
+        profile=profile,
+    )
+    assert flow.spline.control_points.dtype == precision == default_float()
+    points = jnp.asarray(spline.control_points[1:-1].mean(0) + rng.normal(size=(32, 3)))
+    rel = np.asarray(_relative_divergence(flow, points.astype(precision)))
+    assert np.all(np.isfinite(rel))
+    assert rel.max() <= DIV_RTOL[precision], rel.max()
+
+
+def test_divergence_free_closed_loop_per_point_strength(x64):
+    rng = np.random.default_rng(3)
+    spline = flowjax.BSpline(_loop_points(8) + 0.3 * rng.normal(size=(8, 3)), closed=True)
+    flow = flowjax.SplineFlow(spline, strength=rng.uniform(-1, 2, 8), radius=0.6, order=2)
+    rel = np.asarray(_relative_divergence(flow, jnp.asarray(2.5 * rng.normal(size=(32, 3)))))
+    assert rel.max() <= DIV_RTOL[jnp.dtype("float64")], rel.max()
+
+
+# ---------------------------------------------------------------------------------------
+# Speed and direction along a straight spline.
+
+
+def test_straight_spline_flows_at_strength_along_the_curve(x64):
+    rng = np.random.default_rng(4)
+    d = rng.normal(size=3)
+    d /= np.linalg.norm(d)
+    n, strength = 12, 1.7
+    origin = np.array([0.5, -1.0, 2.0])
+    spline = flowjax.BSpline(origin + np.arange(n)[:, None] * d)
+    flow = flowjax.SplineFlow(spline, strength=strength, radius=0.4, order=4)
+    # The curve runs from P1 to P_{n-2}; stay a few radii away from its ends.
+    s = np.linspace(3.0, n - 4.0, 25)
+    on_curve = jnp.asarray(origin + s[:, None] * d)
+    v = np.asarray(_sample(flow, on_curve))
+    speed = np.linalg.norm(v, axis=1)
+    np.testing.assert_allclose(speed, strength, rtol=2e-3)
+    # Tangent to the curve (exactly, by symmetry, up to round-off).
+    np.testing.assert_allclose(np.linalg.norm(np.cross(v, d), axis=1) / speed, 0, atol=1e-12)
+    assert np.all(v @ d > 0)
+    # Slower away from the curve, and still along it, inside the radius; far away, nothing.
+    side = np.cross(d, [0.0, 0.0, 1.0])
+    side /= np.linalg.norm(side)
+    for offset, lo, hi in [(0.1, 0.8, 0.99), (0.25, 0.3, 0.8)]:
+        vo = np.asarray(_sample(flow, on_curve + offset * side))
+        np.testing.assert_array_less(lo * strength, vo @ d)
+        np.testing.assert_array_less(vo @ d, hi * strength)
+    far = np.asarray(_sample(flow, on_curve + 5.0 * side))
+    assert np.abs(far).max() < 1e-8
+
+
+def test_per_point_strength_sets_the_speed_locally(x64):
+    n = 14
+    d = np.array([1.0, 0.0, 0.0])
+    spline = flowjax.BSpline(np.arange(n)[:, None] * d)
+    base = flowjax.SplineFlow(spline, strength=np.ones(n), radius=0.4, order=4)
+    # Double the strength on the second half of the curve's control points.
+    doubled = flowjax.SplineFlow(
+        spline, strength=np.where(np.arange(n) < n // 2, 1.0, 2.0), radius=0.4, order=4
+    )
+    first = jnp.array([[3.0, 0, 0], [3.0, 0.1, 0]])
+    second = jnp.array([[10.0, 0, 0], [10.0, 0.1, 0]])
+    for pts, ratio in [(first, 1.0), (second, 2.0)]:
+        vb = np.linalg.norm(np.asarray(_sample(base, pts)), axis=1)
+        vd = np.linalg.norm(np.asarray(_sample(doubled, pts)), axis=1)
+        np.testing.assert_allclose(vd / vb, ratio, rtol=1e-2)
+
+
+# ---------------------------------------------------------------------------------------
+# Quadrature order.
+
+
+@pytest.mark.parametrize("profile", ["smooth", pytest.param("gates", marks=pytest.mark.slow)])
+def test_field_converges_with_order(x64, profile):
+    spline = flowjax.BSpline(_arc_points())
+    rng = np.random.default_rng(5)
+    # Points around the curve, a little off it (the gates profile is singular on it).
+    u = rng.uniform(0.5, 5.5, 40)
+    pos, tangent = (np.asarray(a) for a in _curve(spline, jnp.asarray(u)))
+    off = rng.normal(size=(40, 3))
+    off -= np.sum(off * tangent, 1, keepdims=True) * tangent / np.sum(tangent**2, 1)[:, None]
+    off *= rng.uniform(0.15, 0.6, (40, 1)) / np.linalg.norm(off, axis=1, keepdims=True)
+    points = jnp.asarray(pos + off)
+    orders = (2, 4, 8) if profile == "smooth" else (2, 4, 8, 16)
+    fields = {
+        k: np.asarray(
+            _sample(flowjax.SplineFlow(spline, 1.0, radius=0.5, order=k, profile=profile), points)
+        )
+        for k in orders
+    }
+    errors = [np.abs(fields[k] - fields[2 * k]).max() for k in orders[:-1]]
+    assert all(b < a for a, b in zip(errors, errors[1:])), errors
+    if profile == "smooth":
+        # A smooth integrand: Gauss-Legendre converges fast.
+        assert all(b < 0.2 * a for a, b in zip(errors, errors[1:])), errors
+        assert errors[-1] < 2e-3 * np.abs(fields[orders[-1]]).max(), errors
+    else:
+        # Each node's field is singular along its own axis (v_z ~ 1 / rho), and the
+        # tangent lines of a curved spline sweep through the points: slower, but converging.
+        assert errors[-1] < 0.2 * errors[0], errors
+
+
+# ---------------------------------------------------------------------------------------
+# Streamlines follow the curve.
+
+
+def _trace(field, x0, dt, steps):
+    @eqx.filter_jit
+    def run(field, x0):
+        def step(x, _):
+            x = flowjax._advect.rk4_step(field, x, 0.0, dt)
+            return x, x
+
+        return jax.lax.scan(step, x0, None, length=steps)[1]
+
+    return np.asarray(run(field, x0))
+
+
+def test_streamline_follows_a_circular_arc(x64):
+    radius = 0.5
+    spline = flowjax.BSpline(_arc_points())
+    flow = flowjax.SplineFlow(spline, strength=1.0, radius=radius, order=4)
+    x0 = _curve(spline, jnp.asarray(0.3))[0]
+    path = _trace(flow, x0, 0.02, 300)  # about 6 units of arc, stopping short of the end
+    travelled = np.sum(np.linalg.norm(np.diff(path, axis=0), axis=1))
+    assert travelled > 4.0
+    assert _distance_to_curve(spline, path).max() < 0.1 * radius
+
+
+def test_closed_spline_flow_circulates(x64):
+    radius = 0.5
+    spline = flowjax.BSpline(_loop_points(), closed=True)
+    flow = flowjax.SplineFlow(spline, strength=1.0, radius=radius, order=4)
+
+    @eqx.filter_jit
+    def length_and_circulation(flow):
+        u, w = flow.spline.quadrature(8)
+        pos, tangent = flow.spline.evaluate(u), flow.spline.derivative(u)
+        v = jax.vmap(flow)(pos)
+        length = jnp.sum(w * jnp.linalg.norm(tangent, axis=1))
+        return length, jnp.sum(w * jnp.sum(v * tangent, axis=1)), pos[0]
+
+    length, circulation, start = (np.asarray(a) for a in length_and_circulation(flow))
+    # The circulation round the loop is about strength times its length.
+    np.testing.assert_allclose(circulation, length, rtol=0.05)
+    # A particle on the loop goes once round it, and stays on it.
+    path = _trace(flow, jnp.asarray(start), 0.05, int(1.1 * length / 0.05))
+    assert _distance_to_curve(spline, path).max() < 0.1 * radius
+    angle = np.unwrap(np.arctan2(path[:, 1], path[:, 0]))
+    assert np.all(np.diff(angle) > 0)  # counter-clockwise, as the control points run
+    assert angle[-1] - angle[0] > 2 * np.pi
+
+
+# ---------------------------------------------------------------------------------------
+# Gradients and degenerate curves.
+
+
+@pytest.mark.parametrize("profile", ["smooth", pytest.param("gates", marks=pytest.mark.slow)])
+def test_gradients_match_finite_differences(x64, profile):
+    rng = np.random.default_rng(6)
+    n = 5
+    spline = _random_spline(rng, n)
+    cp = np.asarray(spline.control_points)
+    strength = rng.uniform(0.5, 2.0, n)
+    radius = rng.uniform(0.4, 1.0, n)
+    points = jnp.asarray(cp[1:-1] + 0.3 * rng.normal(size=(3, 3)))
+    cotangent = jnp.asarray(rng.normal(size=points.shape))
+    sizes = np.cumsum([0, 3 * n, n, n])
+
+    @eqx.filter_jit
+    def loss(flat):
+        p, c, r = (flat[a:b] for a, b in zip(sizes[:-1], sizes[1:]))
+        flow = flowjax.SplineFlow(flowjax.BSpline(p.reshape(n, 3)), c, r, order=3, profile=profile)
+        return jnp.sum(jax.vmap(flow)(points) * cotangent)
+
+    flat = np.concatenate([cp.ravel(), strength, radius])
+    grad = np.asarray(jax.jit(jax.grad(loss))(jnp.asarray(flat)))
+    fd = central_difference_gradient(lambda f: float(loss(jnp.asarray(f))), flat, step=1e-6)
+    scale = max(np.abs(fd).max(), 1.0)
+    np.testing.assert_allclose(grad, fd, rtol=1e-6, atol=1e-6 * scale)
+
+
+def test_coincident_control_points_give_no_nan(x64):
+    # The first four control points coincide: along the first segment the tangent vanishes.
+    cp = jnp.array([[0.0, 0, 0]] * 4 + [[1.0, 0, 0], [2.0, 1, 0], [3.0, 1, 0]])
+    points = jnp.array([[0.0, 0, 0], [0.05, 0.02, 0], [1.5, 0.5, 0.1], [2.5, 1.0, 0]])
+
+    @eqx.filter_jit
+    def values_and_grads(cp, strength, radius):
+        def loss(cp, strength, radius):
+            flow = flowjax.SplineFlow(flowjax.BSpline(cp), strength, radius, order=3)
+            return jnp.sum(jax.vmap(flow)(points) ** 2)
+
+        flow = flowjax.SplineFlow(flowjax.BSpline(cp), strength, radius, order=3)
+        return jax.vmap(flow)(points), jax.grad(loss, (0, 1, 2))(cp, strength, radius)
+
+    strength, radius = jnp.linspace(0.5, 1.5, 7), jnp.full(7, 0.5)
+    out = values_and_grads(cp, strength, radius)
+    for leaf in jax.tree_util.tree_leaves(out):
+        assert np.all(np.isfinite(np.asarray(leaf)))
+    # Every point coinciding: the curve is a point, and the field is zero.
+    v, grads = values_and_grads(jnp.ones((7, 3)), strength, radius)
+    np.testing.assert_allclose(np.asarray(v), 0.0, atol=1e-12)
+    assert all(np.all(np.isfinite(np.asarray(g))) for g in grads)
+
+
+def test_no_retrace_when_values_change():
+    rng = np.random.default_rng(7)
+
+    @eqx.filter_jit
+    @eqx.debug.assert_max_traces(max_traces=1)
+    def speed(flow, x):
+        return jnp.linalg.norm(flow(x))
+
+    x = jnp.array([0.5, 0.5, 0.0])
+    for _ in range(3):
+        spline = flowjax.BSpline(rng.normal(size=(6, 3)))
+        flow = flowjax.SplineFlow(
+            spline, strength=rng.uniform(0.5, 2, 6), radius=rng.uniform(0.3, 1, 6)
+        )
+        assert np.isfinite(float(speed(flow, x)))
+
+    # Python scalars become arrays too, so scalar parameters don't retrace either.
+    @eqx.filter_jit
+    @eqx.debug.assert_max_traces(max_traces=1)
+    def speed_scalar(flow, x):
+        return jnp.linalg.norm(flow(x))
+
+    spline = flowjax.BSpline(rng.normal(size=(6, 3)))
+    for s, r in [(1.0, 0.5), (2.0, 0.7), (3, 1)]:
+        speed_scalar(flowjax.SplineFlow(spline, strength=s, radius=r), x)
+
+
+# ---------------------------------------------------------------------------------------
+# Bad input.
+
+
+def test_bad_input_names_the_argument():
+    spline = flowjax.BSpline(np.random.default_rng(8).normal(size=(5, 3)))
+    with pytest.raises(ValueError, match="spline"):
+        flowjax.SplineFlow(np.zeros((5, 3)))
+    with pytest.raises(ValueError, match="strength"):
+        flowjax.SplineFlow(spline, strength=np.ones(4))
+    with pytest.raises(ValueError, match="radius"):
+        flowjax.SplineFlow(spline, radius=np.ones((5, 1)))
+    with pytest.raises(ValueError, match="axial_extent"):
+        flowjax.SplineFlow(spline, axial_extent=np.ones(6))
+    with pytest.raises(ValueError, match="order"):
+        flowjax.SplineFlow(spline, order=0)
+    with pytest.raises(ValueError, match="profile"):
+        flowjax.SplineFlow(spline, profile="gaussian")
+    # Values are checked when the field is evaluated (under jit, as everywhere).
+    x = jnp.zeros((1, 3))
+    with pytest.raises(Exception, match="radius"):
+        _sample(flowjax.SplineFlow(spline, radius=-1.0), x)
+    with pytest.raises(Exception, match="axial_extent"):
+        _sample(flowjax.SplineFlow(spline, axial_extent=0.0), x)
+    with pytest.raises(Exception, match="strength"):
+        _sample(flowjax.SplineFlow(spline, strength=jnp.nan), x)
+    with pytest.raises(ValueError, match="x"):
+        _sample(flowjax.SplineFlow(spline), jnp.zeros((1, 2)))
