@@ -42,6 +42,7 @@ nav:
       - Rigid motion: api/motion.md
       - Splines: api/splines.md
       - Time: api/time.md
+      - Advection, emitters and meshes: api/advection.md
       - Turbulence: api/turbulence.md
       - Visualization: api/visualization.md
       - Inverse design: api/design.md

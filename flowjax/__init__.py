@@ -25,8 +25,98 @@ from ._field import (
     sample as sample,
     translate as translate,
 )
+from ._advect import (
+    AbstractEmitter as AbstractEmitter,
+    advect as advect,
+    advect_mesh as advect_mesh,
+    advect_particles as advect_particles,
+    DiscEmitter as DiscEmitter,
+    emit as emit,
+    load_mesh as load_mesh,
+    Mesh as Mesh,
+    mesh_area as mesh_area,
+    mesh_volume as mesh_volume,
+    MeshEmitter as MeshEmitter,
+    ParticleBuffer as ParticleBuffer,
+    ParticleStatus as ParticleStatus,
+    PointEmitter as PointEmitter,
+    simulate_particles as simulate_particles,
+    SphereEmitter as SphereEmitter,
+    step_particles as step_particles,
+    Trajectories as Trajectories,
+    write_mesh as write_mesh,
+    write_mesh_sequence as write_mesh_sequence,
+)
+from ._field._objects import (
+    flow_around_sphere as flow_around_sphere,
+    rankine_body as rankine_body,
+    rankine_body_parameters as rankine_body_parameters,
+    rankine_body_radius as rankine_body_radius,
+    rankine_body_size as rankine_body_size,
+)
+from ._design import (
+    AbstractRegion as AbstractRegion,
+    AbstractRegularizer as AbstractRegularizer,
+    AbstractTarget as AbstractTarget,
+    AvoidTarget as AvoidTarget,
+    Box as Box,
+    fit as fit,
+    FitSolution as FitSolution,
+    KineticEnergy as KineticEnergy,
+    Magnitude as Magnitude,
+    parameter_spec as parameter_spec,
+    PathTarget as PathTarget,
+    ReachTarget as ReachTarget,
+    Smoothness as Smoothness,
+    Sphere as Sphere,
+    TargetError as TargetError,
+)
+from ._grid import (
+    bake as bake,
+    CurlGridField as CurlGridField,
+    DivergenceReport as DivergenceReport,
+    Grid as Grid,
+    GridField as GridField,
+    lattice_divergence as lattice_divergence,
+)
+from ._scene import (
+    example_scene as example_scene,
+    FitSettings as FitSettings,
+    load_scene as load_scene,
+    OutputSettings as OutputSettings,
+    save_scene as save_scene,
+    Scene as Scene,
+    SceneError as SceneError,
+    SolverSettings as SolverSettings,
+)
 from ._spline import BSpline as BSpline, SplineFlow as SplineFlow
 from ._time import Keyframes as Keyframes
+from ._turbulence import (
+    AbstractDistribution as AbstractDistribution,
+    AxisDistribution as AxisDistribution,
+    KolmogorovSpectrum as KolmogorovSpectrum,
+    LogNormal as LogNormal,
+    simulate_turbulence as simulate_turbulence,
+    Turbulence as Turbulence,
+    TurbulenceState as TurbulenceState,
+    TurbulentField as TurbulentField,
+    TurbulentFlow as TurbulentFlow,
+    TurbulentSource as TurbulentSource,
+    UniformRange as UniformRange,
+    VortexBlob as VortexBlob,
+)
+from ._viz import (
+    Plane as Plane,
+    plane_quantity as plane_quantity,
+    plot_arrows as plot_arrows,
+    plot_slice as plot_slice,
+    plot_streamlines as plot_streamlines,
+    plot_trajectories as plot_trajectories,
+    sample_plane as sample_plane,
+    save_figure as save_figure,
+    streamlines as streamlines,
+    write_animation as write_animation,
+)
 
 try:
     __version__ = importlib.metadata.version("flowjax-design")

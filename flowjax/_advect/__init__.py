@@ -1,1 +1,34 @@
-from ._step import euler_step as euler_step, rk4_step as rk4_step
+from ._advect import (
+    ParticleStatus as ParticleStatus,
+    Trajectories as Trajectories,
+    advect as advect,
+    advect_particles as advect_particles,
+)
+from ._emitters import (
+    AbstractEmitter as AbstractEmitter,
+    DiscEmitter as DiscEmitter,
+    MeshEmitter as MeshEmitter,
+    ParticleBuffer as ParticleBuffer,
+    PointEmitter as PointEmitter,
+    SphereEmitter as SphereEmitter,
+    emit as emit,
+    simulate_particles as simulate_particles,
+    step_particles as step_particles,
+)
+from ._mesh import (
+    Mesh as Mesh,
+    advect_mesh as advect_mesh,
+    mesh_area as mesh_area,
+    mesh_volume as mesh_volume,
+)
+from ._mesh_io import (
+    load_mesh as load_mesh,
+    write_mesh as write_mesh,
+    write_mesh_sequence as write_mesh_sequence,
+)
+from ._step import (
+    euler_step as euler_step,
+    heun_step as heun_step,
+    midpoint_step as midpoint_step,
+    rk4_step as rk4_step,
+)

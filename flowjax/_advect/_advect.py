@@ -1,0 +1,563 @@
+"""Particle advection: trajectories of `dx/dt = v(x, t)` (Gates 1994, sections 5.1.2-5.1.3)."""
+
+import enum
+from collections.abc import Callable
+from typing import Any, Literal
+
+import diffrax
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, ArrayLike, Bool, Float, Int
+
+from .._custom_types import TimeLike
+from .._field._base import AbstractField
+from .._misc import is_concrete
+from ._step import euler_step, heun_step, midpoint_step, rk4_step
+
+FIXED_STEPS: dict[str, Callable] = {
+    "euler": euler_step,
+    "midpoint": midpoint_step,
+    "heun": heun_step,
+    "rk4": rk4_step,
+}
+_ADAPTIVE_SOLVERS: dict[str, Callable[[], diffrax.AbstractAdaptiveSolver]] = {
+    "adaptive": diffrax.Tsit5,
+    "tsit5": diffrax.Tsit5,
+    "dopri5": diffrax.Dopri5,
+    "dopri8": diffrax.Dopri8,
+    "bosh3": diffrax.Bosh3,
+}
+METHODS = tuple(FIXED_STEPS) + tuple(_ADAPTIVE_SOLVERS)
+
+Method = Literal[
+    "rk4", "euler", "midpoint", "heun", "adaptive", "tsit5", "dopri5", "dopri8", "bosh3"
+]
+Checkpoint = bool | int
+Bounds = tuple[Float[ArrayLike, "3"], Float[ArrayLike, "3"]] | Float[ArrayLike, "2 3"]
+
+
+class ParticleStatus(enum.IntEnum):
+    """Why a particle stopped: the `status` codes of [`flowjax.Trajectories`][] and buffers.
+
+    - `ALIVE` (0): still being advected.
+    - `NONFINITE` (1): a step produced NaN or inf (the field returned a non-finite
+      velocity); the particle is frozen at its last finite position.
+    - `OUT_OF_BOUNDS` (2): the particle left the bounding box; it is frozen at the first
+      position found outside.
+    - `SOLVER_FAILED` (3): the adaptive solver gave up (too many steps, or a step size
+      that collapsed, usually a non-finite velocity); frozen at the last frame it reached.
+    - `EXPIRED` (4): an emitted particle outlived its lifetime (particle buffers only).
+    """
+
+    ALIVE = 0
+    NONFINITE = 1
+    OUT_OF_BOUNDS = 2
+    SOLVER_FAILED = 3
+    EXPIRED = 4
+
+
+# -- argument checking (trace time) --------------------------------------------------------
+
+
+def check_field(field: Any, owner: str) -> None:
+    if not isinstance(field, AbstractField):
+        raise ValueError(f"{owner}: `field` must be a flowjax field, got {type(field).__name__}.")
+
+
+def check_positions(positions: Any, owner: str) -> Float[Array, "..."]:
+    x = jnp.asarray(positions)
+    if x.ndim not in (1, 2) or x.shape[-1] != 3:
+        raise ValueError(f"{owner}: `positions` must have shape (3,) or (N, 3), got {x.shape}.")
+    if not jnp.issubdtype(x.dtype, jnp.floating):
+        x = x.astype(jnp.result_type(float))
+    if is_concrete(x) and not np.all(np.isfinite(np.asarray(x))):
+        bad = np.argwhere(~np.isfinite(np.asarray(x).reshape(-1, 3)).all(axis=-1))[0, 0]
+        raise ValueError(f"{owner}: `positions` holds NaN or inf (first at particle {bad}).")
+    return x
+
+
+def check_n_steps(n_steps: Any, owner: str) -> int:
+    if isinstance(n_steps, bool) or not isinstance(n_steps, int | np.integer) or n_steps < 0:
+        raise ValueError(
+            f"{owner}: `n_steps` must be a non-negative Python int (it fixes the output "
+            f"shape), got {n_steps!r}."
+        )
+    return int(n_steps)
+
+
+def check_method(method: Any, owner: str) -> str:
+    if method not in METHODS:
+        raise ValueError(f"{owner}: `method` must be one of {METHODS}, got {method!r}.")
+    return method
+
+
+def check_checkpoint(checkpoint: Any, owner: str) -> Checkpoint:
+    if isinstance(checkpoint, bool):
+        return checkpoint
+    if isinstance(checkpoint, int | np.integer) and checkpoint >= 1:
+        return int(checkpoint)
+    raise ValueError(
+        f"{owner}: `checkpoint` must be True, False or a positive number of checkpoints, "
+        f"got {checkpoint!r}."
+    )
+
+
+def check_time(value: Any, name: str, dtype, owner: str) -> Float[Array, ""]:
+    arr = jnp.asarray(value)
+    if arr.shape != ():
+        raise ValueError(f"{owner}: `{name}` must be a scalar, got shape {arr.shape}.")
+    if is_concrete(arr) and not np.isfinite(np.asarray(arr)):
+        raise ValueError(f"{owner}: `{name}` must be finite, got {value!r}.")
+    return arr.astype(dtype)
+
+
+def check_bounds(bounds: Any, dtype, owner: str) -> Float[Array, "2 3"] | None:
+    if bounds is None:
+        return None
+    try:
+        b = jnp.asarray(bounds, dtype=dtype)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"{owner}: `bounds` must be (lower, upper) corners, shape (2, 3).") from e
+    if b.shape != (2, 3):
+        raise ValueError(
+            f"{owner}: `bounds` must be (lower, upper) corners, shape (2, 3), got {b.shape}."
+        )
+    if is_concrete(b):
+        bn = np.asarray(b)
+        if not np.all(bn[0] < bn[1]):
+            raise ValueError(
+                f"{owner}: `bounds` must have lower < upper on every axis, got lower "
+                f"{bn[0].tolist()} and upper {bn[1].tolist()}."
+            )
+    return b
+
+
+def inside(x: Float[Array, "3"], bounds: Float[Array, "2 3"] | None) -> Bool[Array, ""]:
+    if bounds is None:
+        return jnp.array(True)
+    return jnp.all((x >= bounds[0]) & (x <= bounds[1]))
+
+
+# -- the time loop -------------------------------------------------------------------------
+
+
+def scan_steps(body, carry, n_steps: int, checkpoint: Checkpoint):
+    """`lax.scan` over step indices `0..n_steps-1`, optionally with checkpointing.
+
+    With checkpointing (`equinox.internal.scan(kind="checkpointed")`, the online
+    treeverse algorithm that diffrax uses), reverse-mode differentiation stores only a
+    few carries and recomputes the rest, and the per-frame outputs are written into
+    buffers that are not themselves checkpointed: memory is the output plus
+    `O(checkpoints)` carries, instead of every intermediate of every field evaluation.
+    """
+    ks = jnp.arange(n_steps)
+    if checkpoint is False:
+        return jax.lax.scan(body, carry, ks)
+    checkpoints = None if checkpoint is True else min(int(checkpoint), n_steps)
+    return eqx.internal.scan(body, carry, ks, kind="checkpointed", checkpoints=checkpoints)
+
+
+def _frame_times(t0, dt, n_steps):
+    # Times from the frame index (not accumulated) so that frame k is exactly t0 + k dt
+    # however long the run.
+    return t0 + dt * jnp.arange(n_steps + 1, dtype=dt.dtype)
+
+
+@eqx.filter_jit
+def _advect_fixed(field, x0, t0, dt, n_steps: int, method: str, checkpoint: Checkpoint):
+    step = FIXED_STEPS[method]
+    step_all = jax.vmap(lambda x, t: step(field, x, t, dt), in_axes=(0, None))
+
+    def body(x, k):
+        x = step_all(x, t0 + k.astype(dt.dtype) * dt)
+        return x, x
+
+    _, xs = scan_steps(body, x0, n_steps, checkpoint)
+    return jnp.concatenate([x0[None], xs])
+
+
+def _adjoint(checkpoint: Checkpoint) -> diffrax.AbstractAdjoint:
+    if checkpoint is False:
+        return diffrax.DirectAdjoint()
+    return diffrax.RecursiveCheckpointAdjoint(None if checkpoint is True else checkpoint)
+
+
+def _solve_adaptive(field, x0, t0, dt, n_steps, method, rtol, atol, max_steps, checkpoint, throw):
+    ts = _frame_times(t0, dt, n_steps)
+    term = diffrax.ODETerm(lambda t, y, args: field(y, t))
+    solver = _ADAPTIVE_SOLVERS[method]()
+    controller = diffrax.PIDController(rtol=rtol, atol=atol)
+
+    # One solve per particle (vmapped), so every particle meets the tolerances on its
+    # own, rather than all sharing the step size of the hardest one.
+    def solve(x):
+        sol = diffrax.diffeqsolve(
+            term,
+            solver,
+            t0=ts[0],
+            t1=ts[-1],
+            dt0=dt,
+            y0=x,
+            saveat=diffrax.SaveAt(ts=ts),
+            stepsize_controller=controller,
+            max_steps=max_steps,
+            adjoint=_adjoint(checkpoint),
+            throw=throw,
+        )
+        return sol.ys, sol.result == diffrax.RESULTS.successful
+
+    ys, ok = jax.vmap(solve)(x0)
+    return jnp.swapaxes(ys, 0, 1), ok
+
+
+@eqx.filter_jit
+def _advect_adaptive(field, x0, t0, dt, n_steps, method, rtol, atol, max_steps, checkpoint):
+    ys, _ = _solve_adaptive(
+        field, x0, t0, dt, n_steps, method, rtol, atol, max_steps, checkpoint, True
+    )
+    return ys
+
+
+def _default_max_steps(n_steps: int) -> int:
+    return 4096 + 16 * n_steps
+
+
+def _prepare(field, positions, t0, dt, n_steps, method, checkpoint, owner):
+    check_field(field, owner)
+    x = check_positions(positions, owner)
+    n_steps = check_n_steps(n_steps, owner)
+    method = check_method(method, owner)
+    checkpoint = check_checkpoint(checkpoint, owner)
+    t0 = check_time(t0, "t0", x.dtype, owner)
+    dt = check_time(dt, "dt", x.dtype, owner)
+    if method in _ADAPTIVE_SOLVERS and n_steps > 0 and is_concrete(dt) and float(dt) == 0.0:
+        raise ValueError(f"{owner}: `dt` must be nonzero for the adaptive method {method!r}.")
+    return x, t0, dt, n_steps, method, checkpoint
+
+
+def advect(
+    field: AbstractField,
+    positions: Float[ArrayLike, "*N 3"],
+    t0: TimeLike,
+    dt: TimeLike,
+    n_steps: int,
+    method: Method = "rk4",
+    *,
+    checkpoint: Checkpoint = True,
+    rtol: float = 1e-6,
+    atol: float = 1e-6,
+    max_steps: int | None = None,
+) -> Float[Array, "n_steps+1 *N 3"]:
+    """Advect massless particles through a field: integrate `dx/dt = v(x, t)`.
+
+    Gates (1994), section 5.1.2 ("particles are advected by means of Runge-Kutta
+    numerical integration") and 5.1.3 (geometric primitives advected with the flow).
+    Frame `k` is the position at time `t0 + k dt` (computed from `k`, so there is no
+    drift in the frame times over long runs).
+
+    jit-compiled with `n_steps`, `method` and `checkpoint` static: changing the *values*
+    of the field's parameters, the positions, `t0` or `dt` never recompiles. Particles
+    are batched with `jax.vmap` and the time loop is a `lax.scan`.
+
+    Differentiable (reverse mode) with respect to the field's parameters, the initial
+    positions, `t0` and `dt`. With `checkpoint=True` (the default) the scan is
+    checkpointed, so the memory of a gradient is the output trajectory plus about
+    `sqrt(n_steps)` particle states, not every intermediate of every field evaluation:
+    long horizons fit. Forward-mode autodiff (`jax.jvp`, `jax.jacfwd`) needs
+    `checkpoint=False`.
+
+    **Arguments:**
+
+    - `field`: any [`flowjax.AbstractField`][].
+    - `positions`: the initial positions, shape `(N, 3)` or `(3,)` for one particle.
+    - `t0`: the start time (scene seconds).
+    - `dt`: the frame interval; negative integrates backward in time.
+    - `n_steps`: the number of frames after the first (a Python int).
+    - `method`: a fixed step, one per frame: `"rk4"` (classical Runge-Kutta, fourth
+      order; the default), `"heun"` or `"midpoint"` (second order), `"euler"` (first);
+      or an adaptive diffrax solver, `"adaptive"` (= `"tsit5"`), `"dopri5"`,
+      `"dopri8"` or `"bosh3"`, which takes its own steps to meet `rtol`/`atol` for each
+      particle and interpolates the output at the frame times.
+    - `checkpoint`: `True` (checkpointed scan, about `sqrt(n_steps)` checkpoints), a
+      number of checkpoints, or `False` (plain scan: fastest backward pass for short
+      runs, stores every intermediate, and supports forward mode). For the adaptive
+      methods this selects `diffrax.RecursiveCheckpointAdjoint` (or
+      `diffrax.DirectAdjoint` for `False`).
+    - `rtol`, `atol`: tolerances of the adaptive methods (`diffrax.PIDController`).
+    - `max_steps`: the adaptive methods' step budget per particle (default
+      `4096 + 16 n_steps`); running out raises an error.
+
+    **Returns:** the trajectories, shape `(n_steps + 1, N, 3)` (or `(n_steps + 1, 3)`).
+    Frame 0 is `positions`.
+
+    A non-finite position (the field returned NaN or inf somewhere along a trajectory)
+    raises an error rather than returning NaN; use [`flowjax.advect_particles`][] to
+    freeze and flag such particles instead.
+
+    ```python
+    vortex = flowjax.LineVortex([0, 0, 0], [0, 0, 1], 1.0, core_radius=0.2)
+    xs = flowjax.advect(vortex, jnp.array([[1.0, 0, 0], [0.5, 0, 0]]), 0.0, 1 / 30, 300)
+    xs.shape  # (301, 2, 3)
+    ```
+    """
+    owner = "advect"
+    x, t0, dt, n_steps, method, checkpoint = _prepare(
+        field, positions, t0, dt, n_steps, method, checkpoint, owner
+    )
+    single = x.ndim == 1
+    x = x.reshape(-1, 3)
+    if n_steps == 0 or x.shape[0] == 0:
+        out = jnp.broadcast_to(x[None], (n_steps + 1, *x.shape))
+    elif method in FIXED_STEPS:
+        out = _advect_fixed(field, x, t0, dt, n_steps, method, checkpoint)
+    else:
+        max_steps = _default_max_steps(n_steps) if max_steps is None else int(max_steps)
+        out = _advect_adaptive(
+            field, x, t0, dt, n_steps, method, float(rtol), float(atol), max_steps, checkpoint
+        )
+    out = eqx.error_if(
+        out,
+        ~jnp.all(jnp.isfinite(out)),
+        "advect: a trajectory became NaN or inf (the field returned a non-finite velocity). "
+        "Use flowjax.advect_particles to freeze and flag such particles instead.",
+    )
+    return out[:, 0] if single else out
+
+
+# -- reliable advection with per-particle status -------------------------------------------
+
+
+@eqx.filter_custom_vjp
+def guarded_step(inputs, step, alive):
+    """One step that is only taken where it is finite: `(where(ok, x_new, x), ok)`.
+
+    Its gradient is that of the step where the step was taken and the identity where
+    it was not, with the rejected step's (possibly NaN) derivatives never touched: a
+    plain `where` would give `0 * NaN = NaN` gradients for every parameter.
+    """
+    field, x, t, dt = inputs
+    x_new = step(field, x, t, dt)
+    ok = alive & jnp.all(jnp.isfinite(x_new))
+    return jnp.where(ok, x_new, x), ok
+
+
+@guarded_step.def_fwd
+def _guarded_step_fwd(perturbed, inputs, step, alive):
+    out = guarded_step.fn(inputs, step, alive)
+    return out, out[1]
+
+
+@guarded_step.def_bwd
+def _guarded_step_bwd(ok, grad_obj, perturbed, inputs, step, alive):
+    field, x, t, dt = inputs
+    ct_x, _ = grad_obj
+    _, vjp = eqx.filter_vjp(lambda f, y, s, h: step(f, y, s, h), field, x, t, dt)
+    cts = vjp(jnp.where(ok, ct_x, 0.0))
+    cf, cx, ct, cdt = jax.tree.map(lambda c: jnp.where(ok, c, jnp.zeros_like(c)), cts)
+    return cf, cx + jnp.where(ok, 0.0, ct_x), ct, cdt
+
+
+class Trajectories(eqx.Module):
+    """The result of [`flowjax.advect_particles`][]: positions with per-particle status.
+
+    No position is ever NaN: a particle that meets a non-finite velocity is frozen at
+    its last finite position, and one that leaves the bounding box is frozen where it
+    left. The `status` says which happened.
+
+    **Fields:**
+
+    - `positions`: shape `(n_steps + 1, N, 3)`; after a particle stops, its frames repeat
+      the position it stopped at.
+    - `times`: the frame times `t0 + k dt`, shape `(n_steps + 1,)`.
+    - `alive`: shape `(n_steps + 1, N)`, whether the particle was still being advected
+      at each frame.
+    - `status`: shape `(N,)`, a [`flowjax.ParticleStatus`][] code (`ALIVE` if it ran to
+      the end).
+    """
+
+    positions: Float[Array, "frames N 3"]
+    times: Float[Array, " frames"]
+    alive: Bool[Array, "frames N"]
+    status: Int[Array, " N"]
+
+    @property
+    def last_frame(self) -> Int[Array, " N"]:
+        """The last frame index at which each particle was alive."""
+        return jnp.sum(self.alive, axis=0) - 1
+
+    @property
+    def n_alive(self) -> Int[Array, ""]:
+        """The number of particles alive at the last frame."""
+        return jnp.sum(self.alive[-1])
+
+    def count(self, status: ParticleStatus) -> Int[Array, ""]:
+        """The number of particles with the given [`flowjax.ParticleStatus`][]."""
+        return jnp.sum(self.status == int(status))
+
+
+@eqx.filter_jit
+def _particles_fixed(field, x0, t0, dt, n_steps, method, checkpoint, bounds, alive0):
+    step = FIXED_STEPS[method]
+
+    def one(x, alive, t):
+        x_new, ok = guarded_step((field, x, t, dt), step, alive)
+        left = ok & ~inside(x_new, bounds)
+        status_new = jnp.where(
+            alive & ~ok,
+            int(ParticleStatus.NONFINITE),
+            jnp.where(left, int(ParticleStatus.OUT_OF_BOUNDS), int(ParticleStatus.ALIVE)),
+        )
+        return x_new, status_new
+
+    step_all = jax.vmap(one, in_axes=(0, 0, None))
+
+    def body(carry, k):
+        x, status = carry
+        alive = status == int(ParticleStatus.ALIVE)
+        x, new = step_all(x, alive, t0 + k.astype(dt.dtype) * dt)
+        status = jnp.where(alive, new, status)
+        return (x, status), (x, status == int(ParticleStatus.ALIVE))
+
+    status0 = jnp.where(alive0, int(ParticleStatus.ALIVE), int(ParticleStatus.OUT_OF_BOUNDS))
+    status0 = status0.astype(jnp.int32)
+    (_, status), (xs, alive) = scan_steps(body, (x0, status0), n_steps, checkpoint)
+    positions = jnp.concatenate([x0[None], xs])
+    alive = jnp.concatenate([alive0[None], alive])
+    return Trajectories(positions, _frame_times(t0, dt, n_steps), alive, status)
+
+
+def _freeze(ys, good):
+    # Frame k shows the position at the last frame <= k up to which every frame was good.
+    n = ys.shape[0]
+    upto = jnp.cumprod(good.astype(jnp.int32), axis=0).astype(bool)
+    last = jnp.sum(upto, axis=0) - 1
+    idx = jnp.minimum(jnp.arange(n)[:, None], jnp.maximum(last, 0)[None, :])
+    frozen = jnp.take_along_axis(ys, idx[..., None], axis=0)
+    return frozen, upto
+
+
+@eqx.filter_jit
+def _particles_adaptive(
+    field, x0, t0, dt, n_steps, method, rtol, atol, max_steps, checkpoint, bounds, alive0
+):
+    ys, solved = _solve_adaptive(
+        field, x0, t0, dt, n_steps, method, rtol, atol, max_steps, checkpoint, False
+    )
+    finite = jnp.all(jnp.isfinite(ys), axis=-1)
+    # A failed solve leaves inf in the frames it did not reach; freeze at the last one.
+    positions, reached = _freeze(jnp.where(finite[..., None], ys, x0[None]), finite)
+    inb = jax.vmap(jax.vmap(lambda x: inside(x, bounds)))(positions)
+    alive = reached & jnp.cumprod(inb.astype(jnp.int32), axis=0).astype(bool)
+    alive = alive & alive0[None]
+    # An out-of-bounds particle is frozen at the first frame found outside.
+    in_upto = jnp.cumprod(inb.astype(jnp.int32), axis=0).astype(bool)
+    first_out = jnp.sum(in_upto, axis=0)
+    stop = jnp.minimum(first_out, n_steps)
+    idx = jnp.minimum(jnp.arange(n_steps + 1)[:, None], stop[None, :])
+    positions = jnp.take_along_axis(positions, idx[..., None], axis=0)
+    failed = ~(solved & jnp.all(finite, axis=0))
+    left = first_out <= n_steps
+    fail_frame = jnp.sum(reached, axis=0)
+    status = jnp.where(
+        left & (~failed | (first_out < fail_frame)),
+        int(ParticleStatus.OUT_OF_BOUNDS),
+        jnp.where(failed, int(ParticleStatus.SOLVER_FAILED), int(ParticleStatus.ALIVE)),
+    )
+    status = jnp.where(alive0, status, int(ParticleStatus.OUT_OF_BOUNDS)).astype(jnp.int32)
+    return Trajectories(positions, _frame_times(t0, dt, n_steps), alive, status)
+
+
+def advect_particles(
+    field: AbstractField,
+    positions: Float[ArrayLike, "N 3"],
+    t0: TimeLike,
+    dt: TimeLike,
+    n_steps: int,
+    method: Method = "rk4",
+    *,
+    bounds: Bounds | None = None,
+    checkpoint: Checkpoint = True,
+    rtol: float = 1e-6,
+    atol: float = 1e-6,
+    max_steps: int | None = None,
+    throw: bool = False,
+) -> Trajectories:
+    """Advect particles with a per-particle status: the reliable companion of [`flowjax.advect`][].
+
+    Every particle is checked at every step. A step that would make a particle's
+    position NaN or inf is not taken: the particle is frozen at its last finite
+    position and flagged `NONFINITE`. A particle that leaves `bounds` is frozen where it
+    was first found outside and flagged `OUT_OF_BOUNDS`. Other particles carry on. So no
+    NaN ever reaches the output, and the run never stops early, whatever the field does.
+
+    Gradients stay finite too: the derivative of a rejected step is never formed, so
+    a NaN velocity met by one particle does not turn the gradient with respect to the
+    field's parameters into NaN. jit-compiled and checkpointed as [`flowjax.advect`][].
+
+    **Arguments:**
+
+    - `field`, `positions` (shape `(N, 3)`), `t0`, `dt`, `n_steps`, `method`,
+      `checkpoint`, `rtol`, `atol`, `max_steps`: as [`flowjax.advect`][]. With an
+      adaptive method a particle whose solve fails (for instance at a NaN velocity, which
+      the step size controller cannot get past) is flagged `SOLVER_FAILED`, and the
+      other particles are unaffected.
+    - `bounds`: optional axis-aligned box `(lower, upper)`, shape `(2, 3)`. Particles
+      starting outside it are flagged `OUT_OF_BOUNDS` from frame 0.
+    - `throw`: if `True`, raise an error when any particle was flagged `NONFINITE` or
+      `SOLVER_FAILED` (leaving the box is never an error).
+
+    **Returns:** a [`flowjax.Trajectories`][].
+
+    ```python
+    out = flowjax.advect_particles(field, x0, 0.0, 1 / 30, 300, bounds=([-5] * 3, [5] * 3))
+    visible = out.positions[out.alive]
+    print(out.count(flowjax.ParticleStatus.NONFINITE), "particles met a NaN velocity")
+    ```
+    """
+    owner = "advect_particles"
+    x, t0, dt, n_steps, method, checkpoint = _prepare(
+        field, positions, t0, dt, n_steps, method, checkpoint, owner
+    )
+    if x.ndim != 2:
+        raise ValueError(f"{owner}: `positions` must have shape (N, 3), got {x.shape}.")
+    b = check_bounds(bounds, x.dtype, owner)
+    alive0 = jax.vmap(lambda p: inside(p, b))(x) if x.shape[0] else jnp.zeros((0,), bool)
+    if n_steps == 0 or x.shape[0] == 0:
+        status = jnp.where(alive0, int(ParticleStatus.ALIVE), int(ParticleStatus.OUT_OF_BOUNDS))
+        out = Trajectories(
+            jnp.broadcast_to(x[None], (n_steps + 1, *x.shape)),
+            _frame_times(t0, dt, n_steps),
+            jnp.broadcast_to(alive0[None], (n_steps + 1, x.shape[0])),
+            status.astype(jnp.int32),
+        )
+    elif method in FIXED_STEPS:
+        out = _particles_fixed(field, x, t0, dt, n_steps, method, checkpoint, b, alive0)
+    else:
+        max_steps = _default_max_steps(n_steps) if max_steps is None else int(max_steps)
+        out = _particles_adaptive(
+            field,
+            x,
+            t0,
+            dt,
+            n_steps,
+            method,
+            float(rtol),
+            float(atol),
+            max_steps,
+            checkpoint,
+            b,
+            alive0,
+        )
+    if throw:
+        bad = (out.status == int(ParticleStatus.NONFINITE)) | (
+            out.status == int(ParticleStatus.SOLVER_FAILED)
+        )
+        out = eqx.error_if(
+            out,
+            jnp.any(bad),
+            "advect_particles: some particles met a non-finite velocity or the adaptive "
+            "solver failed for them (see `status`).",
+        )
+    return out

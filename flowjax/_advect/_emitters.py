@@ -1,0 +1,671 @@
+"""Particle emitters and a fixed-capacity particle buffer (Gates 1994, sections 5.1.2-5.1.3).
+
+"Particles are advected upwards from a fluid source": emitters release particles at a
+rate, each with a lifetime, into a buffer of fixed capacity, so that a whole animation
+is one `lax.scan` with fixed shapes.
+"""
+
+import abc
+import math
+from collections.abc import Sequence
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
+
+from .._custom_types import Param, Point, TimeLike
+from .._field._base import AbstractField
+from .._misc import as_param, at_time, check_shape, is_concrete, safe_normalize, tiny
+from ._advect import (
+    FIXED_STEPS,
+    Bounds,
+    ParticleStatus,
+    check_bounds,
+    check_field,
+    check_n_steps,
+    check_time,
+    guarded_step,
+    inside,
+    scan_steps,
+)
+from ._mesh import Mesh, sample_surface
+
+
+class AbstractEmitter(eqx.Module):
+    """A source of particles: where they appear, how many per second, how long they live.
+
+    Particles are released at the evenly spaced times `start + (j + 1/2) / rate`
+    (`j = 0, 1, ...`) before `stop`, so `rate * T` particles (rounded) appear in any
+    interval of length `T`, with no clumping at frame boundaries. A particle released between two
+    frames is carried by the field for the part of the frame it has lived, so a stream
+    from a point is evenly spaced along its path rather than bunched frame by frame.
+    Each particle's lifetime is drawn uniformly from
+    `lifetime * [1 - lifetime_spread, 1 + lifetime_spread]`.
+
+    Subclasses say where a particle appears: `sample(key, t)` returns one point.
+    """
+
+    rate: eqx.AbstractVar[Array]
+    lifetime: eqx.AbstractVar[Array]
+    lifetime_spread: eqx.AbstractVar[Array]
+    start: eqx.AbstractVar[Array]
+    stop: eqx.AbstractVar[Array]
+
+    @abc.abstractmethod
+    def sample(self, key: PRNGKeyArray, t: TimeLike) -> Point:
+        """One release position at time `t`, for the random key `key`."""
+        raise NotImplementedError
+
+    def released(self, t_a: Array, t_b: Array) -> tuple[Int[Array, ""], Int[Array, ""]]:
+        """The indices `[j_lo, j_hi)` of the particles released in `[t_a, t_b)`."""
+        rate = eqx.error_if(
+            self.rate, ~(self.rate >= 0), f"{type(self).__name__}: `rate` must be >= 0."
+        )
+        hi_t = jnp.minimum(t_b, self.stop)
+        # Release j happens at start + (j + 1/2) / rate: half a period off the frame
+        # grid when rate * dt is a whole number, so no release sits on a frame boundary
+        # where round-off would decide its frame.
+        j_lo = jnp.maximum(jnp.ceil((t_a - self.start) * rate - 0.5), 0.0)
+        j_hi = jnp.maximum(jnp.ceil((hi_t - self.start) * rate - 0.5), 0.0)
+        j_hi = jnp.maximum(j_hi, j_lo)
+        return j_lo.astype(jnp.int32), j_hi.astype(jnp.int32)
+
+    def max_per_step(self, dt: float) -> int:
+        """The most particles released in one frame of length `dt` (needs concrete values)."""
+        rate = np.asarray(self.rate)
+        if not np.isfinite(rate) or rate < 0:
+            raise ValueError(f"{type(self).__name__}: `rate` must be finite and >= 0, got {rate}.")
+        return int(math.ceil(float(rate) * abs(float(dt)))) + 1
+
+
+def _check_common(self, owner: str) -> None:
+    for name in ("rate", "lifetime", "lifetime_spread", "start", "stop"):
+        value = getattr(self, name)
+        if callable(value) or isinstance(value, eqx.Module):
+            # Release times are counted in closed form from a constant rate.
+            raise ValueError(f"{owner}: `{name}` must be a constant scalar, not a function.")
+        check_shape(name, value, (), owner)
+    if is_concrete(self.rate) and not (np.isfinite(self.rate) and self.rate >= 0):
+        raise ValueError(f"{owner}: `rate` must be finite and >= 0, got {self.rate}.")
+    if is_concrete(self.lifetime) and not self.lifetime > 0:
+        raise ValueError(
+            f"{owner}: `lifetime` must be positive (inf: forever), got {self.lifetime}."
+        )
+    spread = self.lifetime_spread
+    if is_concrete(spread) and not (0 <= spread <= 1):
+        raise ValueError(f"{owner}: `lifetime_spread` must lie in [0, 1], got {spread}.")
+
+
+class PointEmitter(AbstractEmitter):
+    """Releases particles from one point (which may move: `position` may be a function of time).
+
+    **Arguments:**
+
+    - `position`: shape `(3,)`, or a function of time.
+    - `rate`: particles per second.
+    - `lifetime`: seconds (default `inf`).
+    - `lifetime_spread`: relative spread of the lifetimes, in `[0, 1]` (default 0).
+    - `start`, `stop`: the emitter is active for `start <= t < stop` (default: always
+      from 0).
+    """
+
+    position: Param = eqx.field(converter=as_param)
+    rate: Array = eqx.field(converter=as_param)
+    lifetime: Array = eqx.field(default=math.inf, converter=as_param)
+    lifetime_spread: Array = eqx.field(default=0.0, converter=as_param)
+    start: Array = eqx.field(default=0.0, converter=as_param)
+    stop: Array = eqx.field(default=math.inf, converter=as_param)
+
+    def __check_init__(self):
+        check_shape("position", self.position, (3,), "PointEmitter")
+        _check_common(self, "PointEmitter")
+
+    def sample(self, key: PRNGKeyArray, t: TimeLike) -> Point:
+        return jnp.asarray(at_time(self.position, t))
+
+
+def _perpendicular_basis(n: Array) -> tuple[Array, Array]:
+    # Any unit vector not parallel to n gives a basis; pick the axis least aligned with it.
+    axis = jnp.eye(3, dtype=n.dtype)[jnp.argmin(jnp.abs(n))]
+    u = safe_normalize(jnp.cross(n, axis))
+    return u, jnp.cross(n, u)
+
+
+class DiscEmitter(AbstractEmitter):
+    """Releases particles uniformly (by area) over a flat disc.
+
+    Gates (1994), section 5.1.2: particle traces start "from a disc normal to the
+    velocity at that point"; give `normal=field(center, t)` for that.
+
+    **Arguments:**
+
+    - `center`: shape `(3,)` (or a function of time).
+    - `normal`: the disc's normal, shape `(3,)`, nonzero (normalized internally).
+    - `radius`: the disc's radius.
+    - `rate`, `lifetime`, `lifetime_spread`, `start`, `stop`: as
+      [`flowjax.PointEmitter`][].
+    """
+
+    center: Param = eqx.field(converter=as_param)
+    normal: Param = eqx.field(converter=as_param)
+    radius: Param = eqx.field(converter=as_param)
+    rate: Array = eqx.field(converter=as_param)
+    lifetime: Array = eqx.field(default=math.inf, converter=as_param)
+    lifetime_spread: Array = eqx.field(default=0.0, converter=as_param)
+    start: Array = eqx.field(default=0.0, converter=as_param)
+    stop: Array = eqx.field(default=math.inf, converter=as_param)
+
+    def __check_init__(self):
+        check_shape("center", self.center, (3,), "DiscEmitter")
+        check_shape("normal", self.normal, (3,), "DiscEmitter")
+        check_shape("radius", self.radius, (), "DiscEmitter")
+        _check_common(self, "DiscEmitter")
+        if is_concrete(self.normal) and not callable(self.normal):
+            if not np.sum(np.asarray(self.normal) ** 2) > 0:
+                raise ValueError("DiscEmitter: `normal` must be nonzero.")
+        if is_concrete(self.radius) and not callable(self.radius) and not self.radius >= 0:
+            raise ValueError(f"DiscEmitter: `radius` must be >= 0, got {self.radius}.")
+
+    def sample(self, key: PRNGKeyArray, t: TimeLike) -> Point:
+        c = jnp.asarray(at_time(self.center, t))
+        n = jnp.asarray(at_time(self.normal, t))
+        n2 = jnp.sum(n * n)
+        n = eqx.error_if(n, ~(n2 > tiny(n2.dtype)), "DiscEmitter: `normal` must be nonzero.")
+        u, w = _perpendicular_basis(safe_normalize(n))
+        k_r, k_a = jax.random.split(key)
+        # sqrt of a uniform radius fraction: uniform density per unit area.
+        r = at_time(self.radius, t) * jnp.sqrt(jax.random.uniform(k_r, (), c.dtype))
+        a = 2.0 * jnp.pi * jax.random.uniform(k_a, (), c.dtype)
+        return c + r * (jnp.cos(a) * u + jnp.sin(a) * w)
+
+
+class SphereEmitter(AbstractEmitter):
+    """Releases particles uniformly inside a ball (or on its surface).
+
+    **Arguments:**
+
+    - `center`: shape `(3,)` (or a function of time).
+    - `radius`: the ball's radius.
+    - `rate`, `lifetime`, `lifetime_spread`, `start`, `stop`: as
+      [`flowjax.PointEmitter`][].
+    - `surface`: `True` to release on the sphere, not in the ball (default `False`).
+    """
+
+    center: Param = eqx.field(converter=as_param)
+    radius: Param = eqx.field(converter=as_param)
+    rate: Array = eqx.field(converter=as_param)
+    lifetime: Array = eqx.field(default=math.inf, converter=as_param)
+    lifetime_spread: Array = eqx.field(default=0.0, converter=as_param)
+    start: Array = eqx.field(default=0.0, converter=as_param)
+    stop: Array = eqx.field(default=math.inf, converter=as_param)
+    surface: bool = eqx.field(default=False, static=True)
+
+    def __check_init__(self):
+        check_shape("center", self.center, (3,), "SphereEmitter")
+        check_shape("radius", self.radius, (), "SphereEmitter")
+        _check_common(self, "SphereEmitter")
+        if is_concrete(self.radius) and not callable(self.radius) and not self.radius >= 0:
+            raise ValueError(f"SphereEmitter: `radius` must be >= 0, got {self.radius}.")
+
+    def sample(self, key: PRNGKeyArray, t: TimeLike) -> Point:
+        c = jnp.asarray(at_time(self.center, t))
+        k_d, k_r = jax.random.split(key)
+        # A normalized Gaussian vector is uniform on the sphere.
+        d = safe_normalize(jax.random.normal(k_d, (3,), c.dtype), jnp.array([0.0, 0.0, 1.0]))
+        frac = 1.0 if self.surface else jnp.cbrt(jax.random.uniform(k_r, (), c.dtype))
+        return c + at_time(self.radius, t) * frac * d
+
+
+class MeshEmitter(AbstractEmitter):
+    """Releases particles uniformly (by area) over the surface of a triangle mesh.
+
+    A face is chosen with probability proportional to its area, then a point uniformly
+    inside it, so every unit of area is equally likely whatever the triangulation.
+
+    **Arguments:**
+
+    - `mesh`: a [`flowjax.Mesh`][] with vertices of shape `(V, 3)`.
+    - `rate`, `lifetime`, `lifetime_spread`, `start`, `stop`: as
+      [`flowjax.PointEmitter`][].
+    """
+
+    mesh: Mesh
+    rate: Array = eqx.field(converter=as_param)
+    lifetime: Array = eqx.field(default=math.inf, converter=as_param)
+    lifetime_spread: Array = eqx.field(default=0.0, converter=as_param)
+    start: Array = eqx.field(default=0.0, converter=as_param)
+    stop: Array = eqx.field(default=math.inf, converter=as_param)
+
+    def __check_init__(self):
+        if not isinstance(self.mesh, Mesh):
+            raise ValueError(
+                f"MeshEmitter: `mesh` must be a flowjax.Mesh, got {type(self.mesh).__name__}."
+            )
+        if self.mesh.vertices.ndim != 2:
+            raise ValueError("MeshEmitter: `mesh` must have vertices of shape (V, 3).")
+        if self.mesh.num_faces == 0:
+            raise ValueError("MeshEmitter: `mesh` has no faces.")
+        _check_common(self, "MeshEmitter")
+
+    def sample(self, key: PRNGKeyArray, t: TimeLike) -> Point:
+        return sample_surface(key, self.mesh.vertices, self.mesh.faces)
+
+
+class ParticleBuffer(eqx.Module):
+    """A fixed-capacity set of particles: the state of a particle animation.
+
+    Every array has the capacity as its length and a slot is in use where `alive`; so a
+    buffer can be stepped inside `jit` and `lax.scan` with fixed shapes whatever the
+    number of particles. Nothing is lost silently: particles that find no free slot are
+    counted in `dropped` (and `overflowed` becomes true), and particles removed because
+    the field gave a NaN velocity or because they left the bounding box are counted too.
+
+    Make an empty one with `ParticleBuffer.empty(capacity)`.
+
+    **Fields:**
+
+    - `positions`: shape `(capacity, 3)`. A removed particle keeps its last finite position.
+    - `ages`, `lifetimes`: seconds, shape `(capacity,)`.
+    - `alive`: shape `(capacity,)`, bool.
+    - `status`: shape `(capacity,)`, the [`flowjax.ParticleStatus`][] of each slot's last
+      particle (`ALIVE` while in use, `EXPIRED`, `NONFINITE` or `OUT_OF_BOUNDS` once
+      removed; also `EXPIRED` for never-used slots).
+    - `ids`: shape `(capacity,)`, a unique id per particle, in release order (`-1`: never
+      used).
+    - `emitter`: shape `(capacity,)`, the index of the emitter that released it.
+    - `next_id`: the number of particles placed so far.
+    - `dropped`: particles that could not be placed (buffer full, or more released in
+      one frame than `max_per_step`).
+    - `nonfinite`, `escaped`: particles removed for a non-finite velocity and for
+      leaving the bounds.
+    """
+
+    positions: Float[Array, "capacity 3"]
+    ages: Float[Array, " capacity"]
+    lifetimes: Float[Array, " capacity"]
+    alive: Bool[Array, " capacity"]
+    status: Int[Array, " capacity"]
+    ids: Int[Array, " capacity"]
+    emitter: Int[Array, " capacity"]
+    next_id: Int[Array, ""]
+    dropped: Int[Array, ""]
+    nonfinite: Int[Array, ""]
+    escaped: Int[Array, ""]
+
+    @staticmethod
+    def empty(capacity: int, dtype=None) -> "ParticleBuffer":
+        """An empty buffer with room for `capacity` particles."""
+        if isinstance(capacity, bool) or not isinstance(capacity, int | np.integer):
+            raise ValueError(f"ParticleBuffer: `capacity` must be a Python int, got {capacity!r}.")
+        if capacity < 1:
+            raise ValueError(f"ParticleBuffer: `capacity` must be positive, got {capacity}.")
+        dtype = jnp.result_type(float) if dtype is None else jnp.dtype(dtype)
+        zero = jnp.zeros((), jnp.int32)
+        return ParticleBuffer(
+            positions=jnp.zeros((capacity, 3), dtype),
+            ages=jnp.zeros((capacity,), dtype),
+            lifetimes=jnp.zeros((capacity,), dtype),
+            alive=jnp.zeros((capacity,), bool),
+            status=jnp.full((capacity,), int(ParticleStatus.EXPIRED), jnp.int32),
+            ids=jnp.full((capacity,), -1, jnp.int32),
+            emitter=jnp.full((capacity,), -1, jnp.int32),
+            next_id=zero,
+            dropped=zero,
+            nonfinite=zero,
+            escaped=zero,
+        )
+
+    @property
+    def capacity(self) -> int:
+        """The number of slots."""
+        return self.positions.shape[-2]
+
+    @property
+    def n_alive(self) -> Int[Array, "..."]:
+        """The number of particles in use."""
+        return jnp.sum(self.alive, axis=-1)
+
+    @property
+    def overflowed(self) -> Bool[Array, "..."]:
+        """Whether any particle was dropped for want of room."""
+        return self.dropped > 0
+
+
+def _as_emitters(emitters, owner: str) -> tuple[AbstractEmitter, ...]:
+    if isinstance(emitters, AbstractEmitter):
+        return (emitters,)
+    if isinstance(emitters, Sequence) and not isinstance(emitters, str):
+        out = tuple(emitters)
+        for i, e in enumerate(out):
+            if not isinstance(e, AbstractEmitter):
+                raise ValueError(
+                    f"{owner}: `emitters[{i}]` must be an emitter, got {type(e).__name__}."
+                )
+        return out
+    raise ValueError(
+        f"{owner}: `emitters` must be an emitter or a sequence of emitters, got "
+        f"{type(emitters).__name__}."
+    )
+
+
+def _check_buffer(buffer, owner: str) -> ParticleBuffer:
+    if not isinstance(buffer, ParticleBuffer):
+        raise ValueError(
+            f"{owner}: `buffer` must be a flowjax.ParticleBuffer, got {type(buffer).__name__}."
+        )
+    if buffer.positions.ndim != 2:
+        raise ValueError(f"{owner}: `buffer` must be one frame, with positions (capacity, 3).")
+    return buffer
+
+
+def _resolve_max_per_step(emitters, dt, max_per_step, owner: str) -> int:
+    if max_per_step is not None:
+        if isinstance(max_per_step, bool) or not isinstance(max_per_step, int | np.integer):
+            raise ValueError(f"{owner}: `max_per_step` must be a Python int, got {max_per_step!r}.")
+        if max_per_step < 0:
+            raise ValueError(f"{owner}: `max_per_step` must be >= 0, got {max_per_step}.")
+        return int(max_per_step)
+    if not is_concrete(dt) or not all(is_concrete(e.rate) for e in emitters):
+        raise ValueError(
+            f"{owner}: inside `jit`, give `max_per_step` (the most particles an emitter "
+            "may release in one frame), since it fixes array shapes."
+        )
+    return max((e.max_per_step(dt) for e in emitters), default=0)
+
+
+def _emit(buffer, emitters, key, t_a, t_b, field, method, max_per_step):
+    dtype = buffer.positions.dtype
+    if not emitters or max_per_step == 0:
+        return buffer
+    cand_pos, cand_age, cand_life, cand_valid, cand_emitter = [], [], [], [], []
+    j = jnp.arange(max_per_step, dtype=jnp.int32)
+    for e_idx, em in enumerate(emitters):
+        j_lo, j_hi = em.released(t_a, t_b)
+        valid = j < (j_hi - j_lo)
+        tau = em.start + ((j_lo + j).astype(dtype) + 0.5) / jnp.where(em.rate > 0, em.rate, 1.0)
+        tau = jnp.where(valid, tau, t_a)
+        k_pos, k_life = jax.random.split(jax.random.fold_in(key, e_idx))
+        pos = jax.vmap(em.sample)(jax.random.split(k_pos, max_per_step), tau)
+        remaining = (t_b - tau).astype(dtype)
+        alive = valid
+        if field is not None:
+            # Carry each new particle for the part of the frame it has lived.
+            step = FIXED_STEPS[method]
+            pos, ok = jax.vmap(lambda x, s, h, a: guarded_step((field, x, s, h), step, a))(
+                pos, tau, remaining, valid
+            )
+            alive = ok
+        u = jax.random.uniform(k_life, (max_per_step,), dtype, -1.0, 1.0)
+        life = em.lifetime * (1.0 + em.lifetime_spread * u)
+        cand_pos.append(pos.astype(dtype))
+        cand_age.append(remaining)
+        cand_life.append(life.astype(dtype))
+        cand_valid.append((valid, alive))
+        cand_emitter.append(jnp.full((max_per_step,), e_idx, jnp.int32))
+    pos = jnp.concatenate(cand_pos)
+    age = jnp.concatenate(cand_age)
+    life = jnp.concatenate(cand_life)
+    released = jnp.concatenate([v for v, _ in cand_valid])
+    ok = jnp.concatenate([a for _, a in cand_valid])
+    emitter_idx = jnp.concatenate(cand_emitter)
+    n_cand = pos.shape[0]
+    capacity = buffer.capacity
+
+    # The k-th released particle takes the k-th free slot; the rest are dropped.
+    rank = jnp.cumsum(released) - 1
+    free = jnp.nonzero(~buffer.alive, size=min(n_cand, capacity), fill_value=capacity)[0]
+    n_free = jnp.sum(~buffer.alive)
+    placed = released & (rank < n_free)
+    slot = jnp.where(placed, free[jnp.clip(rank, 0, free.shape[0] - 1)], capacity)
+    lost = released & ~ok
+    status = jnp.where(
+        lost,
+        int(ParticleStatus.NONFINITE),
+        jnp.where(age >= life, int(ParticleStatus.EXPIRED), int(ParticleStatus.ALIVE)),
+    )
+    n_placed = jnp.sum(placed)
+    ids = buffer.next_id + jnp.cumsum(placed) - 1
+
+    def put(arr, new):
+        return arr.at[slot].set(new.astype(arr.dtype), mode="drop")
+
+    return ParticleBuffer(
+        positions=put(buffer.positions, pos),
+        ages=put(buffer.ages, age),
+        lifetimes=put(buffer.lifetimes, life),
+        alive=put(buffer.alive, status == int(ParticleStatus.ALIVE)),
+        status=put(buffer.status, status),
+        ids=put(buffer.ids, ids),
+        emitter=put(buffer.emitter, emitter_idx),
+        next_id=buffer.next_id + n_placed.astype(jnp.int32),
+        dropped=buffer.dropped + jnp.sum(released & ~placed).astype(jnp.int32),
+        nonfinite=buffer.nonfinite + jnp.sum(placed & lost).astype(jnp.int32),
+        escaped=buffer.escaped,
+    )
+
+
+def _overflow_beyond_max(emitters, t_a, t_b, max_per_step) -> Int[Array, ""]:
+    # Particles released beyond the per-frame maximum are dropped too, and counted.
+    extra = jnp.zeros((), jnp.int32)
+    for em in emitters:
+        j_lo, j_hi = em.released(t_a, t_b)
+        extra = extra + jnp.maximum(j_hi - j_lo - max_per_step, 0)
+    return extra
+
+
+def emit(
+    buffer: ParticleBuffer,
+    emitters: AbstractEmitter | Sequence[AbstractEmitter],
+    key: PRNGKeyArray,
+    t: TimeLike,
+    dt: TimeLike,
+    field: AbstractField | None = None,
+    *,
+    method: str = "rk4",
+    max_per_step: int | None = None,
+) -> ParticleBuffer:
+    """Release the particles that the emitters give off in the frame `[t, t + dt)`.
+
+    jit-compatible (fixed shapes) and deterministic for a given `key`. New particles take
+    free slots of the buffer; those that find none are counted in `buffer.dropped`.
+
+    **Arguments:**
+
+    - `buffer`: a [`flowjax.ParticleBuffer`][].
+    - `emitters`: an emitter or a sequence of them.
+    - `key`: a JAX PRNG key (use a fresh one per frame, e.g. `jax.random.fold_in`).
+    - `t`, `dt`: the frame's start time and length (`dt > 0`).
+    - `field`: if given, each new particle is carried by it from its release time to
+      `t + dt` (one step of `method`, of the part of the frame it has lived), so the
+      buffer is consistent at `t + dt`. Without it, new particles sit where released.
+    - `method`: a fixed-step method of [`flowjax.advect`][].
+    - `max_per_step`: the most particles one emitter may release in a frame, which fixes
+      array shapes; by default `ceil(rate dt) + 1` from the emitters' (concrete) rates.
+      Inside `jit` it must be given. Particles beyond it are counted as dropped.
+
+    **Returns:** the updated buffer, at time `t + dt` for the new particles.
+    """
+    owner = "emit"
+    buffer = _check_buffer(buffer, owner)
+    emitters = _as_emitters(emitters, owner)
+    if field is not None:
+        check_field(field, owner)
+    if method not in FIXED_STEPS:
+        raise ValueError(f"{owner}: `method` must be one of {tuple(FIXED_STEPS)}, got {method!r}.")
+    dtype = buffer.positions.dtype
+    t = check_time(t, "t", dtype, owner)
+    dt = check_time(dt, "dt", dtype, owner)
+    if is_concrete(dt) and not float(dt) > 0:
+        raise ValueError(f"{owner}: `dt` must be positive, got {float(dt)}.")
+    m = _resolve_max_per_step(emitters, dt, max_per_step, owner)
+    return _emit_jit(buffer, emitters, key, t, t + dt, field, method, m)
+
+
+@eqx.filter_jit
+def _emit_jit(buffer, emitters, key, t_a, t_b, field, method, max_per_step):
+    out = _emit(buffer, emitters, key, t_a, t_b, field, method, max_per_step)
+    extra = _overflow_beyond_max(emitters, t_a, t_b, max_per_step)
+    return eqx.tree_at(lambda b: b.dropped, out, out.dropped + extra)
+
+
+def _step(buffer, field, t, dt, method, bounds):
+    step = FIXED_STEPS[method]
+    alive = buffer.alive
+    x, ok = jax.vmap(lambda x, a: guarded_step((field, x, t, dt), step, a))(buffer.positions, alive)
+    bad = alive & ~ok
+    left = ok & ~jax.vmap(lambda p: inside(p, bounds))(x)
+    ages = jnp.where(alive, buffer.ages + dt, buffer.ages)
+    expired = ok & ~left & (ages >= buffer.lifetimes)
+    status = jnp.where(
+        bad,
+        int(ParticleStatus.NONFINITE),
+        jnp.where(
+            left,
+            int(ParticleStatus.OUT_OF_BOUNDS),
+            jnp.where(expired, int(ParticleStatus.EXPIRED), buffer.status),
+        ),
+    )
+    return ParticleBuffer(
+        positions=x,
+        ages=ages,
+        lifetimes=buffer.lifetimes,
+        alive=alive & ok & ~left & ~expired,
+        status=status.astype(jnp.int32),
+        ids=buffer.ids,
+        emitter=buffer.emitter,
+        next_id=buffer.next_id,
+        dropped=buffer.dropped,
+        nonfinite=buffer.nonfinite + jnp.sum(bad).astype(jnp.int32),
+        escaped=buffer.escaped + jnp.sum(left).astype(jnp.int32),
+    )
+
+
+@eqx.filter_jit
+def _step_jit(buffer, field, t, dt, method, bounds):
+    return _step(buffer, field, t, dt, method, bounds)
+
+
+def step_particles(
+    buffer: ParticleBuffer,
+    field: AbstractField,
+    t: TimeLike,
+    dt: TimeLike,
+    method: str = "rk4",
+    *,
+    bounds: Bounds | None = None,
+) -> ParticleBuffer:
+    """Advance the live particles of a buffer by one frame, from `t` to `t + dt`.
+
+    Particles age by `dt` and are removed when their age reaches their lifetime. A
+    particle whose step would be NaN or inf is removed at its last finite position and
+    counted in `nonfinite`; one that leaves `bounds` is removed and counted in
+    `escaped`. Never produces NaN, never raises for what the particles meet.
+
+    **Arguments:**
+
+    - `buffer`: a [`flowjax.ParticleBuffer`][].
+    - `field`: any [`flowjax.AbstractField`][].
+    - `t`, `dt`: the frame's start time and length.
+    - `method`: a fixed-step method of [`flowjax.advect`][].
+    - `bounds`: optional box `(lower, upper)`, shape `(2, 3)`.
+
+    **Returns:** the buffer at `t + dt`.
+    """
+    owner = "step_particles"
+    buffer = _check_buffer(buffer, owner)
+    check_field(field, owner)
+    if method not in FIXED_STEPS:
+        raise ValueError(f"{owner}: `method` must be one of {tuple(FIXED_STEPS)}, got {method!r}.")
+    dtype = buffer.positions.dtype
+    t = check_time(t, "t", dtype, owner)
+    dt = check_time(dt, "dt", dtype, owner)
+    return _step_jit(buffer, field, t, dt, method, check_bounds(bounds, dtype, owner))
+
+
+@eqx.filter_jit
+def _simulate(field, emitters, key, buffer, t0, dt, n_steps, method, bounds, m, checkpoint):
+    def body(buf, k):
+        t_a = t0 + k.astype(dt.dtype) * dt
+        t_b = t0 + (k + 1).astype(dt.dtype) * dt
+        buf = _step(buf, field, t_a, dt, method, bounds)
+        buf = _emit(buf, emitters, jax.random.fold_in(key, k), t_a, t_b, field, method, m)
+        extra = _overflow_beyond_max(emitters, t_a, t_b, m)
+        buf = eqx.tree_at(lambda b: b.dropped, buf, buf.dropped + extra)
+        return buf, buf
+
+    _, frames = scan_steps(body, buffer, n_steps, checkpoint)
+    return jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), buffer, frames)
+
+
+def simulate_particles(
+    field: AbstractField,
+    emitters: AbstractEmitter | Sequence[AbstractEmitter],
+    key: PRNGKeyArray,
+    t0: TimeLike,
+    dt: TimeLike,
+    n_steps: int,
+    capacity: int,
+    method: str = "rk4",
+    *,
+    bounds: Bounds | None = None,
+    max_per_step: int | None = None,
+    buffer: ParticleBuffer | None = None,
+    checkpoint: bool | int = False,
+) -> ParticleBuffer:
+    """Run a particle animation: emit, advect and retire particles for `n_steps` frames.
+
+    Gates (1994), section 5.1.2-5.1.3: "particles are advected upwards from a fluid
+    source". Each frame `[t_k, t_k + dt)` first advances the live particles
+    ([`flowjax.step_particles`][]) and then releases the frame's new particles
+    ([`flowjax.emit`][]), carried to `t_k + dt`. The whole run is one jit-compiled
+    `lax.scan` with fixed shapes, deterministic for a given `key`.
+
+    **Arguments:**
+
+    - `field`: any [`flowjax.AbstractField`][].
+    - `emitters`: an emitter or a sequence of them.
+    - `key`: a JAX PRNG key.
+    - `t0`, `dt`, `n_steps`: frame `k` is the state at `t0 + k dt` (`dt > 0`).
+    - `capacity`: the buffer's size (ignored when `buffer` is given).
+    - `method`: a fixed-step method of [`flowjax.advect`][].
+    - `bounds`: optional box `(lower, upper)`, shape `(2, 3)`; particles leaving it are
+      removed (and counted in `escaped`).
+    - `max_per_step`: see [`flowjax.emit`][].
+    - `buffer`: a buffer to continue from (default: an empty one of size `capacity`).
+    - `checkpoint`: as [`flowjax.advect`][], for gradients through long runs (default
+      `False`: a plain scan).
+
+    **Returns:** a [`flowjax.ParticleBuffer`][] whose arrays have a leading frame axis
+    of length `n_steps + 1` (frame 0 is the initial buffer). Check `dropped[-1]` (or
+    `overflowed[-1]`) to see whether the capacity was enough.
+
+    ```python
+    fountain = flowjax.DiscEmitter([0, 0, 0], [0, 0, 1], 0.1, rate=500.0, lifetime=3.0)
+    frames = flowjax.simulate_particles(field, fountain, jax.random.key(0), 0.0, 1 / 30,
+                                        300, capacity=2000)
+    points_of_frame_10 = frames.positions[10][frames.alive[10]]
+    ```
+    """
+    owner = "simulate_particles"
+    check_field(field, owner)
+    emitters = _as_emitters(emitters, owner)
+    n_steps = check_n_steps(n_steps, owner)
+    if method not in FIXED_STEPS:
+        raise ValueError(f"{owner}: `method` must be one of {tuple(FIXED_STEPS)}, got {method!r}.")
+    if buffer is None:
+        buffer = ParticleBuffer.empty(capacity)
+    buffer = _check_buffer(buffer, owner)
+    dtype = buffer.positions.dtype
+    t0 = check_time(t0, "t0", dtype, owner)
+    dt = check_time(dt, "dt", dtype, owner)
+    if is_concrete(dt) and not float(dt) > 0:
+        raise ValueError(f"{owner}: `dt` must be positive, got {float(dt)}.")
+    bounds = check_bounds(bounds, dtype, owner)
+    m = _resolve_max_per_step(emitters, dt, max_per_step, owner)
+    if n_steps == 0:
+        return jax.tree.map(lambda a: a[None], buffer)
+    if not isinstance(checkpoint, bool) and not (isinstance(checkpoint, int) and checkpoint >= 1):
+        raise ValueError(f"{owner}: `checkpoint` must be a bool or a positive int.")
+    return _simulate(field, emitters, key, buffer, t0, dt, n_steps, method, bounds, m, checkpoint)

@@ -1,0 +1,314 @@
+"""Particle advection (`flowjax.advect`, `flowjax.advect_particles`): exact solutions, the
+order of each integrator, gradients against finite differences, bounded memory, no
+retracing, and never a NaN from `advect_particles`."""
+
+import equinox as eqx
+import jax
+import jax.flatten_util
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from jaxtyping import Array
+
+import flowjax
+
+from .helpers import central_difference_gradient
+
+
+class Swirl(flowjax.AbstractField):
+    """Differential rotation about the z axis that pulses in time,
+    `v = w (1 + sin t / 2) / (1 + r^2 / c^2) (-y, x, 0)`: divergence-free, and each particle
+    circles at radius r0, turning through `w (t - cos t / 2) / (1 + r0^2 / c^2)` (up to a
+    constant), so the exact flow map is known, and a wrong stage time shows."""
+
+    w: Array
+    c: Array
+
+    def __call__(self, x, t=0.0):
+        r2 = x[0] ** 2 + x[1] ** 2
+        omega = self.w * (1.0 + 0.5 * jnp.sin(t)) / (1.0 + r2 / self.c**2)
+        return omega * jnp.stack([-x[1], x[0], jnp.zeros_like(x[2])])
+
+
+def swirl_exact(x0, t0, t, w, c):
+    x0 = np.asarray(x0, dtype=np.float64)
+    r2 = x0[..., 0] ** 2 + x0[..., 1] ** 2
+    turn = (t - 0.5 * np.cos(t)) - (t0 - 0.5 * np.cos(t0))
+    ang = w * turn / (1.0 + r2 / c**2)
+    cs, sn = np.cos(ang), np.sin(ang)
+    z = np.broadcast_to(x0[..., 2], ang.shape)
+    return np.stack([cs * x0[..., 0] - sn * x0[..., 1], sn * x0[..., 0] + cs * x0[..., 1], z], -1)
+
+
+class NanBeyond(flowjax.AbstractField):
+    """A uniform stream along x whose velocity is NaN beyond `x > edge`."""
+
+    speed: Array
+    edge: float = eqx.field(static=True)
+
+    def __call__(self, x, t=0.0):
+        v = jnp.stack([self.speed, 0.0 * self.speed, 0.0 * self.speed])
+        return jnp.where(x[0] > self.edge, jnp.nan, v)
+
+
+def _points(n, seed=0):
+    rng = np.random.default_rng(seed)
+    r = rng.uniform(0.2, 1.5, n)
+    a = rng.uniform(0, 2 * np.pi, n)
+    return np.stack([r * np.cos(a), r * np.sin(a), rng.uniform(-1, 1, n)], -1)
+
+
+def test_shapes_and_first_frame():
+    field = Swirl(jnp.array(1.0), jnp.array(1.0))
+    x0 = jnp.asarray(_points(4), jnp.float32)
+    xs = flowjax.advect(field, x0, 0.0, 0.1, 5)
+    assert xs.shape == (6, 4, 3) and xs.dtype == jnp.float32
+    np.testing.assert_array_equal(xs[0], x0)
+    one = flowjax.advect(field, x0[0], 0.0, 0.1, 5)
+    assert one.shape == (6, 3)
+    np.testing.assert_allclose(one, xs[:, 0], rtol=1e-6, atol=1e-7)
+    assert flowjax.advect(field, x0, 0.0, 0.1, 0).shape == (1, 4, 3)
+    out = flowjax.advect_particles(field, x0, 0.0, 0.1, 5)
+    assert out.positions.shape == (6, 4, 3) and out.alive.shape == (6, 4)
+    assert out.status.shape == (4,) and out.times.shape == (6,)
+    np.testing.assert_allclose(out.times, 0.1 * np.arange(6), rtol=1e-6)
+
+
+@pytest.mark.parametrize("method, order", [("euler", 1), ("midpoint", 2), ("heun", 2), ("rk4", 4)])
+def test_order_of_convergence(method, order, x64):
+    # Two runs with the same (static) number of steps: step h to time m h is compared
+    # with step h / 2 to the same time, against the exact solution. The field varies in
+    # time, so a stage evaluated at the wrong time would lower the order.
+    w, c, t0 = 2.0, 0.8, 0.3
+    field = Swirl(jnp.array(w), jnp.array(c))
+    x0 = _points(16, seed=1)
+    n, h = 40, 0.1
+    coarse = np.asarray(flowjax.advect(field, x0, t0, h, n, method))[n // 2]
+    fine = np.asarray(flowjax.advect(field, x0, t0, h / 2, n, method))[n]
+    exact = swirl_exact(x0, t0, t0 + h * n / 2, w, c)
+    e_coarse = np.max(np.abs(coarse - exact))
+    e_fine = np.max(np.abs(fine - exact))
+    assert abs(np.log2(e_coarse / e_fine) - order) < 0.25, (e_coarse, e_fine)
+
+
+def test_adaptive_matches_exact(x64):
+    w, c = 2.0, 0.8
+    field = Swirl(jnp.array(w), jnp.array(c))
+    x0 = _points(8, seed=2)
+    t0, dt, n = 0.25, 0.2, 10
+    xs = np.asarray(flowjax.advect(field, x0, t0, dt, n, "tsit5", rtol=1e-10, atol=1e-10))
+    exact = swirl_exact(x0[None], t0, t0 + dt * np.arange(n + 1)[:, None], w, c)
+    np.testing.assert_allclose(xs, exact, rtol=0, atol=1e-8)
+
+
+def test_backward_in_time_returns():
+    field = Swirl(jnp.array(1.0), jnp.array(1.0))
+    x0 = jnp.asarray(_points(4), jnp.float32)
+    fwd = flowjax.advect(field, x0, 0.0, 0.1, 5)
+    back = flowjax.advect(field, fwd[-1], 0.5, -0.1, 5)
+    np.testing.assert_allclose(back[-1], x0, atol=1e-5)
+
+
+def _flat_loss(field, x0, t0, dt, n, method, checkpoint):
+    params, static = eqx.partition(field, eqx.is_inexact_array)
+    flat_p, unravel = jax.flatten_util.ravel_pytree(params)
+    n_p = flat_p.size
+    rng = np.random.default_rng(3)
+    cot = jnp.asarray(rng.normal(size=(n + 1, *x0.shape)))
+
+    def loss(z):
+        f = eqx.combine(unravel(z[:n_p]), static)
+        x = z[n_p:].reshape(x0.shape)
+        xs = flowjax.advect(f, x, t0, dt, n, method, checkpoint=checkpoint, rtol=1e-12, atol=1e-12)
+        return jnp.sum(cot * xs)
+
+    return loss, jnp.concatenate([flat_p, jnp.asarray(x0).reshape(-1)])
+
+
+@pytest.mark.parametrize(
+    "method, checkpoint",
+    [
+        ("rk4", True),
+        ("rk4", False),
+        pytest.param("midpoint", 3, marks=pytest.mark.slow),
+    ],
+)
+def test_gradients_match_finite_differences(method, checkpoint, x64):
+    # With respect to the field's parameters and the initial positions at once, through
+    # every frame of the trajectory.
+    field = Swirl(jnp.array(1.5), jnp.array(0.7))
+    x0 = _points(3, seed=4)
+    loss, z = _flat_loss(field, x0, 0.0, 0.1, 12, method, checkpoint)
+    grad = np.asarray(jax.grad(loss)(z))
+    fd = central_difference_gradient(lambda v: float(loss(jnp.asarray(v))), np.asarray(z))
+    np.testing.assert_allclose(grad, fd, rtol=1e-6, atol=1e-7)
+
+
+@pytest.mark.parametrize(
+    "method, checkpoint, rtol",
+    [
+        pytest.param("rk4", False, 1e-6, marks=pytest.mark.slow),
+        pytest.param("tsit5", True, 1e-5, marks=pytest.mark.slow),
+    ],
+)
+def test_gradients_through_primitives(method, checkpoint, rtol, x64):
+    # The library's own primitives (a Lamb-Oseen vortex, a stream and a cored source),
+    # by fixed RK4 and by the adaptive solver with its checkpointed adjoint.
+    field = (
+        flowjax.LineVortex([0.1, 0.0, 0.0], [0.0, 0.2, 1.0], 0.8, 0.4, core="lamb-oseen")
+        + flowjax.Uniform([0.2, 0.1, 0.0])
+        + flowjax.Source([1.5, 1.0, 0.0], 0.05, core_radius=0.3)
+    )
+    x0 = _points(2, seed=5)
+    loss, z = _flat_loss(field, x0, 0.0, 0.1, 8, method, checkpoint)
+    grad = np.asarray(jax.grad(loss)(z))
+    fd = central_difference_gradient(lambda v: float(loss(jnp.asarray(v))), np.asarray(z))
+    np.testing.assert_allclose(grad, fd, rtol=rtol, atol=rtol * np.max(np.abs(fd)))
+
+
+def test_checkpointing_bounds_gradient_memory():
+    # The compiled gradient's scratch memory: a plain scan keeps every stage of every
+    # step for the backward pass; the checkpointed scan keeps the trajectory and a few
+    # states.
+    field = Swirl(jnp.array(1.0), jnp.array(1.0))
+    x0 = jnp.asarray(_points(128), jnp.float32)
+    sizes = {}
+    for checkpoint in (False, True):
+
+        def loss(f, checkpoint=checkpoint):
+            return jnp.sum(flowjax.advect(f, x0, 0.0, 0.01, 400, checkpoint=checkpoint) ** 2)
+
+        compiled = jax.jit(jax.grad(loss)).lower(field).compile()
+        analysis = compiled.memory_analysis()
+        if analysis is None:
+            pytest.skip("this backend reports no memory analysis")
+        sizes[checkpoint] = analysis.temp_size_in_bytes
+    trajectory = 401 * 128 * 3 * 4
+    assert sizes[True] < 3 * trajectory < sizes[False], sizes
+
+
+def test_no_retrace_when_values_change():
+    traces = []
+
+    class Counting(flowjax.AbstractField):
+        u: Array
+
+        def __call__(self, x, t=0.0):
+            traces.append(None)  # runs only while tracing
+            return self.u * jnp.ones_like(x)
+
+    x0 = jnp.zeros((5, 3))
+    flowjax.advect(Counting(jnp.array(1.0)), x0, 0.0, 0.1, 7)
+    first = len(traces)
+    assert first > 0
+    out = flowjax.advect(Counting(jnp.array(2.0)), x0 + 1.0, 0.5, 0.2, 7)
+    assert len(traces) == first
+    np.testing.assert_allclose(out[-1], 1.0 + 2.0 * 0.2 * 7, rtol=1e-6)
+    flowjax.advect(Counting(jnp.array(2.0)), x0, 0.0, 0.1, 8)  # n_steps is static
+    assert len(traces) > first
+
+
+def test_advect_particles_freezes_at_nan_and_keeps_gradients():
+    field = NanBeyond(jnp.array(1.0), edge=1.02)
+    x0 = jnp.array([[0.0, 0.0, 0.0], [-1.0, 1.0, 0.0], [-3.0, 2.0, 0.0]])
+    out = flowjax.advect_particles(field, x0, 0.0, 0.1, 30)
+    assert np.all(np.isfinite(out.positions))
+    # Particle 0 reaches x = 1 after 10 steps; the next step samples x = 1.05: frozen.
+    np.testing.assert_allclose(out.positions[10:, 0, 0], 1.0, atol=1e-5)
+    np.testing.assert_array_equal(out.alive[:, 0], np.arange(31) <= 10)
+    np.testing.assert_allclose(out.positions[20:, 1, 0], 1.0, atol=1e-5)
+    np.testing.assert_allclose(out.positions[:, 2, 0], -3.0 + 0.1 * np.arange(31), atol=1e-5)
+    expected = [flowjax.ParticleStatus.NONFINITE] * 2 + [flowjax.ParticleStatus.ALIVE]
+    np.testing.assert_array_equal(out.status, expected)
+    np.testing.assert_array_equal(out.last_frame, [10, 20, 30])
+    assert int(out.count(flowjax.ParticleStatus.NONFINITE)) == 2
+
+    # d(sum of final x) / d speed: the frozen particles moved for 1 and 2 seconds (their
+    # rejected steps contribute nothing, not NaN), the third for 3.
+    def loss(f):
+        out = flowjax.advect_particles(f, x0, 0.0, 0.1, 30, checkpoint=False)
+        return jnp.sum(out.positions[-1, :, 0])
+
+    g = jax.grad(loss)(field)
+    np.testing.assert_allclose(g.speed, 1.0 + 2.0 + 3.0, rtol=1e-5)
+
+    with pytest.raises(Exception, match="advect_particles"):
+        flowjax.advect(field, x0, 0.0, 0.1, 30)
+    with pytest.raises(Exception, match="non-finite"):
+        flowjax.advect_particles(field, x0, 0.0, 0.1, 30, throw=True)
+
+
+@pytest.mark.slow
+def test_adaptive_particles_flag_failed_solves():
+    field = NanBeyond(jnp.array(1.0), edge=1.02)
+    x0 = jnp.array([[0.0, 0.0, 0.0], [-1.0, 1.0, 0.0], [-3.0, 2.0, 0.0]])
+    out = flowjax.advect_particles(field, x0, 0.0, 0.1, 30, "tsit5", max_steps=256)
+    assert np.all(np.isfinite(out.positions))
+    np.testing.assert_array_equal(out.status[:2], [flowjax.ParticleStatus.SOLVER_FAILED] * 2)
+    assert out.status[2] == flowjax.ParticleStatus.ALIVE
+    np.testing.assert_allclose(out.positions[-1, 2, 0], 0.0, atol=1e-5)
+    # The failed particles are frozen below the NaN region, at the last frame reached.
+    assert np.all(out.positions[:, :2, 0] <= 1.02)
+
+
+@pytest.mark.parametrize("method", ["rk4", pytest.param("tsit5", marks=pytest.mark.slow)])
+def test_advect_particles_bounds(method):
+    field = flowjax.Uniform([1.0, 0.0, 0.0])
+    x0 = jnp.array([[0.0, 0.0, 0.0], [-0.5, 0.5, 0.0], [2.0, 0.0, 0.0]])
+    bounds = ([-1.0, -1.0, -1.0], [0.55, 1.0, 1.0])
+    out = flowjax.advect_particles(field, x0, 0.0, 0.1, 20, method, bounds=bounds)
+    s = flowjax.ParticleStatus
+    np.testing.assert_array_equal(out.status, [s.OUT_OF_BOUNDS] * 3)
+    # x = 0.6 at frame 6 is the first position outside; frozen there.
+    np.testing.assert_array_equal(out.last_frame, [5, 10, -1])
+    np.testing.assert_allclose(out.positions[6:, 0, 0], 0.6, atol=1e-5)
+    np.testing.assert_allclose(out.positions[11:, 1, 0], 0.6, atol=1e-5)
+    np.testing.assert_allclose(out.positions[:, 2], np.broadcast_to(x0[2], (21, 3)))
+    assert int(out.n_alive) == 0
+
+
+def test_ten_thousand_frames_stay_bounded():
+    # A Lamb-Oseen vortex moves every particle on a circle; 10,000 frames at 30 fps
+    # (333 s, up to ~200 turns near the core) must keep every particle alive, inside the
+    # box and on its circle.
+    vortex = flowjax.LineVortex([0.0, 0.0, 0.0], [0.0, 0.0, 1.0], 1.0, 0.5, core="lamb-oseen")
+    x0 = jnp.asarray(_points(200, seed=6), jnp.float32)
+    bounds = ([-2.0, -2.0, -2.0], [2.0, 2.0, 2.0])
+    out = flowjax.advect_particles(vortex, x0, 0.0, 1 / 30, 10_000, bounds=bounds)
+    assert int(out.n_alive) == 200
+    assert np.all(np.isfinite(out.positions))
+    r0 = np.linalg.norm(np.asarray(x0)[:, :2], axis=-1)
+    r = np.linalg.norm(np.asarray(out.positions[-1])[:, :2], axis=-1)
+    np.testing.assert_allclose(r, r0, rtol=2e-3)
+    np.testing.assert_allclose(out.positions[-1, :, 2], x0[:, 2], atol=1e-6)
+
+
+def test_bad_arguments_are_named():
+    field = flowjax.Uniform([1.0, 0.0, 0.0])
+    x0 = jnp.zeros((2, 3))
+    with pytest.raises(ValueError, match="positions"):
+        flowjax.advect(field, jnp.zeros((2, 2)), 0.0, 0.1, 3)
+    with pytest.raises(ValueError, match="positions"):
+        flowjax.advect(field, jnp.array([[0.0, jnp.nan, 0.0]]), 0.0, 0.1, 3)
+    with pytest.raises(ValueError, match="method"):
+        flowjax.advect(field, x0, 0.0, 0.1, 3, "rk5")
+    with pytest.raises(ValueError, match="n_steps"):
+        flowjax.advect(field, x0, 0.0, 0.1, -1)
+    with pytest.raises(ValueError, match="n_steps"):
+        flowjax.advect(field, x0, 0.0, 0.1, 3.0)
+    with pytest.raises(ValueError, match="field"):
+        flowjax.advect(lambda x, t: x, x0, 0.0, 0.1, 3)
+    with pytest.raises(ValueError, match="dt"):
+        flowjax.advect(field, x0, 0.0, jnp.array([0.1, 0.2]), 3)
+    with pytest.raises(ValueError, match="dt"):
+        flowjax.advect(field, x0, 0.0, float("nan"), 3)
+    with pytest.raises(ValueError, match="dt"):
+        flowjax.advect(field, x0, 0.0, 0.0, 3, "tsit5")
+    with pytest.raises(ValueError, match="checkpoint"):
+        flowjax.advect(field, x0, 0.0, 0.1, 3, checkpoint=0)
+    with pytest.raises(ValueError, match="bounds"):
+        flowjax.advect_particles(field, x0, 0.0, 0.1, 3, bounds=([1.0] * 3, [0.0] * 3))
+    with pytest.raises(ValueError, match="bounds"):
+        flowjax.advect_particles(field, x0, 0.0, 0.1, 3, bounds=[0.0, 1.0])
+    with pytest.raises(ValueError, match="positions"):
+        flowjax.advect_particles(field, jnp.zeros(3), 0.0, 0.1, 3)

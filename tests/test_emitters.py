@@ -1,0 +1,233 @@
+"""Emitters and particle buffers: exact release counts and sub-frame timing, uniform
+sampling of each emitter's shape, overflow and NaN accounting, determinism, and jit."""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import scipy.stats
+import trimesh
+from jaxtyping import Array
+
+import flowjax
+
+
+class NanBeyond(flowjax.AbstractField):
+    """A uniform stream along x whose velocity is NaN beyond `x > edge`."""
+
+    speed: Array
+    edge: float = eqx.field(static=True)
+
+    def __call__(self, x, t=0.0):
+        v = jnp.stack([self.speed, 0.0 * self.speed, 0.0 * self.speed])
+        return jnp.where(x[0] > self.edge, jnp.nan, v)
+
+
+def test_stream_counts_ages_and_positions_are_exact():
+    # In a uniform stream U, a particle released at time tau sits at p + U (t - tau):
+    # the partial first step puts new particles where they belong inside the frame.
+    # Releases happen at (j + 1/2) / rate, so the number released by time t is
+    # ceil(rate t - 1/2), and with lifetime L the live count settles at rate * L.
+    u = np.array([1.0, 0.5, 0.0])
+    field = flowjax.Uniform(u)
+    short = flowjax.PointEmitter([0.0, 0.0, 0.0], rate=10.0, lifetime=1.0)
+    steady = flowjax.PointEmitter([0.0, 2.0, 0.0], rate=7.3, start=0.4)
+    dt, n = 0.1, 30
+    frames = flowjax.simulate_particles(field, [short, steady], jax.random.key(0), 0.0, dt, n, 64)
+    t = dt * np.arange(n + 1)
+    released = np.ceil(10.0 * t - 0.5).clip(0) + np.ceil(7.3 * (t - 0.4) - 0.5).clip(0)
+    np.testing.assert_array_equal(frames.next_id, released)
+    assert int(frames.dropped[-1]) == 0 and not bool(frames.overflowed[-1])
+    alive_short = np.sum(np.asarray(frames.alive) & (np.asarray(frames.emitter) == 0), axis=1)
+    np.testing.assert_array_equal(alive_short[10:], 10)
+    for k in (5, 17, 30):
+        alive = np.asarray(frames.alive[k])
+        pos = np.asarray(frames.positions[k])[alive]
+        age = np.asarray(frames.ages[k])[alive]
+        src = np.where(np.asarray(frames.emitter[k])[alive] == 0, 0.0, 2.0)
+        expect = np.stack([u[0] * age, src + u[1] * age, np.zeros_like(age)], -1)
+        np.testing.assert_allclose(pos, expect, atol=2e-5)
+        assert np.all(age > 0) and np.all(age[src == 0.0] < 1.0)
+        # Ids are unique and issued in release order: older particles have smaller ids.
+        ids = np.asarray(frames.ids[k])[alive]
+        assert len(set(ids.tolist())) == ids.size
+        for e in (0.0, 2.0):
+            sel = src == e
+            order = np.argsort(ids[sel])
+            assert np.all(np.diff(age[sel][order]) < 0)
+
+
+def test_overflow_is_counted_never_silent():
+    field = flowjax.Uniform([0.0, 0.0, 1.0])
+    em = flowjax.PointEmitter([0.0, 0.0, 0.0], rate=10.0)
+    buf = flowjax.ParticleBuffer.empty(8)
+    key = jax.random.key(1)
+    for k in range(20):
+        buf = flowjax.step_particles(buf, field, 0.1 * k, 0.1)
+        buf = flowjax.emit(buf, em, jax.random.fold_in(key, k), 0.1 * k, 0.1, field)
+    assert int(buf.n_alive) == 8
+    assert int(buf.next_id) == 8 and int(buf.dropped) == 12 and bool(buf.overflowed)
+    # Releasing more in one frame than `max_per_step` allows also counts as dropped.
+    burst = flowjax.PointEmitter([0.0, 0.0, 0.0], rate=50.0)
+    one = flowjax.emit(flowjax.ParticleBuffer.empty(100), burst, key, 0.0, 0.1, max_per_step=2)
+    assert int(one.n_alive) == 2 and int(one.dropped) == 3
+
+
+def test_emitter_shapes_are_sampled_uniformly():
+    # One emit call for all four emitters (one compilation); each releases n particles.
+    n = 4000
+    center = np.array([0.3, -0.2, 1.0])
+    normal = np.array([1.0, 2.0, 2.0]) / 3.0
+    box = trimesh.creation.box(extents=[1.0, 2.0, 4.0])
+    emitters = [
+        flowjax.DiscEmitter(center, 3.0 * normal, 0.5, rate=float(n)),
+        flowjax.SphereEmitter(center, 0.7, rate=float(n)),
+        flowjax.SphereEmitter(center, 0.7, rate=float(n), surface=True),
+        flowjax.MeshEmitter(flowjax.Mesh(box.vertices, box.faces), rate=float(n)),
+    ]
+    buf = flowjax.ParticleBuffer.empty(4 * n)
+    buf = flowjax.emit(buf, emitters, jax.random.key(2), 0.0, 1.0, max_per_step=n)
+    assert int(buf.n_alive) == 4 * n and int(buf.dropped) == 0
+    pos = np.asarray(buf.positions, dtype=np.float64)
+    which = np.asarray(buf.emitter)
+
+    def uniform(u):
+        return scipy.stats.kstest(u, "uniform").pvalue > 1e-3
+
+    # Disc: in the plane, inside the radius, (r / R)^2 and the angle uniform (by area).
+    p = pos[which == 0] - center
+    np.testing.assert_allclose(p @ normal, 0.0, atol=1e-5)
+    r = np.linalg.norm(p, axis=-1)
+    assert r.max() <= 0.5 + 1e-5 and uniform((r / 0.5) ** 2)
+    e1 = np.cross(normal, [0.0, 0.0, 1.0])
+    e1 /= np.linalg.norm(e1)
+    assert uniform((np.arctan2(p @ np.cross(normal, e1), p @ e1) + np.pi) / (2 * np.pi))
+
+    # Ball: (r / R)^3 uniform (by volume). Sphere: on it, with z uniform (Archimedes).
+    r = np.linalg.norm(pos[which == 1] - center, axis=-1)
+    assert uniform((r / 0.7) ** 3)
+    q = pos[which == 2] - center
+    np.testing.assert_allclose(np.linalg.norm(q, axis=-1), 0.7, rtol=1e-5)
+    assert uniform((q[:, 2] / 0.7 + 1) / 2)
+
+    # A 1 x 2 x 4 box: the faces normal to x, y, z hold 8/14, 4/14 and 2/14 of the area,
+    # whatever the triangles (two per face).
+    p = pos[which == 3]
+    on_x = np.isclose(np.abs(p[:, 0]), 0.5, atol=1e-5)
+    on_y = np.isclose(np.abs(p[:, 1]), 1.0, atol=1e-5)
+    on_z = np.isclose(np.abs(p[:, 2]), 2.0, atol=1e-5)
+    assert np.all(on_x | on_y | on_z)
+    assert np.all(np.abs(p) <= np.array([0.5, 1.0, 2.0]) + 1e-5)
+    for hits, frac in ((on_x, 8 / 14), (on_y, 4 / 14), (on_z, 2 / 14)):
+        assert abs(hits.mean() - frac) < 5 * np.sqrt(frac * (1 - frac) / n)
+    assert uniform((p[on_x, 1] + 1.0) / 2.0) and uniform((p[on_x, 2] + 2.0) / 4.0)
+
+
+def test_lifetimes_spread_and_determinism():
+    field = flowjax.Uniform([0.0, 0.0, 1.0])
+    disc = flowjax.DiscEmitter(
+        [0.0, 0.0, 0.0], [0.0, 0.0, 1.0], 0.2, rate=200.0, lifetime=2.0, lifetime_spread=0.25
+    )
+    a = flowjax.simulate_particles(field, disc, jax.random.key(4), 0.0, 0.1, 5, 128)
+    b = flowjax.simulate_particles(field, disc, jax.random.key(4), 0.0, 0.1, 5, 128)
+    c = flowjax.simulate_particles(field, disc, jax.random.key(5), 0.0, 0.1, 5, 128)
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+        np.testing.assert_array_equal(x, y)
+    assert not np.allclose(a.positions[-1], c.positions[-1])
+    life = np.asarray(a.lifetimes[-1])[np.asarray(a.alive[-1])]
+    assert life.size == 100
+    assert np.all((life >= 1.5) & (life <= 2.5))
+    assert scipy.stats.kstest((life - 1.5), "uniform").pvalue > 1e-3
+
+
+def test_nan_velocity_and_leaving_bounds_are_counted():
+    field = NanBeyond(jnp.array(1.0), edge=1.02)
+    em = flowjax.PointEmitter([0.0, 0.0, 0.0], rate=10.0)
+    frames = flowjax.simulate_particles(field, em, jax.random.key(6), 0.0, 0.1, 30, 64)
+    assert np.all(np.isfinite(frames.positions))
+    # A particle released at tau is at x = t - tau. An RK4 step from x samples x + dt,
+    # so the first position beyond 0.92 is the last: the step from it would meet NaN.
+    last = frames.positions[-1][~frames.alive[-1] & (frames.ids[-1] >= 0)]
+    assert np.all((last[:, 0] > 0.92 - 1e-5) & (last[:, 0] <= 1.02))
+    # Nothing expires here: every particle released is alive or was removed, counted.
+    removed = np.asarray(frames.nonfinite)
+    np.testing.assert_array_equal(removed + np.asarray(frames.n_alive), frames.next_id)
+    assert removed[-1] >= 15
+    # A slot keeps its last occupant's status until reused (here, at once by the next
+    # release): step the last frame alone to see it.
+    last = jax.tree.map(lambda a: a[-1], frames)
+    after = flowjax.step_particles(last, field, 3.0, 0.1)
+    died = np.asarray(last.alive & ~after.alive)
+    assert died.sum() == 1 and int(after.nonfinite) == int(last.nonfinite) + 1
+    assert after.status[died][0] == flowjax.ParticleStatus.NONFINITE
+    np.testing.assert_array_equal(after.positions[died], last.positions[died])
+
+    box = ([-1.0, -1.0, -1.0], [0.5, 1.0, 1.0])
+    buf = flowjax.ParticleBuffer.empty(8)
+    stream = flowjax.Uniform([1.0, 0.0, 0.0])
+    for k in range(12):
+        buf = flowjax.step_particles(buf, stream, 0.1 * k, 0.1, bounds=box)
+        buf = flowjax.emit(buf, em, jax.random.key(k), 0.1 * k, 0.1, stream)
+    # Released at 0.05, 0.15, ...: at t = 1.2 a particle is at x = its age, and those
+    # beyond x = 0.5 have been found outside the box and removed.
+    ages = 1.2 - (np.arange(12) + 0.5) / 10.0
+    assert int(buf.escaped) == np.sum(ages > 0.5) == 7
+    assert int(buf.n_alive) == np.sum(ages <= 0.5)
+
+
+def test_emit_and_step_inside_jit():
+    field = flowjax.Uniform([0.0, 0.0, 1.0])
+    em = flowjax.SphereEmitter([0.0, 0.0, 0.0], 0.1, rate=30.0, lifetime=1.0)
+
+    @jax.jit
+    def frame(buf, key, t):
+        buf = flowjax.step_particles(buf, field, t, 1 / 30)
+        return flowjax.emit(buf, em, key, t, 1 / 30, field, max_per_step=2)
+
+    buf = flowjax.ParticleBuffer.empty(64)
+    for k in range(45):
+        buf = frame(buf, jax.random.key(k), k / 30)
+    assert 29 <= int(buf.n_alive) <= 31 and int(buf.dropped) == 0
+
+    @jax.jit
+    def missing(buf, key, em):
+        # The rate is traced here, so the number of new slots cannot be worked out.
+        return flowjax.emit(buf, em, key, 0.0, 1 / 30)
+
+    with pytest.raises(ValueError, match="max_per_step"):
+        missing(buf, jax.random.key(0), em)
+
+
+def test_bad_arguments_are_named():
+    with pytest.raises(ValueError, match="rate"):
+        flowjax.PointEmitter([0.0, 0.0, 0.0], rate=lambda t: 1.0)
+    with pytest.raises(ValueError, match="rate"):
+        flowjax.PointEmitter([0.0, 0.0, 0.0], rate=-1.0)
+    with pytest.raises(ValueError, match="lifetime"):
+        flowjax.PointEmitter([0.0, 0.0, 0.0], rate=1.0, lifetime=0.0)
+    with pytest.raises(ValueError, match="lifetime_spread"):
+        flowjax.PointEmitter([0.0, 0.0, 0.0], rate=1.0, lifetime_spread=1.5)
+    with pytest.raises(ValueError, match="position"):
+        flowjax.PointEmitter([0.0, 0.0], rate=1.0)
+    with pytest.raises(ValueError, match="normal"):
+        flowjax.DiscEmitter([0.0, 0.0, 0.0], [0.0, 0.0, 0.0], 1.0, rate=1.0)
+    with pytest.raises(ValueError, match="radius"):
+        flowjax.SphereEmitter([0.0, 0.0, 0.0], -1.0, rate=1.0)
+    with pytest.raises(ValueError, match="mesh"):
+        flowjax.MeshEmitter(np.zeros((3, 3)), rate=1.0)
+    with pytest.raises(ValueError, match="capacity"):
+        flowjax.ParticleBuffer.empty(0)
+    em = flowjax.PointEmitter([0.0, 0.0, 0.0], rate=1.0)
+    field = flowjax.Uniform([0.0, 0.0, 1.0])
+    buf = flowjax.ParticleBuffer.empty(4)
+    with pytest.raises(ValueError, match="emitters"):
+        flowjax.emit(buf, [em, "disc"], jax.random.key(0), 0.0, 0.1)
+    with pytest.raises(ValueError, match="dt"):
+        flowjax.emit(buf, em, jax.random.key(0), 0.0, -0.1)
+    with pytest.raises(ValueError, match="buffer"):
+        flowjax.emit(np.zeros((4, 3)), em, jax.random.key(0), 0.0, 0.1)
+    with pytest.raises(ValueError, match="method"):
+        flowjax.simulate_particles(field, em, jax.random.key(0), 0.0, 0.1, 3, 4, "tsit5")
+    with pytest.raises(ValueError, match="n_steps"):
+        flowjax.simulate_particles(field, em, jax.random.key(0), 0.0, 0.1, -3, 4)
