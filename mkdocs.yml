@@ -43,6 +43,7 @@ nav:
       - Splines: api/splines.md
       - Time: api/time.md
       - Advection, emitters and meshes: api/advection.md
+      - Lattices: api/grid.md
       - Turbulence: api/turbulence.md
       - Visualization: api/visualization.md
       - Inverse design: api/design.md

@@ -175,6 +175,16 @@ class BSpline(eqx.Module):
         k = self.knots
         return eqx.error_if(k, jnp.any(jnp.diff(k) < 0), "BSpline: `knots` must be non-decreasing.")
 
+    def _checked(self) -> tuple[Float[Array, "m 3"], Float[Array, " m+4"]]:
+        # Values are checked once per call here, not once per parameter value below: each
+        # check is a branch in the compiled program.
+        cp = eqx.error_if(
+            self.control_points,
+            ~jnp.all(jnp.isfinite(self.control_points)),
+            "BSpline: `control_points` hold NaN or inf.",
+        )
+        return self.extend(cp), self._checked_knots()
+
     def span(self, u: Float[Array, ""]) -> Int[Array, ""]:
         """The index `i` with `knots[i] <= u < knots[i + 1]`, clipped to the domain's spans.
 
@@ -189,12 +199,30 @@ class BSpline(eqx.Module):
         last = jnp.searchsorted(k, k[m], side="left") - 1
         return jnp.clip(i, first, last)
 
-    def basis(self, u: Float[ArrayLike, ""]) -> tuple[Int[Array, ""], Float[Array, "4"]]:
-        """`(i, B)`: the curve at `u` is `sum_j B[j] P[i - 3 + j]` (eq. 4.12)."""
-        u = jnp.asarray(u, dtype=self.knots.dtype)
-        knots = self._checked_knots()
+    def _basis(self, knots, u) -> tuple[Int[Array, ""], Float[Array, "4"]]:
         i = self.span(jax.lax.stop_gradient(u))
         return i, basis_functions(knots, i, u)
+
+    def basis(self, u: Float[ArrayLike, ""]) -> tuple[Int[Array, ""], Float[Array, "4"]]:
+        """`(i, B)`: the curve at `u` is `sum_j B[j] P[i - 3 + j]` (eq. 4.12)."""
+        return self._basis(self._checked_knots(), jnp.asarray(u, dtype=self.knots.dtype))
+
+    def basis_with_derivative(
+        self, u: Float[ArrayLike, ""]
+    ) -> tuple[Int[Array, ""], Float[Array, "4"], Float[Array, "4"]]:
+        """`(i, B, dB/du)`: the basis of [`flowjax.BSpline.basis`][] and its derivative,
+        so a point and its tangent come from one basis evaluation."""
+        knots = self._checked_knots()
+        u = jnp.asarray(u, dtype=self.knots.dtype)
+        i = self.span(jax.lax.stop_gradient(u))
+        b, db = jax.jvp(lambda v: basis_functions(knots, i, v), (u,), (jnp.ones_like(u),))
+        return i, b, db
+
+    @staticmethod
+    def blend(i: Int[Array, ""], weights: Float[Array, "4"], values: Array) -> Array:
+        """`sum_j weights[j] values[i - 3 + j]` for already extended `values`."""
+        vals = jax.lax.dynamic_slice_in_dim(values, i - DEGREE, DEGREE + 1, 0)
+        return jnp.tensordot(weights, vals, axes=1)
 
     def interpolate(self, values: Float[Array, "n ..."], u: Float[ArrayLike, ""]) -> Array:
         """Blend per-control-point `values` with the curve's own basis at parameter `u`.
@@ -202,34 +230,32 @@ class BSpline(eqx.Module):
         Used for strength and radius given per control point.
         """
         i, b = self.basis(u)
-        vals = jax.lax.dynamic_slice_in_dim(self.extend(values), i - DEGREE, DEGREE + 1, 0)
-        return jnp.tensordot(b, vals, axes=1)
+        return self.blend(i, b, self.extend(values))
 
-    def _evaluate_one(self, u: Float[Array, ""]) -> Float[Array, "3"]:
-        cp = eqx.error_if(
-            self.control_points,
-            ~jnp.all(jnp.isfinite(self.control_points)),
-            "BSpline: `control_points` hold NaN or inf.",
-        )
-        return self.interpolate(cp, u)
+    def _point(self, points, knots, u: Float[Array, ""]) -> Float[Array, "3"]:
+        i, b = self._basis(knots, u)
+        return self.blend(i, b, points)
 
     def evaluate(self, u: Float[ArrayLike, "*batch"]) -> Float[Array, "*batch 3"]:
         """The point on the curve at parameter(s) `u`; returns shape `u.shape + (3,)`."""
+        points, knots = self._checked()
         u = jnp.asarray(u, dtype=self.knots.dtype)
-        flat = u.reshape(-1)
-        out = jax.vmap(self._evaluate_one)(flat)
+        out = jax.vmap(lambda v: self._point(points, knots, v))(u.reshape(-1))
         return out.reshape(*u.shape, 3)
 
     def derivative(self, u: Float[ArrayLike, "*batch"], order: int = 1) -> Float[Array, "*batch 3"]:
         """The `order`-th derivative with respect to the parameter at `u` (autodiff, exact)."""
         if not isinstance(order, int) or order < 0:
             raise ValueError(f"BSpline.derivative: `order` must be an integer >= 0, got {order!r}.")
-        fn = self._evaluate_one
+        points, knots = self._checked()
+
+        def fn(v):
+            return self._point(points, knots, v)
+
         for _ in range(order):
             fn = jax.jacfwd(fn)
         u = jnp.asarray(u, dtype=self.knots.dtype)
-        flat = u.reshape(-1)
-        return jax.vmap(fn)(flat).reshape(*u.shape, 3)
+        return jax.vmap(fn)(u.reshape(-1)).reshape(*u.shape, 3)
 
     def quadrature(self, order: int) -> tuple[Float[Array, " q"], Float[Array, " q"]]:
         """Gauss-Legendre nodes `u_q` and weights `w_q` with `order` nodes per segment.

@@ -105,11 +105,6 @@ class SplineFlow(AbstractField):
         self.order = order
         self.profile = profile
 
-    def _along(self, values: Array, u: Array) -> Array:
-        if values.ndim == 0:
-            return jnp.broadcast_to(values, u.shape)
-        return jax.vmap(lambda ui: self.spline.interpolate(values, ui))(u)
-
     def nodes(
         self,
     ) -> tuple[Float[Array, "q 3"], Float[Array, "q 3"], Float[Array, " q"], Array, Array]:
@@ -119,14 +114,20 @@ class SplineFlow(AbstractField):
         Independent of the evaluation point, so under `jax.vmap` over points these are
         computed once.
         """
-        u, w = self.spline.quadrature(self.order)
-        pos = self.spline.evaluate(u)
-        tangent = self.spline.derivative(u)
-        speed = safe_norm(tangent)
-        direction = safe_normalize(tangent)
-        c = self._along(self.strength, u)
-        radius = self._along(self.radius, u)
-        extent = self._along(self.axial_extent, u)
+        spline = self.spline
+        points, _ = spline._checked()
+        u, w = spline.quadrature(self.order)
+        span, b, db = jax.vmap(spline.basis_with_derivative)(u)
+        blend = jax.vmap(spline.blend, in_axes=(0, 0, None))
+        pos = blend(span, b, points)
+        tangent = blend(span, db, points)
+
+        def along(values):
+            if values.ndim == 0:
+                return jnp.broadcast_to(values, u.shape)
+            return blend(span, b, spline.extend(values))
+
+        c, radius, extent = along(self.strength), along(self.radius), along(self.axial_extent)
         radius = eqx.error_if(
             radius, ~jnp.all(radius > 0), "SplineFlow: `radius` must be positive."
         )
@@ -134,6 +135,8 @@ class SplineFlow(AbstractField):
             extent, ~jnp.all(extent > 0), "SplineFlow: `axial_extent` must be positive."
         )
         c = eqx.error_if(c, ~jnp.all(jnp.isfinite(c)), "SplineFlow: `strength` holds NaN or inf.")
+        speed = safe_norm(tangent)
+        direction = safe_normalize(tangent)
         if self.profile == "smooth":
             weight = w * speed * c / (extent * math.sqrt(math.pi))
             return pos, direction, weight, extent, radius
