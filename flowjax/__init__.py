@@ -20,6 +20,7 @@ from ._field import (
     curl as curl,
     divergence as divergence,
     jacobian as jacobian,
+    prepare as prepare,
     rotate as rotate,
     rotation_matrix as rotation_matrix,
     sample as sample,
@@ -89,7 +90,11 @@ from ._scene import (
     SceneError as SceneError,
     SolverSettings as SolverSettings,
 )
-from ._spline import BSpline as BSpline, SplineFlow as SplineFlow
+from ._spline import (
+    BSpline as BSpline,
+    DirectedFlowSum as DirectedFlowSum,
+    SplineFlow as SplineFlow,
+)
 from ._time import Keyframes as Keyframes
 from ._turbulence import (
     AbstractDistribution as AbstractDistribution,

@@ -12,7 +12,7 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 from .._custom_types import TimeLike
-from .._field._base import AbstractField
+from .._field._base import AbstractField, prepare
 from .._misc import is_concrete
 from ._step import euler_step, heun_step, midpoint_step, rk4_step
 
@@ -167,6 +167,7 @@ def _frame_times(t0, dt, n_steps):
 
 @eqx.filter_jit
 def _advect_fixed(field, x0, t0, dt, n_steps: int, method: str, checkpoint: Checkpoint):
+    field = prepare(field)
     step = FIXED_STEPS[method]
     step_all = jax.vmap(lambda x, t: step(field, x, t, dt), in_axes=(0, None))
 
@@ -185,6 +186,7 @@ def _adjoint(checkpoint: Checkpoint) -> diffrax.AbstractAdjoint:
 
 
 def _solve_adaptive(field, x0, t0, dt, n_steps, method, rtol, atol, max_steps, checkpoint, throw):
+    field = prepare(field)
     ts = _frame_times(t0, dt, n_steps)
     term = diffrax.ODETerm(lambda t, y, args: field(y, t))
     solver = _ADAPTIVE_SOLVERS[method]()
@@ -399,6 +401,7 @@ class Trajectories(eqx.Module):
 
 @eqx.filter_jit
 def _particles_fixed(field, x0, t0, dt, n_steps, method, checkpoint, bounds, alive0):
+    field = prepare(field)
     step = FIXED_STEPS[method]
 
     def one(x, alive, t):

@@ -272,6 +272,22 @@ class _Problem(eqx.Module):
         r = self.residuals(z)
         return jnp.sum(r * r)
 
+    def summary(self, z: PyTree) -> tuple[Array, Array, Array]:
+        """`(loss, rms, max)`: the loss and each target's rms and largest distance."""
+        field = self.field(z)
+        offsets = self.offsets(field)
+        loss = jnp.zeros((), jax.tree.leaves(z)[0].dtype)
+        rms, big = [], []
+        for tgt, off in zip(self.targets, offsets):
+            d2 = jnp.sum(off * off, axis=-1)
+            loss = loss + tgt.weight * jnp.mean(d2)
+            rms.append(jnp.sqrt(jnp.mean(d2)))
+            big.append(jnp.sqrt(jnp.max(d2)))
+        for reg in self.regularizers:
+            r = reg.residuals(field)
+            loss = loss + reg.weight * jnp.sum(r * r) / max(r.size, 1)
+        return loss, jnp.stack(rms), jnp.stack(big)
+
 
 def _optimistix_solver(name: str, rtol: float, atol: float, learning_rate: float, matrix_free):
     import lineax as lx
@@ -323,13 +339,13 @@ class _Stepper:
 
             @eqx.filter_jit
             def init(z):
-                return solver.init(fn, z, None, options, f_struct, None, tags)
+                return solver.init(fn, z, None, options, f_struct, None, tags), problem.summary(z)
 
             @eqx.filter_jit
             def step(z, state):
                 z, state, _ = solver.step(fn, z, None, options, state, tags)
                 done, result = solver.terminate(fn, z, None, options, state, tags)
-                return z, state, done
+                return z, state, done, problem.summary(z)
 
             self._init, self._step = init, step
         else:
@@ -352,12 +368,12 @@ class _Stepper:
 
             @eqx.filter_jit
             def init(z):
-                return solver.init_state(z, **kw)
+                return solver.init_state(z, **kw), problem.summary(z)
 
             @eqx.filter_jit
             def step(z, state):
                 z, state = solver.update(z, state, **kw)
-                return z, state, state.error <= atol
+                return z, state, state.error <= atol, problem.summary(z)
 
             self._init, self._step = init, step
 
@@ -366,6 +382,13 @@ class _Stepper:
 
     def step(self, z, state):
         return self._step(z, state)
+
+
+def _num_distances(target: AbstractTarget, problem: _Problem) -> int:
+    dtype = target.seeds.dtype
+    traj = jax.ShapeDtypeStruct((problem.n_steps + 1, target.seeds.shape[0], 3), dtype)
+    times = jax.ShapeDtypeStruct((problem.n_steps + 1,), dtype)
+    return jax.eval_shape(target.offsets, traj, times).shape[0]
 
 
 def _leaves(tree) -> list[np.ndarray]:
@@ -403,6 +426,7 @@ def fit(
     checkpoint: str | Path | None = None,
     checkpoint_every: int = 5,
     resume: bool = False,
+    stop_when_reached: bool = True,
 ) -> FitSolution:
     """Fit the chosen parameters of `field` so particles meet the animator's targets.
 
@@ -442,6 +466,8 @@ def fit(
       `auto` picks `fwd` or `bwd` by counting.
     - `tolerance`: the relative rms error (rms distance / target size) below which every
       target counts as reached; `result` is `success` only then.
+    - `stop_when_reached`: stop as soon as every target is reached (the animator asked
+      for `tolerance`, not for more), rather than when the solver converges.
     - `callback`: called as `callback(step, loss)` after every step.
     - `checkpoint`: a file to save progress to every `checkpoint_every` steps and on
       interruption; with `resume=True` the fit continues from it, and reaches the same
@@ -513,9 +539,13 @@ def fit(
         jacobian=jacobian,
         max_steps=max_steps,
     )
-    loss_fn = eqx.filter_jit(problem.loss)
-    state = stepper.init(z)
-    history = [float(loss_fn(z))]
+    sizes = np.asarray([t.size if t.size > 0 else 1.0 for t in targets])
+
+    def reached(summary) -> bool:
+        return bool(np.all(np.asarray(summary[1]) / sizes <= tolerance))
+
+    state, summary = stepper.init(z)
+    history = [float(summary[0])]
     if not math.isfinite(history[0]):
         raise ValueError("fit: the loss is NaN or inf at the starting parameters.")
     step = 0
@@ -542,18 +572,19 @@ def fit(
             )
 
     result = "max_steps"
-    done = False
+    done = stop_when_reached and reached(summary)
     try:
         while step < max_steps and not done:
             try:
-                z_new, state_new, done = stepper.step(z, state)
-                loss = float(loss_fn(z_new))
+                z_new, state_new, done, summary_new = stepper.step(z, state)
+                loss = float(summary_new[0])
             except eqx.EquinoxRuntimeError:  # a trajectory went non-finite inside the step
                 loss = math.nan
             if not math.isfinite(loss):
                 result = "nan"
                 break
-            z, state, done = z_new, state_new, bool(done)
+            z, state, summary = z_new, state_new, summary_new
+            done = bool(done) or (stop_when_reached and reached(summary))
             step += 1
             history.append(loss)
             if callback is not None:
@@ -565,19 +596,15 @@ def fit(
     save()
 
     final = problem.field(z)
-    errors = []
-    all_d = []
-    for tgt, off in zip(targets, problem.offsets(final)):
-        d = np.linalg.norm(np.asarray(off, dtype=float), axis=-1)
-        all_d.append(d)
-        rms = float(np.sqrt(np.mean(d * d)))
-        size = tgt.size if tgt.size > 0 else 1.0
-        errors.append(TargetError(tgt.name, rms, float(np.max(d)), size, rms / size))
-    cat = np.concatenate(all_d)
+    rms_t, max_t = np.asarray(summary[1], float), np.asarray(summary[2], float)
+    errors = [
+        TargetError(t.name, float(r), float(m), float(size), float(r / size))
+        for t, r, m, size in zip(targets, rms_t, max_t, sizes)
+    ]
+    counts = np.asarray([_num_distances(t, problem) for t in targets])
     worst = max(errors, key=lambda e: e.relative_rms_error)
-    reached = all(e.relative_rms_error <= tolerance for e in errors)
     if result not in ("nan", "cancelled"):
-        if reached:
+        if reached(summary):
             result = "success"
         elif done:
             result = "targets_not_reached"
@@ -585,8 +612,8 @@ def fit(
         field=final,
         loss_history=np.asarray(history),
         targets=tuple(errors),
-        rms_error=float(np.sqrt(np.mean(cat * cat))),
-        max_error=float(np.max(cat)),
+        rms_error=float(np.sqrt(np.sum(counts * rms_t**2) / np.sum(counts))),
+        max_error=float(np.max(max_t)),
         target_size=max(e.target_size for e in errors),
         relative_rms_error=worst.relative_rms_error,
         iterations=step,

@@ -5,6 +5,7 @@ from ._base import (
     curl as curl,
     divergence as divergence,
     jacobian as jacobian,
+    prepare as prepare,
     sample as sample,
 )
 from ._directed import DirectedFlow as DirectedFlow, directed_velocity as directed_velocity

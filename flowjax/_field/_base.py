@@ -49,6 +49,17 @@ class AbstractField(eqx.Module):
     def __call__(self, x: Point, t: TimeLike = 0.0) -> Vector:
         raise NotImplementedError
 
+    def prepare(self) -> "AbstractField":
+        """The same field with the work that depends on neither `x` nor `t` done once.
+
+        Evaluating many points or steps (advection, sampling) calls this first, so that
+        for example a spline primitive's quadrature nodes are computed once per
+        trajectory rather than once per particle per Runge-Kutta stage. The result is
+        the same field (it is differentiable with respect to the original parameters).
+        Fields with nothing to precompute return themselves.
+        """
+        return self
+
     def __add__(self, other: "AbstractField") -> "Superposition":
         if not isinstance(other, AbstractField):
             return NotImplemented
@@ -149,6 +160,18 @@ class Superposition(AbstractField):
         return out
 
 
+def _overrides_prepare(node: Any) -> bool:
+    return isinstance(node, AbstractField) and type(node).prepare is not AbstractField.prepare
+
+
+def prepare(field: AbstractField) -> AbstractField:
+    """Apply [`flowjax.AbstractField.prepare`][] to every field inside `field` (inside
+    superpositions, rigid motions and any other container) that has work to precompute."""
+    return jax.tree.map(
+        lambda n: n.prepare() if _overrides_prepare(n) else n, field, is_leaf=_overrides_prepare
+    )
+
+
 def _flat_call(field: AbstractField, points: Float[Array, "n 3"], t: Array, chunk_size: int):
     fn = jax.vmap(lambda p: field(p, t))
     if points.shape[0] <= chunk_size:
@@ -158,7 +181,7 @@ def _flat_call(field: AbstractField, points: Float[Array, "n 3"], t: Array, chun
 
 @eqx.filter_jit
 def _sample(field, points, t, chunk_size):
-    return _flat_call(field, points, t, chunk_size)
+    return _flat_call(prepare(field), points, t, chunk_size)
 
 
 def sample(

@@ -1,2 +1,2 @@
 from ._bspline import BSpline as BSpline, basis_functions as basis_functions
-from ._flow import SplineFlow as SplineFlow
+from ._flow import DirectedFlowSum as DirectedFlowSum, SplineFlow as SplineFlow

@@ -142,11 +142,53 @@ class SplineFlow(AbstractField):
             return pos, direction, weight, extent, radius
         return pos, direction, w * speed * c, extent**2, radius**2
 
-    def __call__(self, x: Point, t: TimeLike = 0.0) -> Vector:
-        x = as_point(x, "SplineFlow")
+    def prepare(self) -> "DirectedFlowSum":
+        """The quadrature nodes as a [`flowjax.DirectedFlowSum`][] (the same field)."""
         pos, direction, weight, a, b = self.nodes()
-        one = jnp.ones((), weight.dtype)
+        return DirectedFlowSum(pos, direction, weight, a, b, self.profile)
+
+    def __call__(self, x: Point, t: TimeLike = 0.0) -> Vector:
+        return self.prepare()(as_point(x, "SplineFlow"), t)
+
+
+class DirectedFlowSum(AbstractField):
+    """A weighted sum of directed flow primitives, `sum_q w_q v_dir(x - p_q; d_q, a_q, b_q)`.
+
+    What a [`flowjax.SplineFlow`][] is after quadrature (eq. 4.17): the nodes computed
+    once, so that evaluating many points or time steps costs only the sum. Exactly
+    divergence-free, as each term is.
+
+    **Arguments:**
+
+    - `positions`: node positions, shape `(q, 3)`.
+    - `directions`: unit directions, shape `(q, 3)`.
+    - `weights`: shape `(q,)`.
+    - `a`, `b`: profile constants per node, shape `(q,)`.
+    - `profile`: `"smooth"` or `"gates"`.
+    """
+
+    positions: Float[Array, "q 3"]
+    directions: Float[Array, "q 3"]
+    weights: Float[Array, " q"]
+    a: Float[Array, " q"]
+    b: Float[Array, " q"]
+    profile: Profile = eqx.field(static=True)
+
+    def __check_init__(self):
+        q = jnp.shape(self.weights)
+        if jnp.ndim(self.weights) != 1:
+            raise ValueError(f"DirectedFlowSum: `weights` must have shape (q,), got {q}.")
+        for name in ("positions", "directions"):
+            if jnp.shape(getattr(self, name)) != (*q, 3):
+                raise ValueError(f"DirectedFlowSum: `{name}` must have shape ({q[0]}, 3).")
+        for name in ("a", "b"):
+            if jnp.shape(getattr(self, name)) != q:
+                raise ValueError(f"DirectedFlowSum: `{name}` must have shape ({q[0]},).")
+
+    def __call__(self, x: Point, t: TimeLike = 0.0) -> Vector:
+        x = as_point(x, "DirectedFlowSum")
+        one = jnp.ones((), self.weights.dtype)
         per_node = jax.vmap(
             lambda p, d, ai, bi: directed_velocity(x - p, d, ai, bi, one, self.profile)
-        )(pos, direction, a, b)
-        return jnp.tensordot(weight, per_node, axes=1)
+        )(self.positions, self.directions, self.a, self.b)
+        return jnp.tensordot(self.weights, per_node, axes=1)
