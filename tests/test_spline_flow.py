@@ -353,3 +353,31 @@ def test_bad_input_names_the_argument():
         _sample(flowjax.SplineFlow(spline, strength=jnp.nan), x)
     with pytest.raises(ValueError, match="x"):
         _sample(flowjax.SplineFlow(spline), jnp.zeros((1, 2)))
+
+
+def test_moving_spline_matches_the_spline_frozen_at_each_time():
+    # Control points keyed in time (Gates 1994, end of section 4.4.3): at every time the
+    # moving flow equals a flow built directly on the interpolated control points.
+    p0 = jnp.array([[0, 0, 0], [1, 0, 0], [2, 0, 0], [3, 0, 0], [4, 0, 0.0]])
+    p1 = p0 + jnp.array([0.0, 1.0, 0.5]) * jnp.linspace(0, 1, 5)[:, None]
+    keys = flowjax.Keyframes([0.0, 2.0], jnp.stack([p0, p1]), interpolation="linear")
+    strength = flowjax.Keyframes([0.0, 2.0], [1.0, 3.0], interpolation="linear")
+    moving = flowjax.SplineFlow(flowjax.BSpline(keys), strength=strength, radius=0.6)
+    assert moving.is_moving and moving.prepare() is moving
+    x = jnp.array([2.1, 0.3, 0.2])
+    for t in (0.0, 0.7, 2.0):
+        s = t / 2.0
+        frozen = flowjax.SplineFlow(
+            flowjax.BSpline((1 - s) * p0 + s * p1), strength=1.0 + 2.0 * s, radius=0.6
+        )
+        np.testing.assert_allclose(moving(x, t), frozen(x, t), rtol=1e-5, atol=1e-6)
+        j = jax.jacfwd(lambda p: moving(p, t))(x)
+        assert abs(float(jnp.trace(j))) <= 1e-5 * float(jnp.linalg.norm(j))
+
+
+def test_bad_moving_control_points():
+    with pytest.raises(ValueError, match="control_points"):
+        flowjax.BSpline(flowjax.Keyframes([0.0, 1.0], jnp.zeros((2, 5, 2))))
+    moving = flowjax.BSpline(flowjax.Keyframes([0.0, 1.0], jnp.zeros((2, 5, 3))))
+    with pytest.raises(ValueError, match="at\\(t\\)"):
+        moving.evaluate(0.5)

@@ -69,9 +69,14 @@ class BSpline(eqx.Module):
     Outside its domain the curve continues the polynomial of its end segment (as scipy
     does with `extrapolate=True`).
 
+    **Moving curves:** `control_points` may be a function of time returning `(n, 3)`,
+    such as a [`flowjax.Keyframes`][] whose values have shape `(k, n, 3)`; the curve at
+    time `t` is `spline.at(t)` (Gates 1994, end of section 4.4.3: control points that
+    vary in time). A [`flowjax.SplineFlow`][] on a moving curve follows it.
+
     **Arguments:**
 
-    - `control_points`: shape `(n, 3)`, `n >= 4`.
+    - `control_points`: shape `(n, 3)`, `n >= 4`, or a function of time returning one.
     - `knots`: optional, shape `(n + 4,)`.
     - `clamped`, `closed`: the variants above (neither takes explicit `knots`).
 
@@ -93,12 +98,21 @@ class BSpline(eqx.Module):
         clamped: bool = False,
         closed: bool = False,
     ):
-        cp = jnp.asarray(control_points)
-        if not jnp.issubdtype(cp.dtype, jnp.inexact):
-            cp = cp.astype(jnp.result_type(float))
-        if cp.ndim != 2 or cp.shape[1] != 3:
-            raise ValueError(f"BSpline: `control_points` must have shape (n, 3), got {cp.shape}.")
-        n = cp.shape[0]
+        moving = callable(control_points)
+        if moving:
+            # A function of time (for example `Keyframes(times, values)` with values of
+            # shape (k, n, 3)): the curve moves. Its shape is read without calling it.
+            struct = jax.eval_shape(control_points, jnp.zeros(()))
+            shape, dtype = struct.shape, struct.dtype
+            cp = control_points
+        else:
+            cp = jnp.asarray(control_points)
+            if not jnp.issubdtype(cp.dtype, jnp.inexact):
+                cp = cp.astype(jnp.result_type(float))
+            shape, dtype = cp.shape, cp.dtype
+        if len(shape) != 2 or shape[1] != 3:
+            raise ValueError(f"BSpline: `control_points` must have shape (n, 3), got {shape}.")
+        n = shape[0]
         if n < 4:
             raise ValueError(
                 f"BSpline: `control_points` must hold at least 4 points for a cubic B-spline, "
@@ -108,16 +122,16 @@ class BSpline(eqx.Module):
             raise ValueError("BSpline: `closed=True` takes neither `knots` nor `clamped=True`.")
         if clamped and knots is not None:
             raise ValueError("BSpline: give either `knots` or `clamped=True`, not both.")
-        if is_concrete(cp) and not np.all(np.isfinite(np.asarray(cp))):
+        if not moving and is_concrete(cp) and not np.all(np.isfinite(np.asarray(cp))):
             raise ValueError("BSpline: `control_points` hold NaN or inf.")
         if closed:
-            k = _uniform_knots(n + DEGREE, cp.dtype)
+            k = _uniform_knots(n + DEGREE, dtype)
         elif clamped:
-            k = _clamped_knots(n, cp.dtype)
+            k = _clamped_knots(n, dtype)
         elif knots is None:
-            k = _uniform_knots(n, cp.dtype)
+            k = _uniform_knots(n, dtype)
         else:
-            k = jnp.asarray(knots, dtype=cp.dtype)
+            k = jnp.asarray(knots, dtype=dtype)
             if k.shape != (n + 4,):
                 raise ValueError(
                     f"BSpline: `knots` must have shape (n + 4,) = ({n + 4},) for {n} control "
@@ -145,8 +159,30 @@ class BSpline(eqx.Module):
     # -- structure (static) -------------------------------------------------------------
 
     @property
+    def is_moving(self) -> bool:
+        """Whether the control points are a function of time (see [`flowjax.BSpline.at`][])."""
+        return callable(self.control_points)
+
+    def at(self, t: Float[ArrayLike, ""]) -> "BSpline":
+        """The curve at time `t`: a `BSpline` with fixed control points (itself if fixed)."""
+        if not self.is_moving:
+            return self
+        return eqx.tree_at(
+            lambda s: s.control_points, self, jnp.asarray(self.control_points(t), self.knots.dtype)
+        )
+
+    def _fixed(self, what: str) -> None:
+        if self.is_moving:
+            raise ValueError(
+                f"BSpline.{what}: this curve's control points vary in time; call "
+                f"`spline.at(t).{what}(...)` for its shape at time t."
+            )
+
+    @property
     def num_control_points(self) -> int:
         """`n`, the number of control points given."""
+        if self.is_moving:
+            return jax.eval_shape(self.control_points, jnp.zeros(())).shape[0]
         return self.control_points.shape[0]
 
     @property
@@ -178,6 +214,7 @@ class BSpline(eqx.Module):
     def _checked(self) -> tuple[Float[Array, "m 3"], Float[Array, " m+4"]]:
         # Values are checked once per call here, not once per parameter value below: each
         # check is a branch in the compiled program.
+        self._fixed("evaluate")
         cp = eqx.error_if(
             self.control_points,
             ~jnp.all(jnp.isfinite(self.control_points)),

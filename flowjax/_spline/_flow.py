@@ -10,11 +10,13 @@ from jaxtyping import Array, ArrayLike, Float
 from .._custom_types import Point, TimeLike, Vector
 from .._field._base import AbstractField, as_point
 from .._field._directed import Profile, directed_velocity
-from .._misc import safe_norm, safe_normalize
+from .._misc import at_time, safe_norm, safe_normalize
 from ._bspline import BSpline
 
 
 def _per_point(name: str, value, n: int, dtype) -> Float[Array, "..."]:
+    if callable(value):  # a function of time; its shape is checked when evaluated
+        return value
     arr = jnp.asarray(value, dtype=dtype)
     if arr.shape not in ((), (n,)):
         raise ValueError(
@@ -56,8 +58,9 @@ class SplineFlow(AbstractField):
 
     **Arguments:**
 
-    - `spline`: a [`flowjax.BSpline`][].
-    - `strength`: scalar or shape `(n,)`; speed on the curve (scene units per second).
+    - `spline`: a [`flowjax.BSpline`][], whose control points may move in time.
+    - `strength`: scalar or shape `(n,)`, or a function of time returning one; speed on
+      the curve (scene units per second).
     - `radius`: scalar or shape `(n,)`, positive; radius of influence (scene units).
     - `axial_extent`: scalar, shape `(n,)`, or `None` (same as `radius`).
     - `order`: Gauss-Legendre nodes per segment.
@@ -95,7 +98,7 @@ class SplineFlow(AbstractField):
         if profile not in ("smooth", "gates"):
             raise ValueError(f"SplineFlow: `profile` must be 'smooth' or 'gates', got {profile!r}.")
         n = spline.num_control_points
-        dtype = spline.control_points.dtype
+        dtype = spline.knots.dtype
         self.spline = spline
         self.strength = _per_point("strength", strength, n, dtype)
         self.radius = _per_point("radius", radius, n, dtype)
@@ -142,13 +145,48 @@ class SplineFlow(AbstractField):
             return pos, direction, weight, extent, radius
         return pos, direction, w * speed * c, extent**2, radius**2
 
-    def prepare(self) -> "DirectedFlowSum":
-        """The quadrature nodes as a [`flowjax.DirectedFlowSum`][] (the same field)."""
+    @property
+    def is_moving(self) -> bool:
+        """Whether the curve or any per-point value varies in time."""
+        return self.spline.is_moving or any(
+            callable(v) for v in (self.strength, self.radius, self.axial_extent)
+        )
+
+    def at(self, t: TimeLike) -> "SplineFlow":
+        """This flow frozen at time `t` (itself if nothing varies in time)."""
+        if not self.is_moving:
+            return self
+        n = self.spline.num_control_points
+        dtype = self.spline.knots.dtype
+        values = [
+            _per_point(name, at_time(v, t), n, dtype)
+            for name, v in (
+                ("strength", self.strength),
+                ("radius", self.radius),
+                ("axial_extent", self.axial_extent),
+            )
+        ]
+        return eqx.tree_at(
+            lambda f: (f.spline, f.strength, f.radius, f.axial_extent),
+            self,
+            (self.spline.at(t), *values),
+        )
+
+    def prepare(self) -> "AbstractField":
+        """The quadrature nodes as a [`flowjax.DirectedFlowSum`][] (the same field).
+
+        A flow that varies in time has nothing to precompute and returns itself.
+        """
+        if self.is_moving:
+            return self
         pos, direction, weight, a, b = self.nodes()
         return DirectedFlowSum(pos, direction, weight, a, b, self.profile)
 
     def __call__(self, x: Point, t: TimeLike = 0.0) -> Vector:
-        return self.prepare()(as_point(x, "SplineFlow"), t)
+        x = as_point(x, "SplineFlow")
+        flow = self.at(t)
+        pos, direction, weight, a, b = flow.nodes()
+        return DirectedFlowSum(pos, direction, weight, a, b, self.profile)(x, t)
 
 
 class DirectedFlowSum(AbstractField):
