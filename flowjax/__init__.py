@@ -6,6 +6,45 @@ equations of Gates (1994) to the functions that implement them.
 
 import importlib.metadata
 
+from ._advect import (
+    AbstractEmitter as AbstractEmitter,
+    DiscEmitter as DiscEmitter,
+    Mesh as Mesh,
+    MeshEmitter as MeshEmitter,
+    ParticleBuffer as ParticleBuffer,
+    ParticleStatus as ParticleStatus,
+    PointEmitter as PointEmitter,
+    SphereEmitter as SphereEmitter,
+    Trajectories as Trajectories,
+    advect as advect,
+    advect_mesh as advect_mesh,
+    advect_particles as advect_particles,
+    emit as emit,
+    load_mesh as load_mesh,
+    mesh_area as mesh_area,
+    mesh_volume as mesh_volume,
+    simulate_particles as simulate_particles,
+    step_particles as step_particles,
+    write_mesh as write_mesh,
+    write_mesh_sequence as write_mesh_sequence,
+)
+from ._design import (
+    AbstractRegion as AbstractRegion,
+    AbstractRegularizer as AbstractRegularizer,
+    AbstractTarget as AbstractTarget,
+    AvoidTarget as AvoidTarget,
+    Box as Box,
+    FitSolution as FitSolution,
+    KineticEnergy as KineticEnergy,
+    Magnitude as Magnitude,
+    PathTarget as PathTarget,
+    ReachTarget as ReachTarget,
+    Smoothness as Smoothness,
+    Sphere as Sphere,
+    TargetError as TargetError,
+    fit as fit,
+    parameter_spec as parameter_spec,
+)
 from ._field import (
     AbstractField as AbstractField,
     Dipole as Dipole,
@@ -26,28 +65,6 @@ from ._field import (
     sample as sample,
     translate as translate,
 )
-from ._advect import (
-    AbstractEmitter as AbstractEmitter,
-    advect as advect,
-    advect_mesh as advect_mesh,
-    advect_particles as advect_particles,
-    DiscEmitter as DiscEmitter,
-    emit as emit,
-    load_mesh as load_mesh,
-    Mesh as Mesh,
-    mesh_area as mesh_area,
-    mesh_volume as mesh_volume,
-    MeshEmitter as MeshEmitter,
-    ParticleBuffer as ParticleBuffer,
-    ParticleStatus as ParticleStatus,
-    PointEmitter as PointEmitter,
-    simulate_particles as simulate_particles,
-    SphereEmitter as SphereEmitter,
-    step_particles as step_particles,
-    Trajectories as Trajectories,
-    write_mesh as write_mesh,
-    write_mesh_sequence as write_mesh_sequence,
-)
 from ._field._objects import (
     flow_around_sphere as flow_around_sphere,
     rankine_body as rankine_body,
@@ -55,40 +72,23 @@ from ._field._objects import (
     rankine_body_radius as rankine_body_radius,
     rankine_body_size as rankine_body_size,
 )
-from ._design import (
-    AbstractRegion as AbstractRegion,
-    AbstractRegularizer as AbstractRegularizer,
-    AbstractTarget as AbstractTarget,
-    AvoidTarget as AvoidTarget,
-    Box as Box,
-    fit as fit,
-    FitSolution as FitSolution,
-    KineticEnergy as KineticEnergy,
-    Magnitude as Magnitude,
-    parameter_spec as parameter_spec,
-    PathTarget as PathTarget,
-    ReachTarget as ReachTarget,
-    Smoothness as Smoothness,
-    Sphere as Sphere,
-    TargetError as TargetError,
-)
 from ._grid import (
-    bake as bake,
     CurlGridField as CurlGridField,
     DivergenceReport as DivergenceReport,
     Grid as Grid,
     GridField as GridField,
+    bake as bake,
     lattice_divergence as lattice_divergence,
 )
 from ._scene import (
-    example_scene as example_scene,
     FitSettings as FitSettings,
-    load_scene as load_scene,
     OutputSettings as OutputSettings,
-    save_scene as save_scene,
     Scene as Scene,
     SceneError as SceneError,
     SolverSettings as SolverSettings,
+    example_scene as example_scene,
+    load_scene as load_scene,
+    save_scene as save_scene,
 )
 from ._spline import (
     BSpline as BSpline,
@@ -101,7 +101,6 @@ from ._turbulence import (
     AxisDistribution as AxisDistribution,
     KolmogorovSpectrum as KolmogorovSpectrum,
     LogNormal as LogNormal,
-    simulate_turbulence as simulate_turbulence,
     Turbulence as Turbulence,
     TurbulenceState as TurbulenceState,
     TurbulentField as TurbulentField,
@@ -109,6 +108,7 @@ from ._turbulence import (
     TurbulentSource as TurbulentSource,
     UniformRange as UniformRange,
     VortexBlob as VortexBlob,
+    simulate_turbulence as simulate_turbulence,
 )
 from ._viz import (
     Plane as Plane,

@@ -32,11 +32,38 @@ def as_param(x: Any) -> Any:
     return x
 
 
-def at_time(param: Any, t: Any) -> Array:
-    """Evaluate a parameter at time `t`: call it if it is a function of time."""
-    if callable(param):
-        return jnp.asarray(param(t))
-    return param
+def at_time(
+    param: Any,
+    t: Any,
+    shape: tuple[int, ...] | None = None,
+    name: str = "parameter",
+    owner: str = "field",
+) -> Array:
+    """Evaluate a parameter at time `t`: call it if it is a function of time.
+
+    With `shape`, a function's result must have that shape (checked at trace time, with
+    a `ValueError` naming the parameter), so a strength function returning a vector
+    cannot silently scale each component apart.
+    """
+    if not callable(param):
+        return param
+    value = jnp.asarray(param(t))
+    if shape is not None and value.shape != shape:
+        raise ValueError(
+            f"{owner}: the time-varying `{name}` must return shape {shape}, "
+            f"got shape {value.shape}."
+        )
+    return value
+
+
+def param_at(module: Any, name: str, t: Any, shape: tuple[int, ...]) -> Array:
+    """The parameter `module.<name>` at time `t`, its shape and finiteness checked.
+
+    Errors name the parameter and the module's class.
+    """
+    owner = type(module).__name__
+    value = at_time(getattr(module, name), t, shape, name, owner)
+    return check_finite(value, name, owner)
 
 
 def check_shape(name: str, value: Any, shape: tuple[int, ...], owner: str) -> None:
@@ -65,6 +92,17 @@ def check_finite(x: Array, name: str, owner: str) -> Array:
 def tiny(dtype: Any) -> float:
     """A squared length below which a point counts as singular, per dtype."""
     return _SQRT_TINY.get(jnp.dtype(dtype), 1e-18)
+
+
+def off_axis(rho2: Array, r2: Array) -> Array:
+    """Whether a point at squared distance `rho2` from an axis, and `r2` from the origin on
+    it, is off the axis by more than round-off.
+
+    Projecting `x - p` off an axis leaves round-off of about `eps |x - p|`, so on-axis
+    points must be recognised relative to `|x - p|`, not by an absolute threshold.
+    """
+    eps = jnp.finfo(rho2.dtype).eps
+    return rho2 > (64 * eps) ** 2 * r2 + tiny(rho2.dtype)
 
 
 def safe_norm(v: Float[Array, "... 3"], axis: int = -1) -> Float[Array, "..."]:

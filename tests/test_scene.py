@@ -463,7 +463,7 @@ def test_example_is_the_documented_design():
     np.testing.assert_allclose(np.asarray(loop_t.path), path, atol=1e-6)
     assert loop_t.name == "loop" and loop_t.size == 1.6 and loop_t.times is None
     seeds = np.asarray(loop_t.seeds)
-    assert seeds.shape == (12, 3) and np.all(seeds[:, 0] == 0)
+    assert seeds.shape == (8, 3) and np.all(seeds[:, 0] == 0)
     assert np.all(np.linalg.norm(seeds, axis=1) <= 0.05)
     np.testing.assert_array_equal(np.asarray(bucket.seeds), seeds)
     np.testing.assert_allclose(np.asarray(bucket.region.lower), [3.3, 0.2, -1.2], atol=1e-7)
@@ -472,10 +472,10 @@ def test_example_is_the_documented_design():
     idx = np.linspace(0, len(path) - 1, 14).round().astype(int)
     np.testing.assert_allclose(np.asarray(flow.spline.control_points), path[idx], atol=1e-6)
     np.testing.assert_allclose(np.asarray(flow.spline.knots)[:4], 0.0)  # clamped
-    np.testing.assert_array_equal(np.asarray(flow.strength), np.full(14, 1.5, np.float32))
+    np.testing.assert_array_equal(np.asarray(flow.strength), np.full(14, 3.0, np.float32))
     assert float(flow.radius) == np.float32(0.35) and flow.order == 4
     assert scene.fit.parameters == (("hose", "control_points"), ("hose", "strength"))
-    assert scene.n_steps == 150 and scene.dt == 1 / 30 and scene.t0 == 0.0
+    assert scene.n_steps == 100 and scene.dt == 1 / 30 and scene.t0 == 0.0
     assert (scene.solver.name, scene.solver.max_steps, scene.solver.tolerance) == (
         "levenberg-marquardt",
         30,

@@ -1,8 +1,8 @@
 from ._fit import (
-    fit as fit,
     FitSolution as FitSolution,
-    parameter_spec as parameter_spec,
     TargetError as TargetError,
+    fit as fit,
+    parameter_spec as parameter_spec,
 )
 from ._regions import AbstractRegion as AbstractRegion, Box as Box, Sphere as Sphere
 from ._targets import (

@@ -147,7 +147,9 @@ class PathTarget(AbstractTarget):
     ):
         path = np.asarray(path, dtype=float)
         if path.ndim != 2 or path.shape[1] != 3 or path.shape[0] < 2:
-            raise ValueError(f"PathTarget: `path` must have shape (k, 3), k >= 2, got {path.shape}.")
+            raise ValueError(
+                f"PathTarget: `path` must have shape (k, 3), k >= 2, got {path.shape}."
+            )
         if not np.all(np.isfinite(path)):
             raise ValueError("PathTarget: `path` holds NaN or inf.")
         self.seeds = _check_seeds(seeds, "PathTarget")

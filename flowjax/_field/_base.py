@@ -155,8 +155,10 @@ class Superposition(AbstractField):
     def __call__(self, x: Point, t: TimeLike = 0.0) -> Vector:
         x = as_point(x, "Superposition")
         out = jnp.zeros_like(x)
-        for f, w in zip(self.fields, self.weights):
-            out = out + at_time(w, t) * f(x, t)
+        for i, (f, w) in enumerate(zip(self.fields, self.weights)):
+            c = at_time(w, t, (), f"weights[{i}]", "Superposition")
+            c = eqx.error_if(c, ~jnp.isfinite(c), f"Superposition: `weights[{i}]` is NaN or inf.")
+            out = out + c * f(x, t)
         return out
 
 

@@ -7,7 +7,16 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from .._custom_types import Param, Point, Scalar, TimeLike, Vector
-from .._misc import as_param, at_time, check_finite, check_shape, safe_normalize, tiny, where_safe
+from .._misc import (
+    as_param,
+    at_time,
+    check_shape,
+    off_axis,
+    param_at,
+    safe_normalize,
+    tiny,
+    where_safe,
+)
 from ._base import AbstractField, as_point
 
 Profile = Literal["smooth", "gates"]
@@ -34,7 +43,7 @@ def directed_velocity(
         return c * e * ((z / a2) * r_perp + (1.0 - rho2 / b2) * direction)
     # Gates (1994), eq. 4.4-4.6 with f(r) = 0. Both terms are singular on the axis
     # (rho = 0): v_z ~ c / (2 a b rho) and r-hat is undefined. The axis returns zero.
-    ok = rho2 > tiny(rho2.dtype)
+    ok = off_axis(rho2, rho2 + z * z)
     rho = where_safe(ok, jnp.sqrt, rho2)
     inv_rho = where_safe(ok, lambda s: 1.0 / jnp.sqrt(s), rho2)
     q = b + rho2
@@ -63,7 +72,7 @@ class DirectedFlow(AbstractField):
 
     i.e. in Cartesian form `v = c E ((z / a^2) r_perp + (1 - rho^2 / b^2) d)`, which is
     smooth everywhere (it depends on `rho^2`, not `rho`). The speed is `c` at the
-    origin and is largest there whenever `b <= 6 a` (beyond that, a weak off-axis
+    origin and is largest there whenever `b <= 5 a` (beyond about `5.3 a`, a weak off-axis
     maximum of the radial part can exceed it); it decays like a Gaussian along (`a`,
     a length: the axial extent) and across (`b`, a length: the radius) the axis. Since
     the stream function vanishes far away, the net flux through any plane is zero: the
@@ -109,12 +118,13 @@ class DirectedFlow(AbstractField):
 
     def __call__(self, x: Point, t: TimeLike = 0.0) -> Vector:
         x = as_point(x, "DirectedFlow")
-        p = check_finite(at_time(self.position, t), "position", "DirectedFlow")
-        d = check_finite(at_time(self.direction, t), "direction", "DirectedFlow")
+        p = param_at(self, "position", t, (3,))
+        d = param_at(self, "direction", t, (3,))
         d2 = jnp.sum(d * d)
         d = eqx.error_if(d, d2 <= tiny(d2.dtype), "DirectedFlow: `direction` must be nonzero.")
-        a, b = at_time(self.a, t), at_time(self.b, t)
+        a = at_time(self.a, t, (), "a", "DirectedFlow")
+        b = at_time(self.b, t, (), "b", "DirectedFlow")
         a = eqx.error_if(a, ~(a > 0), "DirectedFlow: `a` must be finite and positive.")
         b = eqx.error_if(b, ~(b > 0), "DirectedFlow: `b` must be finite and positive.")
-        c = check_finite(at_time(self.c, t), "c", "DirectedFlow")
+        c = param_at(self, "c", t, ())
         return directed_velocity(x - p, safe_normalize(d), a, b, c, self.profile)

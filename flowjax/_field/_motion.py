@@ -1,10 +1,11 @@
 """Rigid motions of fields: translation and rotation, constant or varying in time."""
 
 import equinox as eqx
+import jax.numpy as jnp
 from jaxtyping import ArrayLike
 
 from .._custom_types import Param, Point, TimeLike, Vector
-from .._misc import as_param, at_time, check_shape
+from .._misc import as_param, check_shape, param_at
 from ._base import AbstractField, as_point
 from ._point import rotation_matrix
 
@@ -43,9 +44,11 @@ class RigidMotion(AbstractField):
 
     def __call__(self, x: Point, t: TimeLike = 0.0) -> Vector:
         x = as_point(x, "RigidMotion")
-        rot = rotation_matrix(at_time(self.axis, t), at_time(self.angle, t)).astype(x.dtype)
-        c = at_time(self.center, t)
-        local = rot.T @ (x - c - at_time(self.translation, t)) + c
+        axis = param_at(self, "axis", t, (3,))
+        axis = eqx.error_if(axis, ~jnp.any(axis != 0), "RigidMotion: `axis` must be nonzero.")
+        rot = rotation_matrix(axis, param_at(self, "angle", t, ())).astype(x.dtype)
+        c = param_at(self, "center", t, (3,))
+        local = rot.T @ (x - c - param_at(self, "translation", t, (3,))) + c
         return rot @ self.field(local, t)
 
 

@@ -1,4 +1,4 @@
-"""Point flow primitives: uniform, source, sink, dipole and line vortex (Gates 1994, section 4.3)."""
+"""Point flow primitives: uniform, source, sink, dipole, line vortex (Gates 1994, section 4.3)."""
 
 import abc
 from collections.abc import Callable
@@ -9,7 +9,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
 from .._custom_types import Param, Point, Scalar, TimeLike, Vector
-from .._misc import as_param, at_time, check_finite, check_shape, tiny, where_safe
+from .._misc import as_param, at_time, check_shape, off_axis, param_at, tiny, where_safe
 from ._base import AbstractField, as_point
 
 
@@ -30,7 +30,7 @@ class Uniform(AbstractField):
 
     def __call__(self, x: Point, t: TimeLike = 0.0) -> Vector:
         x = as_point(x, "Uniform")
-        u = check_finite(at_time(self.velocity, t), "velocity", "Uniform")
+        u = param_at(self, "velocity", t, (3,))
         return jnp.broadcast_to(u, x.shape).astype(jnp.result_type(x, u))
 
 
@@ -67,7 +67,7 @@ class GeneralizedUniform(AbstractField):
 
     def __call__(self, x: Point, t: TimeLike = 0.0) -> Vector:
         x = as_point(x, "GeneralizedUniform")
-        u = at_time(self.velocity, t)
+        u = param_at(self, "velocity", t, (3,))
         extra = []
         for f, (i, j) in zip((self.fx, self.fy, self.fz), ((1, 2), (0, 2), (0, 1))):
             extra.append(jnp.zeros((), x.dtype) if f is None else jnp.asarray(f(x[i], x[j], t)))
@@ -109,9 +109,9 @@ class _AbstractSourceLike(AbstractField):
     def __call__(self, x: Point, t: TimeLike = 0.0) -> Vector:
         name = type(self).__name__
         x = as_point(x, name)
-        p = check_finite(at_time(self.position, t), "position", name)
-        m = check_finite(self._signed_strength(t), "strength", name)
-        a = at_time(self.core_radius, t)
+        p = param_at(self, "position", t, (3,))
+        m = self._signed_strength(t)
+        a = at_time(self.core_radius, t, (), "core_radius", type(self).__name__)
         a = eqx.error_if(a, ~(a >= 0), f"{name}: `core_radius` must be finite and >= 0.")
         return _source_velocity(x - p, m, a)
 
@@ -139,7 +139,7 @@ class Source(_AbstractSourceLike):
     core_radius: Param = eqx.field(default=0.0, converter=as_param)
 
     def _signed_strength(self, t) -> Scalar:
-        return at_time(self.strength, t)
+        return param_at(self, "strength", t, ())
 
 
 class Sink(_AbstractSourceLike):
@@ -156,7 +156,7 @@ class Sink(_AbstractSourceLike):
     core_radius: Param = eqx.field(default=0.0, converter=as_param)
 
     def _signed_strength(self, t) -> Scalar:
-        return -at_time(self.strength, t)
+        return -param_at(self, "strength", t, ())
 
 
 class Dipole(AbstractField):
@@ -184,8 +184,8 @@ class Dipole(AbstractField):
 
     def __call__(self, x: Point, t: TimeLike = 0.0) -> Vector:
         x = as_point(x, "Dipole")
-        p = check_finite(at_time(self.position, t), "position", "Dipole")
-        m = check_finite(at_time(self.moment, t), "moment", "Dipole")
+        p = param_at(self, "position", t, (3,))
+        m = param_at(self, "moment", t, (3,))
         r = x - p
         r2 = jnp.sum(r * r)
         ok = r2 > tiny(r2.dtype)
@@ -230,10 +230,10 @@ class LineVortex(AbstractField):
 
     def __call__(self, x: Point, t: TimeLike = 0.0) -> Vector:
         x = as_point(x, "LineVortex")
-        p = check_finite(at_time(self.position, t), "position", "LineVortex")
-        axis = check_finite(at_time(self.axis, t), "axis", "LineVortex")
-        k = check_finite(at_time(self.strength, t), "strength", "LineVortex")
-        a = at_time(self.core_radius, t)
+        p = param_at(self, "position", t, (3,))
+        axis = param_at(self, "axis", t, (3,))
+        k = param_at(self, "strength", t, ())
+        a = at_time(self.core_radius, t, (), "core_radius", type(self).__name__)
         a = eqx.error_if(a, ~(a >= 0), "LineVortex: `core_radius` must be finite and >= 0.")
         ax2 = jnp.sum(axis * axis)
         axis = eqx.error_if(axis, ax2 <= tiny(ax2.dtype), "LineVortex: `axis` must be nonzero.")
@@ -244,7 +244,7 @@ class LineVortex(AbstractField):
         swirl = jnp.cross(e, r_perp)
         rho2 = jnp.sum(r_perp * r_perp)
         a2 = a * a
-        ok = rho2 > tiny(rho2.dtype)
+        ok = off_axis(rho2, jnp.sum(r * r))
         inv = where_safe(ok, lambda s: 1.0 / s, rho2)
         if self.core == "rankine":
             inside = rho2 < a2

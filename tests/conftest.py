@@ -1,0 +1,88 @@
+"""Shared fixtures: fresh PRNG keys, float64 for one test, and the hypothesis profiles."""
+
+import contextlib
+import os
+import warnings
+
+import hypothesis
+import jax
+import jax.experimental
+import jax.random as jr
+import pytest
+
+# When a property test fails, hypothesis's pytest plugin imports its patch writer, which
+# imports libcst, which subclasses the deprecated `mypy_extensions.TypedDict`. Under
+# `filterwarnings = ["error"]` that DeprecationWarning turns every hypothesis failure into
+# an INTERNALERROR that hides the falsifying example. Import it once here, ignoring just
+# that warning, so the later import is a no-op.
+with warnings.catch_warnings():
+    warnings.filterwarnings(
+        "ignore", message="mypy_extensions.TypedDict is deprecated", category=DeprecationWarning
+    )
+    try:
+        import hypothesis.extra._patching  # noqa: F401
+    except ImportError:  # libcst is not installed: nothing to import, nothing to warn
+        pass
+
+# Keep property tests cheap on small CI machines (2 cores): few examples, no per-example
+# deadline (the first example of each test pays for jit compilation). Function-scoped
+# fixtures (`x64`, `getkey`) are set up once per test, not once per example, which is
+# exactly what these tests want, so that health check is off.
+hypothesis.settings.register_profile(
+    "ci",
+    max_examples=20,
+    deadline=None,
+    suppress_health_check=[hypothesis.HealthCheck.function_scoped_fixture],
+)
+hypothesis.settings.register_profile(
+    "dev",
+    max_examples=200,
+    deadline=None,
+    suppress_health_check=[hypothesis.HealthCheck.function_scoped_fixture],
+)
+hypothesis.settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
+
+
+@pytest.fixture
+def getkey():
+    """A function returning a fresh `jax.random` key on each call (deterministic per test)."""
+    key = jr.PRNGKey(5678)
+
+    def _getkey():
+        nonlocal key
+        key, subkey = jr.split(key)
+        return subkey
+
+    return _getkey
+
+
+def _x64_context():
+    # `jax.experimental.enable_x64` was removed in recent JAX; `jax.enable_x64` is the
+    # thread-local config context manager that replaced it.
+    experimental = getattr(jax.experimental, "enable_x64", None)
+    if experimental is not None:
+        return experimental()
+    if callable(getattr(jax, "enable_x64", None)):
+        return jax.enable_x64(True)
+    return _x64_by_config()
+
+
+@contextlib.contextmanager
+def _x64_by_config():
+    previous = jax.config.read("jax_enable_x64")
+    jax.config.update("jax_enable_x64", True)
+    try:
+        yield
+    finally:
+        jax.config.update("jax_enable_x64", previous)
+
+
+@pytest.fixture
+def x64():
+    """Enable float64 for the duration of one test, restoring the previous setting after.
+
+    Build fields *inside* the test (after this fixture is active), so their parameters
+    are float64 too.
+    """
+    with _x64_context():
+        yield
