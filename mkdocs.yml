@@ -36,6 +36,7 @@ nav:
   - Concepts: concepts.md
   - Thesis map: thesis-map.md
   - Scene files: scene-format.md
+  - Experiments: experiments.md
   - API:
       - Fields and operators: api/fields.md
       - Point primitives: api/primitives.md
