@@ -10,7 +10,7 @@ from jaxtyping import Array, ArrayLike, Float
 from ._custom_types import TimeLike
 from ._misc import is_concrete
 
-Interpolation = Literal["cubic", "linear", "step"]
+Interpolation = Literal["cubic", "monotone", "linear", "step"]
 
 
 class Keyframes(eqx.Module):
@@ -26,6 +26,8 @@ class Keyframes(eqx.Module):
       (centred differences for unequal spacing; zero slope at the ends), so the value
       and its first derivative are continuous. A force on the fluid is proportional to
       `d c / dt` (section 4.6), so C^1 keys avoid impulsive forces.
+    - `"monotone"`: cubic Hermite with Fritsch-Carlson (PCHIP) tangents: also C^1, but
+      never overshoots the keys, so a weight keyed 0 -> 1 -> 0 stays within [0, 1].
     - `"linear"`: piecewise linear.
     - `"step"`: the value of the last key at or before `t`.
 
@@ -64,10 +66,10 @@ class Keyframes(eqx.Module):
                 f"Keyframes: `values` must have shape (k, ...) with k = {times.shape[0]} "
                 f"(one value per time), got {values.shape}."
             )
-        if interpolation not in ("cubic", "linear", "step"):
+        if interpolation not in ("cubic", "monotone", "linear", "step"):
             raise ValueError(
-                "Keyframes: `interpolation` must be 'cubic', 'linear' or 'step', got "
-                f"{interpolation!r}."
+                "Keyframes: `interpolation` must be 'cubic', 'monotone', 'linear' or 'step', "
+                f"got {interpolation!r}."
             )
         if is_concrete(times):
             tn = np.asarray(times)
@@ -101,11 +103,23 @@ class Keyframes(eqx.Module):
         if self.interpolation == "linear":
             return v0 + s * (v1 - v0)
 
-        # Catmull-Rom tangents (per unit time), zero at the first and last keys.
+        # Tangents (per unit time), zero at the first and last keys: Catmull-Rom, or
+        # Fritsch-Carlson's weighted harmonic mean of the neighbouring secants (zero where
+        # they differ in sign), which keeps each piece within its keys.
         def slope(j):
             jm, jp = jnp.maximum(j - 1, 0), jnp.minimum(j + 1, k - 1)
             inner = (j > 0) & (j < k - 1)
-            m = (values[jp] - values[jm]) / (times[jp] - times[jm])
+            if self.interpolation == "cubic":
+                m = (values[jp] - values[jm]) / (times[jp] - times[jm])
+            else:
+                h0, h1 = times[j] - times[jm], times[jp] - times[j]
+                h0, h1 = jnp.where(inner, h0, 1.0), jnp.where(inner, h1, 1.0)
+                d0 = (values[j] - values[jm]) / h0
+                d1 = (values[jp] - values[j]) / h1
+                w0, w1 = 2 * h1 + h0, h1 + 2 * h0
+                same = d0 * d1 > 0
+                safe0, safe1 = jnp.where(same, d0, 1.0), jnp.where(same, d1, 1.0)
+                m = jnp.where(same, (w0 + w1) / (w0 / safe0 + w1 / safe1), 0.0)
             return jnp.where(inner, m, jnp.zeros_like(m))
 
         m0, m1 = slope(i) * h, slope(i + 1) * h

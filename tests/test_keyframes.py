@@ -143,3 +143,22 @@ def test_as_source_strength_and_superposition_weight(x64):
 def test_bad_input_names_the_argument(args, match):
     with pytest.raises(ValueError, match=match):
         flowjax.Keyframes(*args)
+
+
+def test_monotone_keys_never_overshoot():
+    # A weight keyed 0 -> 1 -> 0 with a plateau: Catmull-Rom overshoots (its tangents at
+    # the plateau's ends are nonzero); Fritsch-Carlson stays within every pair of keys.
+    times, values = [0.0, 1.0, 2.0, 3.0, 4.0], [0.0, 0.0, 1.0, 1.0, 0.0]
+    ts = np.linspace(0.0, 4.0, 801)
+    cubic = np.asarray(jax.vmap(flowjax.Keyframes(times, values))(ts))
+    mono = np.asarray(jax.vmap(flowjax.Keyframes(times, values, "monotone"))(ts))
+    assert cubic.min() < -0.01 or cubic.max() > 1.01
+    assert mono.min() >= 0.0 and mono.max() <= 1.0
+    np.testing.assert_allclose(mono[::200], values, atol=1e-6)
+    # Monotone between monotone keys, and C^1: the slope is continuous at the keys.
+    rising = mono[(ts >= 1.0) & (ts <= 2.0)]
+    assert np.all(np.diff(rising) >= -1e-7)
+    slope = np.gradient(mono, ts)
+    for key in (1.0, 2.0, 3.0):
+        i = int(round(key * 200))
+        assert abs(slope[i - 2] - slope[i + 2]) < 0.15  # a kink (linear keys) gives ~1
