@@ -262,8 +262,12 @@ def test_parameter_of_wrong_shape(make, argument):
     ids=["weight", "source-strength", "vortex-strength"],
 )
 def test_time_varying_parameter_of_wrong_shape(make, argument):
-    with pytest.raises(ValueError, match=argument.replace("[", r"\[").replace("]", r"\]")):
+    # Only known when the function is called: a trace-time error naming the parameter.
+    message = f"time-varying `{argument}` must return shape".replace("[", r"\[").replace("]", r"\]")
+    with pytest.raises(ValueError, match=message):
         make()(jnp.array(X), 0.0)
+    with pytest.raises(ValueError, match=message):
+        _call(make(), jnp.array(X), jnp.asarray(0.0))
 
 
 # ---------------------------------------------------------------------------------------
@@ -307,6 +311,28 @@ BAD_VALUES = [
         lambda: flowjax.translate(flowjax.Source(_P, nan), [1.0, 0.0, 0.0]),
         "Source: `strength` holds NaN or inf",
     ),
+    (
+        lambda: flowjax.GeneralizedUniform([nan, 0.0, 0.0]),
+        "GeneralizedUniform: `velocity` holds NaN or inf",
+    ),
+    (
+        lambda: flowjax.RigidMotion(flowjax.Source(_P, 1.0), translation=[nan, 0.0, 0.0]),
+        "RigidMotion: `translation` holds NaN or inf",
+    ),
+    (lambda: flowjax.RigidMotion(_U, axis=[nan, 0.0, 0.0], angle=1.0), "RigidMotion: `axis` holds"),
+    (lambda: flowjax.RigidMotion(_U, axis=[0.0, 0.0, 0.0], angle=1.0), "`axis` must be nonzero"),
+    (lambda: flowjax.RigidMotion(_U, angle=nan), "RigidMotion: `angle` holds NaN or inf"),
+    # (The moved field must depend on the point: checks on values that cannot change the
+    # result, a uniform flow's translation say, are free to be compiled away.)
+    (
+        lambda: flowjax.RigidMotion(flowjax.Source(_P, 1.0), center=[0.0, nan, 0.0]),
+        "RigidMotion: `center` holds NaN",
+    ),
+    (lambda: flowjax.Superposition([_U], [nan]), r"Superposition: `weights\[0\]` is NaN"),
+    (
+        lambda: flowjax.Superposition([_U, _U], [1.0, lambda t: jnp.nan]),
+        r"Superposition: `weights\[1\]` is NaN",
+    ),
 ]
 
 
@@ -318,29 +344,3 @@ def test_bad_parameter_values_raise_inside_jit(make, message):
 def test_bad_values_raise_from_sample():
     with pytest.raises(eqx.EquinoxRuntimeError, match="Source: `strength` holds NaN or inf"):
         jax.block_until_ready(flowjax.sample(flowjax.Source(_P, nan), POINTS))
-
-
-@pytest.mark.parametrize(
-    "make",
-    [
-        lambda: flowjax.GeneralizedUniform([nan, 0.0, 0.0]),
-        lambda: flowjax.RigidMotion(flowjax.Source(_P, 1.0), translation=[nan, 0.0, 0.0]),
-        lambda: flowjax.RigidMotion(_U, axis=[nan, 0.0, 0.0], angle=1.0),
-        lambda: flowjax.RigidMotion(_U, axis=[0.0, 0.0, 0.0], angle=1.0),
-        lambda: flowjax.RigidMotion(_U, angle=nan),
-        lambda: flowjax.Superposition([_U], [nan]),
-        lambda: flowjax.Superposition([_U], [lambda t: jnp.nan]),
-    ],
-    ids=[
-        "generalized-velocity",
-        "rigid-translation",
-        "rigid-axis",
-        "rigid-zero-axis",
-        "rigid-angle",
-        "weight",
-        "weight-callable",
-    ],
-)
-def test_unchecked_parameter_values_raise_inside_jit(make):
-    with pytest.raises(eqx.EquinoxRuntimeError):
-        jax.block_until_ready(_call(make(), jnp.array(X), jnp.asarray(0.0)))

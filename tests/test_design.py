@@ -98,7 +98,9 @@ def test_bound_transform_round_trips():
     y = np.array([0.2, 3.0, -4.0, 7.0])
     lo = np.array([0.0, 1.0, -np.inf, -np.inf])
     hi = np.array([1.0, np.inf, -1.0, np.inf])
-    np.testing.assert_allclose(np.asarray(_to_bounded(_from_bounded(y, lo, hi), lo, hi)), y, rtol=1e-5)
+    np.testing.assert_allclose(
+        np.asarray(_to_bounded(_from_bounded(y, lo, hi), lo, hi)), y, rtol=1e-5
+    )
 
 
 def test_unreachable_target_is_reported_honestly():
@@ -128,7 +130,9 @@ def test_nan_stops_the_fit_with_last_good_parameters():
 
 def test_interrupt_and_resume_reach_the_same_result(tmp_path):
     field = flowjax.SplineFlow(
-        flowjax.BSpline(jnp.array([[0, 0, 0], [1, 0, 0], [2, 0.5, 0], [3, 0.5, 0.0]]), clamped=True),
+        flowjax.BSpline(
+            jnp.array([[0, 0, 0], [1, 0, 0], [2, 0.5, 0], [3, 0.5, 0.0]]), clamped=True
+        ),
         strength=1.0,
         radius=0.5,
     )
@@ -147,7 +151,9 @@ def test_interrupt_and_resume_reach_the_same_result(tmp_path):
     assert part.result == "cancelled" and part.iterations == 2 and ck.exists()
     resumed = flowjax.fit(field, [target], checkpoint=ck, resume=True, **kw)
     assert resumed.iterations == full.iterations
-    np.testing.assert_array_equal(np.asarray(resumed.field.strength), np.asarray(full.field.strength))
+    np.testing.assert_array_equal(
+        np.asarray(resumed.field.strength), np.asarray(full.field.strength)
+    )
     np.testing.assert_array_equal(resumed.loss_history, full.loss_history)
 
 

@@ -135,8 +135,8 @@ def test_gates_is_zero_all_along_its_axis(precision, request):
         request.getfixturevalue("x64")
     p, d = np.array([0.1, 0.2, 0.3]), _unit([1.0, 2.0, 3.0])
     field = flowjax.DirectedFlow(p.tolist(), d.tolist(), 1.0, 1.0, 1.0, profile="gates")
-    on_axis = p + np.array([-1.1, 0.5, 1.7])[:, None] * d
-    assert np.max(np.abs(values(field, on_axis))) <= 1e-3
+    on_axis = p + np.array([-1.1, 0.5, 1.7])[:, None] * d  # up to round-off in `x - p`
+    np.testing.assert_array_equal(values(field, on_axis), 0.0)
 
 
 # ---------------------------------------------------------------------------------------

@@ -350,8 +350,14 @@ def test_singular_vortex_is_zero_all_along_its_line(precision, request):
         request.getfixturevalue("x64")
     p, axis = np.array([0.1, 0.2, 0.3]), np.array([1.0, 2.0, 3.0])
     field = flowjax.LineVortex(p.tolist(), axis.tolist(), 2.0)
-    on_line = p + np.array([-1.3, 0.5, 1.7, 2.9])[:, None] * _unit(axis)
-    assert np.max(np.abs(values(field, on_line))) <= 1e-3
+    s = np.array([-1.3, 0.5, 1.7, 2.9])[:, None]
+    on_line = p + s * _unit(axis)  # on the line up to round-off in `x - p`
+    np.testing.assert_array_equal(values(field, on_line), 0.0)
+    # Just off the line (far above round-off) the vortex is its usual k / rho.
+    e1, e2, _ = _perpendicular_basis(axis)
+    rho = 1e-4 * np.abs(s)
+    near = values(field, on_line + rho * e1)
+    np.testing.assert_allclose(near, (2.0 / rho) * e2, rtol=1e-2)
 
 
 # ---------------------------------------------------------------------------------------

@@ -514,10 +514,19 @@ def fit(
     dyn, static = eqx.partition(field, spec)
     lower, upper = _bound_trees(dyn, bounds)
     reparameterize = bool(bounds) and solver not in BOUNDED_NATIVELY
+
     def make_problem(checkpoint: bool) -> _Problem:
         return _Problem(
-            static, targets, tuple(regularizers), lower, upper, t0, dt, int(n_steps),
-            reparameterize, checkpoint,
+            static,
+            targets,
+            tuple(regularizers),
+            lower,
+            upper,
+            t0,
+            dt,
+            int(n_steps),
+            reparameterize,
+            checkpoint,
         )
 
     problem = make_problem(checkpoint=False)

@@ -50,8 +50,13 @@ def save_checkpoint(path: str | Path, *, solver: str, step: int, params, state, 
     arrays = {f"params_{i}": a for i, a in enumerate(params)}
     arrays.update({f"state_{i}": a for i, a in enumerate(state)})
     arrays["history"] = np.asarray(history, dtype=float)
-    meta = {"version": _VERSION, "solver": solver, "step": int(step),
-            "n_params": len(params), "n_state": len(state)}
+    meta = {
+        "version": _VERSION,
+        "solver": solver,
+        "step": int(step),
+        "n_params": len(params),
+        "n_state": len(state),
+    }
     arrays["meta"] = np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)
     buf = io.BytesIO()
     np.savez(buf, **arrays)
