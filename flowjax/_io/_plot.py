@@ -14,8 +14,6 @@ import numpy as np
 
 from ._checkpoint import atomic_write_bytes
 
-_AXES = {"xy": (0, 1), "xz": (0, 2), "yz": (1, 2)}
-
 
 def _figure(view: str, dpi: int, size=(7.0, 5.5)):
     from matplotlib.backends.backend_agg import FigureCanvasAgg
@@ -32,23 +30,15 @@ def _figure(view: str, dpi: int, size=(7.0, 5.5)):
 
 
 def _xyz(points: np.ndarray, view: str):
-    points = np.asarray(points)
-    if view == "3d":
-        return points[..., 0], points[..., 1], points[..., 2]
-    i, j = _AXES[view]
-    return points[..., i], points[..., j]
+    from .._viz._plot import project
+
+    return project(points, view)
 
 
 def _label_axes(ax, view: str) -> None:
-    names = "xyz"
-    if view == "3d":
-        ax.set_xlabel("x")
-        ax.set_ylabel("y")
-        ax.set_zlabel("z (up)")
-    else:
-        i, j = _AXES[view]
-        ax.set_xlabel(names[i])
-        ax.set_ylabel(names[j] + (" (up)" if j == 2 else ""))
+    from .._viz._plot import label_axes
+
+    label_axes(ax, view, up=2)  # scenes are z-up
 
 
 def _box_edges(lower: np.ndarray, upper: np.ndarray) -> list[np.ndarray]:
@@ -120,7 +110,9 @@ def _set_limits(ax, lo, hi, view):
         ax.set_zlim(lo[2], hi[2])
         ax.set_box_aspect((1, 1, 1))
     else:
-        i, j = _AXES[view]
+        from .._viz._plot import _VIEWS
+
+        i, j = _VIEWS[view]
         ax.set_xlim(lo[i], hi[i])
         ax.set_ylim(lo[j], hi[j])
 

@@ -289,6 +289,28 @@ def _polylines(value, name: str) -> list[np.ndarray]:
     return out
 
 
+def project(points: np.ndarray, view: str) -> tuple[np.ndarray, ...]:
+    """The coordinates of `points` (`(..., 3)`) drawn in `view` ("xy", "xz", "yz", "3d")."""
+    points = np.asarray(points)
+    if view == "3d":
+        return points[..., 0], points[..., 1], points[..., 2]
+    i, j = _VIEWS[view]
+    return points[..., i], points[..., j]
+
+
+def label_axes(ax, view: str, up: int | None = None) -> None:
+    """Name the axes of a `view`; `up` (an axis index) is marked "(up)"."""
+    names = [n + (" (up)" if k == up else "") for k, n in enumerate("xyz")]
+    if view == "3d":
+        ax.set_xlabel(names[0])
+        ax.set_ylabel(names[1])
+        ax.set_zlabel(names[2])
+    else:
+        i, j = _VIEWS[view]
+        ax.set_xlabel(names[i])
+        ax.set_ylabel(names[j])
+
+
 def plot_trajectories(
     trajectories: Any,
     targets: Any = None,
@@ -331,10 +353,7 @@ def plot_trajectories(
     fig, ax = _axes(ax, projection="3d" if view == "3d" else None)
 
     def coords(points):
-        if view == "3d":
-            return points[..., 0], points[..., 1], points[..., 2]
-        i, j = _VIEWS[view]
-        return points[..., i], points[..., j]
+        return project(points, view)
 
     for k in range(traj.shape[1]):
         ax.plot(
@@ -347,15 +366,8 @@ def plot_trajectories(
     ax.plot(*coords(traj[0]), "o", color="tab:blue", ms=2.5)
     for k, path in enumerate(paths):
         ax.plot(*coords(path), "--", color="tab:red", lw=1.6, label=labels[1] if k == 0 else None)
-    names = "xyz"
-    if view == "3d":
-        ax.set_xlabel("x")
-        ax.set_ylabel("y")
-        ax.set_zlabel("z")
-    else:
-        i, j = _VIEWS[view]
-        ax.set_xlabel(names[i])
-        ax.set_ylabel(names[j])
+    label_axes(ax, view)
+    if view != "3d":
         ax.set_aspect("equal", adjustable="datalim")
     ax.legend(loc="best", fontsize=8)
     if title is not None:
