@@ -39,12 +39,8 @@ N_STREAKS = 11
 
 
 def mean_flow() -> flowjax.AbstractField:
-    if hasattr(flowjax, "flow_around_sphere"):
-        return flowjax.flow_around_sphere([0.0, 0.0, 0.0], A, [U, 0.0, 0.0])
-    # The same flow written out: Uniform + Dipole with moment -U a^3 / 2.
-    return flowjax.Uniform([U, 0.0, 0.0]) + flowjax.Dipole(
-        [0.0, 0.0, 0.0], [-U * A**3 / 2, 0.0, 0.0]
-    )
+    # Uniform + Dipole with moment -U a^3 / 2: the exact potential flow past the rock.
+    return flowjax.flow_around_sphere([0.0, 0.0, 0.0], A, [U, 0.0, 0.0])
 
 
 def build_scene(seed: int, duration: float):
