@@ -6,6 +6,7 @@ to polylines are checked against brute force in NumPy.
 """
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -114,18 +115,27 @@ def test_unreachable_target_is_reported_honestly():
     assert not sol.success
 
 
-def test_nan_stops_the_fit_with_last_good_parameters():
-    # A strength bounded only by the loss: the Dipole at the seed makes velocities blow up to
-    # NaN/inf when the optimiser pushes the dipole onto the particle path.
-    field = flowjax.Uniform([0.0, 0.0, 0.0])
-    calls = []
+class _BlowsUp(flowjax.AbstractField):
+    """A uniform flow that returns NaN once its x-velocity passes 0.3 (a broken field)."""
 
-    def poison(step, loss):
-        calls.append(step)
+    velocity: jax.Array
 
-    sol = flowjax.fit(field, [_timed_target()], dt=DT, max_steps=3, callback=poison)
-    assert np.all(np.isfinite(np.asarray(sol.field.velocity)))
-    assert calls == list(range(1, len(calls) + 1))
+    def __call__(self, x, t=0.0):
+        bad = self.velocity[0] > 0.3
+        return jnp.where(bad, jnp.nan, 1.0) * self.velocity + 0.0 * x
+
+
+def test_nan_stops_the_fit_with_last_good_parameters(tmp_path):
+    # The optimum (0.6 along x) lies past the point where the field breaks, so a step
+    # produces NaN trajectories: the fit must stop, say so, and keep the last good values.
+    ck = tmp_path / "ck.npz"
+    field = _BlowsUp(jnp.zeros(3))
+    sol = flowjax.fit(field, [_timed_target()], dt=DT, max_steps=20, checkpoint=ck)
+    assert sol.result == "nan" and not sol.success
+    v = np.asarray(sol.field.velocity)
+    assert np.all(np.isfinite(v)) and v[0] <= 0.3
+    assert np.all(np.isfinite(sol.loss_history))
+    assert ck.exists()
 
 
 def test_interrupt_and_resume_reach_the_same_result(tmp_path):
@@ -233,11 +243,23 @@ def test_bad_input_errors():
         flowjax.fit(field, [target], dt=DT, params=lambda f: ())
 
 
-def test_no_retrace_across_fits_of_same_structure():
-    # The solver step is compiled once per fit; changing values between steps never
-    # retraces (each step reuses it), which the loss history length confirms cheaply.
-    field = flowjax.Uniform([0.0, 0.0, 0.0])
-    sol = flowjax.fit(field, [_timed_target()], dt=DT, max_steps=5)
-    assert len(sol.loss_history) == sol.iterations + 1
-    assert isinstance(sol.field, flowjax.Uniform)
-    assert eqx.tree_equal(jnp.asarray(1.0), jnp.asarray(1.0))
+class _CountsTraces(flowjax.AbstractField):
+    velocity: jax.Array
+    counter: list = eqx.field(static=True)
+
+    def __call__(self, x, t=0.0):
+        self.counter.append(1)  # runs only while JAX traces, never per compiled call
+        return self.velocity + 0.0 * x
+
+
+def test_steps_never_retrace():
+    # The solver step is compiled once per fit: ten steps trace the field exactly as
+    # often as two, so changing the parameter values between steps never retraces.
+    counts = []
+    for max_steps in (2, 10):
+        counter = []
+        field = _CountsTraces(jnp.zeros(3), counter)
+        target = _timed_target()
+        flowjax.fit(field, [target], dt=DT, max_steps=max_steps, stop_when_reached=False)
+        counts.append(len(counter))
+    assert counts[0] == counts[1] > 0
