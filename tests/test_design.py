@@ -263,3 +263,15 @@ def test_steps_never_retrace():
         flowjax.fit(field, [target], dt=DT, max_steps=max_steps, stop_when_reached=False)
         counts.append(len(counter))
     assert counts[0] == counts[1] > 0
+
+
+def test_path_target_accepts_a_spline():
+    # A clamped spline through collinear control points is the segment between its ends.
+    spline = flowjax.BSpline(
+        jnp.array([[0, 0, 0], [1, 0, 0], [2, 0, 0], [3, 0, 0.0]]), clamped=True
+    )
+    target = flowjax.PathTarget(spline, np.zeros((1, 3)), path_samples=16)
+    path = np.asarray(target.path)
+    assert path.shape == (16, 3)
+    np.testing.assert_allclose(path[[0, -1]], [[0, 0, 0], [3, 0, 0]], atol=1e-6)
+    assert target.size == pytest.approx(3.0, abs=1e-6)

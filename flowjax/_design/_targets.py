@@ -15,6 +15,7 @@ from jaxtyping import Array, ArrayLike, Float
 
 from .._field._base import AbstractField, sample
 from .._misc import is_concrete
+from .._spline._bspline import BSpline
 from ._regions import AbstractRegion, as_region
 
 _EPS = 1e-12
@@ -108,8 +109,9 @@ class PathTarget(AbstractTarget):
 
     **Arguments:**
 
-    - `path`: shape `(k, 3)`, `k >= 2`: a polyline (sample a spline with
-      `BSpline.evaluate` to use one).
+    - `path`: shape `(k, 3)`, `k >= 2`: a polyline; or a [`flowjax.BSpline`][], sampled
+      at `path_samples` evenly spaced parameter values (with `times`, give one time per
+      sample).
     - `seeds`: shape `(n, 3)`: where this target's particles start.
     - `times`: optional, shape `(k,)`, increasing.
     - `window`: for time-free targets, `(t_start, t_end)` of the part of the
@@ -142,9 +144,13 @@ class PathTarget(AbstractTarget):
         weight: float = 1.0,
         coverage: float = 1.0,
         coverage_samples: int = 32,
+        path_samples: int = 64,
         size: float | None = None,
         name: str = "path",
     ):
+        if isinstance(path, BSpline):
+            lo, hi = path.domain
+            path = path.evaluate(jnp.linspace(lo, hi, path_samples))
         path = np.asarray(path, dtype=float)
         if path.ndim != 2 or path.shape[1] != 3 or path.shape[0] < 2:
             raise ValueError(
