@@ -1,0 +1,334 @@
+"""What `flowjax render` writes for a scene's `[output]`: the I/O side of rendering.
+
+It advects the scene's particles (targets' seeds and emitters) and meshes once, then
+hands the frames to the writers (PNG plots, EXR, USD, OBJ/PLY, the particle cache).
+The numerics are the library's (advection, [`flowjax.splat_particles`][], ...).
+"""
+
+import dataclasses
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+OUTPUT_KINDS = (
+    "trajectories",
+    "frames",
+    "animation",
+    "exr",
+    "velocity_exr",
+    "motion_vectors",
+    "usd",
+    "obj",
+    "ply",
+    "cache",
+)
+MOTION_CHANNELS = ("forward.u", "forward.v", "backward.u", "backward.v")
+
+
+@dataclasses.dataclass
+class SceneFrames:
+    """Every particle and mesh of a scene, frame by frame (NumPy arrays)."""
+
+    times: np.ndarray  # (T,)
+    positions: np.ndarray  # (T, N, 3)
+    velocities: np.ndarray  # (T, N, 3)
+    ids: np.ndarray  # (T, N) int64
+    alive: np.ndarray  # (T, N) bool
+    ages: np.ndarray  # (T, N)
+    n_traced: int  # the first columns are the targets' seeds
+    meshes: dict  # name -> Mesh with vertices (T, V, 3)
+    dropped: int = 0
+
+
+def simulate_scene(scene, frames: int, dt: float) -> SceneFrames:
+    """Advect a scene's seeds, emitters and `[[output.meshes]]` for `frames` frames."""
+    import jax.numpy as jnp
+    import jax.random as jr
+
+    from .._advect import advect_particles, simulate_particles
+    from .._advect._mesh import Mesh, advect_mesh
+    from .._advect._mesh_io import load_mesh
+    from .._field._base import sample
+
+    o = scene.output
+    seeds = scene.seeds
+    times = scene.t0 + dt * np.arange(frames + 1)
+    parts_pos, parts_alive, parts_ids, parts_age = [], [], [], []
+    if seeds.shape[0]:
+        tr = advect_particles(scene.field, seeds, scene.t0, dt, frames)
+        parts_pos.append(np.asarray(tr.positions))
+        parts_alive.append(np.asarray(tr.alive))
+        parts_ids.append(np.broadcast_to(np.arange(seeds.shape[0]), tr.alive.shape))
+        parts_age.append(np.broadcast_to((times - scene.t0)[:, None], tr.alive.shape))
+    dropped = 0
+    if scene.emitters:
+        buf = simulate_particles(
+            scene.field,
+            list(scene.emitters),
+            jr.PRNGKey(o.seed),
+            scene.t0,
+            dt,
+            frames,
+            o.capacity,
+        )
+        ids = np.asarray(buf.ids).astype(np.int64)
+        parts_pos.append(np.asarray(buf.positions))
+        parts_alive.append(np.asarray(buf.alive))
+        parts_ids.append(np.where(ids >= 0, ids + seeds.shape[0], -1))
+        parts_age.append(np.asarray(buf.ages))
+        dropped = int(np.asarray(buf.dropped)[-1])
+    positions = np.concatenate(parts_pos, axis=1) if parts_pos else np.zeros((frames + 1, 0, 3))
+    alive = np.concatenate(parts_alive, axis=1) if parts_alive else np.zeros((frames + 1, 0), bool)
+    ids = np.concatenate(parts_ids, axis=1).astype(np.int64) if parts_ids else alive.astype(int)
+    ages = np.concatenate(parts_age, axis=1) if parts_age else alive.astype(float)
+    velocities = np.zeros_like(positions)
+    if positions.shape[1]:
+        for k, t in enumerate(times):
+            velocities[k] = np.asarray(sample(scene.field, jnp.asarray(positions[k]), t))
+        velocities[~alive] = 0.0
+    meshes = {}
+    for m in o.meshes:
+        mesh = load_mesh(m.file)
+        if m.advect:
+            meshes[m.name] = advect_mesh(scene.field, mesh, scene.t0, dt, frames)
+        else:
+            v = np.broadcast_to(np.asarray(mesh.vertices), (frames + 1, *mesh.vertices.shape))
+            meshes[m.name] = Mesh(jnp.asarray(v), mesh.faces)
+    return SceneFrames(
+        times, positions, velocities, ids, alive, ages, int(seeds.shape[0]), meshes, dropped
+    )
+
+
+def auto_camera(frames: SceneFrames, width: int = 640, height: int = 360):
+    """A perspective camera that frames every live particle and mesh vertex of every frame,
+    seen from the front-right and above (z up)."""
+    from .._render._camera import Camera
+
+    pts = [frames.positions[frames.alive]]
+    pts += [np.asarray(m.vertices).reshape(-1, 3) for m in frames.meshes.values()]
+    allp = np.concatenate([p for p in pts if p.size] or [np.zeros((1, 3))])
+    allp = allp[np.all(np.isfinite(allp), axis=1)]
+    lo, hi = allp.min(axis=0), allp.max(axis=0)
+    centre = (lo + hi) / 2
+    radius = max(float(np.linalg.norm(hi - lo)) / 2, 1e-3)
+    fov = 40.0
+    direction = np.array([0.6, -1.0, 0.5]) / np.linalg.norm([0.6, -1.0, 0.5])
+    distance = radius / np.sin(np.deg2rad(fov / 2) * height / max(width, height)) * 1.05
+    return Camera(
+        centre + direction * distance,
+        centre,
+        (0.0, 0.0, 1.0),
+        fov,
+        width,
+        height,
+        near=distance * 1e-3,
+        far=distance + 4 * radius,
+    )
+
+
+def particle_rgb(o, frames: SceneFrames):
+    """The colours of every particle in every frame, shape `(T, N, 3)`, scene-linear."""
+    import jax.numpy as jnp
+
+    from ._color import id_colors, particle_colors
+
+    T, N = frames.alive.shape
+    if N == 0:
+        return np.zeros((T, 0, 3))
+    if isinstance(o.color, tuple):
+        from ._image import srgb_to_linear
+
+        return np.broadcast_to(srgb_to_linear(np.asarray(o.color, float)), (T, N, 3))
+    if o.color == "id":
+        return np.asarray(id_colors(jnp.asarray(frames.ids.reshape(-1)))).reshape(T, N, 3)
+    if o.color == "age":
+        values = frames.ages
+    else:
+        values = np.linalg.norm(frames.velocities, axis=-1)
+    live = values[frames.alive]
+    vmax = float(np.percentile(live, 99)) if live.size else 1.0
+    flat = particle_colors(jnp.asarray(values.reshape(-1)), vmin=0.0, vmax=max(vmax, 1e-12))
+    return np.asarray(flat).reshape(T, N, 3)
+
+
+def _motion(camera, frames: SceneFrames, k: int) -> np.ndarray:
+    from ._color import motion_vectors
+
+    T = frames.positions.shape[0]
+    cur = frames.positions[k]
+
+    def neighbour(j):
+        if not 0 <= j < T:
+            return None, np.zeros(cur.shape[0], bool)
+        same = frames.alive[j] & (frames.ids[j] == frames.ids[k])
+        return frames.positions[j], same
+
+    prev, ok_p = neighbour(k - 1)
+    nxt, ok_n = neighbour(k + 1)
+    mv = np.array(motion_vectors(camera, cur, prev, nxt))
+    mv[:, 0:2] *= ok_n[:, None]
+    mv[:, 2:4] *= ok_p[:, None]
+    return mv
+
+
+def write_scene_outputs(
+    scene,
+    frames: SceneFrames,
+    out: Path,
+    what: set,
+    *,
+    progress: Callable[[int, str], None] | None = None,
+) -> list[Path]:
+    """Write the interchange outputs in `what` (every kind but the matplotlib plots)."""
+    import jax.numpy as jnp
+
+    from .._advect._mesh import Mesh
+    from .._advect._mesh_io import write_mesh_sequence
+    from .._io._cache import write_particle_cache, write_point_cloud_sequence
+    from .._io._exr import write_png, write_render_exr, write_velocity_exr
+    from ._image import RenderedImage, srgb_to_linear
+    from ._raster import rasterize_mesh
+    from ._splat import splat_particles
+
+    o = scene.output
+    files: list[Path] = []
+    T = frames.positions.shape[0]
+    step = (lambda k, label: progress(k, label)) if progress else (lambda k, label: None)
+    fps = 1.0 / float(frames.times[1] - frames.times[0]) if T > 1 else 1.0 / scene.dt
+    camera = None
+    if what & {"exr", "motion_vectors", "usd"}:
+        camera = o.camera.to_camera() if o.camera is not None else auto_camera(frames)
+    if "exr" in what or "motion_vectors" in what:
+        colors = particle_rgb(o, frames)
+        meta = {"flowjax.fps": float(fps)}
+        for k in range(T):
+            bg = None
+            for name, m in frames.meshes.items():
+                color = next(s.color for s in o.meshes if s.name == name)
+                img = rasterize_mesh(
+                    camera,
+                    Mesh(m.vertices[k], m.faces),
+                    srgb_to_linear(np.asarray(color)),
+                    light=np.asarray(camera.position - camera.target) + np.array([0, 0, 1.0]),
+                )
+                bg = img if bg is None else _nearest(bg, img)
+            head = {**meta, "flowjax.frame": k, "flowjax.time": float(frames.times[k])}
+            if "exr" in what:
+                image = splat_particles(
+                    camera,
+                    jnp.asarray(frames.positions[k]),
+                    jnp.asarray(colors[k]),
+                    alive=jnp.asarray(frames.alive[k]),
+                    radius=o.radius,
+                    opacity=o.opacity,
+                    composite=o.composite,
+                    background=bg,
+                )
+                files.append(
+                    write_render_exr(
+                        out / "renders" / f"frame_{k:04d}.exr",
+                        image,
+                        pixel_type=o.pixel_type,
+                        header=head,
+                    )
+                )
+                files.append(write_png(out / "renders" / f"frame_{k:04d}.png", image))
+            if "motion_vectors" in what:
+                mv = _motion(camera, frames, k)
+                mimage = splat_particles(
+                    camera,
+                    jnp.asarray(frames.positions[k]),
+                    alive=jnp.asarray(frames.alive[k]),
+                    radius=o.radius,
+                    opacity=1.0,
+                    composite="depth",
+                    kernel="disc",
+                    attributes=jnp.asarray(mv),
+                    background=None
+                    if bg is None
+                    else RenderedImage(
+                        bg.rgba, bg.depth, jnp.zeros((*bg.depth.shape, 4), bg.rgba.dtype)
+                    ),
+                )
+                files.append(
+                    write_render_exr(
+                        out / "motion" / f"frame_{k:04d}.exr",
+                        mimage,
+                        pixel_type="float",
+                        extra_channels=MOTION_CHANNELS,
+                        header=head,
+                    )
+                )
+            step(k + 1, "exr")
+    if "velocity_exr" in what:
+        v = o.velocity
+        where = v.where()
+        for k in range(0, T, v.every):
+            files += write_velocity_exr(
+                out / "velocity" / f"velocity_{k:04d}.exr",
+                scene.field,
+                where,
+                float(frames.times[k]),
+                pixel_type=v.pixel_type,
+                divergence=v.divergence,
+                layout=v.layout,
+            )
+    if "usd" in what:
+        from .._io._usd import write_usd
+
+        widths = np.full(frames.positions.shape[1], 2 * o.radius)
+        files.append(
+            write_usd(
+                out / o.usd.file,
+                fps=fps,
+                points=frames.positions if frames.positions.shape[1] else None,
+                velocities=frames.velocities,
+                ids=frames.ids,
+                alive=frames.alive,
+                widths=widths,
+                meshes=frames.meshes,
+                camera=camera,
+                start_frame=o.usd.start_frame,
+                up_axis=o.usd.up_axis,
+                meters_per_unit=o.usd.meters_per_unit,
+            )
+        )
+    for fmt in ("obj", "ply"):
+        if fmt not in what:
+            continue
+        for name, m in frames.meshes.items():
+            paths = write_mesh_sequence(m, None, out / "meshes" / name, f"{name}_{{:04d}}.{fmt}")
+            files.append(paths[0].parent / f"{name}_*.{fmt}")
+    if "ply" in what and frames.positions.shape[1]:
+        write_point_cloud_sequence(
+            out / "particles",
+            frames.positions,
+            alive=frames.alive,
+            velocities=frames.velocities,
+            ids=frames.ids,
+        )
+        files.append(out / "particles" / "particles_*.ply")
+    if "cache" in what:
+        files.append(
+            write_particle_cache(
+                out / "particles.npz",
+                frames.positions,
+                frames.times,
+                velocities=frames.velocities,
+                ids=frames.ids,
+                alive=frames.alive,
+                ages=frames.ages,
+            )
+        )
+    return files
+
+
+def _nearest(a, b):
+    # The nearer of two opaque renders at every pixel (a scene with several meshes).
+    import jax.numpy as jnp
+
+    from ._image import RenderedImage
+
+    front = (b.depth < a.depth)[..., None]
+    return RenderedImage(jnp.where(front, b.rgba, a.rgba), jnp.minimum(a.depth, b.depth), None)

@@ -1,0 +1,276 @@
+"""Particles splatted into an image, in JAX (the preview half of Gates 1994, section 5.1)."""
+
+from typing import Literal
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, ArrayLike, Bool, Float
+
+from .._misc import is_concrete
+from ._camera import Camera
+from ._image import RenderedImage
+
+Kernel = Literal["gaussian", "disc"]
+Composite = Literal["weighted", "depth"]
+_MIN_PIXEL_RADIUS = 0.9  # below 1: a point at a pixel centre covers just that pixel
+# A contribution this faint does not count as covering a pixel (for the depth pass).
+_COVER = 1.0 / 256.0
+
+
+def _check_points(owner: str, name: str, value, last: int | None = 3) -> Array:
+    arr = jnp.asarray(value)
+    if not jnp.issubdtype(arr.dtype, jnp.floating):
+        arr = arr.astype(jnp.result_type(float))
+    if arr.ndim != 2 or (last is not None and arr.shape[1] != last):
+        want = f"(N, {last})" if last is not None else "(N, C)"
+        raise ValueError(f"{owner}: `{name}` must have shape {want}, got {arr.shape}.")
+    return arr
+
+
+def _per_particle(owner: str, name: str, value, n: int, dtype) -> Array:
+    arr = jnp.asarray(value, dtype)
+    if arr.ndim == 0:
+        return jnp.broadcast_to(arr, (n,))
+    if arr.shape != (n,):
+        raise ValueError(f"{owner}: `{name}` must be a number or shape ({n},), got {arr.shape}.")
+    return arr
+
+
+def _background(owner: str, background, camera: Camera, n_extra: int):
+    if background is None:
+        return None
+    if not isinstance(background, RenderedImage):
+        raise ValueError(
+            f"{owner}: `background` must be a flowjax.RenderedImage, got "
+            f"{type(background).__name__}."
+        )
+    if background.rgba.shape != (camera.height, camera.width, 4):
+        raise ValueError(
+            f"{owner}: `background` is {background.rgba.shape[1]}x{background.rgba.shape[0]}, "
+            f"the camera {camera.width}x{camera.height}."
+        )
+    return background
+
+
+def splat_particles(
+    camera: Camera,
+    positions: Float[ArrayLike, "N 3"],
+    colors: Float[ArrayLike, "N 3"] | Float[ArrayLike, "3"] = (1.0, 1.0, 1.0),
+    *,
+    alive: Bool[ArrayLike, " N"] | None = None,
+    radius: float | Float[ArrayLike, " N"] = 0.02,
+    opacity: float | Float[ArrayLike, " N"] = 0.8,
+    kernel: Kernel = "gaussian",
+    composite: Composite = "weighted",
+    max_pixel_radius: int = 3,
+    attributes: Float[ArrayLike, "N C"] | None = None,
+    background: RenderedImage | None = None,
+) -> RenderedImage:
+    """Draw particles as camera-facing splats, with depth and alpha.
+
+    Each particle is a disc of `radius` scene units facing the camera, so it shrinks
+    with distance in perspective; its radius in pixels is kept between 0.9 and
+    `max_pixel_radius`. Each particle touches a fixed `S x S` window of pixels (static
+    shapes, one jit-compiled scatter): `S = 2 max_pixel_radius` inside `jit`, and
+    otherwise the smallest size that holds the largest particle (`S = 2` for particles
+    under a pixel in radius), which changes the cost but not the picture.
+    Coverage is sampled at pixel centres: `"disc"` covers a pixel fully inside the
+    radius; `"gaussian"` falls off as `exp(-r^2 / 2 sigma^2)` with
+    `sigma = radius / 2.5`, cut at the radius. A particle's alpha at a pixel is
+    `opacity` times its coverage.
+
+    Compositing (both are independent of the order of the particles):
+
+    - `"weighted"`: weighted blended order-independent transparency (McGuire and
+      Bavoil 2013, eq. 6): colour `sum(c a w) / sum(a w)` with the depth weight
+      `w = (near / depth)^4` (nearer particles dominate the colour), alpha
+      `1 - prod(1 - a)`. Good for clouds of many translucent particles.
+    - `"depth"`: a depth test: each pixel shows the nearest particle that covers it
+      (ties go to the higher index), with its alpha.
+
+    The depth pass holds the depth of the nearest particle covering a pixel, and the
+    camera's `far` where none does. With a `background` (for example a mesh from
+    [`flowjax.rasterize_mesh`][]), particles behind its depth are hidden and the
+    result is composited over it.
+
+    **Arguments:**
+
+    - `camera`: a [`flowjax.Camera`][].
+    - `positions`: shape `(N, 3)`.
+    - `colors`: scene-linear RGB, shape `(N, 3)` or `(3,)` (see
+      [`flowjax.particle_colors`][]).
+    - `alive`: shape `(N,)`; particles where it is false are not drawn (as the
+      `alive` of a [`flowjax.ParticleBuffer`][]).
+    - `radius`, `opacity`: numbers or shape `(N,)`.
+    - `kernel`: `"gaussian"` or `"disc"`.
+    - `composite`: `"weighted"` or `"depth"`.
+    - `max_pixel_radius`: int >= 1 (static): the largest splat radius in pixels.
+    - `attributes`: extra per-particle values, shape `(N, C)`, composited like the
+      colour and returned unpremultiplied in `extra` (0 where nothing is drawn): the
+      motion-vector pass uses this.
+    - `background`: a [`flowjax.RenderedImage`][] of the camera's size, or `None`.
+
+    **Returns:** a [`flowjax.RenderedImage`][].
+
+    ```python
+    camera = flowjax.Camera([0, -5, 1], [0, 0, 1], fov=40, width=640, height=360)
+    image = flowjax.splat_particles(camera, buffer.positions, alive=buffer.alive)
+    flowjax.write_render_exr("frame_0000.exr", image)
+    ```
+    """
+    owner = "splat_particles"
+    if not isinstance(camera, Camera):
+        raise ValueError(
+            f"{owner}: `camera` must be a flowjax.Camera, got {type(camera).__name__}."
+        )
+    x = _check_points(owner, "positions", positions)
+    n = x.shape[0]
+    c = jnp.asarray(colors, x.dtype)
+    if c.shape == (3,):
+        c = jnp.broadcast_to(c, (n, 3))
+    if c.shape != (n, 3):
+        raise ValueError(f"{owner}: `colors` must have shape ({n}, 3) or (3,), got {c.shape}.")
+    live = jnp.ones((n,), bool) if alive is None else jnp.asarray(alive)
+    if live.shape != (n,) or live.dtype != jnp.bool_:
+        raise ValueError(
+            f"{owner}: `alive` must be a bool array of shape ({n},), got {live.shape} {live.dtype}."
+        )
+    r = _per_particle(owner, "radius", radius, n, x.dtype)
+    o = _per_particle(owner, "opacity", opacity, n, x.dtype)
+    if kernel not in ("gaussian", "disc"):
+        raise ValueError(f"{owner}: `kernel` must be 'gaussian' or 'disc', got {kernel!r}.")
+    if composite not in ("weighted", "depth"):
+        raise ValueError(f"{owner}: `composite` must be 'weighted' or 'depth', got {composite!r}.")
+    if (
+        isinstance(max_pixel_radius, bool)
+        or not isinstance(max_pixel_radius, int)
+        or (max_pixel_radius < 1)
+    ):
+        raise ValueError(
+            f"{owner}: `max_pixel_radius` must be an int >= 1, got {max_pixel_radius!r}."
+        )
+    if attributes is None:
+        attrs = jnp.zeros((n, 0), x.dtype)
+    else:
+        attrs = _check_points(owner, "attributes", attributes, last=None)
+        if attrs.shape[0] != n:
+            raise ValueError(f"{owner}: `attributes` must have {n} rows, got {attrs.shape[0]}.")
+    bg = _background(owner, background, camera, attrs.shape[1])
+    size = 2 * max_pixel_radius
+    if is_concrete(x) and is_concrete(r) and is_concrete(camera.position):
+        largest = float(_largest_radius(camera, x, live, r))
+        size = int(min(size, max(2, np.ceil(2 * largest))))
+    return _splat(camera, x, c, live, r, o, attrs, bg, kernel, composite, max_pixel_radius, size)
+
+
+@eqx.filter_jit
+def _visible_radius(camera, x, live, r):
+    _, d = camera.project(x)
+    ok = live & jnp.isfinite(d) & (d >= camera.near) & (d <= camera.far)
+    return ok, r * camera.pixel_scale(jnp.where(ok, d, 1.0))
+
+
+@eqx.filter_jit
+def _largest_radius(camera, x, live, r):
+    ok, rpx = _visible_radius(camera, x, live, r)
+    return jnp.max(jnp.where(ok, rpx, 0.0), initial=0.0)
+
+
+@eqx.filter_jit
+def _splat(camera, x, c, live, r, o, attrs, bg, kernel, composite, R, S):
+    H, W = camera.height, camera.width
+    dtype = x.dtype
+    far = camera.far.astype(dtype)
+    xy, d = camera.project(x)
+    ok = live & jnp.isfinite(d) & (d >= camera.near) & (d <= far) & jnp.all(jnp.isfinite(xy), -1)
+    xy = jnp.where(ok[:, None], xy, 0.0)
+    index = jnp.arange(x.shape[0], dtype=jnp.int32)
+    safe_d = jnp.where(ok, d, 1.0)
+    # A window of S pixels per axis starting at floor(x - (S - 1) / 2) holds every pixel
+    # centre within S / 2 of x: the radius is clipped to that.
+    rpx = jnp.clip(r * camera.pixel_scale(safe_d), _MIN_PIXEL_RADIUS, min(R, S / 2))
+    k = np.arange(S)
+    ox, oy = (a.reshape(-1, 1) for a in np.meshgrid(k, k, indexing="xy"))
+    base = jnp.floor(xy - (S - 1) / 2).astype(jnp.int32)
+    # Contributions are laid out (S^2, N), one row per window offset.
+    px = base[None, :, 0] + ox  # (S^2, N)
+    py = base[None, :, 1] + oy
+    dist2 = (px + 0.5 - xy[None, :, 0]) ** 2 + (py + 0.5 - xy[None, :, 1]) ** 2
+    inside_disc = dist2 <= rpx[None] ** 2
+    if kernel == "disc":
+        w = inside_disc.astype(dtype)
+    else:
+        sigma = rpx[None] / 2.5
+        w = jnp.where(inside_disc, jnp.exp(-0.5 * dist2 / sigma**2), 0.0)
+    on_image = (px >= 0) & (px < W) & (py >= 0) & (py < H)
+    cover = ok[None] & on_image & (w > _COVER)
+    pixel = jnp.where(cover, py * W + px, H * W)  # out of range: dropped by the scatters
+    dd = jnp.broadcast_to(d[None], pixel.shape)
+
+    bg_depth = jnp.full((H * W,), far, dtype) if bg is None else bg.depth.reshape(-1)
+    if bg is not None:
+        # Hidden behind the background (an opaque mesh): not drawn at all.
+        visible = cover & (dd <= bg_depth.at[pixel].get(mode="fill", fill_value=np.inf))
+        pixel = jnp.where(visible, pixel, H * W)
+    else:
+        visible = cover
+    flat_pixel = pixel.reshape(-1)
+    alpha = jnp.clip(o[None] * w, 0.0, 1.0 - 1e-6)
+    C = attrs.shape[1]
+
+    if composite == "weighted":
+        # Scale-free depth weight: twice as far counts 16 times less in the colour.
+        wz = alpha * jnp.maximum((camera.near / dd) ** 4, 1e-30)
+        payload = jnp.concatenate(
+            [
+                c[None] * wz[..., None],
+                attrs[None] * wz[..., None],
+                wz[..., None],
+                jnp.log1p(-alpha)[..., None],
+            ],
+            axis=-1,
+        ).reshape(-1, 3 + C + 2)
+        acc = jnp.zeros((H * W, 3 + C + 2), dtype).at[flat_pixel].add(payload, mode="drop")
+        depth = jnp.full((H * W,), far, dtype).at[flat_pixel].min(dd.reshape(-1), mode="drop")
+        denom = acc[:, 3 + C]
+        has = denom > 0
+        a_p = jnp.where(has, -jnp.expm1(acc[:, 4 + C]), 0.0)
+        safe = jnp.where(has, denom, 1.0)
+        rgb = jnp.where(has[:, None], acc[:, :3] / safe[:, None], 0.0) * a_p[:, None]
+        extra = jnp.where(has[:, None], acc[:, 3 : 3 + C] / safe[:, None], 0.0)
+    else:
+        zbuf = bg_depth.at[flat_pixel].min(dd.reshape(-1), mode="drop")
+        idx = jnp.broadcast_to(index[None], pixel.shape)
+        front = visible & (dd <= zbuf.at[pixel].get(mode="fill", fill_value=-np.inf))
+        cand = jnp.where(front, idx, -1).reshape(-1)
+        winner = jnp.full((H * W,), -1, jnp.int32).at[flat_pixel].max(cand, mode="drop")
+        won = front & (idx == winner.at[pixel].get(mode="fill", fill_value=-2))
+        win_pixel = jnp.where(won, pixel, H * W).reshape(-1)
+        payload = jnp.concatenate(
+            [
+                c[None] * alpha[..., None],
+                jnp.broadcast_to(attrs[None], (*alpha.shape, C)),
+                alpha[..., None],
+            ],
+            axis=-1,
+        ).reshape(-1, 3 + C + 1)
+        acc = jnp.zeros((H * W, 3 + C + 1), dtype).at[win_pixel].add(payload, mode="drop")
+        has = winner >= 0
+        a_p = acc[:, 3 + C]
+        rgb = acc[:, :3]
+        extra = acc[:, 3 : 3 + C]
+        depth = jnp.where(has, zbuf, far)
+
+    rgba = jnp.concatenate([rgb, a_p[:, None]], axis=-1)
+    if bg is not None:
+        under = bg.rgba.reshape(-1, 4)
+        rgba = rgba + (1.0 - a_p[:, None]) * under
+        depth = jnp.minimum(depth, bg_depth)
+        if bg.extra is not None and bg.extra.shape[-1] == C:
+            extra = jnp.where(has[:, None], extra, bg.extra.reshape(-1, C))
+    return RenderedImage(
+        rgba.reshape(H, W, 4),
+        depth.reshape(H, W),
+        extra.reshape(H, W, C) if C else None,
+    )

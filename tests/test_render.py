@@ -1,0 +1,357 @@
+"""The preview renderer against independent references: an OpenGL-style look-at and
+projection matrix for where points land, analytic areas, Lambert's cosine law and the
+algebra of alpha compositing."""
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import flowjax
+
+
+def gl_project(eye, target, up, fov, width, height, points):
+    """Pixel coordinates and eye-space depth through gluLookAt and gluPerspective."""
+    f = np.asarray(target, float) - eye
+    f /= np.linalg.norm(f)
+    s = np.cross(f, up)
+    s /= np.linalg.norm(s)
+    u = np.cross(s, f)
+    view = np.eye(4)
+    view[0, :3], view[1, :3], view[2, :3] = s, u, -f
+    view[:3, 3] = -view[:3, :3] @ eye
+    near, far = 0.1, 100.0
+    g = 1.0 / np.tan(np.deg2rad(fov) / 2)
+    proj = np.zeros((4, 4))
+    proj[0, 0], proj[1, 1] = g * height / width, g
+    proj[2, 2], proj[2, 3] = (far + near) / (near - far), 2 * far * near / (near - far)
+    proj[3, 2] = -1.0
+    ph = np.concatenate([points, np.ones((len(points), 1))], axis=1)
+    eye_space = ph @ view.T
+    clip = eye_space @ proj.T
+    ndc = clip[:, :3] / clip[:, 3:]
+    x = (ndc[:, 0] + 1) / 2 * width
+    y = (1 - ndc[:, 1]) / 2 * height
+    return np.stack([x, y], axis=1), -eye_space[:, 2]
+
+
+def gl_unproject(eye, target, up, fov, width, height, xy, depth):
+    """The world point at pixel coordinates `xy` and eye-space depth `depth`."""
+    f = np.asarray(target, float) - eye
+    f /= np.linalg.norm(f)
+    s = np.cross(f, up)
+    s /= np.linalg.norm(s)
+    u = np.cross(s, f)
+    g = 1.0 / np.tan(np.deg2rad(fov) / 2)
+    ndc_x = xy[0] / width * 2 - 1
+    ndc_y = 1 - xy[1] / height * 2
+    a = ndc_x * depth / (g * height / width)
+    b = ndc_y * depth / g
+    return eye + a * s + b * u + depth * f
+
+
+CAMERAS = [
+    dict(position=[0.0, -5.0, 0.0], target=[0.0, 0.0, 0.0], up=[0.0, 0.0, 1.0], fov=40.0),
+    dict(position=[3.0, -4.0, 2.5], target=[0.2, 0.5, -0.3], up=[0.0, 0.0, 1.0], fov=65.0),
+    dict(position=[-2.0, 1.0, 6.0], target=[0.0, 0.0, 0.0], up=[0.0, 1.0, 0.2], fov=25.0),
+]
+
+
+@pytest.mark.parametrize("spec", CAMERAS)
+def test_project_matches_opengl_matrices(spec, getkey):
+    cam = flowjax.Camera(**spec, width=320, height=200, near=0.1, far=100.0)
+    rng = np.random.default_rng(0)
+    pts = np.asarray(spec["target"]) + rng.normal(size=(50, 3))
+    xy, depth = cam.project(jnp.asarray(pts))
+    want_xy, want_depth = gl_project(
+        np.asarray(spec["position"], float), spec["target"], spec["up"], spec["fov"], 320, 200, pts
+    )
+    np.testing.assert_allclose(np.asarray(xy), want_xy, rtol=1e-4, atol=1e-3)
+    np.testing.assert_allclose(np.asarray(depth), want_depth, rtol=1e-5)
+
+
+@pytest.mark.parametrize("spec", CAMERAS)
+@pytest.mark.parametrize("composite", ["weighted", "depth"])
+def test_point_lands_at_the_analytic_pixel_with_its_depth(spec, composite):
+    w, h = 160, 100
+    cam = flowjax.Camera(**spec, width=w, height=h, near=0.1, far=100.0)
+    eye = np.asarray(spec["position"], float)
+    for row, col, d in [(37, 101, 4.0), (5, 3, 7.5), (80, 150, 2.25)]:
+        p = gl_unproject(
+            eye, spec["target"], spec["up"], spec["fov"], w, h, (col + 0.5, row + 0.5), d
+        )
+        img = flowjax.splat_particles(
+            cam,
+            jnp.asarray([p]),
+            (1.0, 0.5, 0.25),
+            radius=1e-6,
+            opacity=0.5,
+            composite=composite,
+        )
+        alpha = np.asarray(img.alpha)
+        assert np.unravel_index(np.argmax(alpha), alpha.shape) == (row, col)
+        # At the pixel centre the gaussian weight is 1: alpha is the opacity.
+        np.testing.assert_allclose(alpha[row, col], 0.5, rtol=1e-5)
+        np.testing.assert_allclose(
+            np.asarray(img.rgba)[row, col, :3], [0.5, 0.25, 0.125], rtol=1e-5
+        )
+        np.testing.assert_allclose(float(img.depth[row, col]), d, rtol=1e-5)
+        # The coverage is symmetric about the point.
+        ys, xs = np.mgrid[:h, :w]
+        centroid = (np.sum(alpha * (xs + 0.5)), np.sum(alpha * (ys + 0.5))) / alpha.sum()
+        np.testing.assert_allclose(centroid, (col + 0.5, row + 0.5), atol=1e-4)
+        # Empty pixels hold the far distance.
+        assert float(img.depth[0 if row else h - 1, 0 if col > 10 else w - 1]) == 100.0
+
+
+def test_orthographic_projection_is_parallel():
+    cam = flowjax.Camera(
+        [0, -10, 0],
+        [0, 0, 0],
+        [0, 0, 1],
+        width=200,
+        height=100,
+        projection="orthographic",
+        ortho_height=4.0,
+    )
+    # Scale: 100 pixels / 4 units; depth does not change where a point lands.
+    pts = jnp.asarray([[1.0, 0.0, 0.5], [1.0, 3.0, 0.5], [-2.0, -5.0, -1.0]])
+    xy, depth = cam.project(pts)
+    np.testing.assert_allclose(np.asarray(xy), [[125, 37.5], [125, 37.5], [50, 75]], rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(depth), [10, 13, 5], rtol=1e-6)
+
+
+def shoelace(xy):
+    x, y = xy[:, 0], xy[:, 1]
+    return 0.5 * abs(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)))
+
+
+@pytest.mark.parametrize("projection", ["perspective", "orthographic"])
+def test_triangle_coverage_matches_the_analytic_area(projection):
+    cam = flowjax.Camera(
+        [0.3, -6, 0.2],
+        [0, 0, 0],
+        [0, 0, 1],
+        fov=45,
+        width=400,
+        height=300,
+        projection=projection,
+        ortho_height=3.0,
+    )
+    rng = np.random.default_rng(1)
+    for _ in range(4):
+        tri = rng.uniform(-1.2, 1.2, size=(3, 3))
+        mesh = flowjax.Mesh(jnp.asarray(tri, jnp.float32), jnp.asarray([[0, 1, 2]]))
+        img = flowjax.rasterize_mesh(cam, mesh)
+        xy, _ = cam.project(jnp.asarray(tri))
+        area = shoelace(np.asarray(xy, float))
+        perimeter = np.sum(np.linalg.norm(np.asarray(xy) - np.roll(np.asarray(xy), 1, 0), axis=1))
+        count = float(np.sum(np.asarray(img.alpha)))
+        # Pixel-centre sampling errs by a fraction of the boundary length, not the area.
+        assert abs(count - area) <= 0.25 * perimeter + 2, (count, area, perimeter)
+
+
+def test_quad_of_two_triangles_has_no_holes():
+    cam = flowjax.Camera(
+        [0, -5, 0],
+        [0, 0, 0],
+        [0, 0, 1],
+        width=200,
+        height=200,
+        projection="orthographic",
+        ortho_height=4.0,
+    )
+    # The square [-1, 1]^2 in x, z: 100 x 100 pixels exactly, pixel edges on its sides.
+    v = jnp.asarray([[-1, 0, -1], [1, 0, -1], [1, 0, 1], [-1, 0, 1.0]])
+    img = flowjax.rasterize_mesh(cam, flowjax.Mesh(v, jnp.asarray([[0, 1, 2], [0, 2, 3]])))
+    alpha = np.asarray(img.alpha)
+    assert alpha.sum() == 100 * 100
+    assert np.all(alpha[50:150, 50:150] == 1)
+
+
+def test_lambert_shading_is_n_dot_l():
+    cam = flowjax.Camera([0, -5, 0], [0, 0, 0], [0, 0, 1], fov=40, width=64, height=64)
+    tri = np.array([[-1, 0.3, -1], [1, -0.2, -1], [0, 0.1, 1.0]])
+    n = np.cross(tri[1] - tri[0], tri[2] - tri[0])
+    n /= np.linalg.norm(n)
+    if n @ (np.array([0, -5, 0]) - tri.mean(0)) < 0:
+        n = -n  # faces the camera
+    mesh = flowjax.Mesh(jnp.asarray(tri, jnp.float32), jnp.asarray([[0, 1, 2]]))
+    albedo = np.array([0.9, 0.6, 0.3])
+    for light in ([0.3, -1.0, 0.5], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]):
+        l_unit = np.asarray(light) / np.linalg.norm(light)
+        img = flowjax.rasterize_mesh(cam, mesh, albedo, light=light, ambient=0.0)
+        rgb = np.asarray(img.rgba)[32, 32, :3]
+        np.testing.assert_allclose(rgb, albedo * max(n @ l_unit, 0.0), rtol=1e-5, atol=1e-7)
+        img = flowjax.rasterize_mesh(cam, mesh, albedo, light=light, ambient=0.25)
+        rgb = np.asarray(img.rgba)[32, 32, :3]
+        np.testing.assert_allclose(
+            rgb, albedo * (0.25 + 0.75 * max(n @ l_unit, 0.0)), rtol=1e-5, atol=1e-7
+        )
+
+
+def test_z_buffer_keeps_the_nearest_face_in_any_order():
+    cam = flowjax.Camera([0, -5, 0], [0, 0, 0], [0, 0, 1], fov=40, width=80, height=60)
+    near = [[-1, -1, -1], [1, -1, -1], [0, -1, 1]]  # depth 4
+    far_ = [[-1.5, 1, -1.5], [1.5, 1, -1.5], [0, 1, 1.5]]  # depth 6, larger
+    v = jnp.asarray(near + far_, jnp.float32)
+    colors = jnp.asarray([[1.0, 0, 0], [0, 0, 1.0]])
+    a = flowjax.rasterize_mesh(
+        cam, flowjax.Mesh(v, jnp.asarray([[0, 1, 2], [3, 4, 5]])), colors, ambient=1.0
+    )
+    b = flowjax.rasterize_mesh(
+        cam, flowjax.Mesh(v, jnp.asarray([[3, 4, 5], [0, 1, 2]])), colors[::-1], ambient=1.0
+    )
+    np.testing.assert_array_equal(np.asarray(a.rgba), np.asarray(b.rgba))
+    np.testing.assert_allclose(np.asarray(a.rgba)[30, 40], [1, 0, 0, 1])
+    np.testing.assert_allclose(float(a.depth[30, 40]), 4.0, rtol=1e-5)
+    # Perspective-correct depth across the far face: a plane at y = 1 has depth 6.
+    covered = np.asarray(a.rgba)[..., 2] == 1
+    np.testing.assert_allclose(np.asarray(a.depth)[covered], 6.0, rtol=1e-5)
+
+
+def test_tilted_face_depth_is_perspective_correct():
+    cam = flowjax.Camera([0, -5, 0], [0, 0, 0], [0, 0, 1], fov=50, width=120, height=120)
+    tri = np.array([[-2, -1, -2], [2, 3, -2], [0, 1, 2.0]])  # a plane tilted in depth
+    img = flowjax.rasterize_mesh(cam, flowjax.Mesh(jnp.asarray(tri), jnp.asarray([[0, 1, 2]])))
+    rows, cols = np.nonzero(np.asarray(img.alpha))
+    n = np.cross(tri[1] - tri[0], tri[2] - tri[0])
+    for i, j in list(zip(rows, cols))[::97]:
+        # The ray through the pixel centre meets the plane at the analytic depth.
+        p1 = gl_unproject(
+            np.array([0, -5.0, 0]), [0, 0, 0], [0, 0, 1], 50, 120, 120, (j + 0.5, i + 0.5), 1.0
+        )
+        ray = p1 - np.array([0, -5.0, 0])
+        s = n @ (tri[0] - np.array([0, -5.0, 0])) / (n @ ray)
+        np.testing.assert_allclose(float(img.depth[i, j]), s, rtol=1e-4)
+
+
+@pytest.mark.parametrize("composite", ["weighted", "depth"])
+@pytest.mark.parametrize("kernel", ["gaussian", "disc"])
+def test_compositing_is_independent_of_particle_order(composite, kernel):
+    cam = flowjax.Camera([0, -4, 0.5], [0, 0, 0], [0, 0, 1], fov=50, width=96, height=64)
+    rng = np.random.default_rng(2)
+    n = 3000
+    pts = rng.normal(size=(n, 3)) * 0.5
+    col = rng.uniform(size=(n, 3))
+    perm = rng.permutation(n)
+    a = flowjax.splat_particles(
+        cam, jnp.asarray(pts), jnp.asarray(col), radius=0.03, kernel=kernel, composite=composite
+    )
+    b = flowjax.splat_particles(
+        cam,
+        jnp.asarray(pts[perm]),
+        jnp.asarray(col[perm]),
+        radius=0.03,
+        kernel=kernel,
+        composite=composite,
+    )
+    np.testing.assert_allclose(np.asarray(a.rgba), np.asarray(b.rgba), rtol=1e-4, atol=1e-6)
+    np.testing.assert_array_equal(np.asarray(a.depth), np.asarray(b.depth))
+
+
+def test_weighted_alpha_is_one_minus_product_of_transmittances():
+    cam = flowjax.Camera([0, -5, 0], [0, 0, 0], [0, 0, 1], fov=40, width=64, height=64)
+    # Two particles on the ray through pixel (20, 40), at depths 3 and 6.
+    eye = np.array([0, -5.0, 0])
+    p = [gl_unproject(eye, [0, 0, 0], [0, 0, 1], 40, 64, 64, (40.5, 20.5), d) for d in (3, 6)]
+    img = flowjax.splat_particles(
+        cam,
+        jnp.asarray(p),
+        jnp.asarray([[1.0, 0, 0], [0, 1.0, 0]]),
+        radius=1e-6,
+        opacity=jnp.asarray([0.3, 0.6]),
+    )
+    np.testing.assert_allclose(float(img.alpha[20, 40]), 1 - 0.7 * 0.4, rtol=1e-5)
+    np.testing.assert_allclose(float(img.depth[20, 40]), 3.0, rtol=1e-5)
+    # Colour: the average weighted by alpha * (near / depth)^4, times the alpha.
+    w = np.array([0.3 * 3.0**-4, 0.6 * 6.0**-4])
+    np.testing.assert_allclose(
+        np.asarray(img.rgba)[20, 40, :3],
+        (1 - 0.7 * 0.4) * np.array([w[0], w[1], 0]) / w.sum(),
+        rtol=1e-4,
+    )
+    hard = flowjax.splat_particles(
+        cam,
+        jnp.asarray(p),
+        jnp.asarray([[1.0, 0, 0], [0, 1.0, 0]]),
+        radius=1e-6,
+        opacity=jnp.asarray([0.3, 0.6]),
+        composite="depth",
+    )
+    np.testing.assert_allclose(np.asarray(hard.rgba)[20, 40], [0.3, 0, 0, 0.3], rtol=1e-5)
+
+
+def test_particles_behind_a_mesh_are_hidden_and_composited_over_it():
+    cam = flowjax.Camera([0, -5, 0], [0, 0, 0], [0, 0, 1], fov=40, width=64, height=64)
+    quad = jnp.asarray([[-3, 0, -3], [3, 0, -3], [3, 0, 3], [-3, 0, 3.0]])
+    wall = flowjax.rasterize_mesh(
+        cam, flowjax.Mesh(quad, jnp.asarray([[0, 1, 2], [0, 2, 3]])), (0.0, 0.0, 1.0), ambient=1.0
+    )
+    behind = flowjax.splat_particles(
+        cam, jnp.asarray([[0.0, 1.0, 0.0]]), (1.0, 0, 0), radius=0.05, background=wall
+    )
+    np.testing.assert_array_equal(np.asarray(behind.rgba), np.asarray(wall.rgba))
+    p = gl_unproject(np.array([0, -5.0, 0]), [0, 0, 0], [0, 0, 1], 40, 64, 64, (32.5, 32.5), 4)
+    front = flowjax.splat_particles(
+        cam, jnp.asarray([p]), (1.0, 0, 0), radius=1e-6, opacity=0.5, background=wall
+    )
+    # Premultiplied "over": 0.5 red + (1 - 0.5) blue, alpha 1, depth of the particle.
+    np.testing.assert_allclose(np.asarray(front.rgba)[32, 32], [0.5, 0, 0.5, 1], atol=1e-6)
+    np.testing.assert_allclose(float(front.depth[32, 32]), 4.0, rtol=1e-5)
+    assert float(front.depth[2, 2]) == pytest.approx(5.0, rel=1e-4)
+
+
+def test_dead_and_clipped_particles_are_not_drawn():
+    cam = flowjax.Camera(
+        [0, -5, 0], [0, 0, 0], [0, 0, 1], fov=40, width=32, height=32, near=1.0, far=8.0
+    )
+    pts = jnp.asarray([[0.0, 0, 0], [0, -4.5, 0], [0, 4, 0], [0, -10, 0]])
+    img = flowjax.splat_particles(cam, pts, alive=jnp.asarray([False, True, True, True]))
+    assert float(img.alpha.sum()) == 0.0  # dead, nearer than near, beyond far, behind
+
+
+def test_motion_vectors_follow_nukes_convention():
+    cam = flowjax.Camera([0, -5, 0], [0, 0, 0], [0, 0, 1], fov=40, width=100, height=100)
+    f = 50 / np.tan(np.deg2rad(20))
+    cur = jnp.asarray([[0.0, 0.0, 0.0]])
+    nxt = jnp.asarray([[0.1, 0.0, 0.2]])  # right and up
+    prv = jnp.asarray([[-0.1, 0.0, 0.0]])
+    mv = np.asarray(flowjax.motion_vectors(cam, cur, prv, nxt))[0]
+    np.testing.assert_allclose(mv, [f * 0.1 / 5, f * 0.2 / 5, -f * 0.1 / 5, 0.0], rtol=1e-5)
+    np.testing.assert_array_equal(np.asarray(flowjax.motion_vectors(cam, cur)), np.zeros((1, 4)))
+
+
+def test_colours():
+    import matplotlib
+
+    c = np.asarray(flowjax.particle_colors(jnp.asarray([0.0, 1.0, 2.0]), vmin=0.0, vmax=2.0))
+    srgb = np.asarray(matplotlib.colormaps["viridis"]([0.0, 1.0])[:, :3])
+    lin = np.where(srgb <= 0.04045, srgb / 12.92, ((srgb + 0.055) / 1.055) ** 2.4)
+    np.testing.assert_allclose(c[[0, 2]], lin, rtol=1e-5, atol=1e-6)
+    ids = jnp.arange(50)
+    a = np.asarray(flowjax.id_colors(ids))
+    np.testing.assert_array_equal(a[7], np.asarray(flowjax.id_colors(jnp.asarray([7])))[0])
+    assert len(np.unique(np.round(a, 3), axis=0)) == 50
+    # A PNG shows the colormap's own colours: linear -> sRGB undoes the conversion.
+    img = flowjax.RenderedImage(
+        jnp.asarray(np.concatenate([lin[:1], [[1.0]]], 1)[None]), jnp.zeros((1, 1))
+    )
+    np.testing.assert_allclose(img.to_srgb8()[0, 0, :3], np.round(srgb[0] * 255), atol=1)
+
+
+def test_camera_and_renderer_errors_name_the_argument():
+    with pytest.raises(ValueError, match="`up`"):
+        flowjax.Camera([0, 0, 5], [0, 0, 0], up=[0, 0, 1])
+    with pytest.raises(ValueError, match="`fov`"):
+        flowjax.Camera(fov=180)
+    with pytest.raises(ValueError, match="`near`"):
+        flowjax.Camera(near=2.0, far=1.0)
+    with pytest.raises(ValueError, match="`projection`"):
+        flowjax.Camera(projection="fisheye")
+    cam = flowjax.Camera(width=8, height=8)
+    with pytest.raises(ValueError, match="`positions`"):
+        flowjax.splat_particles(cam, jnp.zeros((4, 2)))
+    with pytest.raises(ValueError, match="`composite`"):
+        flowjax.splat_particles(cam, jnp.zeros((4, 3)), composite="additive")
+    with pytest.raises(ValueError, match="`mesh`"):
+        flowjax.rasterize_mesh(cam, jnp.zeros((3, 3)))
