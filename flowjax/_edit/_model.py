@@ -1,0 +1,497 @@
+"""The editor's model: a scene document with undo and redo, rebuilt and checked on every edit.
+
+The document (the nested dicts and lists of a scene file) is the single source of truth:
+every edit changes a copy of it, the copy is read back with the scene reader (so an edit
+is checked exactly as `flowjax check` checks a file), and only a copy that reads back
+cleanly replaces the current one. Undo and redo keep whole documents, which are small.
+"""
+
+import copy
+import dataclasses
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .._scene._kinds import KINDS, Choice, Param
+from .._scene._read import SceneError
+from .._scene._scene import Scene, _load_document, load_scene, save_scene, scene_document
+
+Key = str | int
+DocPath = tuple[Key, ...]
+
+
+class EditError(ValueError):
+    """An edit that the scene format rejects; the scene is left as it was.
+
+    `problems` holds every problem, each as `key.path: what was expected, what was found`.
+    """
+
+    def __init__(self, problems: Sequence[str]):
+        self.problems = list(problems)
+        super().__init__("\n".join(self.problems))
+
+
+def plain(value: Any) -> Any:
+    """A value as plain Python data (what `tomllib` gives): NumPy arrays and scalars
+    become lists and numbers, exactly (float32 values are exact in a Python float)."""
+    if isinstance(value, dict):
+        return {str(k): plain(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [plain(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return plain(value.tolist())
+    if isinstance(value, np.bool_):
+        return bool(value)
+    if isinstance(value, np.integer):
+        return int(value)
+    if isinstance(value, np.floating):
+        return float(value)
+    if hasattr(value, "__array__") and not isinstance(value, str | bytes):
+        return plain(np.asarray(value))
+    return value
+
+
+def _describe_path(path: DocPath) -> str:
+    out = ""
+    for k in path:
+        out += f"[{k}]" if isinstance(k, int) else (f".{k}" if out else str(k))
+    return out
+
+
+def _lookup(doc: Any, path: DocPath) -> Any:
+    node = doc
+    for i, k in enumerate(path):
+        try:
+            node = node[k]
+        except (KeyError, IndexError, TypeError):
+            raise EditError(
+                [f"{_describe_path(path)}: no such entry ({_describe_path(path[: i + 1])})"]
+            ) from None
+    return node
+
+
+@dataclasses.dataclass(frozen=True)
+class Control:
+    """One editable value of a primitive or emitter, as the editor shows it.
+
+    - `path`: where it lives in the scene document.
+    - `label`: the key's name.
+    - `kind`: `"scalar"`, `"vector"` (3 numbers), `"list"` (one number per control
+      point), `"integer"`, `"choice"` or `"keyframes"` (read-only in the editor).
+    - `value`: its current value; `choices`: for `"choice"`.
+    - `positive`, `nonnegative`: the sign the scene format requires.
+    """
+
+    path: DocPath
+    label: str
+    kind: str
+    value: Any
+    choices: tuple[str, ...] = ()
+    positive: bool = False
+    nonnegative: bool = False
+
+
+def _value_kind(value: Any, shape: tuple[int, ...]) -> str:
+    if isinstance(value, dict):
+        return "keyframes"
+    if shape == (3,):
+        return "vector"
+    if isinstance(value, list):
+        return "list"
+    return "scalar"
+
+
+# Defaults for a primitive added from the editor: a small, valid table of each kind,
+# placed at `at`, so the animator sees it at once and then shapes it.
+def new_primitive(kind: str, name: str, at: Sequence[float] = (0.0, 0.0, 0.0)) -> dict:
+    """A new primitive table of `kind` named `name`, centred at `at`.
+
+    Spline flows get four control points along `+x`; point primitives a unit strength
+    and a small core; turbulence one source at `at`.
+    """
+    x, y, z = (float(v) for v in at)
+    p = [x, y, z]
+    tables: dict[str, dict] = {
+        "uniform": {"velocity": [1.0, 0.0, 0.0]},
+        "source": {"position": p, "strength": 1.0, "core_radius": 0.1},
+        "sink": {"position": p, "strength": 1.0, "core_radius": 0.1},
+        "dipole": {"position": p, "moment": [1.0, 0.0, 0.0]},
+        "line_vortex": {
+            "position": p,
+            "axis": [0.0, 0.0, 1.0],
+            "strength": 1.0,
+            "core_radius": 0.1,
+        },
+        "directed_flow": {"position": p, "direction": [1.0, 0.0, 0.0], "a": 0.5, "b": 0.25},
+        "vortex_blob": {"position": p, "axis": [0.0, 0.0, 1.0], "radius": 0.3, "strength": 1.0},
+        "spline_flow": {
+            "strength": 1.0,
+            "radius": 0.3,
+            "order": 4,
+            "spline": {
+                "control_points": [[x + 0.5 * i, y, z] for i in range(4)],
+                "clamped": True,
+            },
+        },
+        "turbulence": {
+            "sources": [
+                {
+                    "region": {"kind": "sphere", "center": p, "radius": 0.3},
+                    "rate": 10.0,
+                    "lifetime": 1.0,
+                    "radius": 0.1,
+                    "strength": 0.5,
+                }
+            ],
+            "capacity": 64,
+        },
+    }
+    if kind not in tables:
+        raise EditError([f"kind: expected one of {', '.join(sorted(tables))}, got {kind!r}"])
+    return {"name": name, "kind": kind, "weight": 1.0, **tables[kind]}
+
+
+NEW_KINDS = (
+    "spline_flow",
+    "source",
+    "sink",
+    "dipole",
+    "line_vortex",
+    "directed_flow",
+    "vortex_blob",
+    "uniform",
+    "turbulence",
+)
+
+
+def new_emitter(kind: str, at: Sequence[float] = (0.0, 0.0, 0.0), rate: float = 300.0) -> dict:
+    """A new emitter table (`"point"`, `"disc"` or `"sphere"`) at `at`."""
+    p = [float(v) for v in at]
+    tables = {
+        "point": {"position": p},
+        "disc": {"center": p, "normal": [1.0, 0.0, 0.0], "radius": 0.1},
+        "sphere": {"center": p, "radius": 0.1},
+    }
+    if kind not in tables:
+        raise EditError([f"kind: expected one of {', '.join(tables)}, got {kind!r}"])
+    return {"kind": kind, **tables[kind], "rate": float(rate), "lifetime": 3.0}
+
+
+class SceneModel:
+    """A scene being edited: its document, the [`flowjax.Scene`][] built from it, and
+    the undo and redo stacks.
+
+    **Arguments:**
+
+    - `doc`: a scene document (what `tomllib` reads from a scene file).
+    - `path`: the file it came from (relative file names inside resolve against its
+      folder) and where [`SceneModel.save`][] writes by default.
+
+    Every edit is checked by the scene reader before it is kept: an edit that makes the
+    scene invalid raises [`EditError`][] naming the problem, and changes nothing.
+    """
+
+    def __init__(self, doc: dict, path: str | Path):
+        self.path = Path(path)
+        self._undo: list[tuple[dict, Any]] = []
+        self._redo: list[dict] = []
+        self._doc = plain(doc)
+        self._scene = self._build(self._doc)
+        self.version = 0
+        self.saved_version = 0
+        self._listeners: list[Callable[[SceneModel], None]] = []
+
+    @classmethod
+    def from_file(cls, path: str | Path) -> "SceneModel":
+        """Open a scene file (checked completely first, as by [`flowjax.load_scene`][])."""
+        import tomllib
+
+        path = Path(path)
+        load_scene(path)  # every problem of the file, with its name, before anything else
+        return cls(tomllib.loads(path.read_text(encoding="utf-8")), path)
+
+    # -- reading ----------------------------------------------------------------------------
+
+    @property
+    def scene(self) -> Scene:
+        """The current scene."""
+        return self._scene
+
+    @property
+    def doc(self) -> dict:
+        """A copy of the current document."""
+        return copy.deepcopy(self._doc)
+
+    @property
+    def dirty(self) -> bool:
+        """Whether there are edits since the last save (or since opening)."""
+        return self.version != self.saved_version
+
+    def get(self, path: DocPath) -> Any:
+        """The value at `path` in the document (a copy)."""
+        return copy.deepcopy(_lookup(self._doc, tuple(path)))
+
+    def primitive_index(self, name: str) -> int:
+        """The index of the primitive called `name`."""
+        for i, p in enumerate(self._doc["primitives"]):
+            if p.get("name") == name:
+                return i
+        raise EditError([f"primitives: no primitive named {name!r}"])
+
+    def controls(self, index: int) -> list[Control]:
+        """The editable values of primitive `index`, in the order of its kind's keys."""
+        table = self._doc["primitives"][index]
+        kind = table["kind"]
+        base: DocPath = ("primitives", index)
+        out = [
+            Control(
+                (*base, "weight"),
+                "weight",
+                _value_kind(table.get("weight", 1.0), ()),
+                table.get("weight", 1.0),
+            )
+        ]
+        if kind == "spline_flow":
+            for key, positive in (("strength", False), ("radius", True), ("axial_extent", True)):
+                if key in table or key != "axial_extent":
+                    v = table.get(key, 1.0)
+                    out.append(Control((*base, key), key, _value_kind(v, ()), v, positive=positive))
+            out.append(Control((*base, "order"), "order", "integer", table.get("order", 4)))
+            out.append(
+                Control(
+                    (*base, "profile"),
+                    "profile",
+                    "choice",
+                    table.get("profile", "smooth"),
+                    ("smooth", "gates"),
+                )
+            )
+            return out
+        # Kinds without editable numbers (imported lattices, stored simulations,
+        # turbulence, whose sources are gizmos) show their weight only.
+        decls = _POINT_DECLS.get(kind, ())
+        for d in decls:
+            if d.name not in table and not (isinstance(d, Param) and d.required):
+                continue
+            v = table.get(d.name)
+            if isinstance(d, Choice):
+                out.append(Control((*base, d.name), d.name, "choice", v or d.choices[0], d.choices))
+            else:
+                out.append(
+                    Control(
+                        (*base, d.name),
+                        d.name,
+                        _value_kind(v, d.shape),
+                        v,
+                        positive=d.positive,
+                        nonnegative=d.nonnegative,
+                    )
+                )
+        return out
+
+    # -- editing ----------------------------------------------------------------------------
+
+    def edit(self, change: Callable[[dict], None], *, merge: Any = None) -> Scene:
+        """Apply `change` to a copy of the document and keep it if the scene reads back.
+
+        **Arguments:**
+
+        - `change`: a function that mutates the document it is given.
+        - `merge`: edits with the same non-`None` `merge` token in a row make one undo
+          step (a drag of a control point is one step however many updates it sends).
+
+        **Returns:** the new scene. Raises [`EditError`][] (and changes nothing) if the
+        edited document is not a valid scene.
+        """
+        new = copy.deepcopy(self._doc)
+        change(new)
+        new = plain(new)
+        scene = self._build(new)
+        if not (merge is not None and self._undo and self._undo[-1][1] == merge):
+            self._undo.append((self._doc, merge))
+        self._redo.clear()
+        self._commit(new, scene)
+        return scene
+
+    def set(self, path: DocPath, value: Any, *, merge: Any = None) -> Scene:
+        """Set the value at `path` (an existing key or index, or a new key of a table)."""
+        path = tuple(path)
+        if not path:
+            raise EditError(["set: give a path inside the document"])
+
+        def change(doc):
+            parent = _lookup(doc, path[:-1])
+            last = path[-1]
+            if isinstance(parent, list):
+                if not isinstance(last, int) or not -len(parent) <= last < len(parent):
+                    raise EditError([f"{_describe_path(path)}: no such entry"])
+            elif not isinstance(parent, dict):
+                raise EditError([f"{_describe_path(path[:-1])}: not a table or a list"])
+            parent[last] = plain(value)
+
+        return self.edit(change, merge=merge)
+
+    def add_primitive(self, table: dict) -> int:
+        """Append a primitive table (see [`new_primitive`][]); returns its index."""
+        self.edit(lambda doc: doc["primitives"].append(copy.deepcopy(table)))
+        return len(self._doc["primitives"]) - 1
+
+    def unique_name(self, stem: str) -> str:
+        """A primitive name starting with `stem` that no primitive has yet."""
+        names = {p.get("name") for p in self._doc["primitives"]}
+        i = 1
+        while f"{stem}{i}" in names:
+            i += 1
+        return f"{stem}{i}"
+
+    def delete_primitive(self, index: int) -> None:
+        """Remove primitive `index` (a scene keeps at least one primitive, and any
+        regularizer that names the primitive must go first)."""
+        prims = self._doc["primitives"]
+        if not 0 <= index < len(prims):
+            raise EditError([f"primitives: no primitive {index}"])
+        if len(prims) == 1:
+            raise EditError(["primitives: a scene needs at least one primitive"])
+        self.edit(lambda doc: doc["primitives"].pop(index))
+
+    def add_emitter(self, table: dict) -> int:
+        """Append an emitter table (see [`new_emitter`][]); returns its index."""
+        self.edit(lambda doc: doc.setdefault("emitters", []).append(copy.deepcopy(table)))
+        return len(self._doc["emitters"]) - 1
+
+    def delete_emitter(self, index: int) -> None:
+        """Remove emitter `index`."""
+        ems = self._doc.get("emitters", [])
+        if not 0 <= index < len(ems):
+            raise EditError([f"emitters: no emitter {index}"])
+
+        def change(doc):
+            doc["emitters"].pop(index)
+            if not doc["emitters"]:
+                del doc["emitters"]
+
+        self.edit(change)
+
+    def apply_field(self, field: Any) -> Scene:
+        """Take the parameter values of `field` (for example a fitted one, which must have
+        the structure of the scene's field) as one undoable edit."""
+        fitted = self._scene.with_field(field)
+        doc = plain(scene_document(fitted, self.path.parent))
+
+        def change(d):
+            d.clear()
+            d.update(doc)
+
+        return self.edit(change)
+
+    @property
+    def can_undo(self) -> bool:
+        return bool(self._undo)
+
+    @property
+    def can_redo(self) -> bool:
+        return bool(self._redo)
+
+    def undo(self) -> Scene:
+        """Go back one edit (one whole drag counts as one)."""
+        if not self._undo:
+            raise EditError(["undo: nothing to undo"])
+        doc, _ = self._undo.pop()
+        self._redo.append(self._doc)
+        self._commit(doc, self._build(doc))
+        return self._scene
+
+    def redo(self) -> Scene:
+        """Redo the last undone edit."""
+        if not self._redo:
+            raise EditError(["redo: nothing to redo"])
+        doc = self._redo.pop()
+        self._undo.append((self._doc, None))
+        self._commit(doc, self._build(doc))
+        return self._scene
+
+    def end_merge(self) -> None:
+        """End the current run of merged edits (the next one starts a new undo step)."""
+        if self._undo:
+            doc, _ = self._undo[-1]
+            self._undo[-1] = (doc, None)
+
+    def save(self, path: str | Path | None = None) -> Path:
+        """Write the scene (atomically) with [`flowjax.save_scene`][]; returns the path."""
+        path = self.path if path is None else Path(path)
+        save_scene(self._scene, path)
+        self.saved_version = self.version
+        return path
+
+    def on_change(self, fn: Callable[["SceneModel"], None]) -> None:
+        """Call `fn(model)` after every change (edit, undo, redo)."""
+        self._listeners.append(fn)
+
+    # -- internals --------------------------------------------------------------------------
+
+    def _build(self, doc: dict) -> Scene:
+        try:
+            # The reader copies what it keeps and changes nothing it is given.
+            return _load_document(doc, self.path, str(self.path))
+        except SceneError as e:
+            problems = [p.removeprefix(f"{self.path}:") for p in e.problems]
+            raise EditError(problems) from None
+        except (KeyError, TypeError, AttributeError) as e:
+            raise EditError([f"the edited scene cannot be read: {e}"]) from None
+
+    def _commit(self, doc: dict, scene: Scene) -> None:
+        self._doc = doc
+        self._scene = scene
+        self.version += 1
+        for fn in self._listeners:
+            fn(self)
+
+
+def _decls() -> dict[str, tuple]:
+    out = {}
+    # The registry does not keep its declarations; restate the shapes and signs from the
+    # scene format, checked against the registry's keys below.
+    s, v = (lambda n, **k: Param(n, (), **k)), (lambda n, **k: Param(n, (3,), **k))
+    out["uniform"] = (v("velocity"),)
+    out["source"] = (
+        v("position"),
+        s("strength"),
+        s("core_radius", required=False, nonnegative=True),
+    )
+    out["sink"] = out["source"]
+    out["dipole"] = (v("position"), v("moment"))
+    out["line_vortex"] = (
+        v("position"),
+        v("axis"),
+        s("strength"),
+        s("core_radius", required=False, nonnegative=True),
+        Choice("core", ("rankine", "lamb-oseen")),
+    )
+    out["directed_flow"] = (
+        v("position"),
+        v("direction"),
+        s("a", required=False, positive=True),
+        s("b", required=False, positive=True),
+        s("c", required=False),
+        Choice("profile", ("smooth", "gates")),
+    )
+    out["vortex_blob"] = (v("position"), v("axis"), s("radius", positive=True), s("strength"))
+    out["imported"] = ()
+    out["turbulence"] = ()
+    return out
+
+
+def stale_controls() -> list[str]:
+    """The kinds whose keys in the scene format differ from the editor's controls for
+    them (the editor then shows only their weight); empty when all is in step."""
+    return [
+        kind
+        for kind, decls in _ALL_DECLS.items()
+        if decls and (kind not in KINDS or tuple(d.name for d in decls) != KINDS[kind].keys)
+    ]
+
+
+_ALL_DECLS = _decls()
+_POINT_DECLS = {k: v for k, v in _ALL_DECLS.items() if k not in stale_controls()}

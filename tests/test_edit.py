@@ -1,0 +1,484 @@
+"""The editor without a browser: its model (edits, undo and redo, add and delete, save),
+its preview (against the library's own particle animation and analytic flows), the
+fit worker (cancel keeps the best so far), and the viser server it runs."""
+
+import math
+import os
+import textwrap
+import urllib.request
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import flowjax
+import flowjax._cli as cli
+from flowjax._edit import (
+    EditError,
+    FitWorker,
+    Preview,
+    SceneModel,
+    _preview,
+    new_emitter,
+    new_primitive,
+)
+
+BREEZE = """\
+schema_version = 1
+name = "breeze"
+[time]
+dt = 0.05
+n_steps = 20
+[[primitives]]
+name = "wind"
+kind = "uniform"
+velocity = [1.0, 0.0, 0.0]
+fit = ["velocity"]
+[[primitives]]
+name = "spring"
+kind = "source"
+position = [1.0, 0.0, 0.0]
+strength = 0.5
+core_radius = 0.1
+[[targets]]
+kind = "reach"
+name = "goal"
+region = { kind = "sphere", center = [1.0, 0.5, 0.0], radius = 0.05 }
+seeds = [[0.0, 0.0, 0.0]]
+[[emitters]]
+kind = "disc"
+center = [0.0, 0.0, 0.0]
+normal = [1.0, 0.0, 0.0]
+radius = 0.1
+rate = 200.0
+lifetime = 1.0
+"""
+
+# A wind fitted by Adam with a large step, so the loss overshoots and rises again after a
+# few steps: the last parameters are then not the best ones.
+DRIFT = """\
+schema_version = 1
+name = "drift"
+[time]
+dt = 0.1
+n_steps = 10
+[solver]
+name = "adam"
+max_steps = 40
+learning_rate = 0.3
+tolerance = 0.0001
+[[primitives]]
+name = "wind"
+kind = "uniform"
+velocity = [0.2, 0.0, 0.0]
+fit = ["velocity"]
+[[targets]]
+kind = "reach"
+name = "goal"
+region = { kind = "sphere", center = [1.0, 0.5, 0.0], radius = 0.01 }
+seeds = [[0.0, 0.0, 0.0]]
+"""
+
+
+@pytest.fixture
+def breeze(tmp_path):
+    path = tmp_path / "breeze.toml"
+    path.write_text(BREEZE)
+    return path
+
+
+def _leaves(tree):
+    return [np.asarray(x) for x in jax.tree.leaves(eqx.filter(tree, eqx.is_array))]
+
+
+def _same(a, b):
+    la, lb = _leaves(a), _leaves(b)
+    return len(la) == len(lb) and all(
+        x.shape == y.shape and x.dtype == y.dtype and np.array_equal(x, y) for x, y in zip(la, lb)
+    )
+
+
+# -- the model ---------------------------------------------------------------------------------
+
+
+def test_open_reports_the_files_problems(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text(BREEZE.replace("strength = 0.5", 'strength = "strong"'))
+    with pytest.raises(flowjax.SceneError, match=r"bad\.toml:primitives\[1\]\.strength"):
+        SceneModel.from_file(bad)
+
+
+def test_edits_become_the_scenes_values(breeze):
+    m = SceneModel.from_file(breeze)
+    m.set(("primitives", 1, "strength"), 2.25)
+    m.set(("primitives", 1, "position"), [0.5, 0.25, -0.125])
+    m.set(("primitives", 0, "weight"), 0.75)
+    spring = m.scene.field.fields[1]
+    assert isinstance(spring, flowjax.Source)
+    assert float(spring.strength) == 2.25
+    np.testing.assert_array_equal(np.asarray(spring.position), [0.5, 0.25, -0.125])
+    assert float(m.scene.field.weights[0]) == 0.75
+    # The field is the weighted sum of independently built primitives.
+    x = jnp.array([0.3, -0.2, 0.4])
+    expect = 0.75 * flowjax.Uniform(jnp.array([1.0, 0.0, 0.0]))(x, 0.0) + flowjax.Source(
+        jnp.array([0.5, 0.25, -0.125]), jnp.asarray(2.25), jnp.asarray(0.1)
+    )(x, 0.0)
+    np.testing.assert_allclose(m.scene.field(x, 0.0), expect, rtol=1e-6)
+
+
+def test_a_bad_edit_is_refused_and_changes_nothing(breeze):
+    m = SceneModel.from_file(breeze)
+    before, version = m.doc, m.version
+    with pytest.raises(EditError, match=r"primitives\[1\]\.core_radius"):
+        m.set(("primitives", 1, "core_radius"), -1.0)
+    with pytest.raises(EditError, match="no such entry"):
+        m.set(("primitives", 7, "strength"), 1.0)
+    assert m.doc == before and m.version == version and not m.can_undo
+
+
+def test_undo_redo_and_one_drag_is_one_step(breeze):
+    m = SceneModel.from_file(breeze)
+    p0 = m.get(("primitives", 1, "position"))
+    for z in (0.1, 0.2, 0.3):
+        m.set(("primitives", 1, "position"), [1.0, 0.0, z], merge="drag")
+    m.end_merge()
+    m.set(("primitives", 1, "strength"), 1.5)
+    assert m.get(("primitives", 1, "position")) == [1.0, 0.0, 0.3]
+    m.undo()
+    assert m.get(("primitives", 1, "strength")) == 0.5
+    assert m.get(("primitives", 1, "position")) == [1.0, 0.0, 0.3]
+    m.undo()  # the whole drag at once
+    assert m.get(("primitives", 1, "position")) == p0
+    assert not m.can_undo
+    with pytest.raises(EditError, match="nothing to undo"):
+        m.undo()
+    m.redo()
+    assert m.get(("primitives", 1, "position")) == [1.0, 0.0, 0.3]
+    m.set(("primitives", 1, "strength"), 0.25)  # a new edit forgets what was undone
+    assert not m.can_redo
+
+
+def test_add_and_delete_primitives_and_emitters(breeze):
+    m = SceneModel.from_file(breeze)
+    x = jnp.array([0.4, 0.3, -0.2])
+    v0 = np.asarray(m.scene.field(x, 0.0))
+    name = m.unique_name("vortex")
+    i = m.add_primitive(new_primitive("line_vortex", name, at=(0.5, 0.5, 0.0)))
+    assert m.scene.primitives[i] == name and m.scene.kinds[i] == "line_vortex"
+    vortex = flowjax.LineVortex(
+        jnp.array([0.5, 0.5, 0.0]), jnp.array([0.0, 0.0, 1.0]), jnp.asarray(1.0), jnp.asarray(0.1)
+    )
+    np.testing.assert_allclose(m.scene.field(x, 0.0), v0 + vortex(x, 0.0), rtol=1e-5, atol=1e-7)
+    m.delete_primitive(i)
+    np.testing.assert_array_equal(np.asarray(m.scene.field(x, 0.0)), v0)
+    for kind in ("spline_flow", "source", "dipole", "directed_flow", "vortex_blob", "uniform"):
+        j = m.add_primitive(new_primitive(kind, m.unique_name(kind)))
+        assert m.scene.kinds[j] == kind
+    assert np.all(np.isfinite(np.asarray(eqx.filter_jit(m.scene.field)(x, 0.0))))
+    n = len(m.scene.emitters)
+    m.add_emitter(new_emitter("sphere", at=(0.0, 1.0, 0.0)))
+    assert len(m.scene.emitters) == n + 1
+    assert isinstance(m.scene.emitters[-1], flowjax.SphereEmitter)
+    m.delete_emitter(n)
+    assert len(m.scene.emitters) == n
+
+
+@pytest.mark.slow
+def test_add_turbulence(breeze):
+    # Turbulence is carried by the mean flow: adding it simulates its blobs.
+    m = SceneModel.from_file(breeze)
+    j = m.add_primitive(new_primitive("turbulence", "gusts", at=(0.5, 0.0, 0.0)))
+    assert m.scene.kinds[j] == "turbulence"
+    x = jnp.array([0.5, 0.1, 0.0])
+    assert np.all(np.isfinite(np.asarray(eqx.filter_jit(m.scene.field)(x, 0.5))))
+    m.undo()
+    assert "gusts" not in m.scene.primitives
+
+
+def test_a_scene_keeps_one_primitive(tmp_path):
+    path = tmp_path / "one.toml"
+    path.write_text(DRIFT)
+    m = SceneModel.from_file(path)
+    with pytest.raises(EditError, match="at least one primitive"):
+        m.delete_primitive(0)
+
+
+def test_controls_cover_the_kinds_values():
+    from flowjax._edit._model import stale_controls
+
+    assert stale_controls() == []  # the editor knows every point kind's keys
+    m = SceneModel.from_file(flowjax.example_scene("hose"))
+    labels = {c.label: c for c in m.controls(0)}
+    assert {"weight", "strength", "radius", "order", "profile"} <= set(labels)
+    assert labels["order"].kind == "integer" and labels["order"].value == 4
+    assert labels["strength"].kind == "list" and len(labels["strength"].value) == 14
+    m.set(labels["order"].path, 6)
+    assert m.scene.field.fields[0].order == 6
+
+
+def test_save_is_atomic_and_loads_back_identically(breeze, tmp_path, capsys):
+    m = SceneModel.from_file(breeze)
+    m.set(("primitives", 1, "strength"), 0.1 + 0.2)  # not exact in float32
+    m.set(("emitters", 0, "center"), [0.0, 0.1, 0.0])
+    m.add_primitive(new_primitive("spline_flow", "curl", at=(0.0, -0.5, 0.0)))
+    out = tmp_path / "edited" / "scene.toml"
+    assert m.save(out) == out and not m.dirty
+    assert sorted(os.listdir(out.parent)) == ["scene.toml"]  # no temporary file left
+    back = flowjax.load_scene(out)
+    assert _same(back.field, m.scene.field)
+    assert back.primitives == m.scene.primitives and back.kinds == m.scene.kinds
+    assert _same(back.emitters, m.scene.emitters) and _same(back.targets, m.scene.targets)
+    assert float(back.field.fields[1].strength) == float(np.float32(0.1 + 0.2))
+    # Saving what was loaded writes the same text: nothing drifts.
+    again = tmp_path / "again.toml"
+    flowjax.save_scene(back, again)
+    assert again.read_text() == out.read_text()
+    assert cli.main(["check", str(out)]) == 0
+    assert "OK" in capsys.readouterr().out
+
+
+def test_a_failed_save_leaves_the_old_file(breeze, monkeypatch):
+    m = SceneModel.from_file(breeze)
+    original = breeze.read_bytes()
+    m.set(("primitives", 1, "strength"), 3.0)
+
+    def broken(src, dst):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr("flowjax._io._checkpoint.os.replace", broken)
+    with pytest.raises(ValueError, match="No space left"):
+        m.save()
+    assert breeze.read_bytes() == original
+    assert sorted(os.listdir(breeze.parent)) == ["breeze.toml"]
+    assert m.dirty
+
+
+def test_apply_field_is_one_undoable_edit(breeze):
+    m = SceneModel.from_file(breeze)
+    field = eqx.tree_at(lambda f: f.fields[0].velocity, m.scene.field, jnp.array([0.5, 0.5, 0.0]))
+    m.apply_field(field)
+    assert m.get(("primitives", 0, "velocity")) == [0.5, 0.5, 0.0]
+    assert m.get(("primitives", 1, "strength")) == 0.5
+    m.undo()
+    assert m.get(("primitives", 0, "velocity")) == [1.0, 0.0, 0.0]
+
+
+# -- the preview -------------------------------------------------------------------------------
+
+
+def test_seek_is_the_librarys_particle_animation(breeze):
+    scene = flowjax.load_scene(breeze)
+    p = Preview(scene, capacity=256, n_traces=4, trace_steps=8, arrow_resolution=3)
+    p.seek(7)
+    ref = flowjax.simulate_particles(
+        scene.field, list(scene.emitters), p.key, scene.t0, scene.output.dt, 7, 256
+    )
+    np.testing.assert_array_equal(np.asarray(p.buffer.alive), np.asarray(ref.alive[-1]))
+    np.testing.assert_allclose(
+        np.asarray(p.buffer.positions), np.asarray(ref.positions[-1]), rtol=1e-6, atol=1e-6
+    )
+    assert p.particles().shape[0] == int(np.sum(ref.alive[-1])) > 0
+    p.step()  # playing one more frame is seeking to it
+    q = Preview(scene, capacity=256, n_traces=4, trace_steps=8, arrow_resolution=3)
+    q.seek(8)
+    np.testing.assert_allclose(p.particles(), q.particles(), rtol=1e-6, atol=1e-6)
+
+
+def test_traces_and_arrows_in_a_uniform_flow(tmp_path):
+    path = tmp_path / "u.toml"
+    path.write_text(DRIFT.replace("[0.2, 0.0, 0.0]", "[0.6, 0.8, 0.0]"))
+    scene = flowjax.load_scene(path)
+    p = Preview(scene, capacity=16, n_traces=5, trace_steps=10, arrow_resolution=4)
+    traces, arrows, paths = p.inspect()
+    direction = np.array([0.6, 0.8, 0.0])
+    # Straight streamlines along the wind, each of the trace length (section 5.1.2).
+    chords = traces[:, -1] - traces[:, 0]
+    np.testing.assert_allclose(
+        chords, np.broadcast_to(float(p.trace_length) * direction, chords.shape), atol=1e-4
+    )
+    # The seeds lie on a disc normal to the flow, of the disc's radius.
+    offsets = traces[:, 0] - np.asarray(p.disc_center)
+    np.testing.assert_allclose(offsets @ direction, 0.0, atol=1e-6)
+    assert np.max(np.linalg.norm(offsets, axis=1)) == pytest.approx(float(p.disc_radius), 1e-5)
+    # Arrows along the wind, as long as a grid cell.
+    vec = arrows[:, 1] - arrows[:, 0]
+    cell = float(p.plane_size) / 3
+    np.testing.assert_allclose(
+        vec, np.broadcast_to(cell * direction, vec.shape), rtol=1e-5, atol=1e-6
+    )
+    # The targets' seed moves with the wind: x(t) = x0 + v t.
+    t = scene.t0 + scene.dt * np.arange(scene.n_steps + 1)
+    np.testing.assert_allclose(paths[:, 0], t[:, None] * direction[None], atol=1e-5)
+
+
+def test_value_edits_reuse_the_compiled_preview(breeze):
+    m = SceneModel.from_file(breeze)
+    p = Preview(m.scene, capacity=64, n_traces=4, trace_steps=8, arrow_resolution=3)
+    p.snapshot()
+    p.step()
+    sizes = (_preview._inspect._cached._cache_size(), _preview._advance._cached._cache_size())
+    before = p.inspect()[0]
+    for k, s in enumerate((0.25, 1.0, 2.0)):
+        m.set(("primitives", 1, "strength"), s)
+        m.set(("primitives", 1, "position"), [1.0, 0.1 * k, 0.0], merge="drag")
+        m.set(("emitters", 0, "center"), [0.0, 0.0, 0.05 * k])
+        p.set_scene(m.scene)
+        p.step()
+        after = p.snapshot().traces
+    assert not np.allclose(before, after)
+    assert (
+        _preview._inspect._cached._cache_size(),
+        _preview._advance._cached._cache_size(),
+    ) == sizes
+
+
+# -- fitting -----------------------------------------------------------------------------------
+
+
+def _loss(field, scene):
+    # The loss of `field`, as `flowjax.fit` computes it, from a fit of no steps.
+    return float(
+        flowjax.fit(field, scene.targets, **scene.fit_arguments(max_steps=0)).loss_history[0]
+    )
+
+
+def test_cancel_keeps_the_best_so_far(tmp_path):
+    path = tmp_path / "drift.toml"
+    path.write_text(DRIFT)
+    scene = flowjax.load_scene(path)
+    seen = []
+
+    def progress(p):
+        seen.append(p)
+        if p.step == 6:
+            worker.cancel()
+
+    worker = FitWorker(scene, on_progress=progress)
+    out = worker.start().join(timeout=120)
+    assert out is not None and out.result == "cancelled" and out.steps == 6
+    assert [p.step for p in seen] == list(range(1, 7))
+    # The loss went down and then up again, so the last step is not the best one...
+    assert out.history[-1] > min(out.history)
+    # ...and the kept field is the best: its own loss, computed afresh, is the lowest seen.
+    assert out.loss == pytest.approx(min(out.history), rel=1e-6)
+    assert _loss(out.field, scene) == pytest.approx(out.loss, rel=1e-5)
+    # The progress reports carried the best field so far for the preview.
+    assert seen[-1].field is not None and seen[-1].best_loss >= out.loss
+
+
+def test_a_fit_runs_to_the_end(tmp_path):
+    path = tmp_path / "drift.toml"
+    path.write_text(DRIFT.replace('name = "adam"', 'name = "levenberg-marquardt"'))
+    m = SceneModel.from_file(path)
+    out = FitWorker(m.scene, max_steps=10).run()
+    assert out.result == "success"
+    # Reaching the sphere around (1, 0.5, 0) in 1 s: the wind must be about (1, 0.5, 0).
+    np.testing.assert_allclose(np.asarray(out.field.fields[0].velocity), [1.0, 0.5, 0.0], atol=0.02)
+    m.apply_field(out.field)
+    back = m.get(("primitives", 0, "velocity"))
+    np.testing.assert_array_equal(np.float32(back), np.asarray(out.field.fields[0].velocity))
+
+
+def test_fit_worker_says_when_there_is_nothing_to_fit(breeze):
+    scene = flowjax.load_scene(breeze)
+    m = SceneModel(SceneModel.from_file(breeze).doc, breeze)
+    m.set(("primitives", 0), {"name": "wind", "kind": "uniform", "velocity": [1.0, 0.0, 0.0]})
+    with pytest.raises(ValueError, match="nothing to fit"):
+        FitWorker(m.scene)
+    assert scene.fit.parameters  # the file itself fits the wind
+
+
+# -- the server --------------------------------------------------------------------------------
+
+
+def test_editor_serves_edits_and_saves(breeze, tmp_path):
+    pytest.importorskip("viser")
+    from flowjax._edit import Editor
+
+    out = tmp_path / "saved.toml"
+    with Editor(breeze, save_to=out, capacity=128) as editor:
+        assert editor.url.startswith("http://127.0.0.1:") and editor.port > 0
+        assert editor.url in editor._repr_html_()  # what a notebook cell shows
+        try:
+            import IPython  # noqa: F401
+        except ImportError:
+            pass
+        else:
+            frame = editor.show(height=500)  # the notebook embedding: the live page
+            assert frame.src == editor.url and frame.height == 500
+        with urllib.request.urlopen(editor.url, timeout=30) as r:
+            assert r.status == 200 and b"<html" in r.read().lower()
+        before = editor.preview.snapshot().traces
+        path = ("primitives", 1, "position")
+        for phase, z in (("start", 0.0), ("update", 0.2), ("update", 0.4), ("end", 0.5)):
+            editor.drag(path, [1.0, 0.0, z], phase)
+        assert editor.model.get(path) == [1.0, 0.0, 0.5]
+        assert not np.allclose(before, editor.preview.snapshot().traces)
+        editor.undo()
+        assert editor.model.get(path) == [1.0, 0.0, 0.0]
+        editor.redo()
+        editor.set_value(("primitives", 1, "strength"), 1.25)
+        editor.save()
+        port = editor.port
+    assert flowjax.load_scene(out).field.fields[1].strength == 1.25
+    assert _same(flowjax.load_scene(out).field, editor.model.scene.field)
+    with pytest.raises(OSError):  # the server is gone
+        urllib.request.urlopen(f"http://127.0.0.1:{port}/", timeout=5)
+
+
+def test_cli_edit_rejects_bad_input(tmp_path, capsys):
+    bad = tmp_path / "bad.toml"
+    bad.write_text(textwrap.dedent(BREEZE).replace("n_steps = 20", "n_steps = 0"))
+    assert cli.main(["edit", str(bad)]) == cli.EXIT_INVALID
+    assert "time.n_steps" in capsys.readouterr().err
+    good = tmp_path / "good.toml"
+    good.write_text(BREEZE)
+    assert cli.main(["edit", str(good), "--port", "-3"]) == cli.EXIT_USAGE
+    assert "--port" in capsys.readouterr().err
+    assert math.isfinite(1.0)
+
+
+@pytest.mark.slow
+def test_flowjax_edit_serves_until_interrupted(breeze):
+    # The command as a user runs it: prints the address, serves the page, and stops
+    # cleanly (exit code 0, no process left) on Ctrl-C.
+    pytest.importorskip("viser")
+    import re
+    import signal
+    import subprocess
+    import sys
+
+    with subprocess.Popen(
+        [sys.executable, "-m", "flowjax", "edit", str(breeze), "--capacity", "64"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    ) as proc:
+        try:
+            line = proc.stdout.readline()
+            match = re.search(r"at (http://127\.0\.0\.1:\d+/)", line)
+            assert match, line
+            with urllib.request.urlopen(match.group(1), timeout=30) as r:
+                assert r.status == 200
+            proc.send_signal(signal.SIGINT)
+            _, err = proc.communicate(timeout=60)
+            assert proc.returncode == 0, err
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+
+
+@pytest.mark.slow
+def test_the_edit_benchmark_runs():
+    pytest.importorskip("viser")
+    from flowjax._bench import _edit
+    from flowjax._bench._common import ROW_KEYS
+
+    rows = _edit.run(quick=True)
+    assert [r["suite"] for r in rows] == ["edit", "edit"]
+    for r in rows:
+        assert set(ROW_KEYS) <= set(r) and r["unit"] == "ms" and r["value"] > 0
+    assert rows[0]["baseline_value"] > 0 and rows[0]["ratio"] > 0
+    assert "no recompilation during drags" in rows[0]["notes"]
