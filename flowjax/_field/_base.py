@@ -60,6 +60,24 @@ class AbstractField(eqx.Module):
         """
         return self
 
+    def evaluate_many(self, points: Float[Array, "n 3"], t: TimeLike = 0.0) -> Float[Array, "n 3"]:
+        """The velocities at many points at one time: `jax.vmap(self)(points, t)`.
+
+        [`flowjax.sample`][] and the fixed-step methods of [`flowjax.advect`][] call this.
+        Fields with a faster arrangement for many points at once override it (a spline
+        primitive's quadrature sum as two small matrix products around fused elementwise
+        work, turbulence culled through a spatial hash); the result is the same field to
+        round-off.
+
+        **Arguments:**
+
+        - `points`: shape `(n, 3)`.
+        - `t`: the time, a scalar.
+
+        **Returns:** the velocities, shape `(n, 3)`.
+        """
+        return jax.vmap(lambda p: self(p, t))(points)
+
     def __add__(self, other: "AbstractField") -> "Superposition":
         if not isinstance(other, AbstractField):
             return NotImplemented
@@ -161,6 +179,27 @@ class Superposition(AbstractField):
             out = out + c * f(x, t)
         return out
 
+    def evaluate_many(self, points: Float[Array, "n 3"], t: TimeLike = 0.0) -> Float[Array, "n 3"]:
+        out = jnp.zeros_like(points)
+        # Terms that are sums of directed flow primitives (spline flows) are merged into
+        # one sum over all their nodes, so many splines cost one batched pass.
+        directed: dict[str, list] = {}
+        for i, (f, w) in enumerate(zip(self.fields, self.weights)):
+            c = at_time(w, t, (), f"weights[{i}]", "Superposition")
+            c = eqx.error_if(c, ~jnp.isfinite(c), f"Superposition: `weights[{i}]` is NaN or inf.")
+            terms = getattr(f, "directed_terms", None)
+            if terms is not None:
+                pos, d, wq, a, b = terms(t)
+                directed.setdefault(f.profile, []).append((pos, d, c * wq, a, b))
+            else:
+                out = out + c * f.evaluate_many(points, t)
+        from ._directed import directed_sum_many  # a subclass's module: imported late
+
+        for profile, parts in directed.items():
+            merged = [jnp.concatenate(arrays) for arrays in zip(*parts)]
+            out = out + directed_sum_many(points, *merged, profile)
+        return out
+
 
 def _overrides_prepare(node: Any) -> bool:
     return isinstance(node, AbstractField) and type(node).prepare is not AbstractField.prepare
@@ -175,10 +214,17 @@ def prepare(field: AbstractField) -> AbstractField:
 
 
 def _flat_call(field: AbstractField, points: Float[Array, "n 3"], t: Array, chunk_size: int):
-    fn = jax.vmap(lambda p: field(p, t))
-    if points.shape[0] <= chunk_size:
-        return fn(points)
-    return jax.lax.map(lambda p: field(p, t), points, batch_size=chunk_size)
+    n = points.shape[0]
+    if n <= chunk_size:
+        return field.evaluate_many(points, t)
+    # Whole chunks through `evaluate_many` (so batched fast paths apply), the rest after.
+    full = (n // chunk_size) * chunk_size
+    head = jax.lax.map(
+        lambda p: field.evaluate_many(p, t), points[:full].reshape(-1, chunk_size, 3)
+    ).reshape(full, 3)
+    if full == n:
+        return head
+    return jnp.concatenate([head, field.evaluate_many(points[full:], t)])
 
 
 @eqx.filter_jit

@@ -3,6 +3,7 @@
 from typing import Literal
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
@@ -128,3 +129,71 @@ class DirectedFlow(AbstractField):
         b = eqx.error_if(b, ~(b > 0), "DirectedFlow: `b` must be finite and positive.")
         c = param_at(self, "c", t, ())
         return directed_velocity(x - p, safe_normalize(d), a, b, c, self.profile)
+
+
+# Points evaluated together by the batched sum below. The `(chunk, q)` temporaries of one
+# chunk stay in cache: 512 points ran about twice as fast as 2048 or more on a 2-core
+# AVX-512 CPU (measured with `flowjax bench --suite spline`).
+SUM_CHUNK = 512
+
+
+def _smooth_sum_chunk(x, positions, directions, weights, a, b):
+    # Every (point, node) pair in one fused elementwise pass, component by component so
+    # that no axis of size 3 is minor; the offsets `x - p` are formed exactly (not by
+    # expanding `|x - p|^2`, which cancels catastrophically far from the origin). The
+    # sum over nodes is then one matrix product: with `c1 = w E z / a^2` and
+    # `c2 = w E (1 - rho^2 / b^2) - c1 z`,
+    # `sum_q c1 (r - z d) + w E (1 - rho^2/b^2) d = x sum_q c1 - c1 @ P + c2 @ D`.
+    ia2 = 1.0 / (a * a)
+    ib2 = 1.0 / (b * b)
+    rx = x[:, 0:1] - positions[:, 0]
+    ry = x[:, 1:2] - positions[:, 1]
+    rz = x[:, 2:3] - positions[:, 2]
+    z = rx * directions[:, 0] + ry * directions[:, 1] + rz * directions[:, 2]
+    zz = z * z
+    rho2 = jnp.maximum(rx * rx + ry * ry + rz * rz - zz, 0.0)
+    e = weights * jnp.exp(-rho2 * ib2 - zz * ia2)
+    c1 = e * z * ia2
+    c2 = e * (1.0 - rho2 * ib2) - c1 * z
+    return x * jnp.sum(c1, axis=-1, keepdims=True) - c1 @ positions + c2 @ directions
+
+
+def _gates_sum_chunk(x, positions, directions, weights, a, b):
+    one = jnp.ones((), weights.dtype)
+    per = jax.vmap(
+        lambda xi: jax.vmap(
+            lambda p, d, ai, bi: directed_velocity(xi - p, d, ai, bi, one, "gates")
+        )(positions, directions, a, b)
+    )(x)
+    return jnp.einsum("q,nqc->nc", weights, per)
+
+
+def directed_sum_many(
+    points: Float[Array, "n 3"],
+    positions: Float[Array, "q 3"],
+    directions: Float[Array, "q 3"],
+    weights: Float[Array, " q"],
+    a: Float[Array, " q"],
+    b: Float[Array, " q"],
+    profile: Profile,
+    chunk: int = SUM_CHUNK,
+) -> Float[Array, "n 3"]:
+    """`sum_q weights_q v_dir(x_n - positions_q; directions_q, a_q, b_q, 1)` for many points.
+
+    The batched form of a sum of directed flow primitives (what a spline primitive is
+    after quadrature, Gates 1994, eq. 4.17): the same values as evaluating each point
+    on its own, arranged for throughput. Points go in chunks of `chunk` (a static
+    `lax.map`, so memory is bounded and reverse-mode autodiff works).
+    """
+    dtype = jnp.result_type(points, positions)
+    points = points.astype(dtype)
+    args = tuple(jnp.asarray(v, dtype) for v in (positions, directions, weights, a, b))
+    kernel = jax.checkpoint(_smooth_sum_chunk if profile == "smooth" else _gates_sum_chunk)
+    n = points.shape[0]
+    if n <= chunk:
+        return kernel(points, *args)
+    pad = (-n) % chunk
+    # Padding repeats the first point (finite, so no NaN enters a gradient), then is cut.
+    padded = jnp.concatenate([points, jnp.broadcast_to(points[:1], (pad, 3))])
+    out = jax.lax.map(lambda c: kernel(c, *args), padded.reshape(-1, chunk, 3))
+    return out.reshape(-1, 3)[:n]

@@ -17,6 +17,7 @@ from .._custom_types import Point, TimeLike, Vector
 from .._field._base import AbstractField, as_point
 from .._misc import is_concrete
 from ._blob import blob_velocities
+from ._cull import culled_velocities, default_table_size, dense_velocities
 from ._source import NUM_UNIFORMS, TurbulentSource
 
 # The per-vortex attributes a source draws at birth (see `TurbulentSource.sample_vortices`).
@@ -131,16 +132,59 @@ def _radius_at(state: TurbulenceState, age: Array) -> Array:
     return state.radius * (1.0 + (state.growth - 1.0) * s)
 
 
-def _velocity(state: TurbulenceState, x: Point, age: Array, position: Array) -> Vector:
-    """The sum of every alive vortex at `x`, vectorized over the slots and masked."""
+def _vortices(state: TurbulenceState, age: Array, position: Array) -> tuple[Array, ...]:
+    """`(position, axis, radius, weight)` per slot: dead slots have weight zero and a unit
+    radius, so that no 0 / 0 appears."""
     alive = state.alive
     weight = jnp.where(
         alive, state.strength * envelope(age, state.lifetime, state.fade_in, state.fade_out), 0.0
     )
-    # Dead slots get a unit radius so that no 0 / 0 appears; their weight is zero.
     radius = jnp.where(alive, _radius_at(state, age), 1.0)
-    per_vortex = blob_velocities(x - position, state.axis, radius, weight)
+    return position, state.axis, radius, weight
+
+
+def _velocity(state: TurbulenceState, x: Point, age: Array, position: Array) -> Vector:
+    """The sum of every alive vortex at `x`, vectorized over the slots and masked."""
+    position, axis, radius, weight = _vortices(state, age, position)
+    per_vortex = blob_velocities(x - position, axis, radius, weight)
     return jnp.sum(per_vortex, axis=0)
+
+
+def _check_culling(owner: str, cull, cell_capacity: int, table_size: int | None) -> None:
+    if cull is not None and not isinstance(cull, bool):
+        raise ValueError(f"{owner}: `cull` must be True, False or None, got {cull!r}.")
+    if isinstance(cell_capacity, bool) or not isinstance(cell_capacity, int) or cell_capacity < 1:
+        raise ValueError(
+            f"{owner}: `cell_capacity` must be a positive integer, got {cell_capacity!r}."
+        )
+    if table_size is not None and (
+        isinstance(table_size, bool)
+        or not isinstance(table_size, int)
+        or table_size < 1
+        or table_size & (table_size - 1)
+    ):
+        raise ValueError(
+            f"{owner}: `table_size` must be a power of two or None, got {table_size!r}."
+        )
+
+
+def _many(field, vortices, points: Array, alive: Array) -> tuple[Array, Array]:
+    # The batched velocity of `vortices` at `points` (dtype of the vortices), culled or
+    # dense, and the number of vortices that overflowed the hash grid.
+    points = points.astype(vortices[0].dtype)
+    capacity = vortices[0].shape[0]
+    cull = field.cull
+    if cull is None:
+        # Culling evaluates 27 buckets of `cell_capacity` slots per point, each slot about
+        # 2-3 times the cost of one of the dense sum (its attributes are gathered rather
+        # than broadcast; measured on CPU): it pays beyond that.
+        cull = capacity > 3 * 27 * field.cell_capacity
+    if not cull:
+        return dense_velocities(points, *vortices), jnp.zeros((), jnp.int32)
+    size = default_table_size(capacity) if field.table_size is None else field.table_size
+    return culled_velocities(
+        points, *vortices, cell_capacity=field.cell_capacity, table_size=size, active=alive
+    )
 
 
 def _check_state(state, owner: str, stacked: bool) -> None:
@@ -171,15 +215,42 @@ class TurbulentField(AbstractField):
     every vortex. The time argument is ignored; for a field that evolves use
     [`flowjax.TurbulentFlow`][].
 
+    **Culling.** Evaluating many points at once ([`flowjax.sample`][], [`flowjax.advect`][],
+    [`flowjax.TurbulentField.evaluate_many`][]) bins the vortices into a hash grid of cells
+    a little larger than the largest current radius, and each point sums only the
+    vortices of the 27 cells around it: the cost per point does not grow with the number
+    of vortices far away, and the result equals the sum over every vortex to round-off
+    (each blob is exactly zero beyond its radius). Each bucket of the grid holds
+    `cell_capacity` vortices; up to 32 vortices that do not fit are summed at every
+    point besides, and beyond that the batch is evaluated by the exact dense sum
+    instead (slower, never wrong); [`flowjax.TurbulentField.grid_overflow`][] says how
+    many did not fit.
+
     **Arguments:**
 
     - `state`: a [`flowjax.TurbulenceState`][].
+    - `cull`: `True` always uses the hash grid for many points, `False` never, and `None`
+      (the default) uses it when the population has more than `81 * cell_capacity`
+      slots (below that the dense sum is faster: culling costs 27 buckets per point).
+    - `cell_capacity`: vortices per bucket of the hash grid (static).
+    - `table_size`: buckets of the hash grid, a power of two (static); default at least
+      four per vortex slot.
+
+    ```python
+    field = flowjax.TurbulentField(state)
+    v = flowjax.sample(field, points)  # culled when the population is large
+    assert int(field.grid_overflow()) == 0
+    ```
     """
 
     state: TurbulenceState
+    cull: bool | None = eqx.field(default=None, static=True)
+    cell_capacity: int = eqx.field(default=4, static=True)
+    table_size: int | None = eqx.field(default=None, static=True)
 
     def __check_init__(self):
         _check_state(self.state, "TurbulentField", stacked=False)
+        _check_culling("TurbulentField", self.cull, self.cell_capacity, self.table_size)
 
     def __call__(self, x: Point, t: TimeLike = 0.0) -> Vector:
         del t
@@ -187,6 +258,23 @@ class TurbulentField(AbstractField):
         state = self.state
         out = _velocity(state, x.astype(state.position.dtype), state.age, state.position)
         return out.astype(jnp.result_type(x, out))
+
+    def evaluate_many(self, points: Float[Array, "n 3"], t: TimeLike = 0.0) -> Float[Array, "n 3"]:
+        """The velocity at many points, shape `(n, 3)`, culled through the hash grid
+        (see above); equal to `__call__` at each point to round-off."""
+        del t
+        state = self.state
+        vortices = _vortices(state, state.age, state.position)
+        out, _ = _many(self, vortices, points, state.alive)
+        return out.astype(jnp.result_type(points, out))
+
+    def grid_overflow(self) -> Int[Array, ""]:
+        """The number of vortices that did not fit in their bucket of the hash grid (up
+        to 32 are summed at every point besides the culled sum; beyond that the dense
+        sum is used)."""
+        state = self.state
+        vortices = _vortices(state, state.age, state.position)
+        return _many(self, vortices, state.position[:1], state.alive)[1]
 
 
 class TurbulentFlow(AbstractField):
@@ -209,28 +297,33 @@ class TurbulentFlow(AbstractField):
     - `states`: a [`flowjax.TurbulenceState`][] stacked over frames (shape `(frames, ...)`),
       with strictly increasing `time`.
     - `interpolate`: see above.
+    - `cull`, `cell_capacity`, `table_size`: how many points at once are evaluated, as
+      for [`flowjax.TurbulentField`][] (a hash grid of the vortices at time `t`).
     """
 
     states: TurbulenceState
     interpolate: bool = eqx.field(default=True, static=True)
+    cull: bool | None = eqx.field(default=None, static=True)
+    cell_capacity: int = eqx.field(default=4, static=True)
+    table_size: int | None = eqx.field(default=None, static=True)
 
     def __check_init__(self):
         _check_state(self.states, "TurbulentFlow", stacked=True)
+        _check_culling("TurbulentFlow", self.cull, self.cell_capacity, self.table_size)
         times = self.states.time
         if times.shape[0] < 1:
             raise ValueError("TurbulentFlow: `states` must hold at least one frame.")
         if is_concrete(times) and np.any(np.diff(np.asarray(times)) <= 0):
             raise ValueError("TurbulentFlow: `states.time` must be strictly increasing.")
 
-    def __call__(self, x: Point, t: TimeLike = 0.0) -> Vector:
-        x = as_point(x, "TurbulentFlow")
+    def _frame(self, t: TimeLike) -> tuple[TurbulenceState, Array, Array]:
+        # The frame, ages and positions of the vortices at time `t`.
         states = self.states
-        x = x.astype(states.position.dtype)
         times = states.time
         n = times.shape[0]
         if n == 1:
             frame = jax.tree.map(lambda a: a[0], states)
-            return _velocity(frame, x, frame.age, frame.position)
+            return frame, frame.age, frame.position
         t = jnp.asarray(t, times.dtype)
         tc = jnp.clip(t, times[0], times[-1])
         i = jnp.clip(jnp.searchsorted(times, tc, side="right") - 1, 0, n - 2)
@@ -239,12 +332,33 @@ class TurbulentFlow(AbstractField):
         if not self.interpolate:
             j = jnp.where(s >= 1.0, i + 1, i)
             frame = jax.tree.map(lambda a: a[j], states)
-            return _velocity(frame, x, frame.age, frame.position)
+            return frame, frame.age, frame.position
         # Slots alive at frame i are never reused during step i -> i + 1 (births only take
         # slots that were free at its start), so frame i + 1 holds the same vortex there.
         frame = jax.tree.map(lambda a: a[i], states)
         position = (1.0 - s) * frame.position + s * states.position[i + 1]
-        return _velocity(frame, x, frame.age + s * h, position)
+        return frame, frame.age + s * h, position
+
+    def __call__(self, x: Point, t: TimeLike = 0.0) -> Vector:
+        x = as_point(x, "TurbulentFlow")
+        x = x.astype(self.states.position.dtype)
+        frame, age, position = self._frame(t)
+        return _velocity(frame, x, age, position)
+
+    def evaluate_many(self, points: Float[Array, "n 3"], t: TimeLike = 0.0) -> Float[Array, "n 3"]:
+        """The velocity at many points at time `t`, shape `(n, 3)`: the vortices at `t`
+        once, culled through a hash grid (see [`flowjax.TurbulentField`][]); equal to
+        `__call__` at each point to round-off."""
+        frame = self._frame(t)
+        out, _ = _many(self, _vortices(*frame), points, frame[0].alive)
+        return out.astype(jnp.result_type(points, out))
+
+    def grid_overflow(self, t: TimeLike = 0.0) -> Int[Array, ""]:
+        """The number of vortices at time `t` that did not fit in their bucket of the hash
+        grid (see [`flowjax.TurbulentField.grid_overflow`][])."""
+        frame = self._frame(t)
+        vortices = _vortices(*frame)
+        return _many(self, vortices, vortices[0][:1], frame[0].alive)[1]
 
 
 class Turbulence(eqx.Module):

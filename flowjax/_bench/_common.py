@@ -1,0 +1,115 @@
+"""What every benchmark suite shares: timing, the machine's peak and the row format.
+
+A row is a dict with the keys of `ROW_KEYS` (the `flowjax bench` contract): `value` in
+`unit`, `ratio` our speed over the same-run `baseline_value` (> 1: faster), and
+`peak_fraction` the achieved FLOP/s over the float32 matrix-product peak measured in
+this run. Timings are wall-clock minima over repeats, so a machine shared with other
+work gives noisy absolute figures; the ratios to baselines measured in the same run are
+the robust ones.
+"""
+
+import functools
+import time
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+ROW_KEYS = (
+    "suite",
+    "name",
+    "value",
+    "unit",
+    "baseline",
+    "baseline_value",
+    "ratio",
+    "peak_fraction",
+    "goal",
+    "met",
+    "notes",
+)
+
+
+def row(
+    suite: str,
+    name: str,
+    value: float,
+    unit: str,
+    *,
+    baseline: str | None = None,
+    baseline_value: float | None = None,
+    ratio: float | None = None,
+    peak_fraction: float | None = None,
+    goal: str | None = None,
+    met: bool | None = None,
+    notes: str = "",
+) -> dict[str, Any]:
+    """One row of the benchmark table (see the module docstring for the keys)."""
+    return dict(
+        suite=suite,
+        name=name,
+        value=float(value),
+        unit=unit,
+        baseline=baseline,
+        baseline_value=None if baseline_value is None else float(baseline_value),
+        ratio=None if ratio is None else float(ratio),
+        peak_fraction=None if peak_fraction is None else float(peak_fraction),
+        goal=goal,
+        met=None if met is None else bool(met),
+        notes=notes,
+    )
+
+
+def block(x: Any) -> Any:
+    """Wait for every array in `x` (JAX dispatch is asynchronous)."""
+    return jax.block_until_ready(x)
+
+
+def best_time(fn: Callable[[], Any], repeats: int = 3, min_seconds: float = 0.0) -> float:
+    """The fastest of `repeats` wall-clock runs of `fn` (which must block), in seconds;
+    more runs while their total is under `min_seconds`."""
+    times = []
+    total = 0.0
+    while len(times) < repeats or total < min_seconds:
+        start = time.perf_counter()
+        fn()
+        dt = time.perf_counter() - start
+        times.append(dt)
+        total += dt
+        if len(times) >= 50:
+            break
+    return min(times)
+
+
+@functools.cache
+def peak_flops(n: int = 2048, repeats: int = 5) -> float:
+    """The machine's float32 peak, FLOP/s, measured with an `n x n` matrix product (the
+    fastest of `repeats`, `2 n^3` FLOPs each). Measured once per process."""
+    a = jnp.asarray(np.random.default_rng(0).standard_normal((n, n)), jnp.float32)
+    f = jax.jit(lambda x: x @ x)
+    block(f(a))
+    return 2.0 * n**3 / best_time(lambda: block(f(a)), repeats)
+
+
+def peak_fraction(flop_per_second: float) -> float:
+    """`flop_per_second` as a fraction of [`peak_flops`][]."""
+    return flop_per_second / peak_flops()
+
+
+def machine() -> dict[str, Any]:
+    """What ran the benchmark: backend, device, cores, versions."""
+    import os
+    import platform
+
+    dev = jax.devices()[0]
+    return dict(
+        backend=jax.default_backend(),
+        device=str(getattr(dev, "device_kind", dev.platform)),
+        devices=jax.device_count(),
+        cores=os.cpu_count(),
+        processor=platform.processor() or platform.machine(),
+        jax=jax.__version__,
+        load_average=list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
+    )

@@ -1,0 +1,80 @@
+"""Gradient of a trajectory loss with respect to every spline parameter.
+
+10,000 particles advected 60 frames (RK4, `dt = 1/30`, checkpointed scan) through 8
+spline flows; the loss is the mean squared distance of the last frame to a target. The
+figures are the time of the gradient over the time of the loss alone (the baseline,
+measured in the same run), and the compiled program's memory (XLA's own estimate of its
+temporaries and arguments).
+"""
+
+from ._common import best_time, block, row
+
+SUITE = "gradient"
+
+
+def run(*, quick: bool = False) -> list[dict]:
+    import equinox as eqx
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    import flowjax
+
+    from ._spline import scene
+
+    n = 2_000 if quick else 10_000
+    frames = 20 if quick else 60
+    field = scene()
+    params, static = eqx.partition(field, eqx.is_inexact_array)
+    x0 = jnp.asarray(np.random.default_rng(4).uniform(-1.0, 1.0, (n, 3)).astype(np.float32))
+    target = jnp.asarray([0.5, 0.2, -0.1], jnp.float32)
+
+    def loss(p):
+        xs = flowjax.advect(eqx.combine(p, static), x0, 0.0, 1.0 / 30.0, frames)
+        return jnp.mean(jnp.sum((xs[-1] - target) ** 2, axis=-1))
+
+    fwd = jax.jit(loss)
+    grad = jax.jit(jax.value_and_grad(loss))
+    block(fwd(params))
+    block(grad(params))
+    t_f = best_time(lambda: block(fwd(params)), 2)
+    t_g = best_time(lambda: block(grad(params)), 2)
+    g = grad(params)[1]
+    finite = all(bool(jnp.all(jnp.isfinite(leaf))) for leaf in jax.tree.leaves(g))
+    mem = grad.lower(params).compile().memory_analysis()
+    nbytes = None
+    if mem is not None:
+        nbytes = (
+            mem.temp_size_in_bytes
+            + mem.argument_size_in_bytes
+            + mem.output_size_in_bytes
+            - mem.alias_size_in_bytes
+        )
+    n_params = sum(leaf.size for leaf in jax.tree.leaves(params))
+    rows = [
+        row(
+            SUITE,
+            f"gradient / forward, {n} particles x {frames} frames",
+            t_g / t_f,
+            "x",
+            baseline="forward pass (loss only)",
+            baseline_value=t_f,
+            goal="<= 3",
+            met=t_g / t_f <= 3.0,
+            notes=f"{n_params} parameters; gradient {t_g:.2f} s, forward {t_f:.2f} s; "
+            f"finite: {finite}",
+        )
+    ]
+    if nbytes is not None:
+        rows.append(
+            row(
+                SUITE,
+                "gradient memory (XLA estimate)",
+                nbytes / 2**30,
+                "GiB",
+                goal="<= 2 GB",
+                met=nbytes <= 2e9,
+                notes="temporaries + arguments + outputs of the compiled gradient",
+            )
+        )
+    return rows

@@ -1,0 +1,92 @@
+"""Interactive preview: particles advected through a baked mean flow plus turbulence.
+
+100,000 particles, RK4 at `dt = 1/30`, through a mean flow baked on a 128^3 lattice (8
+spline flows and a uniform stream) plus 256 vortex blobs. The figure is frames per
+second (one RK4 step per frame). The reference is the same maths in vectorized NumPy
+(trilinear interpolation by fancy indexing, the dense vortex sum).
+"""
+
+import numpy as np
+
+from ._common import best_time, block, row
+
+SUITE = "preview"
+
+
+def _numpy_trilinear(values, lower, upper, x):
+    shape = np.array(values.shape[:3])
+    u = (np.clip(x, lower, upper) - lower) * (shape - 1) / (upper - lower)
+    cell = np.clip(np.floor(u), 0, shape - 2).astype(np.int64)
+    f = u - cell
+    out = np.zeros_like(x)
+    for dx in (0, 1):
+        for dy in (0, 1):
+            for dz in (0, 1):
+                w = (
+                    (f[:, 0] if dx else 1 - f[:, 0])
+                    * (f[:, 1] if dy else 1 - f[:, 1])
+                    * (f[:, 2] if dz else 1 - f[:, 2])
+                )
+                out += w[:, None] * values[cell[:, 0] + dx, cell[:, 1] + dy, cell[:, 2] + dz]
+    return out
+
+
+def run(*, quick: bool = False) -> list[dict]:
+    import jax.numpy as jnp
+
+    import flowjax
+
+    from ._spline import scene
+    from ._turbulence import numpy_dense, numpy_vortices, vortex_state
+
+    n = 20_000 if quick else 100_000
+    res = 48 if quick else 128
+    frames = 3 if quick else 10
+    dt = 1.0 / 30.0
+    mean = scene() + flowjax.Uniform([0.3, 0.0, 0.0])
+    grid = flowjax.Grid(lower=[-1.5, -1.5, -1.5], upper=[1.5, 1.5, 1.5], shape=(res,) * 3)
+    baked = flowjax.bake(mean, grid)
+    state = vortex_state(256, radius=(0.1, 0.25))
+    field = baked + flowjax.TurbulentField(state)
+    x0 = jnp.asarray(np.random.default_rng(3).uniform(-1.0, 1.0, (n, 3)).astype(np.float32))
+
+    def go():
+        return block(flowjax.advect(field, x0, 0.0, dt, frames, checkpoint=False))
+
+    go()
+    t = best_time(go, 2)
+    fps = frames / t
+
+    values = np.asarray(baked.values, np.float32)
+    lo, hi = np.asarray(grid.lower), np.asarray(grid.upper)
+    vort = numpy_vortices(state)
+    turb_pos = vort[0]
+
+    def v_np(x):
+        return _numpy_trilinear(values, lo, hi, x) + numpy_dense(x, vort)
+
+    def numpy_frame(x):
+        k1 = v_np(x)
+        k2 = v_np(x + 0.5 * dt * k1)
+        k3 = v_np(x + 0.5 * dt * k2)
+        k4 = v_np(x + dt * k3)
+        return x + (dt / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)
+
+    n_np = min(n, 5000)
+    xs = np.asarray(x0[:n_np])
+    t_np = best_time(lambda: numpy_frame(xs), 1) * n / n_np
+    del turb_pos
+    return [
+        row(
+            SUITE,
+            f"preview, {n} particles, RK4, {res}^3 + 256 vortices",
+            fps,
+            "frame/s",
+            baseline="NumPy (vectorized)",
+            baseline_value=1.0 / t_np,
+            ratio=fps * t_np,
+            goal=">= 30 frame/s",
+            met=fps >= 30 and not quick,
+            notes=f"{t / frames * 1e3:.0f} ms per frame",
+        )
+    ]

@@ -1,0 +1,131 @@
+"""Turbulence evaluation: the cost of many vortices, culled through a spatial hash grid.
+
+100,000 particles in the unit box, among 256 vortices (radius 0.05-0.1) in the same box,
+or the same 256 plus 3,840 more far away. Culling keeps the cost per particle set by the
+vortices near it; the dense sum (every vortex at every particle) grows with all of them.
+The reference is the dense sum in vectorized NumPy.
+"""
+
+import numpy as np
+
+from ._common import best_time, block, peak_fraction, row
+
+SUITE = "turbulence"
+# FLOPs per particle-vortex pair of the blob: offset (3), |r|^2 / R^2 (6), profile (4),
+# weight (1), cross product (9), accumulate (3).
+FLOP_PER_PAIR = 26
+
+
+def vortex_state(n_near: int, n_far: int = 0, seed: int = 0, radius=(0.05, 0.1)):
+    """A `TurbulenceState` of `n_near` alive vortices in the unit box and `n_far` more
+    in boxes at least 2 units away."""
+    import jax.numpy as jnp
+
+    import flowjax
+
+    rng = np.random.default_rng(seed)
+    c = n_near + n_far
+    pos = rng.uniform(0.0, 1.0, (c, 3))
+    pos[n_near:] += rng.choice([-1.0, 1.0], (n_far, 3)) * rng.uniform(2.0, 6.0, (n_far, 3))
+    axis = rng.standard_normal((c, 3))
+    axis /= np.linalg.norm(axis, axis=1, keepdims=True)
+    f32 = np.float32
+
+    def a(v, dtype=f32):
+        return jnp.asarray(v, dtype)
+
+    return flowjax.TurbulenceState(
+        time=a(0.0),
+        position=a(pos),
+        axis=a(axis),
+        radius=a(rng.uniform(*radius, c)),
+        strength=a(rng.uniform(-4.0, 4.0, c)),
+        lifetime=a(np.full(c, 2.0)),
+        growth=a(np.ones(c)),
+        fade_in=a(np.full(c, 0.5)),
+        fade_out=a(np.full(c, 0.5)),
+        age=a(rng.uniform(0.2, 1.8, c)),
+        alive=jnp.ones((c,), bool),
+        source=jnp.zeros((c,), jnp.int32),
+        spawned=jnp.asarray(c, jnp.int32),
+        overflow=jnp.asarray(0, jnp.int32),
+    )
+
+
+def numpy_vortices(state):
+    """`(position, axis, radius, weight)` of the alive vortices, NumPy float32."""
+    from flowjax._turbulence._population import _vortices
+
+    return [np.asarray(v, np.float32) for v in _vortices(state, state.age, state.position)]
+
+
+def numpy_dense(x, vortices, chunk: int = 512):
+    """Every vortex at every point, straightforward vectorized NumPy."""
+    p, e, radius, w = vortices
+    out = np.empty_like(x)
+    for s in range(0, x.shape[0], chunk):
+        r = x[s : s + chunk, None, :] - p
+        q2 = np.sum(r * r, axis=-1) / (radius * radius)
+        phi = w * np.maximum(1.0 - q2, 0.0) ** 3
+        out[s : s + chunk] = np.sum(phi[..., None] * np.cross(e, r), axis=1)
+    return out
+
+
+def run(*, quick: bool = False) -> list[dict]:
+    import jax.numpy as jnp
+
+    import flowjax
+
+    n = 20_000 if quick else 100_000
+    x = np.random.default_rng(2).uniform(0.0, 1.0, (n, 3)).astype(np.float32)
+    xj = jnp.asarray(x)
+    small, large = vortex_state(256), vortex_state(256, 3840, seed=1)
+    times, overflow = {}, {}
+    for label, state in (("256", small), ("4096", large)):
+        for cull in (True, False, None):
+            field = flowjax.TurbulentField(state, cull=cull)
+            block(flowjax.sample(field, xj))
+            times[label, cull] = best_time(lambda f=field: block(flowjax.sample(f, xj)), 3)
+        overflow[label] = int(flowjax.TurbulentField(state, cull=True).grid_overflow())
+    vort = numpy_vortices(small)
+    n_np = min(n, 5_000)
+    t_np = best_time(lambda: numpy_dense(x[:n_np], vort), 2) * n / n_np
+    ref = numpy_dense(x[:2000], numpy_vortices(large))
+    got = np.asarray(flowjax.sample(flowjax.TurbulentField(large, cull=True), xj[:2000]))
+    err = float(np.max(np.abs(got - ref)) / np.max(np.abs(ref)))
+    growth = times["4096", None] / times["256", None]
+    rows = [
+        row(
+            SUITE,
+            "4096 / 256 vortices, cost ratio (default)",
+            growth,
+            "x",
+            goal="<= 2",
+            met=growth <= 2.0,
+            notes=(
+                f"{n} particles; 3840 of the 4096 far away; hash-grid overflow "
+                f"{overflow['256']} / {overflow['4096']}; culled vs dense max rel. "
+                f"difference {err:.1e}"
+            ),
+        )
+    ]
+    for label in ("256", "4096"):
+        for cull, what in ((True, "culled"), (False, "dense"), (None, "default")):
+            t = times[label, cull]
+            pairs = n * int(label)
+            rows.append(
+                row(
+                    SUITE,
+                    f"{label} vortices, {what}",
+                    n / t,
+                    "particle/s",
+                    baseline="NumPy dense, 256 vortices",
+                    baseline_value=n / t_np,
+                    ratio=t_np / t,
+                    peak_fraction=peak_fraction(pairs * FLOP_PER_PAIR / t)
+                    if cull is False
+                    else None,
+                    notes=f"{t * 1e3:.1f} ms for {n} particles",
+                )
+            )
+    return rows

@@ -1,0 +1,35 @@
+"""Changing the parameter values of a 20-primitive scene never retraces.
+
+Every parameter is an array leaf (`eqx.partition(scene, eqx.is_inexact_array)`), so a
+jitted advection or sampling of the scene is traced once however its values change;
+`eqx.debug.assert_max_traces` raises on a second trace.
+"""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import flowjax
+from flowjax._bench._compile import twenty_primitives
+
+
+def test_twenty_primitive_scene_traces_once():
+    field = twenty_primitives()
+    assert len(field.fields) == 20
+    x0 = jnp.asarray(np.random.default_rng(0).uniform(-1, 1, (64, 3)), jnp.float32)
+
+    @eqx.debug.assert_max_traces(max_traces=1)
+    def counted(f, x):
+        return flowjax.advect(f, x, 0.0, 1.0 / 30.0, 3)[-1] + flowjax.sample(f, x)
+
+    run = eqx.filter_jit(counted)
+
+    params, static = eqx.partition(field, eqx.is_inexact_array)
+    outs = []
+    for k in range(4):
+        scaled = jax.tree.map(lambda a, k=k: a * (1.0 + 0.05 * k), params)
+        outs.append(run(eqx.combine(scaled, static), x0 + 0.01 * k))
+    # The values did change the result (the function really ran on the new values).
+    assert not np.allclose(outs[0], outs[3])
+    assert eqx.debug.get_num_traces(counted) == 1

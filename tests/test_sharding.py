@@ -1,0 +1,91 @@
+"""Sharded sampling, advection and baking over 4 CPU devices equal one device.
+
+The device count is fixed when JAX starts, so the check runs in a subprocess with
+`XLA_FLAGS=--xla_force_host_platform_device_count=4`. Each particle's arithmetic is the
+same on every device; only the blocking of sums over quadrature nodes may differ with the
+shard size, so float64 results agree to 1e-13 and float32 ones to round-off.
+"""
+
+import os
+import subprocess
+import sys
+import textwrap
+
+import pytest
+
+import flowjax
+
+SCRIPT = textwrap.dedent(
+    """
+    import jax
+    jax.config.update("jax_enable_x64", True)
+    import jax.numpy as jnp
+    import numpy as np
+    import flowjax
+
+    assert jax.device_count() == 4, jax.devices()
+    rng = np.random.default_rng(0)
+    cp = jnp.asarray(rng.uniform(-1, 1, (5, 3)))
+    field = (
+        flowjax.SplineFlow(flowjax.BSpline(cp), strength=1.0, radius=0.4)
+        + flowjax.LineVortex([0.0, 0.0, 0.0], [0.0, 0.0, 1.0], 0.5, core_radius=0.3)
+        + flowjax.Uniform([0.2, 0.0, 0.1])
+    )
+    x = jnp.asarray(rng.uniform(-1, 1, (1001, 3)))  # not a multiple of 4
+    mesh = flowjax.particle_mesh()
+    assert mesh.shape["particles"] == 4
+
+    a, b = flowjax.sample(field, x), flowjax.sharded_sample(field, x, mesh=mesh)
+    assert b.shape == a.shape
+    np.testing.assert_allclose(b, a, rtol=0, atol=1e-13)
+
+    a = flowjax.advect(field, x, 0.0, 1 / 30, 6)
+    b = flowjax.sharded_advect(field, x, 0.0, 1 / 30, 6, mesh=mesh)
+    assert b.shape == a.shape
+    np.testing.assert_allclose(b, a, rtol=0, atol=1e-13)
+
+    box = ([-1.05] * 3, [1.05] * 3)
+    a = flowjax.advect_particles(field, x, 0.0, 1 / 30, 6, bounds=box)
+    b = flowjax.sharded_advect_particles(field, x, 0.0, 1 / 30, 6, mesh=mesh, bounds=box)
+    np.testing.assert_allclose(b.positions, a.positions, rtol=0, atol=1e-13)
+    assert np.array_equal(b.status, a.status) and np.array_equal(b.alive, a.alive)
+    assert int(a.count(flowjax.ParticleStatus.OUT_OF_BOUNDS)) > 0  # the box matters
+
+    grid = flowjax.Grid(lower=[-1.0] * 3, upper=[1.0] * 3, shape=(9, 10, 11))
+    a, b = flowjax.bake(field, grid), flowjax.sharded_bake(field, grid, mesh=mesh)
+    np.testing.assert_allclose(b.values, a.values, rtol=0, atol=1e-13)
+
+    # Two devices of the four: a mesh over a subset.
+    two = flowjax.particle_mesh(jax.devices()[:2])
+    b = flowjax.sharded_sample(field, x, mesh=two)
+    np.testing.assert_allclose(b, flowjax.sample(field, x), atol=1e-13)
+    print("OK")
+    """
+)
+
+
+def test_sharded_equals_one_device():
+    env = dict(os.environ)
+    env["XLA_FLAGS"] = (
+        env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=4"
+    ).strip()
+    env["JAX_PLATFORMS"] = "cpu"
+    out = subprocess.run(
+        [sys.executable, "-c", SCRIPT], env=env, capture_output=True, text=True, timeout=600
+    )
+    assert out.returncode == 0, out.stderr[-4000:]
+    assert out.stdout.strip().endswith("OK")
+
+
+def test_bad_mesh_is_named():
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+    from jax.sharding import Mesh
+
+    field = flowjax.Uniform([1.0, 0.0, 0.0])
+    mesh = Mesh(np.asarray(jax.devices()), ("other",))
+    with pytest.raises(ValueError, match="mesh"):
+        flowjax.sharded_sample(field, jnp.zeros((4, 3)), mesh=mesh)
+    with pytest.raises(ValueError, match="positions"):
+        flowjax.sharded_advect(field, jnp.zeros((4, 2)), 0.0, 0.1, 2)
