@@ -15,6 +15,7 @@ theme:
   name: material
   features:
     - navigation.sections
+    - navigation.indexes
     - navigation.top
     - content.code.copy
     - toc.follow
@@ -34,8 +35,20 @@ nav:
   - Overview: index.md
   - Getting started: getting-started.md
   - Concepts: concepts.md
+  - Tutorials:
+      - tutorials/index.md
+      - Design a flow with splines: tutorials/splines.md
+      - Turbulence: tutorials/turbulence.md
+      - Blending with simulation: tutorials/blending-with-simulation.md
+      - Inverse design: tutorials/inverse-design.md
+      - Export to Blender: tutorials/export-to-blender.md
+  - Guides:
+      - Scene files: scene-format.md
+      - Stored simulation runs: simulation-format.md
+      - Particle caches: particle-cache.md
+      - The interactive editor: editor.md
+      - Performance and scale: performance.md
   - Thesis map: thesis-map.md
-  - Scene files: scene-format.md
   - Experiments: experiments.md
   - API:
       - Fields and operators: api/fields.md
@@ -45,10 +58,15 @@ nav:
       - Time: api/time.md
       - Advection, emitters and meshes: api/advection.md
       - Lattices: api/grid.md
+      - Simulated fields: api/simulated-fields.md
+      - Grid fluid simulation: api/simulation.md
       - Turbulence: api/turbulence.md
+      - Sharding across devices: api/parallel.md
       - Visualization: api/visualization.md
+      - Output (EXR, USD, caches, renderer): api/output.md
       - Inverse design: api/design.md
       - Scene files: api/scene.md
+      - The editor: api/editor.md
 
 markdown_extensions:
   - admonition

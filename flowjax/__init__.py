@@ -45,6 +45,7 @@ from ._design import (
     fit as fit,
     parameter_spec as parameter_spec,
 )
+from ._edit import Editor as Editor
 from ._field import (
     AbstractField as AbstractField,
     Dipole as Dipole,
@@ -80,6 +81,36 @@ from ._grid import (
     bake as bake,
     lattice_divergence as lattice_divergence,
 )
+from ._io._cache import (
+    ParticleCache as ParticleCache,
+    load_particle_cache as load_particle_cache,
+    write_particle_cache as write_particle_cache,
+    write_point_cloud_sequence as write_point_cloud_sequence,
+)
+from ._io._exr import (
+    write_exr as write_exr,
+    write_multipart_exr as write_multipart_exr,
+    write_png as write_png,
+    write_render_exr as write_render_exr,
+    write_velocity_exr as write_velocity_exr,
+)
+from ._io._usd import write_usd as write_usd
+from ._parallel import (
+    particle_mesh as particle_mesh,
+    sharded_advect as sharded_advect,
+    sharded_advect_particles as sharded_advect_particles,
+    sharded_bake as sharded_bake,
+    sharded_sample as sharded_sample,
+)
+from ._render import (
+    Camera as Camera,
+    RenderedImage as RenderedImage,
+    id_colors as id_colors,
+    motion_vectors as motion_vectors,
+    particle_colors as particle_colors,
+    rasterize_mesh as rasterize_mesh,
+    splat_particles as splat_particles,
+)
 from ._scene import (
     FitSettings as FitSettings,
     OutputSettings as OutputSettings,
@@ -89,6 +120,23 @@ from ._scene import (
     example_scene as example_scene,
     load_scene as load_scene,
     save_scene as save_scene,
+)
+from ._simulate import (
+    Boundary as Boundary,
+    Buoyancy as Buoyancy,
+    CGSettings as CGSettings,
+    FluidState as FluidState,
+    Guidance as Guidance,
+    MACGrid as MACGrid,
+    Obstacle as Obstacle,
+    SimulatedField as SimulatedField,
+    Simulation as Simulation,
+    SimulationRecord as SimulationRecord,
+    SimulationStatus as SimulationStatus,
+    SmokeSource as SmokeSource,
+    load_simulation as load_simulation,
+    save_simulation as save_simulation,
+    simulate as simulate,
 )
 from ._spline import (
     BSpline as BSpline,

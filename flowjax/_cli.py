@@ -21,6 +21,7 @@ Commands:
   fit      fit a scene's parameters so the particles meet its targets
   render   advect a scene's particles and write plots and frames
   figures  write the thesis figures
+  edit     open a scene in the interactive browser editor
 
 Examples:
   flowjax demo --out out/demo
@@ -28,12 +29,26 @@ Examples:
   flowjax fit hose.toml --out out/hose
   flowjax fit hose.toml --out out/hose --resume     (after Ctrl-C)
   flowjax render out/hose/scene.toml --out out/hose-render
+  flowjax edit hose.toml                            (prints the editor's address)
 
 Exit codes: 0 success; 1 invalid scene or output error; 2 bad command line;
 3 the fit ended without reaching its targets; 130 interrupted (Ctrl-C).
 """
 
 EXIT_OK, EXIT_INVALID, EXIT_USAGE, EXIT_NOT_REACHED, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
+# What `flowjax render --what` accepts: the scene format's `[output] render` values.
+RENDER_OUTPUTS = (
+    "trajectories",
+    "frames",
+    "animation",
+    "exr",
+    "velocity_exr",
+    "motion_vectors",
+    "usd",
+    "obj",
+    "ply",
+    "cache",
+)
 RMS_GOAL = 0.02
 TIME_GOAL = 30.0
 
@@ -363,54 +378,57 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
 
 def _cmd_render(args: argparse.Namespace) -> int:
+    import importlib.util
+
     import numpy as np
 
     from ._io._files import write_json
     from ._io._plot import plot_trajectories, render_frames, write_gif
+    from ._render._scene_outputs import simulate_scene, write_scene_outputs
 
     scene, code = _scene_or_exit(args.scene)
     if scene is None:
         return code
+    o = scene.output
+    frames = o.frames if args.frames is None else args.frames
+    if frames < 1:
+        _error(f"--frames must be >= 1, got {frames}")
+        return EXIT_USAGE
+    render = set(o.render) if args.what is None else set(args.what)
+    # Everything that can be known before advecting is checked first.
+    if "velocity_exr" in render and o.velocity is None:
+        _error(
+            f"{scene.path}:output.velocity: missing: velocity_exr needs an [output.velocity] "
+            "table with a plane or grid"
+        )
+        return EXIT_INVALID
+    if "usd" in render and importlib.util.find_spec("pxr") is None:
+        _error(
+            "USD output needs usd-core, which is not installed: "
+            "pip install 'flowjax-design[usd]' (or pip install usd-core)"
+        )
+        return EXIT_INVALID
+    if scene.seeds.shape[0] == 0 and not scene.emitters and not o.meshes:
+        _error(f"{scene.path}: nothing to render: the scene has no seeds, emitters or meshes")
+        return EXIT_INVALID
     out = _prepare_out(args.out)
     if out is None:
         return EXIT_INVALID
-    o = scene.output
-    frames = o.frames if args.frames is None else args.frames
-    render = set(o.render) if args.what is None else set(args.what)
-    if scene.seeds.shape[0] == 0 and not scene.emitters:
-        _error(f"{scene.path}: nothing to render: the scene has no seeds and no emitters")
-        return EXIT_INVALID
     start = time.perf_counter()
     print(
-        f"render: advecting {scene.seeds.shape[0]} seeds and {len(scene.emitters)} "
-        f"emitters for {frames} frames (dt = {o.dt:g} s)",
+        f"render: advecting {scene.seeds.shape[0]} seeds, {len(scene.emitters)} emitters and "
+        f"{len(o.meshes)} meshes for {frames} frames (dt = {o.dt:g} s)",
         file=sys.stderr,
     )
-    positions, times, alive = _advect_targets(scene.field, scene, frames, o.dt)
-    traced = positions
-    if scene.emitters:
-        import jax.random as jr
-
-        from ._advect import simulate_particles
-
-        buf = simulate_particles(
-            scene.field,
-            list(scene.emitters),
-            jr.PRNGKey(o.seed),
-            scene.t0,
-            o.dt,
-            frames,
-            o.capacity,
+    data = simulate_scene(scene, frames, o.dt)
+    if data.dropped:
+        print(
+            f"render: {data.dropped} emitted particles found no free slot; raise [output] capacity",
+            file=sys.stderr,
         )
-        positions = np.concatenate([positions, np.asarray(buf.positions)], axis=1)
-        alive = np.concatenate([alive, np.asarray(buf.alive)], axis=1)
-        dropped = int(np.asarray(buf.dropped)[-1])
-        if dropped:
-            print(
-                f"render: {dropped} emitted particles found no free slot; raise [output] capacity",
-                file=sys.stderr,
-            )
-    files = []
+    positions, times, alive = data.positions, data.times, data.alive
+    traced = positions[:, : data.n_traced]
+    files: list[Any] = []
     if "trajectories" in render and traced.shape[1]:
         files.append(
             plot_trajectories(
@@ -423,7 +441,7 @@ def _cmd_render(args: argparse.Namespace) -> int:
             )
         )
     frame_files: list[Path] = []
-    if "frames" in render or "animation" in render:
+    if ("frames" in render or "animation" in render) and positions.shape[1]:
         bar = Progress(positions.shape[0], "render frames")
         try:
             frame_files = render_frames(
@@ -439,14 +457,32 @@ def _cmd_render(args: argparse.Namespace) -> int:
         finally:
             bar.close()
         files.append(out / "frames" / "frame_*.png")
-    if "animation" in render:
+    if "animation" in render and frame_files:
         files.append(write_gif(out / "animation.gif", frame_files, 1.0 / o.dt))
+    if render & {"exr", "motion_vectors"}:
+        bar = Progress(positions.shape[0], "render exr")
+        try:
+            extra = write_scene_outputs(scene, data, out, render, progress=bar.update)
+        finally:
+            bar.close()
+    else:
+        extra = write_scene_outputs(scene, data, out, render)
+    seen = set(files)
+    for f in map(Path, extra):
+        # One line per folder of frames.
+        if f.parent.name in ("renders", "motion", "velocity"):
+            f = f.parent / f"*{f.suffix}"
+        if f not in seen:
+            seen.add(f)
+            files.append(f)
     summary = {
         "scene": str(scene.path),
         "frames": int(frames),
         "dt": o.dt,
         "seeds": int(traced.shape[1]),
         "emitters": len(scene.emitters),
+        "meshes": [m.name for m in o.meshes],
+        "outputs": sorted(render),
         "particles_alive_at_end": int(np.sum(alive[-1])),
         "wall_seconds": time.perf_counter() - start,
         "files": [str(f) for f in files],
@@ -459,6 +495,34 @@ def _cmd_render(args: argparse.Namespace) -> int:
     for f in [*files, out / "render.json"]:
         print(f"  {f}")
     return EXIT_OK
+
+
+# -- bench -------------------------------------------------------------------------------------
+
+
+def _cmd_bench(args: argparse.Namespace) -> int:
+    from ._bench import SUITES, format_table, run_suites, write_json
+
+    for name in args.suite or []:
+        if name not in SUITES:
+            raise ValueError(f"bench: unknown suite {name!r}; choose from {', '.join(SUITES)}.")
+    printed = [False]
+
+    def echo(rows):
+        print(format_table(rows, header=not printed[0]), flush=True)
+        printed[0] = True
+
+    report = run_suites(args.suite, quick=args.quick, echo=echo)
+    m = report["machine"]
+    print(
+        f"\n{m['backend']} ({m['device']}, {m['devices']} device(s), {m['cores']} cores), "
+        f"jax {m['jax']}; float32 peak {report['peak_flops']:.2e} FLOP/s (matrix product, "
+        f"this run); load average {m['load_average']}"
+    )
+    if args.json:
+        write_json(args.json, report)
+        print(f"wrote {args.json}")
+    return 0
 
 
 # -- figures -----------------------------------------------------------------------------------
@@ -479,6 +543,44 @@ def _cmd_figures(args: argparse.Namespace) -> int:
     print(f"flowjax figures: wrote {len(paths)} figures to {out} in {seconds:.1f} s")
     for p in paths:
         print(f"  {p}")
+    return EXIT_OK
+
+
+# -- edit --------------------------------------------------------------------------------------
+
+
+def _cmd_edit(args: argparse.Namespace) -> int:
+    scene, code = _scene_or_exit(args.scene)
+    if scene is None:
+        return code
+    if args.port < 0 or args.port > 65535:
+        _error(f"--port must be in 0..65535, got {args.port}")
+        return EXIT_USAGE
+    if args.capacity < 1:
+        _error(f"--capacity must be >= 1, got {args.capacity}")
+        return EXIT_USAGE
+    try:
+        from ._edit import Editor
+    except ImportError as e:
+        _error(f"the editor needs viser: pip install 'flowjax-design[edit]' ({e})")
+        return EXIT_INVALID
+    try:
+        editor = Editor(
+            args.scene, host=args.host, port=args.port, save_to=args.save_to, capacity=args.capacity
+        )
+    except OSError as e:
+        _error(f"cannot serve the editor on {args.host}:{args.port}: {e}")
+        return EXIT_INVALID
+    try:
+        print(f"flowjax edit: {args.scene} at {editor.url}", flush=True)
+        print("  press Ctrl-C to stop (Save writes the scene file)", flush=True)
+        editor.wait()
+    except KeyboardInterrupt:  # Ctrl-C is how the editor is meant to stop
+        pass
+    finally:
+        editor.stop()
+    if editor.model.dirty:
+        print(f"flowjax edit: stopped with unsaved edits ({args.scene} is unchanged)")
     return EXIT_OK
 
 
@@ -569,13 +671,25 @@ def build_parser() -> argparse.ArgumentParser:
 
     render = sub.add_parser(
         "render",
-        help="advect a scene's particles and write plots and frames",
+        help="advect a scene's particles and write plots, EXR, USD, meshes and caches",
         formatter_class=fmt,
         description=(
-            "Advect the particles of a scene (its targets' seeds) and write what its [output]\n"
-            "table asks for: trajectories.png (paths against the targets), frames/ (one PNG\n"
-            "per frame) and animation.gif, plus render.json.\n\n"
-            "example:\n  flowjax render out/hose/scene.toml --out out/hose-render"
+            "Advect the particles of a scene (its targets' seeds and emitters) and its\n"
+            "[[output.meshes]], and write what its [output] render list asks for (--what\n"
+            "overrides it), every file atomically:\n"
+            "  trajectories    trajectories.png (paths against the targets)\n"
+            "  frames          frames/frame_0000.png, ... (matplotlib views)\n"
+            "  animation       animation.gif\n"
+            "  exr             renders/frame_0000.exr (R,G,B,A,Z) and .png (preview renderer)\n"
+            "  motion_vectors  motion/frame_0000.exr (forward.u/v, backward.u/v in pixels)\n"
+            "  velocity_exr    velocity/velocity_0000.exr (vel.X/Y/Z, speed, div)\n"
+            "  usd             scene.usdc (time-sampled points, meshes, camera; needs usd-core)\n"
+            "  obj, ply        meshes/<name>/<name>_0000.obj|ply (and particles/*.ply)\n"
+            "  cache           particles.npz (see docs/particle-cache.md)\n"
+            "plus render.json. See docs/scene-format.md, section [output].\n\n"
+            "examples:\n"
+            "  flowjax render out/hose/scene.toml --out out/hose-render\n"
+            "  flowjax render hose.toml --out out/usd --what usd cache"
         ),
     )
     render.add_argument("scene", help="the scene file (.toml)")
@@ -591,8 +705,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--what",
         nargs="+",
         default=None,
-        choices=("trajectories", "frames", "animation"),
-        help="what to render (default: the scene's [output] render)",
+        choices=RENDER_OUTPUTS,
+        help="what to write (default: the scene's [output] render)",
     )
     render.set_defaults(func=_cmd_render)
 
@@ -607,6 +721,59 @@ def build_parser() -> argparse.ArgumentParser:
         "--out", default="out/figures", help="output directory (default: out/figures)"
     )
     figures.set_defaults(func=_cmd_figures)
+
+    edit = sub.add_parser(
+        "edit",
+        help="open a scene in the interactive browser editor",
+        formatter_class=fmt,
+        description=(
+            "Serve an interactive editor for a scene file (Gates 1994, section 5.2) and print\n"
+            "its address: drag primitives and spline control points, set strengths, radii,\n"
+            "weights and quadrature order, inspect the flow with particle traces, arrow grids\n"
+            "and the emitters' particles, fit to the targets, undo, and save.\n"
+            "It listens on 127.0.0.1 only unless --host says otherwise.\n\n"
+            "examples:\n"
+            "  flowjax edit hose.toml\n"
+            "  flowjax edit hose.toml --port 8080 --save-to edited.toml\n"
+            "  flowjax edit hose.toml --host 0.0.0.0    (reachable from other machines)"
+        ),
+    )
+    edit.add_argument("scene", help="the scene file (.toml)")
+    edit.add_argument(
+        "--host", default="127.0.0.1", help="address to listen on (default: 127.0.0.1)"
+    )
+    edit.add_argument(
+        "--port", type=int, default=0, help="port to listen on (default: 0, a free port)"
+    )
+    edit.add_argument(
+        "--save-to", default=None, metavar="FILE", help="where Save writes (default: SCENE)"
+    )
+    edit.add_argument(
+        "--capacity",
+        type=int,
+        default=10_000,
+        metavar="N",
+        help="emitted particles in the preview at most (default: 10000)",
+    )
+    edit.set_defaults(func=_cmd_edit)
+
+    bench = sub.add_parser(
+        "bench",
+        help="run the performance benchmarks and print a table",
+        description="Run flowjax's benchmark suites: each figure as absolute throughput, as a "
+        "ratio to a baseline measured in the same run, and as a fraction of the float32 peak "
+        "measured in the same run (see docs/performance.md).",
+    )
+    bench.add_argument("--quick", action="store_true", help="smaller problems (a smoke test)")
+    bench.add_argument(
+        "--suite",
+        action="append",
+        metavar="NAME",
+        help="run only this suite (repeatable): spline, preview, turbulence, gradient, "
+        "compile, design, simulate, render, edit",
+    )
+    bench.add_argument("--json", metavar="PATH", help="also write the results as JSON")
+    bench.set_defaults(func=_cmd_bench)
     return parser
 
 

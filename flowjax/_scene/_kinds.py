@@ -19,6 +19,7 @@ import numpy as np
 from .._field._base import AbstractField, Superposition
 from .._field._directed import DirectedFlow
 from .._field._point import Dipole, LineVortex, Sink, Source, Uniform
+from .._simulate._field import SimulatedField
 from .._spline._bspline import BSpline
 from .._spline._flow import SplineFlow
 from .._time import Keyframes
@@ -371,6 +372,57 @@ def _save_imported(obj, spec, ctx: SaveContext):
     }
 
 
+# -- stored simulation runs ------------------------------------------------------------------
+
+_SIMULATED_KEYS = ("file", "outside", "time_interpolation", "method")
+
+
+def _read_simulated(r: Reader, t: dict, path: str, ctx: BuildContext):
+    from .._simulate._field import METHODS, OUTSIDE_MODES, TIME_INTERPOLATIONS
+    from .._simulate._import import read_simulation_npz, record_to_field
+
+    n0 = len(r.problems)
+    file = None
+    if "file" not in t:
+        r.problem(join(path, "file"), "missing (required): the .npz file with the run")
+    else:
+        file = r.string(t["file"], join(path, "file"), "a file name (a string)")
+    # Options left out keep the file's own (None here, so saving writes only what was given).
+    choices = {"outside": OUTSIDE_MODES, "time_interpolation": TIME_INTERPOLATIONS}
+    choices["method"] = METHODS
+    options = {k: r.choice(t[k], join(path, k), c) if k in t else None for k, c in choices.items()}
+    if len(r.problems) > n0:
+        return BAD
+    resolved = resolve(ctx.folder, file)
+    record, problems = read_simulation_npz(resolved)
+    for p in problems:
+        r.problem(join(path, "file"), p)
+    if record is None:
+        return BAD
+    try:
+        # Built once here, so problems of the combination (curl on a node record) are
+        # reported with the others before anything is jitted.
+        record_to_field(record, **options)
+    except ValueError as e:
+        return r.problem(path, str(e))
+    return {"file": file, "resolved": resolved, "record": record, **options}
+
+
+def _build_simulated(spec, ctx):
+    from .._simulate._import import record_to_field
+
+    options = {k: spec[k] for k in ("outside", "time_interpolation", "method")}
+    return record_to_field(spec["record"], **options)
+
+
+def _save_simulated(obj, spec, ctx: SaveContext):
+    out: dict[str, Any] = {"file": relative_to(ctx.folder, spec["resolved"], spec["file"])}
+    for k in ("outside", "time_interpolation", "method"):
+        if spec[k] is not None:
+            out[k] = spec[k]
+    return out
+
+
 # -- turbulence ------------------------------------------------------------------------------
 
 _SOURCE_KEYS = (
@@ -675,6 +727,14 @@ def _registry() -> dict[str, Kind]:
             },
         ),
         Kind("imported", (), ("file", "outside"), _read_imported, _build_imported, _save_imported),
+        Kind(
+            "simulated",
+            (SimulatedField,),
+            _SIMULATED_KEYS,
+            _read_simulated,
+            _build_simulated,
+            _save_simulated,
+        ),
         _point_kind(
             "vortex_blob",
             VortexBlob,

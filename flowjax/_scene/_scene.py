@@ -24,6 +24,19 @@ from .._field._base import AbstractField, Superposition
 from .._field._motion import RigidMotion
 from ._goals import read_emitter, read_regularizer, read_target
 from ._kinds import KINDS, BuildContext, SaveContext, leaf, relative_to, resolve, to_param, to_toml
+from ._output import (
+    COLORS,
+    COMPOSITES,
+    PIXEL_TYPES,
+    CameraSettings,
+    MeshSettings,
+    UsdSettings,
+    VelocitySettings,
+    read_camera,
+    read_meshes,
+    read_usd,
+    read_velocity,
+)
 from ._read import BAD, Reader, SceneError, describe, is_bad, join
 from ._toml import Inline, dumps
 
@@ -40,6 +53,7 @@ _TOP_KEYS = (
     "targets",
     "regularizers",
     "emitters",
+    "camera",
 )
 _TIME_KEYS = ("t0", "dt", "fps", "n_steps")
 _SOLVER_KEYS = (
@@ -52,8 +66,37 @@ _SOLVER_KEYS = (
     "learning_rate",
     "checkpoint_every",
 )
-_OUTPUT_KEYS = ("frames", "fps", "dt", "render", "dpi", "view", "capacity", "seed")
-RENDER = ("trajectories", "frames", "animation")
+_OUTPUT_KEYS = (
+    "frames",
+    "fps",
+    "dt",
+    "render",
+    "dpi",
+    "view",
+    "capacity",
+    "seed",
+    "camera",
+    "color",
+    "radius",
+    "opacity",
+    "composite",
+    "pixel_type",
+    "velocity",
+    "usd",
+    "meshes",
+)
+RENDER = (
+    "trajectories",
+    "frames",
+    "animation",
+    "exr",
+    "velocity_exr",
+    "motion_vectors",
+    "usd",
+    "obj",
+    "ply",
+    "cache",
+)
 VIEWS = ("3d", "xy", "xz", "yz")
 _COMMON_KEYS = ("name", "kind", "weight", "fit", "bounds", "motion")
 _MOTION = {"translation": (3,), "axis": (3,), "angle": (), "center": (3,)}
@@ -100,6 +143,18 @@ class OutputSettings:
     - `dpi`: image resolution; `view`: `"3d"` or a projection `"xy"`, `"xz"`, `"yz"`.
     - `capacity`: the most particles from the scene's emitters alive at once; `seed`: the
       random seed of their release positions.
+
+    The interchange outputs (the scene format documentation lists them): `render` may
+    also hold `"exr"` (preview renders as EXR and PNG), `"velocity_exr"`,
+    `"motion_vectors"`, `"usd"`, `"obj"`, `"ply"` and `"cache"`.
+
+    - `camera`: the preview camera (`[output.camera]` or `[camera]`), or `None` for
+      one framing the particles.
+    - `color`: `"speed"`, `"age"`, `"id"` or an RGB triple; `radius`, `opacity`,
+      `composite`: the particle splats of [`flowjax.splat_particles`][];
+      `pixel_type`: `"half"` or `"float"` for the EXR colour channels.
+    - `velocity`: where `velocity_exr` samples the flow (`[output.velocity]`), or `None`.
+    - `usd`: the `[output.usd]` settings. `meshes`: the `[[output.meshes]]`.
     """
 
     frames: int
@@ -109,6 +164,15 @@ class OutputSettings:
     view: str = "3d"
     capacity: int = 4096
     seed: int = 0
+    camera: CameraSettings | None = None
+    color: str | tuple[float, float, float] = "speed"
+    radius: float = 0.02
+    opacity: float = 0.8
+    composite: str = "weighted"
+    pixel_type: str = "half"
+    velocity: VelocitySettings | None = None
+    usd: UsdSettings = UsdSettings()
+    meshes: tuple[MeshSettings, ...] = ()
 
 
 @dataclasses.dataclass(frozen=True)
@@ -296,7 +360,14 @@ def _read_solver(r: Reader, v: Any) -> SolverSettings | Any:
     return BAD if is_bad(*out.values()) else SolverSettings(**out)
 
 
-def _read_output(r: Reader, v: Any, dt: float | Any, n_steps: int | Any):
+def _read_output(
+    r: Reader,
+    v: Any,
+    dt: float | Any,
+    n_steps: int | Any,
+    folder: Path = Path("."),
+    top_camera: Any = None,
+):
     t = r.table(v, "output", _OUTPUT_KEYS, what="an [output] table")
     if t is BAD:
         return BAD
@@ -320,9 +391,48 @@ def _read_output(r: Reader, v: Any, dt: float | Any, n_steps: int | Any):
     view = r.choice(t.get("view", "3d"), "output.view", VIEWS)
     capacity = r.integer(t.get("capacity", 4096), "output.capacity", minimum=1)
     seed = r.integer(t.get("seed", 0), "output.seed", minimum=0)
-    if len(r.problems) > n0 or is_bad(frames, out_dt, n_steps):
+    extra = _read_output_extras(r, t, folder, top_camera, render)
+    if len(r.problems) > n0 or is_bad(frames, out_dt, n_steps, extra):
         return BAD
-    return OutputSettings(frames, out_dt, tuple(render), dpi, view, capacity, seed)
+    return OutputSettings(frames, out_dt, tuple(render), dpi, view, capacity, seed, **extra)
+
+
+def _read_output_extras(r: Reader, t: dict, folder: Path, top_camera: Any, render: Any):
+    n0 = len(r.problems)
+    out: dict[str, Any] = {}
+    if "camera" in t and top_camera is not None:
+        r.problem("camera", "expected one of [camera] and [output.camera], got both")
+    if "camera" in t:
+        out["camera"] = read_camera(r, t["camera"], "output.camera")
+    elif top_camera is not None:
+        out["camera"] = read_camera(r, top_camera, "camera")
+    color = t.get("color", "speed")
+    if isinstance(color, list):
+        rgb = r.array(color, "output.color", (3,), what='"speed", "age", "id" or [r, g, b]')
+        out["color"] = rgb if rgb is BAD else tuple(float(x) for x in rgb)
+    else:
+        out["color"] = r.choice(color, "output.color", COLORS)
+    out["radius"] = r.number(t.get("radius", 0.02), "output.radius", positive=True)
+    opacity = r.number(t.get("opacity", 0.8), "output.opacity", positive=True)
+    if opacity is not BAD and opacity > 1:
+        opacity = r.expected("output.opacity", "a number in (0, 1]", t["opacity"])
+    out["opacity"] = opacity
+    out["composite"] = r.choice(t.get("composite", "weighted"), "output.composite", COMPOSITES)
+    out["pixel_type"] = r.choice(t.get("pixel_type", "half"), "output.pixel_type", PIXEL_TYPES)
+    if "velocity" in t:
+        out["velocity"] = read_velocity(r, t["velocity"], "output.velocity")
+    elif isinstance(render, list) and "velocity_exr" in render:
+        r.problem(
+            "output.velocity",
+            'missing: render has "velocity_exr", so [output.velocity] must give a plane or grid',
+        )
+    if "usd" in t:
+        out["usd"] = read_usd(r, t["usd"], "output.usd")
+    if "meshes" in t:
+        out["meshes"] = read_meshes(r, t["meshes"], "output.meshes", folder)
+    if len(r.problems) > n0 or is_bad(*out.values()):
+        return BAD
+    return out
 
 
 def _fittable(entry: _Entry) -> list[str]:
@@ -483,7 +593,7 @@ def _load_document(doc: dict, path: Path, label: str) -> Scene:
         timing = _read_time(r, doc["time"])
     t0, dt, n_steps = timing if timing is not BAD else (BAD, BAD, BAD)
     solver = _read_solver(r, doc.get("solver", {}))
-    output = _read_output(r, doc.get("output", {}), dt, n_steps)
+    output = _read_output(r, doc.get("output", {}), dt, n_steps, path.parent, doc.get("camera"))
 
     # Primitives: read every table first, then build (the mean flow before turbulence).
     prims = doc.get("primitives")
@@ -640,7 +750,7 @@ def _load_document(doc: dict, path: Path, label: str) -> Scene:
         raise SceneError(r.problems, path)
     sections = {
         k: copy.deepcopy(doc[k])
-        for k in ("time", "solver", "output", "targets", "regularizers", "emitters")
+        for k in ("time", "solver", "output", "camera", "targets", "regularizers", "emitters")
         if k in doc
     }
     return Scene(
@@ -693,9 +803,14 @@ def scene_document(scene: Scene, folder: str | Path) -> dict:
     if scene.description is not None:
         doc["description"] = scene.description
     s = scene._sections
-    for key in ("time", "solver", "output"):
+    for key in ("time", "solver", "output", "camera"):
         if key in s:
             doc[key] = {k: _inline(v) for k, v in s[key].items()}
+    for mesh in doc.get("output", {}).get("meshes", []):
+        if isinstance(mesh, dict) and isinstance(mesh.get("file"), str):
+            mesh["file"] = relative_to(
+                ctx.folder, resolve(scene._folder, mesh["file"]), mesh["file"]
+            )
     prims = []
     for i, e in enumerate(scene._entries):
         f = scene.field.fields[i]

@@ -1,0 +1,430 @@
+"""The grid fluid solver against independent references: exact Navier-Stokes solutions,
+the discrete continuity equation, exact advection, finite differences, and published
+benchmark data (Gates 1994, sections 1.2.3 and 4.6)."""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import flowjax
+
+NU = 0.05
+TWO_PI = 2 * np.pi
+
+
+class TaylorGreen(flowjax.AbstractField):
+    """The decaying 2D Taylor-Green vortex on `[0, 2 pi]^2`, an exact Navier-Stokes flow:
+    `u = sin x cos y e^(-2 nu t)`, `v = -cos x sin y e^(-2 nu t)`."""
+
+    nu: float = eqx.field(static=True)
+
+    def __call__(self, x, t=0.0):
+        decay = jnp.exp(-2 * self.nu * t)
+        return jnp.stack(
+            [
+                jnp.sin(x[0]) * jnp.cos(x[1]) * decay,
+                -jnp.cos(x[0]) * jnp.sin(x[1]) * decay,
+                jnp.zeros_like(x[0]),
+            ]
+        )
+
+
+def rms_error(sim, faces, field, t):
+    exact = sim.sample_faces(field, t)
+    diff = np.concatenate([np.ravel(np.asarray(a) - np.asarray(b)) for a, b in zip(faces, exact)])
+    return float(np.sqrt(np.mean(diff**2)))
+
+
+def taylor_green_error(n, time_order=2, advection="maccormack", t_end=1.0):
+    grid = flowjax.MACGrid([0.0, 0.0], [TWO_PI, TWO_PI], (n, n))
+    sim = flowjax.Simulation(
+        grid,
+        flowjax.Boundary.periodic(2),
+        viscosity=NU,
+        viscosity_scheme="crank-nicolson",
+        advection=advection,
+        time_order=time_order,
+    )
+    field = TaylorGreen(NU)
+    steps = n // 2  # dt proportional to h: CFL about 0.58
+    record = flowjax.simulate(sim, sim.init(field), n_frames=steps, dt=t_end / steps)
+    assert int(record.status) == 0
+    return rms_error(sim, record.state.velocity, field, t_end), record
+
+
+# -- Taylor-Green ------------------------------------------------------------------------------
+
+
+def test_taylor_green_decay(x64):
+    err16, _ = taylor_green_error(16)
+    err32, record = taylor_green_error(32)
+    # The flow keeps its shape and decays at the exact rate: kinetic energy ~ e^(-4 nu t).
+    energy = [sum(float(jnp.sum(u[k] ** 2)) for u in record.velocity) for k in (0, -1)]
+    assert energy[1] / energy[0] == pytest.approx(np.exp(-4 * NU * 1.0), rel=2e-3)
+    assert err32 < 5e-4
+    order = np.log2(err16 / err32)
+    print(f"Taylor-Green rms error: n=16 {err16:.3e}, n=32 {err32:.3e}, order {order:.2f}")
+    assert order > 1.7
+    assert float(jnp.max(record.divergence)) < 1e-12
+
+
+@pytest.mark.slow
+def test_taylor_green_order(x64):
+    # dt proportional to h, so this is the order in space and time together.
+    errors = {n: taylor_green_error(n)[0] for n in (16, 32, 64, 128)}
+    orders = [np.log2(errors[a] / errors[b]) for a, b in ((16, 32), (32, 64), (64, 128))]
+    print("second-order path:", errors, orders)
+    assert min(orders) >= 1.8
+    # The Stable Fluids splitting (time_order=1) is first order in time, as its theory says:
+    # the pressure acts only at the end of each step.
+    first = {n: taylor_green_error(n, time_order=1)[0] for n in (32, 64, 128)}
+    orders1 = [np.log2(first[a] / first[b]) for a, b in ((32, 64), (64, 128))]
+    print("Stable Fluids splitting:", first, orders1)
+    assert 0.8 <= min(orders1) and max(orders1) <= 1.3
+
+
+# -- projection --------------------------------------------------------------------------------
+
+
+BOUNDARIES = {
+    "periodic": lambda dim: flowjax.Boundary.periodic(dim),
+    "free-slip": lambda dim: flowjax.Boundary.closed(dim, "free-slip"),
+    "no-slip": lambda dim: flowjax.Boundary.closed(dim, "no-slip"),
+    "lid": lambda dim: flowjax.Boundary.lid_driven(dim, 1.0),
+    "open": lambda dim: flowjax.Boundary(["free-slip"] * (dim - 1) + [("no-slip", "open")]),
+    "mixed": lambda dim: flowjax.Boundary(["periodic"] + ["no-slip"] * (dim - 1)),
+}
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+@pytest.mark.parametrize("kind", list(BOUNDARIES))
+@pytest.mark.parametrize("obstacle", [False, True])
+def test_projection_divergence(x64, dim, kind, obstacle):
+    shape = (12, 10, 8)[:dim]
+    grid = flowjax.MACGrid(np.zeros(dim), [1.0, 1.2, 0.9][:dim], shape)
+    obstacles = None
+    if obstacle:
+        center = jnp.array([0.45, 0.6, 0.45])[:dim]
+        obstacles = flowjax.Obstacle(
+            lambda x, t: jnp.linalg.norm(x[:dim] - center) - 0.25,
+            velocity=jnp.full((dim,), 0.3),
+        )
+    sim = flowjax.Simulation(grid, BOUNDARIES[kind](dim), obstacles=obstacles)
+    assert sim.pressure == ("cg" if obstacle or kind == "open" else "spectral")
+    rng = np.random.default_rng(0)
+    faces = tuple(jnp.asarray(rng.normal(size=grid.face_shape(d))) for d in range(dim))
+    before = float(jnp.max(jnp.abs(sim.divergence(faces))))
+    projected = sim.project(faces)
+    div = sim.divergence(projected)
+    if obstacle:
+        solid = obstacles.solid(grid, jnp.array(0.0))
+        assert 0 < int(jnp.sum(solid)) < solid.size
+        div = jnp.where(solid, 0.0, div)
+    # FFT/DCT: exact to round-off; CG: its 1e-12 relative tolerance.
+    tol = 1e-13 if sim.pressure == "spectral" else 1e-11
+    assert float(jnp.max(jnp.abs(div))) < tol * before
+    # Projecting twice changes nothing (a projection), and the walls' normal velocity is
+    # the walls'.
+    again = sim.project(projected)
+    for a, b in zip(again, projected):
+        np.testing.assert_allclose(a, b, atol=1e-9)
+    lid = BOUNDARIES[kind](dim)
+    for d in range(dim):
+        if not lid.is_periodic(d):
+            low, high = lid.kinds[d]
+            if low != "open":
+                np.testing.assert_allclose(jnp.take(projected[d], 0, axis=d), 0.0, atol=1e-12)
+            if high != "open":
+                np.testing.assert_allclose(jnp.take(projected[d], -1, axis=d), 0.0, atol=1e-12)
+
+
+def test_projection_of_divergence_free_field_is_identity(x64):
+    # The projection removes gradients only: a discretely divergence-free field (the curl
+    # of a stream function on the nodes) is returned unchanged.
+    n = 16
+    grid = flowjax.MACGrid([0.0, 0.0], [1.0, 1.0], (n, n))
+    sim = flowjax.Simulation(grid, flowjax.Boundary.closed(2))
+    h = 1.0 / n
+    xs = np.linspace(0, 1, n + 1)
+    psi = np.outer(np.sin(np.pi * xs) ** 2, np.sin(np.pi * xs) ** 2)  # zero on the walls
+    u = np.diff(psi, axis=1) / h  # u = d psi / dy on x-faces
+    v = -np.diff(psi, axis=0) / h
+    faces = (jnp.asarray(u), jnp.asarray(v))
+    assert float(jnp.max(jnp.abs(sim.divergence(faces)))) < 1e-12
+    for a, b in zip(sim.project(faces), faces):
+        np.testing.assert_allclose(a, b, atol=1e-12)
+
+
+# -- advection ---------------------------------------------------------------------------------
+
+
+def test_gaussian_carried_by_uniform_flow():
+    n = 48
+    grid = flowjax.MACGrid([0.0, 0.0], [1.0, 1.0], (n, n))
+    sim = flowjax.Simulation(grid, flowjax.Boundary.periodic(2))
+    c0, sigma, speed = np.array([0.3, 0.4]), 0.07, np.array([0.8, 0.5])
+    x = np.asarray(grid.cell_centers())
+
+    def gaussian(center):
+        d = x - center
+        d = d - np.round(d)  # periodic distance
+        return np.exp(-np.sum(d**2, axis=-1) / (2 * sigma**2))
+
+    state = sim.init(lambda p, t: jnp.array([0.8, 0.5, 0.0]), density=gaussian(c0))
+    t_end = 1.25  # one full turn in x plus a bit, 0.625 of a turn in y
+    record = flowjax.simulate(sim, state, n_frames=50, dt=t_end / 50)
+    rho = np.asarray(record.state.density)
+    expected = gaussian(c0 + speed * t_end)
+    # Centroid (circular mean, for the periodic box).
+    angles = 2 * np.pi * x
+    centroid = np.mod(
+        np.arctan2(
+            np.sum(rho[..., None] * np.sin(angles), axis=(0, 1)),
+            np.sum(rho[..., None] * np.cos(angles), axis=(0, 1)),
+        )
+        / (2 * np.pi),
+        1.0,
+    )
+    np.testing.assert_allclose(centroid, np.mod(c0 + speed * t_end, 1.0), atol=0.2 / n)
+    # Shape: close to the exact translate after 50 steps of fractional-cell shifts
+    # (MacCormack is not conservative: the limiter costs a little mass; plain
+    # semi-Lagrangian would leave a peak of 0.64 and an rms error of 0.038 here).
+    assert rho.sum() == pytest.approx(expected.sum(), rel=0.02)
+    assert rho.max() > 0.88
+    assert np.sqrt(np.mean((rho - expected) ** 2)) < 0.02
+    # The velocity itself stays uniform (it is advected by itself and projected).
+    np.testing.assert_allclose(record.state.velocity[0], 0.8, atol=1e-5)
+
+
+# -- guidance (the continuum of control) -------------------------------------------------------
+
+
+def test_guidance_continuum(x64):
+    n = 16
+    grid = flowjax.MACGrid([0.0, 0.0], [TWO_PI, TWO_PI], (n, n))
+    boundary = flowjax.Boundary.periodic(2)
+    designed = TaylorGreen(0.0)  # divergence-free, steady
+
+    def initial(p, t):
+        return jnp.array([jnp.cos(p[1]), 0.5 * jnp.sin(p[0]), 0.0])
+
+    free = flowjax.Simulation(grid, boundary, viscosity=0.02)
+    record_free = flowjax.simulate(free, free.init(initial), n_frames=4, dt=0.1)
+
+    def guided(w):
+        sim = flowjax.Simulation(
+            grid, boundary, viscosity=0.02, guidance=flowjax.Guidance(designed, weight=w)
+        )
+        return sim, flowjax.simulate(sim, sim.init(initial), n_frames=4, dt=0.1)
+
+    # w = 0: exactly the free run.
+    _, record0 = guided(0.0)
+    for a, b in zip(record0.velocity, record_free.velocity):
+        np.testing.assert_array_equal(a, b)
+    # w = 1: exactly the projection of the designed flow on the grid, which is the
+    # designed flow to the discretisation error.
+    sim1, record1 = guided(1.0)
+    target = sim1.project(sim1.sample_faces(designed, 0.4))
+    for a, b in zip(record1.state.velocity, target):
+        np.testing.assert_allclose(a, b, atol=1e-12)
+    assert rms_error(sim1, record1.state.velocity, designed, 0.4) < 0.02
+    # In between: the distance to the designed flow falls as w rises, and every frame is
+    # divergence-free to round-off.
+    distances = []
+    for w in (0.0, 0.25, 0.5, 0.75, 1.0):
+        sim, record = guided(w)
+        distances.append(rms_error(sim, record.state.velocity, designed, 0.4))
+        assert float(jnp.max(record.divergence)) < 1e-13
+    assert np.all(np.diff(distances) < 0)
+    # A weight that varies in space: follow the design in the left half only.
+    sim_half = flowjax.Simulation(
+        grid,
+        boundary,
+        viscosity=0.02,
+        guidance=flowjax.Guidance(designed, weight=lambda x, t: (x[0] < np.pi).astype(float)),
+    )
+    rec = flowjax.simulate(sim_half, sim_half.init(initial), n_frames=4, dt=0.1)
+    assert float(jnp.max(rec.divergence)) < 1e-13
+
+
+# -- gradients ---------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("with_obstacle", [False, pytest.param(True, marks=pytest.mark.slow)])
+def test_gradient_matches_finite_differences(x64, with_obstacle):
+    # With the obstacle: CG pressure and CG viscosity (implicit differentiation through
+    # `lax.custom_linear_solve`); without (the quick default): the DCT pressure solve.
+    n = 12
+    grid = flowjax.MACGrid([0.0, 0.0], [1.0, 1.0], (n, n))
+    obstacles = None
+    if with_obstacle:
+        obstacles = flowjax.Obstacle(flowjax.Sphere(jnp.array([0.6, 0.55, 0.0]), 0.15))
+
+    def loss(params):
+        beta, rate = params
+        sim = flowjax.Simulation(
+            grid,
+            flowjax.Boundary.closed(2, "no-slip"),
+            viscosity=0.01 if with_obstacle else None,
+            advection="semi-lagrangian",
+            sources=flowjax.SmokeSource(
+                flowjax.Sphere(jnp.array([0.4, 0.2, 0.0]), 0.12), density=rate, temperature=1.0
+            ),
+            buoyancy=flowjax.Buoyancy(alpha=0.1, beta=beta),
+            obstacles=obstacles,
+        )
+        record = flowjax.simulate(sim, sim.init(), n_frames=3, dt=0.05, checkpoint=2)
+        u = record.state.velocity
+        return jnp.sum(u[1] ** 2) + jnp.sum(record.state.density * grid.cell_centers()[..., 1])
+
+    params = jnp.array([1.3, 0.7])
+    grad = jax.grad(loss)(params)
+    eps = 1e-6
+    fd = jnp.stack(
+        [(loss(params + eps * e) - loss(params - eps * e)) / (2 * eps) for e in jnp.eye(2)]
+    )
+    np.testing.assert_allclose(grad, fd, rtol=1e-5)
+    assert float(jnp.abs(grad[0])) > 0
+
+
+# -- bad input ---------------------------------------------------------------------------------
+
+
+def test_bad_input_errors():
+    grid = flowjax.MACGrid([0.0, 0.0], [1.0, 1.0], (8, 8))
+    sim = flowjax.Simulation(grid, flowjax.Boundary.periodic(2))
+    with pytest.raises(ValueError, match=r"`velocity\[1\]` must have shape \(8, 9\)"):
+        sim.init((jnp.zeros((9, 8)), jnp.zeros((8, 8))))
+    with pytest.raises(ValueError, match="`density` must have the grid's cell shape"):
+        sim.init(density=jnp.zeros((8, 7)))
+    with pytest.raises(ValueError, match=r"initial `velocity\[0\]` holds NaN"):
+        sim.init((jnp.full((9, 8), jnp.nan), jnp.zeros((8, 9))))
+    state = sim.init()
+    bad = eqx.tree_at(lambda s: s.velocity, state, (jnp.zeros((8, 8)), jnp.zeros((8, 9))))
+    with pytest.raises(ValueError, match=r"`state.velocity\[0\]` must have shape \(9, 8\)"):
+        flowjax.simulate(sim, bad, n_frames=1)
+    with pytest.raises(ValueError, match="MACGrid: `lower` must have shape"):
+        flowjax.MACGrid([0.0, 0.0, 0.0], [1.0, 1.0], (8, 8))
+    with pytest.raises(ValueError, match="Boundary: `kinds\\[0\\]` is periodic on one side"):
+        flowjax.Boundary([("periodic", "no-slip"), "no-slip"])
+    with pytest.raises(ValueError, match="`boundary` must be a flowjax.Boundary with 2 axes"):
+        flowjax.Simulation(grid, flowjax.Boundary.periodic(3))
+    with pytest.raises(ValueError, match="`dt` must be a positive finite"):
+        flowjax.simulate(sim, state, n_frames=1, dt=-0.1)
+    with pytest.raises(ValueError, match="`n_frames` must be a positive Python int"):
+        flowjax.simulate(sim, state, n_frames=0)
+    with pytest.raises(ValueError, match="pressure='spectral'` needs a box without obstacles"):
+        flowjax.Simulation(
+            grid, pressure="spectral", obstacles=flowjax.Obstacle(jnp.zeros((8, 8), bool))
+        )
+
+
+def test_cfl_policies():
+    grid = flowjax.MACGrid([0.0, 0.0], [1.0, 1.0], (16, 16))
+
+    def swirl(p, t):
+        return jnp.array([jnp.sin(2 * np.pi * p[1]), jnp.sin(2 * np.pi * p[0]), 0.0])
+
+    dt = 1.0  # about 30 cells per step
+    flag = flowjax.Simulation(grid, flowjax.Boundary.periodic(2), max_cfl=4.0)
+    record = flowjax.simulate(flag, flag.init(swirl), n_frames=2, dt=dt)
+    assert int(record.status) == flowjax.SimulationStatus.CFL_EXCEEDED
+    assert float(record.cfl[1]) > 20
+    error = flowjax.Simulation(grid, flowjax.Boundary.periodic(2), max_cfl=4.0, cfl="error")
+    message = r"CFL number of 3\d\.\d on the initial state, past `max_cfl` = 4"
+    with pytest.raises(ValueError, match=message):
+        flowjax.simulate(error, error.init(swirl), n_frames=2, dt=dt)
+    sub = flowjax.Simulation(
+        grid, flowjax.Boundary.periodic(2), max_cfl=4.0, cfl="substep", max_substeps=10
+    )
+    record = flowjax.simulate(sub, sub.init(swirl), n_frames=2, dt=dt)
+    assert int(record.status) == 0
+    assert float(record.cfl[1]) > 20  # the step's CFL number, split into substeps below 4
+
+
+def test_nonfinite_state_is_reported():
+    grid = flowjax.MACGrid([0.0, 0.0], [1.0, 1.0], (8, 8))
+
+    def blows_up(p, t):
+        return jnp.where(t > 0.15, jnp.nan, 0.0) * jnp.ones(3)
+
+    sim = flowjax.Simulation(grid, flowjax.Boundary.closed(2), forces=blows_up)
+    with pytest.raises(Exception, match="the velocity became NaN or inf"):
+        jax.block_until_ready(flowjax.simulate(sim, sim.init(), n_frames=5, dt=0.1))
+    record = flowjax.simulate(sim, sim.init(), n_frames=5, dt=0.1, throw=False)
+    assert int(record.status) == flowjax.SimulationStatus.NONFINITE_VELOCITY
+    assert np.all(np.isfinite(np.asarray(record.velocity[0][:2])))
+
+
+def test_values_do_not_retrace():
+    grid = flowjax.MACGrid([0.0, 0.0], [1.0, 1.0], (8, 8))
+
+    def make(nu, speed):
+        return flowjax.Simulation(grid, flowjax.Boundary.lid_driven(2, speed), viscosity=nu)
+
+    sim = make(0.01, 1.0)
+    flowjax.simulate(sim, sim.init(), n_frames=2, dt=0.05)
+    traced = flowjax._simulate._sim._simulate._cached._cache_size()
+    for nu, speed, dt in ((0.02, 0.5, 0.04), (0.005, 2.0, 0.01)):
+        sim = make(nu, speed)
+        flowjax.simulate(sim, sim.init(), n_frames=2, dt=dt)
+    assert flowjax._simulate._sim._simulate._cached._cache_size() == traced
+
+
+# -- the lid-driven cavity ---------------------------------------------------------------------
+
+# Ghia, Ghia and Shin (1982), J. Comput. Phys. 48, Table I, Re = 100: u along the vertical
+# centreline x = 1/2 of the unit cavity (lid speed 1), typed in from the paper.
+GHIA_Y = [1.0, 0.9766, 0.9688, 0.9609, 0.9531, 0.8516, 0.7344, 0.6172, 0.5, 0.4531, 0.2813,
+          0.1719, 0.1016, 0.0703, 0.0625, 0.0547, 0.0]  # fmt: skip
+GHIA_U = [1.0, 0.84123, 0.78871, 0.73722, 0.68717, 0.23151, 0.00332, -0.13641, -0.20581,
+          -0.21090, -0.15662, -0.10150, -0.06434, -0.04775, -0.04192, -0.03717, 0.0]  # fmt: skip
+
+
+def cavity_centreline_error(n):
+    grid = flowjax.MACGrid([0.0, 0.0], [1.0, 1.0], (n, n))
+    sim = flowjax.Simulation(
+        grid,
+        flowjax.Boundary.lid_driven(2, 1.0),
+        viscosity=0.01,  # Re = U L / nu = 100
+        viscosity_scheme="crank-nicolson",
+        time_order=2,
+    )
+    dt = 0.5 / n
+    frames = 20
+    steps = int(round(20.0 / dt)) // frames  # to t = 20: steady
+    record = flowjax.simulate(
+        sim, sim.init(), n_frames=frames, dt=dt, steps_per_frame=steps, checkpoint=False
+    )
+    u = np.asarray(record.state.velocity[0])
+    change = np.max(np.abs(u - np.asarray(record.velocity[0][-2])))
+    y = np.concatenate([[0.0], (np.arange(n) + 0.5) / n, [1.0]])
+    profile = np.concatenate([[0.0], u[n // 2, :], [1.0]])  # x-faces at x = 1/2
+    return float(np.max(np.abs(np.interp(GHIA_Y, y, profile) - GHIA_U))), change
+
+
+@pytest.mark.slow
+def test_lid_driven_cavity_re100():
+    errors = {}
+    for n in (16, 32, 64):
+        errors[n], change = cavity_centreline_error(n)
+        assert change < 1e-4  # steady
+    print("lid-driven cavity, max |u - Ghia| on the centreline:", errors)
+    assert errors[16] > errors[32] > errors[64]
+    assert errors[64] < 0.005
+
+
+def test_record_to_simulated_field():
+    # The record hands its frames to flowjax.SimulatedField: at a face centre and a frame
+    # time the field reads back the stored face value.
+    grid = flowjax.MACGrid([0.0, 0.0], [TWO_PI, TWO_PI], (16, 16))
+    sim = flowjax.Simulation(grid, flowjax.Boundary.periodic(2), viscosity=NU)
+    record = flowjax.simulate(sim, sim.init(TaylorGreen(NU)), n_frames=3, dt=0.1)
+    field = record.to_field()
+    assert isinstance(field, flowjax.SimulatedField)
+    x_face = grid.face_centers(0)[5, 3]
+    v = field(jnp.array([x_face[0], x_face[1], 0.0]), record.times[2])
+    assert float(v[0]) == pytest.approx(float(record.velocity[0][2, 5, 3]), abs=1e-5)
+    assert float(v[2]) == 0.0
