@@ -2,8 +2,9 @@
 
 Rows: particle splatting at 640x360 (weighted and depth compositing) against a NumPy
 implementation of the same algorithm (the same kernel, weights and compositing, with
-`np.bincount` scatters and a sort for the depth test), measured in the same run and
-checked to agree; and mesh rasterization of a sphere. See `experiments/bench_render.py`.
+`np.bincount` sums and `np.minimum.at` / `np.maximum.at` for the depth test, the kernel
+evaluated only inside the splats), measured in the same run and checked to agree; and
+mesh rasterization of a sphere. See `experiments/bench_render.py`.
 """
 
 import time
@@ -24,7 +25,11 @@ def _timeit(fn, repeats: int) -> float:
 
 
 def numpy_splat(camera, positions, colors, radius, opacity, R, composite):
-    """The algorithm of `flowjax.splat_particles` (gaussian kernel) in plain NumPy."""
+    """The algorithm of `flowjax.splat_particles` (gaussian kernel) in plain, vectorised
+    NumPy (float64): the same window, kernel, weights and compositing, with the kernel
+    evaluated only at the pixels inside a splat's disc, `np.bincount` for the sums and
+    `np.minimum.at` / `np.maximum.at` for the depth test (nearest depth, then the highest
+    index at that depth)."""
     H, W = camera.height, camera.width
     basis = np.asarray(camera.basis(), np.float64)
     c = (positions - np.asarray(camera.position)) @ basis.T
@@ -39,37 +44,37 @@ def numpy_splat(camera, positions, colors, radius, opacity, R, composite):
     S = int(min(2 * R, max(2, np.ceil(2 * np.max(np.where(ok, rpx, 0.0))))))
     rpx = np.clip(rpx, 0.9, min(R, S / 2))
     k = np.arange(S)
-    ox, oy = (a.reshape(-1) for a in np.meshgrid(k, k, indexing="xy"))
-    px = np.floor(x - (S - 1) / 2).astype(np.int64)[:, None] + ox
-    py = np.floor(y - (S - 1) / 2).astype(np.int64)[:, None] + oy
-    dist2 = (px + 0.5 - x[:, None]) ** 2 + (py + 0.5 - y[:, None]) ** 2
-    sigma = rpx[:, None] / 2.5
-    w = np.where(dist2 <= rpx[:, None] ** 2, np.exp(-0.5 * dist2 / sigma**2), 0.0)
-    cover = ok[:, None] & (px >= 0) & (px < W) & (py >= 0) & (py < H) & (w > 1 / 256)
-    pix = (py * W + px)[cover]
-    alpha = np.clip(opacity * w, 0, 1 - 1e-6)[cover]
-    dd = np.broadcast_to(d[:, None], w.shape)[cover]
-    col = np.broadcast_to(colors[:, None, :], (*w.shape, 3))[cover]
+    px = np.floor(x - (S - 1) / 2).astype(np.int64)[:, None] + k  # (N, S) window columns
+    py = np.floor(y - (S - 1) / 2).astype(np.int64)[:, None] + k  # (N, S) window rows
+    dist2 = ((py + 0.5 - y[:, None]) ** 2)[:, :, None] + ((px + 0.5 - x[:, None]) ** 2)[:, None]
+    inside = (dist2 <= (rpx**2)[:, None, None]) & ok[:, None, None]
+    inside &= ((py >= 0) & (py < H))[:, :, None] & ((px >= 0) & (px < W))[:, None, :]
+    flat = np.flatnonzero(inside)
+    part, offset = np.divmod(flat, S * S)
+    w = np.exp(-0.5 * dist2.ravel()[flat] / (rpx[part] / 2.5) ** 2)
+    keep = w > 1 / 256
+    part, offset, w = part[keep], offset[keep], w[keep]
+    pix = py[part, offset // S] * W + px[part, offset % S]
+    alpha = np.clip(opacity * w, 0, 1 - 1e-6)
+    dd = d[part]
     n = H * W
+    depth = np.full(n, far)
+    np.minimum.at(depth, pix, dd)
     if composite == "weighted":
         wz = alpha * np.maximum((near / dd) ** 4, 1e-30)
         den = np.bincount(pix, wz, n)
-        rgb = np.stack([np.bincount(pix, col[:, i] * wz, n) for i in range(3)], -1)
+        rgb = np.stack([np.bincount(pix, colors[part, i] * wz, n) for i in range(3)], -1)
         a = -np.expm1(np.bincount(pix, np.log1p(-alpha), n))
         rgb = np.where(den[:, None] > 0, rgb / np.where(den > 0, den, 1)[:, None], 0) * a[:, None]
-        depth = np.full(n, far)
-        np.minimum.at(depth, pix, dd)
     else:
-        order = np.lexsort(
-            (-np.repeat(np.arange(positions.shape[0]), w.shape[1])[cover.ravel()], dd, pix)
-        )
-        first = order[np.unique(pix[order], return_index=True)[1]]
+        front = dd <= depth[pix]
+        winner = np.full(n, -1)
+        np.maximum.at(winner, pix[front], part[front])
+        won = front & (part == winner[pix])
         a = np.zeros(n)
         rgb = np.zeros((n, 3))
-        depth = np.full(n, far)
-        a[pix[first]] = alpha[first]
-        rgb[pix[first]] = col[first] * alpha[first, None]
-        depth[pix[first]] = dd[first]
+        a[pix[won]] = alpha[won]
+        rgb[pix[won]] = colors[part[won]] * alpha[won, None]
     return np.concatenate([rgb, a[:, None]], -1).reshape(H, W, 4), depth.reshape(H, W)
 
 
@@ -114,7 +119,7 @@ def run(*, quick: bool = False) -> list[dict]:
                 "name": f"splat {n} particles {width}x{height} ({composite})",
                 "value": fps,
                 "unit": "frames/s",
-                "baseline": "NumPy, same algorithm (bincount scatters)",
+                "baseline": "NumPy, same algorithm (bincount / ufunc.at scatters)",
                 "baseline_value": 1.0 / t_base,
                 "ratio": t_base / t_ours,
                 "peak_fraction": None,

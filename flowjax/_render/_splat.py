@@ -5,6 +5,7 @@ from typing import Literal
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
+from jax import lax
 from jaxtyping import Array, ArrayLike, Bool, Float
 
 from .._misc import is_concrete
@@ -72,7 +73,7 @@ def splat_particles(
     Each particle is a disc of `radius` scene units facing the camera, so it shrinks
     with distance in perspective; its radius in pixels is kept between 0.9 and
     `max_pixel_radius`. Each particle touches a fixed `S x S` window of pixels (static
-    shapes, one jit-compiled scatter): `S = 2 max_pixel_radius` inside `jit`, and
+    shapes, jit-compiled scatters): `S = 2 max_pixel_radius` inside `jit`, and
     otherwise the smallest size that holds the largest particle (`S = 2` for particles
     under a pixel in radius), which changes the cost but not the picture.
     Coverage is sampled at pixel centres: `"disc"` covers a pixel fully inside the
@@ -177,9 +178,21 @@ def _largest_radius(camera, x, live, r):
     return jnp.max(jnp.where(ok, rpx, 0.0), initial=0.0)
 
 
+def _coverage(kernel, dtype, xy, rpx, px, py):
+    """The kernel's weight at the centre of pixel `(py, px)` for a splat at `xy` of radius
+    `rpx` pixels (all broadcast together; `xy` has a trailing axis of 2)."""
+    dist2 = (px + 0.5 - xy[..., 0]) ** 2 + (py + 0.5 - xy[..., 1]) ** 2
+    inside_disc = dist2 <= rpx**2
+    if kernel == "disc":
+        return inside_disc.astype(dtype)
+    sigma = rpx / 2.5
+    return jnp.where(inside_disc, jnp.exp(-0.5 * dist2 / sigma**2), 0.0)
+
+
 @eqx.filter_jit
 def _splat(camera, x, c, live, r, o, attrs, bg, kernel, composite, R, S):
     H, W = camera.height, camera.width
+    P = H * W  # pixels; index P is off the image and dropped by the scatters
     dtype = x.dtype
     far = camera.far.astype(dtype)
     xy, d = camera.project(x)
@@ -190,76 +203,80 @@ def _splat(camera, x, c, live, r, o, attrs, bg, kernel, composite, R, S):
     # A window of S pixels per axis starting at floor(x - (S - 1) / 2) holds every pixel
     # centre within S / 2 of x: the radius is clipped to that.
     rpx = jnp.clip(r * camera.pixel_scale(safe_d), _MIN_PIXEL_RADIUS, min(R, S / 2))
-    k = np.arange(S)
-    ox, oy = (a.reshape(-1, 1) for a in np.meshgrid(k, k, indexing="xy"))
     base = jnp.floor(xy - (S - 1) / 2).astype(jnp.int32)
-    # Contributions are laid out (S^2, N), one row per window offset.
-    px = base[None, :, 0] + ox  # (S^2, N)
-    py = base[None, :, 1] + oy
-    dist2 = (px + 0.5 - xy[None, :, 0]) ** 2 + (py + 0.5 - xy[None, :, 1]) ** 2
-    inside_disc = dist2 <= rpx[None] ** 2
-    if kernel == "disc":
-        w = inside_disc.astype(dtype)
-    else:
-        sigma = rpx[None] / 2.5
-        w = jnp.where(inside_disc, jnp.exp(-0.5 * dist2 / sigma**2), 0.0)
-    on_image = (px >= 0) & (px < W) & (py >= 0) & (py < H)
-    cover = ok[None] & on_image & (w > _COVER)
-    pixel = jnp.where(cover, py * W + px, H * W)  # out of range: dropped by the scatters
-    dd = jnp.broadcast_to(d[None], pixel.shape)
+    bg_depth = jnp.full((P,), far, dtype) if bg is None else bg.depth.reshape(-1)
 
-    bg_depth = jnp.full((H * W,), far, dtype) if bg is None else bg.depth.reshape(-1)
-    if bg is not None:
-        # Hidden behind the background (an opaque mesh): not drawn at all.
-        visible = cover & (dd <= bg_depth.at[pixel].get(mode="fill", fill_value=np.inf))
-        pixel = jnp.where(visible, pixel, H * W)
-    else:
-        visible = cover
-    flat_pixel = pixel.reshape(-1)
-    alpha = jnp.clip(o[None] * w, 0.0, 1.0 - 1e-6)
+    # The S^2 window offsets are visited by a loop, each offset scattering one
+    # contribution per particle. One scatter of all N S^2 contributions at once would
+    # need (S^2, N) arrays flattened to (N S^2,), which XLA on CPU lowers to slow scalar
+    # copies that recompute the whole fused expression per element (about 10x the cost
+    # of the loop); a loop of (N,)-shaped scatters updates its accumulators in place.
+    def contribution(j):
+        """Pixel index (P where nothing is drawn) and alpha of every particle at offset j."""
+        px = base[:, 0] + j % S
+        py = base[:, 1] + j // S
+        w = _coverage(kernel, dtype, xy, rpx, px, py)
+        on_image = (px >= 0) & (px < W) & (py >= 0) & (py < H)
+        cover = ok & on_image & (w > _COVER)
+        pixel = jnp.where(cover, py * W + px, P)
+        if bg is not None:
+            # Hidden behind the background (an opaque mesh): not drawn at all.
+            hidden = d > bg_depth.at[pixel].get(mode="fill", fill_value=np.inf)
+            pixel = jnp.where(hidden, P, pixel)
+        return pixel, jnp.clip(o * w, 0.0, 1.0 - 1e-6)
+
+    def over_window(step, init):
+        return lax.fori_loop(0, S * S, lambda j, carry: step(*contribution(j), carry), init)
+
     C = attrs.shape[1]
-
     if composite == "weighted":
         # Scale-free depth weight: twice as far counts 16 times less in the colour.
-        wz = alpha * jnp.maximum((camera.near / dd) ** 4, 1e-30)
-        payload = jnp.concatenate(
-            [
-                c[None] * wz[..., None],
-                attrs[None] * wz[..., None],
-                wz[..., None],
-                jnp.log1p(-alpha)[..., None],
-            ],
-            axis=-1,
-        ).reshape(-1, 3 + C + 2)
-        acc = jnp.zeros((H * W, 3 + C + 2), dtype).at[flat_pixel].add(payload, mode="drop")
-        depth = jnp.full((H * W,), far, dtype).at[flat_pixel].min(dd.reshape(-1), mode="drop")
+        zw = jnp.maximum((camera.near / d) ** 4, 1e-30)
+        # Everything but alpha is per particle, so it is built once, not per offset.
+        weighted_payload = zw[:, None] * jnp.concatenate([c, attrs, jnp.ones_like(zw)[:, None]], -1)
+
+        def weighted(pixel, alpha, carry):
+            acc, log_t, depth = carry
+            acc = acc.at[pixel].add(alpha[:, None] * weighted_payload, mode="drop")
+            log_t = log_t.at[pixel].add(jnp.log1p(-alpha), mode="drop")
+            return acc, log_t, depth.at[pixel].min(d, mode="drop")
+
+        acc, log_t, depth = over_window(
+            weighted,
+            (
+                jnp.zeros((P, 3 + C + 1), dtype),
+                jnp.zeros((P,), dtype),
+                jnp.full((P,), far, dtype),
+            ),
+        )
         denom = acc[:, 3 + C]
         has = denom > 0
-        a_p = jnp.where(has, -jnp.expm1(acc[:, 4 + C]), 0.0)
+        a_p = jnp.where(has, -jnp.expm1(log_t), 0.0)
         safe = jnp.where(has, denom, 1.0)
         rgb = jnp.where(has[:, None], acc[:, :3] / safe[:, None], 0.0) * a_p[:, None]
         extra = jnp.where(has[:, None], acc[:, 3 : 3 + C] / safe[:, None], 0.0)
     else:
-        zbuf = bg_depth.at[flat_pixel].min(dd.reshape(-1), mode="drop")
-        idx = jnp.broadcast_to(index[None], pixel.shape)
-        front = visible & (dd <= zbuf.at[pixel].get(mode="fill", fill_value=-np.inf))
-        cand = jnp.where(front, idx, -1).reshape(-1)
-        winner = jnp.full((H * W,), -1, jnp.int32).at[flat_pixel].max(cand, mode="drop")
-        won = front & (idx == winner.at[pixel].get(mode="fill", fill_value=-2))
-        win_pixel = jnp.where(won, pixel, H * W).reshape(-1)
-        payload = jnp.concatenate(
-            [
-                c[None] * alpha[..., None],
-                jnp.broadcast_to(attrs[None], (*alpha.shape, C)),
-                alpha[..., None],
-            ],
-            axis=-1,
-        ).reshape(-1, 3 + C + 1)
-        acc = jnp.zeros((H * W, 3 + C + 1), dtype).at[win_pixel].add(payload, mode="drop")
+        zbuf = over_window(lambda pixel, _, z: z.at[pixel].min(d, mode="drop"), bg_depth)
+
+        def nearest(pixel, _, winner):
+            front = d <= zbuf.at[pixel].get(mode="fill", fill_value=-np.inf)
+            return winner.at[jnp.where(front, pixel, P)].max(index, mode="drop")
+
+        winner = over_window(nearest, jnp.full((P,), -1, jnp.int32))
+        # Each pixel shows one particle, so its colour is that particle's splat evaluated
+        # at the pixel: a gather, not another pass over the windows. Pixels showing none
+        # gather a row of zeros appended after the last particle (valid for N = 0 too).
         has = winner >= 0
-        a_p = acc[:, 3 + C]
-        rgb = acc[:, :3]
-        extra = acc[:, 3 : 3 + C]
+        p = jnp.where(has, winner, x.shape[0])
+
+        def at_winner(v):
+            return jnp.concatenate([v, jnp.zeros((1, *v.shape[1:]), v.dtype)])[p]
+
+        row, col = jnp.divmod(jnp.arange(P, dtype=jnp.int32), W)
+        w = _coverage(kernel, dtype, at_winner(xy), at_winner(rpx), col, row)
+        a_p = jnp.where(has, jnp.clip(at_winner(o) * w, 0.0, 1.0 - 1e-6), 0.0)
+        rgb = jnp.where(has[:, None], at_winner(c) * a_p[:, None], 0.0)
+        extra = jnp.where(has[:, None], at_winner(attrs), 0.0)
         depth = jnp.where(has, zbuf, far)
 
     rgba = jnp.concatenate([rgb, a_p[:, None]], axis=-1)
