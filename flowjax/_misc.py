@@ -1,6 +1,7 @@
 """Small numerical helpers shared by every family. Nothing here is public."""
 
-from collections.abc import Callable
+import weakref
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import equinox as eqx
@@ -59,11 +60,100 @@ def at_time(
 def param_at(module: Any, name: str, t: Any, shape: tuple[int, ...]) -> Array:
     """The parameter `module.<name>` at time `t`, its shape and finiteness checked.
 
-    Errors name the parameter and the module's class.
+    Errors name the parameter and the module's class. A constant parameter of a module
+    that `flowjax.prepare` already checked is not checked again.
     """
     owner = type(module).__name__
-    value = at_time(getattr(module, name), t, shape, name, owner)
+    param = getattr(module, name)
+    value = at_time(param, t, shape, name, owner)
+    if not callable(param) and is_prechecked(module):
+        return value
     return check_finite(value, name, owner)
+
+
+# A parameter check: `(name, shape, bad, message)`, with `bad(value)` a boolean scalar
+# that is true where the value is wrong, and `message` naming the parameter.
+ParamSpec = tuple[str, tuple[int, ...], Callable[[Array], Array], str]
+
+
+def nonfinite(value: Array) -> Array:
+    return ~jnp.all(jnp.isfinite(value))
+
+
+def not_nonnegative(value: Array) -> Array:
+    # Also true for NaN.
+    return ~jnp.all(value >= 0)
+
+
+def not_positive(value: Array) -> Array:
+    return ~jnp.all(value > 0)
+
+
+def zero_vector(value: Array) -> Array:
+    sq = jnp.sum(value * value)
+    return sq <= tiny(sq.dtype)
+
+
+# Modules whose constant parameters were checked once by `flowjax.prepare`, by `id`, with a weak
+# reference so that a later object reusing the `id` is not taken for one of them.
+_PRECHECKED: dict[int, weakref.ref] = {}
+
+
+def _forget(key: int) -> Callable[[Any], None]:
+    return lambda _: _PRECHECKED.pop(key, None)
+
+
+def is_prechecked(module: Any) -> bool:
+    """Whether `module` is an output of `flowjax.prepare` (its constant parameters passed)."""
+    ref = _PRECHECKED.get(id(module))
+    return ref is not None and ref() is module
+
+
+def checked_params(module: Any, specs: Sequence[ParamSpec], t: Any) -> tuple[Array, ...]:
+    """The parameters named in `specs` at time `t`, their values checked with one branch.
+
+    Every check of one evaluation is a single `eqx.branched_error_if` (one branch in the
+    compiled program rather than one per check), raising the message of the first check
+    in `specs` that fails. Constant parameters of a module that `flowjax.prepare` already
+    checked are not checked again: time-varying ones are checked at every evaluation.
+    """
+    owner = type(module).__name__
+    skip_constant = is_prechecked(module)
+    values, bads, msgs = [], [], []
+    for name, shape, bad, message in specs:
+        param = getattr(module, name)
+        value = at_time(param, t, shape, name, owner)
+        values.append(value)
+        if isinstance(value, eqx.Module):
+            continue  # as `check_finite`: a module parameter checks itself
+        if callable(param) or not skip_constant:
+            bads.append(bad(value))
+            msgs.append(message)
+    if not bads:
+        return tuple(values)
+    preds = jnp.stack(bads)
+    return tuple(eqx.branched_error_if(values, jnp.any(preds), jnp.argmax(preds), msgs))
+
+
+def constant_checks(module: Any) -> tuple[list[Array], list[str]]:
+    """The checks of `module._param_specs()` (see `checked_params`) on its constant
+    parameters, as `(bads, messages)`: time-varying ones can only be checked when
+    evaluated."""
+    bads, msgs = [], []
+    for name, _, bad, message in module._param_specs():
+        param = getattr(module, name)
+        if not (callable(param) or isinstance(param, eqx.Module)):
+            bads.append(bad(jnp.asarray(param)))
+            msgs.append(message)
+    return bads, msgs
+
+
+def mark_prechecked(module: Any) -> None:
+    """Remember that the constant parameters of `module` passed their checks, so that
+    `checked_params` does not check them again. Only for a module whose array leaves
+    are outputs of that check (so every use of them depends on it)."""
+    key = id(module)
+    _PRECHECKED[key] = weakref.ref(module, _forget(key))
 
 
 def check_shape(name: str, value: Any, shape: tuple[int, ...], owner: str) -> None:

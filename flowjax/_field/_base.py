@@ -10,7 +10,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
 from .._custom_types import Param, Point, Points, Scalar, TimeLike, Vector
-from .._misc import as_param, at_time
+from .._misc import as_param, at_time, constant_checks, is_prechecked, mark_prechecked
 
 
 def as_point(x: ArrayLike, owner: str = "field") -> Point:
@@ -170,12 +170,34 @@ class Superposition(AbstractField):
         self.fields = fields
         self.weights = tuple(converted)
 
+    def _constant_weight_checks(self) -> tuple[list[Array], list[str]]:
+        bads, msgs = [], []
+        for i, w in enumerate(self.weights):
+            if not callable(w):
+                bads.append(~jnp.isfinite(w))
+                msgs.append(f"Superposition: `weights[{i}]` is NaN or inf.")
+        return bads, msgs
+
+    def _weights_at(self, t: TimeLike) -> list[Array]:
+        # All weights checked with one branch (see `checked_params`); constant ones not
+        # again when `prepare` has checked them.
+        skip_constant = is_prechecked(self)
+        weights, bads, msgs = [], [], []
+        for i, w in enumerate(self.weights):
+            c = at_time(w, t, (), f"weights[{i}]", "Superposition")
+            weights.append(c)
+            if callable(w) or not skip_constant:
+                bads.append(~jnp.isfinite(c))
+                msgs.append(f"Superposition: `weights[{i}]` is NaN or inf.")
+        if not bads:
+            return weights
+        preds = jnp.stack(bads)
+        return eqx.branched_error_if(weights, jnp.any(preds), jnp.argmax(preds), msgs)
+
     def __call__(self, x: Point, t: TimeLike = 0.0) -> Vector:
         x = as_point(x, "Superposition")
         out = jnp.zeros_like(x)
-        for i, (f, w) in enumerate(zip(self.fields, self.weights)):
-            c = at_time(w, t, (), f"weights[{i}]", "Superposition")
-            c = eqx.error_if(c, ~jnp.isfinite(c), f"Superposition: `weights[{i}]` is NaN or inf.")
+        for f, c in zip(self.fields, self._weights_at(t)):
             out = out + c * f(x, t)
         return out
 
@@ -184,9 +206,7 @@ class Superposition(AbstractField):
         # Terms that are sums of directed flow primitives (spline flows) are merged into
         # one sum over all their nodes, so many splines cost one batched pass.
         directed: dict[str, list] = {}
-        for i, (f, w) in enumerate(zip(self.fields, self.weights)):
-            c = at_time(w, t, (), f"weights[{i}]", "Superposition")
-            c = eqx.error_if(c, ~jnp.isfinite(c), f"Superposition: `weights[{i}]` is NaN or inf.")
+        for f, c in zip(self.fields, self._weights_at(t)):
             terms = getattr(f, "directed_terms", None)
             if terms is not None:
                 pos, d, wq, a, b = terms(t)
@@ -207,10 +227,99 @@ def _overrides_prepare(node: Any) -> bool:
 
 def prepare(field: AbstractField) -> AbstractField:
     """Apply [`flowjax.AbstractField.prepare`][] to every field inside `field` (inside
-    superpositions, rigid motions and any other container) that has work to precompute."""
-    return jax.tree.map(
-        lambda n: n.prepare() if _overrides_prepare(n) else n, field, is_leaf=_overrides_prepare
+    superpositions, rigid motions and any other container) that has work to precompute.
+
+    The constant parameter values of the point primitives and the constant superposition
+    weights inside are checked here, once, with a single branch (time-varying ones at
+    every evaluation): evaluating the result under `vmap` and `scan` carries no per-point
+    checks of them. Errors still name the parameter.
+    """
+    nodes = [n for n in jax.tree.leaves(field, is_leaf=_overrides_prepare) if _overrides_prepare(n)]
+    prepared = iter(_prepare_batched(nodes))
+    field = jax.tree.map(
+        lambda n: next(prepared) if _overrides_prepare(n) else n, field, is_leaf=_overrides_prepare
     )
+    return _precheck(field)
+
+
+def _prepare_batched(nodes: list[AbstractField]) -> list[AbstractField]:
+    # Fields of one structure (the spline flows of a scene, with the same number of
+    # control points) are prepared as one `vmap` over their stacked parameters: their
+    # precomputation is traced and compiled once rather than once per field (4 spline
+    # flows were two thirds of the program of a 20-primitive scene's advection).
+    groups: dict[Any, list[int]] = {}
+    for i, n in enumerate(nodes):
+        leaves, treedef = jax.tree.flatten(n)
+        key = None
+        # Only fields whose `prepare` is known to be pure array work (no decisions on
+        # concrete values, which `vmap` would hide) opt in.
+        batchable = getattr(type(n), "_prepare_vmappable", False)
+        if batchable and leaves and all(eqx.is_array(leaf) for leaf in leaves):
+            key = (treedef, tuple((leaf.shape, leaf.dtype) for leaf in leaves))
+            try:
+                hash(key)
+            except TypeError:
+                key = None
+        groups.setdefault(key if key is not None else ("single", i), []).append(i)
+    out: list[Any] = [None] * len(nodes)
+    for indices in groups.values():
+        if len(indices) == 1:
+            out[indices[0]] = nodes[indices[0]].prepare()
+            continue
+        stacked = jax.tree.map(lambda *xs: jnp.stack(xs), *[nodes[i] for i in indices])
+        batch = eqx.filter_vmap(lambda n: n.prepare())(stacked)
+        for k, i in enumerate(indices):
+            out[i] = jax.tree.map(lambda a, k=k: a[k] if eqx.is_array(a) else a, batch)
+    return out
+
+
+def _fields_in(tree: Any) -> list[AbstractField]:
+    # Every field inside `tree`, nested ones included (a superposition's terms, a rigid
+    # motion's field), outermost first.
+    found = []
+
+    def walk(node):
+        def inner(n):
+            return n is not node and isinstance(n, AbstractField)
+
+        for n in jax.tree.leaves(node, is_leaf=inner):
+            if isinstance(n, AbstractField):
+                found.append(n)
+                walk(n)
+
+    walk([tree])
+    return found
+
+
+def _is_checked(node: AbstractField) -> bool:
+    return isinstance(node, Superposition) or hasattr(type(node), "_param_specs")
+
+
+def _precheck(field: AbstractField) -> AbstractField:
+    # The checks of every primitive's constant parameters and every superposition's
+    # constant weights as one branch, so that evaluations under `vmap` and `scan` check
+    # only the time-varying ones: a 20-primitive scene had about 100 branches per field
+    # evaluation before (one per check), a third of its program.
+    bads, msgs = [], []
+    for node in _fields_in(field):
+        if isinstance(node, Superposition):
+            b, m = node._constant_weight_checks()
+        elif _is_checked(node):
+            b, m = constant_checks(node)
+        else:
+            continue
+        bads += b
+        msgs += m
+    if not bads:
+        return field
+    dynamic, static = eqx.partition(field, eqx.is_array)
+    preds = jnp.stack(bads)
+    dynamic = eqx.branched_error_if(dynamic, jnp.any(preds), jnp.argmax(preds), msgs)
+    field = eqx.combine(dynamic, static)
+    for node in _fields_in(field):
+        if _is_checked(node):
+            mark_prechecked(node)
+    return field
 
 
 def _flat_call(field: AbstractField, points: Float[Array, "n 3"], t: Array, chunk_size: int):

@@ -9,14 +9,16 @@ from jaxtyping import Array, Float
 
 from .._custom_types import Param, Point, Scalar, TimeLike, Vector
 from .._misc import (
+    ParamSpec,
     as_param,
-    at_time,
     check_shape,
+    checked_params,
+    nonfinite,
+    not_positive,
     off_axis,
-    param_at,
     safe_normalize,
-    tiny,
     where_safe,
+    zero_vector,
 )
 from ._base import AbstractField, as_point
 
@@ -117,17 +119,19 @@ class DirectedFlow(AbstractField):
                 f"DirectedFlow: `profile` must be 'smooth' or 'gates', got {self.profile!r}."
             )
 
+    def _param_specs(self) -> tuple[ParamSpec, ...]:
+        return (
+            ("position", (3,), nonfinite, "DirectedFlow: `position` holds NaN or inf."),
+            ("direction", (3,), nonfinite, "DirectedFlow: `direction` holds NaN or inf."),
+            ("direction", (3,), zero_vector, "DirectedFlow: `direction` must be nonzero."),
+            ("a", (), not_positive, "DirectedFlow: `a` must be finite and positive."),
+            ("b", (), not_positive, "DirectedFlow: `b` must be finite and positive."),
+            ("c", (), nonfinite, "DirectedFlow: `c` holds NaN or inf."),
+        )
+
     def __call__(self, x: Point, t: TimeLike = 0.0) -> Vector:
         x = as_point(x, "DirectedFlow")
-        p = param_at(self, "position", t, (3,))
-        d = param_at(self, "direction", t, (3,))
-        d2 = jnp.sum(d * d)
-        d = eqx.error_if(d, d2 <= tiny(d2.dtype), "DirectedFlow: `direction` must be nonzero.")
-        a = at_time(self.a, t, (), "a", "DirectedFlow")
-        b = at_time(self.b, t, (), "b", "DirectedFlow")
-        a = eqx.error_if(a, ~(a > 0), "DirectedFlow: `a` must be finite and positive.")
-        b = eqx.error_if(b, ~(b > 0), "DirectedFlow: `b` must be finite and positive.")
-        c = param_at(self, "c", t, ())
+        p, d, _, a, b, c = checked_params(self, self._param_specs(), t)
         return directed_velocity(x - p, safe_normalize(d), a, b, c, self.profile)
 
 

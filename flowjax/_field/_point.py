@@ -9,7 +9,19 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
 from .._custom_types import Param, Point, Scalar, TimeLike, Vector
-from .._misc import as_param, at_time, check_shape, off_axis, param_at, tiny, where_safe
+from .._misc import (
+    ParamSpec,
+    as_param,
+    check_shape,
+    checked_params,
+    nonfinite,
+    not_nonnegative,
+    off_axis,
+    param_at,
+    tiny,
+    where_safe,
+    zero_vector,
+)
 from ._base import AbstractField, as_point
 
 
@@ -28,9 +40,12 @@ class Uniform(AbstractField):
     def __check_init__(self):
         check_shape("velocity", self.velocity, (3,), "Uniform")
 
+    def _param_specs(self) -> tuple[ParamSpec, ...]:
+        return (("velocity", (3,), nonfinite, "Uniform: `velocity` holds NaN or inf."),)
+
     def __call__(self, x: Point, t: TimeLike = 0.0) -> Vector:
         x = as_point(x, "Uniform")
-        u = param_at(self, "velocity", t, (3,))
+        (u,) = checked_params(self, self._param_specs(), t)
         return jnp.broadcast_to(u, x.shape).astype(jnp.result_type(x, u))
 
 
@@ -103,17 +118,26 @@ class _AbstractSourceLike(AbstractField):
         check_shape("core_radius", self.core_radius, (), name)
 
     @abc.abstractmethod
-    def _signed_strength(self, t) -> Scalar:
+    def _sign(self) -> float:
         raise NotImplementedError
 
-    def __call__(self, x: Point, t: TimeLike = 0.0) -> Vector:
+    def _param_specs(self) -> tuple[ParamSpec, ...]:
         name = type(self).__name__
-        x = as_point(x, name)
-        p = param_at(self, "position", t, (3,))
-        m = self._signed_strength(t)
-        a = at_time(self.core_radius, t, (), "core_radius", type(self).__name__)
-        a = eqx.error_if(a, ~(a >= 0), f"{name}: `core_radius` must be finite and >= 0.")
-        return _source_velocity(x - p, m, a)
+        return (
+            ("position", (3,), nonfinite, f"{name}: `position` holds NaN or inf."),
+            ("strength", (), nonfinite, f"{name}: `strength` holds NaN or inf."),
+            (
+                "core_radius",
+                (),
+                not_nonnegative,
+                f"{name}: `core_radius` must be finite and >= 0.",
+            ),
+        )
+
+    def __call__(self, x: Point, t: TimeLike = 0.0) -> Vector:
+        x = as_point(x, type(self).__name__)
+        p, m, a = checked_params(self, self._param_specs(), t)
+        return _source_velocity(x - p, self._sign() * m, a)
 
 
 class Source(_AbstractSourceLike):
@@ -138,8 +162,8 @@ class Source(_AbstractSourceLike):
     strength: Param = eqx.field(converter=as_param)
     core_radius: Param = eqx.field(default=0.0, converter=as_param)
 
-    def _signed_strength(self, t) -> Scalar:
-        return param_at(self, "strength", t, ())
+    def _sign(self) -> float:
+        return 1.0
 
 
 class Sink(_AbstractSourceLike):
@@ -155,8 +179,8 @@ class Sink(_AbstractSourceLike):
     strength: Param = eqx.field(converter=as_param)
     core_radius: Param = eqx.field(default=0.0, converter=as_param)
 
-    def _signed_strength(self, t) -> Scalar:
-        return -param_at(self, "strength", t, ())
+    def _sign(self) -> float:
+        return -1.0
 
 
 class Dipole(AbstractField):
@@ -182,10 +206,15 @@ class Dipole(AbstractField):
         check_shape("position", self.position, (3,), "Dipole")
         check_shape("moment", self.moment, (3,), "Dipole")
 
+    def _param_specs(self) -> tuple[ParamSpec, ...]:
+        return (
+            ("position", (3,), nonfinite, "Dipole: `position` holds NaN or inf."),
+            ("moment", (3,), nonfinite, "Dipole: `moment` holds NaN or inf."),
+        )
+
     def __call__(self, x: Point, t: TimeLike = 0.0) -> Vector:
         x = as_point(x, "Dipole")
-        p = param_at(self, "position", t, (3,))
-        m = param_at(self, "moment", t, (3,))
+        p, m = checked_params(self, self._param_specs(), t)
         r = x - p
         r2 = jnp.sum(r * r)
         ok = r2 > tiny(r2.dtype)
@@ -228,15 +257,24 @@ class LineVortex(AbstractField):
                 f"LineVortex: `core` must be 'rankine' or 'lamb-oseen', got {self.core!r}."
             )
 
+    def _param_specs(self) -> tuple[ParamSpec, ...]:
+        return (
+            ("position", (3,), nonfinite, "LineVortex: `position` holds NaN or inf."),
+            ("axis", (3,), nonfinite, "LineVortex: `axis` holds NaN or inf."),
+            ("strength", (), nonfinite, "LineVortex: `strength` holds NaN or inf."),
+            (
+                "core_radius",
+                (),
+                not_nonnegative,
+                "LineVortex: `core_radius` must be finite and >= 0.",
+            ),
+            ("axis", (3,), zero_vector, "LineVortex: `axis` must be nonzero."),
+        )
+
     def __call__(self, x: Point, t: TimeLike = 0.0) -> Vector:
         x = as_point(x, "LineVortex")
-        p = param_at(self, "position", t, (3,))
-        axis = param_at(self, "axis", t, (3,))
-        k = param_at(self, "strength", t, ())
-        a = at_time(self.core_radius, t, (), "core_radius", type(self).__name__)
-        a = eqx.error_if(a, ~(a >= 0), "LineVortex: `core_radius` must be finite and >= 0.")
+        p, axis, k, a, _ = checked_params(self, self._param_specs(), t)
         ax2 = jnp.sum(axis * axis)
-        axis = eqx.error_if(axis, ax2 <= tiny(ax2.dtype), "LineVortex: `axis` must be nonzero.")
         e = axis / jnp.sqrt(jnp.maximum(ax2, tiny(ax2.dtype)))
         r = x - p
         r_perp = r - jnp.dot(r, e) * e

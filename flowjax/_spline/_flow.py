@@ -131,13 +131,18 @@ class SplineFlow(AbstractField):
             return blend(span, b, spline.extend(values))
 
         c, radius, extent = along(self.strength), along(self.radius), along(self.axial_extent)
-        radius = eqx.error_if(
-            radius, ~jnp.all(radius > 0), "SplineFlow: `radius` must be positive."
+        # The three checks as one branch in the compiled program, first failure reported.
+        bads = jnp.stack([~jnp.all(radius > 0), ~jnp.all(extent > 0), ~jnp.all(jnp.isfinite(c))])
+        radius, extent, c = eqx.branched_error_if(
+            (radius, extent, c),
+            jnp.any(bads),
+            jnp.argmax(bads),
+            [
+                "SplineFlow: `radius` must be positive.",
+                "SplineFlow: `axial_extent` must be positive.",
+                "SplineFlow: `strength` holds NaN or inf.",
+            ],
         )
-        extent = eqx.error_if(
-            extent, ~jnp.all(extent > 0), "SplineFlow: `axial_extent` must be positive."
-        )
-        c = eqx.error_if(c, ~jnp.all(jnp.isfinite(c)), "SplineFlow: `strength` holds NaN or inf.")
         speed = safe_norm(tangent)
         direction = safe_normalize(tangent)
         if self.profile == "smooth":
@@ -171,6 +176,10 @@ class SplineFlow(AbstractField):
             self,
             (self.spline.at(t), *values),
         )
+
+    # `prepare` is array work only, so the spline flows of a scene are prepared as one
+    # `vmap` (see `flowjax.prepare`).
+    _prepare_vmappable = True
 
     def prepare(self) -> "AbstractField":
         """The quadrature nodes as a [`flowjax.DirectedFlowSum`][] (the same field).
