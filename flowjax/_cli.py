@@ -8,6 +8,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, TextIO
 
+from ._scene._scene import RENDER
+
 _DESCRIPTION = """\
 flowjax designs incompressible flow fields for computer animation (Gates 1994).
 
@@ -36,19 +38,6 @@ Exit codes: 0 success; 1 invalid scene or output error; 2 bad command line;
 """
 
 EXIT_OK, EXIT_INVALID, EXIT_USAGE, EXIT_NOT_REACHED, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
-# What `flowjax render --what` accepts: the scene format's `[output] render` values.
-RENDER_OUTPUTS = (
-    "trajectories",
-    "frames",
-    "animation",
-    "exr",
-    "velocity_exr",
-    "motion_vectors",
-    "usd",
-    "obj",
-    "ply",
-    "cache",
-)
 RMS_GOAL = 0.02
 TIME_GOAL = 30.0
 
@@ -705,7 +694,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--what",
         nargs="+",
         default=None,
-        choices=RENDER_OUTPUTS,
+        choices=RENDER,
         help="what to write (default: the scene's [output] render)",
     )
     render.set_defaults(func=_cmd_render)

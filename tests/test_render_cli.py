@@ -289,7 +289,9 @@ def test_both_camera_tables_is_an_error(tmp_path):
 
 
 def test_cli_outputs_match_the_scene_format():
-    from flowjax._render._scene_outputs import OUTPUT_KINDS
     from flowjax._scene._scene import RENDER
 
-    assert cli.RENDER_OUTPUTS == RENDER == OUTPUT_KINDS
+    parser = cli.build_parser()
+    (sub,) = [a for a in parser._actions if a.dest == "command"]
+    (what,) = [a for a in sub.choices["render"]._actions if a.dest == "what"]
+    assert tuple(what.choices) == RENDER

@@ -6,22 +6,26 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 
 
-def atomic_write_with(path: str | Path, write: Callable[[Path], None], owner: str) -> Path:
+def atomic_write_with(
+    path: str | Path, write: Callable[[Path], None], owner: str | None = None
+) -> Path:
     """Have `write(tmp)` write a temporary file beside `path`, then move it into place.
 
     The temporary file has `path`'s suffix (USD picks its encoding from it) and lives in
     the same folder (so the rename cannot cross file systems and is atomic). Missing
     folders are created. A `ValueError` naming `path` is raised if it cannot be
-    written, and no partial file is left behind, neither at `path` nor beside it.
+    written (prefixed by `owner`, when given), and no partial file is left behind, neither
+    at `path` nor beside it.
     """
     path = Path(path)
+    prefix = f"{owner}: " if owner else ""
     folder = path.parent if str(path.parent) else Path(".")
     try:
         folder.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=f".tmp{path.suffix}", dir=folder)
         os.close(fd)
     except OSError as e:
-        raise ValueError(f"{owner}: cannot write {path}: {e.strerror or e}") from e
+        raise ValueError(f"{prefix}cannot write {path}: {e.strerror or e}") from e
     try:
         umask = os.umask(0)
         os.umask(umask)
@@ -36,9 +40,17 @@ def atomic_write_with(path: str | Path, write: Callable[[Path], None], owner: st
         except OSError:
             pass
         if isinstance(e, OSError):
-            raise ValueError(f"{owner}: cannot write {path}: {e.strerror or e}") from e
+            raise ValueError(f"{prefix}cannot write {path}: {e.strerror or e}") from e
         raise
     return path
+
+
+def atomic_write_bytes(path: str | Path, data: bytes) -> None:
+    """Write `data` to `path` atomically: a temporary file in the same folder, then rename.
+
+    Raises a `ValueError` naming the path if it cannot be written; no partial file is left.
+    """
+    atomic_write_with(path, lambda tmp: tmp.write_bytes(data))
 
 
 def check_writable(paths: Sequence[str | Path], owner: str) -> None:

@@ -1,46 +1,16 @@
 """Fit checkpoints: plain arrays in an `.npz`, written atomically, never pickled."""
 
 import json
-import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from ._atomic import atomic_write_bytes
+
 _VERSION = 1
 
-
-def atomic_write_bytes(path: str | Path, data: bytes) -> None:
-    """Write `data` to `path` atomically: a temporary file in the same folder, then rename.
-
-    Raises a `ValueError` naming the path if it cannot be written; no partial file is left.
-    """
-    path = Path(path)
-    folder = path.parent if str(path.parent) else Path(".")
-    try:
-        folder.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=folder)
-    except OSError as e:
-        raise ValueError(f"cannot write {path}: {e.strerror or e}") from e
-    try:
-        # mkstemp creates the file 0600; give it the permissions a plain open() would.
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException as e:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        if isinstance(e, OSError):
-            raise ValueError(f"cannot write {path}: {e.strerror or e}") from e
-        raise
+__all__ = ["atomic_write_bytes", "load_checkpoint", "save_checkpoint"]
 
 
 def save_checkpoint(path: str | Path, *, solver: str, step: int, params, state, history) -> None:

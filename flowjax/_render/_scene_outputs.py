@@ -11,18 +11,6 @@ from pathlib import Path
 
 import numpy as np
 
-OUTPUT_KINDS = (
-    "trajectories",
-    "frames",
-    "animation",
-    "exr",
-    "velocity_exr",
-    "motion_vectors",
-    "usd",
-    "obj",
-    "ply",
-    "cache",
-)
 MOTION_CHANNELS = ("forward.u", "forward.v", "backward.u", "backward.v")
 
 
