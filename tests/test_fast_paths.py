@@ -58,6 +58,7 @@ def test_directed_flow_sum_and_prepare(x64, getkey):
     np.testing.assert_allclose(flow.evaluate_many(x), ref, atol=1e-13)
 
 
+@pytest.mark.slow
 def test_moving_spline_and_time_weights(x64, getkey):
     cp0 = jr.uniform(getkey(), (5, 3), minval=-1, maxval=1)
     frames = jnp.stack([cp0, cp0 + 0.3, cp0 - 0.2])
@@ -162,6 +163,7 @@ def test_overflow_is_still_exact(x64, getkey, c):
     np.testing.assert_allclose(got, dense_velocities(x, pos, axis, r, w), atol=1e-13)
 
 
+@pytest.mark.slow
 def test_turbulent_flow_culled_with_moving_vortices(x64, getkey):
     source = flowjax.TurbulentSource(
         flowjax.Sphere(center=[0.0, 0.0, 0.0], radius=0.6),

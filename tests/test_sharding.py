@@ -64,6 +64,7 @@ SCRIPT = textwrap.dedent(
 )
 
 
+@pytest.mark.slow
 def test_sharded_equals_one_device():
     env = dict(os.environ)
     env["XLA_FLAGS"] = (

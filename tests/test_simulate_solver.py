@@ -252,7 +252,8 @@ def test_guidance_continuum(x64):
 # -- gradients ---------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("with_obstacle", [False, pytest.param(True, marks=pytest.mark.slow)])
+@pytest.mark.slow
+@pytest.mark.parametrize("with_obstacle", [False, True])
 def test_gradient_matches_finite_differences(x64, with_obstacle):
     # With the obstacle: CG pressure and CG viscosity (implicit differentiation through
     # `lax.custom_linear_solve`); without (the quick default): the DCT pressure solve.
