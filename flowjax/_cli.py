@@ -490,11 +490,14 @@ def _cmd_render(args: argparse.Namespace) -> int:
 
 
 def _cmd_bench(args: argparse.Namespace) -> int:
-    from ._bench import SUITES, format_table, run_suites, write_json
+    from ._bench import SUITES, format_markdown, format_table, run_suites, write_json
+    from ._io._atomic import atomic_write_bytes, check_writable
 
     for name in args.suite or []:
         if name not in SUITES:
             raise ValueError(f"bench: unknown suite {name!r}; choose from {', '.join(SUITES)}.")
+    # The output folders are checked before minutes of benchmarks, not after.
+    check_writable([p for p in (args.json, args.markdown) if p], "flowjax bench")
     printed = [False]
 
     def echo(rows):
@@ -511,6 +514,9 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     if args.json:
         write_json(args.json, report)
         print(f"wrote {args.json}")
+    if args.markdown:
+        atomic_write_bytes(args.markdown, format_markdown(report["rows"]).encode())
+        print(f"wrote {args.markdown}")
     return 0
 
 
@@ -762,6 +768,9 @@ def build_parser() -> argparse.ArgumentParser:
         "compile, design, simulate, render, edit",
     )
     bench.add_argument("--json", metavar="PATH", help="also write the results as JSON")
+    bench.add_argument(
+        "--markdown", metavar="PATH", help="also write the table as Markdown (as in the docs)"
+    )
     bench.set_defaults(func=_cmd_bench)
     return parser
 

@@ -122,6 +122,25 @@ def format_table(rows: Sequence[dict[str, Any]], header: bool = True) -> str:
     return "\n".join(lines)
 
 
+def format_markdown(rows: Sequence[dict[str, Any]]) -> str:
+    """The rows as a Markdown table (the form `docs/performance.md` shows), notes last.
+
+    A `|` inside a cell is escaped, so a note cannot break the table.
+    """
+    cols = ("suite", "name", "value", "unit", "ratio", "baseline", "peak_fraction", "goal", "met")
+    titles = ("suite", "benchmark", "value", "unit", "x baseline", "baseline", "of peak")
+    titles += ("goal", "met")
+
+    def cell(x: Any) -> str:
+        return _fmt(x).replace("|", "\\|")
+
+    lines = ["| " + " | ".join(titles) + " | notes |", "|" + "---|" * (len(titles) + 1)]
+    for r in rows:
+        values = [cell(r.get(k)) for k in cols] + [cell(r.get("notes") or "")]
+        lines.append("| " + " | ".join(values) + " |")
+    return "\n".join(lines) + "\n"
+
+
 def write_json(path: str, report: dict[str, Any]) -> None:
     """Write the report atomically (no partial file on failure)."""
 
