@@ -140,7 +140,8 @@ def test_culled_equals_dense_at_cell_boundaries(x64, getkey):
         [jr.uniform(getkey(), (500, 3), minval=-0.2, maxval=1.2), boundary_points(pos, r, h)]
     )
     ref = dense_velocities(x, pos, axis, r, w)
-    got, overflow = culled_velocities(x, pos, axis, r, w, cell_capacity=8, table_size=2048)
+    # 120 vortices of radius up to 0.2 in a unit box: at most about 25 overlap one cell.
+    got, overflow = culled_velocities(x, pos, axis, r, w, cell_capacity=32, table_size=2048)
     assert int(overflow) == 0
     assert float(jnp.max(jnp.abs(ref))) > 1e-3
     np.testing.assert_allclose(got, ref, rtol=0, atol=1e-13)
@@ -154,12 +155,14 @@ def test_culled_equals_dense_at_cell_boundaries(x64, getkey):
 
 @pytest.mark.parametrize("c", [20, 40])
 def test_overflow_is_still_exact(x64, getkey, c):
-    # Every vortex in one cell: buckets of 2 slots overflow. 18 spilled vortices are
-    # summed besides the culled sum; 38 (more than SPILL) make the whole batch dense.
+    # Every vortex overlaps the same cells: with 2 slots per cell at most 2 vortices
+    # fit (fewer where cells share a bucket of the small table). 18 to 20 spilled
+    # vortices are summed besides the culled sum; 38 to 40 (more than SPILL) make the
+    # whole batch dense.
     pos, axis, r, w = random_vortices(getkey(), c, box=0.05, radius=(0.2, 0.3))
     x = jr.uniform(getkey(), (500, 3), minval=-0.3, maxval=0.4)
     got, overflow = culled_velocities(x, pos, axis, r, w, cell_capacity=2, table_size=64)
-    assert int(overflow) == c - 2
+    assert c - 2 <= int(overflow) <= c
     np.testing.assert_allclose(got, dense_velocities(x, pos, axis, r, w), atol=1e-13)
 
 

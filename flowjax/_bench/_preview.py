@@ -2,8 +2,10 @@
 
 100,000 particles, RK4 at `dt = 1/30`, through a mean flow baked on a 128^3 lattice (8
 spline flows and a uniform stream) plus 256 vortex blobs. The figure is frames per
-second (one RK4 step per frame). The reference is the same maths in vectorized NumPy
-(trilinear interpolation by fancy indexing, the dense vortex sum).
+second (one RK4 step per frame); the parts (the baked flow alone, the turbulence alone,
+culled and dense) are timed in the same rounds so the split of a frame is visible. The
+reference is the same maths in vectorized NumPy (trilinear interpolation by fancy
+indexing, the dense vortex sum).
 """
 
 import numpy as np
@@ -47,14 +49,30 @@ def run(*, quick: bool = False) -> list[dict]:
     grid = flowjax.Grid(lower=[-1.5, -1.5, -1.5], upper=[1.5, 1.5, 1.5], shape=(res,) * 3)
     baked = flowjax.bake(mean, grid)
     state = vortex_state(256, radius=(0.1, 0.25))
-    field = baked + flowjax.TurbulentField(state)
+    turbulence = flowjax.TurbulentField(state)
+    field = baked + turbulence
     x0 = jnp.asarray(np.random.default_rng(3).uniform(-1.0, 1.0, (n, 3)).astype(np.float32))
 
-    def go():
-        return block(flowjax.advect(field, x0, 0.0, dt, frames, checkpoint=False))
+    def runner(f):
+        def go():
+            return block(flowjax.advect(f, x0, 0.0, dt, frames, checkpoint=False))
 
-    go()
-    t = best_time(go, 2)
+        go()
+        return go
+
+    # The whole preview and its two parts alone, interleaved (best of the rounds), so the
+    # split of a frame's cost is measured under the same load.
+    parts = {
+        "both": runner(field),
+        "baked": runner(baked),
+        "turbulence": runner(turbulence),
+        "turbulence, dense": runner(flowjax.TurbulentField(state, cull=False)),
+    }
+    times = {k: float("inf") for k in parts}
+    for _ in range(2):
+        for k, go in parts.items():
+            times[k] = min(times[k], best_time(go, 1))
+    t = times["both"]
     fps = frames / t
 
     values = np.asarray(baked.values, np.float32)
@@ -88,5 +106,20 @@ def run(*, quick: bool = False) -> list[dict]:
             goal=">= 30 frame/s",
             met=fps >= 30 and not quick,
             notes=f"{t / frames * 1e3:.0f} ms per frame",
-        )
+        ),
+        *[
+            row(
+                SUITE,
+                f"preview part: {k} alone",
+                times[k] / frames * 1e3,
+                "ms/frame",
+                notes=(
+                    f"{n} particles, 4 RK4 stages per frame; table overflow "
+                    f"{int(turbulence.grid_overflow())}"
+                    if k == "turbulence"
+                    else f"{n} particles, 4 RK4 stages per frame"
+                ),
+            )
+            for k in ("baked", "turbulence", "turbulence, dense")
+        ],
     ]

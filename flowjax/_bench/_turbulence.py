@@ -1,4 +1,4 @@
-"""Turbulence evaluation: the cost of many vortices, culled through a spatial hash grid.
+"""Turbulence evaluation: the cost of many vortices, culled through a table of overlapped cells.
 
 100,000 particles in the unit box, among 256 vortices (radius 0.05-0.1) in the same box,
 or the same 256 plus 3,840 more far away. Culling keeps the cost per particle set by the
@@ -80,13 +80,19 @@ def run(*, quick: bool = False) -> list[dict]:
     x = np.random.default_rng(2).uniform(0.0, 1.0, (n, 3)).astype(np.float32)
     xj = jnp.asarray(x)
     small, large = vortex_state(256), vortex_state(256, 3840, seed=1)
-    times, overflow = {}, {}
+    runs, overflow = {}, {}
     for label, state in (("256", small), ("4096", large)):
         for cull in (True, False, None):
             field = flowjax.TurbulentField(state, cull=cull)
             block(flowjax.sample(field, xj))
-            times[label, cull] = best_time(lambda f=field: block(flowjax.sample(f, xj)), 3)
+            runs[label, cull] = lambda f=field: block(flowjax.sample(f, xj))
         overflow[label] = int(flowjax.TurbulentField(state, cull=True).grid_overflow())
+    # Interleaved rounds (every configuration once per round, best of the rounds), so
+    # that a shared machine's load changing over the run skews no ratio.
+    times = {k: float("inf") for k in runs}
+    for _ in range(3):
+        for k, go in runs.items():
+            times[k] = min(times[k], best_time(go, 1))
     vort = numpy_vortices(small)
     n_np = min(n, 5_000)
     t_np = best_time(lambda: numpy_dense(x[:n_np], vort), 2) * n / n_np
@@ -103,9 +109,10 @@ def run(*, quick: bool = False) -> list[dict]:
             goal="<= 2",
             met=growth <= 2.0,
             notes=(
-                f"{n} particles; 3840 of the 4096 far away; hash-grid overflow "
-                f"{overflow['256']} / {overflow['4096']}; culled vs dense max rel. "
-                f"difference {err:.1e}"
+                f"{n} particles; 3840 of the 4096 far away; default culls both; "
+                f"table overflow {overflow['256']} / {overflow['4096']}; culled vs dense "
+                f"max rel. difference {err:.1e}; culled / dense at 256: "
+                f"{times['256', True] / times['256', False]:.2f}"
             ),
         )
     ]

@@ -1,17 +1,23 @@
-"""Spatial culling of compactly supported vortices through a uniform hash grid.
+"""Spatial culling of compactly supported vortices through a table of overlapped cells.
 
 A vortex blob is exactly zero farther than its radius from its centre (Gates 1994,
-section 4.5; see `VortexBlob`), so a point only needs the vortices whose centres lie
-within the largest radius of it. The vortices are binned by the cell of their centre in
-a uniform grid of cell size `h >= max radius`; a point then sums the vortices of the
-3 x 3 x 3 cells around its own. The grid is stored as a hash table of `table_size`
-buckets with `cell_capacity` slots each, so every shape is static (it works inside
-`jit`, `scan` and `grad`, and never retraces as vortices move). A vortex is counted only
-in the cell it belongs to (its stored cell is compared with the queried one), so hash
-collisions cost time but never change the result. Vortices that do not fit in their
-bucket are counted; up to `SPILL` of them are summed at every point besides the culled
-sum, and beyond that the whole batch is evaluated exactly by the dense sum instead: the
-result is never silently wrong.
+section 4.5; see `VortexBlob`), so a point only needs the vortices whose support sphere
+reaches it. Space is cut into uniform cells of side `h = max radius / s` (`s` cells per
+largest radius, static). Every vortex is listed in each cell that its support sphere
+overlaps (an exact sphere-box test with a small conservative margin), and the listing is
+sorted by cell, so a cell's vortices lie next to each other together with their
+attributes. A point then reads ONE contiguous slab of `cell_capacity` rows starting at its
+own cell's first entry and sums those vortices: no neighbour cells, no indirection, and
+the cost per point is `cell_capacity` pairs whatever the number of vortices far away.
+
+Cells are found through a hash table of `table_size` buckets, so every shape is static
+(it works inside `jit`, `scan` and `grad`, and never retraces as vortices move), and the
+grid is unbounded. Each entry stores a key of its cell, so a point skips the entries of
+other cells that share its bucket: collisions cost slots, never correctness. Vortices
+that do not fit in some cell they overlap (more than `cell_capacity` entries in its
+bucket) are taken out of the table and, up to `SPILL` of them, summed at every point
+besides the culled sum; beyond that the whole batch is evaluated exactly by the dense sum
+instead: the result is never silently wrong.
 """
 
 import equinox as eqx
@@ -20,82 +26,226 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, Int
 
-# The cell is a hair larger than the largest radius, so that a point strictly inside a
-# support sphere is less than one cell from the centre even after the rounding of
-# `x / h`: its cell and the vortex's then differ by at most one along each axis.
+# The cells are a hair larger than `max radius / s`, so that a support sphere spans at
+# most `2 s + 1` cells along each axis even after rounding: the stencil of candidate cells
+# of a vortex has a static size.
 CELL_MARGIN = 1.0 + 1e-4
 # Cell coordinates are clipped so that the hash's integer arithmetic never overflows;
-# points farther than this many cells from the origin share border cells (which only
-# adds candidates, never removes one).
+# points and vortices farther than this many cells from the origin share border cells
+# (which only adds candidates: a candidate cell at the clip is listed untested).
 _MAX_CELL = 1 << 20
 _PRIMES = np.array([73856093, 19349663, 83492791], dtype=np.uint32)
-_NEIGHBOURS = np.stack(np.meshgrid(*[np.arange(-1, 2)] * 3, indexing="ij"), axis=-1).reshape(27, 3)
-# Points evaluated together: 128 points' candidate buckets stay in cache (4x faster than
-# 1024 on a 2-core CPU).
-POINT_CHUNK = 128
+# Fibonacci hashing: the top bits of a product with 2^32 / golden ratio spread nearby
+# cells over the table (the low bits of the XOR alone collided often: up to 47 entries in
+# a bucket whose cells held at most 25, measured).
+_GOLDEN = np.uint32(2654435769)
+# Points evaluated together: 2048 points' slabs stay in cache; 512 or 8192 were 1.5x
+# slower on a 2-core CPU (measured).
+POINT_CHUNK = 2048
+# Vortices that do not fit in the table, up to this many, are summed at every point
+# besides the culled sum (still exact); only beyond it is the whole batch dense.
+SPILL = 32
+# Attributes per table row: position (3), axis (3), 1 / radius^2, weight, cell key.
+_ROW = 9
 
 
-def default_table_size(capacity: int) -> int:
-    """Buckets of the hash table: a power of two of at least four per vortex slot, so that
-    distinct cells rarely share a bucket."""
-    return max(64, 1 << int(np.ceil(np.log2(4 * capacity))))
+def default_cells_per_radius(capacity: int) -> int:
+    """Cells per largest radius: 2 (a stencil of 5^3 candidate cells per vortex, about a
+    third of the slots of 1 cell per radius for dense populations) while the stencils of
+    all slots are cheap to sort, 1 (3^3) beyond 1,024 slots."""
+    return 2 if capacity <= 1024 else 1
+
+
+def _pair_bits(capacity: int, s: int) -> int:
+    return max(1, int(np.ceil(np.log2(capacity * (2 * s + 1) ** 3))))
+
+
+# The largest table (the hash's bucket index is an int32).
+MAX_TABLE_SIZE = 1 << 30
+
+
+def packed_table_size(capacity: int, s: int) -> int:
+    """The largest table whose bucket index and (vortex, stencil cell) pair index share
+    one 32-bit sort key; larger tables sort a key and a payload (about 7 times slower
+    on CPU, measured)."""
+    return 1 << (31 - _pair_bits(capacity, s))
+
+
+def default_table_size(capacity: int, s: int | None = None) -> int:
+    """Buckets of the hash table: a power of two of at least twice the candidate pairs
+    (so that distinct cells rarely share a bucket: with a quarter as many, two crowded
+    cells of 256 vortices shared one and filled 40 slots where 30 sufficed, measured),
+    at least 1024; capped at the packed-key size while that holds at least an eighth of
+    the candidate pairs (most candidates miss their sphere: 4,096 vortices filled at
+    most 18 slots of a table of 16,384 buckets for 110,592 candidates)."""
+    s = default_cells_per_radius(capacity) if s is None else s
+    pairs = capacity * (2 * s + 1) ** 3
+    want = min(MAX_TABLE_SIZE, max(1024, 1 << int(np.ceil(np.log2(max(1, 2 * pairs))))))
+    packed = packed_table_size(capacity, s)
+    return min(want, packed) if packed >= pairs // 8 else want
 
 
 def _hash(cells: Int[Array, "... 3"], table_size: int) -> Int[Array, "..."]:
     c = cells.astype(jnp.uint32) * jnp.asarray(_PRIMES)
-    h = c[..., 0] ^ c[..., 1] ^ c[..., 2]
-    return (h & jnp.uint32(table_size - 1)).astype(jnp.int32)
+    h = (c[..., 0] ^ c[..., 1] ^ c[..., 2]) * _GOLDEN
+    bits = int(np.log2(table_size))
+    if bits == 0:
+        return jnp.zeros(h.shape, jnp.int32)
+    return (h >> jnp.uint32(32 - bits)).astype(jnp.int32)
 
 
 def _cells(x: Float[Array, "... 3"], h: Float[Array, ""]) -> Int[Array, "... 3"]:
     return jnp.clip(jnp.floor(x / h), -_MAX_CELL, _MAX_CELL).astype(jnp.int32)
 
 
-# Vortices that do not fit in their bucket, up to this many, are summed at every point
-# besides the culled sum (still exact); only beyond it is the whole batch dense.
-SPILL = 32
+def _cell_key(cells: Int[Array, "... 3"]) -> Int[Array, "..."]:
+    # The cell's coordinates modulo 256, packed in 24 bits (exact as a float32). Two
+    # cells with one key are 256 cells apart or more; a vortex listed in one of them is
+    # then more than its radius from every point of the other and contributes exactly
+    # zero there, so a key match never adds a wrong term and no vortex is counted twice.
+    m = cells & 255
+    return m[..., 0] | (m[..., 1] << 8) | (m[..., 2] << 16)
 
 
-class VortexGrid(eqx.Module):
-    """The hash grid of one set of vortices (internal; built by `build_grid`)."""
+def _stencil(s: int) -> np.ndarray:
+    r = np.arange(2 * s + 1)
+    return np.stack(np.meshgrid(r, r, r, indexing="ij"), axis=-1).reshape(-1, 3)
+
+
+class VortexTable(eqx.Module):
+    """The overlapped-cell table of one set of vortices (internal; built by `build_table`).
+
+    The entries of bucket `b` start at `rows[start[b]]`, one row of `_ROW` attributes
+    per (vortex, overlapped cell) pair, sorted by bucket and followed by
+    `cell_capacity` inert rows so that every slab read is in bounds (an empty bucket
+    starts at them).
+    """
 
     cell: Float[Array, ""]
-    table: Int[Array, "T K"]
-    vortex_cells: Int[Array, "c 3"]
+    start: Int[Array, " T+1"]
+    rows: Float[Array, "m+K 9"]
+    spill: Float[Array, "S 8"]
     overflow: Int[Array, ""]
-    spill: Int[Array, " S"]
+    # The vortices themselves, for the exact dense fallback.
+    vortices: tuple[Array, Array, Array, Array]
+    cell_capacity: int = eqx.field(static=True)
+    table_size: int = eqx.field(static=True)
 
 
-def build_grid(
-    position: Float[Array, "c 3"],
-    radius: Float[Array, " c"],
-    active: Array,
-    cell_capacity: int,
-    table_size: int,
-) -> VortexGrid:
-    """Bin the `active` vortices by the cell of their centre (sorting, no loops)."""
-    c = position.shape[0]
-    position = jax.lax.stop_gradient(position)
-    rmax = jnp.max(jnp.where(active, jax.lax.stop_gradient(radius), 0.0))
-    cell = jnp.maximum(rmax * CELL_MARGIN, jnp.finfo(position.dtype).tiny)
-    cells = _cells(position, cell)
-    bucket = jnp.where(active, _hash(cells, table_size), table_size)
-    order = jnp.argsort(bucket, stable=True)
-    sorted_bucket = bucket[order]
-    start = jnp.searchsorted(sorted_bucket, sorted_bucket, side="left")
-    rank = jnp.arange(c) - start
-    used = sorted_bucket < table_size
-    fits = used & (rank < cell_capacity)
-    table = jnp.full((table_size, cell_capacity), c, jnp.int32)
-    table = table.at[jnp.where(fits, sorted_bucket, table_size), jnp.where(fits, rank, 0)].set(
-        order.astype(jnp.int32), mode="drop"
+def _packed(position, axis, radius, weight) -> Float[Array, "c 8"]:
+    return jnp.concatenate(
+        [position, axis, (1.0 / (radius * radius))[:, None], weight[:, None]], axis=1
     )
-    # Empty slots point at index `c`: an inert row appended to the vortices.
-    spilled = used & ~fits
+
+
+# Jitted: called eagerly (outside `jit`), its many small operations would each be
+# dispatched and compiled on their own (7 s against 1.6 s for one table, measured).
+@eqx.filter_jit
+def build_table(
+    position: Float[Array, "c 3"],
+    axis: Float[Array, "c 3"],
+    radius: Float[Array, " c"],
+    weight: Float[Array, " c"],
+    *,
+    cell_capacity: int,
+    table_size: int | None = None,
+    cells_per_radius: int | None = None,
+    active: Array | None = None,
+) -> VortexTable:
+    """List every `active` vortex in each cell its support overlaps (one sort, no loops).
+
+    See the module docstring. The table's structure (which vortex is in which cell) is
+    built from the values of `position` and `radius` with gradients stopped; the rows
+    hold the attributes themselves, so the velocities stay differentiable with respect
+    to every vortex attribute.
+    """
+    c = position.shape[0]
+    dtype = position.dtype
+    s = default_cells_per_radius(c) if cells_per_radius is None else cells_per_radius
+    size = default_table_size(c, s) if table_size is None else table_size
+    if size > MAX_TABLE_SIZE:
+        raise ValueError(
+            f"culled turbulence: `table_size` must be at most {MAX_TABLE_SIZE}, got {size}."
+        )
+    if active is None:
+        active = weight != 0
+    p = jax.lax.stop_gradient(position)
+    r = jax.lax.stop_gradient(radius)
+    # The reach of each vortex is its radius plus margins for the rounding of `x / h`
+    # and of `p -+ reach` (relative to the radius, and to the coordinates far from the
+    # origin), so that a point within the support is never assigned to a cell the
+    # vortex was not listed in. The cells are sized by the largest reach, so the
+    # stencil still spans every cell a support touches.
+    eps = jnp.finfo(dtype).eps
+    reach = r * (1.0 + 1e-5) + 16 * eps * jnp.max(jnp.abs(p), axis=-1)
+    rmax = jnp.max(jnp.where(active, reach, 0.0))
+    h = jnp.maximum(rmax * CELL_MARGIN / s, jnp.finfo(dtype).tiny)
+    lo = _cells(p - reach[:, None], h)
+    stencil = np.asarray(_stencil(s), np.int32)
+    m_per = stencil.shape[0]
+    cand = lo[:, None, :] + jnp.asarray(stencil)  # (c, M, 3)
+    box = cand.astype(dtype) * h
+    gap = jnp.maximum(0.0, jnp.maximum(box - p[:, None, :], p[:, None, :] - (box + h)))
+    margin = 1e-3 * h
+    clipped = jnp.any(jnp.abs(cand) >= _MAX_CELL, axis=-1)
+    touch = (jnp.sum(gap * gap, axis=-1) < ((reach + margin) ** 2)[:, None]) | clipped
+    touch = touch & active[:, None]
+
+    # Candidate pairs sorted by bucket (unused pairs last, in bucket `size`), stably.
+    m = c * m_per
+    bucket = jnp.where(touch, _hash(cand, size), size).reshape(-1)
+    if size <= packed_table_size(c, s):
+        # One 32-bit key (bucket, pair index): a single-operand sort.
+        bits = _pair_bits(c, s)
+        key = (bucket.astype(jnp.uint32) << bits) | jnp.arange(m, dtype=jnp.uint32)
+        key = jnp.sort(key)
+        sorted_bucket = (key >> bits).astype(jnp.int32)
+        pair = (key & jnp.uint32((1 << bits) - 1)).astype(jnp.int32)
+    else:
+        sorted_bucket, pair = jax.lax.sort(
+            (bucket, jnp.arange(m, dtype=jnp.int32)), num_keys=1, is_stable=True
+        )
+    vortex = pair // m_per
+    offset = pair - vortex * m_per
+    i = jnp.arange(m, dtype=jnp.int32)
+    first = jnp.concatenate([jnp.ones(1, bool), sorted_bucket[1:] != sorted_bucket[:-1]])
+    rank = i - jax.lax.cummax(jnp.where(first, i, 0))
+    used = sorted_bucket < size
+    late = used & (rank >= cell_capacity)
+    # A vortex that misses any of its cells leaves the table altogether (zero weight
+    # there) and is summed at every point instead: never counted twice, never dropped.
+    spilled = jnp.zeros(c + 1, bool).at[jnp.where(late, vortex, c)].set(True)[:c]
     overflow = jnp.sum(spilled, dtype=jnp.int32)
-    (where,) = jnp.nonzero(spilled, size=SPILL, fill_value=c)
-    spill = jnp.where(where < c, order[jnp.minimum(where, c - 1)], c).astype(jnp.int32)
-    return VortexGrid(cell, table, cells, overflow, spill)
+    start = jnp.full(size + 1, m, jnp.int32).at[sorted_bucket].min(i)
+
+    packed = _packed(position, axis, radius, weight)
+    keep = used & ~spilled[vortex]
+    cell = lo[vortex] + jnp.asarray(stencil)[offset]
+    rows = jnp.concatenate(
+        [
+            packed[vortex, :7],
+            jnp.where(keep, packed[vortex, 7], 0.0)[:, None],
+            _cell_key(cell).astype(dtype)[:, None],
+        ],
+        axis=1,
+    )
+    # Inert rows (zero weight, unit 1 / radius^2, a key (0.5) that matches no cell) pad
+    # the end, so a slab starting at any entry stays in bounds.
+    inert = jnp.asarray([0, 0, 0, 0, 0, 0, 1, 0, 0.5], dtype)
+    rows = jnp.concatenate([rows, jnp.broadcast_to(inert, (cell_capacity, _ROW))])
+    (which,) = jnp.nonzero(spilled, size=SPILL, fill_value=c)
+    packed = jnp.concatenate([packed, inert[None, :8]])
+    spill = packed[which]
+    return VortexTable(
+        h,
+        start,
+        rows,
+        spill,
+        overflow,
+        (position, axis, radius, weight),
+        cell_capacity,
+        size,
+    )
 
 
 def _blob_sum(x, px, py, pz, ax, ay, az, inv_r2, w):
@@ -116,27 +266,27 @@ def _blob_sum(x, px, py, pz, ax, ay, az, inv_r2, w):
     )
 
 
-def _cell_key(cells: Int[Array, "... 3"]) -> Int[Array, "..."]:
-    # The cell's coordinates modulo 256, packed in 24 bits (exact as a float32). Two
-    # cells with one key are 256 cells apart or more, and a vortex there contributes
-    # exactly zero, so a key match never adds a wrong term; the 27 cells around a point
-    # have distinct keys, so no vortex is counted twice.
-    m = cells & 255
-    return m[..., 0] | (m[..., 1] << 8) | (m[..., 2] << 16)
-
-
-def _culled_chunk(grid: VortexGrid, x, buckets):
-    table_size, k = grid.table.shape
-    cells = _cells(x, grid.cell)
-    near = cells[:, None, :] + jnp.asarray(_NEIGHBOURS, jnp.int32)  # (n, 27, 3)
-    # One gather of whole buckets (contiguous rows), not one per candidate vortex.
-    g = buckets[_hash(near, table_size)]  # (n, 27, 9, K)
-    n = x.shape[0]
-    cols = [g[:, :, i, :] for i in range(9)]
-    same = cols[8] == _cell_key(near).astype(buckets.dtype)[:, :, None]
-    w = jnp.where(same, cols[7], 0.0)
-    cols = [c.reshape(n, 27 * k) for c in cols[:7]]
-    return _blob_sum(x, *cols, w.reshape(n, 27 * k))
+def _table_chunk(table: VortexTable, x):
+    k = table.cell_capacity
+    cells = _cells(x, table.cell)
+    start = jnp.minimum(table.start[_hash(cells, table.table_size)], table.rows.shape[0] - k)
+    # One contiguous window of K rows per point, read from the flat rows (a 1-D window
+    # gathers 10-15% faster on CPU than a (K, 9) one, measured). Rows past the bucket's
+    # end need no mask: they belong to other cells, whose keys differ or which are 256
+    # cells away (zero contribution); empty buckets start at the inert rows.
+    dims = jax.lax.GatherDimensionNumbers(
+        offset_dims=(1,), collapsed_slice_dims=(), start_index_map=(0,)
+    )
+    slab = jax.lax.gather(
+        table.rows.reshape(-1),
+        (start * _ROW)[:, None],
+        dims,
+        (k * _ROW,),
+        mode="promise_in_bounds",
+    ).reshape(-1, k, _ROW)
+    cols = [slab[:, :, j] for j in range(_ROW)]
+    mine = cols[8] == _cell_key(cells).astype(x.dtype)[:, None]
+    return _blob_sum(x, *cols[:7], jnp.where(mine, cols[7], 0.0))
 
 
 def map_chunks(fn, points: Float[Array, "n 3"], chunk: int) -> Float[Array, "n 3"]:
@@ -158,6 +308,26 @@ def dense_velocities(points, position, axis, radius, weight) -> Float[Array, "n 
     return map_chunks(lambda x: _blob_sum(x, *cols), points, chunk)
 
 
+@eqx.filter_jit
+def table_velocities(table: VortexTable, points: Float[Array, "n 3"]) -> Float[Array, "n 3"]:
+    """The sum of the table's vortices at many points: culled while nothing overflowed,
+    culled plus the spilled vortices while at most `SPILL` did, else the dense sum."""
+    points = points.astype(table.rows.dtype)
+    spill = [table.spill[:, j] for j in range(8)]
+
+    def culled(x):
+        return map_chunks(lambda p: _table_chunk(table, p), x, POINT_CHUNK)
+
+    def with_spill(x):
+        return map_chunks(lambda p: _table_chunk(table, p) + _blob_sum(p, *spill), x, POINT_CHUNK)
+
+    def dense(x):
+        return dense_velocities(x, *table.vortices)
+
+    branch = (table.overflow > 0).astype(jnp.int32) + (table.overflow > SPILL)
+    return jax.lax.switch(branch, [culled, with_spill, dense], points)
+
+
 def culled_velocities(
     points: Float[Array, "n 3"],
     position: Float[Array, "c 3"],
@@ -166,53 +336,27 @@ def culled_velocities(
     weight: Float[Array, " c"],
     *,
     cell_capacity: int,
-    table_size: int,
+    table_size: int | None = None,
+    cells_per_radius: int | None = None,
     active: Array | None = None,
 ) -> tuple[Float[Array, "n 3"], Int[Array, ""]]:
-    """The sum of vortex blobs at many points, culled through a hash grid.
+    """The sum of vortex blobs at many points, culled through the overlapped-cell table.
 
     `radius` must be positive for every slot and `weight` zero for slots that are not
     `active` (default: the slots of nonzero weight; pass the alive mask so that the
     gradient with respect to a zero strength is kept). Returns the velocities and the
-    number of vortices that did not fit in their bucket; when that is nonzero, the
+    number of vortices that did not fit in the table; when that is nonzero the
     velocities are still exact: up to `SPILL` such vortices are summed at every point
     besides the culled sum, and beyond that the whole batch is the dense sum (slower).
     """
-    if active is None:
-        active = weight != 0
-    grid = build_grid(position, radius, active, cell_capacity, table_size)
-    # The vortices' attributes packed in rows (with their cell keys, exact as floats),
-    # plus one inert row for the empty slots: zero weight, unit radius, a key (0.5) that
-    # matches no cell.
-    dtype = position.dtype
-    packed = jnp.concatenate(
-        [
-            position,
-            axis,
-            (1.0 / (radius * radius))[:, None],
-            weight[:, None],
-            _cell_key(grid.vortex_cells).astype(dtype)[:, None],
-        ],
-        axis=1,
+    table = build_table(
+        position,
+        axis,
+        radius,
+        weight,
+        cell_capacity=cell_capacity,
+        table_size=table_size,
+        cells_per_radius=cells_per_radius,
+        active=active,
     )
-    inert = jnp.concatenate([jnp.zeros(6), jnp.ones(1), jnp.zeros(1), jnp.full(1, 0.5)])
-    packed = jnp.concatenate([packed, inert[None].astype(dtype)])
-
-    # Bucket by bucket, attribute-major: shape (table_size, 9, cell_capacity).
-    buckets = jnp.swapaxes(packed[grid.table], 1, 2)
-
-    # The vortices that did not fit (up to SPILL), summed at every point as well.
-    spill = packed[grid.spill]
-    spill_cols = [spill[:, i] for i in range(8)]
-
-    def chunk(p):
-        return _culled_chunk(grid, p, buckets) + _blob_sum(p, *spill_cols)
-
-    def culled(points):
-        return map_chunks(chunk, points, POINT_CHUNK)
-
-    def dense(points):
-        return dense_velocities(points, position, axis, radius, weight)
-
-    out = jax.lax.cond(grid.overflow > SPILL, dense, culled, points)
-    return out, grid.overflow
+    return table_velocities(table, points), table.overflow

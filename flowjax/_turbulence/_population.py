@@ -17,7 +17,13 @@ from .._custom_types import Point, TimeLike, Vector
 from .._field._base import AbstractField, as_point
 from .._misc import is_concrete
 from ._blob import blob_velocities
-from ._cull import culled_velocities, default_table_size, dense_velocities
+from ._cull import (
+    MAX_TABLE_SIZE,
+    VortexTable,
+    build_table,
+    dense_velocities,
+    table_velocities,
+)
 from ._source import NUM_UNIFORMS, TurbulentSource
 
 # The per-vortex attributes a source draws at birth (see `TurbulentSource.sample_vortices`).
@@ -150,7 +156,9 @@ def _velocity(state: TurbulenceState, x: Point, age: Array, position: Array) -> 
     return jnp.sum(per_vortex, axis=0)
 
 
-def _check_culling(owner: str, cull, cell_capacity: int, table_size: int | None) -> None:
+def _check_culling(
+    owner: str, cull, cell_capacity: int, table_size: int | None, capacity: int
+) -> None:
     if cull is not None and not isinstance(cull, bool):
         raise ValueError(f"{owner}: `cull` must be True, False or None, got {cull!r}.")
     if isinstance(cell_capacity, bool) or not isinstance(cell_capacity, int) or cell_capacity < 1:
@@ -166,25 +174,35 @@ def _check_culling(owner: str, cull, cell_capacity: int, table_size: int | None)
         raise ValueError(
             f"{owner}: `table_size` must be a power of two or None, got {table_size!r}."
         )
+    if table_size is not None and table_size > MAX_TABLE_SIZE:
+        raise ValueError(
+            f"{owner}: `table_size` must be at most {MAX_TABLE_SIZE}, got {table_size}."
+        )
+
+
+def _culls(field, capacity: int) -> bool:
+    # The table costs `cell_capacity` pairs per point, each about 3 times a pair of the
+    # dense sum (its attributes are gathered rather than broadcast; measured on CPU), plus
+    # a sort of the vortices' cells: it pays from about 3 * cell_capacity slots on.
+    if field.cull is not None:
+        return field.cull
+    return capacity > 3 * field.cell_capacity
+
+
+def _table(field, vortices, alive) -> VortexTable:
+    return build_table(
+        *vortices, cell_capacity=field.cell_capacity, table_size=field.table_size, active=alive
+    )
 
 
 def _many(field, vortices, points: Array, alive: Array) -> tuple[Array, Array]:
     # The batched velocity of `vortices` at `points` (dtype of the vortices), culled or
-    # dense, and the number of vortices that overflowed the hash grid.
+    # dense, and the number of vortices that did not fit in the table.
     points = points.astype(vortices[0].dtype)
-    capacity = vortices[0].shape[0]
-    cull = field.cull
-    if cull is None:
-        # Culling evaluates 27 buckets of `cell_capacity` slots per point, each slot about
-        # 2-3 times the cost of one of the dense sum (its attributes are gathered rather
-        # than broadcast; measured on CPU): it pays beyond that.
-        cull = capacity > 3 * 27 * field.cell_capacity
-    if not cull:
+    if not _culls(field, vortices[0].shape[0]):
         return dense_velocities(points, *vortices), jnp.zeros((), jnp.int32)
-    size = default_table_size(capacity) if field.table_size is None else field.table_size
-    return culled_velocities(
-        points, *vortices, cell_capacity=field.cell_capacity, table_size=size, active=alive
-    )
+    table = _table(field, vortices, alive)
+    return table_velocities(table, points), table.overflow
 
 
 def _check_state(state, owner: str, stacked: bool) -> None:
@@ -216,25 +234,35 @@ class TurbulentField(AbstractField):
     [`flowjax.TurbulentFlow`][].
 
     **Culling.** Evaluating many points at once ([`flowjax.sample`][], [`flowjax.advect`][],
-    [`flowjax.TurbulentField.evaluate_many`][]) bins the vortices into a hash grid of cells
-    a little larger than the largest current radius, and each point sums only the
-    vortices of the 27 cells around it: the cost per point does not grow with the number
-    of vortices far away, and the result equals the sum over every vortex to round-off
-    (each blob is exactly zero beyond its radius). Each bucket of the grid holds
-    `cell_capacity` vortices; up to 32 vortices that do not fit are summed at every
-    point besides, and beyond that the batch is evaluated by the exact dense sum
-    instead (slower, never wrong); [`flowjax.TurbulentField.grid_overflow`][] says how
-    many did not fit.
+    [`flowjax.TurbulentField.evaluate_many`][]) lists every vortex in each cell of a
+    uniform grid (cells of half the largest current radius, or the whole radius beyond
+    1,024 slots) that its support sphere overlaps, sorted by cell with the vortices'
+    attributes stored in the list itself. Each point reads one contiguous slab of
+    `cell_capacity` entries at its own cell and sums those vortices only: the cost per
+    point does not grow with the number of vortices far away, and the result equals the
+    sum over every vortex to round-off (each blob is exactly zero beyond its radius).
+    The cells are found through a hash table of `table_size` buckets, so the grid is
+    unbounded and every shape static. A vortex that does not fit in one of its cells
+    (more than `cell_capacity` entries there) is taken out of the table; up to 32 such
+    vortices are summed at every point besides, and beyond that the batch is evaluated
+    by the exact dense sum instead (slower, never wrong);
+    [`flowjax.TurbulentField.grid_overflow`][] says how many did not fit. The table is
+    built once per [`flowjax.advect`][] or [`flowjax.sample`][] call (by
+    [`flowjax.AbstractField.prepare`][]), not once per Runge-Kutta stage.
 
     **Arguments:**
 
     - `state`: a [`flowjax.TurbulenceState`][].
-    - `cull`: `True` always uses the hash grid for many points, `False` never, and `None`
-      (the default) uses it when the population has more than `81 * cell_capacity`
-      slots (below that the dense sum is faster: culling costs 27 buckets per point).
-    - `cell_capacity`: vortices per bucket of the hash grid (static).
-    - `table_size`: buckets of the hash grid, a power of two (static); default at least
-      four per vortex slot.
+    - `cull`: `True` always uses the table for many points, `False` never, and `None`
+      (the default) uses it when the population has more than `3 * cell_capacity`
+      slots (below that the dense sum is as fast: an entry of the table costs about 3
+      pairs of the dense sum).
+    - `cell_capacity`: entries read per point, the most vortices one cell (one bucket)
+      can list (static). The default, 32, holds 256 vortices of radius 0.1 to 0.25 in a
+      unit box (at most 30 overlap one cell of side 0.125).
+    - `table_size`: buckets of the hash table, a power of two (static); default about
+      twice the number of candidate (vortex, cell) pairs, or fewer where that keeps the
+      build's sort to one 32-bit key.
 
     ```python
     field = flowjax.TurbulentField(state)
@@ -245,12 +273,14 @@ class TurbulentField(AbstractField):
 
     state: TurbulenceState
     cull: bool | None = eqx.field(default=None, static=True)
-    cell_capacity: int = eqx.field(default=4, static=True)
+    cell_capacity: int = eqx.field(default=32, static=True)
     table_size: int | None = eqx.field(default=None, static=True)
 
     def __check_init__(self):
         _check_state(self.state, "TurbulentField", stacked=False)
-        _check_culling("TurbulentField", self.cull, self.cell_capacity, self.table_size)
+        _check_culling(
+            "TurbulentField", self.cull, self.cell_capacity, self.table_size, self.state.capacity
+        )
 
     def __call__(self, x: Point, t: TimeLike = 0.0) -> Vector:
         del t
@@ -259,9 +289,18 @@ class TurbulentField(AbstractField):
         out = _velocity(state, x.astype(state.position.dtype), state.age, state.position)
         return out.astype(jnp.result_type(x, out))
 
+    def prepare(self) -> AbstractField:
+        """The same field with its table of overlapped cells built (when it culls), so
+        that advecting through it builds the table once rather than once per stage."""
+        state = self.state
+        if not _culls(self, state.capacity):
+            return self
+        vortices = _vortices(state, state.age, state.position)
+        return _TabledTurbulence(self, _table(self, vortices, state.alive))
+
     def evaluate_many(self, points: Float[Array, "n 3"], t: TimeLike = 0.0) -> Float[Array, "n 3"]:
-        """The velocity at many points, shape `(n, 3)`, culled through the hash grid
-        (see above); equal to `__call__` at each point to round-off."""
+        """The velocity at many points, shape `(n, 3)`, culled through the table of
+        overlapped cells (see above); equal to `__call__` at each point to round-off."""
         del t
         state = self.state
         vortices = _vortices(state, state.age, state.position)
@@ -269,12 +308,31 @@ class TurbulentField(AbstractField):
         return out.astype(jnp.result_type(points, out))
 
     def grid_overflow(self) -> Int[Array, ""]:
-        """The number of vortices that did not fit in their bucket of the hash grid (up
+        """The number of vortices that did not fit in the table of overlapped cells (up
         to 32 are summed at every point besides the culled sum; beyond that the dense
-        sum is used)."""
+        sum is used); 0 when the field does not cull."""
         state = self.state
-        vortices = _vortices(state, state.age, state.position)
-        return _many(self, vortices, state.position[:1], state.alive)[1]
+        if not _culls(self, state.capacity):
+            return jnp.zeros((), jnp.int32)
+        return _table(self, _vortices(state, state.age, state.position), state.alive).overflow
+
+
+class _TabledTurbulence(AbstractField):
+    # A TurbulentField with its table built (see `TurbulentField.prepare`): the same
+    # field, evaluated per point by the field itself and in batches through the table.
+    field: TurbulentField
+    table: VortexTable
+
+    def __call__(self, x: Point, t: TimeLike = 0.0) -> Vector:
+        return self.field(x, t)
+
+    def evaluate_many(self, points: Float[Array, "n 3"], t: TimeLike = 0.0) -> Float[Array, "n 3"]:
+        del t
+        out = table_velocities(self.table, points)
+        return out.astype(jnp.result_type(points, out))
+
+    def grid_overflow(self) -> Int[Array, ""]:
+        return self.table.overflow
 
 
 class TurbulentFlow(AbstractField):
@@ -298,18 +356,21 @@ class TurbulentFlow(AbstractField):
       with strictly increasing `time`.
     - `interpolate`: see above.
     - `cull`, `cell_capacity`, `table_size`: how many points at once are evaluated, as
-      for [`flowjax.TurbulentField`][] (a hash grid of the vortices at time `t`).
+      for [`flowjax.TurbulentField`][] (a table of the vortices at time `t`, built at
+      each evaluation since the vortices move).
     """
 
     states: TurbulenceState
     interpolate: bool = eqx.field(default=True, static=True)
     cull: bool | None = eqx.field(default=None, static=True)
-    cell_capacity: int = eqx.field(default=4, static=True)
+    cell_capacity: int = eqx.field(default=32, static=True)
     table_size: int | None = eqx.field(default=None, static=True)
 
     def __check_init__(self):
         _check_state(self.states, "TurbulentFlow", stacked=True)
-        _check_culling("TurbulentFlow", self.cull, self.cell_capacity, self.table_size)
+        _check_culling(
+            "TurbulentFlow", self.cull, self.cell_capacity, self.table_size, self.states.capacity
+        )
         times = self.states.time
         if times.shape[0] < 1:
             raise ValueError("TurbulentFlow: `states` must hold at least one frame.")
@@ -347,18 +408,20 @@ class TurbulentFlow(AbstractField):
 
     def evaluate_many(self, points: Float[Array, "n 3"], t: TimeLike = 0.0) -> Float[Array, "n 3"]:
         """The velocity at many points at time `t`, shape `(n, 3)`: the vortices at `t`
-        once, culled through a hash grid (see [`flowjax.TurbulentField`][]); equal to
+        once, culled through a table of overlapped cells built for `t` (see
+        [`flowjax.TurbulentField`][]); equal to
         `__call__` at each point to round-off."""
         frame = self._frame(t)
         out, _ = _many(self, _vortices(*frame), points, frame[0].alive)
         return out.astype(jnp.result_type(points, out))
 
     def grid_overflow(self, t: TimeLike = 0.0) -> Int[Array, ""]:
-        """The number of vortices at time `t` that did not fit in their bucket of the hash
-        grid (see [`flowjax.TurbulentField.grid_overflow`][])."""
+        """The number of vortices at time `t` that did not fit in the table of overlapped
+        cells (see [`flowjax.TurbulentField.grid_overflow`][])."""
         frame = self._frame(t)
-        vortices = _vortices(*frame)
-        return _many(self, vortices, vortices[0][:1], frame[0].alive)[1]
+        if not _culls(self, frame[0].capacity):
+            return jnp.zeros((), jnp.int32)
+        return _table(self, _vortices(*frame), frame[0].alive).overflow
 
 
 class Turbulence(eqx.Module):
