@@ -1,10 +1,12 @@
 """Print the `simulate` benchmark suite: flowjax's grid solver against jax-cfd 0.2.1.
 
-The decaying Taylor-Green vortex on a periodic 128^2 and 256^2 grid, stepped by both
-codes (time per step, and each one's error against the exact solution), and one step of
-the 3D buoyant smoke plume at 64^3 against the goal of 100 ms. jax-cfd is installed on
-first run into a cache folder (`pip install --no-deps --target ...`), never into the
-environment. See `flowjax/_bench/_simulate.py`.
+The decaying Taylor-Green vortex on a periodic 128^2 and 256^2 grid: the time per step
+of each code at its own default step (different accuracy), and the goal's comparison,
+the wall time to t = 1 at matched error (jax-cfd at its stable step, flowjax at the
+fewest steps whose error is at most jax-cfd's). Then one step of the 3D buoyant smoke
+plume at 64^3 against the goal of 100 ms (MacCormack, and semi-Lagrangian for
+comparison). jax-cfd is installed on first run into a cache folder (`pip install
+--no-deps --target ...`), never into the environment. See `flowjax/_bench/_simulate.py`.
 
     python experiments/bench_simulate.py            # full sizes
     python experiments/bench_simulate.py --quick    # 64^2, 128^2 and 32^3
@@ -23,9 +25,8 @@ def main(argv=None):
     for r in rows:
         base = ""
         if r["baseline_value"] is not None:
-            base = (
-                f"  {r['baseline']}: {r['baseline_value']:.3g} {r['unit']}, ratio {r['ratio']:.2f}"
-            )
+            ratio = "-" if r["ratio"] is None else f"{r['ratio']:.2f}"
+            base = f"  {r['baseline']}: {r['baseline_value']:.3g} {r['unit']}, ratio {ratio}"
         goal = f"  goal {r['goal']}: {'met' if r['met'] else 'not met'}" if r["goal"] else ""
         print(f"{r['name']:18s} {r['value']:8.3g} {r['unit']}{base}{goal}")
         print(f"{'':18s} {r['notes']}")

@@ -54,3 +54,19 @@ def test_continuum_of_control(tmp_path, capsys):
     # From free (far from the modeled flow) to following it (its projection, exactly).
     assert distances[0] > 0.1 and distances[-1] < 1e-5
     assert all(a > b for a, b in zip(distances, distances[1:]))
+
+
+@pytest.mark.slow
+def test_simulate_bench_suite_rows():
+    # The quick suite: its equal-accuracy rows compare runs whose errors are matched.
+    from flowjax._bench import _simulate
+
+    rows = {r["name"]: r for r in _simulate.run(quick=True)}
+    assert rows["smoke_32"]["value"] > 0 and rows["smoke_32_semi_lagrangian"]["value"] > 0
+    for n in (64, 128):
+        if f"taylor_green_{n}_equal_accuracy" not in rows:  # jax-cfd unavailable here
+            assert "jax-cfd" in rows[f"taylor_green_{n}"]["notes"]
+            continue
+        equal = rows[f"taylor_green_{n}_equal_accuracy"]
+        assert equal["ratio"] > 0 and "fewest steps with error <= jax-cfd's" in equal["notes"]
+        assert rows[f"taylor_green_{n}_per_step"]["baseline_value"] > 0

@@ -10,59 +10,95 @@ result is kept within the values the forward trace read) keeping them stable.
 
 Back-traces use the midpoint rule (second order in time) through the velocity frozen at
 the start of the step.
+
+A step is bound by the gathers of these traces. Points are kept as one array per axis,
+and the midpoints, the traced points and MacCormack's first estimate are materialized
+(`materialize`) so that XLA does not recompute them inside every gather that reads at
+them; see `flowjax._simulate._mac.interpolate` and the performance guide.
 """
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 import jax
 import jax.numpy as jnp
 from jaxtyping import Array
 
-from ._mac import Boundary, Faces, MACGrid, index_coordinates, interpolate, pad_cells
+from ._mac import Boundary, Faces, MACGrid, _take, index_coordinates, interpolate, pad_cells
 
 METHODS = ("semi-lagrangian", "maccormack", "bfecc")
 
+# Points are kept as one array per axis (struct of arrays): see `interpolate`.
+Points = list[Array]
 
-def velocity_at(faces: Faces, grid: MACGrid, boundary: Boundary, x: Array) -> Array:
-    """The multilinear velocity of the staggered field at world points `x` `(..., dim)`."""
-    comps = []
+
+def pad_faces(faces: Faces, grid: MACGrid, boundary: Boundary) -> Faces:
+    """Each face component with the ghost layers [`velocity_at`][] reads: padded once per
+    step and shared by every back-trace."""
+    out = []
     for e, u in enumerate(faces):
         others = [a for a in range(grid.dim) if a != e]
-        padded = pad_cells(u, boundary, others, e, homogeneous=False)
-        comps.append(interpolate(padded, index_coordinates(x, grid, boundary, e)))
-    return jnp.stack(comps, axis=-1)
+        out.append(pad_cells(u, boundary, others, e, homogeneous=False))
+    return tuple(out)
 
 
-def velocity_on_grid(faces: Faces, boundary: Boundary, component: int | None) -> Array:
+def velocity_at(padded: Faces, grid: MACGrid, boundary: Boundary, x: Sequence[Array]) -> Points:
+    """The multilinear velocity of the staggered field at world points `x` (one array per
+    axis), one array per component; `padded` is [`pad_faces`][] of the face velocities."""
+    return [interpolate(u, index_coordinates(x, grid, boundary, e)) for e, u in enumerate(padded)]
+
+
+def _mean_along(v: Array, axis: int) -> Array:
+    """The mean of neighbours `i` and `i + 1` along `axis` (one entry fewer)."""
+    return 0.5 * (_take(v, axis, 0, -1) + _take(v, axis, 1, None))
+
+
+def velocity_on_grid(faces: Faces, boundary: Boundary, component: int | None) -> Points:
     """The velocity at the face centres of `component` (or the cell centres for `None`),
     by averaging the neighbouring faces: the multilinear interpolant at those points,
-    without a gather."""
+    without a gather. One array per component."""
     comps = []
     for e, u in enumerate(faces):
         if e == component:
             comps.append(u)
             continue
         # Along axis e: from faces to the centres (mean of faces i and i + 1).
-        n = u.shape[e]
-        v = 0.5 * (jnp.take(u, jnp.arange(n - 1), axis=e) + jnp.take(u, jnp.arange(1, n), axis=e))
+        v = _mean_along(u, e)
         if component is not None:
             # Along the component's axis: from centres to faces, with the walls' ghosts.
-            v = pad_cells(v, boundary, [component], e, homogeneous=False)
-            m = v.shape[component]
-            v = 0.5 * (
-                jnp.take(v, jnp.arange(m - 1), axis=component)
-                + jnp.take(v, jnp.arange(1, m), axis=component)
-            )
+            v = _mean_along(pad_cells(v, boundary, [component], e, homogeneous=False), component)
         comps.append(v)
-    return jnp.stack(comps, axis=-1)
+    return comps
 
 
-def trace(velocity: Callable[[Array], Array], x: Array, dt, v0: Array | None = None) -> Array:
+def materialize(tree):
+    """`tree`, computed into memory here: an identity that XLA cannot fuse across.
+
+    XLA on CPU drops `jax.lax.optimization_barrier` before fusion, and then copies cheap
+    elementwise producers into every consumer: the back-traced points (a weighted sum of
+    the `2^dim` corner values of each velocity component) would be recomputed inside
+    each of the `2^dim` gathers that read at them, from `3 * 2^dim` input arrays. A
+    conditional is a boundary that fusion does not cross; its predicate (false only for
+    a NaN, where the other branch returns the same values) is only known at run time.
+    On other platforms (a GPU, where a conditional may cost a round trip to the host)
+    this is the identity.
+    """
+
+    def on_cpu(t):
+        first = jax.tree.leaves(t)[0].reshape(-1)[0]
+        return jax.lax.cond(
+            first == first, lambda u: u, lambda u: jax.tree.map(lambda a: a + 0, u), t
+        )
+
+    return jax.lax.platform_dependent(tree, cpu=on_cpu, default=lambda t: t)
+
+
+def trace(velocity: Callable[[Points], Points], x: Points, dt, v0: Points | None = None) -> Points:
     """Where the flow carries the points `x` over `-dt` (midpoint rule); `v0` is the
     velocity at `x` if known."""
     v0 = velocity(x) if v0 is None else v0
-    mid = jax.lax.optimization_barrier(x - 0.5 * dt * v0)
-    return jax.lax.optimization_barrier(x - dt * velocity(mid))
+    mid = materialize([xa - 0.5 * dt * va for xa, va in zip(x, v0)])
+    vm = velocity(mid)
+    return materialize([xa - dt * va for xa, va in zip(x, vm)])
 
 
 def _sampler(grid: MACGrid, boundary: Boundary, component: int | None):
@@ -71,7 +107,7 @@ def _sampler(grid: MACGrid, boundary: Boundary, component: int | None):
     else:
         axes = [a for a in range(grid.dim) if a != component]
 
-    def read(q: Array, x: Array, with_range: bool = False):
+    def read(q: Array, x: Points, with_range: bool = False):
         padded = pad_cells(q, boundary, axes, component, homogeneous=False)
         return interpolate(padded, index_coordinates(x, grid, boundary, component), with_range)
 
@@ -80,15 +116,15 @@ def _sampler(grid: MACGrid, boundary: Boundary, component: int | None):
 
 def advect_quantity(
     q: Array,
-    back: Array,
-    forward: Array | None,
+    back: Points,
+    forward: Points | None,
     grid: MACGrid,
     boundary: Boundary,
     component: int | None,
     method: str,
 ) -> Array:
     """Advect `q`; `back` (and for the second-order methods `forward`) are where the flow
-    carries the points where `q` is stored over `-dt` (and `+dt`).
+    carries the points where `q` is stored over `-dt` (and `+dt`), one array per axis.
 
     **Arguments:**
 
@@ -102,7 +138,7 @@ def advect_quantity(
     hat, lo, hi = read(q, back, with_range=True)
     # Materialise `hat` before reading it again: otherwise XLA may fuse its computation
     # into the next gather and recompute it for each of the 2^dim corners read.
-    hat = jax.lax.optimization_barrier(hat)
+    hat = materialize(hat)
     if method == "maccormack":
         # The error of a forward-then-backward round trip estimates twice the error of
         # one trace; subtract half of it.
@@ -110,6 +146,6 @@ def advect_quantity(
         new = hat + 0.5 * (q - tilde)
     else:  # bfecc
         tilde = read(hat, forward)
-        corrected = q + 0.5 * (q - tilde)
+        corrected = materialize(q + 0.5 * (q - tilde))
         new = read(corrected, back)
     return jnp.clip(new, lo, hi)

@@ -398,42 +398,74 @@ def apply_walls(faces: Faces, boundary: Boundary) -> Faces:
 # -- interpolation -------------------------------------------------------------------------
 
 
-def index_coordinates(x: Array, grid: MACGrid, boundary: Boundary, component: int | None) -> Array:
-    """Map world points `(..., dim)` to index coordinates of a padded staggered array.
+def point_axes(grid: MACGrid, component: int | None) -> list[Array]:
+    """The world coordinates of the face centres of `component` (or the cell centres for
+    `None`), one full-shape array per axis: the points of [`MACGrid.face_centers`][] in
+    struct-of-arrays form."""
+    h = grid.spacing
+    shape = grid.shape if component is None else grid.face_shape(component)
+    out = []
+    for a, n in enumerate(shape):
+        k = jnp.arange(n, dtype=h.dtype)
+        line = grid.lower[a] + h[a] * (k if a == component else k + 0.5)
+        bshape = [1] * len(shape)
+        bshape[a] = n
+        out.append(jnp.broadcast_to(line.reshape(bshape), shape))
+    return out
+
+
+def index_coordinates(
+    x: Sequence[Array], grid: MACGrid, boundary: Boundary, component: int | None
+) -> list[Array]:
+    """Map world points (one array per axis) to index coordinates of a padded staggered
+    array, one array per axis.
 
     For the face axis of `component` the index is `(x - lower) / h` into the unpadded
     face array; for cell-centred axes it is `(x - lower) / h + 1/2` into the array padded
     by [`pad_cells`][] (ghost layer first). Periodic axes wrap, other axes are clamped to
     the box (a backtrace that leaves the box reads the side's value).
     """
-    s = (x - grid.lower) / grid.spacing
+    h = grid.spacing
     cols = []
     for a, n in enumerate(grid.shape):
-        sa = s[..., a]
+        sa = (x[a] - grid.lower[a]) / h[a]
         if boundary.is_periodic(a):
             sa = jnp.mod(sa, n)
         else:
             sa = jnp.clip(sa, 0.0, float(n))
         cols.append(sa if a == component else sa + 0.5)
-    return jnp.stack(cols, axis=-1)
+    return cols
 
 
-def interpolate(values: Array, idx: Array, with_range: bool = False):
-    """Multilinear interpolation of `values` at index coordinates `idx` `(..., dim)`.
+def interpolate(values: Array, idx: Sequence[Array], with_range: bool = False):
+    """Multilinear interpolation of `values` at index coordinates `idx` (one array per
+    axis, all of one shape).
 
     With `with_range`, also the minimum and maximum of the `2^dim` values the
-    interpolant reads (the clamping limiter of MacCormack and BFECC advection). Each
-    corner is one multi-index gather: on CPU that is several times faster than one
-    gather of all corners or gathers from the flattened array.
+    interpolant reads (the clamping limiter of MacCormack and BFECC advection).
+
+    Fast on CPU because the points are kept as one array per axis (struct of arrays):
+    each interpolation is then one loop over contiguous points, where an `(..., dim)`
+    layout makes XLA interleave the components in one fused loop. Each corner is one
+    gather from the flattened array at the cell's flat index plus the corner's constant
+    offset, in `promise_in_bounds` mode (the cell index is clamped to the array first, so
+    every read is in bounds): no bounds clamp per read, and the `2^dim` reads share one
+    index computation. The corners are summed in a fixed order.
     """
     dim = values.ndim
     shape = values.shape
-    i0 = [jnp.clip(jnp.floor(idx[..., a]), 0, shape[a] - 2).astype(jnp.int32) for a in range(dim)]
-    f = [idx[..., a] - i0[a] for a in range(dim)]
+    strides = np.cumprod((1,) + tuple(shape[::-1]))[:-1][::-1]
+    i0 = [jnp.clip(jnp.floor(idx[a]), 0, shape[a] - 2).astype(jnp.int32) for a in range(dim)]
+    f = [idx[a] - i0[a] for a in range(dim)]
+    base = i0[0] * int(strides[0])
+    for a in range(1, dim):
+        base = base + i0[a] * int(strides[a])
+    flat = values.reshape(-1)
     total = 0.0
     lo = hi = None
     for corner in itertools.product((0, 1), repeat=dim):
-        v = values[tuple(i0[a] + c for a, c in enumerate(corner))]
+        offset = sum(int(strides[a]) * c for a, c in enumerate(corner))
+        v = flat.at[base + offset].get(mode="promise_in_bounds")
         w = 1.0
         for a, c in enumerate(corner):
             w = w * (f[a] if c else 1.0 - f[a])

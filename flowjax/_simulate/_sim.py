@@ -32,6 +32,7 @@ from .._misc import as_param, at_time, is_concrete
 from ._advection import (
     METHODS as ADVECTION_METHODS,
     advect_quantity,
+    pad_faces,
     trace,
     velocity_at,
     velocity_on_grid,
@@ -43,6 +44,7 @@ from ._mac import (
     apply_walls,
     divergence,
     gradient,
+    point_axes,
     side_masks,
     vector_laplacian,
 )
@@ -877,13 +879,15 @@ class Simulation(eqx.Module):
         else:
             carrier, carried = faces, faces
 
+        padded = pad_faces(carrier, grid, bnd)
+
         def vel(x):
-            return velocity_at(carrier, grid, bnd, x)
+            return velocity_at(padded, grid, bnd, x)
 
         second = self.advection != "semi-lagrangian"
         new = []
         for d in range(dim):
-            x = grid.face_centers(d)
+            x = point_axes(grid, d)
             v0 = velocity_on_grid(carrier, bnd, d)
             back = trace(vel, x, dt, v0)
             fwd = trace(vel, x, -dt, v0) if second else None
@@ -892,7 +896,8 @@ class Simulation(eqx.Module):
             new = [q - 0.5 * dt * g for q, g in zip(new, grad_p)]
         density, temperature = state.density, state.temperature
         if density is not None or temperature is not None:
-            x = grid.cell_centers()
+            # Density and temperature share their sample points: one pair of traces.
+            x = point_axes(grid, None)
             v0 = velocity_on_grid(carrier, bnd, None)
             back = trace(vel, x, dt, v0)
             fwd = trace(vel, x, -dt, v0) if second else None

@@ -35,15 +35,18 @@ from ._mac import (
 )
 
 
-def _eigenvalues(shape: tuple[int, ...], h: Array, periodic: tuple[bool, ...]) -> Array:
-    """The eigenvalues of the cell Laplacian `D G` on the separable FFT/DCT basis."""
+def _eigenvalues(
+    shape: tuple[int, ...], h: Array, periodic: tuple[bool, ...], half: int | None = None
+) -> Array:
+    """The eigenvalues of the cell Laplacian `D G` on the separable FFT/DCT basis; along
+    axis `half` only the wavenumbers `0 .. n // 2` of a real FFT."""
     lam = 0.0
     for a, n in enumerate(shape):
-        k = np.arange(n)
+        k = np.arange(n // 2 + 1 if a == half else n)
         theta = np.pi * k / n if periodic[a] else np.pi * k / (2 * n)
         s = jnp.asarray(np.sin(theta) ** 2, h.dtype)
         bshape = [1] * len(shape)
-        bshape[a] = n
+        bshape[a] = len(k)
         lam = lam + (-4.0 / h[a] ** 2) * s.reshape(bshape)
     return lam
 
@@ -63,13 +66,16 @@ def spectral_solve(
     x = rhs
     if neumann_axes:
         x = jfft.dctn(x, type=2, axes=neumann_axes, norm="ortho")
+    # The data is real, so a real FFT (half the spectrum along the last periodic axis)
+    # does the periodic axes at about half the cost of a complex one.
+    half = periodic_axes[-1] if periodic_axes else None
     if periodic_axes:
-        x = jnp.fft.fftn(x, axes=periodic_axes)
-    eig = shift - scale * _eigenvalues(shape, h, periodic)
+        x = jnp.fft.rfftn(x, axes=periodic_axes)
+    eig = shift - scale * _eigenvalues(shape, h, periodic, half)
     zero = eig == 0
     x = jnp.where(zero, 0.0, x / jnp.where(zero, 1.0, eig))
     if periodic_axes:
-        x = jnp.fft.ifftn(x, axes=periodic_axes).real
+        x = jnp.fft.irfftn(x, s=[shape[a] for a in periodic_axes], axes=periodic_axes)
     if neumann_axes:
         x = jfft.idctn(x, type=2, axes=neumann_axes, norm="ortho")
     return x.astype(rhs.dtype)
