@@ -232,19 +232,3 @@ def test_bench_runner_turns_missing_and_failing_suites_into_rows(monkeypatch, tm
     assert json.loads(path.read_text())["rows"][0]["value"] is None  # NaN written as null
     with pytest.raises(ValueError, match="unknown suite"):
         _runner.run_suites(["nonsense"])
-
-
-def test_sample_gives_the_same_values_at_top_level_and_inside_a_trace(getkey):
-    # `sample` compiles with CPU-specific options only at top level; inside a user's jit,
-    # vmap or grad it must still work and agree to round-off.
-    field = flowjax.SplineFlow(
-        flowjax.BSpline(jr.uniform(getkey(), (5, 3), minval=-1.0, maxval=1.0)), radius=0.4
-    )
-    x = jr.uniform(getkey(), (300, 3), minval=-1.2, maxval=1.2)
-    top = flowjax.sample(field, x)
-    inside = jax.jit(lambda: flowjax.sample(field, x))()
-    batched = jax.vmap(lambda p: flowjax.sample(field, p))(x.reshape(3, 100, 3))
-    np.testing.assert_allclose(inside, top, rtol=1e-5, atol=1e-6)
-    np.testing.assert_allclose(batched.reshape(-1, 3), top, rtol=1e-5, atol=1e-6)
-    g = jax.grad(lambda s: jnp.sum(flowjax.sample(eqx.tree_at(lambda f: f.strength, field, s), x)))
-    assert bool(jnp.all(jnp.isfinite(g(field.strength))))

@@ -336,34 +336,9 @@ def _flat_call(field: AbstractField, points: Float[Array, "n 3"], t: Array, chun
     return jnp.concatenate([head, field.evaluate_many(points[full:], t)])
 
 
-def _sample_impl(field, points, t, chunk_size):
-    return _flat_call(prepare(field), points, t, chunk_size)
-
-
-# XLA's CPU backend vectorizes 8 float32 lanes wide unless asked for more. The batched
-# spline sum ran 1.2x faster 16 lanes wide on an AVX-512 CPU (1.5e9 against 1.25e9
-# point-node/s, `flowjax bench --suite spline`), while gather-bound work (lattices,
-# turbulence tables) and the reverse pass of `advect` ran slower, so only `sample` asks
-# for it. A CPU without 512-bit vectors uses its widest; other backends never see it.
-_CPU_WIDE = {"xla_cpu_prefer_vector_width": 512}
-_sample_default = eqx.filter_jit(_sample_impl)
-_sample_cpu = eqx.filter_jit(_sample_impl, compiler_options=_CPU_WIDE)
-
-
-def _top_level() -> bool:
-    # Compiler options apply only to a top-level `jit`; inside a trace (a user's `jit`,
-    # `vmap` or `grad`) the call is inlined and must not carry them. JAX has no public
-    # test for this; without the private one, the default (always valid) path is taken.
-    try:
-        from jax._src.core import trace_state_clean
-    except ImportError:  # pragma: no cover - depends on the JAX version
-        return False
-    return bool(trace_state_clean())
-
-
+@eqx.filter_jit
 def _sample(field, points, t, chunk_size):
-    wide = jax.default_backend() == "cpu" and _top_level()
-    return (_sample_cpu if wide else _sample_default)(field, points, t, chunk_size)
+    return _flat_call(prepare(field), points, t, chunk_size)
 
 
 def sample(
