@@ -6,7 +6,7 @@ call that compiles), written as `docs/images/scaling_*.png` and `out/scaling.jso
 - particles: one RK4 frame through 8 spline flows, against the number of particles;
 - primitives: sampling 100,000 points, against the number of spline flows (24 nodes each);
 - vortices: sampling 100,000 points among vortices in the unit box plus more far away,
-  against the total number of vortices, culled (hash grid) and dense;
+  against the total number of vortices, culled (cell table) and dense;
 - grid size: baking the 8 spline flows on an `n^3` lattice, against `n^3`.
 
 Run: `python experiments/scaling_plots.py [--quick]`. Timings on a shared machine are
