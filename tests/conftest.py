@@ -86,3 +86,13 @@ def x64():
     """
     with _x64_context():
         yield
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _release_compiled_programs():
+    # Every jitted program keeps its machine code mapped until JAX's caches let it go.
+    # Hundreds of test modules' programs in one process exhausted the kernel's limit
+    # on memory mappings (`vm.max_map_count`, 65530 by default), and XLA then crashed
+    # while compiling. Each module starts from empty caches instead.
+    yield
+    jax.clear_caches()

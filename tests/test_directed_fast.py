@@ -128,6 +128,7 @@ def test_jacobians_forward_and_reverse(problem):
             assert relative(g, r) < 1e-10
 
 
+@pytest.mark.slow  # 11 s: the first-order rules are checked in the default suite
 def test_hessian(problem):
     # Second derivatives differentiate the derivative rule itself: one Hessian with respect
     # to every argument at once (points, node positions, directions, weights, a, b).
