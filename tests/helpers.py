@@ -549,3 +549,18 @@ def scene_structures() -> st.SearchStrategy:
 def scenes() -> st.SearchStrategy:
     """Random scenes: every primitive, rigid motions and superpositions of them."""
     return st.builds(Scene, scene_structures(), st.integers(0, 2**31 - 1))
+
+
+def moving_turbulence(key, capacity: int, sphere_radius: float, rate: float):
+    """Five frames of moving, growing vortices from a sphere, carried by a uniform stream
+    (the states of a [`flowjax.TurbulentFlow`][] whose vortices move between frames)."""
+    source = flowjax.TurbulentSource(
+        flowjax.Sphere(center=[0.0, 0.0, 0.0], radius=sphere_radius),
+        rate=rate,
+        lifetime=flowjax.UniformRange(0.3, 0.8),
+        radius=flowjax.UniformRange(0.05, 0.15),
+        strength=flowjax.UniformRange(-3.0, 3.0),
+        growth=1.5,
+    )
+    mean = flowjax.Uniform([0.5, 0.2, 0.0])
+    return flowjax.simulate_turbulence(source, mean, key, 0.0, 0.05, 5, capacity=capacity)

@@ -14,6 +14,7 @@ import jax.random as jr
 import numpy as np
 import pytest
 
+from flowjax._bench._spline import numpy_reference
 from flowjax._field._directed import _gaussian_exp, directed_sum_many, directed_velocity
 
 
@@ -154,23 +155,12 @@ def test_float32_exponential():
     assert np.isnan(np.asarray(extreme[3]))
 
 
-def numpy_sum(x, positions, directions, weights, a, b):
-    # The smooth profile in float64 NumPy, straight from its formula.
-    r = x[:, None, :] - positions
-    z = np.sum(r * directions, axis=-1, keepdims=True)
-    r_perp = r - z * directions
-    rho2 = np.sum(r_perp * r_perp, axis=-1, keepdims=True)
-    a2, b2 = (a * a)[:, None], (b * b)[:, None]
-    e = np.exp(-rho2 / b2 - z * z / a2)
-    v = e * ((z / a2) * r_perp + (1.0 - rho2 / b2) * directions)
-    return np.einsum("q,nqc->nc", weights, v)
-
-
 def test_float32_sum_matches_float64(getkey):
     # The float32 path (its own exponential, two halves per chunk) to float32 accuracy.
     nodes = random_nodes(getkey(), 40)
     x = jr.uniform(getkey(), (2100, 3), minval=-1.5, maxval=1.5)
     got = directed_sum_many(x, *nodes, "smooth")
     assert got.dtype == jnp.float32
-    ref = numpy_sum(*(np.asarray(v, np.float64) for v in (x, *nodes)))
+    # The benchmark's NumPy reference, straight from the formula, in float64.
+    ref = numpy_reference(np.asarray(x, np.float64), [np.asarray(v, np.float64) for v in nodes])
     assert np.max(np.abs(np.asarray(got, np.float64) - ref)) / np.max(np.abs(ref)) < 2e-6

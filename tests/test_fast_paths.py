@@ -16,6 +16,8 @@ import pytest
 import flowjax
 from flowjax._turbulence._cull import CELL_MARGIN, culled_velocities, dense_velocities
 
+from .helpers import moving_turbulence
+
 
 def per_point(field, x, t=0.0):
     return jax.vmap(lambda p: field(p, t))(x)
@@ -168,16 +170,7 @@ def test_overflow_is_still_exact(x64, getkey, c):
 
 @pytest.mark.slow
 def test_turbulent_flow_culled_with_moving_vortices(x64, getkey):
-    source = flowjax.TurbulentSource(
-        flowjax.Sphere(center=[0.0, 0.0, 0.0], radius=0.6),
-        rate=150.0,
-        lifetime=flowjax.UniformRange(0.3, 0.8),
-        radius=flowjax.UniformRange(0.05, 0.15),
-        strength=flowjax.UniformRange(-3.0, 3.0),
-        growth=1.5,
-    )
-    mean = flowjax.Uniform([0.5, 0.2, 0.0])
-    states = flowjax.simulate_turbulence(source, mean, getkey(), 0.0, 0.05, 5, capacity=64)
+    states = moving_turbulence(getkey(), capacity=64, sphere_radius=0.6, rate=150.0)
     x = jr.uniform(getkey(), (400, 3), minval=-0.8, maxval=1.2)
     for cull in (True, False):
         flow = flowjax.TurbulentFlow(states, cull=cull, cell_capacity=16)

@@ -26,6 +26,8 @@ from flowjax._turbulence._cull import (
     table_velocities,
 )
 
+from .helpers import moving_turbulence
+
 
 def per_point(field, x, t=0.0):
     return jax.vmap(lambda p: field(p, t))(x)
@@ -199,17 +201,7 @@ def eqx_replace(state, **changes):
 
 def test_turbulent_flow_table_per_time(x64, getkey):
     # Moving, growing vortices between frames: the table is built for each time.
-    source = flowjax.TurbulentSource(
-        flowjax.Sphere(center=[0.0, 0.0, 0.0], radius=0.5),
-        rate=300.0,
-        lifetime=flowjax.UniformRange(0.3, 0.8),
-        radius=flowjax.UniformRange(0.05, 0.15),
-        strength=flowjax.UniformRange(-3.0, 3.0),
-        growth=1.5,
-    )
-    states = flowjax.simulate_turbulence(
-        source, flowjax.Uniform([0.5, 0.2, 0.0]), getkey(), 0.0, 0.05, 5, capacity=128
-    )
+    states = moving_turbulence(getkey(), capacity=128, sphere_radius=0.5, rate=300.0)
     flow = flowjax.TurbulentFlow(states)
     x = jr.uniform(getkey(), (300, 3), minval=-0.7, maxval=0.9)
     for t in (0.13, 0.171):
