@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from flowjax._bench._spline import numpy_reference
-from flowjax._field._directed import _gaussian_exp, directed_sum_many, directed_velocity
+from flowjax._field._directed import _gaussian_exp2, directed_sum_many, directed_velocity
 
 
 def reference_sum(x, positions, directions, weights, a, b):
@@ -145,13 +145,18 @@ def test_hessian(problem):
 
 
 def test_float32_exponential():
-    arg = jnp.linspace(-87.0, 0.0, 200_001, dtype=jnp.float32)
-    got = np.asarray(jax.jit(_gaussian_exp)(arg), np.float64)
-    ref = np.exp(np.asarray(arg, np.float64))
+    arg = jnp.linspace(-125.0, 0.0, 250_001, dtype=jnp.float32)
+    got = np.asarray(jax.jit(_gaussian_exp2)(arg), np.float64)
+    ref = np.exp2(np.asarray(arg, np.float64))
     assert np.max(np.abs(got / ref - 1.0)) < 2e-7  # about the rounding of float32
+    # Integer exponents are exact; the polynomial meets them from both sides.
+    ints = jnp.arange(-125.0, 1.0, dtype=jnp.float32)
+    np.testing.assert_array_equal(
+        np.asarray(jax.jit(_gaussian_exp2)(ints)), 2.0 ** np.asarray(ints)
+    )
     # Far below: a tiny positive number, never a NaN or an overflow; NaN propagates.
-    extreme = jax.jit(_gaussian_exp)(jnp.asarray([-200.0, -1e30, -jnp.inf, jnp.nan], jnp.float32))
-    assert np.all(np.asarray(extreme[:3]) < 2e-38) and np.all(np.asarray(extreme[:3]) > 0)
+    extreme = jax.jit(_gaussian_exp2)(jnp.asarray([-200.0, -1e30, -jnp.inf, jnp.nan], jnp.float32))
+    assert np.all(np.asarray(extreme[:3]) < 3e-38) and np.all(np.asarray(extreme[:3]) > 0)
     assert np.isnan(np.asarray(extreme[3]))
 
 
@@ -164,3 +169,30 @@ def test_float32_sum_matches_float64(getkey):
     # The benchmark's NumPy reference, straight from the formula, in float64.
     ref = numpy_reference(np.asarray(x, np.float64), [np.asarray(v, np.float64) for v in nodes])
     assert np.max(np.abs(np.asarray(got, np.float64) - ref)) / np.max(np.abs(ref)) < 2e-6
+
+
+def test_sample_gives_the_same_values_at_top_level_and_inside_a_trace(getkey):
+    # `sample` compiles arithmetic-bound fields with CPU-specific options at top level
+    # only; inside a user's jit, vmap or grad it must still work and agree to round-off.
+    import equinox as eqx
+
+    import flowjax
+    from flowjax._field._base import _wide_vectors
+
+    field = flowjax.SplineFlow(
+        flowjax.BSpline(jr.uniform(getkey(), (5, 3), minval=-1.0, maxval=1.0)), radius=0.4
+    ) + flowjax.Uniform([0.1, 0.0, 0.0])
+    x = jr.uniform(getkey(), (300, 3), minval=-1.2, maxval=1.2)
+    top = flowjax.sample(field, x)
+    inside = jax.jit(lambda: flowjax.sample(field, x))()
+    batched = jax.vmap(lambda p: flowjax.sample(field, p))(x.reshape(3, 100, 3))
+    np.testing.assert_allclose(inside, top, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(batched.reshape(-1, 3), top, rtol=1e-5, atol=1e-6)
+    spline = field.fields[0]
+    g = jax.grad(lambda s: jnp.sum(flowjax.sample(eqx.tree_at(lambda f: f.strength, spline, s), x)))
+    assert bool(jnp.all(jnp.isfinite(g(spline.strength))))
+    # Which fields get the option: closed-form parts only, and only outside a trace.
+    assert _wide_vectors(field) == (jax.default_backend() == "cpu")
+    grid = flowjax.Grid(lower=[-1.0] * 3, upper=[1.0] * 3, shape=(8, 8, 8))
+    assert not _wide_vectors(flowjax.bake(field, grid) + field)
+    assert not jax.jit(lambda: jnp.asarray(_wide_vectors(field)))()

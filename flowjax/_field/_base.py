@@ -2,7 +2,7 @@
 
 import abc
 from collections.abc import Callable, Sequence
-from typing import Any
+from typing import Any, ClassVar
 
 import equinox as eqx
 import jax
@@ -44,6 +44,11 @@ class AbstractField(eqx.Module):
 
     **Returns:** the velocity at `x`, shape `(3,)` (scene units per second).
     """
+
+    # Whether evaluating many points is bound by arithmetic (closed-form primitives),
+    # not by memory reads (lattice lookups, vortex tables): `sample` compiles fields
+    # made only of such parts with wider vectors on CPU. Subclasses opt in.
+    _arithmetic_bound: ClassVar[bool] = False
 
     @abc.abstractmethod
     def __call__(self, x: Point, t: TimeLike = 0.0) -> Vector:
@@ -138,6 +143,8 @@ class Superposition(AbstractField):
     )
     ```
     """
+
+    _arithmetic_bound: ClassVar[bool] = True
 
     fields: tuple[AbstractField, ...]
     weights: tuple[Param, ...]
@@ -336,9 +343,44 @@ def _flat_call(field: AbstractField, points: Float[Array, "n 3"], t: Array, chun
     return jnp.concatenate([head, field.evaluate_many(points[full:], t)])
 
 
-@eqx.filter_jit
-def _sample(field, points, t, chunk_size):
+def _sample_impl(field, points, t, chunk_size):
     return _flat_call(prepare(field), points, t, chunk_size)
+
+
+# XLA's CPU backend vectorizes float32 8 lanes wide unless asked for more. On an AVX-512
+# CPU the spline sum (closed-form arithmetic on `(points, nodes)` pairs) ran 1.1-1.2x
+# faster 16 lanes wide (`flowjax bench --suite spline`), while gather-bound work
+# (lattices, vortex tables) and the reverse pass of `advect` ran slower. So only `sample`
+# asks for it, at top level, and only for fields whose every part is arithmetic-bound
+# (`AbstractField._arithmetic_bound`). A CPU without 512-bit vectors uses its widest;
+# other backends never see the option.
+_CPU_WIDE = {"xla_cpu_prefer_vector_width": 512}
+_sample_default = eqx.filter_jit(_sample_impl)
+_sample_wide = eqx.filter_jit(_sample_impl, compiler_options=_CPU_WIDE)
+
+
+def _top_level() -> bool:
+    # Compiler options apply only to a top-level `jit`; inside a trace (a user's `jit`,
+    # `vmap` or `grad`) the call is inlined and must not carry them. JAX has no public
+    # test for this; without the private one, the default (always valid) path is taken.
+    try:
+        from jax._src.core import trace_state_clean
+    except ImportError:  # pragma: no cover - depends on the JAX version
+        return False
+    return bool(trace_state_clean())
+
+
+def _wide_vectors(field: AbstractField) -> bool:
+    return (
+        jax.default_backend() == "cpu"
+        and all(type(node)._arithmetic_bound for node in _fields_in(field))
+        and _top_level()
+    )
+
+
+def _sample(field, points, t, chunk_size):
+    run = _sample_wide if _wide_vectors(field) else _sample_default
+    return run(field, points, t, chunk_size)
 
 
 def sample(

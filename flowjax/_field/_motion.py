@@ -1,5 +1,7 @@
 """Rigid motions of fields: translation and rotation, constant or varying in time."""
 
+from typing import ClassVar
+
 import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import ArrayLike
@@ -29,6 +31,8 @@ class RigidMotion(AbstractField):
     - `angle`: rotation angle in radians (right-handed about `axis`); default 0.
     - `center`: `c`, the point the rotation turns about, shape `(3,)`; default origin.
     """
+
+    _arithmetic_bound: ClassVar[bool] = True
 
     field: AbstractField
     translation: Param = eqx.field(default=(0.0, 0.0, 0.0), converter=as_param)

@@ -2,7 +2,7 @@
 
 import abc
 from collections.abc import Callable
-from typing import Literal
+from typing import ClassVar, Literal
 
 import equinox as eqx
 import jax.numpy as jnp
@@ -34,6 +34,8 @@ class Uniform(AbstractField):
 
     - `velocity`: shape `(3,)`, or a function of time returning one.
     """
+
+    _arithmetic_bound: ClassVar[bool] = True
 
     velocity: Param = eqx.field(converter=as_param)
 
@@ -67,6 +69,8 @@ class GeneralizedUniform(AbstractField):
     shear = flowjax.GeneralizedUniform([0.0, 0.0, 0.0], fx=lambda y, z, t: 0.5 * y)
     ```
     """
+
+    _arithmetic_bound: ClassVar[bool] = True
 
     velocity: Param = eqx.field(converter=as_param)
     fx: Callable | None = None
@@ -106,6 +110,8 @@ def _source_velocity(r: Float[Array, "3"], strength: Scalar, core: Scalar) -> Fl
 
 class _AbstractSourceLike(AbstractField):
     """Shared code of [`flowjax.Source`][] and [`flowjax.Sink`][]."""
+
+    _arithmetic_bound: ClassVar[bool] = True
 
     position: eqx.AbstractVar[Param]
     strength: eqx.AbstractVar[Param]
@@ -199,6 +205,8 @@ class Dipole(AbstractField):
     - `moment`: `m`, shape `(3,)`; points from the sink to the source.
     """
 
+    _arithmetic_bound: ClassVar[bool] = True
+
     position: Param = eqx.field(converter=as_param)
     moment: Param = eqx.field(converter=as_param)
 
@@ -240,6 +248,8 @@ class LineVortex(AbstractField):
     - `core`: `"rankine"` (solid-body rotation `v = k r / a^2` inside `r < a`) or
       `"lamb-oseen"` (`v = k / r (1 - exp(-r^2 / a^2))`, smooth everywhere).
     """
+
+    _arithmetic_bound: ClassVar[bool] = True
 
     position: Param = eqx.field(converter=as_param)
     axis: Param = eqx.field(converter=as_param)

@@ -1,6 +1,7 @@
 """The spline flow primitive: directed flow distributed along a cubic B-spline (eq. 4.17)."""
 
 import math
+from typing import ClassVar
 
 import equinox as eqx
 import jax
@@ -72,6 +73,8 @@ class SplineFlow(AbstractField):
     flow(jnp.array([1.5, 0.5, 0.0]), 0.0)
     ```
     """
+
+    _arithmetic_bound: ClassVar[bool] = True
 
     spline: BSpline
     strength: Float[Array, "..."]
@@ -223,6 +226,8 @@ class DirectedFlowSum(AbstractField):
     - `a`, `b`: profile constants per node, shape `(q,)`.
     - `profile`: `"smooth"` or `"gates"`.
     """
+
+    _arithmetic_bound: ClassVar[bool] = True
 
     positions: Float[Array, "q 3"]
     directions: Float[Array, "q 3"]
