@@ -9,6 +9,8 @@ cell faces, just inside and just outside support spheres, with vortices straddli
 cells, far from the origin, after overflow, through `advect` and through `jax.grad`.
 """
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import jax.random as jr
@@ -171,7 +173,7 @@ def test_field_advect_and_grad_match_dense(x64, getkey):
 
 @pytest.mark.slow
 def test_grad_through_culled_advect_matches_dense(x64, getkey):
-    # The table's structure is built with gradients stopped; its rows carry the vortex
+    # The table's structure is built with gradients stopped; its columns carry the vortex
     # attributes, so gradients with respect to strengths and positions are those of the
     # dense sum.
     state = bench_like_state(getkey(), 128)
@@ -232,3 +234,98 @@ def test_float32_far_from_origin(getkey):
     ref = dense_velocities(x, pos, axis, r, w)
     assert float(jnp.max(jnp.abs(ref))) > 1e-2
     np.testing.assert_allclose(got, ref, rtol=0, atol=1e-5)
+
+
+# The baked mean flow: `GridField.evaluate_many` reads the lattice for all points at once
+# (8 gathers of node rows and a weighted sum), and must equal the per-point `__call__`
+# and an independent interpolation.
+
+
+def lattice_points(key, grid):
+    # Random points inside and beyond the box, the nodes themselves, points on cell
+    # faces, and the box's corners (where `frac = 1` in the last cell).
+    lo, hi = grid.lower, grid.upper
+    span = hi - lo
+    k1, k2 = jr.split(key)
+    rand = jr.uniform(k1, (400, 3), minval=lo - 0.3 * span, maxval=hi + 0.3 * span)
+    nodes = grid.points()[::3, ::2, ::4].reshape(-1, 3)
+    faces = jnp.stack(
+        [
+            jr.choice(k2, grid.axes()[0], (100,)),
+            jr.uniform(k2, (100,), minval=lo[1], maxval=hi[1]),
+            jr.uniform(k1, (100,), minval=lo[2], maxval=hi[2]),
+        ],
+        axis=-1,
+    )
+    ends = [jnp.stack([lo[d], hi[d]]) for d in range(3)]
+    corners = jnp.stack(jnp.meshgrid(*ends, indexing="ij"), axis=-1).reshape(-1, 3)
+    return jnp.concatenate([rand, nodes, faces, corners])
+
+
+@pytest.mark.parametrize("outside", ["clamp", "zero", "periodic", "fallback"])
+def test_grid_field_batched_equals_per_point(x64, getkey, outside):
+    grid = flowjax.Grid(lower=[-1.0, -0.5, 0.2], upper=[1.0, 0.7, 2.0], shape=(9, 7, 11))
+    values = jr.normal(getkey(), (*grid.shape, 3))
+    fallback = flowjax.Uniform([0.3, -0.1, 0.2]) if outside == "fallback" else None
+    field = flowjax.GridField(grid, values, outside=outside, fallback=fallback)
+    x = lattice_points(getkey(), grid)
+    got = field.evaluate_many(x)
+    assert got.dtype == jnp.float64
+    np.testing.assert_allclose(got, per_point(field, x), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(flowjax.sample(field, x), got, rtol=0, atol=1e-12)
+    if outside == "clamp":
+        # SciPy's linear `map_coordinates` at the clamped index coordinates.
+        scipy_ndimage = pytest.importorskip("scipy.ndimage")
+        u = np.asarray(grid.to_index(jnp.clip(x, grid.lower, grid.upper)))
+        ref = np.stack(
+            [
+                scipy_ndimage.map_coordinates(np.asarray(values[..., c]), u.T, order=1)
+                for c in range(3)
+            ],
+            axis=-1,
+        )
+        np.testing.assert_allclose(got, ref, rtol=0, atol=1e-12)
+
+
+def test_grid_field_batched_gradients(x64, getkey):
+    # With respect to the node values, the box and the points (piecewise: away from
+    # cell faces), the batched lookup has the per-point path's derivatives.
+    grid = flowjax.Grid(lower=[-1.0, -0.5, 0.2], upper=[1.0, 0.7, 2.0], shape=(6, 5, 7))
+    values = jr.normal(getkey(), (*grid.shape, 3))
+    x = jr.uniform(getkey(), (64, 3), minval=grid.lower - 0.2, maxval=grid.upper + 0.2)
+    weights = jr.normal(getkey(), (64, 3))
+
+    def loss(values, lower, x, many):
+        f = flowjax.GridField(flowjax.Grid(lower, grid.upper, grid.shape), values)
+        v = f.evaluate_many(x) if many else per_point(f, x)
+        return jnp.sum(weights * v)
+
+    args = (values, grid.lower, x)
+    fast = jax.grad(loss, argnums=(0, 1, 2))(*args, True)
+    slow = jax.grad(loss, argnums=(0, 1, 2))(*args, False)
+    assert float(jnp.max(jnp.abs(fast[2]))) > 1e-3
+    for a, b in zip(fast, slow):
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-12)
+
+
+def test_grid_field_batched_inside_rk4(getkey):
+    # A Runge-Kutta step written out stage by stage (no scan between the stages, so XLA
+    # could fuse one stage's lookup into the next one's gathers) gives the per-point
+    # values, in float32 too.
+    grid = flowjax.Grid(lower=[-1.0, -1.0, -1.0], upper=[1.0, 1.0, 1.0], shape=(16, 16, 16))
+    field = flowjax.GridField(grid, jr.normal(getkey(), (*grid.shape, 3)))
+    x = jr.uniform(getkey(), (2000, 3), minval=-1.2, maxval=1.2)
+
+    @functools.partial(jax.jit, static_argnums=1)
+    def rk4(x, many):
+        def v(p):
+            return field.evaluate_many(p) if many else per_point(field, p)
+
+        dt = 0.05
+        k1 = v(x)
+        k2 = v(x + 0.5 * dt * k1)
+        k3 = v(x + 0.5 * dt * k2)
+        k4 = v(x + dt * k3)
+        return x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+
+    np.testing.assert_allclose(rk4(x, True), rk4(x, False), rtol=0, atol=1e-5)

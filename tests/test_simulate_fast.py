@@ -12,7 +12,7 @@ import pytest
 import scipy.ndimage
 
 import flowjax
-from flowjax._simulate._advection import materialize
+from flowjax._misc import materialize
 from flowjax._simulate._mac import interpolate, point_axes
 from flowjax._simulate._solve import spectral_solve
 

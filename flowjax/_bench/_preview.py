@@ -60,8 +60,9 @@ def run(*, quick: bool = False) -> list[dict]:
         go()
         return go
 
-    # The whole preview and its two parts alone, interleaved (best of the rounds), so the
-    # split of a frame's cost is measured under the same load.
+    # The whole preview and its two parts alone, interleaved (best of 3 rounds: with 2,
+    # repeats on a shared 2-core machine spread by 1.4x), so the split of a frame's cost
+    # is measured under the same load.
     parts = {
         "both": runner(field),
         "baked": runner(baked),
@@ -69,7 +70,7 @@ def run(*, quick: bool = False) -> list[dict]:
         "turbulence, dense": runner(flowjax.TurbulentField(state, cull=False)),
     }
     times = {k: float("inf") for k in parts}
-    for _ in range(2):
+    for _ in range(3):
         for k, go in parts.items():
             times[k] = min(times[k], best_time(go, 1))
     t = times["both"]

@@ -4,6 +4,7 @@ import abc
 from typing import Literal
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
@@ -11,7 +12,7 @@ from jaxtyping import Array, Float, Int
 
 from .._custom_types import Point, TimeLike, Vector
 from .._field._base import AbstractField, as_point
-from .._misc import check_finite, is_concrete
+from .._misc import check_finite, is_concrete, materialize
 from ._lattice import Grid
 
 Outside = Literal["clamp", "zero", "periodic", "fallback"]
@@ -101,23 +102,40 @@ class _AbstractGridField(AbstractField):
         """The velocity at a point `x` of the closed box."""
         raise NotImplementedError
 
-    def __call__(self, x: Point, t: TimeLike = 0.0) -> Vector:
-        name = type(self).__name__
-        x = as_point(x, name)
+    def _interior_many(self, x: Float[Array, "n 3"]) -> Float[Array, "n 3"]:
+        """The velocities at many points `x` of the closed box."""
+        return jax.vmap(self._interior)(x)
+
+    def _inner(self, x):
+        # The point of the closed box at which `x` is evaluated (one point or many).
         lower, upper = self.grid.lower, self.grid.upper
         if self.outside == "periodic":
             inner = lower + jnp.mod(x - lower, upper - lower)
         else:
             inner = jnp.clip(x, lower, upper)
-        v = self._interior(inner.astype(jnp.result_type(x, lower)))
+        return inner.astype(jnp.result_type(x, lower))
+
+    def _outside(self, x, v, t, many: bool):
+        # `v` inside the box, and by `outside` beyond it (`x` one point or many).
         if self.outside in ("clamp", "periodic"):
             return v
         inside = self.grid.contains(x)
+        if many:
+            inside = inside[:, None]
         if self.outside == "zero":
             return jnp.where(inside, v, jnp.zeros_like(v))
         assert self.fallback is not None
-        far = self.fallback(x, t).astype(v.dtype)
-        return jnp.where(inside, v, far)
+        far = self.fallback.evaluate_many(x, t) if many else self.fallback(x, t)
+        return jnp.where(inside, v, far.astype(v.dtype))
+
+    def __call__(self, x: Point, t: TimeLike = 0.0) -> Vector:
+        x = as_point(x, type(self).__name__)
+        return self._outside(x, self._interior(self._inner(x)), t, many=False)
+
+    def evaluate_many(self, points: Float[Array, "n 3"], t: TimeLike = 0.0) -> Float[Array, "n 3"]:
+        """The velocities at many points, shape `(n, 3)`: `__call__` at each point, to
+        round-off, with the lattice read for all points at once."""
+        return self._outside(points, self._interior_many(self._inner(points)), t, many=True)
 
 
 class GridField(_AbstractGridField):
@@ -148,7 +166,10 @@ class GridField(_AbstractGridField):
     The interpolation is written by hand (one gather of the cell's 8 nodes): on CPU under
     `jax.vmap`, an RK4 step of 10^5 particles on a 128^3 lattice took 34 ms this way
     against 106 ms with `jax.scipy.ndimage.map_coordinates(order=1)` (one call per
-    component) and 76 ms with a `dynamic_slice` of the cell.
+    component) and 76 ms with a `dynamic_slice` of the cell. Many points at once
+    (`evaluate_many`, which [`flowjax.advect`][] and [`flowjax.sample`][] call) are read
+    as 8 gathers of node rows and a weighted sum, about 4 times faster again on CPU; the
+    values are those of `__call__` at each point, to round-off.
 
     Differentiable with respect to `values`, to the box and to `x` (piecewise: the
     gradient jumps across cell faces). NaN or inf in `values` is an error when the field
@@ -199,6 +220,31 @@ class GridField(_AbstractGridField):
         w = (wx[:, None, None] * wy[None, :, None] * wz[None, None, :]).reshape(-1)
         # A contraction (a dot) rather than a broadcast-and-sum: 4x faster on CPU.
         return jnp.einsum("kc,k->c", rows, w).astype(jnp.result_type(x, rows))
+
+    def _interior_many(self, x: Float[Array, "n 3"]) -> Float[Array, "n 3"]:
+        # The same interpolant for all points at once, as 8 gathers of one node row per
+        # point and a weighted sum of them. Under `vmap`, `_interior`'s per-point dot
+        # becomes a batched (8, 3) x (8,) product, which XLA's CPU backend runs one tiny
+        # product at a time: for 10^5 points on a 128^3 lattice an RK4 step took 3.5-7x
+        # longer that way (measured, same process; the gathers themselves are cheap).
+        # The points and the result are materialized: otherwise XLA fuses the work that
+        # computes the points (the previous Runge-Kutta stage: 8 gathers more) into each
+        # gather that reads at them, and the result into every consumer; an RK4 step
+        # written out stage by stage took 10x longer so (measured).
+        shape = self.grid.shape
+        x = materialize(x)
+        cell, f = _cell(self.grid, x)
+        base = (cell[:, 0] * shape[1] + cell[:, 1]) * shape[2] + cell[:, 2]
+        rows = self.values.reshape(-1, 3)
+        g = 1.0 - f
+        wx, wy, wz = ((g[:, d : d + 1], f[:, d : d + 1]) for d in range(3))
+        out = jnp.zeros(x.shape, jnp.result_type(x, rows))
+        for k, offset in enumerate(_flat_offsets(2, shape)):
+            dx, dy, dz = (k >> 2) & 1, (k >> 1) & 1, k & 1
+            # `base + offset` is a node of the lattice: the cell is clipped into it.
+            node = rows.at[base + int(offset)].get(mode="promise_in_bounds")
+            out = out + (wx[dx] * wy[dy] * wz[dz]) * node
+        return materialize(out)
 
 
 def _bspline_weights(f: Float[Array, ""]) -> tuple[Float[Array, "4"], Float[Array, "4"]]:

@@ -19,10 +19,10 @@ them; see `flowjax._simulate._mac.interpolate` and the performance guide.
 
 from collections.abc import Callable, Sequence
 
-import jax
 import jax.numpy as jnp
 from jaxtyping import Array
 
+from .._misc import materialize
 from ._mac import Boundary, Faces, MACGrid, _take, index_coordinates, interpolate, pad_cells
 
 METHODS = ("semi-lagrangian", "maccormack", "bfecc")
@@ -68,28 +68,6 @@ def velocity_on_grid(faces: Faces, boundary: Boundary, component: int | None) ->
             v = _mean_along(pad_cells(v, boundary, [component], e, homogeneous=False), component)
         comps.append(v)
     return comps
-
-
-def materialize(tree):
-    """`tree`, computed into memory here: an identity that XLA cannot fuse across.
-
-    XLA on CPU drops `jax.lax.optimization_barrier` before fusion, and then copies cheap
-    elementwise producers into every consumer: the back-traced points (a weighted sum of
-    the `2^dim` corner values of each velocity component) would be recomputed inside
-    each of the `2^dim` gathers that read at them, from `3 * 2^dim` input arrays. A
-    conditional is a boundary that fusion does not cross; its predicate (false only for
-    a NaN, where the other branch returns the same values) is only known at run time.
-    On other platforms (a GPU, where a conditional may cost a round trip to the host)
-    this is the identity.
-    """
-
-    def on_cpu(t):
-        first = jax.tree.leaves(t)[0].reshape(-1)[0]
-        return jax.lax.cond(
-            first == first, lambda u: u, lambda u: jax.tree.map(lambda a: a + 0, u), t
-        )
-
-    return jax.lax.platform_dependent(tree, cpu=on_cpu, default=lambda t: t)
 
 
 def trace(velocity: Callable[[Points], Points], x: Points, dt, v0: Points | None = None) -> Points:

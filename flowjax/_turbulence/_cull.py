@@ -6,9 +6,10 @@ reaches it. Space is cut into uniform cells of side `h = max radius / s` (`s` ce
 largest radius, static). Every vortex is listed in each cell that its support sphere
 overlaps (an exact sphere-box test with a small conservative margin), and the listing is
 sorted by cell, so a cell's vortices lie next to each other together with their
-attributes. A point then reads ONE contiguous slab of `cell_capacity` rows starting at its
-own cell's first entry and sums those vortices: no neighbour cells, no indirection, and
-the cost per point is `cell_capacity` pairs whatever the number of vortices far away.
+attributes. A point then reads, from each attribute's column of the table, ONE contiguous
+window of `cell_capacity` entries starting at its own cell's first entry and sums those
+vortices: no neighbour cells, no indirection, and the cost per point is `cell_capacity`
+pairs whatever the number of vortices far away.
 
 Cells are found through a hash table of `table_size` buckets, so every shape is static
 (it works inside `jit`, `scan` and `grad`, and never retraces as vortices move), and the
@@ -39,14 +40,15 @@ _PRIMES = np.array([73856093, 19349663, 83492791], dtype=np.uint32)
 # cells over the table (the low bits of the XOR alone collided often: up to 47 entries in
 # a bucket whose cells held at most 25, measured).
 _GOLDEN = np.uint32(2654435769)
-# Points evaluated together: 2048 points' slabs stay in cache; 512 or 8192 were 1.5x
-# slower on a 2-core CPU (measured).
+# Points evaluated together: 2048 points' windows stay in cache (on a 2-core CPU, 512 to
+# 16384 measured the same to within the noise; with rows of attributes, 512 or 8192 were
+# 1.5x slower).
 POINT_CHUNK = 2048
 # Vortices that do not fit in the table, up to this many, are summed at every point
 # besides the culled sum (still exact); only beyond it is the whole batch dense.
 SPILL = 32
-# Attributes per table row: position (3), axis (3), 1 / radius^2, weight, cell key.
-_ROW = 9
+# Attributes per table entry: position (3), weight * axis (3), 1 / radius^2, cell key.
+_ROW = 8
 
 
 def default_cells_per_radius(capacity: int) -> int:
@@ -115,15 +117,15 @@ def _stencil(s: int) -> np.ndarray:
 class VortexTable(eqx.Module):
     """The overlapped-cell table of one set of vortices (internal; built by `build_table`).
 
-    The entries of bucket `b` start at `rows[start[b]]`, one row of `_ROW` attributes
-    per (vortex, overlapped cell) pair, sorted by bucket and followed by
-    `cell_capacity` inert rows so that every slab read is in bounds (an empty bucket
-    starts at them).
+    The entries of bucket `b` start at column `start[b]` of `columns`, one column of
+    `_ROW` attributes (one row per attribute) per (vortex, overlapped cell) pair, sorted
+    by bucket and followed by `cell_capacity` inert entries so that every window read is
+    in bounds (an empty bucket starts at them).
     """
 
     cell: Float[Array, ""]
     start: Int[Array, " T+1"]
-    rows: Float[Array, "m+K 9"]
+    columns: Float[Array, "8 m+K"]
     spill: Float[Array, "S 8"]
     overflow: Int[Array, ""]
     # The vortices themselves, for the exact dense fallback.
@@ -155,7 +157,7 @@ def build_table(
     """List every `active` vortex in each cell its support overlaps (one sort, no loops).
 
     See the module docstring. The table's structure (which vortex is in which cell) is
-    built from the values of `position` and `radius` with gradients stopped; the rows
+    built from the values of `position` and `radius` with gradients stopped; the columns
     hold the attributes themselves, so the velocities stay differentiable with respect
     to every vortex attribute.
     """
@@ -221,25 +223,34 @@ def build_table(
     packed = _packed(position, axis, radius, weight)
     keep = used & ~spilled[vortex]
     cell = lo[vortex] + jnp.asarray(stencil)[offset]
-    rows = jnp.concatenate(
+    # One row per attribute (struct of arrays): a point's window of each attribute is
+    # contiguous, so the sum runs at unit stride (a row per entry, read as one window of
+    # `cell_capacity` rows, was 1.2-1.5x slower with the same sums, measured). The weight
+    # is folded into the axis: one attribute fewer to read per entry (1.15x, measured).
+    weighted_axis = packed[vortex, 3:6] * jnp.where(keep, packed[vortex, 7], 0.0)[:, None]
+    columns = jnp.concatenate(
         [
-            packed[vortex, :7],
-            jnp.where(keep, packed[vortex, 7], 0.0)[:, None],
+            packed[vortex, :3],
+            weighted_axis,
+            packed[vortex, 6:7],
             _cell_key(cell).astype(dtype)[:, None],
         ],
         axis=1,
+    ).T
+    # Inert entries (zero axis, unit 1 / radius^2, a key (0.5) that matches no cell) pad
+    # the end, so a window starting at any entry stays in bounds.
+    inert = jnp.asarray([0, 0, 0, 0, 0, 0, 1, 0.5], dtype)
+    columns = jnp.concatenate(
+        [columns, jnp.broadcast_to(inert[:, None], (_ROW, cell_capacity))], axis=1
     )
-    # Inert rows (zero weight, unit 1 / radius^2, a key (0.5) that matches no cell) pad
-    # the end, so a slab starting at any entry stays in bounds.
-    inert = jnp.asarray([0, 0, 0, 0, 0, 0, 1, 0, 0.5], dtype)
-    rows = jnp.concatenate([rows, jnp.broadcast_to(inert, (cell_capacity, _ROW))])
     (which,) = jnp.nonzero(spilled, size=SPILL, fill_value=c)
-    packed = jnp.concatenate([packed, inert[None, :8]])
+    inert_vortex = jnp.asarray([0, 0, 0, 0, 0, 0, 1, 0], dtype)
+    packed = jnp.concatenate([packed, inert_vortex[None]])
     spill = packed[which]
     return VortexTable(
         h,
         start,
-        rows,
+        columns,
         spill,
         overflow,
         (position, axis, radius, weight),
@@ -248,45 +259,54 @@ def build_table(
     )
 
 
-def _blob_sum(x, px, py, pz, ax, ay, az, inv_r2, w):
-    # `sum_j w_j (a_j x r_j) phi(|r_j|^2 / R_j^2)`, `r_j = x - p_j`, over the last axis of
-    # the vortex arrays (broadcast against the points `x` of shape (n, 3)), component by
-    # component so that no axis of size 3 is minor (that layout vectorizes on CPU).
+def _blob_terms(x, px, py, pz, ax, ay, az, inv_r2, w):
+    # The components of `w_j (a_j x r_j) phi(|r_j|^2 / R_j^2)`, `r_j = x - p_j`, for the
+    # vortex arrays broadcast against the points `x` of shape (n, 3): one array per
+    # component, so that no axis of size 3 is minor (that layout vectorizes on CPU).
     rx = x[:, 0:1] - px
     ry = x[:, 1:2] - py
     rz = x[:, 2:3] - pz
     phi = w * jnp.maximum(1.0 - (rx * rx + ry * ry + rz * rz) * inv_r2, 0.0) ** 3
-    return jnp.stack(
-        [
-            jnp.sum(phi * (ay * rz - az * ry), axis=-1),
-            jnp.sum(phi * (az * rx - ax * rz), axis=-1),
-            jnp.sum(phi * (ax * ry - ay * rx), axis=-1),
-        ],
-        axis=-1,
-    )
+    return phi * (ay * rz - az * ry), phi * (az * rx - ax * rz), phi * (ax * ry - ay * rx)
+
+
+def _blob_sum(x, px, py, pz, ax, ay, az, inv_r2, w):
+    # `sum_j w_j (a_j x r_j) phi(|r_j|^2 / R_j^2)` over the last axis of the vortex arrays.
+    terms = _blob_terms(x, px, py, pz, ax, ay, az, inv_r2, w)
+    return jnp.stack([jnp.sum(t, axis=-1) for t in terms], axis=-1)
+
+
+def _window_sum(x, px, py, pz, ax, ay, az, inv_r2, w):
+    # `_blob_sum` over short windows (the table's `cell_capacity` entries per point):
+    # the sums of all three components as ONE product with a vector of ones. On CPU,
+    # XLA runs `jnp.sum` over a minor axis of 32, or three products, 2-3x slower
+    # (measured); over the hundreds of vortices of the dense sum the product is the
+    # slower one (2.5x, measured), so that keeps `_blob_sum`.
+    terms = jnp.concatenate(_blob_terms(x, px, py, pz, ax, ay, az, inv_r2, w))
+    total = terms @ jnp.ones(terms.shape[-1], terms.dtype)
+    return total.reshape(3, -1).T
 
 
 def _table_chunk(table: VortexTable, x):
     k = table.cell_capacity
+    size = table.columns.shape[1]
     cells = _cells(x, table.cell)
-    start = jnp.minimum(table.start[_hash(cells, table.table_size)], table.rows.shape[0] - k)
-    # One contiguous window of K rows per point, read from the flat rows (a 1-D window
-    # gathers 10-15% faster on CPU than a (K, 9) one, measured). Rows past the bucket's
-    # end need no mask: they belong to other cells, whose keys differ or which are 256
-    # cells away (zero contribution); empty buckets start at the inert rows.
+    start = jnp.minimum(table.start[_hash(cells, table.table_size)], size - k)
+    # One contiguous window of K entries per point and attribute, read from the flat
+    # columns by a single gather. Entries past the bucket's end need no mask: they belong
+    # to other cells, whose keys differ or which are 256 cells away (zero contribution);
+    # empty buckets start at the inert entries.
     dims = jax.lax.GatherDimensionNumbers(
-        offset_dims=(1,), collapsed_slice_dims=(), start_index_map=(0,)
+        offset_dims=(2,), collapsed_slice_dims=(), start_index_map=(0,)
     )
-    slab = jax.lax.gather(
-        table.rows.reshape(-1),
-        (start * _ROW)[:, None],
-        dims,
-        (k * _ROW,),
-        mode="promise_in_bounds",
-    ).reshape(-1, k, _ROW)
-    cols = [slab[:, :, j] for j in range(_ROW)]
-    mine = cols[8] == _cell_key(cells).astype(x.dtype)[:, None]
-    return _blob_sum(x, *cols[:7], jnp.where(mine, cols[7], 0.0))
+    first = start[:, None] + size * jnp.arange(_ROW, dtype=start.dtype)
+    window = jax.lax.gather(
+        table.columns.reshape(-1), first[..., None], dims, (k,), mode="promise_in_bounds"
+    )
+    cols = [window[:, j] for j in range(_ROW)]
+    mine = cols[7] == _cell_key(cells).astype(x.dtype)[:, None]
+    # The weight is in the axis; a match of the key selects the entry.
+    return _window_sum(x, *cols[:7], mine.astype(x.dtype))
 
 
 def map_chunks(fn, points: Float[Array, "n 3"], chunk: int) -> Float[Array, "n 3"]:
@@ -312,7 +332,7 @@ def dense_velocities(points, position, axis, radius, weight) -> Float[Array, "n 
 def table_velocities(table: VortexTable, points: Float[Array, "n 3"]) -> Float[Array, "n 3"]:
     """The sum of the table's vortices at many points: culled while nothing overflowed,
     culled plus the spilled vortices while at most `SPILL` did, else the dense sum."""
-    points = points.astype(table.rows.dtype)
+    points = points.astype(table.columns.dtype)
     spill = [table.spill[:, j] for j in range(8)]
 
     def culled(x):
