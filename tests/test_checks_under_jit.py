@@ -106,6 +106,7 @@ def test_bad_value_is_named(case):
         assert word in message, (case, message)
 
 
+@pytest.mark.slow
 def test_prepared_evaluation_equals_plain_calls():
     from flowjax._field._base import prepare
 

@@ -138,6 +138,7 @@ def test_nan_stops_the_fit_with_last_good_parameters(tmp_path):
     assert ck.exists()
 
 
+@pytest.mark.slow
 def test_interrupt_and_resume_reach_the_same_result(tmp_path):
     field = flowjax.SplineFlow(
         flowjax.BSpline(

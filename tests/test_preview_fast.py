@@ -156,6 +156,7 @@ def bench_like_state(key, c, radius=(0.1, 0.25)):
     )
 
 
+@pytest.mark.slow
 def test_field_advect_and_grad_match_dense(x64, getkey):
     # The default policy culls 128 slots; `prepare` builds the table once per advect.
     state = bench_like_state(getkey(), 128)
@@ -287,6 +288,7 @@ def test_grid_field_batched_equals_per_point(x64, getkey, outside):
         np.testing.assert_allclose(got, ref, rtol=0, atol=1e-12)
 
 
+@pytest.mark.slow
 def test_grid_field_batched_gradients(x64, getkey):
     # With respect to the node values, the box and the points (piecewise: away from
     # cell faces), the batched lookup has the per-point path's derivatives.

@@ -57,6 +57,7 @@ def taylor_green_error(n, time_order=2, advection="maccormack", t_end=1.0):
 # -- Taylor-Green ------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_taylor_green_decay(x64):
     err16, _ = taylor_green_error(16)
     err32, record = taylor_green_error(32)
@@ -201,6 +202,7 @@ def test_gaussian_carried_by_uniform_flow():
 # -- guidance (the continuum of control) -------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_guidance_continuum(x64):
     n = 16
     grid = flowjax.MACGrid([0.0, 0.0], [TWO_PI, TWO_PI], (n, n))

@@ -355,6 +355,7 @@ def test_bad_input_names_the_argument():
         _sample(flowjax.SplineFlow(spline), jnp.zeros((1, 2)))
 
 
+@pytest.mark.slow
 def test_moving_spline_matches_the_spline_frozen_at_each_time():
     # Control points keyed in time (Gates 1994, end of section 4.4.3): at every time the
     # moving flow equals a flow built directly on the interpolated control points.
