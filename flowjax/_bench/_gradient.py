@@ -9,7 +9,9 @@ The goal row uses `advect(checkpoint=False)`: the plain scan stores every frame'
 particle state (60 x 10,000 x 3 floats, a few MB; XLA's estimate for the whole gradient
 is under 50 MB), so the treeverse recomputation of the default `checkpoint=True`, which
 bounds memory for long horizons, buys nothing here. Inside each step the spline sum is
-still rematerialized chunk by chunk. A second row gives the default for comparison.
+still rematerialized chunk by chunk. A second row gives the default for comparison, and
+a third the gradient with respect to the starting points instead of the parameters (what
+the reverse pass costs without its sums over points into the node parameters).
 """
 
 from ._common import best_time, block, row
@@ -43,15 +45,22 @@ def run(*, quick: bool = False) -> list[dict]:
 
         return loss
 
+    def loss_x0(x):
+        xs = flowjax.advect(field, x, 0.0, 1.0 / 30.0, frames, checkpoint=False)
+        return jnp.mean(jnp.sum((xs[-1] - target) ** 2, axis=-1))
+
     fwd = jax.jit(make_loss(False))
     grad = jax.jit(jax.value_and_grad(make_loss(False)))
     grad_ck = jax.jit(jax.value_and_grad(make_loss(True)))
+    grad_x0 = jax.jit(jax.value_and_grad(loss_x0))
     block(fwd(params))
     block(grad(params))
     block(grad_ck(params))
+    block(grad_x0(x0))
     t_f = best_time(lambda: block(fwd(params)), 2)
     t_g = best_time(lambda: block(grad(params)), 2)
     t_ck = best_time(lambda: block(grad_ck(params)), 2)
+    t_x0 = best_time(lambda: block(grad_x0(x0)), 2)
     g = grad(params)[1]
     finite = all(bool(jnp.all(jnp.isfinite(leaf))) for leaf in jax.tree.leaves(g))
 
@@ -91,6 +100,16 @@ def run(*, quick: bool = False) -> list[dict]:
             baseline_value=t_f,
             notes=f"treeverse checkpoints; gradient {t_ck:.2f} s"
             + ("" if nbytes_ck is None else f", {nbytes_ck / 2**20:.0f} MiB (XLA estimate)"),
+        ),
+        row(
+            SUITE,
+            "gradient / forward, initial positions only",
+            t_x0 / t_f,
+            "x",
+            baseline="forward pass (loss only)",
+            baseline_value=t_f,
+            notes=f"the same loss differentiated with respect to the {n} starting points, "
+            f"not the parameters (no sums over points in the reverse pass); {t_x0:.2f} s",
         ),
     ]
     if nbytes is not None:
