@@ -288,6 +288,47 @@ def test_grid_field_batched_equals_per_point(x64, getkey, outside):
         np.testing.assert_allclose(got, ref, rtol=0, atol=1e-12)
 
 
+@pytest.mark.parametrize("outside", ["clamp", "zero", "periodic", "fallback"])
+def test_curl_grid_field_batched_equals_per_point(x64, getkey, outside):
+    # The batched curl (stencils contracted slice by slice) against the per-point
+    # `tensordot` path, on random coefficients, at nodes, faces, corners and outside.
+    grid = flowjax.Grid(lower=[-1.0, -0.5, 0.2], upper=[1.0, 0.7, 2.0], shape=(9, 7, 11))
+    potential = jr.normal(getkey(), (*(n + 2 for n in grid.shape), 2))
+    fallback = flowjax.Uniform([0.3, -0.1, 0.2]) if outside == "fallback" else None
+    field = flowjax.CurlGridField(grid, potential, outside=outside, fallback=fallback)
+    x = lattice_points(getkey(), grid)
+    got = field.evaluate_many(x)
+    assert got.dtype == jnp.float64
+    scale = float(jnp.max(jnp.abs(got)))
+    np.testing.assert_allclose(got, per_point(field, x), rtol=0, atol=1e-12 * scale)
+    np.testing.assert_allclose(flowjax.sample(field, x), got, rtol=0, atol=1e-12 * scale)
+    # Still exactly divergence-free through the batched path (forward-mode Jacobian of
+    # the batch, point by point), inside the box.
+    inside = x[np.asarray(grid.contains(x))][:40]
+    jac = jax.vmap(jax.jacfwd(lambda p: field.evaluate_many(p[None])[0]))(inside)
+    div = jnp.trace(jac, axis1=-2, axis2=-1)
+    assert float(jnp.max(jnp.abs(div))) < 1e-10 * float(jnp.max(jnp.abs(jac)))
+
+
+def test_curl_grid_field_batched_gradients(x64, getkey):
+    # With respect to the coefficients and the points, the batched curl has the
+    # per-point path's derivatives.
+    grid = flowjax.Grid(lower=[-1.0, -0.5, 0.2], upper=[1.0, 0.7, 2.0], shape=(6, 5, 7))
+    potential = jr.normal(getkey(), (*(n + 2 for n in grid.shape), 2))
+    x = jr.uniform(getkey(), (48, 3), minval=grid.lower - 0.2, maxval=grid.upper + 0.2)
+    weights = jr.normal(getkey(), (48, 3))
+
+    def loss(potential, x, many):
+        f = flowjax.CurlGridField(grid, potential)
+        v = f.evaluate_many(x) if many else per_point(f, x)
+        return jnp.sum(weights * v)
+
+    fast = jax.grad(loss, argnums=(0, 1))(potential, x, True)
+    slow = jax.grad(loss, argnums=(0, 1))(potential, x, False)
+    for a, b in zip(fast, slow):
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-10 * float(jnp.max(jnp.abs(b))))
+
+
 @pytest.mark.slow
 def test_grid_field_batched_gradients(x64, getkey):
     # With respect to the node values, the box and the points (piecewise: away from

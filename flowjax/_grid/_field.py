@@ -290,7 +290,11 @@ class CurlGridField(_AbstractGridField):
     about `h^3.7` on a Lamb-Oseen vortex from 9 to 65 nodes per axis), against `O(h^2)`
     for trilinear samples; uniform and linear flows have polynomial potentials of degree
     at most 2 and are reproduced exactly. Each evaluation reads `4^3` coefficient pairs,
-    against 8 velocity triples for trilinear interpolation.
+    against 8 velocity triples for trilinear interpolation. Many points at once
+    (`evaluate_many`, which [`flowjax.advect`][] and [`flowjax.sample`][] call) are
+    contracted slice by slice for all points together: on CPU, an RK4 frame of 10^5
+    particles on a 64^3 lattice took 47 ms so, against 220 ms point by point under
+    `jax.vmap` (trilinear: 5 ms); the values are those of `__call__`, to round-off.
 
     Why this design: a potential makes incompressibility a property of the
     representation rather than of the data, which a projection of sampled velocities
@@ -375,3 +379,53 @@ class CurlGridField(_AbstractGridField):
         # Components: index 0 is A_y, index 1 is A_z.
         v = jnp.stack([grad_y[1] - grad_z[0], -grad_x[1], grad_x[0]])
         return v.astype(jnp.result_type(x, c))
+
+    def _interior_many(self, x: Float[Array, "n 3"]) -> Float[Array, "n 3"]:
+        # The same curl for all points at once. The stencils are gathered as in
+        # `_interior`, and the three contractions are written out as sums of four
+        # weighted slices each, which XLA fuses into elementwise passes over the points
+        # (laying the coefficients out one per row first cost more than it saved: XLA's
+        # CPU transpose of the `(n, 128)` stencils took 4x the gather). Under `vmap`, `_interior`'s
+        # `tensordot`s become batched products of a few numbers each, which XLA's CPU
+        # backend runs one at a time (about 36x the cost of a trilinear lookup, measured).
+        px, py, pz = (n + 2 for n in self.grid.shape)
+        x = materialize(x)
+        cell, f = _cell(self.grid, x)
+        flat = self.potential.reshape(px, py, 2 * pz)
+        steps = jnp.arange(4)
+        starts = jnp.stack(
+            [
+                cell[:, :1] + steps,
+                jnp.broadcast_to(cell[:, 1:2], (x.shape[0], 4)),
+                jnp.broadcast_to(2 * cell[:, 2:3], (x.shape[0], 4)),
+            ],
+            axis=-1,
+        )
+        dims = lax.GatherDimensionNumbers(
+            offset_dims=(2, 3), collapsed_slice_dims=(0,), start_index_map=(0, 1, 2)
+        )
+        c = lax.gather(flat, starts, dims, (1, 4, 8), mode="promise_in_bounds")
+        c = c.reshape(-1, 4, 4, 4, 2)
+        # As in `_interior`: subtract one coefficient of the stencil (exact in exact
+        # arithmetic, since the derivative weights sum to zero) to cut the round-off.
+        c = c - c[:, 1:2, 1:2, 1:2]
+        (bx, dbx), (by, dby), (bz, dbz) = (_bspline_weights(f[:, d]) for d in range(3))
+
+        def dot4(rows, w, axes):
+            w = [wk.reshape(-1, *(1,) * axes) for wk in w]
+            return rows[0] * w[0] + rows[1] * w[1] + rows[2] * w[2] + rows[3] * w[3]
+
+        # z first: values and z-derivatives, `(n, 4, 4, 2)` each.
+        tb = dot4([c[:, :, :, k] for k in range(4)], bz, 3)
+        td = dot4([c[:, :, :, k] for k in range(4)], dbz, 3)
+        # Then y, then x: the three first derivatives of each component, `(n, 2)`.
+        ubb = dot4([tb[:, :, k] for k in range(4)], by, 2)
+        udb = dot4([tb[:, :, k] for k in range(4)], dby, 2)
+        ubd = dot4([td[:, :, k] for k in range(4)], by, 2)
+        h = self.grid.spacing
+        grad_x = dot4([ubb[:, k] for k in range(4)], dbx, 1) / h[0]
+        grad_y = dot4([udb[:, k] for k in range(4)], bx, 1) / h[1]
+        grad_z = dot4([ubd[:, k] for k in range(4)], bx, 1) / h[2]
+        # Components: index 0 is A_y, index 1 is A_z.
+        v = jnp.stack([grad_y[:, 1] - grad_z[:, 0], -grad_x[:, 1], grad_x[:, 0]], axis=-1)
+        return materialize(v.astype(jnp.result_type(x, c)))
