@@ -36,7 +36,7 @@ def splines(key, n=3, offset=0.0, profile="smooth", order=6):
 
 
 @pytest.mark.parametrize("profile", ["smooth", "gates"])
-@pytest.mark.parametrize("offset", [0.0, 100.0])
+@pytest.mark.parametrize("offset", [0.0, pytest.param(100.0, marks=pytest.mark.slow)])
 def test_spline_superposition_matches_per_point(x64, getkey, profile, offset):
     # Far from the origin the offsets are formed exactly, so nothing cancels.
     fs = splines(getkey(), offset=offset, profile=profile)

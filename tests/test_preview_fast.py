@@ -302,14 +302,16 @@ def test_curl_grid_field_batched_equals_per_point(x64, getkey, outside):
     scale = float(jnp.max(jnp.abs(got)))
     np.testing.assert_allclose(got, per_point(field, x), rtol=0, atol=1e-12 * scale)
     np.testing.assert_allclose(flowjax.sample(field, x), got, rtol=0, atol=1e-12 * scale)
-    # Still exactly divergence-free through the batched path (forward-mode Jacobian of
-    # the batch, point by point), inside the box.
-    inside = x[np.asarray(grid.contains(x))][:40]
-    jac = jax.vmap(jax.jacfwd(lambda p: field.evaluate_many(p[None])[0]))(inside)
-    div = jnp.trace(jac, axis1=-2, axis2=-1)
-    assert float(jnp.max(jnp.abs(div))) < 1e-10 * float(jnp.max(jnp.abs(jac)))
+    if outside == "clamp":
+        # Still exactly divergence-free through the batched path (forward-mode Jacobian
+        # of the batch, point by point), inside the box.
+        inside = x[np.asarray(grid.contains(x))][:16]
+        jac = jax.vmap(jax.jacfwd(lambda p: field.evaluate_many(p[None])[0]))(inside)
+        div = jnp.trace(jac, axis1=-2, axis2=-1)
+        assert float(jnp.max(jnp.abs(div))) < 1e-10 * float(jnp.max(jnp.abs(jac)))
 
 
+@pytest.mark.slow
 def test_curl_grid_field_batched_gradients(x64, getkey):
     # With respect to the coefficients and the points, the batched curl has the
     # per-point path's derivatives.

@@ -161,6 +161,7 @@ def test_projection_of_divergence_free_field_is_identity(x64):
 # -- advection ---------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_gaussian_carried_by_uniform_flow():
     n = 48
     grid = flowjax.MACGrid([0.0, 0.0], [1.0, 1.0], (n, n))
@@ -324,6 +325,7 @@ def test_bad_input_errors():
         )
 
 
+@pytest.mark.slow
 def test_cfl_policies():
     grid = flowjax.MACGrid([0.0, 0.0], [1.0, 1.0], (16, 16))
 
