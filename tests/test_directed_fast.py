@@ -119,6 +119,7 @@ def test_derivatives_match_per_point_for_unit_directions(problem):
         assert relative(got, ref) < 1e-10
 
 
+@pytest.mark.slow
 def test_jacobians_forward_and_reverse(problem):
     args, _, _ = problem
     argnums = tuple(range(6))

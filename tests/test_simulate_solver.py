@@ -349,6 +349,7 @@ def test_cfl_policies():
     assert float(record.cfl[1]) > 20  # the step's CFL number, split into substeps below 4
 
 
+@pytest.mark.slow
 def test_nonfinite_state_is_reported():
     grid = flowjax.MACGrid([0.0, 0.0], [1.0, 1.0], (8, 8))
 
@@ -421,6 +422,7 @@ def test_lid_driven_cavity_re100():
     assert errors[64] < 0.005
 
 
+@pytest.mark.slow
 def test_record_to_simulated_field():
     # The record hands its frames to flowjax.SimulatedField: at a face centre and a frame
     # time the field reads back the stored face value.
