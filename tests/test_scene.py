@@ -5,6 +5,7 @@ bits of the arrays for exactness, analytic velocities for what a built primitive
 and the documented construction of the built-in example for its contents.
 """
 
+import contextlib
 import math
 import textwrap
 import tomllib
@@ -838,3 +839,327 @@ def test_round_trip_turbulence(tmp_path):
     s1, s2 = round_trip(write(tmp_path, "t.toml", text), tmp_path)
     states = s1.field.fields[1].states
     assert int(states.spawned[-1]) > 0  # vortices were born
+
+
+# -- hostile input: sizes, missing keys, odd TOML --------------------------------------------
+
+UNIFORM = 'kind = "uniform"\nvelocity = [0, 0, 0]'
+TURBULENCE = (
+    '[[primitives]]\nname = "t"\nkind = "turbulence"\n{extra}\n'
+    '[[primitives.sources]]\nregion = {{ kind = "point", position = [0, 0, 0] }}\n'
+    "rate = 1.0\nradius = 0.1\nstrength = 0.1\n"
+)
+PATH_TARGET = '[[targets]]\nkind = "path"\npath = [[0, 0, 0], [1, 0, 0]]\nseeds = [[0, 0, 0]]\n'
+
+# Each asks for a size past its documented limit, or for one that does not fit the type the
+# library stores it in: refused by name, before anything is allocated.
+HOSTILE = [
+    (
+        scene_with(
+            UNIFORM,
+            '[[targets]]\nkind = "reach"\nregion = { kind = "sphere", center = [0, 0, 0], '
+            'radius = 1 }\nseeds = { kind = "box", lower = [0, 0, 0], upper = [1, 1, 1], '
+            "count = 1000000000 }\n",
+        ),
+        "targets[0].seeds.count",
+        "past the limit of 1,000,000",
+    ),
+    (
+        scene_with(
+            UNIFORM,
+            PATH_TARGET.replace(
+                "path = [[0, 0, 0], [1, 0, 0]]",
+                "path = { control_points = [[0, 0, 0], [1, 0, 0], [2, 0, 0], [3, 0, 0]], "
+                "samples = 1000000000 }",
+            ),
+        ),
+        "targets[0].path.samples",
+        "past the limit of 1,000,000",
+    ),
+    (
+        scene_with(
+            UNIFORM,
+            '[[regularizers]]\nkind = "kinetic_energy"\npoints = { kind = "grid", '
+            "lower = [0, 0, 0], upper = [1, 1, 1], shape = [10000, 10000, 10000] }\n",
+        ),
+        "regularizers[0].points.shape[0]",
+        "past the limit of 1,024",
+    ),
+    (
+        scene_with(
+            UNIFORM,
+            '[[regularizers]]\nkind = "kinetic_energy"\npoints = { kind = "grid", '
+            "lower = [0, 0, 0], upper = [1, 1, 1], shape = [1024, 1024, 1024] }\n",
+        ),
+        "regularizers[0].points.shape",
+        "expected at most 10,000,000 grid points",
+    ),
+    (
+        scene_with(UNIFORM, TURBULENCE.format(extra="capacity = 1000000000000")),
+        "primitives[1].capacity",
+        "past the limit of 1,000,000",
+    ),
+    (
+        scene_with(UNIFORM, TURBULENCE.format(extra="seed = 18446744073709551616")),
+        "primitives[1].seed",
+        "expected a seed, an integer in [0, 2**32 - 1]",
+    ),
+    (scene_with(UNIFORM, "[output]\nseed = 4294967296\n"), "output.seed", "[0, 2**32 - 1]"),
+    (
+        scene_with(UNIFORM, "[output]\ncapacity = 1000000000000\n"),
+        "output.capacity",
+        "past the limit of 10,000,000",
+    ),
+    (scene_with(UNIFORM, "[output]\ndpi = 1000000000\n"), "output.dpi", "past the limit of 1,200"),
+    (
+        scene_with(
+            UNIFORM,
+            "[output.camera]\nposition = [5, 5, 5]\ntarget = [0, 0, 0]\nwidth = 1000000000\n",
+        ),
+        "output.camera.width",
+        "past the limit of 16,384",
+    ),
+    (
+        scene_with(UNIFORM, '[[emitters]]\nkind = "point"\nposition = [0, 0, 0]\nrate = 1e30\n'),
+        "emitters[0].rate",
+        "past the limit of 1e+09",
+    ),
+    (
+        scene_with(UNIFORM).replace("n_steps = 4", "n_steps = 1" + "0" * 30),
+        "time.n_steps",
+        "does not fit in 64 bits",
+    ),
+    (
+        scene_with(UNIFORM).replace("n_steps = 4", "n_steps = 10000000"),
+        "time.n_steps",
+        "past the limit of 1,000,000",
+    ),
+    (
+        scene_with('kind = "source"\nposition = [0, 0, 0]\nstrength = 1e39'),
+        "primitives[0].strength",
+        "does not fit in float32",
+    ),
+    (
+        scene_with('kind = "spline_flow"\n[primitives.spline]\nclamped = true'),
+        "primitives[0].spline.control_points",
+        "missing (required)",
+    ),
+    (
+        scene_with(UNIFORM, PATH_TARGET.replace("path = [[0, 0, 0], [1, 0, 0]]\n", "")),
+        "targets[0].path",
+        "missing (required)",
+    ),
+    (
+        scene_with(UNIFORM, PATH_TARGET.replace("seeds = [[0, 0, 0]]\n", "")),
+        "targets[0].seeds",
+        "missing (required)",
+    ),
+]
+
+
+@pytest.mark.parametrize("text, key, words", HOSTILE)
+def test_hostile_sizes_and_missing_keys(text, key, words, tmp_path):
+    test_validation_messages(text, key, words, tmp_path)
+
+
+def test_memory_estimate_refuses_what_the_machine_cannot_hold(tmp_path, monkeypatch):
+    # Each size within its own limit; together 10^6 frames of 10^6 seeds (12 TB of
+    # positions alone), named by the key that drives it.
+    text = scene_with(
+        UNIFORM + '\nfit = ["velocity"]',
+        PATH_TARGET.replace(
+            "seeds = [[0, 0, 0]]",
+            'seeds = { kind = "box", lower = [0, 0, 0], upper = [1, 1, 1], count = 1000000 }',
+        ),
+    ).replace("n_steps = 4", "n_steps = 1000000")
+    test_validation_messages(text, "targets[0].seeds", "the fit (1000001 frames", tmp_path)
+    # The same estimate against a smaller budget (a small machine, or a shared one).
+    monkeypatch.setenv("FLOWJAX_MEMORY_BUDGET", "0.001")
+    small = scene_with(UNIFORM, "[output]\ndpi = 1200\n")
+    test_validation_messages(small, "output.dpi", "a plot at dpi 1200 needs about", tmp_path)
+    monkeypatch.setenv("FLOWJAX_MEMORY_BUDGET", "1")
+    flowjax.load_scene(write(tmp_path, "ok.toml", small))
+
+
+def test_deep_nesting_is_refused_by_name(tmp_path):
+    for depth, words in ((2000, "nested too deeply"), (100, "x[0][0]")):
+        path = write(tmp_path, "deep.toml", HEAD + "x = " + "[" * depth + "]" * depth + "\n")
+        with pytest.raises(flowjax.SceneError, match=r"deep\.toml") as info:
+            flowjax.load_scene(path)
+        assert "nested too deeply" in str(info.value) and words in str(info.value)
+
+
+def test_a_byte_order_mark_is_accepted(tmp_path):
+    path = tmp_path / "bom.toml"
+    path.write_bytes(b"\xef\xbb\xbf" + scene_with(UNIFORM).encode())
+    assert flowjax.load_scene(path).primitives == ("p",)
+
+
+# -- the scene fuzz test ---------------------------------------------------------------------
+#
+# Mutations of a scene that uses most of the schema (deleted keys, values of the wrong type,
+# sizes past every limit, deep nesting) through `flowjax check`, in-process, under an address
+# space cap: each must end with exit 0, or exit 1 and problems that name the file and a key;
+# never a traceback, never an allocation past the cap.
+
+FUZZ_TURBULENCE = TURBULENCE.format(extra="capacity = 16\nseed = 3")
+FUZZ_BASE = scene_with(
+    'kind = "spline_flow"\nstrength = 2.0\nradius = 0.3\nfit = ["control_points", "strength"]\n'
+    "[primitives.spline]\ncontrol_points = [[0, 0, 0], [1, 0, 0], [2, 1, 0], [3, 1, 0]]\n"
+    "clamped = true\n",
+    '[[primitives]]\nname = "wind"\nkind = "uniform"\nvelocity = [0.1, 0, 0]\n'
+    f"weight = {KEYED}\n"
+    '[[targets]]\nkind = "path"\nname = "follow"\npath = [[0, 0, 0], [1, 0, 0], [2, 1, 0]]\n'
+    'seeds = { kind = "disc", center = [0, 0, 0], normal = [1, 0, 0], radius = 0.05, '
+    "count = 4, seed = 1 }\n"
+    '[[targets]]\nkind = "reach"\nregion = { kind = "box", lower = [2, 0, -1], '
+    "upper = [4, 2, 1] }\nseeds = [[0, 0, 0]]\n"
+    '[[regularizers]]\nkind = "smoothness"\nprimitive = "p"\n'
+    '[[regularizers]]\nkind = "kinetic_energy"\npoints = { kind = "grid", lower = [0, 0, 0], '
+    "upper = [1, 1, 1], shape = [2, 2, 2] }\n"
+    '[[emitters]]\nkind = "disc"\ncenter = [0, 0, 0]\nnormal = [1, 0, 0]\nradius = 0.1\n'
+    "rate = 10.0\nlifetime = 2.0\n"
+    '[solver]\nmax_steps = 3\n[output]\nframes = 4\ncapacity = 64\ndpi = 40\nrender = ["exr"]\n'
+    "[output.camera]\nposition = [5, 5, 5]\ntarget = [0, 0, 0]\nwidth = 32\nheight = 24\n"
+    "[output.velocity]\nplane = { origin = [0, 0, 0], extent = [0, 1, 0, 1], resolution = 4 }\n",
+)
+
+
+def _key_paths(doc, prefix=()):
+    """Every key path of a parsed document, tables and arrays included."""
+    out = []
+    items = doc.items() if isinstance(doc, dict) else enumerate(doc)
+    for k, v in items:
+        out.append((*prefix, k))
+        if isinstance(v, dict | list):
+            out += _key_paths(v, (*prefix, k))
+    return out
+
+
+# The default suite fuzzes the scene without turbulence (whose build compiles a simulation of
+# the vortex population for every new size); the slow suite adds it.
+FUZZ_BASES = {"core": FUZZ_BASE, "turbulence": FUZZ_BASE + FUZZ_TURBULENCE}
+
+
+def _nested(depth, leaf):
+    for _ in range(depth):
+        leaf = [leaf]
+    return leaf
+
+
+HOSTILE_VALUES = st.one_of(
+    st.booleans(),
+    st.integers(),
+    st.sampled_from([0, -1, 1, 2**31, 2**32, 2**63, 2**64, 10**12, 10**30, -(10**30)]),
+    st.floats(),
+    st.sampled_from([1e308, -1e308, 1e39, 1e30, 5e-324, math.inf, -math.inf, math.nan]),
+    st.text(max_size=4),
+    st.lists(st.one_of(st.integers(-3, 3), st.floats(-2, 2), st.text(max_size=2)), max_size=5),
+    st.dictionaries(st.sampled_from(["kind", "x", "count", "values"]), st.integers(), max_size=2),
+    st.builds(_nested, st.integers(1, 60), st.sampled_from([0, 1.5, "a"])),
+)
+
+
+def _mutations(base):
+    return st.tuples(
+        st.sampled_from(_key_paths(tomllib.loads(base))),
+        st.one_of(st.just("delete"), st.tuples(st.just("set"), HOSTILE_VALUES)),
+    )
+
+
+def _mutate(doc, path, op):
+    parent = doc
+    for k in path[:-1]:
+        parent = parent[k]
+    if op == "delete":
+        del parent[path[-1]]
+    else:
+        parent[path[-1]] = op[1]
+
+
+@contextlib.contextmanager
+def _address_space_cap(extra_bytes):
+    """Cap this process's address space at its current size plus `extra_bytes`."""
+    import resource
+
+    soft, hard = resource.getrlimit(resource.RLIMIT_AS)
+    with open("/proc/self/statm") as f:
+        size = int(f.read().split()[0]) * resource.getpagesize()
+    cap = size + extra_bytes
+    resource.setrlimit(resource.RLIMIT_AS, (cap if hard < 0 else min(cap, hard), hard))
+    try:
+        yield
+    finally:
+        resource.setrlimit(resource.RLIMIT_AS, (soft, hard))
+
+
+def _fuzz_check(tmp_path, base, mutations, counts):
+    import copy as copy_
+    import io
+
+    import flowjax._cli as cli
+
+    doc = copy_.deepcopy(tomllib.loads(base))
+    for path, op in mutations:
+        try:
+            _mutate(doc, path, op)
+        except (KeyError, IndexError, TypeError):  # an earlier mutation removed the path
+            pass
+    path = tmp_path / "fuzz.toml"
+    path.write_text(dumps(doc))
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(out):
+        code = cli.main(["check", str(path)])
+    text = out.getvalue()
+    assert "Traceback" not in text, text
+    if code == 0:
+        counts["ok"] += 1
+        return
+    assert code == 1, text
+    problems = [line.strip() for line in text.splitlines()[1:]]
+    assert problems, text
+    for line in problems:
+        assert line.startswith(f"{path}"), text
+    # At least one problem names a key (file:key: ...), not just the file.
+    assert any(line.startswith(f"{path}:") for line in problems), text
+    counts["refused"] += 1
+
+
+def _run_fuzz(tmp_path, n, base):
+    import collections
+
+    import hypothesis
+
+    # Fuzzed scenes may ask for anything: the memory check refuses what needs more than
+    # 1 GiB, so `check` stays far below the cap whatever it accepts.
+    counts = collections.Counter()
+    test = hypothesis.settings(
+        max_examples=n,
+        deadline=None,
+        database=None,
+        suppress_health_check=list(hypothesis.HealthCheck),
+    )(
+        given(st.lists(_mutations(base), min_size=1, max_size=3))(
+            lambda m: _fuzz_check(tmp_path, base, m, counts)
+        )
+    )
+    flowjax.load_scene(write(tmp_path, "base.toml", base))  # valid; compiled before the cap
+    mp = pytest.MonkeyPatch()
+    mp.setenv("FLOWJAX_MEMORY_BUDGET", "1")
+    try:
+        with _address_space_cap(3 * 2**30):
+            test()
+    finally:
+        mp.undo()
+    print(f"scene fuzz: {n} mutated scenes: {counts['ok']} OK, {counts['refused']} refused")
+    assert counts["ok"] + counts["refused"] == n
+
+
+def test_check_survives_mutated_scenes(tmp_path):
+    _run_fuzz(tmp_path, 25, FUZZ_BASES["core"])
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("base", sorted(FUZZ_BASES))
+def test_check_survives_many_mutated_scenes(tmp_path, base):
+    _run_fuzz(tmp_path, 400, FUZZ_BASES[base])

@@ -4,6 +4,7 @@ Their tables are saved back exactly as they were read (a fit never changes them)
 reading and building live here.
 """
 
+import math
 from collections.abc import Callable
 from typing import Any
 
@@ -20,6 +21,7 @@ from .._design._targets import (
     Smoothness,
 )
 from ._kinds import build_spline, float_dtype, read_spline
+from ._limits import LIMITS
 from ._read import BAD, Reader, is_bad, join
 
 # -- seeds -----------------------------------------------------------------------------------
@@ -55,9 +57,9 @@ def read_seeds(r: Reader, v: Any, path: str) -> np.ndarray | Any:
         elif k == "radius":
             vals[k] = r.number(t[k], p, positive=True)
         elif k == "count":
-            vals[k] = r.integer(t[k], p, minimum=1)
+            vals[k] = r.integer(t[k], p, minimum=1, maximum=LIMITS["seeds.count"])
         else:
-            vals[k] = r.integer(t[k], p, minimum=0)
+            vals[k] = r.seed(t[k], p)
     if kind == "disc" and vals.get("normal") is not BAD and not np.any(vals["normal"] != 0):
         r.problem(join(path, "normal"), "expected a nonzero vector, got [0, 0, 0]")
     if kind == "box" and not is_bad(vals["lower"], vals["upper"]):
@@ -168,7 +170,7 @@ def read_path(r: Reader, v: Any, path: str) -> np.ndarray | Any:
         return r.expected(path, "a list of points or a spline table", v)
     samples = v.get("samples", 64)
     spline = read_spline(r, {k: x for k, x in v.items() if k != "samples"}, path)
-    n = r.integer(samples, join(path, "samples"), minimum=2)
+    n = r.integer(samples, join(path, "samples"), minimum=2, maximum=LIMITS["path.samples"])
     if is_bad(spline, n):
         return BAD
     curve = build_spline(spline)
@@ -182,10 +184,10 @@ def read_target(r: Reader, v: Any, path: str, t_end: float) -> Any:
     kind = r.choice(v.get("kind"), join(path, "kind"), tuple(_TARGET_KEYS))
     if kind is BAD:
         return BAD
+    n0 = len(r.problems)
     t = r.table(v, path, _TARGET_KEYS[kind], _TARGET_REQUIRED[kind])
     if t is BAD:
         return BAD
-    n0 = len(r.problems)
     name = r.string(t.get("name", kind), join(path, "name"))
     seeds = read_seeds(r, t["seeds"], join(path, "seeds")) if "seeds" in t else BAD
     weight = r.number(t.get("weight", 1.0), join(path, "weight"), nonnegative=True)
@@ -215,7 +217,10 @@ def read_target(r: Reader, v: Any, path: str, t_end: float) -> Any:
             kw["coverage"] = r.number(t["coverage"], join(path, "coverage"), nonnegative=True)
         if "coverage_samples" in t:
             kw["coverage_samples"] = r.integer(
-                t["coverage_samples"], join(path, "coverage_samples"), minimum=2
+                t["coverage_samples"],
+                join(path, "coverage_samples"),
+                minimum=2,
+                maximum=LIMITS["coverage_samples"],
             )
         if "size" in t:
             kw["size"] = r.number(t["size"], join(path, "size"), positive=True)
@@ -291,12 +296,22 @@ def read_regularizer(
             lo = r.array(g["lower"], join(path, "points.lower"), (3,))
             hi = r.array(g["upper"], join(path, "points.upper"), (3,))
             shape = g["shape"]
-            if not (
-                isinstance(shape, list)
-                and len(shape) == 3
-                and all(isinstance(s, int) and not isinstance(s, bool) and s >= 1 for s in shape)
-            ):
+            if not (isinstance(shape, list) and len(shape) == 3):
                 r.expected(join(path, "points.shape"), "three integers >= 1 [nx, ny, nz]", shape)
+            else:
+                for i, s in enumerate(shape):
+                    r.integer(
+                        s,
+                        join(join(path, "points.shape"), i),
+                        minimum=1,
+                        maximum=LIMITS["kinetic_energy.shape"],
+                    )
+            if len(r.problems) == n0 and math.prod(shape) > LIMITS["kinetic_energy.points"]:
+                r.problem(
+                    join(path, "points.shape"),
+                    f"expected at most {LIMITS['kinetic_energy.points']:,} grid points, got "
+                    f"{math.prod(shape):,} (docs/scene-format.md, Limits)",
+                )
             if len(r.problems) > n0:
                 return BAD
             axes = [np.linspace(lo[i], hi[i], shape[i]) for i in range(3)]
@@ -353,7 +368,13 @@ def read_emitter(r: Reader, v: Any, path: str, folder) -> Any:
     if "name" in t:
         r.string(t["name"], join(path, "name"))
     kw: dict[str, Any] = {}
-    kw["rate"] = r.number(t["rate"], join(path, "rate"), nonnegative=True)
+    kw["rate"] = r.number(
+        t["rate"],
+        join(path, "rate"),
+        nonnegative=True,
+        maximum=LIMITS["emitters.rate"],
+        what="a number of particles per second >= 0",
+    )
     if "lifetime" in t:
         kw["lifetime"] = r.number(
             t["lifetime"], join(path, "lifetime"), positive=True, allow_inf=True

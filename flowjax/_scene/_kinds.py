@@ -24,6 +24,7 @@ from .._spline._bspline import BSpline
 from .._spline._flow import SplineFlow
 from .._time import Keyframes
 from .._turbulence._blob import VortexBlob
+from ._limits import LIMITS
 from ._read import BAD, KeyframeSpec, Reader, is_bad, join
 from ._toml import Inline
 
@@ -169,10 +170,10 @@ _SPLINE_FLOW_KEYS = ("spline", "strength", "radius", "axial_extent", "order", "p
 
 def read_spline(r: Reader, value: Any, path: str) -> dict | Any:
     """A `BSpline` table: control points and one of `knots`, `clamped`, `closed`."""
+    n0 = len(r.problems)
     t = r.table(value, path, _SPLINE_KEYS, ("control_points",), what="a spline table")
     if t is BAD:
         return BAD
-    n0 = len(r.problems)
     cp = BAD
     if "control_points" in t:
         cp = r.array(t["control_points"], join(path, "control_points"), (None, 3), min_rows=4)
@@ -259,7 +260,9 @@ def _read_spline_flow(r: Reader, t: dict, path: str, ctx: BuildContext):
     for key, v in (("radius", radius), ("axial_extent", extent)):
         if v is not None and v is not BAD and not np.all(v > 0):
             r.problem(join(path, key), f"expected positive values, got {v.tolist()}")
-    order = r.integer(t.get("order", 4), join(path, "order"), minimum=1)
+    order = r.integer(
+        t.get("order", 4), join(path, "order"), minimum=1, maximum=LIMITS["spline_flow.order"]
+    )
     profile = r.choice(t.get("profile", "smooth"), join(path, "profile"), ("smooth", "gates"))
     if len(r.problems) > n0:
         return BAD
@@ -505,10 +508,10 @@ def _read_region(r: Reader, v: Any, path: str):
 
 
 def _read_source(r: Reader, v: Any, path: str):
+    n0 = len(r.problems)
     t = r.table(v, path, _SOURCE_KEYS, ("region", "rate"), what="a turbulent source table")
     if t is BAD:
         return BAD
-    n0 = len(r.problems)
     spec: dict[str, Any] = {}
     if "region" in t:
         spec["region"] = _read_region(r, t["region"], join(path, "region"))
@@ -622,8 +625,13 @@ def _read_turbulence(r: Reader, t: dict, path: str, ctx: BuildContext):
     else:
         for j, s in enumerate(sources):
             _read_source(r, s, join(join(path, "sources"), j))
-    r.integer(t.get("seed", 0), join(path, "seed"), minimum=0)
-    r.integer(t.get("capacity", 256), join(path, "capacity"), minimum=1)
+    r.seed(t.get("seed", 0), join(path, "seed"))
+    r.integer(
+        t.get("capacity", 256),
+        join(path, "capacity"),
+        minimum=1,
+        maximum=LIMITS["turbulence.capacity"],
+    )
     r.boolean(t.get("carried", True), join(path, "carried"))
     r.boolean(t.get("interpolate", True), join(path, "interpolate"))
     if len(r.problems) > n0:

@@ -7,6 +7,7 @@ from pathlib import Path
 from typing import Any
 
 from ._kinds import resolve
+from ._limits import LIMITS
 from ._read import BAD, Reader, is_bad, join
 
 CAMERA_KEYS = (
@@ -112,10 +113,10 @@ def _vec(r: Reader, v: Any, path: str):
 
 
 def read_camera(r: Reader, v: Any, path: str) -> CameraSettings | Any:
+    n0 = len(r.problems)
     t = r.table(v, path, CAMERA_KEYS, ("position", "target"), what="a camera table")
     if t is BAD:
         return BAD
-    n0 = len(r.problems)
     d = CameraSettings((0.0, 0.0, 0.0), (0.0, 0.0, 1.0))
     out: dict[str, Any] = {}
     for k in ("position", "target", "up"):
@@ -126,7 +127,7 @@ def read_camera(r: Reader, v: Any, path: str) -> CameraSettings | Any:
             out[k] = r.number(t[k], join(path, k), positive=True)
     for k in ("width", "height"):
         if k in t:
-            out[k] = r.integer(t[k], join(path, k), minimum=1)
+            out[k] = r.integer(t[k], join(path, k), minimum=1, maximum=LIMITS["camera.size"])
     if "projection" in t:
         out["projection"] = r.choice(
             t["projection"], join(path, "projection"), ("perspective", "orthographic")
@@ -150,10 +151,10 @@ def read_camera(r: Reader, v: Any, path: str) -> CameraSettings | Any:
 
 
 def _read_plane(r: Reader, v: Any, path: str):
+    n0 = len(r.problems)
     t = r.table(v, path, _PLANE_KEYS, ("origin", "extent", "resolution"), what="a plane table")
     if t is BAD:
         return BAD
-    n0 = len(r.problems)
     origin = _vec(r, t.get("origin"), join(path, "origin")) if "origin" in t else BAD
     axes = t.get("axes", "xy")
     if isinstance(axes, str):
@@ -164,11 +165,16 @@ def _read_plane(r: Reader, v: Any, path: str):
     extent = r.array(t["extent"], join(path, "extent"), (4,)) if "extent" in t else BAD
     res = t.get("resolution")
     if isinstance(res, int) and not isinstance(res, bool):
-        res = r.integer(res, join(path, "resolution"), minimum=2)
+        res = r.integer(
+            res, join(path, "resolution"), minimum=2, maximum=LIMITS["plane.resolution"]
+        )
         res = res if res is BAD else (res, res)
     elif isinstance(res, list) and len(res) == 2:
         res = tuple(
-            r.integer(x, join(join(path, "resolution"), i), minimum=2) for i, x in enumerate(res)
+            r.integer(
+                x, join(join(path, "resolution"), i), minimum=2, maximum=LIMITS["plane.resolution"]
+            )
+            for i, x in enumerate(res)
         )
     else:
         res = r.expected(join(path, "resolution"), "an integer >= 2 or [n_s, n_r]", res)
@@ -190,10 +196,10 @@ def _read_plane(r: Reader, v: Any, path: str):
 
 
 def _read_grid(r: Reader, v: Any, path: str):
+    n0 = len(r.problems)
     t = r.table(v, path, _GRID_KEYS, _GRID_KEYS, what="a grid table")
     if t is BAD:
         return BAD
-    n0 = len(r.problems)
     lower = _vec(r, t["lower"], join(path, "lower")) if "lower" in t else BAD
     upper = _vec(r, t["upper"], join(path, "upper")) if "upper" in t else BAD
     shape = t.get("shape")
@@ -201,7 +207,8 @@ def _read_grid(r: Reader, v: Any, path: str):
         shape = r.expected(join(path, "shape"), "three integers >= 2 [nx, ny, nz]", shape)
     else:
         shape = tuple(
-            r.integer(x, join(join(path, "shape"), i), minimum=2) for i, x in enumerate(shape)
+            r.integer(x, join(join(path, "shape"), i), minimum=2, maximum=LIMITS["grid.shape"])
+            for i, x in enumerate(shape)
         )
     if len(r.problems) > n0 or is_bad(lower, upper, shape) or BAD in tuple(shape):
         return BAD
@@ -214,10 +221,10 @@ def _read_grid(r: Reader, v: Any, path: str):
 
 
 def read_velocity(r: Reader, v: Any, path: str) -> VelocitySettings | Any:
+    n0 = len(r.problems)
     t = r.table(v, path, _VELOCITY_KEYS, what="a velocity table")
     if t is BAD:
         return BAD
-    n0 = len(r.problems)
     if ("plane" in t) == ("grid" in t):
         r.problem(path, "expected exactly one of `plane` and `grid`")
     plane = _read_plane(r, t["plane"], join(path, "plane")) if "plane" in t else None
@@ -233,10 +240,10 @@ def read_velocity(r: Reader, v: Any, path: str) -> VelocitySettings | Any:
 
 
 def read_usd(r: Reader, v: Any, path: str) -> UsdSettings | Any:
+    n0 = len(r.problems)
     t = r.table(v, path, _USD_KEYS, what="a usd table")
     if t is BAD:
         return BAD
-    n0 = len(r.problems)
     d = UsdSettings()
     file = r.string(t.get("file", d.file), join(path, "file"))
     if file is not BAD and (

@@ -14,6 +14,8 @@ from typing import Any
 
 import numpy as np
 
+from ._limits import FLOAT32_MAX, INT64_MAX, SEED_MAX
+
 
 class _Bad:
     """The marker returned for a value that failed to read (its problem is recorded)."""
@@ -185,6 +187,7 @@ class Reader:
         positive: bool = False,
         nonnegative: bool = False,
         allow_inf: bool = False,
+        maximum: float | None = None,
         what: str | None = None,
     ) -> float | Any:
         desc = what or ("a positive number" if positive else "a number")
@@ -192,22 +195,66 @@ class Reader:
             desc = "a number >= 0"
         if not is_number(value):
             return self.expected(path, desc, value)
-        x = float(value)
+        try:
+            x = float(value)
+        except OverflowError:  # an integer past the range of floats
+            return self.problem(path, f"expected {desc}, got {_big(value)}, which is too large")
         if math.isnan(x) or (math.isinf(x) and not allow_inf):
             return self.expected(path, f"a finite {desc.removeprefix('a ')}", value)
+        if math.isfinite(x) and abs(x) > FLOAT32_MAX:
+            return self.problem(
+                path, f"expected {desc}, got {describe(value)}, which does not fit in float32"
+            )
+        if maximum is not None and x > maximum:
+            return self.problem(
+                path,
+                f"expected {desc}, got {describe(value)}, past the limit of {maximum:g} "
+                "(docs/scene-format.md, Limits)",
+            )
         if positive and not x > 0:
             return self.expected(path, desc, value)
         if nonnegative and not x >= 0:
             return self.expected(path, desc, value)
         return x
 
-    def integer(self, value: Any, path: str, *, minimum: int | None = None) -> int | Any:
-        desc = "an integer" if minimum is None else f"an integer >= {minimum}"
+    def integer(
+        self,
+        value: Any,
+        path: str,
+        *,
+        minimum: int | None = None,
+        maximum: int | None = None,
+        what: str | None = None,
+    ) -> int | Any:
+        """An integer in `[minimum, maximum]` that fits in 64 bits. A `maximum` is the
+        documented limit of that key (docs/scene-format.md, "Limits")."""
+        if what is not None:
+            desc = what
+        elif maximum is not None:
+            desc = f"an integer in [{0 if minimum is None else minimum}, {maximum:,}]"
+        else:
+            desc = "an integer" if minimum is None else f"an integer >= {minimum}"
         if isinstance(value, bool) or not isinstance(value, int):
             return self.expected(path, desc, value)
+        if not -INT64_MAX - 1 <= value <= INT64_MAX:
+            return self.problem(
+                path, f"expected {desc}, got {_big(value)}, which does not fit in 64 bits"
+            )
         if minimum is not None and value < minimum:
             return self.expected(path, desc, value)
+        if maximum is not None and value > maximum:
+            return self.problem(
+                path,
+                f"expected {desc}, got {_big(value)}, past the limit of {maximum:,} "
+                "(docs/scene-format.md, Limits)",
+            )
         return value
+
+    def seed(self, value: Any, path: str) -> int | Any:
+        """A random seed: an integer in [0, 2**32 - 1]."""
+        return self.integer(
+            value, path, minimum=0, maximum=SEED_MAX, what="a seed, an integer in [0, 2**32 - 1]"
+        )
 
     def boolean(self, value: Any, path: str) -> bool | Any:
         if not isinstance(value, bool):
@@ -250,13 +297,24 @@ class Reader:
             if found is not None and len(found) == len(shape) and _all_numbers(value):
                 return self.problem(path, f"expected {desc}, got shape {found}")
             return self.expected(path, desc, value)
-        arr = np.asarray(value, dtype=float)
+        try:
+            arr = np.asarray(value, dtype=float)
+        except OverflowError:
+            return self.expected(path, f"{desc} of numbers that fit in float32", value)
         bad = ~np.isfinite(arr) if not allow_inf else np.isnan(arr)
         if np.any(bad):
             idx = tuple(int(i) for i in np.argwhere(bad)[0])
             where = "".join(f"[{i}]" for i in idx)
             return self.problem(
                 path + where, f"expected a finite number, got {format(arr[idx], 'g')}"
+            )
+        big = np.isfinite(arr) & (np.abs(arr) > FLOAT32_MAX)
+        if np.any(big):
+            idx = tuple(int(i) for i in np.argwhere(big)[0])
+            where = "".join(f"[{i}]" for i in idx)
+            return self.problem(
+                path + where,
+                f"expected a number that fits in float32, got {format(arr[idx], 'g')}",
             )
         return arr
 
@@ -337,6 +395,11 @@ class Reader:
         if len(self.problems) > n_before:
             return BAD
         return KeyframeSpec(times, values, interp)
+
+
+def _big(value: int) -> str:
+    text = str(value) if abs(value) < 10**30 else f"an integer of {len(str(abs(value)))} digits"
+    return text
 
 
 def _all_numbers(value: Any) -> bool:

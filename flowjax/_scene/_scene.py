@@ -11,7 +11,7 @@ import dataclasses
 import importlib.resources
 import math
 import tomllib
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -24,6 +24,7 @@ from .._field._base import AbstractField, Superposition
 from .._field._motion import RigidMotion
 from ._goals import read_emitter, read_regularizer, read_target
 from ._kinds import KINDS, BuildContext, SaveContext, leaf, relative_to, resolve, to_param, to_toml
+from ._limits import LIMITS, MAX_DEPTH, Demand, check_memory, scene_demands, too_deep
 from ._output import (
     COLORS,
     COMPOSITES,
@@ -37,7 +38,7 @@ from ._output import (
     read_usd,
     read_velocity,
 )
-from ._read import BAD, Reader, SceneError, describe, is_bad, join
+from ._read import BAD, KeyframeSpec, Reader, SceneError, describe, is_bad, join
 from ._toml import Inline, dumps
 
 SCHEMA_VERSION = 1
@@ -332,7 +333,9 @@ def _read_time(r: Reader, v: Any) -> tuple[float, float, int] | Any:
         dt = BAD if fps is BAD else 1.0 / fps
     else:
         dt = r.number(t.get("dt", 1.0 / 30.0), "time.dt", positive=True)
-    n = r.integer(t["n_steps"], "time.n_steps", minimum=1) if "n_steps" in t else BAD
+    n = BAD
+    if "n_steps" in t:
+        n = r.integer(t["n_steps"], "time.n_steps", minimum=1, maximum=LIMITS["time.n_steps"])
     return BAD if is_bad(t0, dt, n) else (t0, dt, n)
 
 
@@ -343,7 +346,12 @@ def _read_solver(r: Reader, v: Any) -> SolverSettings | Any:
     d = SolverSettings()
     out = {
         "name": r.choice(t.get("name", d.name), "solver.name", SOLVERS),
-        "max_steps": r.integer(t.get("max_steps", d.max_steps), "solver.max_steps", minimum=0),
+        "max_steps": r.integer(
+            t.get("max_steps", d.max_steps),
+            "solver.max_steps",
+            minimum=0,
+            maximum=LIMITS["solver.max_steps"],
+        ),
         "tolerance": r.number(t.get("tolerance", d.tolerance), "solver.tolerance", positive=True),
         "jacobian": r.choice(
             t.get("jacobian", d.jacobian), "solver.jacobian", ("auto", "fwd", "bwd", "matrix-free")
@@ -368,11 +376,13 @@ def _read_output(
     folder: Path = Path("."),
     top_camera: Any = None,
 ):
+    n0 = len(r.problems)
     t = r.table(v, "output", _OUTPUT_KEYS, what="an [output] table")
     if t is BAD:
         return BAD
-    n0 = len(r.problems)
-    frames = r.integer(t["frames"], "output.frames", minimum=1) if "frames" in t else n_steps
+    frames = n_steps
+    if "frames" in t:
+        frames = r.integer(t["frames"], "output.frames", minimum=1, maximum=LIMITS["output.frames"])
     if "dt" in t and "fps" in t:
         r.problem("output", "expected one of dt and fps, got both")
     out_dt = dt
@@ -387,10 +397,12 @@ def _read_output(
     else:
         for i, item in enumerate(render):
             r.choice(item, join("output.render", i), RENDER)
-    dpi = r.integer(t.get("dpi", 100), "output.dpi", minimum=10)
+    dpi = r.integer(t.get("dpi", 100), "output.dpi", minimum=10, maximum=LIMITS["output.dpi"])
     view = r.choice(t.get("view", "3d"), "output.view", VIEWS)
-    capacity = r.integer(t.get("capacity", 4096), "output.capacity", minimum=1)
-    seed = r.integer(t.get("seed", 0), "output.seed", minimum=0)
+    capacity = r.integer(
+        t.get("capacity", 4096), "output.capacity", minimum=1, maximum=LIMITS["output.capacity"]
+    )
+    seed = r.seed(t.get("seed", 0), "output.seed")
     extra = _read_output_extras(r, t, folder, top_camera, render)
     if len(r.problems) > n0 or is_bad(frames, out_dt, n_steps, extra):
         return BAD
@@ -514,6 +526,67 @@ def _read_fit(r: Reader, v: dict, path: str, entry_names: list[str]) -> tuple[li
     return fit, bounds
 
 
+def _fitted_size(entry: _Entry) -> int:
+    """The number of scalars fitted in one primitive, from its table as read."""
+    n = 0
+    for name in entry.fit:
+        if name.startswith("motion.") or name == "weight":
+            n += 3
+            continue
+        value = entry.spec.get(name) if isinstance(entry.spec, dict) else None
+        if name == "control_points":
+            value = entry.spec["spline"]["control_points"]
+        if isinstance(value, KeyframeSpec):
+            value = value.values
+        n += int(np.size(value)) if isinstance(value, np.ndarray) else 3
+    return n
+
+
+def scene_memory(
+    entries: Sequence[_Entry],
+    n_steps: int,
+    targets: Sequence[AbstractTarget],
+    regularizers: Sequence[AbstractRegularizer],
+    output: OutputSettings,
+    *,
+    emitters: bool = True,
+    frames: int | None = None,
+) -> list[Demand]:
+    """The memory `flowjax fit` and `flowjax render` need for a scene (see `_limits`),
+    from what was read, before anything is built."""
+    o = output
+    frames = o.frames if frames is None else frames
+    velocity_points = 0
+    if o.velocity is not None and "velocity_exr" in o.render:
+        v = o.velocity
+        velocity_points = int(np.prod(v.plane[3] if v.plane is not None else v.grid[2]))
+    return scene_demands(
+        n_steps=n_steps,
+        fitted_scalars=sum(_fitted_size(e) for e in entries),
+        target_seeds=[
+            (f"targets[{j}].seeds", int(t.seeds.shape[0])) for j, t in enumerate(targets)
+        ],
+        regularizer_points=[
+            (f"regularizers[{j}].points", int(g.points.shape[0]))
+            for j, g in enumerate(regularizers)
+            if isinstance(g, KineticEnergy)
+        ],
+        turbulence=[
+            (f"primitives[{i}].capacity", int(e.spec.get("capacity", 256)))
+            for i, e in enumerate(entries)
+            if e.kind == "turbulence"
+        ],
+        frames=frames,
+        capacity=o.capacity,
+        emitters=emitters,
+        dpi=o.dpi,
+        plots=True,  # `flowjax fit` always draws before.png and after.png
+        camera=None if o.camera is None else (o.camera.width, o.camera.height),
+        images=bool({"exr", "motion_vectors"} & set(o.render)),
+        velocity_points=velocity_points,
+    )
+
+
 def _check_bounds(r: Reader, field, index: int, entry: _Entry, path: str) -> None:
     for key, (lo, hi) in entry.bounds.items():
         value = np.asarray(_getter(index, entry, key)(field))
@@ -568,11 +641,22 @@ def load_scene(path: str | Path) -> Scene:
     except OSError as e:
         raise SceneError([f"{label}: cannot be read: {e.strerror or e}"], path) from None
     try:
-        doc = tomllib.loads(data.decode("utf-8"))
+        # A byte-order mark is not TOML, but editors on Windows write one: accept it.
+        doc = tomllib.loads(data.decode("utf-8").removeprefix("\ufeff"))
     except UnicodeDecodeError as e:
         raise SceneError([f"{label}: not UTF-8 text: {e}"], path) from None
     except tomllib.TOMLDecodeError as e:
         raise SceneError([f"{label}: invalid TOML: {e}"], path) from None
+    except RecursionError:
+        raise SceneError(
+            [f"{label}: arrays or tables nested too deeply (at most {MAX_DEPTH} levels)"], path
+        ) from None
+    deep = too_deep(doc)
+    if deep is not None:
+        raise SceneError(
+            [f"{label}:{deep}: nested too deeply: at most {MAX_DEPTH} levels of arrays and tables"],
+            path,
+        )
     return _load_document(doc, path, label)
 
 
@@ -656,7 +740,9 @@ def _load_document(doc: dict, path: Path, label: str) -> Scene:
             targets.append(tgt)
 
     index = {e.name: i for i, e in enumerate(entries) if e is not BAD}
-    all_names = {v.get("name") for v in prims if isinstance(v, dict)}
+    all_names = {
+        v.get("name") for v in prims if isinstance(v, dict) and isinstance(v.get("name"), str)
+    }
 
     def reg_getter(prim: str, param: str, p: str):
         if prim not in index:
@@ -689,6 +775,13 @@ def _load_document(doc: dict, path: Path, label: str) -> Scene:
         if em is not BAD:
             emitters.append(em)
 
+    if r.problems:
+        raise SceneError(r.problems, path)
+    # Before anything is built (turbulence is simulated when built): what the work needs.
+    demands = scene_memory(
+        entries, n_steps, targets, [g for _, g in regularizers], output, emitters=bool(emitters)
+    )
+    check_memory(r, demands)
     if r.problems:
         raise SceneError(r.problems, path)
 
