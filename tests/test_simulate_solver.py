@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 import flowjax
+from flowjax._simulate._solve import _cg
 
 NU = 0.05
 TWO_PI = 2 * np.pi
@@ -435,3 +436,140 @@ def test_record_to_simulated_field():
     v = field(jnp.array([x_face[0], x_face[1], 0.0]), record.times[2])
     assert float(v[0]) == pytest.approx(float(record.velocity[0][2, 5, 3]), abs=1e-5)
     assert float(v[2]) == 0.0
+
+
+# -- hostile values: NaN and inf wall speeds, forces and time steps ----------------------------
+
+
+def _swirl_then_nan(p, t):
+    swirl = jnp.array([jnp.sin(2 * np.pi * p[1]), jnp.sin(2 * np.pi * p[0]), 0.0])
+    return jnp.where(t > 0.06, jnp.nan, 1.0) * swirl
+
+
+def _walled(boundary):
+    # No-slip walls with viscosity: the viscosity solve is CG, the pressure DCT.
+    grid = flowjax.MACGrid([0.0, 0.0], [1.0, 1.0], (8, 8))
+    return flowjax.Simulation(
+        grid, boundary, viscosity=0.01, forces=_swirl_then_nan, advection="semi-lagrangian"
+    )
+
+
+# One compiled step for the tests below: the wall velocities are an array leaf of `sim`.
+_jit_step = eqx.filter_jit(lambda sim, state, dt: sim.step(state, dt))
+
+
+def _step(sim, state, dt=0.05):
+    return _jit_step(sim, state, jnp.asarray(dt, jnp.float32))
+
+
+def test_nonfinite_wall_speed_is_refused():
+    good = flowjax.Boundary.lid_driven(2, 1.0)
+    sim = _walled(good)
+    state = sim.init()
+    new = _step(sim, state)
+    assert int(new.status) == 0
+    assert float(jnp.max(jnp.abs(sim.divergence(new.velocity)))) < 1e-4
+    for speed in (np.nan, np.inf):
+        with pytest.raises(ValueError, match=r"Boundary.lid_driven: `speed` must be finite"):
+            flowjax.Boundary.lid_driven(2, speed)
+        velocity = np.zeros((2, 2, 2))
+        velocity[1, 1, 0] = speed
+        with pytest.raises(ValueError, match=r"Boundary: `velocity` must be finite.*\[1, 1, 0\]"):
+            flowjax.Boundary("no-slip", velocity, dim=2)
+        # Traced inside jit: a runtime error naming the parameter.
+        with pytest.raises(Exception, match=r"`speed` holds NaN or inf"):
+            lid = eqx.filter_jit(lambda s: flowjax.Boundary.lid_driven(2, s).velocity)
+            jax.block_until_ready(lid(jnp.asarray(speed)))
+        # Values replaced after construction are refused by `Simulation` and `simulate`...
+        bad = eqx.tree_at(lambda b: b.velocity, good, good.velocity.at[1, 1, 0].set(speed))
+        with pytest.raises(ValueError, match=r"Simulation: `boundary.velocity` must be finite"):
+            flowjax.Simulation(sim.grid, bad, viscosity=0.01)
+        sim_bad = eqx.tree_at(lambda s: s.boundary, sim, bad)
+        with pytest.raises(ValueError, match=r"Simulation: `boundary.velocity` must be finite"):
+            flowjax.simulate(sim_bad, state, n_frames=1, dt=0.05, throw=False)
+        # ...and a step that meets one anyway (the lid reaches the viscosity solve) reports
+        # it, where it used to return a fluid at rest with status OK.
+        new = _step(sim_bad, state)
+        assert int(new.status) == flowjax.SimulationStatus.NONFINITE_VELOCITY
+
+
+def test_nan_force_with_viscosity_between_walls_is_reported():
+    # Viscosity between walls is a CG solve: a NaN force came back as a resting fluid with
+    # status OK. It must be reported as the velocity becoming non-finite, as without
+    # viscosity, and the steps before it stay finite and divergence-free.
+    sim = _walled(flowjax.Boundary.closed(2, "no-slip"))
+    assert sim.pressure == "spectral"  # only the viscosity solve is CG here
+    state = sim.init()
+    for _ in range(2):  # t = 0 and 0.05: the force is finite
+        state = _step(sim, state)
+        assert int(state.status) == 0
+        assert all(np.all(np.isfinite(np.asarray(u))) for u in state.velocity)
+        assert float(jnp.max(jnp.abs(sim.divergence(state.velocity)))) < 1e-4
+    assert float(jnp.max(jnp.abs(state.velocity[0]))) > 1e-2  # the force moved the fluid
+    state = _step(sim, state)  # t = 0.1: a NaN force
+    assert int(state.status) == flowjax.SimulationStatus.NONFINITE_VELOCITY
+    assert not np.all(np.isfinite(np.asarray(state.velocity[0])))
+    state = _step(sim, state)  # the first problem is kept
+    assert int(state.status) == flowjax.SimulationStatus.NONFINITE_VELOCITY
+
+
+def test_cg_reports_a_nonfinite_right_hand_side():
+    # A NaN or inf right-hand side made the tolerance NaN: CG stopped at its zero guess and
+    # no comparison flagged it. The solve must return NaN (so the step's non-finite check
+    # names it) and report failure; a finite one still solves the system.
+    n = 6
+    lap = 2.0 * np.eye(n) - np.eye(n, k=1) - np.eye(n, k=-1) + np.eye(n)
+
+    def matvec(x):
+        return jnp.asarray(lap, x.dtype) @ x
+
+    diag = jnp.full((n,), 3.0)
+    rhs = jnp.linspace(1.0, 2.0, n)
+    x, failed = _cg(matvec, rhs, diag, flowjax.CGSettings())
+    assert not bool(failed)
+    np.testing.assert_allclose(lap @ np.asarray(x), np.asarray(rhs), rtol=1e-4)
+    for bad in (jnp.nan, jnp.inf):
+        x, failed = _cg(matvec, rhs.at[2].set(bad), diag, flowjax.CGSettings())
+        assert bool(failed)
+        assert np.all(np.isnan(np.asarray(x)))
+
+
+def test_hostile_simulation_values_are_refused():
+    grid = flowjax.MACGrid([0.0, 0.0], [1.0, 2.0], (8, 8))
+    with pytest.raises(ValueError, match=r"`viscosity` must be finite and >= 0, got inf"):
+        flowjax.Simulation(grid, viscosity=np.inf)
+    with pytest.raises(ValueError, match=r"`forces\[0\]` must be finite, got \[nan, 0.0\]"):
+        flowjax.Simulation(grid, forces=[np.nan, 0.0])
+    with pytest.raises(ValueError, match="CGSettings: `rtol` must be a positive finite"):
+        flowjax.CGSettings(rtol=float("nan"))
+    with pytest.raises(ValueError, match="CGSettings: `max_steps` must be a positive int"):
+        flowjax.CGSettings(max_steps=0)
+    # A closed box keeps its volume: walls pushing fluid in on one side only are refused.
+    inflow = np.zeros((2, 2, 2))
+    inflow[0, 0, 0] = 1.0
+    with pytest.raises(ValueError, match="net volume of -2 per unit time"):
+        flowjax.Simulation(grid, flowjax.Boundary("free-slip", inflow, dim=2))
+    # Balanced walls (in on the left, out on the right) are a uniform through-flow, which
+    # the projection reaches exactly; an open side may take any inflow.
+    through = inflow.copy()
+    through[0, 1, 0] = 1.0
+    sim = flowjax.Simulation(grid, flowjax.Boundary("free-slip", through, dim=2))
+    u, v = sim.project(tuple(jnp.zeros(grid.face_shape(d)) for d in range(2)))
+    np.testing.assert_allclose(u, 1.0, atol=1e-5)
+    np.testing.assert_allclose(v, 0.0, atol=1e-5)
+    flowjax.Simulation(grid, flowjax.Boundary([("free-slip", "open"), "free-slip"], inflow))
+
+
+def test_step_refuses_nonpositive_dt():
+    # `simulate` and `run` refused `dt <= 0`; `Simulation.step` ran the flow backwards.
+    sim = _walled(flowjax.Boundary.closed(2, "no-slip"))
+    state = sim.init()
+    for dt in (0.0, -0.1, np.nan, np.inf):
+        with pytest.raises(ValueError, match=r"Simulation.step: `dt` must be a positive finite"):
+            sim.step(state, dt)
+        # Traced inside jit: a runtime error.
+        with pytest.raises(Exception, match=r"Simulation.step: `dt` must be a positive finite"):
+            jax.block_until_ready(_step(sim, state, dt))
+    new = _step(sim, state, 0.05)
+    assert int(new.status) == 0
+    assert float(new.time) == pytest.approx(0.05)

@@ -138,7 +138,9 @@ class Boundary(eqx.Module):
       sides) or a pair `(low, high)`.
     - `velocity`: the wall velocities, shape `(dim, 2, dim)`: `velocity[a, s]` is the
       velocity of the side `s` (0 low, 1 high) of axis `a`. Only solid walls use it; the
-      normal component must keep the box's volume (for example zero). Default zero.
+      normal component must keep the box's volume (for example zero; checked by
+      [`flowjax.Simulation`][], which knows the box). Finite: a NaN or inf raises a
+      `ValueError` (inside `jit`, a runtime error). Default zero.
     - `dim`: 2 or 3, needed when `kinds` is one string.
 
     **Example:**
@@ -195,7 +197,7 @@ class Boundary(eqx.Module):
                 f"Boundary: `velocity` must have shape {(n, 2, n)} (axis, side, component), "
                 f"got shape {jnp.shape(velocity)}."
             )
-        self.velocity = velocity
+        self.velocity = check_wall_velocity(velocity, "Boundary: `velocity`")
 
     @classmethod
     def periodic(cls, dim: int) -> "Boundary":
@@ -211,9 +213,17 @@ class Boundary(eqx.Module):
 
     @classmethod
     def lid_driven(cls, dim: int = 2, speed: float = 1.0) -> "Boundary":
-        """The lid-driven cavity: no-slip walls, the high side of axis 1 moving along axis 0."""
-        velocity = np.zeros((dim, 2, dim))
-        velocity[1, 1, 0] = speed
+        """The lid-driven cavity: no-slip walls, the high side of axis 1 moving along axis 0
+        at `speed` (a finite scalar; it may be a traced value)."""
+        if dim not in (2, 3):
+            raise ValueError(f"Boundary.lid_driven: `dim` must be 2 or 3, got {dim!r}.")
+        speed = as_param(speed)
+        if jnp.shape(speed) != ():
+            raise ValueError(
+                f"Boundary.lid_driven: `speed` must be a scalar, got shape {jnp.shape(speed)}."
+            )
+        speed = check_wall_velocity(speed, "Boundary.lid_driven: `speed`")
+        velocity = jnp.zeros((dim, 2, dim), speed.dtype).at[1, 1, 0].set(speed)
         return cls("no-slip", velocity, dim=dim)
 
     @property
@@ -230,6 +240,25 @@ class Boundary(eqx.Module):
     @property
     def has_open(self) -> bool:
         return any("open" in pair for pair in self.kinds)
+
+
+def check_wall_velocity(value: Array, what: str) -> Array:
+    """`value` checked finite: a `ValueError` naming `what` now if it holds values, else
+    (inside `jit`) a runtime error. A NaN wall speed would otherwise reach only the
+    tangential ghost values, and from there the viscosity solve."""
+    if is_concrete(value):
+        arr = np.asarray(value)
+        bad = ~np.isfinite(arr)
+        if np.any(bad):
+            if arr.ndim == 0:
+                raise ValueError(f"{what} must be finite, got {arr.item()}.")
+            first = tuple(int(i) for i in np.argwhere(bad)[0])
+            raise ValueError(
+                f"{what} must be finite, got {arr[first].item()} at index {list(first)} "
+                "(axis, side, component)."
+            )
+        return value
+    return eqx.error_if(value, ~jnp.all(jnp.isfinite(value)), f"{what} holds NaN or inf.")
 
 
 # -- padding and operators -----------------------------------------------------------------

@@ -42,6 +42,7 @@ from ._mac import (
     Faces,
     MACGrid,
     apply_walls,
+    check_wall_velocity,
     divergence,
     gradient,
     point_axes,
@@ -54,7 +55,11 @@ from ._solve import CGSettings, diffuse, project
 class SimulationStatus(enum.IntEnum):
     """The `status` codes of a [`flowjax.FluidState`][] and [`flowjax.SimulationRecord`][].
 
-    The first problem met is kept (later steps do not overwrite it).
+    The first problem met is kept (later steps do not overwrite it). Within one step a
+    NaN or inf is reported before a failed solve: a non-finite right-hand side (a NaN
+    force, wall speed or velocity reaching a conjugate-gradient solve) makes the solve
+    return NaN, and is reported as the quantity that became non-finite, with or without
+    viscosity.
 
     - `OK` (0).
     - `CFL_EXCEEDED` (1): a step moved the flow more than `max_cfl` cells (and
@@ -62,7 +67,8 @@ class SimulationStatus(enum.IntEnum):
       stays stable, but back-traces then skip over walls and obstacles and the result
       is inaccurate: lower `dt`, or use `cfl="substep"`.
     - `NONFINITE_VELOCITY` (2), `NONFINITE_DENSITY` (3), `NONFINITE_TEMPERATURE` (4): that
-      quantity became NaN or inf.
+      quantity became NaN or inf (a NaN or inf force, source rate or field value, or a
+      blow-up).
     - `SOLVER_FAILED` (5): a conjugate-gradient solve (pressure with obstacles or open
       sides, or viscosity with walls) did not reach its tolerance in `max_steps`.
 
@@ -573,15 +579,18 @@ class Simulation(eqx.Module):
                 f"grid's), got {boundary!r}."
             )
         self.grid = grid
-        self.boundary = boundary
+        self.boundary = _check_boundary_values(grid, boundary)
         if viscosity is not None:
             viscosity = as_param(viscosity)
             if jnp.shape(viscosity) != ():
                 raise ValueError(
                     f"Simulation: `viscosity` must be a scalar, got {jnp.shape(viscosity)}."
                 )
-            if is_concrete(viscosity) and not float(viscosity) >= 0:
-                raise ValueError(f"Simulation: `viscosity` must be >= 0, got {viscosity}.")
+            viscosity = _check_value(
+                viscosity,
+                lambda v: ~(jnp.isfinite(v) & (v >= 0)),
+                "Simulation: `viscosity` must be finite and >= 0",
+            )
         self.viscosity = viscosity
         if viscosity_scheme not in ("backward-euler", "crank-nicolson"):
             raise ValueError(
@@ -622,6 +631,9 @@ class Simulation(eqx.Module):
                     f"Simulation: `forces[{i}]` must be a field, a callable (x, t) or a "
                     f"constant of shape ({dim},), got shape {jnp.shape(f)}."
                 )
+            f = _check_value(
+                f, lambda v: ~jnp.all(jnp.isfinite(v)), f"Simulation: `forces[{i}]` must be finite"
+            )
             checked.append(f)
         self.forces = tuple(checked)
         if guidance is not None and not isinstance(guidance, Guidance):
@@ -945,8 +957,9 @@ class Simulation(eqx.Module):
         faces, phi, bad = project(faces, h, bnd, solid, face_open, self.pressure, self.cg)
         faces = apply_walls(faces, bnd)
         failed = failed | bad
-        status = _first(state.status, jnp.where(failed, SimulationStatus.SOLVER_FAILED, 0))
-        status = _first(status, _nonfinite_code(faces, density, temperature))
+        # A NaN reaching a solve also fails it: name the NaN, as without a solve.
+        status = _first(state.status, _nonfinite_code(faces, density, temperature))
+        status = _first(status, jnp.where(failed, SimulationStatus.SOLVER_FAILED, 0))
         extra = {}
         if order2:
             extra = dict(previous=state.velocity, pressure=state.pressure + phi / dt)
@@ -961,11 +974,19 @@ class Simulation(eqx.Module):
     def step(self, state: FluidState, dt: ArrayLike) -> FluidState:
         """Advance `state` by `dt`, applying the `cfl` policy.
 
+        `dt` must be a positive finite scalar, as for [`flowjax.simulate`][]: a `ValueError`
+        when it holds a value, a runtime error inside `jit` (a step of `dt <= 0` would run
+        the flow backwards).
+
         **Returns:** the new [`flowjax.FluidState`][] (its `cfl` is this step's CFL
         number, its `status` the first problem met so far).
         """
         state = self.check_state(state)
-        dt = jnp.asarray(dt, self.grid.lower.dtype)
+        dt = _check_dt(dt, self.grid.lower.dtype, "Simulation.step")
+        return self._advance(state, dt)
+
+    def _advance(self, state: FluidState, dt: Array) -> FluidState:
+        """[`step`][] without its checks, for callers that checked `state` and `dt`."""
         cfl = self.cfl_number(state, dt)
         if self.cfl == "substep":
             n = jnp.clip(jnp.ceil(cfl / self.max_cfl), 1, self.max_substeps).astype(jnp.int32)
@@ -992,6 +1013,68 @@ class Simulation(eqx.Module):
 
 def _first(status: Array, new: Array) -> Array:
     return jnp.where(status != 0, status, new).astype(jnp.int32)
+
+
+def _check_value(value: Array, bad, what: str) -> Array:
+    """`value` checked by `bad(value)`: a `ValueError` ("`what`, got ...") now if it holds
+    values, else (inside `jit`) a runtime error."""
+    if is_concrete(value):
+        if bool(bad(value)):
+            arr = np.asarray(value)
+            raise ValueError(f"{what}, got {str(arr[()]) if arr.ndim == 0 else arr.tolist()}.")
+        return value
+    return eqx.error_if(value, bad(value), f"{what}.")
+
+
+def _check_dt(dt: ArrayLike, dtype, owner: str) -> Array:
+    """The time step as a scalar array, checked positive and finite (a `ValueError` now, or
+    a runtime error inside `jit`)."""
+    dt = jnp.asarray(dt, dtype)
+    if dt.shape != ():
+        raise ValueError(f"{owner}: `dt` must be a scalar, got shape {dt.shape}.")
+    return _check_value(
+        dt,
+        lambda v: ~(jnp.isfinite(v) & (v > 0)),
+        f"{owner}: `dt` must be a positive finite time step",
+    )
+
+
+def _check_boundary_values(grid: MACGrid, boundary: Boundary) -> Boundary:
+    """The boundary's wall velocities checked against the box: finite (again, for a
+    boundary whose values were replaced after construction), and, when no side is open,
+    with no net normal flux through the walls (a closed box keeps its volume; a projection
+    could not make such a flow divergence-free). A `ValueError` now, or a runtime error
+    inside `jit`."""
+    v = boundary.velocity
+    v = check_wall_velocity(v, "Simulation: `boundary.velocity`")
+    walls = [a for a in range(grid.dim) if not boundary.is_periodic(a)]
+    if not boundary.has_open and walls:
+        length = grid.upper - grid.lower
+        area = [jnp.prod(jnp.delete(length, a)) for a in range(grid.dim)]
+        net = sum((v[a, 1, a] - v[a, 0, a]) * area[a] for a in walls)
+        scale = sum((jnp.abs(v[a, 1, a]) + jnp.abs(v[a, 0, a])) * area[a] for a in walls)
+        eps = 64 * jnp.finfo(jnp.result_type(v)).eps
+
+        def leaks(v):
+            return jnp.abs(net) > eps * scale
+
+        if is_concrete(v) and is_concrete(length):
+            if bool(leaks(v)):
+                raise ValueError(
+                    "Simulation: the walls' normal velocities (`boundary.velocity[a, s, a]`) "
+                    f"move a net volume of {float(net):.6g} per unit time out of the closed "
+                    "box; a closed box keeps its volume (make the normal velocities balance, "
+                    "or open a side)."
+                )
+        else:
+            v = eqx.error_if(
+                v,
+                leaks(v),
+                "Simulation: the walls' normal velocities move a net volume out of the closed box.",
+            )
+    if v is boundary.velocity:
+        return boundary
+    return eqx.tree_at(lambda b: b.velocity, boundary, v)
 
 
 def _nonfinite_code(faces, density, temperature) -> Array:
@@ -1047,13 +1130,16 @@ def _max_divergence(sim: Simulation, state: FluidState) -> Array:
 
 @eqx.filter_jit
 def _simulate(sim, state, n_frames, dt, steps_per_frame, checkpoint, throw):
+    # `simulate` checked a concrete `dt`; this checks one traced by a caller's `jit`, once.
+    dt = _check_dt(dt, dt.dtype, "simulate")
+
     def frame(s):
         return (s.velocity, s.density, s.temperature, _max_divergence(sim, s))
 
     def one_frame(carry, _):
         def one_step(c, _):
             s, cfl = c
-            s = sim.step(s, dt)
+            s = sim._advance(s, dt)
             return (s, jnp.maximum(cfl, s.cfl)), None
 
         (s, cfl), _ = jax.lax.scan(
@@ -1131,11 +1217,11 @@ def simulate(
     for name, value in (("n_frames", n_frames), ("steps_per_frame", steps_per_frame)):
         if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 1:
             raise ValueError(f"simulate: `{name}` must be a positive Python int, got {value!r}.")
-    dt = jnp.asarray(dt, sim.grid.lower.dtype)
-    if dt.shape != ():
-        raise ValueError(f"simulate: `dt` must be a scalar, got shape {dt.shape}.")
-    if is_concrete(dt) and not (np.isfinite(float(dt)) and float(dt) > 0):
-        raise ValueError(f"simulate: `dt` must be a positive finite time step, got {float(dt)}.")
+    dt = _check_dt(dt, sim.grid.lower.dtype, "simulate")
+    # Values replaced after construction (`eqx.tree_at`) are checked again here.
+    boundary = _check_boundary_values(sim.grid, sim.boundary)
+    if boundary is not sim.boundary:
+        sim = eqx.tree_at(lambda s: s.boundary, sim, boundary)
     if sim.cfl == "error" and is_concrete(dt) and all(is_concrete(u) for u in state.velocity):
         cfl = float(sim.cfl_number(state, dt))
         if cfl > sim.max_cfl:

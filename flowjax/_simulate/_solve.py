@@ -92,6 +92,10 @@ class CGSettings(eqx.Module):
     - `max_steps`: the most CG iterations per solve; a solve that stops there without
       reaching `rtol` is reported (`SimulationStatus.SOLVER_FAILED`).
 
+    A solve whose right-hand side or residual is NaN or inf (a NaN force, wall speed or
+    velocity reaching it) returns NaN, so that the step reports the quantity as non-finite
+    (`SimulationStatus.NONFINITE_VELOCITY`) rather than a resting fluid.
+
     **Example:**
 
     ```python
@@ -101,6 +105,25 @@ class CGSettings(eqx.Module):
 
     rtol: float | None = eqx.field(static=True, default=None)
     max_steps: int = eqx.field(static=True, default=2000)
+
+    def __check_init__(self):
+        if self.rtol is not None and not (
+            isinstance(self.rtol, int | float | np.floating | np.integer)
+            and not isinstance(self.rtol, bool)
+            and np.isfinite(self.rtol)
+            and self.rtol > 0
+        ):
+            raise ValueError(
+                f"CGSettings: `rtol` must be a positive finite number or None, got {self.rtol!r}."
+            )
+        if (
+            isinstance(self.max_steps, bool)
+            or not isinstance(self.max_steps, int | np.integer)
+            or self.max_steps < 1
+        ):
+            raise ValueError(
+                f"CGSettings: `max_steps` must be a positive int, got {self.max_steps!r}."
+            )
 
     def tolerance(self, dtype) -> float:
         if self.rtol is not None:
@@ -140,7 +163,11 @@ def _cg(matvec, rhs: Array, diag: Array, settings: CGSettings) -> tuple[Array, A
     """Solve `matvec(x) = rhs`, differentiable by the implicit function theorem
     (`lax.custom_linear_solve`: the adjoint of a symmetric solve is the same solve).
 
-    **Returns:** the solution and whether the residual missed the tolerance.
+    **Returns:** the solution and whether the residual missed the tolerance. A NaN or
+    inf right-hand side makes the tolerance NaN, so CG stops at once at its zero starting
+    guess, and no comparison with NaN is true: a non-finite residual is therefore tested
+    for apart, counts as failed, and the solution is returned as NaN so that the caller's
+    check for non-finite state reports it (a zero velocity would pass for a fluid at rest).
     """
     rtol = settings.tolerance(rhs.dtype)
     inv_diag = 1.0 / diag
@@ -149,8 +176,13 @@ def _cg(matvec, rhs: Array, diag: Array, settings: CGSettings) -> tuple[Array, A
         return _pcg(mv, b, inv_diag, rtol, settings.max_steps)
 
     x = jax.lax.custom_linear_solve(matvec, rhs, solve, symmetric=True)
-    residual = jnp.max(jnp.abs(matvec(x) - rhs))
-    failed = residual > 10 * rtol * jnp.max(jnp.abs(rhs)) + jnp.finfo(rhs.dtype).tiny
+    residual = jax.lax.stop_gradient(jnp.max(jnp.abs(matvec(x) - rhs)))
+    finite = jnp.isfinite(residual)
+    x = jnp.where(finite, x, jnp.nan)
+    # "Not within" rather than "above", so that a NaN tolerance fails too; an inf residual
+    # is within an inf tolerance, hence `~finite`.
+    tol = 10 * rtol * jnp.max(jnp.abs(rhs)) + jnp.finfo(rhs.dtype).tiny
+    failed = ~finite | ~(residual <= tol)
     return x, jax.lax.stop_gradient(failed)
 
 
