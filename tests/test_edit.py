@@ -1,10 +1,18 @@
 """The editor without a browser: its model (edits, undo and redo, add and delete, save),
 its preview (against the library's own particle animation and analytic flows), the
-fit worker (cancel keeps the best so far), and the viser server it runs."""
+fit worker (cancel keeps the best so far), and the viser server it runs (which serves
+its own page only, and takes only values of the right kind from it)."""
 
+import base64
+import contextlib
+import http.client
 import math
 import os
+import re
 import textwrap
+import threading
+import time
+import urllib.parse
 import urllib.request
 
 import equinox as eqx
@@ -195,6 +203,61 @@ def test_add_turbulence(breeze):
     assert np.all(np.isfinite(np.asarray(eqx.filter_jit(m.scene.field)(x, 0.5))))
     m.undo()
     assert "gusts" not in m.scene.primitives
+
+
+def test_numbers_must_be_numbers_the_scene_holds(breeze):
+    from flowjax._edit._model import check_number
+
+    m = SceneModel.from_file(breeze)
+    before, version = m.doc, m.version
+    # 1e308 is finite, but it is inf in float32: refused, naming the parameter.
+    with pytest.raises(EditError, match=r"emitters\[0\]\.radius: .*float32.*1e\+308"):
+        m.set(("emitters", 0, "radius"), 1e308)
+    with pytest.raises(EditError, match=r"primitives\[1\]\.position\[2\]: .*float32"):
+        m.set(("primitives", 1, "position"), [1.0, 0.0, -1e300])
+    for bad in (True, "abc", None, [1.0]):  # booleans are not numbers
+        with pytest.raises(EditError, match=r"emitters\[0\]\.radius"):
+            m.set(("emitters", 0, "radius"), bad)
+    assert m.doc == before and m.version == version and not m.can_undo
+    assert check_number(3, "x") == 3.0 and check_number(-3.4e38, "x") == -3.4e38
+    for bad, why in (
+        (True, "got true"),
+        ("1", 'got "1"'),
+        (None, "got null"),
+        (1e39, "float32"),
+        (10**400, "finite"),
+        (math.nan, "finite"),
+        (math.inf, "finite"),
+    ):
+        with pytest.raises(EditError, match=f"^radius: expected a .*{why}"):
+            check_number(bad, "radius")
+
+
+def test_edits_address_primitives_and_emitters_by_name(breeze):
+    m = SceneModel.from_file(breeze)
+    # The file names no emitter: the model names it, so that edits can address it.
+    assert m.primitive_names() == ["wind", "spring"] and m.emitter_names() == ["emitter0"]
+    m.add_primitive(new_primitive("source", "well", at=(0.0, 1.0, 0.0)))
+    m.add_emitter(new_emitter("point", at=(0.0, 1.0, 0.0)))
+    assert m.emitter_names() == ["emitter0", "emitter1"]
+    assert {c.path[:2] for c in m.controls(1)} == {("primitives", "spring")}
+    assert m.controls("spring") == m.controls(1)
+    m.set(("primitives", "spring", "strength"), 2.0)
+    m.delete_primitive("wind")  # spring is now primitive 0, and still "spring"
+    m.set(("primitives", "spring", "strength"), 3.0)
+    m.set(("emitters", "emitter1", "rate"), 50.0)
+    assert m.get(("primitives", 0, "strength")) == 3.0 and m.where(("primitives", "well")) == (
+        "primitives[1]"
+    )
+    with pytest.raises(EditError, match="no primitive named 'wind'"):
+        m.delete_primitive("wind")  # a second click on its Delete button
+    with pytest.raises(EditError, match="nothing named 'wind'"):
+        m.set(("primitives", "wind", "weight"), 0.5)
+    m.delete_emitter("emitter0")
+    with pytest.raises(EditError, match="no emitter named 'emitter0'"):
+        m.delete_emitter("emitter0")
+    assert m.primitive_names() == ["spring", "well"] and m.emitter_names() == ["emitter1"]
+    assert float(m.scene.emitters[0].rate) == 50.0
 
 
 def test_a_scene_keeps_one_primitive(tmp_path):
@@ -400,6 +463,7 @@ def test_editor_serves_edits_and_saves(breeze, tmp_path):
     out = tmp_path / "saved.toml"
     with Editor(breeze, save_to=out, capacity=128) as editor:
         assert editor.url.startswith("http://127.0.0.1:") and editor.port > 0
+        assert editor.url == f"http://127.0.0.1:{editor.port}/?token={editor.token}"
         assert editor.url in editor._repr_html_()  # what a notebook cell shows
         try:
             import IPython  # noqa: F401
@@ -407,7 +471,9 @@ def test_editor_serves_edits_and_saves(breeze, tmp_path):
             pass
         else:
             frame = editor.show(height=500)  # the notebook embedding: the live page
-            assert frame.src == editor.url and frame.height == 500
+            assert frame.src.startswith(editor.url) and frame.height == 500
+            # ... whose websocket carries the token too (a frame may get no cookie).
+            assert f"websocket=ws%3A%2F%2F127.0.0.1%3A{editor.port}%2F%3Ftoken%3D" in frame.src
         with urllib.request.urlopen(editor.url, timeout=30) as r:
             assert r.status == 200 and b"<html" in r.read().lower()
         before = editor.preview.snapshot().traces
@@ -428,6 +494,230 @@ def test_editor_serves_edits_and_saves(breeze, tmp_path):
         urllib.request.urlopen(f"http://127.0.0.1:{port}/", timeout=5)
 
 
+# A page open in the browser, of any site, can reach the editor's port: the server must
+# serve its own page only. One editor for these tests (each one compiles the preview): the
+# breeze with a gust before its wind, so that deleting the gust gives the breeze's field,
+# whose preview `test_editor_serves_edits_and_saves` compiled already (same capacity).
+GUSTY = BREEZE.replace(
+    "[[primitives]]",
+    '[[primitives]]\nname = "gust"\nkind = "uniform"\nvelocity = [0.0, 0.5, 0.0]\n[[primitives]]',
+    1,
+)
+
+
+@pytest.fixture(scope="module")
+def served(tmp_path_factory):
+    pytest.importorskip("viser")
+    from flowjax._edit import Editor
+
+    path = tmp_path_factory.mktemp("served") / "gusty.toml"
+    path.write_text(GUSTY)
+    with Editor(path, capacity=128) as editor:
+        yield editor
+
+
+def _request(editor, path="/", *, host=None, origin=None, cookie=None, websocket=True):
+    # The status of one raw request (a websocket handshake, or a GET of the page),
+    # with the headers a hostile page (or DNS rebinding) would send.
+    import viser
+
+    conn = http.client.HTTPConnection("127.0.0.1", editor.port, timeout=30)
+    try:
+        conn.putrequest("GET", path, skip_host=True, skip_accept_encoding=True)
+        conn.putheader("Host", host or f"127.0.0.1:{editor.port}")
+        for name, value in (("Origin", origin), ("Cookie", cookie)):
+            if value is not None:
+                conn.putheader(name, value)
+        if websocket:
+            conn.putheader("Upgrade", "websocket")
+            conn.putheader("Connection", "Upgrade")
+            conn.putheader("Sec-WebSocket-Key", base64.b64encode(os.urandom(16)).decode())
+            conn.putheader("Sec-WebSocket-Version", "13")
+            conn.putheader("Sec-WebSocket-Protocol", f"viser-v{viser.__version__}")
+        conn.endheaders()
+        response = conn.getresponse()
+        return response.status, response.getheader("Set-Cookie")
+    finally:
+        conn.close()
+
+
+def test_the_server_refuses_other_sites(served):
+    editor, scene = served, served.model.path
+    text, version = scene.read_bytes(), editor.model.version
+    own, port = f"http://127.0.0.1:{editor.port}", editor.port
+    token = urllib.parse.parse_qs(urllib.parse.urlsplit(editor.url).query).get("token", ["t"])[0]
+    q = f"/?token={token}"
+    refused = {
+        "another site's page": dict(path=q, origin="http://evil.example"),
+        "another port's page": dict(path=q, origin=f"http://127.0.0.1:{port + 1}"),
+        "a sandboxed page": dict(path=q, origin="null"),
+        "a rebound name": dict(path=q, host=f"evil.example:{port}"),
+        "a rebound name with our origin": dict(path=q, host=f"evil.example:{port}", origin=own),
+        "a name hidden in the host": dict(path=q, host=f"127.0.0.1:{port}@evil.example"),
+        "another port": dict(path=q, host=f"127.0.0.1:{port + 1}"),
+        "no token": dict(origin=own),
+        "a wrong token": dict(path="/?token=" + "x" * len(token), origin=own),
+        "a wrong cookie": dict(origin=own, cookie=f"flowjax-edit-{port}=nope"),
+    }
+    for what, kw in refused.items():
+        assert _request(editor, **kw)[0] == 403, what  # the websocket
+        assert _request(editor, websocket=False, **kw)[0] == 403, what  # the page
+    assert len(token) >= 32 and editor.url == f"{own}{q}"
+    # The editor's own page, with its token, is served, and keeps the token in a cookie
+    # (the client opens its websocket at the page's address, without the query).
+    status, cookie = _request(editor, q, websocket=False)
+    assert status == 200 and cookie.startswith(f"flowjax-edit-{port}={token};")
+    assert "HttpOnly" in cookie and "SameSite=Strict" in cookie
+    jar = cookie.partition(";")[0]
+    for host in (f"127.0.0.1:{port}", f"localhost:{port}", f"[::1]:{port}"):
+        origin = "http://" + host
+        assert _request(editor, q, host=host, origin=origin)[0] == 101, host
+        assert _request(editor, host=host, origin=origin, cookie=jar)[0] == 101, host
+    assert _request(editor, q)[0] == 101  # a program, not a browser: no Origin
+    assert _request(editor, websocket=False, cookie="a=b; " + jar)[0] == 200
+    # What the hostile page sent never reached the scene, nor its file.
+    assert scene.read_bytes() == text and editor.model.version == version
+
+
+def test_the_gates_hosts():
+    pytest.importorskip("websockets")
+    from websockets.datastructures import Headers
+    from websockets.http11 import Request
+
+    from flowjax._edit._guard import Gate
+
+    def refused(gate, host, origin=None, path="/", local=None):
+        headers = Headers([("Host", host)] + ([("Origin", origin)] if origin else []))
+        return gate.refusal(Request(path, headers), local) is not None
+
+    loopback = Gate("127.0.0.1", 8080, None)  # `--no-token`: the host and origin checks stay
+    assert not refused(loopback, "localhost:8080", "http://localhost:8080")
+    assert refused(loopback, "evil.example:8080") and refused(loopback, "localhost")
+    assert refused(loopback, "localhost:8080", "http://localhost:8080.evil.example")
+    assert refused(loopback, "192.168.1.5:8080", local=("192.168.1.5", 8080))
+    lan = Gate("192.168.1.5", 8080, "t")  # `--host 192.168.1.5`: that host is its own too
+    assert not refused(lan, "192.168.1.5:8080", "http://192.168.1.5:8080", "/?token=t")
+    assert refused(lan, "192.168.1.6:8080", path="/?token=t") and refused(lan, "192.168.1.5:8080")
+    anywhere = Gate("0.0.0.0", 80, "t")  # every interface: the address it was reached at
+    assert not refused(anywhere, "10.0.0.7", "http://10.0.0.7", "/?token=t", ("10.0.0.7", 80))
+    assert not refused(anywhere, "10.0.0.7", path="/?token=t", local=("::ffff:10.0.0.7", 80))
+    assert refused(anywhere, "10.0.0.8", path="/?token=t", local=("10.0.0.7", 80))
+    assert refused(anywhere, "evil.example", path="/?token=t", local=("10.0.0.7", 80))
+
+
+def test_the_address_carries_the_token():
+    pytest.importorskip("viser")
+    from types import SimpleNamespace
+
+    from flowjax._edit import Editor
+
+    # The address alone, without starting a server (`token=False` leaves `token` None).
+    editor = object.__new__(Editor)
+    editor.server = SimpleNamespace(get_port=lambda: 8080)
+    for host, token, url in (
+        ("127.0.0.1", "abc", "http://127.0.0.1:8080/?token=abc"),
+        ("0.0.0.0", "abc", "http://127.0.0.1:8080/?token=abc"),
+        ("::1", None, "http://[::1]:8080/"),
+    ):
+        editor.host, editor.token = host, token
+        assert editor.url == url
+
+
+@contextlib.contextmanager
+def _page(editor):
+    # A client as the editor's own page is (the page's address, token and origin), that
+    # sends what a hostile or broken page could send.
+    import msgspec
+    import viser
+    from viser import _messages
+    from websockets.sync.client import connect
+
+    url = editor.url.replace("http://", "ws://")
+    origin = f"http://127.0.0.1:{editor.port}"
+    protocol = f"viser-v{viser.__version__}"
+    with connect(url, origin=origin, subprotocols=[protocol], max_queue=None) as ws:
+
+        def send(message):
+            ws.send(msgspec.msgpack.encode(message.as_serializable_dict()))
+
+        n = len(editor.server.get_clients())
+        camera = ((1.0, 0.0, 0.0, 0.0), (0.0, -3.0, 1.0), 1.0, 0.01, 100.0, 100, 100)
+        send(_messages.ViewerCameraMessage(*camera, (0.0, 0.0, 0.0), (0.0, 0.0, 1.0)))
+        _wait(lambda: len(editor.server.get_clients()) > n, "the page to connect")
+
+        def update(handle, value, prop="value"):
+            send(_messages.GuiUpdateMessage(handle._impl.uuid, {prop: value}))
+
+        yield update
+
+
+def _wait(predicate, what, timeout=60.0):
+    end = time.monotonic() + timeout
+    while not predicate():
+        assert time.monotonic() < end, f"timed out waiting for {what}"
+        time.sleep(0.02)
+
+
+def _button(editor, label):
+    handles = editor.server.gui._gui_input_handle_from_uuid.values()
+    return next(h for h in handles if re.fullmatch(label, str(getattr(h, "label", ""))))
+
+
+def test_the_page_may_send_values_of_the_right_kind_only(served):
+    editor = served
+    radius = "emitters[0].radius"
+    handles = {p[-1]: h for p, (h, _) in editor._control_handles.items() if p[0] == "emitters"}
+    with _page(editor) as update:
+        update(handles["radius"], 0.25)  # a good value is applied
+        _wait(lambda: editor.model.get(("emitters", 0, "radius")) == 0.25, "the edit")
+        assert editor.sync()
+        doc, version = editor.model.doc, editor.model.version
+        for handle, value, why in (
+            (handles["radius"], True, f"{radius}: expected a number, got true"),
+            (handles["radius"], 1e308, f"{radius}: expected a number that float32 holds"),
+            (handles["radius"], "abc", f'{radius}: expected a number, got "abc"'),
+            (handles["radius"], None, f"{radius}: expected a number, got null"),
+            (handles["center"], [0.0, 1.0], "emitters[0].center: expected 3 values"),
+            (handles["center"], [0.0, True, 0.0], "emitters[0].center[1]: expected a number"),
+            (_button(editor, "Cancel fit"), True, "'Cancel fit': the control is disabled"),
+        ):
+            editor.last_error = None
+            update(handle, value)
+            _wait(lambda: editor.last_error is not None, f"the refusal of {value!r}", 10)
+            assert editor.sync()
+            assert why in editor.last_error
+            assert editor._status_md.content.startswith("**not applied**: " + why)
+            assert editor.model.doc == doc and editor.model.version == version
+        editor.last_error = None
+        update(handles["radius"], 0.5, prop="max")  # the page sets values, nothing else
+        _wait(lambda: editor.last_error is not None, "the refusal of a slider's range")
+        assert "value only" in editor.last_error
+    editor.undo()
+    assert editor.sync() and editor.model.get(("emitters", 0, "radius")) == 0.1
+
+
+def test_quick_deletes_remove_what_was_clicked(served):
+    # Two clicks on a Delete button before the first has run: the second must not
+    # delete the primitive that took the first one's place. (Emitters: see
+    # test_edits_address_primitives_and_emitters_by_name.)
+    editor = served
+    assert editor.model.scene.primitives == ("gust", "wind", "spring")
+    hold = threading.Event()
+    editor._jobs.submit(None, hold.wait)  # the job thread is busy with something else
+    try:
+        with _page(editor) as update:
+            for _ in range(2):
+                update(_button(editor, "Delete gust"), True)
+            _wait(lambda: len(editor._jobs._pending) == 2, "the clicks to be queued")
+    finally:
+        hold.set()
+    assert editor.sync()
+    assert editor.model.scene.primitives == ("wind", "spring")
+    assert "no primitive named 'gust'" in editor._status_md.content
+    editor.undo()
+    assert editor.sync() and editor.model.scene.primitives == ("gust", "wind", "spring")
+
+
 def test_cli_edit_rejects_bad_input(tmp_path, capsys):
     bad = tmp_path / "bad.toml"
     bad.write_text(textwrap.dedent(BREEZE).replace("n_steps = 20", "n_steps = 0"))
@@ -445,7 +735,6 @@ def test_flowjax_edit_serves_until_interrupted(breeze):
     # The command as a user runs it: prints the address, serves the page, and stops
     # cleanly (exit code 0, no process left) on Ctrl-C.
     pytest.importorskip("viser")
-    import re
     import signal
     import subprocess
     import sys
@@ -458,7 +747,7 @@ def test_flowjax_edit_serves_until_interrupted(breeze):
     ) as proc:
         try:
             line = proc.stdout.readline()
-            match = re.search(r"at (http://127\.0\.0\.1:\d+/)", line)
+            match = re.search(r"at (http://127\.0\.0\.1:\d+/\?token=\S+)", line)
             assert match, line
             with urllib.request.urlopen(match.group(1), timeout=30) as r:
                 assert r.status == 200

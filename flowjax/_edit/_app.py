@@ -8,17 +8,21 @@ plane (sections 5.1.1, 5.1.2) and with the emitters' particles, played, paused a
 scrubbed; and a button fits the flow to the scene's targets with [`flowjax.fit`][].
 
 All edits go through a [`SceneModel`][flowjax._edit._model.SceneModel], so each one is
-checked as `flowjax check` checks a file, and can be undone.
+checked as `flowjax check` checks a file, and can be undone. Only the editor's own page
+may use the server (see [`Editor`][flowjax.Editor] and `_guard.py`).
 """
 
 import collections
 import contextlib
+import html
 import io
 import math
+import secrets
 import sys
 import threading
 import time
 import traceback
+import urllib.parse
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -28,6 +32,15 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._fitting import FitOutcome, FitProgress, FitWorker
+from ._guard import (
+    WILDCARD,
+    Gate,
+    install_gate,
+    page_value,
+    page_vector,
+    screen_gui_updates,
+    show_value,
+)
 from ._model import NEW_KINDS, EditError, SceneModel, new_emitter, new_primitive
 from ._preview import Preview, scene_extent
 
@@ -119,9 +132,20 @@ class Editor:
     - `save_to`: where Save writes (default: the scene file itself).
     - `capacity`: the most emitted particles in the preview at once.
     - `verbose`: let viser print its own messages.
+    - `token`: require the session's secret token (the default): `editor.url` carries
+      it, and a request without it is refused. `False` drops it (`flowjax edit
+      --no-token`): then any program on this machine (or, with another `host`, on the
+      network) that can reach the port can edit and save the scene.
 
     Open `editor.url` in a browser, or `editor.show()` in a Jupyter notebook. Stop the
     server with `editor.stop()` (or use the editor as a context manager).
+
+    Only the editor's own page may use it: the server refuses (`403 Forbidden`) a
+    request for the page or its websocket whose `Host` is not one of the editor's own
+    (`localhost`, `127.0.0.1`, `[::1]`, or `host`, with the port), whose `Origin` is
+    another site's, or that lacks the token. So another web page open in the browser
+    can neither drive the editor nor reach it through a name of its own (DNS
+    rebinding).
 
     ```python
     with flowjax.Editor(flowjax.example_scene("hose")) as editor:
@@ -139,6 +163,7 @@ class Editor:
         save_to: str | Path | None = None,
         capacity: int = 10_000,
         verbose: bool = False,
+        token: bool = True,
     ):
         import viser
 
@@ -160,15 +185,21 @@ class Editor:
         self._labels: dict[tuple, Any] = {}
         self._nodes: dict[str, Any] = {}
         self._controls: list[Any] = []
+        self._control_handles: dict[tuple, Any] = {}
+        self._control_paths: dict[str, tuple] = {}
         self._structure: Any = None
         self._lock = threading.RLock()
         self._stopped = False
         self.verbose = verbose
+        self.token = secrets.token_urlsafe(32) if token else None
         with self._quiet():
             self.server = viser.ViserServer(host=host, port=port, verbose=verbose)
         self.host = host
         self._jobs = _Jobs(self._report_error)
         try:
+            # Before anything of the scene is served.
+            install_gate(self.server, Gate(host, self.port, self.token))
+            screen_gui_updates(self.server, self._screen)
             self._frame_camera()
             self._build_static_gui()
             self._rebuild()
@@ -190,9 +221,25 @@ class Editor:
 
     @property
     def url(self) -> str:
-        """The page's address."""
-        host = self.host if self.host not in ("0.0.0.0", "::", "") else "127.0.0.1"
-        return f"http://{host}:{self.port}/"
+        """The page's address, with the session's token: `http://127.0.0.1:PORT/?token=...`
+        (without the query when the editor was started with `token=False`)."""
+        return self._address("http") + (f"?token={self.token}" if self.token else "")
+
+    def _address(self, scheme: str) -> str:
+        host = self.host if self.host not in WILDCARD else "127.0.0.1"
+        if ":" in host and not host.startswith("["):
+            host = f"[{host}]"
+        return f"{scheme}://{host}:{self.port}/"
+
+    @property
+    def _embed_url(self) -> str:
+        # In a notebook the page is a frame inside another site's page, where the
+        # browser may withhold the token's cookie (SameSite): give viser's client the
+        # websocket's address with the token (its `websocket` query parameter).
+        if self.token is None:
+            return self.url
+        ws = self._address("ws") + f"?token={self.token}"
+        return f"{self.url}&websocket={urllib.parse.quote(ws, safe='')}"
 
     def show(self, height: int = 600):
         """Show the editor inside a Jupyter notebook (an IFrame of the live page).
@@ -201,13 +248,13 @@ class Editor:
         """
         from IPython.display import IFrame, display
 
-        frame = IFrame(self.url, width="100%", height=height)
+        frame = IFrame(self._embed_url, width="100%", height=height)
         display(frame)
         return frame
 
     def _repr_html_(self) -> str:
         return (
-            f'<iframe src="{self.url}" width="100%" height="600" '
+            f'<iframe src="{html.escape(self._embed_url)}" width="100%" height="600" '
             'style="border: 1px solid #ddd"></iframe>'
         )
 
@@ -295,10 +342,11 @@ class Editor:
             self.model.add_primitive(new_primitive(kind, self.model.unique_name(kind), at))
             self._after_edit(gui=True, resimulate=True)
 
-    def delete_primitive(self, index: int) -> None:
-        """Delete primitive `index` (in file order)."""
+    def delete_primitive(self, which: str | int) -> None:
+        """Delete the primitive named `which` (given an index, the one at that index in
+        file order now)."""
         with self._lock:
-            self.model.delete_primitive(index)
+            self.model.delete_primitive(self._name("primitives", which))
             self._after_edit(gui=True, resimulate=True)
 
     def add_emitter(self, kind: str) -> None:
@@ -308,11 +356,19 @@ class Editor:
             self.model.add_emitter(new_emitter(kind, at))
             self._after_edit(gui=True, resimulate=True)
 
-    def delete_emitter(self, index: int) -> None:
-        """Delete emitter `index`."""
+    def delete_emitter(self, which: str | int) -> None:
+        """Delete the emitter named `which` (given an index, the one at that index now)."""
         with self._lock:
-            self.model.delete_emitter(index)
+            self.model.delete_emitter(self._name("emitters", which))
             self._after_edit(gui=True, resimulate=True)
+
+    def _name(self, section: str, which: str | int) -> str:
+        # What an edit is addressed to: a name, which stays right while the edit waits
+        # behind another that deletes something before it.
+        if isinstance(which, str):
+            return which
+        i = self.model._index(section, which)
+        return self.model._doc[section][i]["name"]
 
     def save(self) -> Path:
         """Write the scene to `save_to` (atomically)."""
@@ -527,7 +583,11 @@ class Editor:
     def _on_gizmo(self, path: tuple, event: Any) -> None:
         if event.client is None:
             return
-        position = np.asarray(event.target.position, float)
+        try:
+            position = page_vector(event.target.position, 3, self.model.where(path))
+        except EditError as e:
+            self._jobs.submit(None, lambda e=e: self._refuse(None, e))
+            return
         phase = getattr(event, "phase", "update")
         key = ("drag", path) if phase == "update" else None
         self._jobs.submit(key, lambda: self.drag(path, position, phase))
@@ -539,13 +599,14 @@ class Editor:
         size = float(np.max(hi - lo))
         g = 0.05 * size
         for i, p in enumerate(doc["primitives"]):
-            kind, name = p["kind"], p.get("name", f"{p['kind']}{i}")
+            # Gizmos address the primitive by name (see `SceneModel`).
+            kind, name = p["kind"], p["name"]
             if kind == "spline_flow":
                 cps = p["spline"]["control_points"]
                 for j, cp in enumerate(cps):
                     if isinstance(cp, list):
                         self._gizmo(
-                            ("primitives", i, "spline", "control_points", j),
+                            ("primitives", name, "spline", "control_points", j),
                             cp,
                             0.6 * g,
                             f"{name}[{j}]" if j == 0 else None,
@@ -574,17 +635,17 @@ class Editor:
                     key = {"point": "position", "sphere": "center"}.get(reg.get("kind"))
                     if key and isinstance(reg.get(key), list):
                         self._gizmo(
-                            ("primitives", i, "sources", j, "region", key),
+                            ("primitives", name, "sources", j, "region", key),
                             reg[key],
                             g,
                             f"{name} source {j}",
                         )
             elif isinstance(p.get("position"), list):
-                self._gizmo(("primitives", i, "position"), p["position"], g, name)
-        for j, e in enumerate(doc.get("emitters", [])):
+                self._gizmo(("primitives", name, "position"), p["position"], g, name)
+        for e in doc.get("emitters", []):
             key = "position" if "position" in e else "center" if "center" in e else None
             if key and isinstance(e[key], list):
-                self._gizmo(("emitters", j, key), e[key], g, e.get("name", f"emitter {j}"))
+                self._gizmo(("emitters", e["name"], key), e[key], g, e["name"])
         for j, em in enumerate(self.model.scene.emitters):
             mesh = getattr(em, "mesh", None)
             if mesh is not None and f"/scene/mesh{j}" not in self._nodes:
@@ -676,12 +737,18 @@ class Editor:
         import jax.numpy as jnp
 
         with self._lock:
-            pos = jnp.asarray(np.asarray(handle.position, float), self.preview.disc_center.dtype)
+            try:
+                position = page_vector(handle.position, 3, f"{which} position")
+                wxyz = page_vector(handle.wxyz, 4, f"{which} orientation")
+            except EditError as e:
+                self._refuse(None, e)
+                return
+            pos = jnp.asarray(position, self.preview.disc_center.dtype)
             if which == "disc":
                 self.preview.disc_center = pos
             else:
                 self.preview.plane_origin = pos
-                normal = _normal_from_wxyz(np.asarray(handle.wxyz, float))
+                normal = _normal_from_wxyz(wxyz)
                 self.preview.plane_normal = jnp.asarray(normal, pos.dtype)
             self._draw_preview()
 
@@ -802,26 +869,28 @@ class Editor:
         for h in self._controls:
             h.remove()
         self._controls = []
-        self._control_handles: dict[tuple, Any] = {}
+        self._control_handles = {}
+        self._control_paths = {}
         doc = self.model._doc
+        # Every control and button addresses its primitive or emitter by name: a click
+        # waits its turn behind the edits before it, which may delete one before it.
         with self._prims_folder:
             for i, p in enumerate(doc["primitives"]):
-                folder = gui.add_folder(
-                    f"{p.get('name', i)} ({p['kind']})", expand_by_default=i == 0
-                )
+                name = p["name"]
+                folder = gui.add_folder(f"{name} ({p['kind']})", expand_by_default=i == 0)
                 self._controls.append(folder)
                 with folder:
-                    for c in self.model.controls(i):
+                    for c in self.model.controls(name):
                         self._add_control(c)
                     if p["kind"] == "spline_flow":
                         with gui.add_folder("control points", expand_by_default=False):
                             for j, cp in enumerate(p["spline"]["control_points"]):
-                                path = ("primitives", i, "spline", "control_points", j)
+                                path = ("primitives", name, "spline", "control_points", j)
                                 self._add_vector(path, f"point {j}", cp)
-                    delete = gui.add_button(f"Delete {p.get('name', i)}", color="red")
+                    delete = gui.add_button(f"Delete {name}", color="red")
                     delete.on_click(
-                        lambda ev, i=i: self._jobs.submit(
-                            None, lambda: self._safe(lambda: self.delete_primitive(i))
+                        lambda ev, name=name: self._jobs.submit(
+                            None, lambda: self._safe(lambda: self.delete_primitive(name))
                         )
                     )
             kind = gui.add_dropdown("new primitive", NEW_KINDS, initial_value="source")
@@ -833,20 +902,21 @@ class Editor:
             )
             self._controls += [kind, add]
         with self._emitters_folder:
-            for j, e in enumerate(doc.get("emitters", [])):
-                folder = gui.add_folder(f"{e.get('name', f'emitter {j}')} ({e['kind']})")
+            for e in doc.get("emitters", []):
+                name = e["name"]
+                folder = gui.add_folder(f"{name} ({e['kind']})")
                 self._controls.append(folder)
                 with folder:
                     for key in ("position", "center", "normal"):
                         if isinstance(e.get(key), list):
-                            self._add_vector(("emitters", j, key), key, e[key])
+                            self._add_vector(("emitters", name, key), key, e[key])
                     for key in ("radius", "rate", "lifetime"):
                         if isinstance(e.get(key), int | float):
-                            self._add_number(("emitters", j, key), key, e[key], nonnegative=True)
-                    delete = gui.add_button(f"Delete emitter {j}", color="red")
+                            self._add_number(("emitters", name, key), key, e[key], nonnegative=True)
+                    delete = gui.add_button(f"Delete {name}", color="red")
                     delete.on_click(
-                        lambda ev, j=j: self._jobs.submit(
-                            None, lambda: self._safe(lambda: self.delete_emitter(j))
+                        lambda ev, name=name: self._jobs.submit(
+                            None, lambda: self._safe(lambda: self.delete_emitter(name))
                         )
                     )
             ekind = gui.add_dropdown(
@@ -910,6 +980,7 @@ class Editor:
     def _bind(self, handle: Any, path: tuple, convert: Callable[[Any], Any]) -> None:
         # Not in `_controls`: removing its folder removes it.
         self._control_handles[path] = (handle, convert)
+        self._control_paths[handle._impl.uuid] = path
 
         def on_update(ev):
             if ev.client is None:
@@ -944,6 +1015,35 @@ class Editor:
                     handle.value = v
             except (TypeError, ValueError):
                 pass
+
+    def _screen(self, message: Any) -> bool:
+        # Runs on viser's event loop for every GUI update from a page, before viser
+        # casts the value to the control's type: refuse values of the wrong kind.
+        handle = self.server.gui._gui_input_handle_from_uuid.get(message.uuid)
+        if handle is None:
+            return True  # viser ignores it
+        path = self._control_paths.get(message.uuid)
+        where = self.model.where(path) if path is not None else repr(getattr(handle, "label", "?"))
+        try:
+            if set(message.updates) != {"value"}:
+                raise EditError([f"{where}: the page may set a control's value only"])
+            if getattr(handle, "disabled", False):
+                raise EditError([f"{where}: the control is disabled"])
+            if not handle._impl.is_button:
+                page_value(message.updates["value"], handle._impl.value, where)
+        except EditError as e:
+            self._jobs.submit(None, lambda e=e: self._refuse(handle, e))
+            return False
+        return True
+
+    def _refuse(self, handle: Any, e: EditError) -> None:
+        # A value from the page that is not applied: say why, and show the scene's.
+        with self._lock:
+            self.last_error = "; ".join(e.problems)
+            self._status("**not applied**: " + self.last_error)
+            if handle is not None and not handle._impl.removed:
+                show_value(handle)
+            self._sync_gui_values()
 
     def _safe(self, fn: Callable[[], None]) -> None:
         try:

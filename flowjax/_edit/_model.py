@@ -4,18 +4,25 @@ The document (the nested dicts and lists of a scene file) is the single source o
 every edit changes a copy of it, the copy is read back with the scene reader (so an edit
 is checked exactly as `flowjax check` checks a file), and only a copy that reads back
 cleanly replaces the current one. Undo and redo keep whole documents, which are small.
+
+Every primitive and emitter of the document has a name (the model gives one to those
+that the file leaves unnamed), and a path may name one instead of giving its index:
+`("primitives", "spring", "strength")`. The editor's controls address them so, because
+an index changes when something before it is deleted while an edit waits its turn.
 """
 
+import contextlib
 import copy
 import dataclasses
+import math
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from .._scene._kinds import KINDS, Choice, Param
-from .._scene._read import SceneError
+from .._scene._kinds import KINDS, Choice, Param, float_dtype
+from .._scene._read import SceneError, describe, is_number
 from .._scene._scene import Scene, _load_document, load_scene, save_scene, scene_document
 
 Key = str | int
@@ -53,7 +60,7 @@ def plain(value: Any) -> Any:
     return value
 
 
-def _describe_path(path: DocPath) -> str:
+def describe_path(path: DocPath) -> str:
     out = ""
     for k in path:
         out += f"[{k}]" if isinstance(k, int) else (f".{k}" if out else str(k))
@@ -67,9 +74,104 @@ def _lookup(doc: Any, path: DocPath) -> Any:
             node = node[k]
         except (KeyError, IndexError, TypeError):
             raise EditError(
-                [f"{_describe_path(path)}: no such entry ({_describe_path(path[: i + 1])})"]
+                [f"{describe_path(path)}: no such entry ({describe_path(path[: i + 1])})"]
             ) from None
     return node
+
+
+def _resolve(doc: Any, path: DocPath) -> DocPath:
+    """`path` with every name of a table in a list (`("primitives", "spring", ...)`)
+    replaced by that table's index in `doc`, so that the edit lands on the table that
+    has the name now."""
+    node, out = doc, []
+    for k in path:
+        if isinstance(node, list) and isinstance(k, str):
+            i = _named_index(node, k)
+            if i is None:
+                raise EditError([f"{describe_path(tuple(out))}: nothing named {k!r}"])
+            k = i
+        out.append(k)
+        try:
+            node = node[k]
+        except (KeyError, IndexError, TypeError):
+            node = None  # `_lookup` reports a path that leads nowhere
+    return tuple(out)
+
+
+def _named_index(tables: list, name: str) -> int | None:
+    for i, t in enumerate(tables):
+        if isinstance(t, dict) and t.get("name") == name:
+            return i
+    return None
+
+
+def _name_tables(doc: dict) -> None:
+    # A primitive gets the name the scene reader gives it (its kind and index), so the
+    # editor shows the names `flowjax check` reports; an emitter `emitter` and a
+    # number. An emitter name used twice (the format does not forbid it) is made
+    # unique, so that a name addresses one emitter.
+    prims = doc.get("primitives")
+    if isinstance(prims, list):
+        for i, p in enumerate(prims):
+            if isinstance(p, dict) and "name" not in p and isinstance(p.get("kind"), str):
+                p["name"] = f"{p['kind']}{i}"
+    ems = doc.get("emitters")
+    if not isinstance(ems, list):
+        return
+    seen: set = set()
+    taken = {e.get("name") for e in ems if isinstance(e, dict)}
+    for e in ems:
+        if not isinstance(e, dict):
+            continue
+        name = e.get("name")
+        if name is None or name in seen:
+            stem = "emitter" if name is None else str(name)
+            k = 0 if name is None else 2
+            while f"{stem}{k}" in taken:
+                k += 1
+            name = e["name"] = f"{stem}{k}"
+            taken.add(name)
+        seen.add(name)
+
+
+def _fits(x: float) -> bool:
+    # Whether a finite Python float stays finite in the dtype the scene's arrays take.
+    with np.errstate(over="ignore"):
+        return bool(np.isfinite(np.asarray(x, np.dtype(float_dtype()))))
+
+
+def _range_problems(value: Any, path: DocPath) -> list[str]:
+    if isinstance(value, dict):
+        return [p for k, v in value.items() for p in _range_problems(v, (*path, k))]
+    if isinstance(value, list):
+        return [p for i, v in enumerate(value) for p in _range_problems(v, (*path, i))]
+    if isinstance(value, float) and math.isfinite(value) and not _fits(value):
+        return [f"{describe_path(path)}: {_range_words()}, got {describe(value)}"]
+    return []
+
+
+def _range_words() -> str:
+    dtype = np.dtype(float_dtype())
+    return f"expected a number that {dtype.name} holds (|x| <= {float(np.finfo(dtype).max):.4g})"
+
+
+def check_number(value: Any, where: str) -> float:
+    """`value` as a float, or [`EditError`][] naming `where`: booleans and strings are
+    not numbers, and a number must be finite, and stay finite in the dtype the scene's
+    arrays take (float32, unless JAX runs with x64): `1e308` is refused, not made
+    infinite. (The editor checks every number a page sends with this.)"""
+    if not is_number(value):
+        found = "null" if value is None else describe(value)
+        raise EditError([f"{where}: expected a number, got {found}"])
+    try:
+        x = float(value)
+    except OverflowError:  # an integer beyond any float
+        x = math.inf
+    if not math.isfinite(x):
+        raise EditError([f"{where}: expected a finite number, got {describe(value)}"])
+    if not _fits(x):
+        raise EditError([f"{where}: {_range_words()}, got {describe(value)}"])
+    return x
 
 
 @dataclasses.dataclass(frozen=True)
@@ -198,6 +300,7 @@ class SceneModel:
         self._undo: list[tuple[dict, Any]] = []
         self._redo: list[dict] = []
         self._doc = plain(doc)
+        _name_tables(self._doc)
         self._scene = self._build(self._doc)
         self.version = 0
         self.saved_version = 0
@@ -230,21 +333,42 @@ class SceneModel:
         return self.version != self.saved_version
 
     def get(self, path: DocPath) -> Any:
-        """The value at `path` in the document (a copy)."""
-        return copy.deepcopy(_lookup(self._doc, tuple(path)))
+        """The value at `path` in the document (a copy); `path` may name a primitive or
+        an emitter instead of giving its index."""
+        path = tuple(path)
+        return copy.deepcopy(_lookup(self._doc, _resolve(self._doc, path)))
+
+    def where(self, path: DocPath) -> str:
+        """How a problem names `path`: `primitives[1].strength`, with a primitive's or
+        an emitter's name replaced by its index now, as the scene reader writes it."""
+        path = tuple(path)
+        with contextlib.suppress(EditError):
+            path = _resolve(self._doc, path)
+        return describe_path(path)
 
     def primitive_index(self, name: str) -> int:
         """The index of the primitive called `name`."""
-        for i, p in enumerate(self._doc["primitives"]):
-            if p.get("name") == name:
-                return i
-        raise EditError([f"primitives: no primitive named {name!r}"])
+        return self._index("primitives", name)
 
-    def controls(self, index: int) -> list[Control]:
-        """The editable values of primitive `index`, in the order of its kind's keys."""
-        table = self._doc["primitives"][index]
+    def emitter_index(self, name: str) -> int:
+        """The index of the emitter called `name`."""
+        return self._index("emitters", name)
+
+    def primitive_names(self) -> list[str]:
+        """The primitives' names, in file order."""
+        return [p["name"] for p in self._doc["primitives"]]
+
+    def emitter_names(self) -> list[str]:
+        """The emitters' names, in file order (the model names those the file does not)."""
+        return [e["name"] for e in self._doc.get("emitters", [])]
+
+    def controls(self, which: str | int) -> list[Control]:
+        """The editable values of primitive `which` (its name, or its index in file
+        order), in the order of its kind's keys. Their paths name the primitive, so
+        they stay right when a primitive before it is deleted."""
+        table = self._doc["primitives"][self._index("primitives", which)]
         kind = table["kind"]
-        base: DocPath = ("primitives", index)
+        base: DocPath = ("primitives", table["name"])
         out = [
             Control(
                 (*base, "weight"),
@@ -308,6 +432,7 @@ class SceneModel:
         new = copy.deepcopy(self._doc)
         change(new)
         new = plain(new)
+        _name_tables(new)
         scene = self._build(new)
         if not (merge is not None and self._undo and self._undo[-1][1] == merge):
             self._undo.append((self._doc, merge))
@@ -316,20 +441,29 @@ class SceneModel:
         return scene
 
     def set(self, path: DocPath, value: Any, *, merge: Any = None) -> Scene:
-        """Set the value at `path` (an existing key or index, or a new key of a table)."""
+        """Set the value at `path` (an existing key or index, or a new key of a table;
+        a primitive or an emitter may be given by name).
+
+        Besides what the scene reader checks, a number must stay finite in the scene's
+        float dtype (`1e308` would become `inf` in float32)."""
         path = tuple(path)
         if not path:
             raise EditError(["set: give a path inside the document"])
+        path = _resolve(self._doc, path)
+        value = plain(value)
+        problems = _range_problems(value, path)
+        if problems:
+            raise EditError(problems)
 
         def change(doc):
             parent = _lookup(doc, path[:-1])
             last = path[-1]
             if isinstance(parent, list):
                 if not isinstance(last, int) or not -len(parent) <= last < len(parent):
-                    raise EditError([f"{_describe_path(path)}: no such entry"])
+                    raise EditError([f"{describe_path(path)}: no such entry"])
             elif not isinstance(parent, dict):
-                raise EditError([f"{_describe_path(path[:-1])}: not a table or a list"])
-            parent[last] = plain(value)
+                raise EditError([f"{describe_path(path[:-1])}: not a table or a list"])
+            parent[last] = value
 
         return self.edit(change, merge=merge)
 
@@ -346,26 +480,24 @@ class SceneModel:
             i += 1
         return f"{stem}{i}"
 
-    def delete_primitive(self, index: int) -> None:
-        """Remove primitive `index` (a scene keeps at least one primitive, and any
-        regularizer that names the primitive must go first)."""
-        prims = self._doc["primitives"]
-        if not 0 <= index < len(prims):
-            raise EditError([f"primitives: no primitive {index}"])
-        if len(prims) == 1:
+    def delete_primitive(self, which: str | int) -> None:
+        """Remove primitive `which`: its name, or its index in file order (a scene keeps
+        at least one primitive, and any regularizer that names the primitive must go
+        first)."""
+        index = self._index("primitives", which)
+        if len(self._doc["primitives"]) == 1:
             raise EditError(["primitives: a scene needs at least one primitive"])
         self.edit(lambda doc: doc["primitives"].pop(index))
 
     def add_emitter(self, table: dict) -> int:
-        """Append an emitter table (see [`new_emitter`][]); returns its index."""
+        """Append an emitter table (see [`new_emitter`][]; one without a name gets one);
+        returns its index."""
         self.edit(lambda doc: doc.setdefault("emitters", []).append(copy.deepcopy(table)))
         return len(self._doc["emitters"]) - 1
 
-    def delete_emitter(self, index: int) -> None:
-        """Remove emitter `index`."""
-        ems = self._doc.get("emitters", [])
-        if not 0 <= index < len(ems):
-            raise EditError([f"emitters: no emitter {index}"])
+    def delete_emitter(self, which: str | int) -> None:
+        """Remove emitter `which`: its name, or its index."""
+        index = self._index("emitters", which)
 
         def change(doc):
             doc["emitters"].pop(index)
@@ -431,6 +563,20 @@ class SceneModel:
 
     # -- internals --------------------------------------------------------------------------
 
+    def _index(self, section: str, which: str | int) -> int:
+        tables = self._doc.get(section, [])
+        what = section.removesuffix("s")
+        if isinstance(which, str):
+            i = _named_index(tables, which)
+            if i is None:
+                raise EditError([f"{section}: no {what} named {which!r}"])
+            return i
+        if isinstance(which, bool) or not isinstance(which, int):
+            raise EditError([f"{section}: expected a name or an index, got {describe(which)}"])
+        if not 0 <= which < len(tables):
+            raise EditError([f"{section}: no {what} {which}"])
+        return which
+
     def _build(self, doc: dict) -> Scene:
         try:
             # The reader copies what it keeps and changes nothing it is given.
@@ -438,7 +584,7 @@ class SceneModel:
         except SceneError as e:
             problems = [p.removeprefix(f"{self.path}:") for p in e.problems]
             raise EditError(problems) from None
-        except (KeyError, TypeError, AttributeError) as e:
+        except (KeyError, TypeError, AttributeError, OverflowError) as e:
             raise EditError([f"the edited scene cannot be read: {e}"]) from None
 
     def _commit(self, doc: dict, scene: Scene) -> None:
