@@ -312,3 +312,110 @@ def test_bad_arguments_are_named():
         flowjax.advect_particles(field, x0, 0.0, 0.1, 3, bounds=[0.0, 1.0])
     with pytest.raises(ValueError, match="positions"):
         flowjax.advect_particles(field, jnp.zeros(3), 0.0, 0.1, 3)
+
+
+# -- particles at singular points ------------------------------------------------------------
+
+
+def test_sink_swallows_particles_at_the_analytic_time():
+    # A sink with core_radius 0, v = -m (x - p) / |x - p|^3: on a radial line
+    # dr/dt = -m / r^2, so a particle from r0 reaches the centre at t* = r0^3 / (3 m),
+    # with r(t) = (r0^3 - 3 m t)^(1/3) until then. It must be stopped (UNRESOLVED) in the
+    # frame before t*, never come out of the far side, and follow r(t) up to there.
+    m, dt, n = 0.7, 1 / 30, 40
+    sink = flowjax.Sink([0.2, -0.1, 0.3], m)
+    rng = np.random.default_rng(0)
+    d = rng.normal(size=(8, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    r0 = np.array([0.06, 0.15, 0.17, 0.3, 0.5, 0.8, 0.95, 1.3])  # t* up to 1.05 s
+    x0 = np.asarray(sink.position) + r0[:, None] * d
+    out = flowjax.advect_particles(sink, x0, 0.0, dt, n)
+    s = flowjax.ParticleStatus
+    t_star = r0**3 / (3 * m)
+    reaches = t_star < n * dt
+    np.testing.assert_array_equal(out.status, np.where(reaches, s.UNRESOLVED, s.ALIVE))
+    t_stop = np.asarray(out.last_frame) * dt
+    assert np.all(
+        (t_stop[reaches] <= t_star[reaches]) & (t_stop[reaches] > t_star[reaches] - 2 * dt)
+    )
+    rel = np.asarray(out.positions) - np.asarray(sink.position)
+    radial = np.einsum("fni,ni->fn", rel, d)
+    assert np.all(radial > 0)  # never on the far side
+    r = np.linalg.norm(rel, axis=-1)
+    assert np.all(np.diff(r, axis=0) <= 1e-6)
+    for i in range(8):
+        k = np.arange(int(out.last_frame[i]) + 1)
+        exact = np.cbrt(r0[i] ** 3 - 3 * m * k * dt)
+        np.testing.assert_allclose(r[k, i], exact, atol=1e-3 * r0[i])
+
+    # `advect` (what fits use) stops them the same way. Their derivatives stay finite, in
+    # forward mode (the fits' Jacobians) and in reverse mode through `advect_particles`.
+    def final(strength):
+        f = flowjax.Sink(sink.position, strength)
+        return flowjax.advect(f, x0, 0.0, dt, n, checkpoint=False)
+
+    np.testing.assert_allclose(final(jnp.asarray(m)), out.positions, atol=1e-6)
+    j = jax.jacfwd(lambda s_: final(s_)[-1])(jnp.asarray(m))
+    g = jax.grad(
+        lambda f: jnp.sum(
+            flowjax.advect_particles(f, x0, 0.0, dt, n, checkpoint=False).positions[-1] ** 2
+        )
+    )(sink)
+    assert np.all(np.isfinite(j)) and np.isfinite(g.strength)
+    assert all(np.all(np.isfinite(leaf)) for leaf in jax.tree.leaves(g))
+
+
+@pytest.mark.parametrize(
+    "field",
+    [
+        flowjax.Source([0.0, 0.0, 0.0], 1.0) + flowjax.Uniform([0.5, 0.0, 0.0]),
+        # Next to the axis, stage 3 lands on it (where the vortex is zero) and sees only
+        # the axial stream; stage 4 and the new position disagree instead.
+        flowjax.LineVortex([0.0, 0.0, 0.0], [0.0, 0.0, 1.0], 0.5)
+        + flowjax.Uniform([0.0, 0.0, 0.5]),
+        pytest.param(
+            flowjax.Dipole([0.0, 0.0, 0.0], [0.0, 0.0, 0.2]) + flowjax.Uniform([0.5, 0.0, 0.0]),
+            marks=pytest.mark.slow,
+        ),
+    ],
+    ids=["source+wind", "vortex+axial wind", "dipole+wind"],
+)
+def test_particles_next_to_singular_points_are_stopped_not_thrown(field):
+    # 1e-4 from a singular point the first RK4 stage is ~1e8: the step used to throw the
+    # particle 1.67e6 away, "alive". Far particles must be untouched (to round-off).
+    near = np.array([[1e-4, 0.0, 0.0], [0.0, 3e-4, 2e-4], [2e-3, 1e-3, 1e-3]])
+    far = _points(6, seed=2) * 2.0 + np.array([3.0, 0.0, 0.0])
+    x0 = jnp.asarray(np.concatenate([near, far]), jnp.float32)
+    out = flowjax.advect_particles(field, x0, 0.0, 1 / 30, 10)
+    s = flowjax.ParticleStatus
+    np.testing.assert_array_equal(out.status[:3], s.UNRESOLVED)
+    np.testing.assert_array_equal(out.status[3:], s.ALIVE)
+    moves = np.linalg.norm(np.diff(np.asarray(out.positions), axis=0), axis=-1)
+    assert np.max(moves) < 0.5
+    old = flowjax.advect_particles(field, x0, 0.0, 1 / 30, 10, step_bound=None)
+    assert np.max(np.abs(np.asarray(old.positions[:, :3]))) > 1e3  # what it used to do
+    np.testing.assert_allclose(out.positions[:, 3:], old.positions[:, 3:], rtol=1e-6, atol=1e-6)
+
+
+def test_steep_or_switched_fields_that_are_resolved_are_not_flagged():
+    # The check compares velocities of one instant only, so a wind switched on and off
+    # within a frame is no reason to stop anything; neither is a Lamb-Oseen core turning
+    # particles by up to 0.5 rad per frame, nor a particle on a stagnation point.
+    wind = flowjax.Keyframes([0.0, 0.31, 0.52], [0.0, 1.0, 0.0], interpolation="step")
+    gust = flowjax.Superposition([flowjax.Uniform([2.0, 0.0, 1.0])], [wind])
+    core = flowjax.LineVortex([0.0, 0.0, 0.0], [0.0, 0.0, 1.0], 1.0, 0.2, core="lamb-oseen")
+    # Between two equal sources at +-1, the origin is a stagnation point.
+    pair = flowjax.Source([1.0, 0.0, 0.0], 1.0) + flowjax.Source([-1.0, 0.0, 0.0], 1.0)
+    x0 = jnp.asarray(np.concatenate([_points(12, seed=7) * 0.3, np.zeros((1, 3))]), jnp.float32)
+    for field in (gust + core, pair):
+        out = flowjax.advect_particles(field, x0, 0.0, 1 / 30, 30)
+        np.testing.assert_array_equal(out.status, flowjax.ParticleStatus.ALIVE)
+
+
+def test_step_bound_argument_is_checked():
+    field = flowjax.Uniform([1.0, 0.0, 0.0])
+    for bad in (0.0, -1.0, float("inf"), "1", True):
+        with pytest.raises(ValueError, match="step_bound"):
+            flowjax.advect_particles(field, jnp.zeros((1, 3)), 0.0, 0.1, 3, step_bound=bad)
+    with pytest.raises(ValueError, match="step_bound"):
+        flowjax.advect(field, jnp.zeros((1, 3)), 0.0, 0.1, 3, step_bound=0.0)

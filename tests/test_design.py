@@ -14,6 +14,7 @@ import pytest
 import flowjax
 from flowjax._design._fit import _from_bounded, _to_bounded
 from flowjax._design._targets import point_polyline_distance, resample_polyline
+from flowjax._io._checkpoint import load_checkpoint
 
 U_TRUE = np.array([0.6, -0.2, 0.3])
 SEEDS = np.array([[0.0, 0.0, 0.0], [0.1, 0.2, -0.1]])
@@ -276,3 +277,87 @@ def test_path_target_accepts_a_spline():
     assert path.shape == (16, 3)
     np.testing.assert_allclose(path[[0, -1]], [[0, 0, 0], [3, 0, 0]], atol=1e-6)
     assert target.size == pytest.approx(3.0, abs=1e-6)
+
+
+# -- particles at singular points, and resuming ----------------------------------------------
+
+
+def test_fit_reports_the_particles_stopped_at_a_singular_core():
+    # Particle 0 starts 1e-4 from a point source (core_radius 0): its first RK4 step used
+    # to throw it 1.67e6 away, reported as a relative error of millions of percent. It is
+    # stopped there now, and the fit says which target and which particle.
+    field = flowjax.Source([0.0, 0.0, 0.0], 1.0) + flowjax.Uniform([0.5, 0.0, 0.0])
+    seeds = np.array([[1e-4, 0.0, 0.0], [0.0, 1.0, 0.0]])
+    times = np.array([0.5, 1.0])
+    target = flowjax.PathTarget(
+        np.array([[0.3, 0.0, 0.0], [0.6, 0.0, 0.0]]), seeds, times=times, name="stream"
+    )
+    sol = flowjax.fit(
+        field, [target], dt=1 / 30, max_steps=2, params=lambda f: f.fields[1].velocity
+    )
+    assert sol.result == "unresolved" and not sol.success
+    assert sol.targets[0].flagged == (0,) and sol.n_flagged == 1
+    assert "'stream': particles 0" in sol.message and "singular" in sol.message
+    assert sol.relative_rms_error < 10.0
+    report = sol.report()
+    assert report["n_flagged"] == 1 and report["targets"][0]["flagged_particles"] == [0]
+
+    # Residuals far past any sensible size are named too (here the target is out of
+    # reach and the bound is set low).
+    far = flowjax.PathTarget(np.array([[50.0, 0, 0], [60.0, 0, 0]]), SEEDS, times=[0.5, 1.0])
+    sol = flowjax.fit(flowjax.Uniform([0.0, 0.0, 0.0]), [far], dt=DT, max_steps=0, runaway_bound=2)
+    assert sol.result == "diverged" and sol.targets[0].runaway == (0, 1)
+    assert "'path': particles 0, 1" in sol.message
+
+
+def _resume_problem():
+    return flowjax.Uniform([0.0, 0.0, 0.0]), [_timed_target()]
+
+
+def test_resuming_a_finished_fit_reports_its_own_errors_and_all_its_time(tmp_path):
+    ck = tmp_path / "ck.npz"
+    field, targets = _resume_problem()
+    kw = dict(dt=DT, max_steps=2, solver="adam", learning_rate=0.05, checkpoint=ck)
+    first = flowjax.fit(field, targets, **kw)
+    assert first.result == "max_steps"
+    saved = load_checkpoint(ck)
+    again = flowjax.fit(field, targets, resume=True, **kw)
+    # The errors of the fitted field, not of the starting one (which were reported before).
+    assert again.targets == first.targets
+    assert again.relative_rms_error == first.relative_rms_error
+    assert again.iterations == first.iterations and again.result == first.result
+    np.testing.assert_array_equal(again.loss_history, first.loss_history)
+    # The time of the first run is kept in the checkpoint, and counted.
+    assert 0 < saved["elapsed"] <= first.wall_seconds
+    assert again.total_wall_seconds == pytest.approx(saved["elapsed"] + again.wall_seconds)
+    report = again.report()
+    assert report["total_wall_seconds"] > report["wall_seconds"]
+
+    # A fit that reached its targets is not stepped again when resumed.
+    done = flowjax.fit(field, targets, dt=DT, max_steps=20, checkpoint=tmp_path / "done.npz")
+    assert done.result == "success"
+    again = flowjax.fit(
+        field, targets, dt=DT, max_steps=20, checkpoint=tmp_path / "done.npz", resume=True
+    )
+    assert again.result == "success" and again.iterations == done.iterations
+    assert again.targets == done.targets
+
+
+def test_resume_refuses_another_problems_checkpoint(tmp_path):
+    ck = tmp_path / "ck.npz"
+    field, targets = _resume_problem()
+    flowjax.fit(field, targets, dt=DT, max_steps=1, checkpoint=ck)
+    kw = dict(dt=DT, max_steps=3, checkpoint=ck, resume=True)
+    # The same shapes every time, which is all that used to be compared.
+    other = flowjax.GeneralizedUniform([0.0, 0.0, 0.0])
+    with pytest.raises(ValueError, match="different scene/field"):
+        flowjax.fit(other, targets, **kw)
+    with pytest.raises(ValueError, match="different starting values"):
+        flowjax.fit(flowjax.Uniform([0.1, 0.0, 0.0]), targets, **kw)
+    moved = flowjax.PathTarget(
+        np.asarray(targets[0].path) + 1.0, SEEDS[:1], times=[0.3, 0.6, 1.0], name="keys"
+    )
+    with pytest.raises(ValueError, match="different targets"):
+        flowjax.fit(field, [moved], **kw)
+    with pytest.raises(ValueError, match="simulated interval"):
+        flowjax.fit(field, targets, **{**kw, "n_steps": 12})

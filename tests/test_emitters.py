@@ -231,3 +231,51 @@ def test_bad_arguments_are_named():
         flowjax.simulate_particles(field, em, jax.random.key(0), 0.0, 0.1, 3, 4, "tsit5")
     with pytest.raises(ValueError, match="n_steps"):
         flowjax.simulate_particles(field, em, jax.random.key(0), 0.0, 0.1, -3, 4)
+
+
+def test_particles_swallowed_by_a_sink_are_counted_never_thrown_out():
+    # A sink of strength m with core_radius 0 swallows a particle released at distance
+    # r0 after r0^3 / (3 m) = 1.11 s: each is removed (UNRESOLVED) in the frame before,
+    # counted, and none comes out of the far side.
+    import types
+
+    from flowjax._render._scene_outputs import simulate_scene
+
+    sink = flowjax.Sink([0.0, 0.0, 0.0], 0.3)
+    em = flowjax.PointEmitter([1.0, 0.0, 0.0], rate=10.0)
+    dt, n = 1 / 30, 60
+    # (The key as `simulate_scene` makes it, so that it reuses this compiled run.)
+    frames = flowjax.simulate_particles(sink, [em], jax.random.PRNGKey(0), 0.0, dt, n, 32)
+    pos = np.asarray(frames.positions)[np.asarray(frames.ids) >= 0]
+    assert np.all((pos[:, 0] > 0) & (pos[:, 0] <= 1.0)) and np.all(pos[:, 1:] == 0)
+    unresolved = np.asarray(frames.unresolved)
+    np.testing.assert_array_equal(unresolved + np.asarray(frames.n_alive), frames.next_id)
+    # Released at (j + 1/2) / 10 s: by t, those with tau + 1.11 s <= t have been swallowed
+    # (give or take the frame in which each is stopped).
+    t = dt * np.arange(n + 1)
+    swallowed = np.ceil(10.0 * (t - 1.0 / 0.9) - 0.5).clip(0)
+    assert np.all(np.abs(unresolved - swallowed) <= 1) and unresolved[-1] >= 8
+    assert int(frames.nonfinite[-1]) == 0
+    # One frame at a time (the editor's way) removes the same particles at the same place.
+    k = int(np.argmax(np.diff(unresolved) > 0))
+    buf = jax.tree.map(lambda a: a[k], frames)
+    after = flowjax.step_particles(buf, sink, t[k], dt)
+    died = np.asarray(buf.alive & ~after.alive)
+    assert died.sum() == 1 and after.status[died][0] == flowjax.ParticleStatus.UNRESOLVED
+    np.testing.assert_array_equal(after.positions[died], buf.positions[died])
+    same = np.asarray(after.alive)
+    np.testing.assert_allclose(after.positions[same], frames.positions[k + 1][same], atol=1e-6)
+
+    # What `flowjax render` gets: the seeds' statuses and the counts of stopped particles.
+    seeds = jnp.array([[0.0, 0.2, 0.0], [0.0, 0.0, 1.3]])  # t* = 0.009 s and 2.4 s
+    scene = types.SimpleNamespace(
+        field=sink,
+        seeds=seeds,
+        emitters=(em,),
+        t0=0.0,
+        output=types.SimpleNamespace(seed=0, capacity=32, meshes=()),
+    )
+    out = simulate_scene(scene, n, dt)
+    s = flowjax.ParticleStatus
+    np.testing.assert_array_equal(out.seed_status, [s.UNRESOLVED, s.ALIVE])
+    assert out.stopped == {"unresolved": 1 + int(unresolved[-1])}

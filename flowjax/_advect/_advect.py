@@ -1,6 +1,7 @@
 """Particle advection: trajectories of `dx/dt = v(x, t)` (Gates 1994, sections 5.1.2-5.1.3)."""
 
 import enum
+import math
 from collections.abc import Callable
 from typing import Any, Literal
 
@@ -14,7 +15,14 @@ from jaxtyping import Array, ArrayLike, Bool, Float, Int
 from .._custom_types import TimeLike
 from .._field._base import AbstractField, prepare
 from .._misc import is_concrete
-from ._step import euler_step, heun_step, midpoint_step, rk4_step
+from ._step import (
+    euler_step,
+    heun_step,
+    midpoint_step,
+    rk4_disagreement,
+    rk4_step,
+    rk4_step_checked,
+)
 
 FIXED_STEPS: dict[str, Callable] = {
     "euler": euler_step,
@@ -36,6 +44,12 @@ Method = Literal[
 ]
 Checkpoint = bool | int
 Bounds = tuple[Float[ArrayLike, "3"], Float[ArrayLike, "3"]] | Float[ArrayLike, "2 3"]
+# The default bound on a step's disagreement, about `|dt| |grad v|` (`pair_disagreement`):
+# at 1 the step is as long as the flow's local time scale. Measured at dt = 1/30 on the
+# singular primitives: the particles a unit source keeps are within 0.7% of the exact
+# path over 30 frames; a sink's are stopped at most 1.7 frames before they would reach
+# the centre; a unit vortex's keep turning up to about 1 radian per frame.
+STEP_BOUND = 1.0
 
 
 class ParticleStatus(enum.IntEnum):
@@ -49,6 +63,15 @@ class ParticleStatus(enum.IntEnum):
     - `SOLVER_FAILED` (3): the adaptive solver gave up (too many steps, or a step size
       that collapsed, usually a non-finite velocity); frozen at the last frame it reached.
     - `EXPIRED` (4): an emitted particle outlived its lifetime (particle buffers only).
+    - `UNRESOLVED` (5): the RK4 step could not resolve the flow around the particle: its
+      velocities of one instant (stages 2 and 3 at the half step; stage 4 and the
+      velocity at the new position at the end) disagree by more than `step_bound`, an
+      estimate of `|dt| |grad v|`. In practice the particle entered
+      the singular core of a source, sink, dipole or vortex with `core_radius = 0` (a
+      sink of strength `m` swallows a particle from distance `r0` at `t = r0^3 / (3 m)`),
+      or the field changes too sharply for the frame step `dt`. The step is not taken:
+      the particle is frozen where it was, instead of being thrown out of the far side.
+      Give the primitive a core radius, or take smaller steps.
     """
 
     ALIVE = 0
@@ -56,6 +79,7 @@ class ParticleStatus(enum.IntEnum):
     OUT_OF_BOUNDS = 2
     SOLVER_FAILED = 3
     EXPIRED = 4
+    UNRESOLVED = 5
 
 
 # -- argument checking (trace time) --------------------------------------------------------
@@ -102,6 +126,21 @@ def check_checkpoint(checkpoint: Any, owner: str) -> Checkpoint:
         f"{owner}: `checkpoint` must be True, False or a positive number of checkpoints, "
         f"got {checkpoint!r}."
     )
+
+
+def check_step_bound(step_bound: Any, owner: str) -> float | None:
+    if step_bound is None:
+        return None
+    if (
+        isinstance(step_bound, bool)
+        or not isinstance(step_bound, int | float | np.integer | np.floating)
+        or not (0 < float(step_bound) < math.inf)
+    ):
+        raise ValueError(
+            f"{owner}: `step_bound` must be a positive number (or None: no check), got "
+            f"{step_bound!r}."
+        )
+    return float(step_bound)
 
 
 def check_time(value: Any, name: str, dtype, owner: str) -> Float[Array, ""]:
@@ -191,20 +230,75 @@ def _rk4_stages(field, x, t, dt):
     return x + dt * acc
 
 
+def _rk4_stages_checked(field, x, k1, t, dt, t_next, h):
+    # `_rk4_stages` given the first stage `k1 = field(x, t)`, with one more evaluation,
+    # `k_end = field(x_new, t_next)`: the next step's first stage, so a run evaluates the
+    # field four times per step as before, and the step's `rk4_disagreement` compares
+    # two pairs of velocities of one instant. The step's arithmetic is the same (the
+    # positions agree to round-off: the compiler may fuse it differently).
+    #
+    # `h` (shape `(N, 1)`) steps the positions; the times still step by `dt`. A particle
+    # with `h = 0` evaluates every stage where it is, so a frozen particle never samples
+    # (nor differentiates at) the singular point it was stopped before; the others have
+    # `h = dt`.
+    dtype = x.dtype
+    a = jnp.asarray([0.5, 0.5, 1.0, 0.0], dtype)
+    b = jnp.asarray([2.0, 2.0, 1.0, 0.0], dtype) / 6.0
+    ts = jnp.stack([t + a[0] * dt, t + a[1] * dt, t + a[2] * dt, t_next])
+    last = jnp.asarray([False, False, False, True])
+
+    def stage(carry, inputs):
+        k_prev, acc = carry
+        ai, bi, ti, is_last = inputs
+        # The last point is the new position, written as below so it is the same number.
+        point = jnp.where(is_last, x + h * acc, x + (ai * h) * k_prev)
+        k = field(point, ti)
+        acc = jnp.where(is_last, acc, acc + bi * k)
+        return (k, acc), k
+
+    zero = jnp.zeros_like(x)
+    acc0 = zero + (1.0 / 6.0) * k1
+    (_, acc), ks = jax.lax.scan(stage, (k1, acc0), (a, b, ts, last))
+    x_new = x + h * acc
+    k2, k3, k4, k_end = ks
+    return x_new, k_end, rk4_disagreement(dt, x, k1, k2, k3, k4, k_end)
+
+
 @eqx.filter_jit
-def _advect_fixed(field, x0, t0, dt, n_steps: int, method: str, checkpoint: Checkpoint):
+def _advect_fixed(field, x0, t0, dt, n_steps: int, method: str, checkpoint: Checkpoint, step_bound):
     field = prepare(field)
-    step = _rk4_stages if method == "rk4" else FIXED_STEPS[method]
     # Every stage evaluates all particles at once, so batched fast paths apply
     # (`AbstractField.evaluate_many`); the step's arithmetic is the same per particle.
     many = _AllParticles(field)
+    alive = int(ParticleStatus.ALIVE)
 
-    def body(x, k):
-        x = step(many, x, t0 + k.astype(dt.dtype) * dt, dt)
-        return x, x
+    if method == "rk4" and step_bound is not None:
+        # An unresolved step is not taken, and the particle stays where it is for good.
+        # Only `where`s, no custom derivative rule: forward mode (the fits' Jacobians)
+        # works, and a frozen particle passes on the derivatives of its last position.
+        def body(carry, k):
+            x, k1, stopped = carry
+            t = t0 + k.astype(dt.dtype) * dt
+            t_next = t0 + (k + 1).astype(dt.dtype) * dt
+            h = jnp.where(stopped, jnp.zeros_like(dt), dt)[:, None]
+            x_new, k_end, d = _rk4_stages_checked(many, x, k1, t, dt, t_next, h)
+            stopped = stopped | (d > step_bound)
+            x = jnp.where(stopped[:, None], x, x_new)
+            return (x, k_end, stopped), x
 
-    _, xs = scan_steps(body, x0, n_steps, checkpoint)
-    return jnp.concatenate([x0[None], xs])
+        carry0 = (x0, many(x0, t0), jnp.zeros(x0.shape[:1], bool))
+        (_, _, stopped), xs = scan_steps(body, carry0, n_steps, checkpoint)
+        status = jnp.where(stopped, int(ParticleStatus.UNRESOLVED), alive)
+    else:
+        step = _rk4_stages if method == "rk4" else FIXED_STEPS[method]
+
+        def body(x, k):
+            x = step(many, x, t0 + k.astype(dt.dtype) * dt, dt)
+            return x, x
+
+        _, xs = scan_steps(body, x0, n_steps, checkpoint)
+        status = jnp.full(x0.shape[:1], alive)
+    return jnp.concatenate([x0[None], xs]), status.astype(jnp.int32)
 
 
 def _adjoint(checkpoint: Checkpoint) -> diffrax.AbstractAdjoint:
@@ -279,6 +373,7 @@ def advect(
     rtol: float = 1e-6,
     atol: float = 1e-6,
     max_steps: int | None = None,
+    step_bound: float | None = STEP_BOUND,
 ) -> Float[Array, "n_steps+1 *N 3"]:
     """Advect massless particles through a field: integrate `dx/dt = v(x, t)`.
 
@@ -318,13 +413,23 @@ def advect(
     - `rtol`, `atol`: tolerances of the adaptive methods (`diffrax.PIDController`).
     - `max_steps`: the adaptive methods' step budget per particle (default
       `4096 + 16 n_steps`); running out raises an error.
+    - `step_bound`: the largest `|dt| |grad v|` an `"rk4"` step may have, estimated
+      from its stages at no extra field evaluation (see
+      [`flowjax.ParticleStatus`][] `UNRESOLVED`); `None` turns the check off. A
+      particle whose step exceeds it (it reached the singular core of a source, sink,
+      dipole or vortex with `core_radius = 0`) stops where it was, rather than being
+      thrown out of the far side. The other methods are not checked: `"euler"`,
+      `"midpoint"` and `"heun"` have no two stages at one time to compare, and the
+      adaptive ones shrink their steps instead (and fail at a singular point, which
+      [`flowjax.advect_particles`][] reports as `SOLVER_FAILED`).
 
     **Returns:** the trajectories, shape `(n_steps + 1, N, 3)` (or `(n_steps + 1, 3)`).
     Frame 0 is `positions`.
 
     A non-finite position (the field returned NaN or inf somewhere along a trajectory)
     raises an error rather than returning NaN; use [`flowjax.advect_particles`][] to
-    freeze and flag such particles instead.
+    freeze and flag such particles instead, and to see which particles `step_bound`
+    stopped.
 
     ```python
     vortex = flowjax.LineVortex([0, 0, 0], [0, 0, 1], 1.0, core_radius=0.2)
@@ -332,16 +437,55 @@ def advect(
     xs.shape  # (301, 2, 3)
     ```
     """
-    owner = "advect"
+    out, _ = advect_with_status(
+        field,
+        positions,
+        t0,
+        dt,
+        n_steps,
+        method,
+        checkpoint=checkpoint,
+        rtol=rtol,
+        atol=atol,
+        max_steps=max_steps,
+        step_bound=step_bound,
+        owner="advect",
+    )
+    return out
+
+
+def advect_with_status(
+    field,
+    positions,
+    t0,
+    dt,
+    n_steps,
+    method="rk4",
+    *,
+    checkpoint=True,
+    rtol=1e-6,
+    atol=1e-6,
+    max_steps=None,
+    step_bound=STEP_BOUND,
+    owner="advect",
+) -> tuple[Array, Int[Array, "*N"]]:
+    """[`flowjax.advect`][] and the [`flowjax.ParticleStatus`][] of each particle
+    (`ALIVE` or `UNRESOLVED`: a non-finite position raises, as in `advect`).
+
+    Unlike [`flowjax.advect_particles`][], differentiable in forward mode too (with
+    `checkpoint=False`), which the fits' Jacobians need.
+    """
     x, t0, dt, n_steps, method, checkpoint = _prepare(
         field, positions, t0, dt, n_steps, method, checkpoint, owner
     )
+    step_bound = check_step_bound(step_bound, owner)
     single = x.ndim == 1
     x = x.reshape(-1, 3)
+    status = jnp.full(x.shape[:1], int(ParticleStatus.ALIVE), jnp.int32)
     if n_steps == 0 or x.shape[0] == 0:
         out = jnp.broadcast_to(x[None], (n_steps + 1, *x.shape))
     elif method in FIXED_STEPS:
-        out = _advect_fixed(field, x, t0, dt, n_steps, method, checkpoint)
+        out, status = _advect_fixed(field, x, t0, dt, n_steps, method, checkpoint, step_bound)
     else:
         max_steps = _default_max_steps(n_steps) if max_steps is None else int(max_steps)
         out = _advect_adaptive(
@@ -350,50 +494,84 @@ def advect(
     out = eqx.error_if(
         out,
         ~jnp.all(jnp.isfinite(out)),
-        "advect: a trajectory became NaN or inf (the field returned a non-finite velocity). "
-        "Use flowjax.advect_particles to freeze and flag such particles instead.",
+        f"{owner}: a trajectory became NaN or inf (the field returned a non-finite "
+        "velocity). Use flowjax.advect_particles to freeze and flag such particles instead.",
     )
-    return out[:, 0] if single else out
+    return (out[:, 0], status[0]) if single else (out, status)
 
 
 # -- reliable advection with per-particle status -------------------------------------------
 
 
+def checked_step(method: str, step_bound: float | None) -> Callable:
+    """The step of `method` as `(field, x, k1, t, dt, t_next) -> (x_new, k_end,
+    disagreement)`, where `k1 = field(x, t)` and `k_end = field(x_new, t_next)` (see
+    `rk4_step_checked`). Only `"rk4"` with a `step_bound` is checked; the others pass
+    `k1` through and report no disagreement."""
+    if method == "rk4" and step_bound is not None:
+        return rk4_step_checked
+    step = FIXED_STEPS[method]
+
+    def plain(field, x, k1, t, dt, t_next):
+        x_new = step(field, x, t, dt)
+        return x_new, k1, jnp.zeros(x_new.shape[:-1], x_new.dtype)
+
+    return plain
+
+
+def first_stage(field, x, t, method: str, step_bound: float | None):
+    """`field(x, t)` for one particle when `checked_step` uses it, else zeros."""
+    if method == "rk4" and step_bound is not None:
+        return field(x, t)
+    return jnp.zeros_like(x)
+
+
 @eqx.filter_custom_vjp
-def guarded_step(inputs, step, alive):
-    """One step that is only taken where it is finite: `(where(ok, x_new, x), ok)`.
+def guarded_step(inputs, step, alive, step_bound):
+    """One step that is only taken where it is finite and resolved.
+
+    `inputs` is `(field, x, k1, t, dt, t_next)` and `step` a `checked_step`. Returns
+    `(x_out, k_out, ok, unresolved)`: the new position and the first stage of the next
+    step where the step was taken (`ok`), else `x` and `k1`; `unresolved` where its
+    disagreement exceeded `step_bound` (and the step was finite: a non-finite step is
+    neither taken nor counted as unresolved).
 
     Its gradient is that of the step where the step was taken and the identity where
     it was not, with the rejected step's (possibly NaN) derivatives never touched: a
     plain `where` would give `0 * NaN = NaN` gradients for every parameter.
     """
-    field, x, t, dt = inputs
-    x_new = step(field, x, t, dt)
-    ok = alive & jnp.all(jnp.isfinite(x_new))
-    return jnp.where(ok, x_new, x), ok
+    field, x, k1, t, dt, t_next = inputs
+    x_new, k_end, disagreement = step(field, x, k1, t, dt, t_next)
+    finite = alive & jnp.all(jnp.isfinite(x_new)) & jnp.all(jnp.isfinite(k_end))
+    unresolved = finite & (disagreement > (jnp.inf if step_bound is None else step_bound))
+    ok = finite & ~unresolved
+    return jnp.where(ok, x_new, x), jnp.where(ok, k_end, k1), ok, unresolved
 
 
 @guarded_step.def_fwd
-def _guarded_step_fwd(perturbed, inputs, step, alive):
-    out = guarded_step.fn(inputs, step, alive)
-    return out, out[1]
+def _guarded_step_fwd(perturbed, inputs, step, alive, step_bound):
+    out = guarded_step.fn(inputs, step, alive, step_bound)
+    return out, out[2]
 
 
 @guarded_step.def_bwd
-def _guarded_step_bwd(ok, grad_obj, perturbed, inputs, step, alive):
-    field, x, t, dt = inputs
-    ct_x, _ = grad_obj
-    _, vjp = eqx.filter_vjp(lambda f, y, s, h: step(f, y, s, h), field, x, t, dt)
-    cts = vjp(jnp.where(ok, ct_x, 0.0))
-    cf, cx, ct, cdt = jax.tree.map(lambda c: jnp.where(ok, c, jnp.zeros_like(c)), cts)
-    return cf, cx + jnp.where(ok, 0.0, ct_x), ct, cdt
+def _guarded_step_bwd(ok, grad_obj, perturbed, inputs, step, alive, step_bound):
+    field, x, k1, t, dt, t_next = inputs
+    # `None` is a symbolic zero (an output nothing depends on).
+    ct_x = jnp.zeros_like(x) if grad_obj[0] is None else grad_obj[0]
+    ct_k = jnp.zeros_like(k1) if grad_obj[1] is None else grad_obj[1]
+    _, vjp = eqx.filter_vjp(lambda *a: step(*a)[:2], field, x, k1, t, dt, t_next)
+    cts = vjp((jnp.where(ok, ct_x, 0.0), jnp.where(ok, ct_k, 0.0)))
+    cf, cx, ck, ct, cdt, ctn = jax.tree.map(lambda c: jnp.where(ok, c, jnp.zeros_like(c)), cts)
+    return cf, cx + jnp.where(ok, 0.0, ct_x), ck + jnp.where(ok, 0.0, ct_k), ct, cdt, ctn
 
 
 class Trajectories(eqx.Module):
     """The result of [`flowjax.advect_particles`][]: positions with per-particle status.
 
     No position is ever NaN: a particle that meets a non-finite velocity is frozen at
-    its last finite position, and one that leaves the bounding box is frozen where it
+    its last finite position, one whose step cannot resolve the flow (a singular core)
+    is frozen before that step, and one that leaves the bounding box is frozen where it
     left. The `status` says which happened.
 
     **Fields:**
@@ -427,33 +605,48 @@ class Trajectories(eqx.Module):
         return jnp.sum(self.status == int(status))
 
 
-@eqx.filter_jit
-def _particles_fixed(field, x0, t0, dt, n_steps, method, checkpoint, bounds, alive0):
-    field = prepare(field)
-    step = FIXED_STEPS[method]
-
-    def one(x, alive, t):
-        x_new, ok = guarded_step((field, x, t, dt), step, alive)
-        left = ok & ~inside(x_new, bounds)
-        status_new = jnp.where(
+def step_status(alive, ok, unresolved, left) -> Int[Array, "..."]:
+    """The status after a `guarded_step` (`left`: the new position is outside the box)."""
+    s = ParticleStatus
+    return jnp.where(
+        unresolved,
+        int(s.UNRESOLVED),
+        jnp.where(
             alive & ~ok,
-            int(ParticleStatus.NONFINITE),
-            jnp.where(left, int(ParticleStatus.OUT_OF_BOUNDS), int(ParticleStatus.ALIVE)),
-        )
-        return x_new, status_new
+            int(s.NONFINITE),
+            jnp.where(left, int(s.OUT_OF_BOUNDS), int(s.ALIVE)),
+        ),
+    )
 
-    step_all = jax.vmap(one, in_axes=(0, 0, None))
+
+@eqx.filter_jit
+def _particles_fixed(field, x0, t0, dt, n_steps, method, checkpoint, bounds, alive0, step_bound):
+    field = prepare(field)
+    step = checked_step(method, step_bound)
+
+    def one(x, k1, alive, t, t_next):
+        x_new, k_next, ok, unresolved = guarded_step(
+            (field, x, k1, t, dt, t_next), step, alive, step_bound
+        )
+        left = ok & ~inside(x_new, bounds)
+        return x_new, k_next, step_status(alive, ok, unresolved, left)
+
+    step_all = jax.vmap(one, in_axes=(0, 0, 0, None, None))
 
     def body(carry, k):
-        x, status = carry
+        x, k1, status = carry
         alive = status == int(ParticleStatus.ALIVE)
-        x, new = step_all(x, alive, t0 + k.astype(dt.dtype) * dt)
+        t = t0 + k.astype(dt.dtype) * dt
+        t_next = t0 + (k + 1).astype(dt.dtype) * dt
+        x, k1, new = step_all(x, k1, alive, t, t_next)
         status = jnp.where(alive, new, status)
-        return (x, status), (x, status == int(ParticleStatus.ALIVE))
+        return (x, k1, status), (x, status == int(ParticleStatus.ALIVE))
 
     status0 = jnp.where(alive0, int(ParticleStatus.ALIVE), int(ParticleStatus.OUT_OF_BOUNDS))
     status0 = status0.astype(jnp.int32)
-    (_, status), (xs, alive) = scan_steps(body, (x0, status0), n_steps, checkpoint)
+    # The first stage of each step is the last evaluation of the step before.
+    k0 = jax.vmap(lambda p: first_stage(field, p, t0, method, step_bound))(x0)
+    (_, _, status), (xs, alive) = scan_steps(body, (x0, k0, status0), n_steps, checkpoint)
     positions = jnp.concatenate([x0[None], xs])
     alive = jnp.concatenate([alive0[None], alive])
     return Trajectories(positions, _frame_times(t0, dt, n_steps), alive, status)
@@ -514,12 +707,17 @@ def advect_particles(
     atol: float = 1e-6,
     max_steps: int | None = None,
     throw: bool = False,
+    step_bound: float | None = STEP_BOUND,
 ) -> Trajectories:
     """Advect particles with a per-particle status: the reliable companion of [`flowjax.advect`][].
 
     Every particle is checked at every step. A step that would make a particle's
     position NaN or inf is not taken: the particle is frozen at its last finite
-    position and flagged `NONFINITE`. A particle that leaves `bounds` is frozen where it
+    position and flagged `NONFINITE`. An `"rk4"` step whose stages disagree so much that
+    it cannot resolve the flow (`|dt| |grad v| > step_bound`: the particle reached the
+    singular core of a source, sink, dipole or vortex with `core_radius = 0`) is not
+    taken either: the particle is frozen before it and flagged `UNRESOLVED`, rather than
+    being thrown out of the far side. A particle that leaves `bounds` is frozen where it
     was first found outside and flagged `OUT_OF_BOUNDS`. Other particles carry on. So no
     NaN ever reaches the output, and the run never stops early, whatever the field does.
 
@@ -536,8 +734,11 @@ def advect_particles(
       other particles are unaffected.
     - `bounds`: optional axis-aligned box `(lower, upper)`, shape `(2, 3)`. Particles
       starting outside it are flagged `OUT_OF_BOUNDS` from frame 0.
-    - `throw`: if `True`, raise an error when any particle was flagged `NONFINITE` or
-      `SOLVER_FAILED` (leaving the box is never an error).
+    - `throw`: if `True`, raise an error when any particle was flagged `NONFINITE`,
+      `UNRESOLVED` or `SOLVER_FAILED` (leaving the box is never an error).
+    - `step_bound`: the largest `|dt| |grad v|` of an `"rk4"` step (default 1; `None`:
+      no check), as [`flowjax.advect`][]. The adaptive methods flag a singular point as
+      `SOLVER_FAILED` instead (their steps collapse there).
 
     **Returns:** a [`flowjax.Trajectories`][].
 
@@ -545,12 +746,14 @@ def advect_particles(
     out = flowjax.advect_particles(field, x0, 0.0, 1 / 30, 300, bounds=([-5] * 3, [5] * 3))
     visible = out.positions[out.alive]
     print(out.count(flowjax.ParticleStatus.NONFINITE), "particles met a NaN velocity")
+    print(out.count(flowjax.ParticleStatus.UNRESOLVED), "reached a singular point")
     ```
     """
     owner = "advect_particles"
     x, t0, dt, n_steps, method, checkpoint = _prepare(
         field, positions, t0, dt, n_steps, method, checkpoint, owner
     )
+    step_bound = check_step_bound(step_bound, owner)
     if x.ndim != 2:
         raise ValueError(f"{owner}: `positions` must have shape (N, 3), got {x.shape}.")
     b = check_bounds(bounds, x.dtype, owner)
@@ -564,7 +767,7 @@ def advect_particles(
             status.astype(jnp.int32),
         )
     elif method in FIXED_STEPS:
-        out = _particles_fixed(field, x, t0, dt, n_steps, method, checkpoint, b, alive0)
+        out = _particles_fixed(field, x, t0, dt, n_steps, method, checkpoint, b, alive0, step_bound)
     else:
         max_steps = _default_max_steps(n_steps) if max_steps is None else int(max_steps)
         out = _particles_adaptive(
@@ -582,13 +785,15 @@ def advect_particles(
             alive0,
         )
     if throw:
-        bad = (out.status == int(ParticleStatus.NONFINITE)) | (
-            out.status == int(ParticleStatus.SOLVER_FAILED)
+        s = ParticleStatus
+        bad = jnp.isin(
+            out.status, jnp.asarray([int(s.NONFINITE), int(s.UNRESOLVED), int(s.SOLVER_FAILED)])
         )
         out = eqx.error_if(
             out,
             jnp.any(bad),
-            "advect_particles: some particles met a non-finite velocity or the adaptive "
-            "solver failed for them (see `status`).",
+            "advect_particles: some particles met a non-finite velocity, a step that could "
+            "not resolve the flow (a singular core), or the adaptive solver failed for them "
+            "(see `status`).",
         )
     return out

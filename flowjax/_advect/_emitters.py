@@ -20,12 +20,16 @@ from .._field._base import AbstractField
 from .._misc import as_param, at_time, check_shape, is_concrete, safe_normalize, tiny
 from ._advect import (
     FIXED_STEPS,
+    STEP_BOUND,
     Bounds,
     ParticleStatus,
     check_bounds,
     check_field,
     check_n_steps,
+    check_step_bound,
     check_time,
+    checked_step,
+    first_stage,
     guarded_step,
     inside,
     scan_steps,
@@ -260,7 +264,8 @@ class ParticleBuffer(eqx.Module):
     buffer can be stepped inside `jit` and `lax.scan` with fixed shapes whatever the
     number of particles. Nothing is lost silently: particles that find no free slot are
     counted in `dropped` (and `overflowed` becomes true), and particles removed because
-    the field gave a NaN velocity or because they left the bounding box are counted too.
+    the field gave a NaN velocity, because their step could not resolve the flow (a
+    singular core) or because they left the bounding box are counted too.
 
     Make an empty one with `ParticleBuffer.empty(capacity)`.
 
@@ -270,8 +275,8 @@ class ParticleBuffer(eqx.Module):
     - `ages`, `lifetimes`: seconds, shape `(capacity,)`.
     - `alive`: shape `(capacity,)`, bool.
     - `status`: shape `(capacity,)`, the [`flowjax.ParticleStatus`][] of each slot's last
-      particle (`ALIVE` while in use, `EXPIRED`, `NONFINITE` or `OUT_OF_BOUNDS` once
-      removed; also `EXPIRED` for never-used slots).
+      particle (`ALIVE` while in use, `EXPIRED`, `NONFINITE`, `UNRESOLVED` or
+      `OUT_OF_BOUNDS` once removed; also `EXPIRED` for never-used slots).
     - `ids`: shape `(capacity,)`, a unique id per particle, in release order (`-1`: never
       used).
     - `emitter`: shape `(capacity,)`, the index of the emitter that released it.
@@ -280,6 +285,8 @@ class ParticleBuffer(eqx.Module):
       one frame than `max_per_step`).
     - `nonfinite`, `escaped`: particles removed for a non-finite velocity and for
       leaving the bounds.
+    - `unresolved`: particles removed because their step could not resolve the flow
+      (`UNRESOLVED`: they reached a singular core).
     """
 
     positions: Float[Array, "capacity 3"]
@@ -293,6 +300,7 @@ class ParticleBuffer(eqx.Module):
     dropped: Int[Array, ""]
     nonfinite: Int[Array, ""]
     escaped: Int[Array, ""]
+    unresolved: Int[Array, ""]
 
     @staticmethod
     def empty(capacity: int, dtype=None) -> "ParticleBuffer":
@@ -315,6 +323,7 @@ class ParticleBuffer(eqx.Module):
             dropped=zero,
             nonfinite=zero,
             escaped=zero,
+            unresolved=zero,
         )
 
     @property
@@ -375,11 +384,14 @@ def _resolve_max_per_step(emitters, dt, max_per_step, owner: str) -> int:
     return max((e.max_per_step(dt) for e in emitters), default=0)
 
 
-def _emit(buffer, emitters, key, t_a, t_b, field, method, max_per_step):
+def _emit(buffer, emitters, key, t_a, t_b, field, method, max_per_step, step_bound, kk=None):
+    # `kk`: the field at every slot's position at `t_b` (the first stage of the next
+    # step, as `_step` returns it), updated for the new particles; returned with the
+    # buffer when given.
     dtype = buffer.positions.dtype
     if not emitters or max_per_step == 0:
-        return buffer
-    cand_pos, cand_age, cand_life, cand_valid, cand_emitter = [], [], [], [], []
+        return buffer if kk is None else (buffer, kk)
+    cand_pos, cand_age, cand_life, cand_valid, cand_emitter, cand_k = [], [], [], [], [], []
     j = jnp.arange(max_per_step, dtype=jnp.int32)
     for e_idx, em in enumerate(emitters):
         j_lo, j_hi = em.released(t_a, t_b)
@@ -389,26 +401,31 @@ def _emit(buffer, emitters, key, t_a, t_b, field, method, max_per_step):
         k_pos, k_life = jax.random.split(jax.random.fold_in(key, e_idx))
         pos = jax.vmap(em.sample)(jax.random.split(k_pos, max_per_step), tau)
         remaining = (t_b - tau).astype(dtype)
-        alive = valid
+        alive, unresolved = valid, jnp.zeros_like(valid)
+        k_new = jnp.zeros_like(pos)
         if field is not None:
             # Carry each new particle for the part of the frame it has lived.
-            step = FIXED_STEPS[method]
-            pos, ok = jax.vmap(lambda x, s, h, a: guarded_step((field, x, s, h), step, a))(
-                pos, tau, remaining, valid
-            )
-            alive = ok
+            step = checked_step(method, step_bound)
+
+            def carry(x, s, h, a):
+                k1 = first_stage(field, x, s, method, step_bound)
+                return guarded_step((field, x, k1, s, h, t_b), step, a, step_bound)
+
+            pos, k_new, alive, unresolved = jax.vmap(carry)(pos, tau, remaining, valid)
         u = jax.random.uniform(k_life, (max_per_step,), dtype, -1.0, 1.0)
         life = em.lifetime * (1.0 + em.lifetime_spread * u)
         cand_pos.append(pos.astype(dtype))
         cand_age.append(remaining)
         cand_life.append(life.astype(dtype))
-        cand_valid.append((valid, alive))
+        cand_valid.append((valid, alive, unresolved))
         cand_emitter.append(jnp.full((max_per_step,), e_idx, jnp.int32))
+        cand_k.append(k_new.astype(dtype))
     pos = jnp.concatenate(cand_pos)
     age = jnp.concatenate(cand_age)
     life = jnp.concatenate(cand_life)
-    released = jnp.concatenate([v for v, _ in cand_valid])
-    ok = jnp.concatenate([a for _, a in cand_valid])
+    released = jnp.concatenate([v for v, _, _ in cand_valid])
+    ok = jnp.concatenate([a for _, a, _ in cand_valid])
+    unres = jnp.concatenate([u for _, _, u in cand_valid])
     emitter_idx = jnp.concatenate(cand_emitter)
     n_cand = pos.shape[0]
     capacity = buffer.capacity
@@ -421,9 +438,13 @@ def _emit(buffer, emitters, key, t_a, t_b, field, method, max_per_step):
     slot = jnp.where(placed, free[jnp.clip(rank, 0, free.shape[0] - 1)], capacity)
     lost = released & ~ok
     status = jnp.where(
-        lost,
-        int(ParticleStatus.NONFINITE),
-        jnp.where(age >= life, int(ParticleStatus.EXPIRED), int(ParticleStatus.ALIVE)),
+        unres,
+        int(ParticleStatus.UNRESOLVED),
+        jnp.where(
+            lost,
+            int(ParticleStatus.NONFINITE),
+            jnp.where(age >= life, int(ParticleStatus.EXPIRED), int(ParticleStatus.ALIVE)),
+        ),
     )
     n_placed = jnp.sum(placed)
     ids = buffer.next_id + jnp.cumsum(placed) - 1
@@ -431,7 +452,7 @@ def _emit(buffer, emitters, key, t_a, t_b, field, method, max_per_step):
     def put(arr, new):
         return arr.at[slot].set(new.astype(arr.dtype), mode="drop")
 
-    return ParticleBuffer(
+    out = ParticleBuffer(
         positions=put(buffer.positions, pos),
         ages=put(buffer.ages, age),
         lifetimes=put(buffer.lifetimes, life),
@@ -441,9 +462,11 @@ def _emit(buffer, emitters, key, t_a, t_b, field, method, max_per_step):
         emitter=put(buffer.emitter, emitter_idx),
         next_id=buffer.next_id + n_placed.astype(jnp.int32),
         dropped=buffer.dropped + jnp.sum(released & ~placed).astype(jnp.int32),
-        nonfinite=buffer.nonfinite + jnp.sum(placed & lost).astype(jnp.int32),
+        nonfinite=buffer.nonfinite + jnp.sum(placed & lost & ~unres).astype(jnp.int32),
         escaped=buffer.escaped,
+        unresolved=buffer.unresolved + jnp.sum(placed & unres).astype(jnp.int32),
     )
+    return out if kk is None else (out, put(kk, jnp.concatenate(cand_k)))
 
 
 def _overflow_beyond_max(emitters, t_a, t_b, max_per_step) -> Int[Array, ""]:
@@ -465,6 +488,7 @@ def emit(
     *,
     method: str = "rk4",
     max_per_step: int | None = None,
+    step_bound: float | None = STEP_BOUND,
 ) -> ParticleBuffer:
     """Release the particles that the emitters give off in the frame `[t, t + dt)`.
 
@@ -484,6 +508,8 @@ def emit(
     - `max_per_step`: the most particles one emitter may release in a frame, which fixes
       array shapes; by default `ceil(rate dt) + 1` from the emitters' (concrete) rates.
       Inside `jit` it must be given. Particles beyond it are counted as dropped.
+    - `step_bound`: as [`flowjax.advect`][]: a new particle whose first (partial) step
+      cannot resolve the flow is removed and counted in `unresolved`.
 
     **Returns:** the updated buffer, at time `t + dt` for the new particles.
     """
@@ -500,34 +526,47 @@ def emit(
     if is_concrete(dt) and not float(dt) > 0:
         raise ValueError(f"{owner}: `dt` must be positive, got {float(dt)}.")
     m = _resolve_max_per_step(emitters, dt, max_per_step, owner)
-    return _emit_jit(buffer, emitters, key, t, t + dt, field, method, m)
+    step_bound = check_step_bound(step_bound, owner)
+    return _emit_jit(buffer, emitters, key, t, t + dt, field, method, m, step_bound)
 
 
 @eqx.filter_jit
-def _emit_jit(buffer, emitters, key, t_a, t_b, field, method, max_per_step):
-    out = _emit(buffer, emitters, key, t_a, t_b, field, method, max_per_step)
+def _emit_jit(buffer, emitters, key, t_a, t_b, field, method, max_per_step, step_bound):
+    out = _emit(buffer, emitters, key, t_a, t_b, field, method, max_per_step, step_bound)
     extra = _overflow_beyond_max(emitters, t_a, t_b, max_per_step)
     return eqx.tree_at(lambda b: b.dropped, out, out.dropped + extra)
 
 
-def _step(buffer, field, t, dt, method, bounds):
-    step = FIXED_STEPS[method]
+def _step(buffer, field, t, dt, method, bounds, step_bound, kk=None, t_next=None):
+    # `kk`: the field at every slot's position at `t` (the last evaluation of the step
+    # before); computed when not given. Returns the buffer and the field at the new
+    # positions at `t_next` (default `t + dt`), the next step's first stages.
+    step = checked_step(method, step_bound)
     alive = buffer.alive
-    x, ok = jax.vmap(lambda x, a: guarded_step((field, x, t, dt), step, a))(buffer.positions, alive)
-    bad = alive & ~ok
+    t_next = t + dt if t_next is None else t_next
+    if kk is None:
+        kk = jax.vmap(lambda p: first_stage(field, p, t, method, step_bound))(buffer.positions)
+    x, kk, ok, unres = jax.vmap(
+        lambda x, k, a: guarded_step((field, x, k, t, dt, t_next), step, a, step_bound)
+    )(buffer.positions, kk, alive)
+    bad = alive & ~ok & ~unres
     left = ok & ~jax.vmap(lambda p: inside(p, bounds))(x)
     ages = jnp.where(alive, buffer.ages + dt, buffer.ages)
     expired = ok & ~left & (ages >= buffer.lifetimes)
     status = jnp.where(
-        bad,
-        int(ParticleStatus.NONFINITE),
+        unres,
+        int(ParticleStatus.UNRESOLVED),
         jnp.where(
-            left,
-            int(ParticleStatus.OUT_OF_BOUNDS),
-            jnp.where(expired, int(ParticleStatus.EXPIRED), buffer.status),
+            bad,
+            int(ParticleStatus.NONFINITE),
+            jnp.where(
+                left,
+                int(ParticleStatus.OUT_OF_BOUNDS),
+                jnp.where(expired, int(ParticleStatus.EXPIRED), buffer.status),
+            ),
         ),
     )
-    return ParticleBuffer(
+    out = ParticleBuffer(
         positions=x,
         ages=ages,
         lifetimes=buffer.lifetimes,
@@ -539,12 +578,14 @@ def _step(buffer, field, t, dt, method, bounds):
         dropped=buffer.dropped,
         nonfinite=buffer.nonfinite + jnp.sum(bad).astype(jnp.int32),
         escaped=buffer.escaped + jnp.sum(left).astype(jnp.int32),
+        unresolved=buffer.unresolved + jnp.sum(unres).astype(jnp.int32),
     )
+    return out, kk
 
 
 @eqx.filter_jit
-def _step_jit(buffer, field, t, dt, method, bounds):
-    return _step(buffer, field, t, dt, method, bounds)
+def _step_jit(buffer, field, t, dt, method, bounds, step_bound):
+    return _step(buffer, field, t, dt, method, bounds, step_bound)[0]
 
 
 def step_particles(
@@ -555,13 +596,16 @@ def step_particles(
     method: str = "rk4",
     *,
     bounds: Bounds | None = None,
+    step_bound: float | None = STEP_BOUND,
 ) -> ParticleBuffer:
     """Advance the live particles of a buffer by one frame, from `t` to `t + dt`.
 
     Particles age by `dt` and are removed when their age reaches their lifetime. A
     particle whose step would be NaN or inf is removed at its last finite position and
-    counted in `nonfinite`; one that leaves `bounds` is removed and counted in
-    `escaped`. Never produces NaN, never raises for what the particles meet.
+    counted in `nonfinite`; one whose `"rk4"` step cannot resolve the flow (it reached
+    a singular core: see `step_bound`) is removed where it was and counted in
+    `unresolved`; one that leaves `bounds` is removed and counted in `escaped`. Never
+    produces NaN, never raises for what the particles meet.
 
     **Arguments:**
 
@@ -570,6 +614,8 @@ def step_particles(
     - `t`, `dt`: the frame's start time and length.
     - `method`: a fixed-step method of [`flowjax.advect`][].
     - `bounds`: optional box `(lower, upper)`, shape `(2, 3)`.
+    - `step_bound`: the largest `|dt| |grad v|` of an `"rk4"` step (default 1; `None`:
+      no check), as [`flowjax.advect`][].
 
     **Returns:** the buffer at `t + dt`.
     """
@@ -581,21 +627,30 @@ def step_particles(
     dtype = buffer.positions.dtype
     t = check_time(t, "t", dtype, owner)
     dt = check_time(dt, "dt", dtype, owner)
-    return _step_jit(buffer, field, t, dt, method, check_bounds(bounds, dtype, owner))
+    bounds = check_bounds(bounds, dtype, owner)
+    step_bound = check_step_bound(step_bound, owner)
+    return _step_jit(buffer, field, t, dt, method, bounds, step_bound)
 
 
 @eqx.filter_jit
-def _simulate(field, emitters, key, buffer, t0, dt, n_steps, method, bounds, m, checkpoint):
-    def body(buf, k):
+def _simulate(
+    field, emitters, key, buffer, t0, dt, n_steps, method, bounds, m, checkpoint, step_bound
+):
+    # Each step's last evaluation, the field at the new positions, is carried as the
+    # next step's first stage: four evaluations per particle per frame.
+    def body(carry, k):
+        buf, kk = carry
         t_a = t0 + k.astype(dt.dtype) * dt
         t_b = t0 + (k + 1).astype(dt.dtype) * dt
-        buf = _step(buf, field, t_a, dt, method, bounds)
-        buf = _emit(buf, emitters, jax.random.fold_in(key, k), t_a, t_b, field, method, m)
+        buf, kk = _step(buf, field, t_a, dt, method, bounds, step_bound, kk, t_b)
+        k_emit = jax.random.fold_in(key, k)
+        buf, kk = _emit(buf, emitters, k_emit, t_a, t_b, field, method, m, step_bound, kk)
         extra = _overflow_beyond_max(emitters, t_a, t_b, m)
         buf = eqx.tree_at(lambda b: b.dropped, buf, buf.dropped + extra)
-        return buf, buf
+        return (buf, kk), buf
 
-    _, frames = scan_steps(body, buffer, n_steps, checkpoint)
+    kk0 = jax.vmap(lambda p: first_stage(field, p, t0, method, step_bound))(buffer.positions)
+    _, frames = scan_steps(body, (buffer, kk0), n_steps, checkpoint)
     return jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), buffer, frames)
 
 
@@ -613,6 +668,7 @@ def simulate_particles(
     max_per_step: int | None = None,
     buffer: ParticleBuffer | None = None,
     checkpoint: bool | int = False,
+    step_bound: float | None = STEP_BOUND,
 ) -> ParticleBuffer:
     """Run a particle animation: emit, advect and retire particles for `n_steps` frames.
 
@@ -636,10 +692,14 @@ def simulate_particles(
     - `buffer`: a buffer to continue from (default: an empty one of size `capacity`).
     - `checkpoint`: as [`flowjax.advect`][], for gradients through long runs (default
       `False`: a plain scan).
+    - `step_bound`: the largest `|dt| |grad v|` of an `"rk4"` step (default 1; `None`:
+      no check), as [`flowjax.advect`][]: particles that reach a singular core are
+      removed there and counted in `unresolved`.
 
     **Returns:** a [`flowjax.ParticleBuffer`][] whose arrays have a leading frame axis
     of length `n_steps + 1` (frame 0 is the initial buffer). Check `dropped[-1]` (or
-    `overflowed[-1]`) to see whether the capacity was enough.
+    `overflowed[-1]`) to see whether the capacity was enough, and `nonfinite[-1]`,
+    `unresolved[-1]` and `escaped[-1]` for the particles removed early.
 
     ```python
     fountain = flowjax.DiscEmitter([0, 0, 0], [0, 0, 1], 0.1, rate=500.0, lifetime=3.0)
@@ -664,8 +724,11 @@ def simulate_particles(
         raise ValueError(f"{owner}: `dt` must be positive, got {float(dt)}.")
     bounds = check_bounds(bounds, dtype, owner)
     m = _resolve_max_per_step(emitters, dt, max_per_step, owner)
+    step_bound = check_step_bound(step_bound, owner)
     if n_steps == 0:
         return jax.tree.map(lambda a: a[None], buffer)
     if not isinstance(checkpoint, bool) and not (isinstance(checkpoint, int) and checkpoint >= 1):
         raise ValueError(f"{owner}: `checkpoint` must be a bool or a positive int.")
-    return _simulate(field, emitters, key, buffer, t0, dt, n_steps, method, bounds, m, checkpoint)
+    return _simulate(
+        field, emitters, key, buffer, t0, dt, n_steps, method, bounds, m, checkpoint, step_bound
+    )

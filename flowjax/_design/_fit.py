@@ -5,7 +5,9 @@ keep the loss history, stop on NaN with the last good parameters, checkpoint, an
 interrupted and resumed, while compiling once.
 """
 
+import hashlib
 import math
+import re
 import time
 import warnings
 from collections.abc import Callable, Sequence
@@ -44,19 +46,36 @@ RESULTS = {
     "max_steps": "the step limit was reached before the targets were",
     "nan": "a step produced NaN or inf; the fit stopped with the last good parameters",
     "cancelled": "interrupted; the best parameters so far are kept (and checkpointed)",
+    "unresolved": "some particles reached a point where a frame step cannot resolve the flow "
+    "(the singular core of a source, sink, dipole or vortex with core_radius 0, or a field "
+    "too steep for dt) and were stopped there, so their errors mean nothing; give the "
+    "primitive a core radius, or a smaller dt",
+    "diverged": "some particles ended further from their target than `runaway_bound` times "
+    "its size",
 }
 
 Bound = tuple[Callable[[Any], Any], float | None, float | None]
 
 
 class TargetError(eqx.Module):
-    """The errors of one target after a fit, in scene units."""
+    """The errors of one target after a fit, in scene units.
+
+    - `name`, `rms_error`, `max_error`, `target_size`, `relative_rms_error`.
+    - `flagged`: the indices (into the target's `seeds`) of the particles whose advection
+      was stopped at a step that could not resolve the flow
+      ([`flowjax.ParticleStatus`][] `UNRESOLVED`: a singular core); their distances are
+      those of where they were stopped.
+    - `runaway`: the indices of the particles whose largest distance exceeds
+      `runaway_bound` times `target_size`.
+    """
 
     name: str
     rms_error: float
     max_error: float
     target_size: float
     relative_rms_error: float
+    flagged: tuple[int, ...] = ()
+    runaway: tuple[int, ...] = ()
 
 
 class FitSolution(eqx.Module):
@@ -68,9 +87,17 @@ class FitSolution(eqx.Module):
     - `rms_error`, `max_error`: over all targets' distances (scene units).
     - `target_size`: the size used to make errors relative (the largest target's).
     - `relative_rms_error`: the largest per-target `rms_error / target_size`.
-    - `iterations`, `wall_seconds`, `solver`.
+    - `iterations`: solver steps, those of the runs before a `resume` included.
+    - `wall_seconds`: the wall time of this call; `total_wall_seconds`: with the runs
+      this one resumed from (as stored in the checkpoint).
+    - `solver`.
     - `result`: one of `success`, `targets_not_reached`, `max_steps`, `nan`,
-      `cancelled` (see `message`). Only `success` means the targets were reached.
+      `cancelled`, `unresolved` (some target's particles were stopped at a singular
+      core: see each target's `flagged`), `diverged` (some particles ended more than
+      `runaway_bound` target sizes away: see `runaway`). `message` says what it means,
+      naming the targets and particles. Only `success` means the targets were reached.
+    - `n_flagged`, `n_runaway` (properties): how many particles, over all targets, are
+      in the targets' `flagged` and `runaway`.
     """
 
     field: AbstractField
@@ -82,6 +109,7 @@ class FitSolution(eqx.Module):
     relative_rms_error: float
     iterations: int
     wall_seconds: float
+    total_wall_seconds: float
     solver: str
     result: str
     message: str
@@ -89,6 +117,16 @@ class FitSolution(eqx.Module):
     @property
     def success(self) -> bool:
         return self.result == "success"
+
+    @property
+    def n_flagged(self) -> int:
+        """The number of particles, over all targets, stopped at an unresolved step."""
+        return sum(len(t.flagged) for t in self.targets)
+
+    @property
+    def n_runaway(self) -> int:
+        """The number of particles, over all targets, beyond `runaway_bound`."""
+        return sum(len(t.runaway) for t in self.targets)
 
     def report(self) -> dict[str, Any]:
         """A JSON-ready summary (what `flowjax fit` writes as `report.json`)."""
@@ -98,12 +136,15 @@ class FitSolution(eqx.Module):
             "solver": self.solver,
             "iterations": self.iterations,
             "wall_seconds": self.wall_seconds,
+            "total_wall_seconds": self.total_wall_seconds,
             "rms_error": self.rms_error,
             "max_error": self.max_error,
             "target_size": self.target_size,
             "relative_rms_error": self.relative_rms_error,
             "final_loss": float(self.loss_history[-1]),
             "loss_history": [float(x) for x in self.loss_history],
+            "n_flagged": self.n_flagged,
+            "n_runaway": self.n_runaway,
             "targets": [
                 {
                     "name": t.name,
@@ -111,6 +152,8 @@ class FitSolution(eqx.Module):
                     "max_error": t.max_error,
                     "target_size": t.target_size,
                     "relative_rms_error": t.relative_rms_error,
+                    "flagged_particles": list(t.flagged),
+                    "runaway_particles": list(t.runaway),
                 }
                 for t in self.targets
             ],
@@ -246,21 +289,24 @@ class _Problem(eqx.Module):
     def frame_times(self, dtype) -> Array:
         return self.t0 + self.dt * jnp.arange(self.n_steps + 1, dtype=dtype)
 
-    def offsets(self, field: AbstractField) -> list[Array]:
-        from .._advect import advect
+    def offsets(self, field: AbstractField) -> list[tuple[Array, Array]]:
+        """Each target's offsets and the `ParticleStatus` of its particles."""
+        from .._advect._advect import advect_with_status
 
         out = []
         for tgt in self.targets:
-            traj = advect(
+            # Particles whose step cannot resolve the flow (a singular core) are stopped
+            # there, with derivatives that stay finite, and reported after the fit.
+            traj, status = advect_with_status(
                 field, tgt.seeds, self.t0, self.dt, self.n_steps, checkpoint=self.checkpoint
             )
-            out.append(tgt.offsets(traj, self.frame_times(traj.dtype)))
+            out.append((tgt.offsets(traj, self.frame_times(traj.dtype)), status))
         return out
 
     def residuals(self, z: PyTree) -> Array:
         field = self.field(z)
         parts = []
-        for tgt, off in zip(self.targets, self.offsets(field)):
+        for tgt, (off, _) in zip(self.targets, self.offsets(field)):
             # weight * mean over distances of distance^2 = sum of these squared.
             parts.append(math.sqrt(tgt.weight / off.shape[0]) * off.reshape(-1))
         for reg in self.regularizers:
@@ -272,21 +318,28 @@ class _Problem(eqx.Module):
         r = self.residuals(z)
         return jnp.sum(r * r)
 
-    def summary(self, z: PyTree) -> tuple[Array, Array, Array]:
-        """`(loss, rms, max)`: the loss and each target's rms and largest distance."""
+    def summary(self, z: PyTree) -> tuple:
+        """`(loss, rms, max, status, particle_max)`: the loss, each target's rms and
+        largest distance, and per target the `ParticleStatus` and the largest distance
+        of each of its particles."""
         field = self.field(z)
         offsets = self.offsets(field)
         loss = jnp.zeros((), jax.tree.leaves(z)[0].dtype)
-        rms, big = [], []
-        for tgt, off in zip(self.targets, offsets):
+        rms, big, statuses, per_particle = [], [], [], []
+        for tgt, (off, status) in zip(self.targets, offsets):
             d2 = jnp.sum(off * off, axis=-1)
             loss = loss + tgt.weight * jnp.mean(d2)
             rms.append(jnp.sqrt(jnp.mean(d2)))
             big.append(jnp.sqrt(jnp.max(d2)))
+            n = tgt.seeds.shape[0]
+            rows = jnp.asarray(tgt.particle_of_rows(d2.shape[0]), jnp.int32)
+            worst = jax.ops.segment_max(d2, rows, num_segments=n)
+            per_particle.append(jnp.sqrt(jnp.maximum(worst, 0.0)))
+            statuses.append(status)
         for reg in self.regularizers:
             r = reg.residuals(field)
             loss = loss + reg.weight * jnp.sum(r * r) / max(r.size, 1)
-        return loss, jnp.stack(rms), jnp.stack(big)
+        return loss, jnp.stack(rms), jnp.stack(big), tuple(statuses), tuple(per_particle)
 
 
 def _optimistix_solver(name: str, rtol: float, atol: float, learning_rate: float, matrix_free):
@@ -325,6 +378,8 @@ class _Stepper:
 
     def __init__(self, name, problem, z0, *, rtol, atol, learning_rate, jacobian, max_steps):
         self.name = name
+        # The errors at given parameters (after restoring a checkpoint).
+        self.summary = eqx.filter_jit(problem.summary)
         if name in LEAST_SQUARES or name in OPTIMISTIX_MINIMISERS:
             matrix_free = jacobian == "matrix-free"
             solver = _optimistix_solver(name, rtol, atol, learning_rate, matrix_free)
@@ -395,6 +450,91 @@ def _leaves(tree) -> list[np.ndarray]:
     return [np.asarray(x) for x in jax.tree.leaves(eqx.filter(tree, eqx.is_array))]
 
 
+# -- the fingerprint of a problem, stored in its checkpoints ------------------------------
+
+_ADDRESS = re.compile(r" at 0x[0-9a-fA-F]+")
+
+# What each part of a fingerprint covers, as a refusal to resume names it.
+FINGERPRINT_PARTS = {
+    "scene": "a different scene/field (other primitives or settings, or other values of "
+    "the parameters that are not fitted)",
+    "selection": "a different choice of fitted parameters or bounds",
+    "start": "different starting values of the fitted parameters",
+    "targets": "different targets (or regularizers)",
+    "time": "a different simulated interval (t0, dt or n_steps)",
+}
+
+
+def _feed(h, tree, values: Any = True, structure: bool = True) -> None:
+    # The tree's structure (if `structure`) and leaves into the hash `h`: arrays by
+    # dtype, shape and (where `values`) bytes; anything else by its repr, without memory
+    # addresses (a function of time is named by its name, the same in every process).
+    leaves, treedef = jax.tree.flatten(tree)
+    if structure:
+        h.update(_ADDRESS.sub("", str(treedef)).encode())
+    flags = jax.tree.leaves(values) if not isinstance(values, bool) else [values] * len(leaves)
+    if len(flags) != len(leaves):
+        flags = [True] * len(leaves)
+    for leaf, with_value in zip(leaves, flags):
+        if eqx.is_array(leaf) or isinstance(leaf, np.ndarray | np.generic):
+            a = np.asarray(leaf)
+            h.update(f"|{a.dtype.str}{a.shape}".encode())
+            if with_value:
+                h.update(np.ascontiguousarray(a).tobytes())
+        else:
+            h.update(f"|{_ADDRESS.sub('', repr(leaf))}".encode())
+
+
+def problem_fingerprint(
+    field, spec, dyn, targets, regularizers, lower, upper, reparameterize, t0, dt, n_steps
+) -> dict[str, str]:
+    """A digest per part of a fit's problem (see `FINGERPRINT_PARTS`)."""
+
+    def digest(*parts, structure=True) -> str:
+        h = hashlib.sha256()
+        for tree, values in parts:
+            _feed(h, tree, values, structure)
+        return h.hexdigest()
+
+    # The selection and the starting values by their leaves alone, so that a scene of
+    # other primitives with the same parameters reads as a different scene only.
+    fixed = jax.tree.map(lambda s: not s, spec)
+    selection = ((spec, True), (lower, True), (upper, True), (reparameterize, True))
+    return {
+        "scene": digest((field, fixed)),
+        "selection": digest(*selection, structure=False),
+        "start": digest((dyn, True), structure=False),
+        "targets": digest((tuple(targets), True), (tuple(regularizers), True)),
+        "time": digest(((float(t0), float(dt), int(n_steps)), True)),
+    }
+
+
+def _check_fingerprint(path, stored: dict | None, ours: dict[str, str]) -> None:
+    if stored is None:
+        raise ValueError(
+            f"fit: checkpoint {path} was written by an older flowjax and holds no "
+            "fingerprint of its problem, so it cannot be checked against this one; start "
+            "over without `resume` (or delete it)."
+        )
+    differs = [k for k in FINGERPRINT_PARTS if stored.get(k) != ours[k]]
+    if "selection" in differs:
+        # Another selection fixes other values and starts from other ones: that it is
+        # another selection is what to say.
+        differs = [k for k in differs if k not in ("scene", "start")]
+    differs = [FINGERPRINT_PARTS[k] for k in differs]
+    if differs:
+        raise ValueError(
+            f"fit: checkpoint {path} was written for {'; '.join(differs)}: it is another "
+            "problem's progress and cannot be resumed here. Start over without `resume`, "
+            "or give another `checkpoint`."
+        )
+
+
+def _indices(ix: tuple[int, ...], limit: int = 8) -> str:
+    shown = ", ".join(str(i) for i in ix[:limit])
+    return shown + (f" and {len(ix) - limit} more" if len(ix) > limit else "")
+
+
 def _restore(tree, leaves: list[np.ndarray], what: str):
     dyn, static = eqx.partition(tree, eqx.is_array)
     old = jax.tree.leaves(dyn)
@@ -427,6 +567,7 @@ def fit(
     checkpoint_every: int = 5,
     resume: bool = False,
     stop_when_reached: bool = True,
+    runaway_bound: float = 100.0,
 ) -> FitSolution:
     """Fit the chosen parameters of `field` so particles meet the animator's targets.
 
@@ -471,7 +612,21 @@ def fit(
     - `callback`: called as `callback(step, loss)` after every step.
     - `checkpoint`: a file to save progress to every `checkpoint_every` steps and on
       interruption; with `resume=True` the fit continues from it, and reaches the same
-      result as an uninterrupted run.
+      result (and report) as an uninterrupted run. The checkpoint holds a fingerprint
+      of the problem (the scene's structure and fixed values, the fitted parameters'
+      selection, bounds and starting values, the targets, `t0`, `dt` and `n_steps`), and
+      resuming from another problem's checkpoint raises a `ValueError` naming what
+      differs. Resuming a fit that had finished (the solver converged, or the targets
+      were reached) takes no more steps; one stopped by `max_steps` goes on if
+      `max_steps` was raised. The wall time of the earlier runs is kept too.
+    - `runaway_bound`: a particle whose distance from its target exceeds this many
+      target sizes makes the result `diverged`, naming the target and the particles.
+
+    Particles whose step cannot resolve the flow (they reach the singular core of a
+    source, sink, dipole or vortex with `core_radius = 0`) are stopped there (see
+    [`flowjax.ParticleStatus`][] `UNRESOLVED`), with finite derivatives; if any is
+    stopped at the final parameters the result is `unresolved`, and each target's
+    `flagged` lists its particles.
 
     **Returns:** a [`flowjax.FitSolution`][].
     """
@@ -497,6 +652,8 @@ def fit(
         raise ValueError(f"fit: `dt` must be positive, got {dt}.")
     if max_steps < 0:
         raise ValueError(f"fit: `max_steps` must be >= 0, got {max_steps}.")
+    if not (runaway_bound > 0):
+        raise ValueError(f"fit: `runaway_bound` must be positive, got {runaway_bound}.")
     if n_steps is None:
         last = [t.last_time() for t in targets if t.last_time() is not None]
         if not last:
@@ -529,6 +686,20 @@ def fit(
             checkpoint,
         )
 
+    # A checkpoint to resume from is checked before anything is compiled.
+    fingerprint = problem_fingerprint(
+        field, spec, dyn, targets, regularizers, lower, upper, reparameterize, t0, dt, n_steps
+    )
+    ck = None
+    if resume and checkpoint is not None and Path(checkpoint).exists():
+        ck = load_checkpoint(checkpoint)
+        if ck["solver"] != solver:
+            raise ValueError(
+                f"fit: checkpoint {checkpoint} was written by solver {ck['solver']!r}, not "
+                f"{solver!r}."
+            )
+        _check_fingerprint(checkpoint, ck["fingerprint"], fingerprint)
+
     problem = make_problem(checkpoint=False)
     z = jax.tree.map(_from_bounded, dyn, lower, upper) if reparameterize else dyn
 
@@ -558,16 +729,15 @@ def fit(
     if not math.isfinite(history[0]):
         raise ValueError("fit: the loss is NaN or inf at the starting parameters.")
     step = 0
-    if resume and checkpoint is not None and Path(checkpoint).exists():
-        ck = load_checkpoint(checkpoint)
-        if ck["solver"] != solver:
-            raise ValueError(
-                f"fit: checkpoint {checkpoint} was written by solver {ck['solver']!r}, not "
-                f"{solver!r}."
-            )
+    earlier_seconds = 0.0  # the wall time of the runs this one resumes
+    finished = False
+    if ck is not None:
         z = _restore(z, ck["params"], "parameters")
         state = _restore(state, ck["state"], "solver state")
         history, step = list(ck["history"]), int(ck["step"])
+        earlier_seconds, finished = float(ck["elapsed"]), bool(ck["done"])
+        # The errors are those of the restored parameters, not of the starting ones.
+        summary = stepper.summary(z)
 
     def save():
         if checkpoint is not None:
@@ -578,10 +748,13 @@ def fit(
                 params=_leaves(z),
                 state=_leaves(state),
                 history=np.asarray(history),
+                fingerprint=fingerprint,
+                elapsed=earlier_seconds + time.perf_counter() - start,
+                done=bool(done),
             )
 
     result = "max_steps"
-    done = stop_when_reached and reached(summary)
+    done = finished or (stop_when_reached and reached(summary))
     try:
         while step < max_steps and not done:
             try:
@@ -602,21 +775,49 @@ def fit(
                 save()
     except KeyboardInterrupt:
         result = "cancelled"
+        done = False
     save()
+
+    from .._advect import ParticleStatus
 
     final = problem.field(z)
     rms_t, max_t = np.asarray(summary[1], float), np.asarray(summary[2], float)
-    errors = [
-        TargetError(t.name, float(r), float(m), float(size), float(r / size))
-        for t, r, m, size in zip(targets, rms_t, max_t, sizes)
-    ]
+    errors = []
+    for t, r, m, size, status, far in zip(targets, rms_t, max_t, sizes, *summary[3:]):
+        flagged = np.flatnonzero(np.asarray(status) != int(ParticleStatus.ALIVE))
+        runaway = np.flatnonzero(~(np.asarray(far, float) <= runaway_bound * size))
+        errors.append(
+            TargetError(
+                t.name,
+                float(r),
+                float(m),
+                float(size),
+                float(r / size),
+                tuple(int(i) for i in flagged),
+                tuple(int(i) for i in runaway),
+            )
+        )
     counts = np.asarray([_num_distances(t, problem) for t in targets])
     worst = max(errors, key=lambda e: e.relative_rms_error)
+    message = None
     if result not in ("nan", "cancelled"):
         if reached(summary):
             result = "success"
         elif done:
             result = "targets_not_reached"
+        for kind, attr, what in (
+            ("unresolved", "flagged", "stopped at an unresolved step"),
+            ("diverged", "runaway", f"beyond {runaway_bound:g} target sizes"),
+        ):
+            bad = [e for e in errors if getattr(e, attr)]
+            if bad:
+                result = kind
+                where = "; ".join(
+                    f"target {e.name!r}: particles {_indices(getattr(e, attr))}" for e in bad
+                )
+                message = f"{RESULTS[kind]} ({what}: {where})"
+                break
+    wall = time.perf_counter() - start
     return FitSolution(
         field=final,
         loss_history=np.asarray(history),
@@ -626,8 +827,9 @@ def fit(
         target_size=max(e.target_size for e in errors),
         relative_rms_error=worst.relative_rms_error,
         iterations=step,
-        wall_seconds=time.perf_counter() - start,
+        wall_seconds=wall,
+        total_wall_seconds=earlier_seconds + wall,
         solver=solver,
         result=result,
-        message=RESULTS[result],
+        message=RESULTS[result] if message is None else message,
     )

@@ -94,6 +94,13 @@ class AbstractTarget(eqx.Module):
         """The latest time this target needs simulated, if it fixes one."""
         return None
 
+    def particle_of_rows(self, n_rows: int) -> np.ndarray:
+        """The particle (an index into `seeds`) each row of `offsets` belongs to, so that a
+        fit can say which particles missed. Every built-in target orders its rows with the
+        particles varying fastest, row `i` belonging to particle `i % n` (the default); a
+        target that orders them otherwise overrides this."""
+        return np.arange(n_rows) % self.seeds.shape[0]
+
 
 class PathTarget(AbstractTarget):
     """Particles released at `seeds` should follow a path drawn by the animator.

@@ -16,7 +16,14 @@ MOTION_CHANNELS = ("forward.u", "forward.v", "backward.u", "backward.v")
 
 @dataclasses.dataclass
 class SceneFrames:
-    """Every particle and mesh of a scene, frame by frame (NumPy arrays)."""
+    """Every particle and mesh of a scene, frame by frame (NumPy arrays).
+
+    `seed_status` is the [`flowjax.ParticleStatus`][] of each of the targets' seeds
+    (shape `(n_traced,)`), and `stopped` counts the particles, seeds and emitted ones
+    together, that were stopped early, by the lowercase name of their status:
+    `unresolved` (a step could not resolve the flow: a singular core), `nonfinite`,
+    `out_of_bounds` and `solver_failed`. A count is present only when nonzero.
+    """
 
     times: np.ndarray  # (T,)
     positions: np.ndarray  # (T, N, 3)
@@ -27,6 +34,8 @@ class SceneFrames:
     n_traced: int  # the first columns are the targets' seeds
     meshes: dict  # name -> Mesh with vertices (T, V, 3)
     dropped: int = 0
+    seed_status: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0, np.int32))
+    stopped: dict = dataclasses.field(default_factory=dict)  # status name -> count
 
 
 def simulate_scene(scene, frames: int, dt: float) -> SceneFrames:
@@ -34,7 +43,7 @@ def simulate_scene(scene, frames: int, dt: float) -> SceneFrames:
     import jax.numpy as jnp
     import jax.random as jr
 
-    from .._advect import advect_particles, simulate_particles
+    from .._advect import ParticleStatus, advect_particles, simulate_particles
     from .._advect._mesh import Mesh, advect_mesh
     from .._advect._mesh_io import load_mesh
     from .._field._base import sample
@@ -43,8 +52,15 @@ def simulate_scene(scene, frames: int, dt: float) -> SceneFrames:
     seeds = scene.seeds
     times = scene.t0 + dt * np.arange(frames + 1)
     parts_pos, parts_alive, parts_ids, parts_age = [], [], [], []
+    seed_status = np.zeros(0, np.int32)
+    counts = {
+        s: 0 for s in ParticleStatus if s not in (ParticleStatus.ALIVE, ParticleStatus.EXPIRED)
+    }
     if seeds.shape[0]:
         tr = advect_particles(scene.field, seeds, scene.t0, dt, frames)
+        seed_status = np.asarray(tr.status, np.int32)
+        for s in counts:
+            counts[s] += int(np.sum(seed_status == int(s)))
         parts_pos.append(np.asarray(tr.positions))
         parts_alive.append(np.asarray(tr.alive))
         parts_ids.append(np.broadcast_to(np.arange(seeds.shape[0]), tr.alive.shape))
@@ -66,6 +82,9 @@ def simulate_scene(scene, frames: int, dt: float) -> SceneFrames:
         parts_ids.append(np.where(ids >= 0, ids + seeds.shape[0], -1))
         parts_age.append(np.asarray(buf.ages))
         dropped = int(np.asarray(buf.dropped)[-1])
+        counts[ParticleStatus.UNRESOLVED] += int(np.asarray(buf.unresolved)[-1])
+        counts[ParticleStatus.NONFINITE] += int(np.asarray(buf.nonfinite)[-1])
+        counts[ParticleStatus.OUT_OF_BOUNDS] += int(np.asarray(buf.escaped)[-1])
     positions = np.concatenate(parts_pos, axis=1) if parts_pos else np.zeros((frames + 1, 0, 3))
     alive = np.concatenate(parts_alive, axis=1) if parts_alive else np.zeros((frames + 1, 0), bool)
     ids = np.concatenate(parts_ids, axis=1).astype(np.int64) if parts_ids else alive.astype(int)
@@ -84,7 +103,17 @@ def simulate_scene(scene, frames: int, dt: float) -> SceneFrames:
             v = np.broadcast_to(np.asarray(mesh.vertices), (frames + 1, *mesh.vertices.shape))
             meshes[m.name] = Mesh(jnp.asarray(v), mesh.faces)
     return SceneFrames(
-        times, positions, velocities, ids, alive, ages, int(seeds.shape[0]), meshes, dropped
+        times,
+        positions,
+        velocities,
+        ids,
+        alive,
+        ages,
+        int(seeds.shape[0]),
+        meshes,
+        dropped,
+        seed_status,
+        {s.name.lower(): n for s, n in counts.items() if n},
     )
 
 
