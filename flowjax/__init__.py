@@ -4,6 +4,9 @@ Every name here is public; nothing else is. See the documentation for the map fr
 equations of Gates (1994) to the functions that implement them.
 """
 
+# First: in the `flowjax` command only, Ctrl-C while the libraries load prints one line.
+from . import _interrupt  # noqa: F401  # isort: skip
+
 import importlib.metadata
 
 from ._advect import (

@@ -8,6 +8,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, TextIO
 
+from ._interrupt import EXIT_INTERRUPTED, Interrupts, exit_now
+from ._scene._limits import LIMITS, check_memory
 from ._scene._scene import RENDER
 
 _DESCRIPTION = """\
@@ -37,9 +39,11 @@ Exit codes: 0 success; 1 invalid scene or output error; 2 bad command line;
 3 the fit ended without reaching its targets; 130 interrupted (Ctrl-C).
 """
 
-EXIT_OK, EXIT_INVALID, EXIT_USAGE, EXIT_NOT_REACHED, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
-RMS_GOAL = 0.02
-TIME_GOAL = 30.0
+EXIT_OK, EXIT_INVALID, EXIT_USAGE, EXIT_NOT_REACHED = 0, 1, 2, 3
+_interrupts: Interrupts | None = None
+# The built-in example's goals, printed by `flowjax demo` only (a scene has its own tolerance).
+DEMO_RMS_GOAL = 0.02
+DEMO_TIME_GOAL = 30.0
 
 
 class Progress:
@@ -163,6 +167,63 @@ def _advect_targets(field, scene, frames: int | None = None, dt: float | None = 
     return np.asarray(out.positions), np.asarray(out.times), np.asarray(out.alive)
 
 
+def _unfinished_checkpoint(out: Path, checkpoint: Path) -> int | None:
+    """The step of an interrupted fit's checkpoint in `out`; `None` when there is none or
+    when the fit that wrote it finished (its report.json is newer and says how it ended,
+    so starting over loses nothing)."""
+    import json
+
+    from ._io._checkpoint import load_checkpoint
+
+    if not checkpoint.exists():
+        return None
+    report = out / "report.json"
+    try:
+        finished = (
+            json.loads(report.read_text()).get("result") not in (None, "cancelled")
+            and report.stat().st_mtime_ns >= checkpoint.stat().st_mtime_ns
+        )
+    except (OSError, ValueError, AttributeError):
+        finished = False
+    if finished:
+        return None
+    try:
+        return int(load_checkpoint(checkpoint)["step"])
+    except ValueError:
+        return 0
+
+
+def _saved_progress(checkpoint: Path, resume_command: str) -> str:
+    """What a fit interrupted now leaves behind, as printed on exit."""
+    from ._io._checkpoint import load_checkpoint
+
+    try:
+        step = int(load_checkpoint(checkpoint)["step"])
+    except ValueError:  # no checkpoint (or an unreadable one) yet
+        return "flowjax: interrupted before the first solver step; nothing to resume\n"
+    return (
+        f"flowjax: interrupted; progress saved in {checkpoint} (step {step})\n"
+        f"  resume with: {resume_command}\n"
+    )
+
+
+def _failure_message(e: BaseException) -> str:
+    """The message of a runtime check that failed inside compiled code, without the stack
+    that JAX and Equinox print around it."""
+    import re
+
+    text = str(e).strip()
+    m = re.search(r"EquinoxRuntimeError: (.+)", text)
+    if m:
+        return m.group(1).strip()
+    noise = ("Above is the stack", "Below is the stack", "---", "An error occurred", "Traceback")
+    for line in text.splitlines():
+        line = line.strip()
+        if line and not line.startswith(noise) and not line.startswith("File "):
+            return line
+    return type(e).__name__
+
+
 def run_fit(
     scene,
     out: Path,
@@ -172,6 +233,7 @@ def run_fit(
     solver: str | None,
     plots: bool,
     demo: bool = False,
+    force: bool = False,
 ) -> int:
     from . import __version__
     from ._design import fit
@@ -179,12 +241,35 @@ def run_fit(
     from ._scene import save_scene
 
     checkpoint = out / "checkpoint.npz"
+    command = "flowjax demo" if demo else f"flowjax fit {scene.path}"
+    resume_command = f"{command} --out {out} --resume"
+    written = [out / n for n in ("report.json", "scene.toml", "checkpoint.npz")]
+    if plots:
+        written += [out / "before.png", out / "after.png"]
+    source = Path(scene.path).resolve()
+    for f in written:
+        if f.resolve() == source:
+            _error(
+                f"--out {out}: the fit writes {f.name} there, which is the input scene "
+                f"{scene.path}; choose another --out (the input is never overwritten)"
+            )
+            return EXIT_INVALID
+    if not resume and checkpoint.exists():
+        step = _unfinished_checkpoint(out, checkpoint)
+        if step is not None and not force:
+            _error(
+                f"{checkpoint} holds an unfinished fit (step {step}); continue it with "
+                f"`{resume_command}`, or start over with --force"
+            )
+            return EXIT_INVALID
+        checkpoint.unlink()
     overrides: dict[str, Any] = {}
     if max_steps is not None:
         overrides["max_steps"] = max_steps
     if solver is not None:
         overrides["solver"] = solver
     kwargs = scene.fit_arguments(**overrides)
+    tolerance = kwargs["tolerance"]
     if resume and not checkpoint.exists():
         print(
             f"flowjax: no checkpoint at {checkpoint}; starting from the scene's values",
@@ -192,6 +277,7 @@ def run_fit(
         )
     elif resume:
         print(f"flowjax: resuming from {checkpoint}", file=sys.stderr)
+    _on_forced_exit(lambda: _saved_progress(checkpoint, resume_command))
 
     before = None
     if plots:
@@ -207,6 +293,17 @@ def run_fit(
             resume=resume,
             **kwargs,
         )
+    except ValueError as e:
+        if not resume:
+            raise
+        # The checkpoint belongs to another problem (scene, targets, starting values).
+        bar.close()
+        _error(str(e))
+        print(
+            f"  start over with: {command} --out {out} --force (the checkpoint is replaced)",
+            file=sys.stderr,
+        )
+        return EXIT_INVALID
     except KeyboardInterrupt:
         # Before the first step finished (while compiling): there is no progress to keep.
         bar.close()
@@ -218,8 +315,7 @@ def run_fit(
         # A runtime check inside the solver step failed (a NaN or inf trajectory, a radius
         # driven negative): report it, and where the last good parameters are.
         bar.close()
-        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-        _error(f"the fit failed: {first}")
+        _error(f"the fit failed: {_failure_message(e)}")
         if checkpoint.exists():
             print(
                 f"  the last good parameters are in {checkpoint}; continue from them with "
@@ -230,6 +326,7 @@ def run_fit(
     finally:
         bar.close()
 
+    met = sol.relative_rms_error <= tolerance
     report = sol.report()
     report.update(
         {
@@ -237,22 +334,23 @@ def run_fit(
             "scene_name": scene.name,
             "flowjax_version": __version__,
             "checkpoint": str(checkpoint),
-            "goal": {
-                "relative_rms_error": RMS_GOAL,
-                "relative_rms_error_met": sol.relative_rms_error <= RMS_GOAL,
-                "wall_seconds": TIME_GOAL,
-                "wall_seconds_met": sol.wall_seconds <= TIME_GOAL,
-            },
+            "tolerance": {"relative_rms_error": tolerance, "met": met},
         }
     )
+    if demo:
+        report["goal"] = {
+            "relative_rms_error": DEMO_RMS_GOAL,
+            "relative_rms_error_met": sol.relative_rms_error <= DEMO_RMS_GOAL,
+            "wall_seconds": DEMO_TIME_GOAL,
+            "wall_seconds_met": sol.total_wall_seconds <= DEMO_TIME_GOAL,
+        }
     write_json(out / "report.json", report)
     if sol.result == "cancelled":
         print(
             f"flowjax: interrupted after {sol.iterations} steps; progress saved in {checkpoint}",
             file=sys.stderr,
         )
-        cmd = "flowjax demo" if demo else f"flowjax fit {scene.path}"
-        print(f"  resume with: {cmd} --out {out} --resume", file=sys.stderr)
+        print(f"  resume with: {resume_command}", file=sys.stderr)
         return EXIT_INTERRUPTED
     fitted = scene.with_field(sol.field)
     save_scene(fitted, out / "scene.toml")
@@ -291,14 +389,22 @@ def run_fit(
             f"  {t.name}: rms error {t.rms_error:.4g} ({100 * t.relative_rms_error:.2f}% of "
             f"{t.target_size:g}), max {t.max_error:.4g}"
         )
-    print(f"  {sol.iterations} steps of {sol.solver} in {sol.wall_seconds:.1f} s")
-    rms_ok = "met" if sol.relative_rms_error <= RMS_GOAL else "NOT met"
-    time_ok = "met" if sol.wall_seconds <= TIME_GOAL else "NOT met"
+    wall = f"{sol.wall_seconds:.1f} s"
+    if sol.total_wall_seconds > sol.wall_seconds + 0.05:
+        wall += f" ({sol.total_wall_seconds:.1f} s with the runs before --resume)"
+    print(f"  {sol.iterations} steps of {sol.solver} in {wall}")
     print(
-        f"goal: relative rms error {100 * sol.relative_rms_error:.2f}% (goal "
-        f"{100 * RMS_GOAL:g}%: {rms_ok}); fit wall time {sol.wall_seconds:.1f} s (goal "
-        f"{TIME_GOAL:g} s: {time_ok})"
+        f"tolerance: relative rms error {100 * sol.relative_rms_error:.2f}% (the scene's "
+        f"tolerance {100 * tolerance:g}%: {'met' if met else 'NOT met'})"
     )
+    if demo:
+        g = report["goal"]
+        print(
+            f"goal: relative rms error {100 * sol.relative_rms_error:.2f}% (goal "
+            f"{100 * DEMO_RMS_GOAL:g}%: {'met' if g['relative_rms_error_met'] else 'NOT met'}); "
+            f"fit wall time {sol.total_wall_seconds:.1f} s (goal {DEMO_TIME_GOAL:g} s: "
+            f"{'met' if g['wall_seconds_met'] else 'NOT met'})"
+        )
     if sol.result == "nan":
         print(
             f"flowjax: the fit stopped at a NaN; the last good parameters are in {checkpoint} "
@@ -321,14 +427,21 @@ def _prepare_out(out: str) -> Path | None:
         return None
 
 
+def _bad_max_steps(args: argparse.Namespace) -> bool:
+    n, limit = args.max_steps, LIMITS["solver.max_steps"]
+    if n is not None and not 0 <= n <= limit:
+        _error(f"--max-steps must be in [0, {limit:,}], got {n}")
+        return True
+    return False
+
+
 def _cmd_fit(args: argparse.Namespace) -> int:
     from ._design._fit import SOLVERS
 
     if args.solver is not None and args.solver not in SOLVERS:
         _error(f"unknown --solver {args.solver!r}; choose one of {', '.join(SOLVERS)}")
         return EXIT_USAGE
-    if args.max_steps is not None and args.max_steps < 0:
-        _error(f"--max-steps must be >= 0, got {args.max_steps}")
+    if _bad_max_steps(args):
         return EXIT_USAGE
     scene, code = _scene_or_exit(args.scene)
     if scene is None:
@@ -347,19 +460,29 @@ def _cmd_fit(args: argparse.Namespace) -> int:
         max_steps=args.max_steps,
         solver=args.solver,
         plots=not args.no_plots,
+        force=args.force,
     )
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
     from ._scene import example_scene
 
+    if _bad_max_steps(args):
+        return EXIT_USAGE
     scene = _load(str(example_scene("hose")))
     out = _prepare_out(args.out)
     if out is None:
         return EXIT_INVALID
     print(f"flowjax demo: fitting {scene.path.name}: {scene.description}")
     return run_fit(
-        scene, out, resume=args.resume, max_steps=args.max_steps, solver=None, plots=True, demo=True
+        scene,
+        out,
+        resume=args.resume,
+        max_steps=args.max_steps,
+        solver=None,
+        plots=True,
+        demo=True,
+        force=args.force,
     )
 
 
@@ -380,9 +503,29 @@ def _cmd_render(args: argparse.Namespace) -> int:
         return code
     o = scene.output
     frames = o.frames if args.frames is None else args.frames
-    if frames < 1:
-        _error(f"--frames must be >= 1, got {frames}")
+    if not 1 <= frames <= LIMITS["output.frames"]:
+        _error(f"--frames must be in [1, {LIMITS['output.frames']:,}], got {frames}")
         return EXIT_USAGE
+    if args.frames is not None:
+        from ._scene._read import Reader
+        from ._scene._scene import scene_memory
+
+        r = Reader(f"--frames {frames}: {scene.path}")
+        check_memory(
+            r,
+            scene_memory(
+                scene._entries,
+                scene.n_steps,
+                scene.targets,
+                scene.regularizers,
+                o,
+                emitters=bool(scene.emitters),
+                frames=frames,
+            ),
+        )
+        if r.problems:
+            print("\n".join(r.problems), file=sys.stderr)
+            return EXIT_INVALID
     render = set(o.render) if args.what is None else set(args.what)
     # Everything that can be known before advecting is checked first.
     if "velocity_exr" in render and o.velocity is None:
@@ -413,6 +556,11 @@ def _cmd_render(args: argparse.Namespace) -> int:
     if data.dropped:
         print(
             f"render: {data.dropped} emitted particles found no free slot; raise [output] capacity",
+            file=sys.stderr,
+        )
+    for status, count in sorted(data.stopped.items()):
+        print(
+            f"render: {count} particles stopped early: {_STOPPED.get(status, status)}",
             file=sys.stderr,
         )
     positions, times, alive = data.positions, data.times, data.alive
@@ -473,6 +621,7 @@ def _cmd_render(args: argparse.Namespace) -> int:
         "meshes": [m.name for m in o.meshes],
         "outputs": sorted(render),
         "particles_alive_at_end": int(np.sum(alive[-1])),
+        "particles_stopped": dict(data.stopped),
         "wall_seconds": time.perf_counter() - start,
         "files": [str(f) for f in files],
     }
@@ -484,6 +633,15 @@ def _cmd_render(args: argparse.Namespace) -> int:
     for f in [*files, out / "render.json"]:
         print(f"  {f}")
     return EXIT_OK
+
+
+_STOPPED = {
+    "nonfinite": "the flow was NaN or inf where they were (nonfinite)",
+    "out_of_bounds": "they left the bounding box (out_of_bounds)",
+    "solver_failed": "the adaptive solver gave up (solver_failed)",
+    "expired": "they outlived their lifetime (expired)",
+    "unresolved": "a step could not resolve the flow, as at a singular core (unresolved)",
+}
 
 
 # -- bench -------------------------------------------------------------------------------------
@@ -554,6 +712,12 @@ def _cmd_edit(args: argparse.Namespace) -> int:
     if args.capacity < 1:
         _error(f"--capacity must be >= 1, got {args.capacity}")
         return EXIT_USAGE
+    if args.no_token and args.host not in ("127.0.0.1", "localhost", "::1"):
+        print(
+            f"flowjax edit: warning: --no-token with --host {args.host}: anyone who can reach "
+            "this machine's port can edit and save the scene",
+            file=sys.stderr,
+        )
     try:
         from ._edit import Editor
     except ImportError as e:
@@ -561,7 +725,12 @@ def _cmd_edit(args: argparse.Namespace) -> int:
         return EXIT_INVALID
     try:
         editor = Editor(
-            args.scene, host=args.host, port=args.port, save_to=args.save_to, capacity=args.capacity
+            args.scene,
+            host=args.host,
+            port=args.port,
+            save_to=args.save_to,
+            capacity=args.capacity,
+            token=not args.no_token,
         )
     except OSError as e:
         _error(f"cannot serve the editor on {args.host}:{args.port}: {e}")
@@ -607,6 +776,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="continue an interrupted demo from --out/checkpoint.npz",
     )
     demo.add_argument(
+        "--force",
+        action="store_true",
+        help="start over even if --out holds an unfinished fit's checkpoint",
+    )
+    demo.add_argument(
         "--max-steps",
         type=int,
         default=None,
@@ -636,8 +810,10 @@ def build_parser() -> argparse.ArgumentParser:
             "Fit the parameters a scene marks with `fit = [...]` so that particles meet its\n"
             "targets. Writes to --out: report.json (errors, iterations, time, result),\n"
             "scene.toml (the fitted scene, loadable again), before.png and after.png, and\n"
-            "checkpoint.npz (progress). Ctrl-C stops cleanly; --resume continues from the\n"
-            "checkpoint to the same result as an uninterrupted run.\n\n"
+            "checkpoint.npz (progress). The result is judged by the scene's [solver]\n"
+            "tolerance. Ctrl-C stops cleanly; --resume continues from the checkpoint to the\n"
+            "same result as an uninterrupted run. The input scene is never overwritten, and\n"
+            "an unfinished checkpoint in --out is kept unless --resume or --force is given.\n\n"
             "examples:\n"
             "  flowjax fit hose.toml --out out/hose\n"
             "  flowjax fit hose.toml --out out/hose --max-steps 10 --solver gauss-newton\n"
@@ -647,6 +823,11 @@ def build_parser() -> argparse.ArgumentParser:
     fitp.add_argument("scene", help="the scene file (.toml)")
     fitp.add_argument("--out", required=True, help="output directory")
     fitp.add_argument("--resume", action="store_true", help="continue from --out/checkpoint.npz")
+    fitp.add_argument(
+        "--force",
+        action="store_true",
+        help="start over even if --out holds an unfinished fit's checkpoint",
+    )
     fitp.add_argument(
         "--max-steps",
         type=int,
@@ -744,6 +925,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--save-to", default=None, metavar="FILE", help="where Save writes (default: SCENE)"
     )
     edit.add_argument(
+        "--no-token",
+        action="store_true",
+        help="serve without the per-session token in the address (any program that can "
+        "reach the port can then edit and save the scene)",
+    )
+    edit.add_argument(
         "--capacity",
         type=int,
         default=10_000,
@@ -776,6 +963,35 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """Run one `flowjax` command and return its exit code.
+
+    Ctrl-C ends any command with exit code 130 within two seconds (see `_interrupt`): a
+    fit saves its progress first when the main thread can, and says what was saved."""
+    global _interrupts
+    with Interrupts() as _interrupts:
+        try:
+            return _main(argv)
+        finally:
+            _interrupts = None
+
+
+def run() -> None:
+    """The `flowjax` console script and `python -m flowjax`."""
+    code = main()
+    if code == EXIT_INTERRUPTED:
+        # Leave without the interpreter's shutdown, which can crash while XLA's compiler
+        # threads still run.
+        exit_now(code)
+    sys.exit(code)
+
+
+def _on_forced_exit(farewell) -> None:
+    """What to print if Ctrl-C has to end the process before the command returns."""
+    if _interrupts is not None:
+        _interrupts.farewell = farewell
+
+
+def _main(argv: Sequence[str] | None) -> int:
     parser = build_parser()
     try:
         args = parser.parse_args(argv)
@@ -800,4 +1016,4 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    run()

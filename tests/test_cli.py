@@ -1,7 +1,13 @@
 """The `flowjax` command line, run in-process on tiny scenes (a few frames, seeds and steps)."""
 
 import json
+import os
+import signal
+import subprocess
+import sys
 import textwrap
+import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -111,7 +117,14 @@ def test_fit_writes_report_and_fitted_scene(tmp_path, capsys):
     assert report["iterations"] == 3 and report["solver"] == "levenberg-marquardt"
     assert report["scene"] == str(scene) and report["flowjax_version"] == flowjax.__version__
     assert code == (0 if report["result"] == "success" else 3)
-    assert "goal: relative rms error" in captured.out
+    # Judged by the scene's own tolerance (5%); the demo's goals are the demo's alone.
+    assert "tolerance: relative rms error" in captured.out
+    assert "the scene's tolerance 5%" in captured.out and "goal" not in captured.out
+    assert report["tolerance"] == {
+        "relative_rms_error": 0.05,
+        "met": report["relative_rms_error"] <= 0.05,
+    }
+    assert "goal" not in report
     assert "fit levenberg-marquardt [" in captured.err  # the progress bar
     # The fitted scene loads back and holds the fitted velocity, which moved the particles
     # towards the path's end (1, 0, 0.2) after 1 s from (0, 0, 0).
@@ -152,6 +165,51 @@ def test_resume_gives_the_uninterrupted_result(tmp_path, monkeypatch, capsys):
     ra = json.loads((whole / "report.json").read_text())
     rb = json.loads((parts / "report.json").read_text())
     assert ra["loss_history"] == rb["loss_history"] and ra["iterations"] == rb["iterations"] == 3
+    # The wall time of the resumed run, and of both runs together.
+    assert rb["total_wall_seconds"] > rb["wall_seconds"] > 0
+
+
+def _interrupted_fit(tmp_path, monkeypatch, scene, out):
+    """Run a fit of `scene` into `out` that Ctrl-C stops after its first step."""
+    real = cli.Progress.update
+
+    def interrupt(self, count, info=""):
+        real(self, count, info)
+        if count == 1:
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(cli.Progress, "update", interrupt)
+    assert cli.main(["fit", str(scene), "--out", str(out), "--no-plots"]) == 130
+    monkeypatch.setattr(cli.Progress, "update", real)
+
+
+def test_fit_refuses_to_start_over_an_unfinished_checkpoint(tmp_path, monkeypatch, capsys):
+    scene, out = tiny(tmp_path), tmp_path / "out"
+    _interrupted_fit(tmp_path, monkeypatch, scene, out)
+    saved = (out / "checkpoint.npz").read_bytes()
+    capsys.readouterr()
+    assert cli.main(["fit", str(scene), "--out", str(out), "--no-plots"]) == 1
+    err = capsys.readouterr().err
+    assert f"{out / 'checkpoint.npz'} holds an unfinished fit (step 1)" in err
+    assert "--resume" in err and "--force" in err
+    assert (out / "checkpoint.npz").read_bytes() == saved
+    # --force starts over from the scene's values: three steps, not two more.
+    assert cli.main(["fit", str(scene), "--out", str(out), "--no-plots", "--force"]) in (0, 3)
+    assert len(json.loads((out / "report.json").read_text())["loss_history"]) == 4
+    # The fit in `out` finished, so a new one loses nothing and needs no --force.
+    assert cli.main(["fit", str(scene), "--out", str(out), "--no-plots"]) in (0, 3)
+
+
+def test_fit_never_overwrites_its_input(tmp_path, capsys):
+    out = tmp_path / "out"
+    out.mkdir()
+    scene = tiny(out, name="scene.toml")
+    text = "# the animator's notes\n" + scene.read_text()
+    scene.write_text(text)
+    assert cli.main(["fit", str(scene), "--out", str(out)]) == 1
+    assert "which is the input scene" in capsys.readouterr().err
+    assert scene.read_text() == text
+    assert sorted(p.name for p in out.iterdir()) == ["scene.toml"]
 
 
 def test_unreachable_target_is_reported_honestly(tmp_path, capsys):
@@ -226,3 +284,114 @@ def test_demo_meets_the_goal(tmp_path, capsys):
     assert "goal: relative rms error" in capsys.readouterr().out
     for name in ("scene.toml", "before.png", "after.png"):
         assert (out / name).exists()
+
+
+# -- Ctrl-C ------------------------------------------------------------------------------------
+
+_INTERRUPT_MODULE = Path(cli.__file__).with_name("_interrupt.py")
+
+
+def _interrupt_after(cmd, ready, delay=0.0, timeout=120):
+    """Start `cmd`, wait for `ready` on its stdout (or for `delay` seconds when `ready` is
+    None), send SIGINT; return (exit code, seconds from the signal to the exit, stderr)."""
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    p = subprocess.Popen(
+        cmd,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=env,
+        # Children of a non-interactive shell may inherit SIGINT ignored: restore it.
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+    )
+    try:
+        if ready is not None:
+            for line in p.stdout:
+                if ready in line:
+                    break
+        time.sleep(delay)
+        start = time.perf_counter()
+        p.send_signal(signal.SIGINT)
+        _, err = p.communicate(timeout=timeout)
+        return p.returncode, time.perf_counter() - start, err
+    finally:
+        p.kill()
+
+
+def test_ctrl_c_inside_a_long_native_call_ends_the_command_within_two_seconds():
+    # A long call that releases the GIL and never looks at signals, as XLA's compiler does:
+    # Python's handler cannot run until it returns, so the watcher thread must end it.
+    script = textwrap.dedent(
+        f"""
+        import hashlib, importlib.util
+        spec = importlib.util.spec_from_file_location("i", {str(_INTERRUPT_MODULE)!r})
+        m = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(m)
+        with m.Interrupts() as it:
+            it.farewell = lambda: "saved: step 3\\n"
+            print("ready", flush=True)
+            hashlib.pbkdf2_hmac("sha256", b"p", b"s", 10**9)
+        """
+    )
+    code, seconds, err = _interrupt_after([sys.executable, "-c", script], "ready", delay=0.2)
+    assert code == 130 and seconds < 2.0
+    assert err == "saved: step 3\n"
+
+
+def test_ctrl_c_while_the_libraries_load_prints_one_line(tmp_path):
+    # Importing JAX takes over a second: a signal 0.3 s after the start arrives inside it.
+    cmd = [sys.executable, "-m", "flowjax", "check", str(tiny(tmp_path))]
+    code, seconds, err = _interrupt_after(cmd, None, delay=0.3)
+    assert code == 130 and seconds < 2.0
+    assert err == "flowjax: interrupted\n"
+
+
+@pytest.mark.slow
+def test_ctrl_c_while_the_first_fit_step_compiles_exits_130_and_resumes(tmp_path):
+    out = tmp_path / "out"
+    cmd = [sys.executable, "-m", "flowjax", "demo", "--out", str(out)]
+    code, seconds, err = _interrupt_after(cmd, "flowjax demo: fitting", delay=1.0)
+    assert code == 130 and seconds < 2.0, err
+    assert "Traceback" not in err and err.startswith("flowjax: interrupted")
+    # Whatever was saved, --resume (or --force) continues from it to the goal.
+    flag = "--resume" if (out / "checkpoint.npz").exists() else "--force"
+    assert cli.main(["demo", "--out", str(out), flag]) == 0
+
+
+SINK = """\
+schema_version = 1
+[time]
+dt = 0.1
+n_steps = 6
+[output]
+frames = 6
+render = ["trajectories"]
+view = "xz"
+dpi = 40
+capacity = 64
+[[primitives]]
+kind = "sink"
+position = [0.0, 0.0, 0.0]
+strength = 0.5
+[[targets]]
+kind = "reach"
+region = { kind = "sphere", center = [0.0, 0.0, 0.0], radius = 0.1 }
+seeds = [[0.2, 0.0, 0.0], [0.0, 3.0, 0.0]]
+[[emitters]]
+kind = "point"
+position = [0.0, 0.0, 0.2]
+rate = 20.0
+"""
+
+
+def test_render_reports_particles_stopped_at_a_singular_core(tmp_path, capsys):
+    # A sink with no core swallows the near seed and every emitted particle within a frame
+    # (r0 = 0.2 reaches the centre at r0**3 / (3 m) = 5 ms); the far seed is untouched.
+    scene = tmp_path / "sink.toml"
+    scene.write_text(SINK)
+    out = tmp_path / "out"
+    assert cli.main(["render", str(scene), "--out", str(out)]) == 0
+    summary = json.loads((out / "render.json").read_text())
+    stopped = summary["particles_stopped"]
+    assert set(stopped) == {"unresolved"} and stopped["unresolved"] >= 2
+    assert "stopped early: a step could not resolve the flow" in capsys.readouterr().err

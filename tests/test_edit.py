@@ -771,3 +771,14 @@ def test_the_edit_benchmark_runs():
         assert set(ROW_KEYS) <= set(r) and r["unit"] == "ms" and r["value"] > 0
     assert rows[0]["baseline_value"] > 0 and rows[0]["ratio"] > 0
     assert "no recompilation during drags" in rows[0]["notes"]
+
+
+def test_preview_counts_particles_stopped_at_a_singular_core(tmp_path):
+    from tests.test_cli import SINK
+
+    path = tmp_path / "sink.toml"
+    path.write_text(SINK)
+    p = Preview(flowjax.load_scene(path), capacity=64, n_traces=2, trace_steps=4)
+    p.seek(4)
+    frame = p.snapshot()
+    assert frame.unresolved > 0 and frame.particles.shape[0] == 0

@@ -190,6 +190,7 @@ class Editor:
         self._structure: Any = None
         self._lock = threading.RLock()
         self._stopped = False
+        self._unresolved_shown = 0
         self.verbose = verbose
         self.token = secrets.token_urlsafe(32) if token else None
         with self._quiet():
@@ -470,6 +471,14 @@ class Editor:
 
     def _draw_preview(self) -> None:
         frame = self.preview.snapshot()
+        if frame.unresolved != self._unresolved_shown:
+            self._unresolved_shown = frame.unresolved
+            if frame.unresolved:
+                self._status(
+                    f"{frame.unresolved} emitted particles stopped: a step could not resolve "
+                    "the flow where they were (a singular core, as of a source or sink with "
+                    "core_radius 0)"
+                )
         sc = self.server.scene
         size = float(self.preview.plane_size)
         parts = {

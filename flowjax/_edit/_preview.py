@@ -32,6 +32,8 @@ class PreviewFrame:
     - `traces`: streamlines from the trace disc, shape `(n_traces, steps + 1, 3)`.
     - `arrows`: arrow start and end points on the arrow plane, shape `(m, 2, 3)`.
     - `paths`: the targets' seeds advected over the scene, shape `(n_steps + 1, s, 3)`.
+    - `unresolved`: emitted particles removed so far because a step could not resolve the
+      flow where they were (a singular core; `flowjax.ParticleStatus.UNRESOLVED`).
     """
 
     frame: int
@@ -40,6 +42,7 @@ class PreviewFrame:
     traces: np.ndarray
     arrows: np.ndarray
     paths: np.ndarray
+    unresolved: int = 0
 
 
 def scene_extent(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
@@ -256,4 +259,7 @@ class Preview:
     def snapshot(self) -> PreviewFrame:
         """Everything the preview shows now."""
         traces, arrows, paths = self.inspect()
-        return PreviewFrame(self.frame, self.time, self.particles(), traces, arrows, paths)
+        unresolved = int(np.asarray(self.buffer.unresolved))
+        return PreviewFrame(
+            self.frame, self.time, self.particles(), traces, arrows, paths, unresolved
+        )
