@@ -224,6 +224,35 @@ def _failure_message(e: BaseException) -> str:
     return type(e).__name__
 
 
+def _runaway_primitives(scene, limit: float = 1e15) -> list[str]:
+    """The primitives whose velocity at the targets' seeds, at the start, is not finite or
+    past `limit` (a speed no scene means, which overflows float32 within a few frames)."""
+    import numpy as np
+
+    from ._field import sample
+
+    lines = []
+    seeds = np.asarray(scene.seeds)
+    if seeds.size == 0:
+        return lines
+    for i, (name, prim, w) in enumerate(
+        zip(scene.primitives, scene.field.fields, scene.field.weights)
+    ):
+        try:
+            weight = np.asarray(w(scene.t0) if callable(w) else w, float)
+            v = np.asarray(sample(prim, seeds, scene.t0), float) * weight
+        except Exception:  # a primitive that cannot be sampled alone says nothing here
+            continue
+        speed = np.linalg.norm(v, axis=-1)
+        worst = float(np.max(np.where(np.isfinite(speed), speed, np.inf)))
+        if not worst <= limit:
+            lines.append(
+                f"{scene.path}:primitives[{i}] ({name}) moves the seeds at speed {worst:.3g} at "
+                f"t = {scene.t0:g}: no particle path survives that; check its strength"
+            )
+    return lines
+
+
 def run_fit(
     scene,
     out: Path,
@@ -294,15 +323,17 @@ def run_fit(
             **kwargs,
         )
     except ValueError as e:
-        if not resume:
-            raise
-        # The checkpoint belongs to another problem (scene, targets, starting values).
+        # The checkpoint belongs to another problem (scene, targets, starting values), or
+        # the loss is not finite at the start.
         bar.close()
         _error(str(e))
-        print(
-            f"  start over with: {command} --out {out} --force (the checkpoint is replaced)",
-            file=sys.stderr,
-        )
+        for line in _runaway_primitives(scene):
+            print(f"  {line}", file=sys.stderr)
+        if resume:
+            print(
+                f"  start over with: {command} --out {out} --force (the checkpoint is replaced)",
+                file=sys.stderr,
+            )
         return EXIT_INVALID
     except KeyboardInterrupt:
         # Before the first step finished (while compiling): there is no progress to keep.
@@ -316,6 +347,8 @@ def run_fit(
         # driven negative): report it, and where the last good parameters are.
         bar.close()
         _error(f"the fit failed: {_failure_message(e)}")
+        for line in _runaway_primitives(scene):
+            print(f"  {line}", file=sys.stderr)
         if checkpoint.exists():
             print(
                 f"  the last good parameters are in {checkpoint}; continue from them with "

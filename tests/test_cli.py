@@ -395,3 +395,17 @@ def test_render_reports_particles_stopped_at_a_singular_core(tmp_path, capsys):
     stopped = summary["particles_stopped"]
     assert set(stopped) == {"unresolved"} and stopped["unresolved"] >= 2
     assert "stopped early: a step could not resolve the flow" in capsys.readouterr().err
+
+
+def test_a_fit_that_cannot_start_names_the_primitive(tmp_path, capsys):
+    # A wind of 1e30 (finite in float32) throws the seeds past any path in one frame.
+    p = tmp_path / "gale.toml"
+    p.write_text(
+        TINY.format(max_steps=2, path="[[0.0, 0.0, 0.0], [1.0, 0.0, 0.2]]")
+        .replace("velocity = [0.5, 0.0, 0.0]", "velocity = [1e30, 0.0, 0.0]")
+        .replace("bounds = { velocity = [-2.0, 2.0] }\n", "")
+    )
+    assert cli.main(["fit", str(p), "--out", str(tmp_path / "o"), "--no-plots"]) == 1
+    err = capsys.readouterr().err
+    assert "flowjax: error: " in err and "Traceback" not in err
+    assert f"{p}:primitives[0] (wind) moves the seeds at speed 1e+30" in err
