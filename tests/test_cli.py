@@ -137,40 +137,9 @@ def test_fit_writes_report_and_fitted_scene(tmp_path, capsys):
     assert not [p for p in out.iterdir() if p.name.startswith(".")]  # no temporary files
 
 
-def test_resume_gives_the_uninterrupted_result(tmp_path, monkeypatch, capsys):
-    scene = tiny(tmp_path, max_steps=3)
-    whole, parts = tmp_path / "whole", tmp_path / "parts"
-    cli.main(["fit", str(scene), "--out", str(whole), "--no-plots"])
-
-    # Ctrl-C after the first step: simulated by the progress callback raising it.
-    real = cli.Progress.update
-
-    def interrupt(self, count, info=""):
-        real(self, count, info)
-        if count == 1:
-            raise KeyboardInterrupt
-
-    monkeypatch.setattr(cli.Progress, "update", interrupt)
-    assert cli.main(["fit", str(scene), "--out", str(parts), "--no-plots"]) == 130
-    err = capsys.readouterr().err
-    assert "--resume" in err and str(parts / "checkpoint.npz") in err
-    assert json.loads((parts / "report.json").read_text())["result"] == "cancelled"
-    assert not (parts / "scene.toml").exists()
-    monkeypatch.setattr(cli.Progress, "update", real)
-    cli.main(["fit", str(scene), "--out", str(parts), "--no-plots", "--resume"])
-
-    a = flowjax.load_scene(whole / "scene.toml").field.fields[0].velocity
-    b = flowjax.load_scene(parts / "scene.toml").field.fields[0].velocity
-    np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-    ra = json.loads((whole / "report.json").read_text())
-    rb = json.loads((parts / "report.json").read_text())
-    assert ra["loss_history"] == rb["loss_history"] and ra["iterations"] == rb["iterations"] == 3
-    # The wall time of the resumed run, and of both runs together.
-    assert rb["total_wall_seconds"] > rb["wall_seconds"] > 0
-
-
-def _interrupted_fit(tmp_path, monkeypatch, scene, out):
-    """Run a fit of `scene` into `out` that Ctrl-C stops after its first step."""
+def _interrupted_fit(monkeypatch, scene, out):
+    """Run a fit of `scene` into `out` that Ctrl-C stops after its first step (simulated
+    by the progress callback raising it)."""
     real = cli.Progress.update
 
     def interrupt(self, count, info=""):
@@ -183,9 +152,31 @@ def _interrupted_fit(tmp_path, monkeypatch, scene, out):
     monkeypatch.setattr(cli.Progress, "update", real)
 
 
+def test_resume_gives_the_uninterrupted_result(tmp_path, monkeypatch, capsys):
+    scene = tiny(tmp_path, max_steps=3)
+    whole, parts = tmp_path / "whole", tmp_path / "parts"
+    cli.main(["fit", str(scene), "--out", str(whole), "--no-plots"])
+
+    _interrupted_fit(monkeypatch, scene, parts)
+    err = capsys.readouterr().err
+    assert "--resume" in err and str(parts / "checkpoint.npz") in err
+    assert json.loads((parts / "report.json").read_text())["result"] == "cancelled"
+    assert not (parts / "scene.toml").exists()
+    cli.main(["fit", str(scene), "--out", str(parts), "--no-plots", "--resume"])
+
+    a = flowjax.load_scene(whole / "scene.toml").field.fields[0].velocity
+    b = flowjax.load_scene(parts / "scene.toml").field.fields[0].velocity
+    np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    ra = json.loads((whole / "report.json").read_text())
+    rb = json.loads((parts / "report.json").read_text())
+    assert ra["loss_history"] == rb["loss_history"] and ra["iterations"] == rb["iterations"] == 3
+    # The wall time of the resumed run, and of both runs together.
+    assert rb["total_wall_seconds"] > rb["wall_seconds"] > 0
+
+
 def test_fit_refuses_to_start_over_an_unfinished_checkpoint(tmp_path, monkeypatch, capsys):
     scene, out = tiny(tmp_path), tmp_path / "out"
-    _interrupted_fit(tmp_path, monkeypatch, scene, out)
+    _interrupted_fit(monkeypatch, scene, out)
     saved = (out / "checkpoint.npz").read_bytes()
     capsys.readouterr()
     assert cli.main(["fit", str(scene), "--out", str(out), "--no-plots"]) == 1
