@@ -286,14 +286,17 @@ def _interrupt_after(cmd, ready, delay=0.0, timeout=120):
     """Start `cmd`, wait for `ready` on its stdout (or for `delay` seconds when `ready` is
     None), send SIGINT; return (exit code, seconds from the signal to the exit, stderr)."""
     env = dict(os.environ, PYTHONUNBUFFERED="1")
+    # Children of a non-interactive shell's background jobs inherit SIGINT ignored: restore
+    # it in a small launcher that then execs `cmd` (a `preexec_fn` would fork this process,
+    # which JAX warns against once it runs).
+    launch = "import os, signal, sys; signal.signal(signal.SIGINT, signal.SIG_DFL); "
+    launch += "os.execv(sys.argv[1], sys.argv[1:])"
     p = subprocess.Popen(
-        cmd,
+        [sys.executable, "-c", launch, *cmd],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
         env=env,
-        # Children of a non-interactive shell may inherit SIGINT ignored: restore it.
-        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
     try:
         if ready is not None:
@@ -324,15 +327,15 @@ def test_ctrl_c_inside_a_long_native_call_ends_the_command_within_two_seconds():
             hashlib.pbkdf2_hmac("sha256", b"p", b"s", 10**9)
         """
     )
-    code, seconds, err = _interrupt_after([sys.executable, "-c", script], "ready", delay=0.2)
+    code, seconds, err = _interrupt_after([sys.executable, "-c", script], "ready", delay=0.5)
     assert code == 130 and seconds < 2.0
     assert err == "saved: step 3\n"
 
 
 def test_ctrl_c_while_the_libraries_load_prints_one_line(tmp_path):
-    # Importing JAX takes over a second: a signal 0.3 s after the start arrives inside it.
+    # Importing JAX takes over a second: a signal 0.6 s after the start arrives inside it.
     cmd = [sys.executable, "-m", "flowjax", "check", str(tiny(tmp_path))]
-    code, seconds, err = _interrupt_after(cmd, None, delay=0.3)
+    code, seconds, err = _interrupt_after(cmd, None, delay=0.6)
     assert code == 130 and seconds < 2.0
     assert err == "flowjax: interrupted\n"
 
