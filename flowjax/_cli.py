@@ -167,30 +167,21 @@ def _advect_targets(field, scene, frames: int | None = None, dt: float | None = 
     return np.asarray(out.positions), np.asarray(out.times), np.asarray(out.alive)
 
 
-def _unfinished_checkpoint(out: Path, checkpoint: Path) -> int | None:
-    """The step of an interrupted fit's checkpoint in `out`; `None` when there is none or
-    when the fit that wrote it finished (its report.json is newer and says how it ended,
-    so starting over loses nothing)."""
-    import json
-
+def _unfinished_checkpoint(checkpoint: Path, max_steps: int) -> int | None:
+    """The step of an unfinished fit's checkpoint (interrupted, or stopped by a failure);
+    `None` when there is none or when its fit finished (converged, reached its targets or
+    took its `max_steps`), so that starting over loses nothing."""
     from ._io._checkpoint import load_checkpoint
 
     if not checkpoint.exists():
         return None
-    report = out / "report.json"
     try:
-        finished = (
-            json.loads(report.read_text()).get("result") not in (None, "cancelled")
-            and report.stat().st_mtime_ns >= checkpoint.stat().st_mtime_ns
-        )
-    except (OSError, ValueError, AttributeError):
-        finished = False
-    if finished:
-        return None
-    try:
-        return int(load_checkpoint(checkpoint)["step"])
-    except ValueError:
+        ck = load_checkpoint(checkpoint)
+    except ValueError:  # unreadable: keep it, the user decides
         return 0
+    if ck["done"] or ck["step"] >= max_steps:
+        return None
+    return int(ck["step"])
 
 
 def _saved_progress(checkpoint: Path, resume_command: str) -> str:
@@ -283,8 +274,14 @@ def run_fit(
                 f"{scene.path}; choose another --out (the input is never overwritten)"
             )
             return EXIT_INVALID
+    overrides: dict[str, Any] = {}
+    if max_steps is not None:
+        overrides["max_steps"] = max_steps
+    if solver is not None:
+        overrides["solver"] = solver
+    kwargs = scene.fit_arguments(**overrides)
     if not resume and checkpoint.exists():
-        step = _unfinished_checkpoint(out, checkpoint)
+        step = _unfinished_checkpoint(checkpoint, kwargs["max_steps"])
         if step is not None and not force:
             _error(
                 f"{checkpoint} holds an unfinished fit (step {step}); continue it with "
@@ -292,12 +289,6 @@ def run_fit(
             )
             return EXIT_INVALID
         checkpoint.unlink()
-    overrides: dict[str, Any] = {}
-    if max_steps is not None:
-        overrides["max_steps"] = max_steps
-    if solver is not None:
-        overrides["solver"] = solver
-    kwargs = scene.fit_arguments(**overrides)
     tolerance = kwargs["tolerance"]
     if resume and not checkpoint.exists():
         print(
