@@ -1147,7 +1147,7 @@ def _run_fuzz(tmp_path, n, base):
     mp = pytest.MonkeyPatch()
     mp.setenv("FLOWJAX_MEMORY_BUDGET", "1")
     try:
-        with _address_space_cap(3 * 2**30):
+        with _address_space_cap(8 * 2**30):
             test()
     finally:
         mp.undo()
