@@ -120,6 +120,8 @@ from ._scene import (
     Scene as Scene,
     SceneError as SceneError,
     SolverSettings as SolverSettings,
+    example_description as example_description,
+    example_names as example_names,
     example_scene as example_scene,
     load_scene as load_scene,
     save_scene as save_scene,
@@ -145,6 +147,7 @@ from ._spline import (
     BSpline as BSpline,
     DirectedFlowSum as DirectedFlowSum,
     SplineFlow as SplineFlow,
+    design_from_path as design_from_path,
 )
 from ._time import Keyframes as Keyframes
 from ._turbulence import (

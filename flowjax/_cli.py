@@ -3,6 +3,7 @@
 import argparse
 import math
 import sys
+import threading
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -47,7 +48,11 @@ DEMO_TIME_GOAL = 30.0
 
 
 class Progress:
-    """A one-line progress bar with elapsed time and ETA, on stderr."""
+    """A one-line progress bar with elapsed time and ETA, on stderr.
+
+    [`Progress.wait`][] shows what is being waited for (the compiler, before the first
+    step) with the elapsed time, redrawn from a background thread until the first update.
+    """
 
     def __init__(self, total: int, label: str, stream: TextIO | None = None, width: int = 24):
         self.total = max(int(total), 1)
@@ -60,39 +65,67 @@ class Progress:
         self._tty = bool(getattr(self.stream, "isatty", lambda: False)())
         self._last_print = -math.inf
         self._shown = False
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
 
-    def update(self, count: int, info: str = "") -> None:
+    def wait(self, what: str, every: float | None = None) -> None:
+        """Until the first `update`, show `label: what` and the elapsed time (every 0.5 s
+        on a terminal, every 5 s in a log)."""
+        every = (0.5 if self._tty else 5.0) if every is None else every
+
+        def line() -> str:
+            return f"{self.label}: {what} {time.perf_counter() - self.start:.1f}s"
+
+        def tick() -> None:
+            while not self._stop.wait(every):
+                with self._lock:
+                    if self.first is not None or self._stop.is_set():
+                        return
+                    self._write(line(), force=True)
+
+        with self._lock:
+            self._write(line(), force=True)
+        threading.Thread(target=tick, name="flowjax-progress", daemon=True).start()
+
+    def _write(self, line: str, force: bool = False) -> None:
         now = time.perf_counter()
-        if self.first is None:
-            # The first step includes compilation: leave it out of the ETA.
-            self.first = now
-            self._first_count = count
-        self.count = count
-        done = min(count / self.total, 1.0)
-        bar = "#" * int(round(done * self.width))
-        elapsed = now - self.start
-        eta = ""
-        if count > self._first_count and count < self.total:
-            rate = (now - self.first) / (count - self._first_count)
-            eta = f" eta {_seconds(rate * (self.total - count))}"
-        line = (
-            f"{self.label} [{bar:<{self.width}}] {count}/{self.total} "
-            f"{elapsed:.1f}s{eta}{'  ' + info if info else ''}"
-        )
         # On a terminal, redraw in place; in a log, one line every few seconds at most.
         if self._tty:
             self.stream.write("\r" + line + "\033[K")
             self._shown = True
-        elif now - self._last_print >= 5.0 or count >= self.total:
+        elif force or now - self._last_print >= 5.0:
             self.stream.write(line + "\n")
             self._last_print = now
         self.stream.flush()
 
+    def update(self, count: int, info: str = "") -> None:
+        with self._lock:
+            now = time.perf_counter()
+            if self.first is None:
+                # The first step includes compilation: leave it out of the ETA.
+                self.first = now
+                self._first_count = count
+            self.count = count
+            done = min(count / self.total, 1.0)
+            bar = "#" * int(round(done * self.width))
+            elapsed = now - self.start
+            eta = ""
+            if count > self._first_count and count < self.total:
+                rate = (now - self.first) / (count - self._first_count)
+                eta = f" eta {_seconds(rate * (self.total - count))}"
+            line = (
+                f"{self.label} [{bar:<{self.width}}] {count}/{self.total} "
+                f"{elapsed:.1f}s{eta}{'  ' + info if info else ''}"
+            )
+            self._write(line, force=count >= self.total)
+
     def close(self) -> None:
-        if self._shown:
-            self.stream.write("\n")
-            self.stream.flush()
-            self._shown = False
+        self._stop.set()
+        with self._lock:
+            if self._shown:
+                self.stream.write("\n")
+                self.stream.flush()
+                self._shown = False
 
 
 def _seconds(s: float) -> str:
@@ -150,6 +183,8 @@ def _cmd_check(args: argparse.Namespace) -> int:
     print(f"  targets: {', '.join(t.name for t in scene.targets) or 'none'}")
     print(f"  fits: {fitted}")
     print(f"  frames: {scene.n_steps} at dt = {scene.dt:g} s from t0 = {scene.t0:g} s")
+    for line in scene.choices:
+        print(f"  chose: {line}" if not line.startswith(" ") else f"  {line}")
     return EXIT_OK
 
 
@@ -252,7 +287,7 @@ def run_fit(
     max_steps: int | None,
     solver: str | None,
     plots: bool,
-    demo: bool = False,
+    demo: bool | str = False,
     force: bool = False,
 ) -> int:
     from . import __version__
@@ -261,7 +296,10 @@ def run_fit(
     from ._scene import save_scene
 
     checkpoint = out / "checkpoint.npz"
-    command = "flowjax demo" if demo else f"flowjax fit {scene.path}"
+    if demo:
+        command = "flowjax demo" if demo in (True, "hose") else f"flowjax demo {demo}"
+    else:
+        command = f"flowjax fit {scene.path}"
     resume_command = f"{command} --out {out} --resume"
     written = [out / n for n in ("report.json", "scene.toml", "checkpoint.npz")]
     if plots:
@@ -303,7 +341,10 @@ def run_fit(
     if plots:
         before = _advect_targets(scene.field, scene)
 
+    for line in scene.choices:
+        print(f"chose: {line}" if not line.startswith(" ") else line)
     bar = Progress(kwargs["max_steps"], f"fit {kwargs['solver']}")
+    bar.wait("compiling the solver step")
     try:
         sol = fit(
             scene.field,
@@ -489,12 +530,21 @@ def _cmd_fit(args: argparse.Namespace) -> int:
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
-    from ._scene import example_scene
+    from ._scene import example_description, example_names, example_scene
 
+    if args.list:
+        names = example_names()
+        width = max(len(n) for n in names)
+        for n in names:
+            print(f"{n:<{width}}  {example_description(n)}")
+        return EXIT_OK
+    if args.name not in example_names():
+        _error(f"no demo {args.name!r}; choose one of {', '.join(example_names())} (--list)")
+        return EXIT_USAGE
     if _bad_max_steps(args):
         return EXIT_USAGE
-    scene = _load(str(example_scene("hose")))
-    out = _prepare_out(args.out)
+    scene = _load(str(example_scene(args.name)))
+    out = _prepare_out(args.out or ("out/demo" if args.name == "hose" else f"out/{args.name}"))
     if out is None:
         return EXIT_INVALID
     print(f"flowjax demo: fitting {scene.path.name}: {scene.description}")
@@ -505,7 +555,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         max_steps=args.max_steps,
         solver=None,
         plots=True,
-        demo=True,
+        demo=args.name,
         force=args.force,
     )
 
@@ -783,17 +833,25 @@ def build_parser() -> argparse.ArgumentParser:
 
     demo = sub.add_parser(
         "demo",
-        help="fit the built-in hose/loop/bucket example and write its pictures",
+        help="fit a built-in example (default: the hose/loop/bucket) and write its pictures",
         formatter_class=fmt,
         description=(
-            "Fit the built-in example end to end: water from a hose nozzle should make a loop\n"
-            "and land in a bucket (Gates 1994, section 4.1). Writes report.json, the fitted\n"
-            "scene.toml and before/after plots to --out, and prints the error and time\n"
-            "against the goals (2% relative rms error, 30 s).\n\n"
-            "example:\n  flowjax demo --out out/demo"
+            "Fit a built-in example end to end. The default, hose: water from a hose nozzle\n"
+            "should make a loop and land in a bucket (Gates 1994, section 4.1). The others\n"
+            "are flowjax's design suite, each from a naive start (--list shows them). Writes\n"
+            "report.json, the fitted scene.toml and before/after plots to --out, and prints\n"
+            "the error and time against the goals (2% relative rms error, 30 s).\n\n"
+            "examples:\n  flowjax demo --out out/demo\n  flowjax demo --list\n"
+            "  flowjax demo figure-eight"
         ),
     )
-    demo.add_argument("--out", default="out/demo", help="output directory (default: out/demo)")
+    demo.add_argument(
+        "name", nargs="?", default="hose", help="which example (default: hose; see --list)"
+    )
+    demo.add_argument("--list", action="store_true", help="list the examples and exit")
+    demo.add_argument(
+        "--out", default=None, help="output directory (default: out/demo, or out/NAME)"
+    )
     demo.add_argument(
         "--resume",
         action="store_true",

@@ -403,3 +403,48 @@ def test_a_fit_that_cannot_start_names_the_primitive(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "flowjax: error: " in err and "Traceback" not in err
     assert f"{p}:primitives[0] (wind) moves the seeds at speed 1e+30" in err
+
+
+def test_progress_says_what_it_waits_for_with_the_elapsed_time():
+    import io
+    import time
+
+    stream = io.StringIO()
+    bar = cli.Progress(10, "fit levenberg-marquardt", stream=stream)
+    bar.wait("compiling the solver step", every=0.05)
+    time.sleep(0.3)
+    bar.update(1, "loss 1.0e-02")
+    time.sleep(0.15)  # no more waiting lines once the first step is in
+    bar.close()
+    lines = stream.getvalue().splitlines()
+    waiting = [line for line in lines if "compiling the solver step" in line]
+    assert len(waiting) >= 3, lines
+    seconds = [float(line.rsplit(" ", 1)[1].rstrip("s")) for line in waiting]
+    assert seconds == sorted(seconds) and seconds[-1] >= 0.2
+    assert all("compiling" not in line for line in lines[len(waiting) :])
+
+
+def test_demo_lists_the_design_suite(capsys):
+    import tomllib
+
+    assert cli.main(["demo", "--list"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    names = [line.split()[0] for line in lines]
+    assert names[0] == "hose" and len(names) >= 10
+    assert set(names) == set(flowjax.example_names())
+    for name, line in zip(names, lines):
+        with open(flowjax.example_scene(name), "rb") as f:
+            assert tomllib.load(f)["description"] in line
+
+
+def test_demo_of_an_unknown_example_names_the_choices(capsys):
+    assert cli.main(["demo", "nope"]) == 2
+    err = capsys.readouterr().err
+    assert "'nope'" in err and "figure-eight" in err and "--list" in err
+
+
+def test_check_prints_what_a_drawn_spline_chose(capsys):
+    assert cli.main(["check", str(flowjax.example_scene("loop"))]) == 0
+    out = capsys.readouterr().out
+    assert "spline from target 'loop'" in out
+    assert "control points" in out and "strength" in out and "radius" in out

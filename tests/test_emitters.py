@@ -124,6 +124,15 @@ def test_emitter_shapes_are_sampled_uniformly():
     assert uniform((p[on_x, 1] + 1.0) / 2.0) and uniform((p[on_x, 2] + 2.0) / 4.0)
 
 
+def test_a_huge_disc_normal_is_normalized_without_overflow():
+    # 1.8e19 squared is past float32's range; the direction is still +x.
+    disc = flowjax.DiscEmitter([0.0, 0.0, 0.0], [1.8e19, 0.0, 0.0], 1.0, rate=1.0)
+    p = jax.vmap(lambda k: disc.sample(k, 0.0))(jax.random.split(jax.random.key(0), 64))
+    assert np.all(np.isfinite(p))
+    np.testing.assert_allclose(p[:, 0], 0.0, atol=1e-6)
+    assert np.max(np.hypot(p[:, 1], p[:, 2])) > 0.5
+
+
 def test_lifetimes_spread_and_determinism():
     field = flowjax.Uniform([0.0, 0.0, 1.0])
     disc = flowjax.DiscEmitter(

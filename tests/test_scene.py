@@ -7,6 +7,7 @@ and the documented construction of the built-in example for its contents.
 
 import contextlib
 import math
+import os
 import textwrap
 import tomllib
 
@@ -636,6 +637,15 @@ MALFORMED = [
         'expected one of "p", got "nope"',
     ),
     (scene_with('kind = "imported"\nfile = "missing.npz"'), "primitives[0].file", "does not exist"),
+    (
+        # Increasing as written, but 4.2e-62 is 0 in float32: the keys would collapse.
+        scene_with(
+            'kind = "source"\nposition = [0, 0, 0]\nstrength = '
+            "{ times = [0.0, 4.2e-62, 1.0], values = [1, 2, 3] }"
+        ),
+        "primitives[0].strength.times",
+        "are the same number in float32",
+    ),
 ]
 
 
@@ -989,6 +999,17 @@ def test_deep_nesting_is_refused_by_name(tmp_path):
         assert "nested too deeply" in str(info.value) and words in str(info.value)
 
 
+def test_a_found_line_break_is_escaped_in_the_problem(tmp_path):
+    # U+0085 and U+2028 break lines for `str.splitlines`; the problem stays one line.
+    path = write(tmp_path, "bad.toml", 'schema_version = "\\u0085\\u2028x"\n')
+    with pytest.raises(flowjax.SceneError) as info:
+        flowjax.load_scene(path)
+    text = str(info.value)
+    line = next(p for p in info.value.problems if ":schema_version:" in p)
+    assert "\\u0085\\u2028x" in line
+    assert any(row.strip() == line for row in text.splitlines())
+
+
 def test_a_byte_order_mark_is_accepted(tmp_path):
     path = tmp_path / "bom.toml"
     path.write_bytes(b"\xef\xbb\xbf" + scene_with(UNIFORM).encode())
@@ -1071,6 +1092,8 @@ def _mutate(doc, path, op):
     parent = doc
     for k in path[:-1]:
         parent = parent[k]
+    if isinstance(parent, dict) and not isinstance(path[-1], str):
+        raise KeyError(path[-1])  # an earlier mutation made a table of a list: no TOML for it
     if op == "delete":
         del parent[path[-1]]
     else:
@@ -1132,9 +1155,14 @@ def _run_fuzz(tmp_path, n, base):
 
     # Fuzzed scenes may ask for anything: the memory check refuses what needs more than
     # 1 GiB, so `check` stays far below the cap whatever it accepts.
+    # The same scenes every run, so CI is repeatable; FLOWJAX_FUZZ_EXPLORE=<count> draws
+    # that many fresh random scenes instead, to look for new failures.
+    explore = os.environ.get("FLOWJAX_FUZZ_EXPLORE")
     counts = collections.Counter()
+    n = int(explore) if explore else n
     test = hypothesis.settings(
         max_examples=n,
+        derandomize=not explore,
         deadline=None,
         database=None,
         suppress_health_check=list(hypothesis.HealthCheck),

@@ -167,7 +167,7 @@ class DiscEmitter(AbstractEmitter):
         check_shape("radius", self.radius, (), "DiscEmitter")
         _check_common(self, "DiscEmitter")
         if is_concrete(self.normal) and not callable(self.normal):
-            if not np.sum(np.asarray(self.normal) ** 2) > 0:
+            if not np.any(np.asarray(self.normal) != 0):
                 raise ValueError("DiscEmitter: `normal` must be nonzero.")
         if is_concrete(self.radius) and not callable(self.radius) and not self.radius >= 0:
             raise ValueError(f"DiscEmitter: `radius` must be >= 0, got {self.radius}.")
@@ -175,6 +175,8 @@ class DiscEmitter(AbstractEmitter):
     def sample(self, key: PRNGKeyArray, t: TimeLike) -> Point:
         c = jnp.asarray(at_time(self.center, t))
         n = jnp.asarray(at_time(self.normal, t))
+        # Scaled by its largest component first, so a huge normal cannot overflow its square.
+        n = n / jnp.maximum(jnp.max(jnp.abs(n)), tiny(n.dtype))
         n2 = jnp.sum(n * n)
         n = eqx.error_if(n, ~(n2 > tiny(n2.dtype)), "DiscEmitter: `normal` must be nonzero.")
         u, w = _perpendicular_basis(safe_normalize(n))

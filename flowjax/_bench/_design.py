@@ -1,8 +1,14 @@
-"""The inverse-design demo: the built-in hose/loop/bucket scene fitted with its settings.
+"""The design suite: every shipped inverse-design scene fitted from its naive start.
 
-Goal: the particles' relative rms distance to the loop at most 2% of its diameter, in a
-fit of at most 30 s (wall clock, including compilation). `--quick` caps the fit at 3
-steps (a smoke test; the goal is then not judged).
+For each scene of [`flowjax.example_names`][] (the hand-placed `hose` demo and the
+suite, whose splines start drawn `from_target` or straight), one row per scene: the
+largest relative rms error of its targets (value) and, in the notes, the result, the
+steps, the cold wall time (the first fit of the scene in this process, compilation
+included) and the warm one (the same scene loaded again and fitted: the compiled step is
+reused). Goals: success at <= 2% relative rms error, <= 30 s cold and <= 10 s warm; the
+demo (`hose`) <= 5 s warm.
+
+`--quick` fits three scenes for at most 3 steps (a smoke test; goals not judged).
 """
 
 import time
@@ -10,41 +16,68 @@ import time
 from ._common import row
 
 SUITE = "design"
+COLD_GOAL, WARM_GOAL, DEMO_WARM_GOAL, RMS_GOAL = 30.0, 10.0, 5.0, 0.02
+QUICK = ("hose", "s-curve", "detour")
 
 
-def run(*, quick: bool = False) -> list[dict]:
+def _fit(name: str, max_steps: int | None):
     import flowjax
 
-    scene = flowjax.load_scene(flowjax.example_scene())
+    scene = flowjax.load_scene(flowjax.example_scene(name))
     kw = scene.fit_arguments()
     kw.pop("checkpoint_every", None)
-    if quick:
-        kw["max_steps"] = 3
+    if max_steps is not None:
+        kw["max_steps"] = max_steps
     start = time.perf_counter()
     sol = flowjax.fit(scene.field, scene.targets, **kw)
-    wall = time.perf_counter() - start
-    loop = next(t for t in sol.targets if t.name == "loop")
-    err = float(loop.relative_rms_error)
-    return [
-        row(
-            SUITE,
-            "inverse design: loop error",
-            100 * err,
-            "% of diameter",
-            goal="<= 2%",
-            met=None if quick else err <= 0.02,
-            notes=f"result {sol.result}, {sol.iterations} steps",
-        ),
-        row(
-            SUITE,
-            "inverse design: fit wall time",
-            wall,
-            "s",
-            baseline="goal 30 s",
-            baseline_value=30.0,
-            ratio=30.0 / wall,
-            goal="<= 30 s",
-            met=None if quick else wall <= 30.0,
-            notes="including compilation",
-        ),
-    ]
+    return sol, time.perf_counter() - start
+
+
+def fit_scene(name: str, *, max_steps: int | None = None) -> dict:
+    """Fit one shipped scene cold, then warm; returns the figures of one suite row."""
+    sol, cold = _fit(name, max_steps)
+    again, warm = _fit(name, max_steps)
+    return {
+        "scene": name,
+        "relative_rms_error": sol.relative_rms_error,
+        "result": sol.result,
+        "steps": sol.iterations,
+        "cold_seconds": cold,
+        "warm_seconds": warm,
+        "warm_result": again.result,
+        "targets": {t.name: t.relative_rms_error for t in sol.targets},
+    }
+
+
+def run(*, quick: bool = False, names=None) -> list[dict]:
+    import flowjax
+
+    names = tuple(names or (QUICK if quick else flowjax.example_names()))
+    rows = []
+    for name in names:
+        r = fit_scene(name, max_steps=3 if quick else None)
+        warm_goal = DEMO_WARM_GOAL if name == "hose" else WARM_GOAL
+        met = (
+            r["result"] == "success"
+            and r["relative_rms_error"] <= RMS_GOAL
+            and r["cold_seconds"] <= COLD_GOAL
+            and r["warm_seconds"] <= warm_goal
+        )
+        rows.append(
+            row(
+                SUITE,
+                f"design: {name}",
+                100 * r["relative_rms_error"],
+                "% rel. rms",
+                baseline="cold fit / warm fit",
+                baseline_value=r["cold_seconds"],
+                ratio=r["cold_seconds"] / max(r["warm_seconds"], 1e-9),
+                goal=f"success <= 2%, <= {COLD_GOAL:g} s cold, <= {warm_goal:g} s warm",
+                met=None if quick else met,
+                notes=(
+                    f"{r['result']}, {r['steps']} steps, cold {r['cold_seconds']:.1f} s, "
+                    f"warm {r['warm_seconds']:.1f} s"
+                ),
+            )
+        )
+    return rows

@@ -373,36 +373,56 @@ def _import_jaxopt():
     return jaxopt
 
 
+def _residual_fn(z, problem: "_Problem"):
+    return problem.residuals(z), None
+
+
+def _loss_fn(z, problem: "_Problem"):
+    return problem.loss(z), None
+
+
+_TAGS = frozenset()
+
+
+# Module-level programs with the solver and the problem as arguments: a second fit of a
+# problem with the same structure (the same scene fitted again, or one with other values)
+# reuses the compiled step instead of tracing and compiling a new one.
+@eqx.filter_jit
+def _optx_init(solver, fn, problem, z, options, f_struct):
+    return solver.init(fn, z, problem, options, f_struct, None, _TAGS), problem.summary(z)
+
+
+@eqx.filter_jit
+def _optx_step(solver, fn, problem, z, state, options):
+    z, state, _ = solver.step(fn, z, problem, options, state, _TAGS)
+    done, _ = solver.terminate(fn, z, problem, options, state, _TAGS)
+    return z, state, done, problem.summary(z)
+
+
+@eqx.filter_jit
+def _summary(problem, z):
+    return problem.summary(z)
+
+
 class _Stepper:
     """One solver behind a uniform `init / step / done` interface (not a pytree)."""
 
     def __init__(self, name, problem, z0, *, rtol, atol, learning_rate, jacobian, max_steps):
         self.name = name
         # The errors at given parameters (after restoring a checkpoint).
-        self.summary = eqx.filter_jit(problem.summary)
+        self.summary = lambda z: _summary(problem, z)
         if name in LEAST_SQUARES or name in OPTIMISTIX_MINIMISERS:
             matrix_free = jacobian == "matrix-free"
             solver = _optimistix_solver(name, rtol, atol, learning_rate, matrix_free)
             if name in LEAST_SQUARES:
-                fn = lambda z, args: (problem.residuals(z), None)  # noqa: E731
+                fn = _residual_fn
                 options = {"jac": "bwd" if jacobian == "bwd" else "fwd"}
             else:
-                fn = lambda z, args: (problem.loss(z), None)  # noqa: E731
+                fn = _loss_fn
                 options = {}
-            f_struct = jax.eval_shape(lambda z: fn(z, None)[0], z0)
-            tags = frozenset()
-
-            @eqx.filter_jit
-            def init(z):
-                return solver.init(fn, z, None, options, f_struct, None, tags), problem.summary(z)
-
-            @eqx.filter_jit
-            def step(z, state):
-                z, state, _ = solver.step(fn, z, None, options, state, tags)
-                done, result = solver.terminate(fn, z, None, options, state, tags)
-                return z, state, done, problem.summary(z)
-
-            self._init, self._step = init, step
+            f_struct = jax.eval_shape(lambda z: fn(z, problem)[0], z0)
+            self._init = lambda z: _optx_init(solver, fn, problem, z, options, f_struct)
+            self._step = lambda z, state: _optx_step(solver, fn, problem, z, state, options)
         else:
             jaxopt = _import_jaxopt()
             kw: dict[str, Any] = {}

@@ -611,8 +611,9 @@ class Editor:
             # Gizmos address the primitive by name (see `SceneModel`).
             kind, name = p["kind"], p["name"]
             if kind == "spline_flow":
-                cps = p["spline"]["control_points"]
-                for j, cp in enumerate(cps):
+                cps = p["spline"].get("control_points")
+                # A spline drawn `from_target` has a count here, not points to drag.
+                for j, cp in enumerate(cps if isinstance(cps, list) else []):
                     if isinstance(cp, list):
                         self._gizmo(
                             ("primitives", name, "spline", "control_points", j),
@@ -891,7 +892,9 @@ class Editor:
                 with folder:
                     for c in self.model.controls(name):
                         self._add_control(c)
-                    if p["kind"] == "spline_flow":
+                    if p["kind"] == "spline_flow" and isinstance(
+                        p["spline"].get("control_points"), list
+                    ):
                         with gui.add_folder("control points", expand_by_default=False):
                             for j, cp in enumerate(p["spline"]["control_points"]):
                                 path = ("primitives", name, "spline", "control_points", j)

@@ -22,6 +22,7 @@ from .._field._point import Dipole, LineVortex, Sink, Source, Uniform
 from .._simulate._field import SimulatedField
 from .._spline._bspline import BSpline
 from .._spline._flow import SplineFlow
+from .._spline._from_path import MAX_CONTROL_POINTS, MIN_CONTROL_POINTS, design_from_path
 from .._time import Keyframes
 from .._turbulence._blob import VortexBlob
 from ._limits import LIMITS
@@ -78,6 +79,8 @@ class BuildContext:
     dt: float
     n_steps: int
     mean_field: AbstractField | None = None
+    # The scene's targets by name (spline flows drawn `from_target` are fitted to them).
+    targets: dict[str, Any] = field(default_factory=dict)
 
 
 @dataclass
@@ -168,9 +171,36 @@ _SPLINE_KEYS = ("control_points", "knots", "clamped", "closed")
 _SPLINE_FLOW_KEYS = ("spline", "strength", "radius", "axial_extent", "order", "profile")
 
 
-def read_spline(r: Reader, value: Any, path: str) -> dict | Any:
-    """A `BSpline` table: control points and one of `knots`, `clamped`, `closed`."""
+_FROM_TARGET_KEYS = ("from_target", "control_points")
+
+
+def read_spline(r: Reader, value: Any, path: str, *, from_target: bool = False) -> dict | Any:
+    """A `BSpline` table: control points and one of `knots`, `clamped`, `closed`; or (for
+    a spline flow, `from_target=True`) `{ from_target = "name", control_points = n }`: a
+    clamped curve fitted to that path target when the scene is built."""
     n0 = len(r.problems)
+    if from_target and isinstance(value, dict) and "from_target" in value:
+        t = r.table(value, path, _FROM_TARGET_KEYS, ("from_target",), what="a spline table")
+        if t is BAD:
+            return BAD
+        name = r.string(t["from_target"], join(path, "from_target"))
+        count = None
+        if "control_points" in t:
+            count = r.integer(
+                t["control_points"],
+                join(path, "control_points"),
+                minimum=MIN_CONTROL_POINTS,
+                maximum=MAX_CONTROL_POINTS,
+            )
+        if len(r.problems) > n0:
+            return BAD
+        return {
+            "control_points": None,
+            "knots": None,
+            "mode": "clamped",
+            "from_target": name,
+            "count": count,
+        }
     t = r.table(value, path, _SPLINE_KEYS, ("control_points",), what="a spline table")
     if t is BAD:
         return BAD
@@ -252,16 +282,27 @@ def _read_spline_flow(r: Reader, t: dict, path: str, ctx: BuildContext):
     if "spline" not in t:
         r.problem(join(path, "spline"), "missing (required): a table with control_points")
     else:
-        spline = read_spline(r, t["spline"], join(path, "spline"))
-    n = None if spline is BAD else spline["control_points"].shape[0]
-    strength = _per_point(r, t, "strength", path, n, default=1.0)
-    radius = _per_point(r, t, "radius", path, n, default=1.0)
+        spline = read_spline(r, t["spline"], join(path, "spline"), from_target=True)
+    drawn = spline is not BAD and "from_target" in spline
+    if spline is BAD:
+        n = None
+    elif drawn:
+        n = spline["count"]
+    else:
+        n = spline["control_points"].shape[0]
+    # Along a drawn target, what is not given is chosen from the path when it is built.
+    strength = _per_point(r, t, "strength", path, n, default=None if drawn else 1.0)
+    radius = _per_point(r, t, "radius", path, n, default=None if drawn else 1.0)
     extent = _per_point(r, t, "axial_extent", path, n)
     for key, v in (("radius", radius), ("axial_extent", extent)):
         if v is not None and v is not BAD and not np.all(v > 0):
             r.problem(join(path, key), f"expected positive values, got {v.tolist()}")
-    order = r.integer(
-        t.get("order", 4), join(path, "order"), minimum=1, maximum=LIMITS["spline_flow.order"]
+    order = (
+        None
+        if drawn and "order" not in t
+        else r.integer(
+            t.get("order", 4), join(path, "order"), minimum=1, maximum=LIMITS["spline_flow.order"]
+        )
     )
     profile = r.choice(t.get("profile", "smooth"), join(path, "profile"), ("smooth", "gates"))
     if len(r.problems) > n0:
@@ -276,8 +317,52 @@ def _read_spline_flow(r: Reader, t: dict, path: str, ctx: BuildContext):
     }
 
 
+def _from_target(spec: dict, ctx: "BuildContext") -> None:
+    """Fill in a drawn spline flow's control points (and strength and radius, unless
+    given) from its target path; the reasons go to `spec["chosen"]`."""
+    from .._design._targets import PathTarget
+
+    sp = spec["spline"]
+    tgt = ctx.targets[sp["from_target"]]
+    assert isinstance(tgt, PathTarget)
+    if tgt.times is not None:
+        times = np.asarray(tgt.times, float)
+        duration = float(times[-1] - min(times[0], ctx.t0))
+    elif tgt.window is not None:
+        duration = tgt.window[1] - tgt.window[0]
+    else:
+        duration = ctx.n_steps * ctx.dt
+    scalar = lambda v: None if v is None or np.ndim(v) else float(v)  # noqa: E731
+    d = design_from_path(
+        np.asarray(tgt.path, float),
+        duration,
+        seeds=np.asarray(tgt.seeds, float),
+        control_points=sp["count"],
+        strength=scalar(spec["strength"]),
+        radius=scalar(spec["radius"]),
+        order=spec["order"],
+    )
+    n = d["control_points"].shape[0]
+    for key in ("strength", "radius"):
+        v = spec[key]
+        if v is not None and np.ndim(v) and np.shape(v) != (n,):
+            raise ValueError(
+                f"`{key}` has {np.size(v)} values, but the spline fitted to target "
+                f"{sp['from_target']!r} has {n} control points; give one number"
+            )
+    sp["control_points"] = d["control_points"]
+    if spec["strength"] is None:
+        spec["strength"] = np.full((n,), d["strength"])
+    if spec["radius"] is None:
+        spec["radius"] = np.asarray(d["radius"])
+    spec["order"] = d["order"]
+    spec["chosen"] = (f"spline from target {sp['from_target']!r}:", *d["reasons"])
+
+
 def _build_spline_flow(spec, ctx):
     dtype = float_dtype()
+    if spec["spline"].get("from_target") is not None and spec["spline"]["control_points"] is None:
+        _from_target(spec, ctx)
     extent = spec["axial_extent"]
     return SplineFlow(
         build_spline(spec["spline"]),

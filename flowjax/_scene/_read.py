@@ -69,7 +69,10 @@ def describe(value: Any) -> str:
     if isinstance(value, bool):
         return "true" if value else "false"
     if isinstance(value, str):
-        return json.dumps(value, ensure_ascii=False)
+        # Readable letters kept; line breaks (U+0085 and U+2028 too) and other characters
+        # that do not print are escaped, so one problem stays on one line.
+        text = json.dumps(value, ensure_ascii=False)
+        return "".join(c if c.isprintable() else json.dumps(c)[1:-1] for c in text)
     if isinstance(value, int | float):
         return repr(value)
     if isinstance(value, dict):
@@ -378,6 +381,18 @@ class Reader:
                     f"expected strictly increasing times, got times[{i + 1}] = "
                     f"{times[i + 1]:g} after times[{i}] = {times[i]:g}",
                 )
+            elif times is not BAD:
+                # The times become the scene's float dtype: keys closer than its precision
+                # would collapse onto each other there.
+                stored = times.astype(_scene_float())
+                if np.any(np.diff(stored) <= 0):
+                    i = int(np.argmax(np.diff(stored) <= 0))
+                    times = self.problem(
+                        join(path, "times"),
+                        f"times[{i}] = {times[i]:g} and times[{i + 1}] = {times[i + 1]:g} "
+                        f"are the same number in {np.dtype(_scene_float()).name}; "
+                        "keys must be further apart",
+                    )
         values = BAD
         if "values" in t:
             k = None if times is BAD else len(times)
@@ -395,6 +410,13 @@ class Reader:
         if len(self.problems) > n_before:
             return BAD
         return KeyframeSpec(times, values, interp)
+
+
+def _scene_float() -> Any:
+    """The float dtype a scene's numbers become (float32, or float64 with x64 enabled)."""
+    import jax.numpy as jnp
+
+    return jnp.result_type(float)
 
 
 def _big(value: int) -> str:

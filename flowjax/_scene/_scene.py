@@ -19,9 +19,10 @@ import jax
 import numpy as np
 
 from .._design._fit import SOLVERS
-from .._design._targets import AbstractRegularizer, AbstractTarget, KineticEnergy
+from .._design._targets import AbstractRegularizer, AbstractTarget, KineticEnergy, PathTarget
 from .._field._base import AbstractField, Superposition
 from .._field._motion import RigidMotion
+from .._spline._from_path import MAX_CONTROL_POINTS
 from ._goals import read_emitter, read_regularizer, read_target
 from ._kinds import KINDS, BuildContext, SaveContext, leaf, relative_to, resolve, to_param, to_toml
 from ._limits import LIMITS, MAX_DEPTH, Demand, check_memory, scene_demands, too_deep
@@ -256,6 +257,18 @@ class Scene:
                 )
         return dataclasses.replace(self, field=field)
 
+    @property
+    def choices(self) -> tuple[str, ...]:
+        """What was chosen for the scene while it was built, one line each: the control
+        points, strength and radius of a spline flow drawn `from_target`."""
+        out = []
+        for e in self._entries:
+            chosen = e.spec.get("chosen", ()) if isinstance(e.spec, dict) else ()
+            if chosen:
+                out.append(f"{e.name}: {chosen[0]}")
+                out.extend(f"  {line}" for line in chosen[1:])
+        return tuple(out)
+
     def fit_arguments(self, **overrides: Any) -> dict[str, Any]:
         """The keyword arguments of [`flowjax.fit`][] that this scene sets (its time
         interval, fitted parameters, bounds, regularizers and solver settings), updated by
@@ -298,23 +311,43 @@ class Scene:
         return stacked[np.sort(first)]
 
 
+def example_names() -> tuple[str, ...]:
+    """The names of the scenes that ship with flowjax: `"hose"` (the demo) first, then
+    the design suite in alphabetical order (`flowjax demo --list`)."""
+    folder = importlib.resources.files("flowjax._scene") / "examples"
+    names = sorted(
+        p.name.removesuffix(".toml") for p in folder.iterdir() if p.name.endswith(".toml")
+    )
+    return tuple(sorted(names, key=lambda n: (n != "hose", n)))
+
+
+def example_description(name: str) -> str:
+    """The `description` line of a shipped scene (read without building it)."""
+    with open(example_scene(name), "rb") as f:
+        return str(tomllib.load(f).get("description", ""))
+
+
 def example_scene(name: str = "hose") -> Path:
     """The path of a scene file that ships with flowjax.
 
     **Arguments:**
 
     - `name`: `"hose"`: water from a hose nozzle at the origin, pointing along `+x`, that
-      should make a loop and land in a bucket (Gates 1994, section 4.1).
+      should make a loop and land in a bucket (Gates 1994, section 4.1), with its spline
+      placed by hand on the drawn path. The design suite's scenes start from naive states
+      (a spline drawn `from_target`, or a straight one): `"loop"`, `"figure-eight"`,
+      `"s-curve"`, `"helix"`, `"detour"`, `"two-hoses"`, `"cross-wind"`, `"keyframed"`,
+      `"bucket-stream"`, `"plume"` (see [`flowjax.example_names`][] and
+      `flowjax demo --list`).
 
     **Returns:** the path of the `.toml` file, to pass to [`flowjax.load_scene`][].
     """
     folder = importlib.resources.files("flowjax._scene") / "examples"
     path = folder / f"{name}.toml"
-    if not path.is_file():
-        names = sorted(
-            p.name.removesuffix(".toml") for p in folder.iterdir() if p.name.endswith(".toml")
+    if not isinstance(name, str) or "/" in name or not path.is_file():
+        raise ValueError(
+            f"example_scene: no example {name!r}; there are: {', '.join(example_names())}."
         )
-        raise ValueError(f"example_scene: no example {name!r}; there are: {', '.join(names)}.")
     return Path(str(path))
 
 
@@ -536,6 +569,8 @@ def _fitted_size(entry: _Entry) -> int:
         value = entry.spec.get(name) if isinstance(entry.spec, dict) else None
         if name == "control_points":
             value = entry.spec["spline"]["control_points"]
+            if value is None:  # drawn from a target: at most this many
+                value = np.zeros((entry.spec["spline"]["count"] or MAX_CONTROL_POINTS, 3))
         if isinstance(value, KeyframeSpec):
             value = value.values
         n += int(np.size(value)) if isinstance(value, np.ndarray) else 3
@@ -738,6 +773,17 @@ def _load_document(doc: dict, path: Path, label: str) -> Scene:
                 )
             tnames.add(tgt.name)
             targets.append(tgt)
+
+    # Spline flows drawn from a target: the target must be a path of this scene.
+    paths = {t.name: t for t in targets if isinstance(t, PathTarget)}
+    ctx.targets = paths
+    for i, e in enumerate(entries):
+        if e is BAD or e.kind != "spline_flow" or "from_target" not in e.spec["spline"]:
+            continue
+        want = e.spec["spline"]["from_target"]
+        if want not in paths:
+            p = join(join(join("primitives", i), "spline"), "from_target")
+            r.choice(want, p, tuple(paths) or ("(no path target)",))
 
     index = {e.name: i for i, e in enumerate(entries) if e is not BAD}
     all_names = {

@@ -306,6 +306,18 @@ class BSpline(eqx.Module):
         w = (hi - lo)[:, None] * jnp.asarray(wi, self.knots.dtype)
         return u.reshape(-1), w.reshape(-1)
 
+    def insert_knot(self, u: float) -> "BSpline":
+        """The same curve with one more knot at `u` and one more control point
+        (Boehm's algorithm; a non-uniform spline). Not for closed or moving curves."""
+        from ._from_path import insert_knot
+
+        self._fixed("insert_knot")
+        if self.closed:
+            raise ValueError("BSpline.insert_knot: not defined for closed curves.")
+        knots, cp = insert_knot(np.asarray(self.knots), np.asarray(self.control_points), u)
+        dtype = self.knots.dtype
+        return BSpline(jnp.asarray(cp, dtype), jnp.asarray(knots, dtype))
+
     def arc_length(self, order: int = 16) -> Float[Array, ""]:
         """The curve's length, `int |dQ/du| du` over the domain, by Gauss-Legendre quadrature."""
         u, w = self.quadrature(order)

@@ -6,6 +6,7 @@ from typing import ClassVar
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
 from .._custom_types import Point, TimeLike, Vector
@@ -110,6 +111,58 @@ class SplineFlow(AbstractField):
         )
         self.order = order
         self.profile = profile
+
+    @classmethod
+    def from_path(
+        cls,
+        path: Float[ArrayLike, "k 3"],
+        duration: float,
+        *,
+        seeds: Float[ArrayLike, "m 3"] | None = None,
+        control_points: int | None = None,
+        strength: float | None = None,
+        radius: float | None = None,
+        order: int | None = None,
+        profile: Profile = "smooth",
+    ) -> "SplineFlow":
+        """A spline flow along a path the animator drew: the start of an inverse design.
+
+        The clamped cubic B-spline is the least-squares fit to the path's points (by
+        chord length, ends on the path's ends), with `control_points` of them or the
+        fewest whose curve stays within 1% of the path's diameter; the strength covers
+        the path's length in `duration` seconds; the radius comes from the spread of
+        `seeds` (the particles that should follow the path), the path's length and its
+        tightest bend; the quadrature order puts its nodes closer than the radius. Any
+        of them may be given instead.
+        [`flowjax.design_from_path`][] returns the same choices with the reasons.
+
+        ```python
+        s = jnp.linspace(0, 1, 50)
+        path = jnp.stack([2 * s, jnp.sin(3 * s), 0 * s], axis=1)
+        flow = flowjax.SplineFlow.from_path(path, duration=2.0)
+        ```
+        """
+        from ._from_path import design_from_path
+
+        d = design_from_path(
+            np.asarray(path),
+            duration,
+            seeds=None if seeds is None else np.asarray(seeds),
+            control_points=control_points,
+            strength=strength,
+            radius=radius,
+            order=order,
+        )
+        dtype = jnp.result_type(float)
+        spline = BSpline(jnp.asarray(d["control_points"], dtype), clamped=True)
+        n = spline.num_control_points
+        return cls(
+            spline,
+            strength=jnp.full((n,), d["strength"], dtype),
+            radius=jnp.asarray(d["radius"], dtype),
+            order=d["order"],
+            profile=profile,
+        )
 
     def nodes(
         self,

@@ -1,0 +1,50 @@
+"""flowjax's design suite: the shipped inverse-design scenes, each from a naive start."""
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+import flowjax
+
+ROOT = Path(__file__).resolve().parent.parent
+SUITE = [n for n in flowjax.example_names() if n != "hose"]
+
+
+def test_the_shipped_scenes_are_what_the_generator_writes():
+    out = subprocess.run(
+        [sys.executable, str(ROOT / "experiments" / "design_suite.py"), "--check"],
+        capture_output=True,
+        text=True,
+    )
+    assert out.returncode == 0, out.stderr
+
+
+def test_the_suite_has_ten_scenes_that_start_naive():
+    assert len(SUITE) >= 10
+    for name in SUITE:
+        scene = flowjax.load_scene(flowjax.example_scene(name))
+        assert scene.description
+        # Every spline flow is drawn from a target or starts straight: none hand-placed.
+        for i, kind in enumerate(scene.kinds):
+            if kind != "spline_flow":
+                continue
+            entry = scene._entries[i]
+            if "from_target" in entry.spec["spline"]:
+                continue
+            cp = entry.spec["spline"]["control_points"]
+            d = cp[1:] - cp[:-1]
+            cross = d[1:, 0] * d[:-1, 1] - d[1:, 1] * d[:-1, 0]
+            assert abs(cross).max() < 1e-6, f"{name}: {scene.primitives[i]} is not straight"
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", SUITE)
+def test_every_suite_scene_meets_its_target(name):
+    scene = flowjax.load_scene(flowjax.example_scene(name))
+    kw = scene.fit_arguments()
+    kw.pop("checkpoint_every", None)
+    sol = flowjax.fit(scene.field, scene.targets, **kw)
+    assert sol.result == "success", (name, sol.result, sol.message)
+    assert sol.relative_rms_error <= 0.02
