@@ -314,12 +314,13 @@ def write_plume_run(path, n: int = 16, spin_up: float = 7.0, every: int = 5) -> 
 
     A hot, smoky sphere (radius 0.12) near the floor of a closed unit box (free-slip
     walls) on `n`^3 cells, the set-up of experiments/smoke_plume.py with a weaker
-    Boussinesq lift (alpha 0.01, beta 0.03), so the column rises at about 0.35-0.5,
-    the order of the hose's speed. The run starts at rest and is stepped at 1/30 s for
-    `spin_up` seconds until the column reaches the lid, then for the scene's 100 frames;
-    every `every`-th of those is stored (21 frames at 1/6 s, interpolated cubically in
-    time), their times shifted to start at 0. `outside = "clamp"`. Written only if the
-    stored arrays differ (the run is deterministic); returns whether it wrote.
+    Boussinesq lift (alpha 0.01, beta 0.03), so the column rises at about 0.35-0.4 at
+    mid height, the order of the hose's 0.24. The run starts at rest and is stepped at
+    1/30 s for `spin_up` seconds, until the column has reached the lid, then for the
+    scene's 100 frames; every `every`-th of those is stored (21 frames at 1/6 s,
+    interpolated cubically in time), their times shifted to start at 0, with
+    `outside = "clamp"`. Written only if the stored arrays differ (the run is
+    deterministic); returns whether it wrote.
     """
     import jax.numpy as jnp
 
@@ -359,8 +360,6 @@ def write_plume_run(path, n: int = 16, spin_up: float = 7.0, every: int = 5) -> 
 
 
 def scene_plume() -> tuple[str, dict]:
-    if write_plume_run(EXAMPLES / PLUME_RUN):
-        print(f"wrote {EXAMPLES / PLUME_RUN}")
     s = np.linspace(0.0, 1.0, 41)
     path = np.stack([0.1 + 0.8 * s, 0.5 + 0.0 * s, 0.5 + 0.0 * s], axis=1)
     doc = _base("plume", "A path through a simulated smoke plume's field.", max_steps=60)
@@ -368,15 +367,19 @@ def scene_plume() -> tuple[str, dict]:
         {"name": "smoke", "kind": "simulated", "file": PLUME_RUN},
         _drawn_flow("hose", "crossing", control_points=None),
     ]
-    doc["primitives"][1]["spline"]["control_points"] = 8
+    doc["primitives"][1]["spline"]["control_points"] = 6
     seeds = _disc_seeds(path[0], _direction(path), radius=0.025)
     doc["targets"] = [_path_target("crossing", path, seeds)]
-    return _header("plume", "Across a smoke plume.", [
-        "A straight path across the unit box at mid height, through the rising column of a",
-        "buoyant smoke plume simulated by flowjax's grid solver (plume.npz, 16^3 cells,",
-        "written by experiments/design_suite.py) and kept fixed: the plume lifts the",
-        "particles as they cross it, and the hose must be bent to carry them straight.",
-    ]), doc
+    return _header(
+        "plume",
+        "Across a smoke plume.",
+        [
+            "A straight path across the unit box at mid height, through the rising column of a",
+            "buoyant smoke plume simulated by flowjax's grid solver (plume.npz, 16^3 cells,",
+            "written by experiments/design_suite.py) and kept fixed: the plume lifts the",
+            "particles as they cross it, and the hose must be bent to carry them straight.",
+        ],
+    ), doc
 
 
 SCENES = {
@@ -409,7 +412,16 @@ def main(argv=None) -> int:
     parser.add_argument("names", nargs="*", help="only these scenes")
     args = parser.parse_args(argv)
     stale = []
-    for name in args.names or SCENES:
+    names = args.names or list(SCENES)
+    if "plume" in names:
+        run = EXAMPLES / PLUME_RUN
+        if args.check:
+            # The run is checked for presence only: re-simulating it takes half a minute.
+            if not run.exists():
+                stale.append(run)
+        elif write_plume_run(run):
+            print(f"wrote {run}")
+    for name in names:
         text = render(name)
         path = EXAMPLES / f"{name}.toml"
         if args.check:

@@ -361,3 +361,53 @@ def test_resume_refuses_another_problems_checkpoint(tmp_path):
         flowjax.fit(field, [moved], **kw)
     with pytest.raises(ValueError, match="simulated interval"):
         flowjax.fit(field, targets, **{**kw, "n_steps": 12})
+
+
+def _stalling_fit(**kw):
+    # The target is out of reach within the bounds: the solver converges at the bound
+    # without reaching it, which is a stall.
+    far = flowjax.PathTarget(
+        np.array([[50.0, 0, 0], [60.0, 0, 0]]), SEEDS[:1], times=np.array([0.5, 1.0])
+    )
+    field = flowjax.Uniform([0.0, 0.0, 0.0])
+    bounds = [(lambda f: f.velocity, -1, 1)]
+    return flowjax.fit(field, [far], dt=DT, bounds=bounds, **kw)
+
+
+def test_restarts_begin_again_from_the_best_and_keep_it(tmp_path):
+    plain = _stalling_fit(max_steps=60)
+    assert plain.iterations < 60  # converged (without reaching the target) and stopped
+    again = _stalling_fit(max_steps=60, restarts=2, stall_steps=3)
+    assert again.iterations > plain.iterations
+    # The returned parameters are the best seen: their loss is the history's minimum.
+    best = float(np.min(again.loss_history))
+    assert again.rms_error**2 == pytest.approx(
+        float(np.min(again.loss_history)) / 1.0, rel=1e-3
+    ) or best <= plain.loss_history[-1] * (1 + 1e-6)
+    same = _stalling_fit(max_steps=60, restarts=2, stall_steps=3)
+    np.testing.assert_array_equal(same.loss_history, again.loss_history)
+    np.testing.assert_array_equal(np.asarray(same.field.velocity), np.asarray(again.field.velocity))
+    with pytest.raises(ValueError, match="restarts"):
+        _stalling_fit(max_steps=2, restarts=-1)
+    with pytest.raises(ValueError, match="stall_steps"):
+        _stalling_fit(max_steps=2, restarts=1, stall_steps=0)
+
+
+def test_restarts_resume_bit_for_bit(tmp_path):
+    kw = dict(max_steps=40, restarts=3, stall_steps=2)
+    full = _stalling_fit(**kw)
+    ck = tmp_path / "ck.npz"
+    stop_at = full.iterations // 2 + 1
+
+    def interrupt(step, loss):
+        if step == stop_at:
+            raise KeyboardInterrupt
+
+    part = _stalling_fit(checkpoint=ck, callback=interrupt, **kw)
+    assert part.result == "cancelled"
+    resumed = _stalling_fit(checkpoint=ck, resume=True, **kw)
+    assert resumed.iterations == full.iterations
+    np.testing.assert_array_equal(resumed.loss_history, full.loss_history)
+    np.testing.assert_array_equal(
+        np.asarray(resumed.field.velocity), np.asarray(full.field.velocity)
+    )

@@ -49,11 +49,82 @@ def fit_scene(name: str, *, max_steps: int | None = None) -> dict:
     }
 
 
+def step_time_and_bound(name: str = "hose", steps: int = 5) -> dict:
+    """One solver step of a scene's fit, warm, against its arithmetic bound.
+
+    The bound: a forward-mode Levenberg-Marquardt step evaluates the spline sums once
+    per fitted parameter plus once (the Jacobian's columns and the residual), each time
+    for every particle, frame and RK4 stage against every quadrature node; at the
+    point-node throughput of the batched spline sum measured here, that many
+    evaluations take `bound` seconds. The solve's own linear algebra is left out (tiny).
+    """
+    import equinox as eqx
+    import jax
+    import numpy as np
+
+    import flowjax
+
+    from ._common import best_time, block
+
+    scene = flowjax.load_scene(flowjax.example_scene(name))
+    kw = scene.fit_arguments()
+    kw.pop("checkpoint_every", None)
+    kw.update(max_steps=steps, stop_when_reached=False)
+    flowjax.fit(scene.field, scene.targets, **{**kw, "max_steps": 1})  # compile
+    ticks = []
+    flowjax.fit(
+        scene.field, scene.targets, callback=lambda i, loss: ticks.append(time.perf_counter()), **kw
+    )
+    # The median time between steps: the step itself, without the fit's set-up.
+    per_step = float(np.median(np.diff(ticks)))
+
+    flows = [f for f in scene.field.fields if isinstance(f, flowjax.SplineFlow)]
+    nodes = sum(int(f.nodes()[0].shape[0]) for f in flows)
+    spec = flowjax.parameter_spec(scene.field, kw["params"])
+    n_par = sum(int(x.size) for x in jax.tree.leaves(eqx.partition(scene.field, spec)[0]))
+    particles = sum(int(t.seeds.shape[0]) for t in scene.targets)
+    evaluations = (n_par + 1) * particles * scene.n_steps * 4 * nodes
+    prepared = flowjax.prepare(scene.field)
+    pts = jax.random.normal(jax.random.key(0), (4096, 3))
+    fn = jax.jit(lambda p: prepared.evaluate_many(p, 0.0))
+    block(fn(pts))
+    rate = 4096 * nodes / best_time(lambda: block(fn(pts)), repeats=5)
+    bound = evaluations / rate
+    return {
+        "step_seconds": per_step,
+        "bound_seconds": bound,
+        "evaluations": evaluations,
+        "rate": rate,
+        "n_par": n_par,
+        "nodes": nodes,
+        "particles": particles,
+    }
+
+
 def run(*, quick: bool = False, names=None) -> list[dict]:
     import flowjax
 
     names = tuple(names or (QUICK if quick else flowjax.example_names()))
     rows = []
+    s = step_time_and_bound("hose", steps=2 if quick else 5)
+    rows.append(
+        row(
+            SUITE,
+            "design: demo solver step",
+            s["step_seconds"],
+            "s",
+            baseline="arithmetic bound",
+            baseline_value=s["bound_seconds"],
+            ratio=s["bound_seconds"] / s["step_seconds"],
+            goal="<= 5x the bound",
+            met=None if quick else s["step_seconds"] <= 5 * s["bound_seconds"],
+            notes=(
+                f"{s['evaluations']:.3g} point-node evaluations ({s['n_par']} parameters + 1, "
+                f"{s['particles']} particles, 4 RK4 stages, {s['nodes']} nodes) at "
+                f"{s['rate']:.3g}/s"
+            ),
+        )
+    )
     for name in names:
         r = fit_scene(name, max_steps=3 if quick else None)
         warm_goal = DEMO_WARM_GOAL if name == "hose" else WARM_GOAL

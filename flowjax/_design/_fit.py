@@ -459,6 +459,19 @@ class _Stepper:
         return self._step(z, state)
 
 
+def _perturb(z: PyTree, key, scale: float) -> PyTree:
+    """`z` plus Gaussian noise of `scale` times each array's rms value (a restart)."""
+    leaves, treedef = jax.tree.flatten(z)
+    keys = jax.random.split(key, len(leaves))
+    out = []
+    for k, x in zip(keys, leaves):
+        x = jnp.asarray(x)
+        rms = jnp.sqrt(jnp.mean(x * x)) if x.size else jnp.zeros((), x.dtype)
+        rms = jnp.where(rms > 0, rms, 1.0)
+        out.append(x + scale * rms * jax.random.normal(k, x.shape, x.dtype))
+    return jax.tree.unflatten(treedef, out)
+
+
 def _num_distances(target: AbstractTarget, problem: _Problem) -> int:
     dtype = target.seeds.dtype
     traj = jax.ShapeDtypeStruct((problem.n_steps + 1, target.seeds.shape[0], 3), dtype)
@@ -588,6 +601,11 @@ def fit(
     resume: bool = False,
     stop_when_reached: bool = True,
     runaway_bound: float = 100.0,
+    restarts: int = 0,
+    stall_steps: int = 8,
+    stall_decrease: float = 0.02,
+    restart_scale: float = 0.05,
+    seed: int = 0,
 ) -> FitSolution:
     """Fit the chosen parameters of `field` so particles meet the animator's targets.
 
@@ -641,6 +659,15 @@ def fit(
       `max_steps` was raised. The wall time of the earlier runs is kept too.
     - `runaway_bound`: a particle whose distance from its target exceeds this many
       target sizes makes the result `diverged`, naming the target and the particles.
+    - `restarts`: how many times a stalled solve may start again from a perturbed copy
+      of the best parameters so far (a local solver's way out of a poor local minimum,
+      such as particles curling into small loops of their own beside the drawn path).
+      A solve is stalled when the solver has converged without reaching the targets,
+      or when its loss fell by less than `stall_decrease` (relative) over the last
+      `stall_steps` steps. Each perturbation adds Gaussian noise of `restart_scale`
+      times each fitted array's rms value, from `jax.random.key(seed)` and the restart's
+      number, so a run is reproducible and resumes bit for bit. The fit returns the best
+      parameters found.
 
     Particles whose step cannot resolve the flow (they reach the singular core of a
     source, sink, dipole or vortex with `core_radius = 0`) are stopped there (see
@@ -674,6 +701,15 @@ def fit(
         raise ValueError(f"fit: `max_steps` must be >= 0, got {max_steps}.")
     if not (runaway_bound > 0):
         raise ValueError(f"fit: `runaway_bound` must be positive, got {runaway_bound}.")
+    if not (isinstance(restarts, int) and restarts >= 0):
+        raise ValueError(f"fit: `restarts` must be an integer >= 0, got {restarts!r}.")
+    if not (isinstance(stall_steps, int) and stall_steps >= 1):
+        raise ValueError(f"fit: `stall_steps` must be an integer >= 1, got {stall_steps!r}.")
+    if not (0 <= stall_decrease < 1) or not (restart_scale > 0 and math.isfinite(restart_scale)):
+        raise ValueError(
+            "fit: `stall_decrease` must be in [0, 1) and `restart_scale` positive, got "
+            f"{stall_decrease} and {restart_scale}."
+        )
     if n_steps is None:
         last = [t.last_time() for t in targets if t.last_time() is not None]
         if not last:
@@ -751,6 +787,9 @@ def fit(
     step = 0
     earlier_seconds = 0.0  # the wall time of the runs this one resumes
     finished = False
+    # The best parameters so far (with restarts, the current run may be worse).
+    best_z, best_loss, best_summary = z, history[0], summary
+    n_restarts, run_start = 0, 0
     if ck is not None:
         z = _restore(z, ck["params"], "parameters")
         state = _restore(state, ck["state"], "solver state")
@@ -758,6 +797,11 @@ def fit(
         earlier_seconds, finished = float(ck["elapsed"]), bool(ck["done"])
         # The errors are those of the restored parameters, not of the starting ones.
         summary = stepper.summary(z)
+        best_z, best_loss, best_summary = z, float(summary[0]), summary
+        if ck["best"] is not None:
+            best_z = _restore(z, ck["best"], "best parameters")
+            best_loss, best_summary = float(ck["best_loss"]), stepper.summary(best_z)
+        n_restarts, run_start = ck["restarts"], ck["run_start"]
 
     def save():
         if checkpoint is not None:
@@ -771,7 +815,19 @@ def fit(
                 fingerprint=fingerprint,
                 elapsed=earlier_seconds + time.perf_counter() - start,
                 done=bool(done),
+                best=_leaves(best_z),
+                best_loss=best_loss,
+                restarts=n_restarts,
+                run_start=run_start,
             )
+
+    def stalled(converged: bool) -> bool:
+        run = history[run_start:]
+        if converged:
+            return True
+        if len(run) <= stall_steps:
+            return False
+        return run[-1] > (1.0 - stall_decrease) * run[-1 - stall_steps]
 
     result = "max_steps"
     done = finished or (stop_when_reached and reached(summary))
@@ -783,20 +839,42 @@ def fit(
             except eqx.EquinoxRuntimeError:  # a trajectory went non-finite inside the step
                 loss = math.nan
             if not math.isfinite(loss):
-                result = "nan"
-                break
-            z, state, summary = z_new, state_new, summary_new
-            done = bool(done) or (stop_when_reached and reached(summary))
+                if n_restarts < restarts and (n_restarts > 0 or step > 0):
+                    loss = math.inf  # a perturbed start went wrong: restart from the best
+                else:
+                    result = "nan"
+                    break
+            else:
+                z, state, summary = z_new, state_new, summary_new
+            if loss < best_loss:
+                best_z, best_loss, best_summary = z, loss, summary
+            reached_now = stop_when_reached and reached(summary)
             step += 1
-            history.append(loss)
+            history.append(loss if math.isfinite(loss) else best_loss)
+            step_loss = history[-1]
+            done = bool(done) or reached_now
+            if not reached_now and n_restarts < restarts and step < max_steps:
+                if not math.isfinite(loss) or stalled(bool(done)):
+                    n_restarts += 1
+                    key = jax.random.fold_in(jax.random.key(seed), n_restarts)
+                    z = _perturb(best_z, key, restart_scale)
+                    state, summary = stepper.init(z)
+                    run_start, done = len(history) - 1, False
+                    history[-1] = float(summary[0])
+                    if history[-1] < best_loss:
+                        best_z, best_loss, best_summary = z, history[-1], summary
+            # Called once the step (and any restart) is complete, so that an interrupt
+            # raised here keeps a consistent state to resume from.
             if callback is not None:
-                callback(step, loss)
+                callback(step, step_loss)
             if checkpoint is not None and step % checkpoint_every == 0:
                 save()
     except KeyboardInterrupt:
         result = "cancelled"
         done = False
     save()
+    if restarts and best_loss < float(summary[0]):
+        z, summary = best_z, best_summary
 
     from .._advect import ParticleStatus
 

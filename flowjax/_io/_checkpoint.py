@@ -9,8 +9,9 @@ import numpy as np
 from ._atomic import atomic_write_bytes
 
 # 2: the problem's fingerprint, the wall time so far and whether the fit had finished.
-_VERSION = 2
-_READABLE = (1, 2)
+# 3: restarts: the best parameters so far, their loss, and the restarts taken.
+_VERSION = 3
+_READABLE = (1, 2, 3)
 
 __all__ = ["atomic_write_bytes", "load_checkpoint", "save_checkpoint"]
 
@@ -26,6 +27,10 @@ def save_checkpoint(
     fingerprint: dict[str, str] | None = None,
     elapsed: float = 0.0,
     done: bool = False,
+    best=None,
+    best_loss: float | None = None,
+    restarts: int = 0,
+    run_start: int = 0,
 ) -> None:
     """Save a fit's progress (parameter and solver-state leaves, loss history).
 
@@ -39,12 +44,17 @@ def save_checkpoint(
     - `elapsed`: the wall time of the fit so far, in seconds, earlier runs included.
     - `done`: whether the fit had finished (the solver converged or the targets were
       reached), so that resuming it takes no more steps.
+    - `best`, `best_loss`, `restarts`, `run_start`: for fits that restart when they
+      stall: the leaves of the best parameters so far and their loss, the restarts
+      taken, and the step the current run started at.
     """
     import io
 
     arrays = {f"params_{i}": a for i, a in enumerate(params)}
     arrays.update({f"state_{i}": a for i, a in enumerate(state)})
     arrays["history"] = np.asarray(history, dtype=float)
+    best = [] if best is None else list(best)
+    arrays.update({f"best_{i}": a for i, a in enumerate(best)})
     meta = {
         "version": _VERSION,
         "solver": solver,
@@ -54,6 +64,10 @@ def save_checkpoint(
         "fingerprint": None if fingerprint is None else {k: str(v) for k, v in fingerprint.items()},
         "elapsed": float(elapsed),
         "done": bool(done),
+        "n_best": len(best),
+        "best_loss": None if best_loss is None else float(best_loss),
+        "restarts": int(restarts),
+        "run_start": int(run_start),
     }
     arrays["meta"] = np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)
     buf = io.BytesIO()
@@ -66,7 +80,8 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
 
     **Returns:** a dict with `solver`, `step`, `params`, `state`, `history`,
     `fingerprint` (`None` for a checkpoint of version 1, which had none), `elapsed`
-    (seconds; 0 for version 1) and `done`.
+    (seconds; 0 for version 1), `done`, and (version 3; `None`/0 before) `best`,
+    `best_loss`, `restarts` and `run_start`.
     """
     try:
         with np.load(path, allow_pickle=False) as z:
@@ -82,6 +97,10 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
                 "fingerprint": meta.get("fingerprint"),
                 "elapsed": float(meta.get("elapsed", 0.0)),
                 "done": bool(meta.get("done", False)),
+                "best": [z[f"best_{i}"] for i in range(meta.get("n_best", 0))] or None,
+                "best_loss": meta.get("best_loss"),
+                "restarts": int(meta.get("restarts", 0)),
+                "run_start": int(meta.get("run_start", 0)),
             }
     except (OSError, KeyError, json.JSONDecodeError) as e:
         raise ValueError(f"checkpoint {path} cannot be read: {e}") from e

@@ -67,6 +67,11 @@ _SOLVER_KEYS = (
     "atol",
     "learning_rate",
     "checkpoint_every",
+    "restarts",
+    "stall_steps",
+    "stall_decrease",
+    "restart_scale",
+    "seed",
 )
 _OUTPUT_KEYS = (
     "frames",
@@ -133,6 +138,11 @@ class SolverSettings:
     atol: float = 1e-8
     learning_rate: float = 1e-2
     checkpoint_every: int = 1
+    restarts: int = 0
+    stall_steps: int = 8
+    stall_decrease: float = 0.02
+    restart_scale: float = 0.05
+    seed: int = 0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -295,6 +305,11 @@ class Scene:
             "jacobian": s.jacobian,
             "tolerance": s.tolerance,
             "checkpoint_every": s.checkpoint_every,
+            "restarts": s.restarts,
+            "stall_steps": s.stall_steps,
+            "stall_decrease": s.stall_decrease,
+            "restart_scale": s.restart_scale,
+            "seed": s.seed,
         }
         args.update(overrides)
         return args
@@ -397,7 +412,24 @@ def _read_solver(r: Reader, v: Any) -> SolverSettings | Any:
         "checkpoint_every": r.integer(
             t.get("checkpoint_every", d.checkpoint_every), "solver.checkpoint_every", minimum=1
         ),
+        "restarts": r.integer(
+            t.get("restarts", d.restarts), "solver.restarts", minimum=0, maximum=1000
+        ),
+        "stall_steps": r.integer(
+            t.get("stall_steps", d.stall_steps), "solver.stall_steps", minimum=1, maximum=10_000
+        ),
+        "stall_decrease": r.number(
+            t.get("stall_decrease", d.stall_decrease), "solver.stall_decrease", nonnegative=True
+        ),
+        "restart_scale": r.number(
+            t.get("restart_scale", d.restart_scale), "solver.restart_scale", positive=True
+        ),
+        "seed": r.seed(t.get("seed", d.seed), "solver.seed"),
     }
+    if out["stall_decrease"] is not BAD and not out["stall_decrease"] < 1:
+        out["stall_decrease"] = r.problem(
+            "solver.stall_decrease", f"expected a number in [0, 1), got {out['stall_decrease']:g}"
+        )
     return BAD if is_bad(*out.values()) else SolverSettings(**out)
 
 
