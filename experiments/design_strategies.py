@@ -6,16 +6,19 @@ Levenberg-Marquardt, the loss recorded against wall time:
 - `straight`: what a new user writes: the spline straight from the path's start to its
   end (as many control points as `from_target` would choose), strength and radius as
   `from_target` chooses them;
+- `straight + restarts`: the same, restarting up to 3 times from a perturbed copy of
+  the best parameters when the solve stalls (`restarts = 3` in `[solver]`);
 - `drawn`: the spline drawn `from_target` (the suite's own start, and the default);
-- `drawn + restarts`: the same, restarting up to 3 times from a perturbed copy of the
-  best parameters when the solve stalls (`restarts = 3` in `[solver]`);
+- `drawn + restarts`: the drawn start with the same restarts;
 - `coarse-to-fine`: drawn with half the control points, fitted, then every span split
   by exact knot insertion (`flowjax.BSpline.insert_knot`: the curve is unchanged) and
   fitted again.
 
 Writes `--out`/design_strategies.png (loss against time, one panel per scene) and
-prints a table (relative rms error, result, steps, wall time). Figures depend on the
-machine; compare the strategies within one run.
+prints a table (relative rms error, result, steps, wall time). Each scene's first fit
+compiles the solver step and the later ones reuse it (the same structure), so the wall
+times after the first are warm; the machine's load changes them too: compare the steps,
+and the times within one run.
 
     python experiments/design_strategies.py --out docs/images
     python experiments/design_strategies.py --scenes s-curve --max-steps 5   # a quick look
@@ -37,7 +40,7 @@ import flowjax
 from flowjax._spline._from_path import refine
 
 SCENES = ("figure-eight", "cross-wind", "helix", "loop")
-STRATEGIES = ("straight", "drawn", "drawn + restarts", "coarse-to-fine")
+STRATEGIES = ("straight", "straight + restarts", "drawn", "drawn + restarts", "coarse-to-fine")
 
 
 def _drawn_index(scene) -> int:
@@ -100,9 +103,9 @@ def run(name: str, strategy: str, max_steps: int | None):
         curve.append((time.perf_counter() - start, loss))
 
     field = scene.field
-    if strategy == "straight":
+    if strategy.startswith("straight"):
         field = _with_flow(scene, i, _straight(flow))
-    elif strategy == "drawn + restarts":
+    if strategy.endswith("+ restarts"):
         kw["restarts"] = 3
     elif strategy == "coarse-to-fine":
         drawn_from = scene._entries[i].spec["spline"]["from_target"]

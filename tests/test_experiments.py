@@ -7,6 +7,7 @@ these only catch a script broken by a change of API.
 """
 
 import importlib.util
+import json
 import runpy
 import sys
 from pathlib import Path
@@ -99,3 +100,32 @@ def test_inverse_design_walkthrough(tmp_path, monkeypatch):
     assert {"1-scene.png", "3-loss.png", "4-before-after.png", "hose-fitted.toml"} <= written(
         tmp_path
     )
+
+
+def test_design_walkthrough_notebook_runs(tmp_path, monkeypatch):
+    # A notebook with no stored outputs: its code cells run in order in one namespace, as a
+    # kernel would run them, with the straight start's fit capped at 3 solver steps.
+    import matplotlib
+
+    notebook = json.loads((EXPERIMENTS / "design_walkthrough.ipynb").read_text())
+    assert notebook["nbformat"] == 4
+    cells = notebook["cells"]
+    assert cells and all({"cell_type", "metadata", "source"} <= set(c) for c in cells)
+    assert {c["cell_type"] for c in cells} == {"markdown", "code"}
+    code = [c for c in cells if c["cell_type"] == "code"]
+    assert all(c["outputs"] == [] and c["execution_count"] is None for c in code)
+
+    matplotlib.use("Agg")
+    monkeypatch.setenv("FLOWJAX_WALKTHROUGH_STEPS", "3")
+    monkeypatch.delenv("FLOWJAX_WALKTHROUGH_OUT", raising=False)
+    monkeypatch.chdir(tmp_path)
+    namespace = {"__name__": "__main__"}
+    for i, cell in enumerate(code):
+        source = "".join(cell["source"])
+        exec(compile(source, f"design_walkthrough.ipynb, code cell {i}", "exec"), namespace)
+
+    straight, drawn = namespace["straight"], namespace["drawn"]
+    assert straight.iterations <= 3
+    assert drawn.result == "success"  # from the drawn start: the 2% goal in about 7 steps
+    assert drawn.relative_rms_error < straight.relative_rms_error
+    assert "figure-eight-fitted.toml" in written(tmp_path / "out" / "design_walkthrough")

@@ -5,7 +5,6 @@ import math
 from collections.abc import Callable
 from typing import Any, Literal
 
-import diffrax
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -30,12 +29,14 @@ FIXED_STEPS: dict[str, Callable] = {
     "heun": heun_step,
     "rk4": rk4_step,
 }
-_ADAPTIVE_SOLVERS: dict[str, Callable[[], diffrax.AbstractAdaptiveSolver]] = {
-    "adaptive": diffrax.Tsit5,
-    "tsit5": diffrax.Tsit5,
-    "dopri5": diffrax.Dopri5,
-    "dopri8": diffrax.Dopri8,
-    "bosh3": diffrax.Bosh3,
+# diffrax is imported when an adaptive method is first used (it adds a noticeable part of
+# `import flowjax`, which every command pays, fitting or not).
+_ADAPTIVE_SOLVERS: dict[str, str] = {
+    "adaptive": "Tsit5",
+    "tsit5": "Tsit5",
+    "dopri5": "Dopri5",
+    "dopri8": "Dopri8",
+    "bosh3": "Bosh3",
 }
 METHODS = tuple(FIXED_STEPS) + tuple(_ADAPTIVE_SOLVERS)
 
@@ -301,17 +302,21 @@ def _advect_fixed(field, x0, t0, dt, n_steps: int, method: str, checkpoint: Chec
     return jnp.concatenate([x0[None], xs]), status.astype(jnp.int32)
 
 
-def _adjoint(checkpoint: Checkpoint) -> diffrax.AbstractAdjoint:
+def _adjoint(checkpoint: Checkpoint) -> "diffrax.AbstractAdjoint":  # noqa: F821
+    import diffrax
+
     if checkpoint is False:
         return diffrax.DirectAdjoint()
     return diffrax.RecursiveCheckpointAdjoint(None if checkpoint is True else checkpoint)
 
 
 def _solve_adaptive(field, x0, t0, dt, n_steps, method, rtol, atol, max_steps, checkpoint, throw):
+    import diffrax
+
     field = prepare(field)
     ts = _frame_times(t0, dt, n_steps)
     term = diffrax.ODETerm(lambda t, y, args: field(y, t))
-    solver = _ADAPTIVE_SOLVERS[method]()
+    solver = getattr(diffrax, _ADAPTIVE_SOLVERS[method])()
     controller = diffrax.PIDController(rtol=rtol, atol=atol)
 
     # One solve per particle (vmapped), so every particle meets the tolerances on its

@@ -8,7 +8,6 @@ from typing import Literal
 
 import jax.numpy as jnp
 import numpy as np
-import trimesh
 from jaxtyping import ArrayLike, Float, Int
 
 from ._mesh import Mesh
@@ -37,6 +36,8 @@ def load_mesh(path: str | os.PathLike) -> Mesh:
     if not path.is_file():
         raise FileNotFoundError(f"load_mesh: no such file {str(path)!r}.")
     try:
+        import trimesh  # imported on use: it adds a noticeable part of `import flowjax`
+
         loaded = trimesh.load(path, file_type=fmt, force="mesh", process=False)
     except Exception as e:
         raise ValueError(f"load_mesh: could not read {str(path)!r} as {fmt}: {e}") from e
@@ -49,6 +50,8 @@ def load_mesh(path: str | os.PathLike) -> Mesh:
 
 
 def _encode(vertices: np.ndarray, faces: np.ndarray, fmt: str) -> bytes:
+    import trimesh
+
     tm = trimesh.Trimesh(vertices=vertices, faces=faces, process=False, validate=False)
     if fmt == "obj":
         # Full float precision, so a written sequence reloads exactly.

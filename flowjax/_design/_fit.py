@@ -43,7 +43,7 @@ RESULTS = {
     "success": "every target reached within the tolerance",
     "targets_not_reached": "the solver stopped but some target's relative error exceeds the "
     "tolerance",
-    "max_steps": "the step limit was reached before the targets were",
+    "max_steps": "the step limit was reached before every target was reached",
     "nan": "a step produced NaN or inf; the fit stopped with the last good parameters",
     "cancelled": "interrupted; the best parameters so far are kept (and checkpointed)",
     "unresolved": "some particles reached a point where a frame step cannot resolve the flow "

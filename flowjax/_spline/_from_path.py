@@ -2,18 +2,24 @@
 number of control points it needs, and exact knot insertion (Boehm's algorithm).
 
 All of it is set-up work on concrete NumPy arrays (it runs once, before anything is
-compiled), so none of it is traced.
+compiled), so none of it is traced. SciPy's B-splines are imported on first use, not
+with flowjax.
 """
 
 import math
 
 import numpy as np
-import scipy.interpolate
 
 DEGREE = 3
 MIN_CONTROL_POINTS = 4
 MAX_CONTROL_POINTS = 64
 MAX_ORDER = 32
+
+
+def _scipy_bspline():
+    import scipy.interpolate
+
+    return scipy.interpolate.BSpline
 
 
 def _as_path(path, owner: str) -> np.ndarray:
@@ -66,7 +72,7 @@ def least_squares_control_points(path, n: int, *, smoothing: float = 1e-4) -> np
         raise ValueError(f"least_squares_control_points: `n` must be >= 4, got {n}.")
     s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))])
     u = s / s[-1] * (n - DEGREE)
-    basis = scipy.interpolate.BSpline.design_matrix(u, clamped_knots(n), DEGREE).toarray()
+    basis = _scipy_bspline().design_matrix(u, clamped_knots(n), DEGREE).toarray()
     # Fixed ends: solve for the inner points only.
     inner = basis[:, 1:-1]
     rhs = p - np.outer(basis[:, 0], p[0]) - np.outer(basis[:, -1], p[-1])
@@ -82,7 +88,7 @@ def curve_deviation(control_points: np.ndarray, path) -> float:
     """The largest distance from a point of `path` to the clamped curve of
     `control_points` (sampled densely)."""
     n = control_points.shape[0]
-    curve = scipy.interpolate.BSpline(clamped_knots(n), control_points, DEGREE)
+    curve = _scipy_bspline()(clamped_knots(n), control_points, DEGREE)
     q = curve(np.linspace(0.0, n - DEGREE, 40 * (n - DEGREE) + 1))
     p = np.asarray(path, dtype=float)
     # Distance from each path point to the nearest segment of the sampled curve.
@@ -138,7 +144,7 @@ def insert_knot(knots: np.ndarray, values: np.ndarray, u: float) -> tuple[np.nda
 
 def refine(knots: np.ndarray, values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """A knot at the middle of every span of the domain (the curve unchanged, about twice
-    the freedom): the coarse-to-fine step of [`flowjax.fit`][]'s `strategy="refine"`."""
+    the freedom): the coarse-to-fine step of experiments/design_strategies.py."""
     t = np.asarray(knots, dtype=float)
     n = np.asarray(values).shape[0]
     spans = np.unique(t[DEGREE : n + 1])
@@ -150,7 +156,7 @@ def refine(knots: np.ndarray, values: np.ndarray) -> tuple[np.ndarray, np.ndarra
 def min_curvature_radius(control_points: np.ndarray) -> float:
     """The smallest radius of curvature of the clamped curve of `control_points`."""
     n = control_points.shape[0]
-    curve = scipy.interpolate.BSpline(clamped_knots(n), control_points, DEGREE)
+    curve = _scipy_bspline()(clamped_knots(n), control_points, DEGREE)
     u = np.linspace(0.0, n - DEGREE, 50 * (n - DEGREE) + 1)
     d1, d2 = curve.derivative(1)(u), curve.derivative(2)(u)
     speed = np.linalg.norm(d1, axis=1)
@@ -172,8 +178,8 @@ def design_from_path(
     """What a spline flow drawn along `path` should start from, and why.
 
     - control points: the least-squares clamped B-spline through the path
-      ([`least_squares_control_points`][]), with `control_points` of them, or the fewest
-      that stay within 1% of the path's diameter ([`choose_control_points`][]);
+      (`least_squares_control_points`), with `control_points` of them, or the fewest
+      that stay within 1% of the path's diameter (`choose_control_points`);
     - strength: the speed that covers the path's length in `duration`;
     - radius: four times the seeds' spread about their centre (so every seed rides the
       flow), at least 3% of the path's length, and at most 45% of the curve's tightest
@@ -247,7 +253,7 @@ def design_from_path(
 
 def _longest_segment(control_points: np.ndarray) -> float:
     n = control_points.shape[0]
-    curve = scipy.interpolate.BSpline(clamped_knots(n), control_points, DEGREE)
+    curve = _scipy_bspline()(clamped_knots(n), control_points, DEGREE)
     u = np.linspace(0.0, n - DEGREE, 64 * (n - DEGREE) + 1)
     step = np.linalg.norm(np.diff(curve(u), axis=0), axis=1)
     return float(np.max(step.reshape(n - DEGREE, 64).sum(axis=1)))

@@ -9,7 +9,6 @@ import jax
 import jax.numpy as jnp
 import jax.random as jr
 import numpy as np
-import scipy.special
 from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
 
 from .._advect import rk4_step
@@ -111,7 +110,11 @@ def _poisson_quantile(u: Array, lam: Array, max_count: int) -> Int[Array, ""]:
     round-off of 1 could exceed every rounded `F(k)` and give `max_count` births.
     """
     k = np.arange(max_count)
-    log_fact = jnp.asarray(scipy.special.gammaln(k + 1.0), lam.dtype)
+    # log k! as a running sum of log j, in float64 (SciPy's gammaln is not needed for
+    # integers, and importing scipy.special would slow every `import flowjax`).
+    log_fact = jnp.asarray(
+        np.concatenate([[0.0], np.cumsum(np.log(np.arange(1.0, max_count)))])[:max_count], lam.dtype
+    )
     safe = jnp.where(lam > 0, lam, 1.0)
     pmf = jnp.exp(jnp.asarray(k, lam.dtype) * jnp.log(safe) - safe - log_fact)
     cdf = jnp.cumsum(pmf)
