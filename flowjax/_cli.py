@@ -303,7 +303,7 @@ def run_fit(
     resume_command = f"{command} --out {out} --resume"
     written = [out / n for n in ("report.json", "scene.toml", "checkpoint.npz")]
     if plots:
-        written += [out / "before.png", out / "after.png"]
+        written += [out / "before.png", out / "after.png", out / "design.png"]
     source = Path(scene.path).resolve()
     for f in written:
         if f.resolve() == source:
@@ -421,7 +421,7 @@ def run_fit(
     save_scene(fitted, out / "scene.toml")
     files = [out / "report.json", out / "scene.toml"]
     if plots:
-        from ._io._plot import plot_trajectories
+        from ._io._plot import plot_design, plot_trajectories
 
         after = _advect_targets(sol.field, scene)
         view = scene.output.view
@@ -445,6 +445,43 @@ def run_fit(
                 f"({100 * sol.relative_rms_error:.2f}% rms error)",
                 view=view,
                 dpi=dpi,
+            )
+        )
+        streams = [None, None]
+        if scene.emitters:
+            # The emitters' stream in each field, as `flowjax render` releases it.
+            import jax.random as jr
+            import numpy as np
+
+            from ._advect import simulate_particles
+
+            o = scene.output
+            for k, field in enumerate((scene.field, sol.field)):
+                buf = simulate_particles(
+                    field,
+                    list(scene.emitters),
+                    jr.PRNGKey(o.seed),
+                    scene.t0,
+                    scene.dt,
+                    scene.n_steps,
+                    o.capacity,
+                )
+                streams[k] = tuple(np.asarray(a) for a in (buf.positions, buf.alive, buf.ages))
+        files.append(
+            plot_design(
+                out / "design.png",
+                before[0],
+                after[0],
+                scene.targets,
+                sol.loss_history,
+                title=f"{scene.name or 'scene'}: {sol.iterations} steps of {sol.solver}, "
+                f"{100 * sol.relative_rms_error:.2f}% rms error (tolerance {100 * tolerance:g}%)",
+                titles=("before the fit", f"after the fit ({sol.iterations} steps)"),
+                tolerance=tolerance,
+                view=view,
+                dpi=dpi,
+                stream_before=streams[0],
+                stream_after=streams[1],
             )
         )
 
@@ -891,10 +928,10 @@ def build_parser() -> argparse.ArgumentParser:
         description=(
             "Fit the parameters a scene marks with `fit = [...]` so that particles meet its\n"
             "targets. Writes to --out: report.json (errors, iterations, time, result),\n"
-            "scene.toml (the fitted scene, loadable again), before.png and after.png, and\n"
-            "checkpoint.npz (progress). The result is judged by the scene's [solver]\n"
-            "tolerance. Ctrl-C stops cleanly; --resume continues from the checkpoint to the\n"
-            "same result as an uninterrupted run. The input scene is never overwritten, and\n"
+            "scene.toml (the fitted scene, loadable again), before.png, after.png and\n"
+            "design.png (both side by side with the loss), and checkpoint.npz (progress).\n"
+            "The result is judged by the scene's [solver] tolerance. Ctrl-C stops cleanly;\n"
+            "--resume continues from the checkpoint to the same result as an uninterrupted run. The input scene is never overwritten, and\n"
             "an unfinished checkpoint in --out is kept unless --resume or --force is given.\n\n"
             "examples:\n"
             "  flowjax fit hose.toml --out out/hose\n"

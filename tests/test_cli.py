@@ -448,3 +448,27 @@ def test_check_prints_what_a_drawn_spline_chose(capsys):
     out = capsys.readouterr().out
     assert "spline from target 'loop'" in out
     assert "control points" in out and "strength" in out and "radius" in out
+
+
+def test_fit_draws_the_design_problem_with_the_emitter_stream(tmp_path, capsys):
+    from PIL import Image
+
+    # The tiny scene with a stream from a disc at the seeds (rendering only).
+    emitter = '[[emitters]]\nkind = "disc"\ncenter = [0.0, 0.0, 0.0]\nnormal = [1.0, 0.0, 0.0]\n'
+    emitter += "radius = 0.05\nrate = 60.0\nlifetime = 1.0\n"
+    scene = tiny(tmp_path)
+    scene.write_text(
+        scene.read_text().replace("[output]\n", "[output]\ncapacity = 128\n") + emitter
+    )
+    out = tmp_path / "out"
+    cli.main(["fit", str(scene), "--out", str(out), "--max-steps", "1"])
+    assert f"  {out / 'design.png'}" in capsys.readouterr().out.splitlines()
+    for name in ("before.png", "after.png"):  # still written
+        assert (out / name).exists()
+    with Image.open(out / "design.png") as im:
+        assert im.format == "PNG"
+        width, height = im.size
+        pixels = np.asarray(im.convert("L"), float)
+    assert width > 2 * height  # before | after | loss, side by side
+    assert pixels.std() > 10  # not blank
+    assert not [p for p in out.iterdir() if p.name.startswith(".")]  # written atomically

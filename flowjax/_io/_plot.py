@@ -1,4 +1,5 @@
-"""Pictures for the command line: trajectories against targets, and animation frames.
+"""Pictures for the command line: trajectories against targets, the design problem (before
+and after the fit, with the loss), and animation frames.
 
 Built on the plotting helpers of `flowjax._viz` and plain matplotlib on an off-screen
 canvas (no display needed); every file is written atomically. Numbers come in as NumPy
@@ -137,9 +138,22 @@ def plot_trajectories(
     Drawn with [`flowjax.plot_trajectories`][] (paths) plus the target regions, saved
     with [`flowjax.save_figure`][] (atomically).
     """
-    from .. import plot_trajectories as viz_trajectories, save_figure
+    from .. import save_figure
 
     fig, ax = _figure(view, dpi)
+    _draw_paths(ax, trajectories, targets, view, title)
+    lo, hi = _limits([*trajectories.values(), *_target_points(targets)])
+    _set_limits(ax, lo, hi, view)
+    _label_axes(ax, view)
+    ax.legend(loc="upper left", fontsize=8)
+    return save_figure(fig, path)
+
+
+def _draw_paths(ax, trajectories: dict[str, np.ndarray], targets, view: str, title: str) -> None:
+    """The targets' regions, then each set of paths with [`flowjax.plot_trajectories`][]
+    (the target paths, dashed, with the first)."""
+    from .. import plot_trajectories as viz_trajectories
+
     draw_targets(ax, [t for t in targets if type(t).__name__ != "PathTarget"], view)
     paths = [t for t in targets if type(t).__name__ == "PathTarget"]
     for k, (name, traj) in enumerate(trajectories.items()):
@@ -151,10 +165,222 @@ def plot_trajectories(
             labels=(name, "target paths"),
             title=title,
         )
-    lo, hi = _limits([*trajectories.values(), *_target_points(targets)])
-    _set_limits(ax, lo, hi, view)
-    _label_axes(ax, view)
-    ax.legend(loc="upper left", fontsize=8)
+
+
+def _stream_points(stream, frames: int = 4) -> tuple[np.ndarray, np.ndarray]:
+    """The live particles of an emitter run's last `frames` frames (a few apart), and
+    their ages: `(points (m, 3), ages (m,))`."""
+    positions, alive, ages = (np.asarray(a) for a in stream)
+    n = positions.shape[0]
+    stride = max(1, n // 30)
+    picked = [k for k in range(n - 1, -1, -stride)][:frames]
+    pts = np.concatenate([positions[k][alive[k]] for k in picked]).reshape(-1, 3)
+    age = np.concatenate([ages[k][alive[k]] for k in picked]).reshape(-1)
+    ok = np.all(np.isfinite(pts), axis=1)
+    return pts[ok], age[ok]
+
+
+def _draw_stream(ax, pts: np.ndarray, age: np.ndarray, view: str) -> None:
+    """A scatter of an emitter's particles, darkest at release and lighter with age."""
+    if not pts.shape[0]:
+        return
+    from matplotlib import colormaps
+
+    shade = age / max(float(np.max(age)), 1e-12)
+    colors = colormaps["Blues"](0.95 - 0.6 * shade)
+    kw = {"depthshade": False} if view == "3d" else {}
+    ax.scatter(
+        *_xyz(pts, view),
+        s=6,
+        c=colors,
+        alpha=0.6,
+        linewidths=0,
+        zorder=2.5,
+        **kw,
+    )
+    # The legend's marker in a mid tone (a scatter's would be its first point's colour).
+    ax.plot(
+        [], [], "o", ms=3, color=colormaps["Blues"](0.65), label="emitter stream (lighter: older)"
+    )
+
+
+def _draw_nozzle(ax, nozzle: np.ndarray, direction, length: float, view: str) -> None:
+    """A star at the nozzle with its label, and an arrow of `length` along `direction`."""
+    ax.plot(
+        *_xyz(nozzle[None], view),
+        marker="*",
+        ms=13,
+        color="black",
+        mec="white",
+        mew=0.8,
+        ls="none",
+        label="nozzle (seeds' centre)",
+        zorder=5,
+    )
+    d = None if direction is None else np.asarray(direction, float)
+    if d is not None and np.all(np.isfinite(d)) and np.linalg.norm(d) > 0:
+        d = d / np.linalg.norm(d)
+        tip = nozzle + length * d
+        if view == "3d":
+            ax.quiver(
+                *nozzle,
+                *(tip - nozzle),
+                color="darkorange",
+                lw=2.5,
+                arrow_length_ratio=0.3,
+                label="flow direction at the nozzle",
+                zorder=6,
+            )
+        else:
+            (a0, a1), (b0, b1) = _xyz(nozzle, view), _xyz(tip, view)
+            if np.hypot(b0 - a0, b1 - a1) > 1e-3 * length:  # not along the line of sight
+                ax.annotate(
+                    "",
+                    xy=(b0, b1),
+                    xytext=(a0, a1),
+                    arrowprops={"arrowstyle": "-|>", "color": "darkorange", "lw": 2.5},
+                    zorder=6,
+                )
+                # a legend entry for the arrow
+                ax.plot([], [], color="darkorange", lw=2.5, label="flow direction at the nozzle")
+    if view == "3d":
+        at = nozzle - 0.08 * length * (d if d is not None else 0)
+        ax.text(*at, "nozzle  ", ha="right", va="top", fontsize=9, fontweight="bold")
+    else:
+        ax.annotate(
+            "nozzle",
+            _xyz(nozzle, view),
+            xytext=(0, -9),
+            textcoords="offset points",
+            ha="center",
+            va="top",
+            fontsize=9,
+            fontweight="bold",
+        )
+
+
+def _tolerance_loss(targets, tolerance: float) -> float:
+    """The loss with every target's rms error exactly at `tolerance` times its size:
+    `sum_targets weight * (tolerance * size)^2` (the fit's loss, regularizers aside)."""
+    total = 0.0
+    for t in targets:
+        size = float(t.size) if float(t.size) > 0 else 1.0  # as `flowjax.fit` does
+        total += float(t.weight) * (tolerance * size) ** 2
+    return total
+
+
+def plot_design(
+    path: str | Path,
+    before: np.ndarray,
+    after: np.ndarray,
+    targets: Sequence[Any],
+    loss_history: Sequence[float],
+    *,
+    title: str = "",
+    titles: tuple[str, str] = ("before the fit", "after the fit"),
+    tolerance: float | None = None,
+    view: str = "3d",
+    dpi: int = 100,
+    nozzle: np.ndarray | None = None,
+    direction: np.ndarray | None = None,
+    stream_before: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+    stream_after: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+) -> Path:
+    """The design problem in one PNG: before the fit | after the fit | loss against step.
+
+    **Arguments:**
+
+    - `before`, `after`: the seeds' paths, shape `(frames, n, 3)`, in the starting and
+      the fitted field; drawn against the `targets` on the same axes limits.
+    - `loss_history`: the loss after each accepted step (the first is the start), drawn
+      on a log scale; with `tolerance` (a relative rms error), a line at the loss that
+      every target exactly at the tolerance gives (`sum weight * (tolerance * size)^2`,
+      regularizers aside): below it is needed for success, not enough (each target must
+      be within its own tolerance).
+    - `title`: the figure's title; `titles`: the two path panels'.
+    - `view`: `"xy"`, `"xz"`, `"yz"` or `"3d"`; `dpi`: resolution.
+    - `nozzle`: where the particles start (a star); default the seeds' centre.
+    - `direction`: the flow direction drawn there (an arrow); default, in each panel,
+      the seeds' mean first step in its field.
+    - `stream_before`, `stream_after`: an emitter run in each field, `(positions
+      (frames, n, 3), alive (frames, n), ages (frames, n))` (the fields of a
+      [`flowjax.ParticleBuffer`][]): its live particles over the last few frames are
+      drawn as a stream, lighter with age.
+
+    Written atomically with [`flowjax.save_figure`][]; returns `path`.
+    """
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+    from matplotlib.ticker import MaxNLocator
+
+    from .. import save_figure
+
+    before, after = np.asarray(before, float), np.asarray(after, float)
+    fig = Figure(figsize=(15.0, 5.6), dpi=dpi, layout="constrained")
+    FigureCanvasAgg(fig)
+    grid = fig.add_gridspec(1, 3, width_ratios=(1.0, 1.0, 0.8))
+    proj = "3d" if view == "3d" else None
+    panels = [fig.add_subplot(grid[0, k], projection=proj) for k in range(2)]
+    if view == "3d":
+        for ax in panels:
+            ax.computed_zorder = False  # drawn in zorder: paths, stream, targets, nozzle
+    loss_ax = fig.add_subplot(grid[0, 2])
+
+    streams = [None if s is None else _stream_points(s) for s in (stream_before, stream_after)]
+    lo, hi = _limits(
+        [before, after, *(s[0] for s in streams if s is not None), *_target_points(targets)]
+    )
+    length = 0.18 * float(np.max(hi - lo))
+    if nozzle is None and before.shape[1]:
+        start = before[0][np.all(np.isfinite(before[0]), axis=1)]
+        nozzle = start.mean(axis=0) if start.shape[0] else None
+    for ax, traj, stream, name in zip(panels, (before, after), streams, titles):
+        _draw_paths(ax, {"seeds' paths": traj}, targets, view, name)
+        if stream is not None:
+            _draw_stream(ax, *stream, view)
+        for line in ax.get_lines():  # the target paths above the stream
+            if line.get_linestyle() == "--":
+                line.set_zorder(3)
+        if nozzle is not None:
+            d = direction
+            if d is None and traj.shape[0] > 1:
+                first = traj[1] - traj[0]
+                first = first[np.all(np.isfinite(first), axis=1)]
+                d = first.mean(axis=0) if first.shape[0] else None
+            _draw_nozzle(ax, np.asarray(nozzle, float), d, length, view)
+        _set_limits(ax, lo, hi, view)
+        if view != "3d":
+            ax.set_aspect("equal", adjustable="box")  # the same limits in both panels
+        _label_axes(ax, view)
+        if ax.get_legend() is not None:
+            ax.get_legend().remove()
+        ax.title.set_fontsize(11)
+    handles, labels = panels[0].get_legend_handles_labels()
+    panels[0].legend(handles, labels, loc="upper left", fontsize=8, framealpha=0.85)
+
+    h = np.asarray(loss_history, float)
+    steps = np.arange(h.size)
+    ok = np.isfinite(h) & (h > 0)
+    loss_ax.plot(steps[ok], h[ok], "o-", color="tab:blue", ms=3.5, lw=1.5, label="loss")
+    loss_ax.set_yscale("log")
+    if tolerance is not None and targets:
+        level = _tolerance_loss(targets, tolerance)
+        if level > 0:
+            loss_ax.axhline(
+                level,
+                color="tab:green",
+                ls="--",
+                lw=1.2,
+                label=f"loss with every target exactly at the tolerance ({100 * tolerance:g}%)",
+            )
+    loss_ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+    loss_ax.set_xlabel("solver step")
+    loss_ax.set_ylabel("loss (log scale)")
+    loss_ax.set_title("loss against step", fontsize=11)
+    loss_ax.grid(True, which="both", alpha=0.3)
+    loss_ax.legend(loc="best", fontsize=8)
+    if title:
+        fig.suptitle(title, fontsize=13)
     return save_figure(fig, path)
 
 

@@ -647,7 +647,7 @@ def scene_memory(
         capacity=o.capacity,
         emitters=emitters,
         dpi=o.dpi,
-        plots=True,  # `flowjax fit` always draws before.png and after.png
+        plots=True,  # `flowjax fit` always draws before.png, after.png and design.png
         camera=None if o.camera is None else (o.camera.width, o.camera.height),
         images=bool({"exr", "motion_vectors"} & set(o.render)),
         velocity_points=velocity_points,
