@@ -15,10 +15,10 @@ Levenberg-Marquardt, the loss recorded against wall time:
   fitted again.
 
 Writes `--out`/design_strategies.png (loss against time, one panel per scene) and
-prints a table (relative rms error, result, steps, wall time). Each scene's first fit
-compiles the solver step and the later ones reuse it (the same structure), so the wall
-times after the first are warm; the machine's load changes them too: compare the steps,
-and the times within one run.
+prints a table (relative rms error, result, steps, wall time). The scene's solver step
+is compiled before the strategies run, so their times are warm, except that coarse to
+fine compiles the steps of its two other shapes in its own time; the machine's load
+changes the times too: compare the steps, and the times within one run.
 
     python experiments/design_strategies.py --out docs/images
     python experiments/design_strategies.py --scenes s-curve --max-steps 5   # a quick look
@@ -149,6 +149,9 @@ def main(argv=None):
     head = f"{'scene':14s} {'strategy':18s} {'rel. rms':>9s} {'result':20s} {'steps':>5s}"
     print(f"{head} {'wall':>7s}")
     for name in args.scenes:
+        # Compile the scene's solver step first, so every strategy below is timed warm
+        # (coarse to fine still compiles its two other shapes inside its own time).
+        run(name, "drawn", 1)
         for strategy in STRATEGIES:
             sol, steps, wall, curve = run(name, strategy, args.max_steps)
             results[name, strategy] = curve
@@ -164,7 +167,7 @@ def main(argv=None):
             curve = np.asarray(results[name, strategy]).reshape(-1, 2)
             ax.semilogy(curve[:, 0], curve[:, 1], marker=".", label=strategy)
         ax.set_title(name)
-        ax.set_xlabel("wall time (s, compilation included)")
+        ax.set_xlabel("wall time (s)")
         ax.grid(alpha=0.3)
     axes[0].set_ylabel("loss")
     axes[0].legend(fontsize=8)

@@ -507,6 +507,9 @@ def run_fit(
             f"fit wall time {sol.total_wall_seconds:.1f} s (goal {DEMO_TIME_GOAL:g} s: "
             f"{'met' if g['wall_seconds_met'] else 'NOT met'})"
         )
+    if sol.result in ("max_steps", "targets_not_reached"):
+        for line in _strategy_hints(scene):
+            print(f"hint: {line}")
     if sol.result == "nan":
         print(
             f"flowjax: the fit stopped at a NaN; the last good parameters are in {checkpoint} "
@@ -517,6 +520,24 @@ def run_fit(
     for f in files:
         print(f"  {f}")
     return EXIT_OK if sol.result == "success" else EXIT_NOT_REACHED
+
+
+def _strategy_hints(scene) -> list[str]:
+    """What to try when a fit stops short: start each hand-placed spline flow on a drawn
+    path of the scene (the strategy docs/tutorials/inverse-design.md measures), and let
+    stalled solves restart."""
+    paths = [t.name for t in scene.targets if type(t).__name__ == "PathTarget"]
+    lines = []
+    for name, kind, entry in zip(scene.primitives, scene.kinds, scene._entries):
+        if kind == "spline_flow" and "from_target" not in entry.spec["spline"] and paths:
+            lines.append(
+                f"start {name!r} on the drawn path: [primitives.spline] "
+                f'from_target = "{paths[0]}" (the spline is fitted to the path when the '
+                "scene loads; a straight or hand-placed start often stalls on winding paths)"
+            )
+    if scene.solver.restarts == 0:
+        lines.append("let a stalled solve start again from a perturbed best: [solver] restarts = 3")
+    return lines
 
 
 def _prepare_out(out: str) -> Path | None:

@@ -472,3 +472,39 @@ def test_fit_draws_the_design_problem_with_the_emitter_stream(tmp_path, capsys):
     assert width > 2 * height  # before | after | loss, side by side
     assert pixels.std() > 10  # not blank
     assert not [p for p in out.iterdir() if p.name.startswith(".")]  # written atomically
+
+
+def test_a_fit_that_stops_short_suggests_the_drawn_start(tmp_path, capsys):
+    # A straight hand-placed spline under an arc it cannot follow in one step.
+    scene = tmp_path / "straight.toml"
+    scene.write_text(
+        textwrap.dedent(
+            """\
+            schema_version = 1
+            [time]
+            dt = 0.1
+            n_steps = 10
+            [solver]
+            max_steps = 1
+            [[primitives]]
+            name = "hose"
+            kind = "spline_flow"
+            strength = 1.0
+            radius = 0.3
+            fit = ["control_points"]
+            [primitives.spline]
+            control_points = [[0, 0, 0], [0.3, 0, 0], [0.7, 0, 0], [1, 0, 0]]
+            clamped = true
+            [[targets]]
+            kind = "path"
+            name = "arc"
+            path = [[0, 0, 0], [0.3, 0, 0.3], [0.7, 0, 0.3], [1, 0, 0]]
+            seeds = [[0, 0, 0]]
+            """
+        )
+    )
+    code = cli.main(["fit", str(scene), "--out", str(tmp_path / "out"), "--no-plots"])
+    out = capsys.readouterr().out
+    assert code == cli.EXIT_NOT_REACHED, out
+    assert "hint: start 'hose' on the drawn path" in out and 'from_target = "arc"' in out
+    assert "restarts = 3" in out

@@ -48,3 +48,18 @@ def test_every_suite_scene_meets_its_target(name):
     sol = flowjax.fit(scene.field, scene.targets, **kw)
     assert sol.result == "success", (name, sol.result, sol.message)
     assert sol.relative_rms_error <= 0.02
+
+
+@pytest.mark.slow
+def test_the_design_bench_reports_every_scene_and_the_step_bound():
+    from flowjax._bench import _design
+
+    rows = _design.run(quick=True, names=("s-curve", "keyframed"))
+    names = [r["name"] for r in rows]
+    assert names == ["design: s-curve", "design: keyframed", "design: demo solver step"]
+    for r in rows[:2]:
+        assert r["met"] is None  # quick: three steps, goals not judged
+        assert "cold" in r["notes"] and "warm" in r["notes"]
+    step = rows[-1]
+    assert step["value"] > 0 and step["baseline_value"] > 0
+    assert step["ratio"] == pytest.approx(step["baseline_value"] / step["value"])

@@ -106,25 +106,6 @@ def run(*, quick: bool = False, names=None) -> list[dict]:
 
     names = tuple(names or (QUICK if quick else flowjax.example_names()))
     rows = []
-    s = step_time_and_bound("hose", steps=2 if quick else 5)
-    rows.append(
-        row(
-            SUITE,
-            "design: demo solver step",
-            s["step_seconds"],
-            "s",
-            baseline="arithmetic bound",
-            baseline_value=s["bound_seconds"],
-            ratio=s["bound_seconds"] / s["step_seconds"],
-            goal="<= 5x the bound",
-            met=None if quick else s["step_seconds"] <= 5 * s["bound_seconds"],
-            notes=(
-                f"{s['evaluations']:.3g} point-node evaluations ({s['n_par']} parameters + 1, "
-                f"{s['particles']} particles, 4 RK4 stages, {s['nodes']} nodes) at "
-                f"{s['rate']:.3g}/s"
-            ),
-        )
-    )
     for name in names:
         r = fit_scene(name, max_steps=3 if quick else None)
         warm_goal = DEMO_WARM_GOAL if name == "hose" else WARM_GOAL
@@ -151,4 +132,24 @@ def run(*, quick: bool = False, names=None) -> list[dict]:
                 ),
             )
         )
+    # After the scenes, so that their cold times are cold.
+    s = step_time_and_bound("hose", steps=2 if quick else 5)
+    rows.append(
+        row(
+            SUITE,
+            "design: demo solver step",
+            s["step_seconds"],
+            "s",
+            baseline="arithmetic bound",
+            baseline_value=s["bound_seconds"],
+            ratio=s["bound_seconds"] / s["step_seconds"],
+            goal="<= 5x the bound",
+            met=None if quick else s["step_seconds"] <= 5 * s["bound_seconds"],
+            notes=(
+                f"{s['evaluations']:.3g} point-node evaluations ({s['n_par']} parameters + 1, "
+                f"{s['particles']} particles, 4 RK4 stages, {s['nodes']} nodes) at "
+                f"{s['rate']:.3g}/s"
+            ),
+        )
+    )
     return rows
