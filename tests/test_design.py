@@ -411,3 +411,23 @@ def test_restarts_resume_bit_for_bit(tmp_path):
     np.testing.assert_array_equal(
         np.asarray(resumed.field.velocity), np.asarray(full.field.velocity)
     )
+
+
+def test_targets_sharing_seeds_are_advected_once():
+    from flowjax._design._fit import _Problem, _seed_plan
+
+    other = SEEDS + 0.3
+    targets = [
+        _timed_target(),
+        flowjax.ReachTarget(flowjax.Box([0.5, -1, -1], [2, 1, 1]), SEEDS[:1]),
+        flowjax.PathTarget(np.array([[0.3, 0.3, 0], [1, 0.3, 0]]), other, name="other"),
+    ]
+    seeds, blocks = _seed_plan(targets)
+    assert blocks == ((0, 1), (0, 1), (1, 3))
+    np.testing.assert_allclose(np.asarray(seeds), np.concatenate([SEEDS[:1], other]), rtol=1e-6)
+    field = flowjax.Uniform([0.4, 0.1, 0.0])
+    dyn, static = eqx.partition(field, flowjax.parameter_spec(field))
+    args = (static, tuple(targets), (), None, None, 0.0, DT, N_STEPS, False, False)
+    batched = _Problem(*args, seeds, blocks).residuals(dyn)
+    separate = _Problem(*args).residuals(dyn)
+    np.testing.assert_allclose(np.asarray(batched), np.asarray(separate), rtol=1e-6, atol=1e-7)

@@ -82,13 +82,17 @@ def step_time_and_bound(name: str = "hose", steps: int = 5) -> dict:
     nodes = sum(int(f.nodes()[0].shape[0]) for f in flows)
     spec = flowjax.parameter_spec(scene.field, kw["params"])
     n_par = sum(int(x.size) for x in jax.tree.leaves(eqx.partition(scene.field, spec)[0]))
-    particles = sum(int(t.seeds.shape[0]) for t in scene.targets)
+    # The fit advects each distinct set of seeds once (targets sharing seeds share it).
+    from .._design._fit import _seed_plan
+
+    seeds, _ = _seed_plan(scene.targets)
+    particles = int(seeds.shape[0])
     evaluations = (n_par + 1) * particles * scene.n_steps * 4 * nodes
     prepared = flowjax.prepare(scene.field)
     pts = jax.random.normal(jax.random.key(0), (4096, 3))
     fn = jax.jit(lambda p: prepared.evaluate_many(p, 0.0))
     block(fn(pts))
-    rate = 4096 * nodes / best_time(lambda: block(fn(pts)), repeats=5)
+    rate = 4096 * nodes / best_time(lambda: block(fn(pts)), repeats=5, min_seconds=0.5)
     bound = evaluations / rate
     return {
         "step_seconds": per_step,

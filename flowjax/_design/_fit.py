@@ -277,6 +277,11 @@ class _Problem(eqx.Module):
     reparameterize: bool = eqx.field(static=True)
     # Forward-mode Jacobians cannot pass a checkpointed scan; reverse mode wants one.
     checkpoint: bool = eqx.field(static=True)
+    # Every target's seeds, each distinct set once (targets often share their seeds: a
+    # path and a bucket for the same water), advected as one batch; `blocks[i]` is the
+    # slice of target `i`.
+    seeds: Array | None = None
+    blocks: tuple[tuple[int, int], ...] | None = eqx.field(static=True, default=None)
 
     def params(self, z: PyTree) -> PyTree:
         if not self.reparameterize:
@@ -293,13 +298,22 @@ class _Problem(eqx.Module):
         """Each target's offsets and the `ParticleStatus` of its particles."""
         from .._advect._advect import advect_with_status
 
-        out = []
-        for tgt in self.targets:
-            # Particles whose step cannot resolve the flow (a singular core) are stopped
-            # there, with derivatives that stay finite, and reported after the fit.
-            traj, status = advect_with_status(
-                field, tgt.seeds, self.t0, self.dt, self.n_steps, checkpoint=self.checkpoint
+        # Particles whose step cannot resolve the flow (a singular core) are stopped
+        # there, with derivatives that stay finite, and reported after the fit.
+        if self.seeds is not None:
+            traj_all, status_all = advect_with_status(
+                field, self.seeds, self.t0, self.dt, self.n_steps, checkpoint=self.checkpoint
             )
+            parts = [(traj_all[:, a:b], status_all[a:b]) for a, b in self.blocks]
+        else:
+            parts = [
+                advect_with_status(
+                    field, tgt.seeds, self.t0, self.dt, self.n_steps, checkpoint=self.checkpoint
+                )
+                for tgt in self.targets
+            ]
+        out = []
+        for tgt, (traj, status) in zip(self.targets, parts):
             out.append((tgt.offsets(traj, self.frame_times(traj.dtype)), status))
         return out
 
@@ -457,6 +471,32 @@ class _Stepper:
 
     def step(self, z, state):
         return self._step(z, state)
+
+
+def _seed_plan(targets: Sequence[AbstractTarget]) -> tuple[Array | None, tuple | None]:
+    """The distinct seed sets of `targets`, concatenated, and each target's slice of them
+    (`(None, None)` when the seeds are not concrete or their dtypes differ)."""
+    from .._misc import is_concrete
+
+    seeds = [t.seeds for t in targets]
+    if not all(is_concrete(x) for x in seeds) or len({x.dtype for x in seeds}) != 1:
+        return None, None
+    distinct: list[np.ndarray] = []
+    starts: list[int] = []
+    blocks = []
+    total = 0
+    for x in seeds:
+        xn = np.asarray(x)
+        for arr, a in zip(distinct, starts):
+            if arr.shape == xn.shape and np.array_equal(arr, xn):
+                blocks.append((a, a + xn.shape[0]))
+                break
+        else:
+            distinct.append(xn)
+            starts.append(total)
+            blocks.append((total, total + xn.shape[0]))
+            total += xn.shape[0]
+    return jnp.asarray(np.concatenate(distinct), seeds[0].dtype), tuple(blocks)
 
 
 def _perturb(z: PyTree, key, scale: float) -> PyTree:
@@ -740,7 +780,10 @@ def fit(
             int(n_steps),
             reparameterize,
             checkpoint,
+            *seed_plan,
         )
+
+    seed_plan = _seed_plan(targets)
 
     # A checkpoint to resume from is checked before anything is compiled.
     fingerprint = problem_fingerprint(
