@@ -526,7 +526,9 @@ def _strategy_hints(scene) -> list[str]:
     """What to try when a fit stops short: start each hand-placed spline flow on a drawn
     path of the scene (the strategy docs/tutorials/inverse-design.md measures), and let
     stalled solves restart."""
-    paths = [t.name for t in scene.targets if type(t).__name__ == "PathTarget"]
+    from ._design import PathTarget
+
+    paths = [t.name for t in scene.targets if isinstance(t, PathTarget)]
     lines = []
     for name, kind, entry in zip(scene.primitives, scene.kinds, scene._entries):
         if kind == "spline_flow" and "from_target" not in entry.spec["spline"] and paths:
