@@ -117,7 +117,8 @@ class Progress:
                 f"{self.label} [{bar:<{self.width}}] {count}/{self.total} "
                 f"{elapsed:.1f}s{eta}{'  ' + info if info else ''}"
             )
-            self._write(line, force=count >= self.total)
+            # The first step is always shown (it ends the wait), and the last.
+            self._write(line, force=count >= self.total or count == self._first_count)
 
     def close(self) -> None:
         self._stop.set()

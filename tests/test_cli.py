@@ -422,6 +422,7 @@ def test_progress_says_what_it_waits_for_with_the_elapsed_time():
     seconds = [float(line.rsplit(" ", 1)[1].rstrip("s")) for line in waiting]
     assert seconds == sorted(seconds) and seconds[-1] >= 0.2
     assert all("compiling" not in line for line in lines[len(waiting) :])
+    assert "1/10" in lines[len(waiting)]  # the first step is shown, even in a log
 
 
 def test_demo_lists_the_design_suite(capsys):
