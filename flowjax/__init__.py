@@ -31,6 +31,10 @@ from ._advect import (
     write_mesh as write_mesh,
     write_mesh_sequence as write_mesh_sequence,
 )
+from ._compilation import (
+    default_cache_dir as default_cache_dir,
+    enable_compilation_cache as enable_compilation_cache,
+)
 from ._design import (
     AbstractRegion as AbstractRegion,
     AbstractRegularizer as AbstractRegularizer,
@@ -48,7 +52,6 @@ from ._design import (
     fit as fit,
     parameter_spec as parameter_spec,
 )
-from ._edit import Editor as Editor
 from ._field import (
     AbstractField as AbstractField,
     Dipole as Dipole,
@@ -181,3 +184,13 @@ try:
     __version__ = importlib.metadata.version("flowjax-design")
 except importlib.metadata.PackageNotFoundError:  # running from a source tree
     __version__ = "0.0.0"
+
+
+def __getattr__(name: str):
+    # The editor (the application's browser interface) is imported when first used, not
+    # by every `import flowjax`: the command line's `check` and `fit` start sooner.
+    if name == "Editor":
+        from ._edit import Editor
+
+        return Editor
+    raise AttributeError(f"module 'flowjax' has no attribute {name!r}")

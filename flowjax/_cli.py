@@ -1120,7 +1120,14 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 def run() -> None:
-    """The `flowjax` console script and `python -m flowjax`."""
+    """The `flowjax` console script and `python -m flowjax`.
+
+    It keeps compiled programs in the per-user cache ([`flowjax.enable_compilation_cache`][]),
+    set up before anything is compiled; `main` called from Python leaves JAX's settings
+    as they are."""
+    from ._compilation import enable_compilation_cache
+
+    enable_compilation_cache()
     code = main()
     if code == EXIT_INTERRUPTED:
         # Leave without the interpreter's shutdown, which can crash while XLA's compiler

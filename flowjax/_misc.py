@@ -1,7 +1,9 @@
 """Small numerical helpers shared by every family. Nothing here is public."""
 
+import contextlib
+import functools
 import weakref
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from typing import Any
 
 import equinox as eqx
@@ -11,6 +13,82 @@ import numpy as np
 from jaxtyping import Array, Float
 
 _SQRT_TINY = {jnp.dtype("float32"): 1e-18, jnp.dtype("float64"): 1e-140}
+
+# How the value checks of this package are traced: raising with their message (equinox's
+# host callback), or, inside `checks_as_nan`, as NaN in the checked value.
+_CHECKS_AS_NAN = [False]
+
+
+@contextlib.contextmanager
+def checks_as_nan() -> Iterator[None]:
+    """While tracing inside this context, a failed value check of flowjax turns the
+    floating leaves of the checked value into NaN instead of raising.
+
+    For programs that handle a non-finite result themselves (a fit treats a NaN loss as
+    a failed step) and should be stored in JAX's persistent compilation cache, which
+    does not keep programs with host callbacks (and so with a raising check). Rerun
+    the computation outside the context for the check's message.
+    """
+    previous = _CHECKS_AS_NAN[0]
+    _CHECKS_AS_NAN[0] = True
+    try:
+        yield
+    finally:
+        _CHECKS_AS_NAN[0] = previous
+
+
+def filter_jit(fn: Callable | None = None, **jit_kwargs: Any) -> Any:
+    """`eqx.filter_jit` whose trace depends on whether it is called inside
+    `checks_as_nan`: a program traced one way is not reused the other.
+
+    Every jitted function of flowjax that a check can reach is built with this.
+    """
+    if fn is None:
+        return functools.partial(filter_jit, **jit_kwargs)
+
+    def traced(as_nan: bool, *args, **kwargs):
+        previous = _CHECKS_AS_NAN[0]
+        _CHECKS_AS_NAN[0] = as_nan
+        try:
+            return fn(*args, **kwargs)
+        finally:
+            _CHECKS_AS_NAN[0] = previous
+
+    traced.__name__ = getattr(fn, "__name__", "traced")  # as JAX's logs name the program
+    traced.__qualname__ = getattr(fn, "__qualname__", "traced")
+    traced = eqx.filter_jit(traced, **jit_kwargs)
+
+    @functools.wraps(fn)
+    def call(*args, **kwargs):
+        return traced(_CHECKS_AS_NAN[0], *args, **kwargs)
+
+    call._cached = traced._cached  # type: ignore[attr-defined]  # as eqx.filter_jit's
+    return call
+
+
+def _poison(x: Any, pred: Any) -> Any:
+    pred = jnp.any(pred)
+
+    def leaf(a):
+        if eqx.is_array(a) and jnp.issubdtype(a.dtype, jnp.inexact):
+            return jnp.where(pred, jnp.asarray(jnp.nan, a.dtype), a)
+        return a
+
+    return jax.tree.map(leaf, x)
+
+
+def error_if(x: Any, pred: Any, msg: str) -> Any:
+    """`eqx.error_if`, or NaN in `x` inside `checks_as_nan`."""
+    if _CHECKS_AS_NAN[0]:
+        return _poison(x, pred)
+    return eqx.error_if(x, pred, msg)
+
+
+def branched_error_if(x: Any, pred: Any, index: Any, msgs: Sequence[str]) -> Any:
+    """`eqx.branched_error_if`, or NaN in `x` inside `checks_as_nan`."""
+    if _CHECKS_AS_NAN[0]:
+        return _poison(x, pred)
+    return eqx.branched_error_if(x, pred, index, msgs)
 
 
 def as_param(x: Any) -> Any:
@@ -132,7 +210,7 @@ def checked_params(module: Any, specs: Sequence[ParamSpec], t: Any) -> tuple[Arr
     if not bads:
         return tuple(values)
     preds = jnp.stack(bads)
-    return tuple(eqx.branched_error_if(values, jnp.any(preds), jnp.argmax(preds), msgs))
+    return tuple(branched_error_if(values, jnp.any(preds), jnp.argmax(preds), msgs))
 
 
 def constant_checks(module: Any) -> tuple[list[Array], list[str]]:
@@ -176,7 +254,7 @@ def check_finite(x: Array, name: str, owner: str) -> Array:
     """Inside jit: raise a clear runtime error if `x` holds NaN or inf."""
     if callable(x) or isinstance(x, eqx.Module):
         return x
-    return eqx.error_if(x, ~jnp.all(jnp.isfinite(x)), f"{owner}: `{name}` holds NaN or inf.")
+    return error_if(x, ~jnp.all(jnp.isfinite(x)), f"{owner}: `{name}` holds NaN or inf.")
 
 
 def tiny(dtype: Any) -> float:

@@ -22,6 +22,7 @@ from ._advect import Trajectories, advect, advect_particles
 from ._custom_types import TimeLike
 from ._field._base import AbstractField, sample
 from ._grid import Grid, GridField
+from ._misc import filter_jit
 
 AXIS = "particles"
 
@@ -81,7 +82,7 @@ def _check_field(field: Any, owner: str) -> None:
         raise ValueError(f"{owner}: `field` must be a flowjax field, got {type(field).__name__}.")
 
 
-@eqx.filter_jit
+@filter_jit
 def _sharded(kind: str, mesh: Mesh, field, x, scalars, n_steps, method, options):
     # The field's arrays are replicated and the particles split; everything that is not
     # an array (static metadata, functions of time) is closed over.

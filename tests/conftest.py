@@ -1,7 +1,10 @@
 """Shared fixtures: fresh PRNG keys, float64 for one test, and the hypothesis profiles."""
 
+import atexit
 import contextlib
 import os
+import shutil
+import tempfile
 import warnings
 
 import hypothesis
@@ -41,6 +44,15 @@ hypothesis.settings.register_profile(
     suppress_health_check=[hypothesis.HealthCheck.function_scoped_fixture],
 )
 hypothesis.settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
+
+# The command line keeps compiled programs in a per-user folder (flowjax/_compilation.py).
+# The tests use one of their own, fresh for each run and shared by the xdist workers (they
+# inherit this process's environment): nothing is written to the user's cache, and the
+# many runs of the same example scene compile once.
+if "FLOWJAX_CACHE_DIR" not in os.environ:
+    _cache = tempfile.mkdtemp(prefix="flowjax-test-cache-")
+    os.environ["FLOWJAX_CACHE_DIR"] = _cache
+    atexit.register(shutil.rmtree, _cache, ignore_errors=True)
 
 
 @pytest.fixture

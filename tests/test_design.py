@@ -128,15 +128,31 @@ class _BlowsUp(flowjax.AbstractField):
 
 def test_nan_stops_the_fit_with_last_good_parameters(tmp_path):
     # The optimum (0.6 along x) lies past the point where the field breaks, so a step
-    # produces NaN trajectories: the fit must stop, say so, and keep the last good values.
+    # produces NaN trajectories: a gradient solver that takes it must stop, say so, and
+    # keep the last good values.
     ck = tmp_path / "ck.npz"
     field = _BlowsUp(jnp.zeros(3))
-    sol = flowjax.fit(field, [_timed_target()], dt=DT, max_steps=20, checkpoint=ck)
+    sol = flowjax.fit(
+        field, [_timed_target()], dt=DT, max_steps=20, checkpoint=ck, solver="adam",
+        learning_rate=0.2,
+    )  # fmt: skip
     assert sol.result == "nan" and not sol.success
     v = np.asarray(sol.field.velocity)
     assert np.all(np.isfinite(v)) and v[0] <= 0.3
     assert np.all(np.isfinite(sol.loss_history))
     assert ck.exists()
+
+
+@pytest.mark.parametrize("solver", ["levenberg-marquardt", "bfgs"])
+def test_a_trial_step_into_nan_is_rejected_by_a_trust_region_or_line_search(solver):
+    # The same broken field: these solvers reject the non-finite trial steps and move to
+    # the edge of where the field is finite, never accepting a NaN.
+    sol = flowjax.fit(_BlowsUp(jnp.zeros(3)), [_timed_target()], dt=DT, max_steps=20, solver=solver)
+    assert sol.result == "max_steps" and not sol.success
+    v = np.asarray(sol.field.velocity)
+    assert np.all(np.isfinite(v)) and 0.25 <= v[0] <= 0.3
+    assert np.all(np.isfinite(sol.loss_history))
+    assert np.all(np.diff(sol.loss_history) <= 1e-7)  # only steps that lowered the loss
 
 
 @pytest.mark.slow

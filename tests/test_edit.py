@@ -381,7 +381,7 @@ def test_value_edits_reuse_the_compiled_preview(breeze):
     p = Preview(m.scene, capacity=64, n_traces=4, trace_steps=8, arrow_resolution=3)
     p.snapshot()
     p.step()
-    sizes = (_preview._inspect._cached._cache_size(), _preview._advance._cached._cache_size())
+    sizes = (_preview._inspect.cache_size(), _preview._advance.cache_size())
     before = p.inspect()[0]
     for k, s in enumerate((0.25, 1.0, 2.0)):
         m.set(("primitives", 1, "strength"), s)
@@ -392,8 +392,8 @@ def test_value_edits_reuse_the_compiled_preview(breeze):
         after = p.snapshot().traces
     assert not np.allclose(before, after)
     assert (
-        _preview._inspect._cached._cache_size(),
-        _preview._advance._cached._cache_size(),
+        _preview._inspect.cache_size(),
+        _preview._advance.cache_size(),
     ) == sizes
 
 

@@ -13,7 +13,7 @@ from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 from .._custom_types import TimeLike
 from .._field._base import AbstractField, prepare
-from .._misc import is_concrete
+from .._misc import error_if, filter_jit, is_concrete
 from ._step import (
     euler_step,
     heun_step,
@@ -265,7 +265,7 @@ def _rk4_stages_checked(field, x, k1, t, dt, t_next, h):
     return x_new, k_end, rk4_disagreement(dt, x, k1, k2, k3, k4, k_end)
 
 
-@eqx.filter_jit
+@filter_jit
 def _advect_fixed(field, x0, t0, dt, n_steps: int, method: str, checkpoint: Checkpoint, step_bound):
     field = prepare(field)
     # Every stage evaluates all particles at once, so batched fast paths apply
@@ -341,7 +341,7 @@ def _solve_adaptive(field, x0, t0, dt, n_steps, method, rtol, atol, max_steps, c
     return jnp.swapaxes(ys, 0, 1), ok
 
 
-@eqx.filter_jit
+@filter_jit
 def _advect_adaptive(field, x0, t0, dt, n_steps, method, rtol, atol, max_steps, checkpoint):
     ys, _ = _solve_adaptive(
         field, x0, t0, dt, n_steps, method, rtol, atol, max_steps, checkpoint, True
@@ -496,7 +496,7 @@ def advect_with_status(
         out = _advect_adaptive(
             field, x, t0, dt, n_steps, method, float(rtol), float(atol), max_steps, checkpoint
         )
-    out = eqx.error_if(
+    out = error_if(
         out,
         ~jnp.all(jnp.isfinite(out)),
         f"{owner}: a trajectory became NaN or inf (the field returned a non-finite "
@@ -624,7 +624,7 @@ def step_status(alive, ok, unresolved, left) -> Int[Array, "..."]:
     )
 
 
-@eqx.filter_jit
+@filter_jit
 def _particles_fixed(field, x0, t0, dt, n_steps, method, checkpoint, bounds, alive0, step_bound):
     field = prepare(field)
     step = checked_step(method, step_bound)
@@ -667,7 +667,7 @@ def _freeze(ys, good):
     return frozen, upto
 
 
-@eqx.filter_jit
+@filter_jit
 def _particles_adaptive(
     field, x0, t0, dt, n_steps, method, rtol, atol, max_steps, checkpoint, bounds, alive0
 ):
@@ -794,7 +794,7 @@ def advect_particles(
         bad = jnp.isin(
             out.status, jnp.asarray([int(s.NONFINITE), int(s.UNRESOLVED), int(s.SOLVER_FAILED)])
         )
-        out = eqx.error_if(
+        out = error_if(
             out,
             jnp.any(bad),
             "advect_particles: some particles met a non-finite velocity, a step that could "

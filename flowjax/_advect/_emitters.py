@@ -17,7 +17,16 @@ from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
 
 from .._custom_types import Param, Point, TimeLike
 from .._field._base import AbstractField
-from .._misc import as_param, at_time, check_shape, is_concrete, safe_normalize, tiny
+from .._misc import (
+    as_param,
+    at_time,
+    check_shape,
+    error_if,
+    filter_jit,
+    is_concrete,
+    safe_normalize,
+    tiny,
+)
 from ._advect import (
     FIXED_STEPS,
     STEP_BOUND,
@@ -64,7 +73,7 @@ class AbstractEmitter(eqx.Module):
 
     def released(self, t_a: Array, t_b: Array) -> tuple[Int[Array, ""], Int[Array, ""]]:
         """The indices `[j_lo, j_hi)` of the particles released in `[t_a, t_b)`."""
-        rate = eqx.error_if(
+        rate = error_if(
             self.rate, ~(self.rate >= 0), f"{type(self).__name__}: `rate` must be >= 0."
         )
         hi_t = jnp.minimum(t_b, self.stop)
@@ -178,7 +187,7 @@ class DiscEmitter(AbstractEmitter):
         # Scaled by its largest component first, so a huge normal cannot overflow its square.
         n = n / jnp.maximum(jnp.max(jnp.abs(n)), tiny(n.dtype))
         n2 = jnp.sum(n * n)
-        n = eqx.error_if(n, ~(n2 > tiny(n2.dtype)), "DiscEmitter: `normal` must be nonzero.")
+        n = error_if(n, ~(n2 > tiny(n2.dtype)), "DiscEmitter: `normal` must be nonzero.")
         u, w = _perpendicular_basis(safe_normalize(n))
         k_r, k_a = jax.random.split(key)
         # sqrt of a uniform radius fraction: uniform density per unit area.
@@ -532,7 +541,7 @@ def emit(
     return _emit_jit(buffer, emitters, key, t, t + dt, field, method, m, step_bound)
 
 
-@eqx.filter_jit
+@filter_jit
 def _emit_jit(buffer, emitters, key, t_a, t_b, field, method, max_per_step, step_bound):
     out = _emit(buffer, emitters, key, t_a, t_b, field, method, max_per_step, step_bound)
     extra = _overflow_beyond_max(emitters, t_a, t_b, max_per_step)
@@ -585,7 +594,7 @@ def _step(buffer, field, t, dt, method, bounds, step_bound, kk=None, t_next=None
     return out, kk
 
 
-@eqx.filter_jit
+@filter_jit
 def _step_jit(buffer, field, t, dt, method, bounds, step_bound):
     return _step(buffer, field, t, dt, method, bounds, step_bound)[0]
 
@@ -634,7 +643,7 @@ def step_particles(
     return _step_jit(buffer, field, t, dt, method, bounds, step_bound)
 
 
-@eqx.filter_jit
+@filter_jit
 def _simulate(
     field, emitters, key, buffer, t0, dt, n_steps, method, bounds, m, checkpoint, step_bound
 ):

@@ -66,8 +66,8 @@ def run(*, quick: bool = False) -> list[dict]:
             editor.drag(cp, start, "start")
             editor.drag(cp, start + [0.0, 0.0, 0.01], "update")
             caches = (
-                _preview._inspect._cached._cache_size(),
-                _preview._advance._cached._cache_size(),
+                _preview._inspect.cache_size(),
+                _preview._advance.cache_size(),
             )
             times, cpu = [], []
             for k in range(drags):
@@ -79,8 +79,8 @@ def run(*, quick: bool = False) -> list[dict]:
                 cpu.append(time.process_time() - c0)
             editor.drag(cp, start, "end")
             recompiled = (
-                _preview._inspect._cached._cache_size(),
-                _preview._advance._cached._cache_size(),
+                _preview._inspect.cache_size(),
+                _preview._advance.cache_size(),
             ) != caches
             # Paused, a drag updates the traces, arrows and target paths only.
             editor.playing = False

@@ -20,7 +20,15 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, PyTree
 
+from .._compilation import (
+    compile_for_storage,
+    forget_program,
+    load_program,
+    save_program,
+    structure_key,
+)
 from .._field._base import AbstractField
+from .._misc import checks_as_nan
 from ._targets import AbstractRegularizer, AbstractTarget
 
 Solver = Literal[
@@ -398,24 +406,95 @@ def _loss_fn(z, problem: "_Problem"):
 _TAGS = frozenset()
 
 
-# Module-level programs with the solver and the problem as arguments: a second fit of a
-# problem with the same structure (the same scene fitted again, or one with other values)
-# reuses the compiled step instead of tracing and compiling a new one.
-@eqx.filter_jit
-def _optx_init(solver, fn, problem, z, options, f_struct):
-    return solver.init(fn, z, problem, options, f_struct, None, _TAGS), problem.summary(z)
-
-
-@eqx.filter_jit
-def _optx_step(solver, fn, problem, z, state, options):
-    z, state, _ = solver.step(fn, z, problem, options, state, _TAGS)
-    done, _ = solver.terminate(fn, z, problem, options, state, _TAGS)
-    return z, state, done, problem.summary(z)
-
-
+# The errors at given parameters, traced with flowjax's value checks as NaN
+# (`checks_as_nan`), which the fit handles as a failed step: without host callbacks, JAX's
+# persistent compilation cache keeps the program.
 @eqx.filter_jit
 def _summary(problem, z):
+    with checks_as_nan():
+        return problem.summary(z)
+
+
+@eqx.filter_jit
+def _checked_summary(problem, z):
+    # With the checks raising: run only to name what made a loss non-finite.
     return problem.summary(z)
+
+
+class _StoredOptx:
+    """An optimistix solver's `init` and `step` as two programs of flat array leaves,
+    loaded from the stored programs (`flowjax._compilation`) when a problem of the same
+    structure was compiled before: a second fit of a scene starts without tracing.
+
+    The solver state is held as its array leaves; its structure lives in the programs.
+    """
+
+    def __init__(self, config, solver, fn, problem, z0, options):
+        self.solver, self.fn, self.problem, self.options = solver, fn, problem, options
+        p_dyn, self.p_static = eqx.partition(problem, eqx.is_array)
+        self.p_leaves, self.p_def = jax.tree.flatten(p_dyn)
+        z_leaves, self.z_def = jax.tree.flatten(z0)
+        self.key = structure_key(
+            "fit-optimistix", config, fn.__name__, options, problem, self.z_def, z_leaves
+        )
+        self.programs: dict[str, Any] = {}
+        self.state_parts = None  # (treedef, static part) once init has been traced
+
+    def _problem_and_z(self, p_leaves, z_leaves):
+        problem = eqx.combine(jax.tree.unflatten(self.p_def, p_leaves), self.p_static)
+        return problem, jax.tree.unflatten(self.z_def, z_leaves)
+
+    def _init_flat(self, p_leaves, z_leaves):
+        problem, z = self._problem_and_z(p_leaves, z_leaves)
+        with checks_as_nan():
+            f_struct = jax.eval_shape(lambda z: self.fn(z, problem)[0], z)
+            state = self.solver.init(self.fn, z, problem, self.options, f_struct, None, _TAGS)
+            summary = problem.summary(z)
+        s_dyn, s_static = eqx.partition(state, eqx.is_array)
+        s_leaves, s_def = jax.tree.flatten(s_dyn)
+        self.state_parts = (s_def, s_static)
+        return s_leaves, summary
+
+    def _step_flat(self, p_leaves, z_leaves, s_leaves):
+        problem, z = self._problem_and_z(p_leaves, z_leaves)
+        s_def, s_static = self.state_parts
+        state = eqx.combine(jax.tree.unflatten(s_def, s_leaves), s_static)
+        fn, options = self.fn, self.options
+        with checks_as_nan():
+            z, state, _ = self.solver.step(fn, z, problem, options, state, _TAGS)
+            done, _ = self.solver.terminate(fn, z, problem, options, state, _TAGS)
+            summary = problem.summary(z)
+        return jax.tree.leaves(z), jax.tree.leaves(eqx.filter(state, eqx.is_array)), done, summary
+
+    def _run(self, which: str, *args):
+        program = self.programs.get(which)
+        if program is not None:
+            return program(*args)
+        key = None if self.key is None else f"{self.key}-{which}"
+        found = load_program(key)
+        if found is not None:
+            try:
+                out = found[0](*args)
+            except Exception:  # stored by another build of XLA, say: compile anew
+                forget_program(key)
+            else:
+                self.programs[which] = found[0]
+                return out
+        if which == "step" and self.state_parts is None:
+            jax.eval_shape(self._init_flat, *args[:2])  # the state's structure
+        flat = self._init_flat if which == "init" else self._step_flat
+        program = compile_for_storage(jax.jit(flat).lower(*args))
+        save_program(key, program)
+        self.programs[which] = program
+        return program(*args)
+
+    def init(self, z):
+        return self._run("init", self.p_leaves, jax.tree.leaves(z))
+
+    def step(self, z, s_leaves):
+        out = self._run("step", self.p_leaves, jax.tree.leaves(z), s_leaves)
+        z_leaves, s_leaves, done, summary = out
+        return jax.tree.unflatten(self.z_def, z_leaves), s_leaves, done, summary
 
 
 class _Stepper:
@@ -434,9 +513,9 @@ class _Stepper:
             else:
                 fn = _loss_fn
                 options = {}
-            f_struct = jax.eval_shape(lambda z: fn(z, problem)[0], z0)
-            self._init = lambda z: _optx_init(solver, fn, problem, z, options, f_struct)
-            self._step = lambda z, state: _optx_step(solver, fn, problem, z, state, options)
+            config = (name, float(rtol), float(atol), float(learning_rate), matrix_free)
+            stored = _StoredOptx(config, solver, fn, problem, z0, options)
+            self._init, self._step = stored.init, stored.step
         else:
             jaxopt = _import_jaxopt()
             kw: dict[str, Any] = {}
@@ -457,12 +536,14 @@ class _Stepper:
 
             @eqx.filter_jit
             def init(z):
-                return solver.init_state(z, **kw), problem.summary(z)
+                with checks_as_nan():
+                    return solver.init_state(z, **kw), problem.summary(z)
 
             @eqx.filter_jit
             def step(z, state):
-                z, state = solver.update(z, state, **kw)
-                return z, state, state.error <= atol, problem.summary(z)
+                with checks_as_nan():
+                    z, state = solver.update(z, state, **kw)
+                    return z, state, state.error <= atol, problem.summary(z)
 
             self._init, self._step = init, step
 
@@ -517,6 +598,21 @@ def _num_distances(target: AbstractTarget, problem: _Problem) -> int:
     traj = jax.ShapeDtypeStruct((problem.n_steps + 1, target.seeds.shape[0], 3), dtype)
     times = jax.ShapeDtypeStruct((problem.n_steps + 1,), dtype)
     return jax.eval_shape(target.offsets, traj, times).shape[0]
+
+
+def _num_residuals(problem: _Problem, z: PyTree) -> int:
+    # `problem.residuals(z).size` without tracing the advection.
+    n = 0
+    for tgt in problem.targets:
+        dtype = tgt.seeds.dtype
+        traj = jax.ShapeDtypeStruct((problem.n_steps + 1, tgt.seeds.shape[0], 3), dtype)
+        times = jax.ShapeDtypeStruct((problem.n_steps + 1,), dtype)
+        n += int(np.prod(jax.eval_shape(tgt.offsets, traj, times).shape))
+    for reg in problem.regularizers:
+        n += int(
+            np.prod(jax.eval_shape(lambda z, reg=reg: reg.residuals(problem.field(z)), z).shape)
+        )
+    return n
 
 
 def _leaves(tree) -> list[np.ndarray]:
@@ -699,6 +795,11 @@ def fit(
       `max_steps` was raised. The wall time of the earlier runs is kept too.
     - `runaway_bound`: a particle whose distance from its target exceeds this many
       target sizes makes the result `diverged`, naming the target and the particles.
+      Where a trial step of the solver makes a trajectory (or a checked parameter)
+      non-finite, the trust-region and line-search solvers reject it and try a
+      shorter one, as for any step that does not lower the loss; a solver that takes
+      it anyway (`adam`, `projected-gradient`) stops the fit with result `nan` and
+      the last good parameters.
     - `restarts`: how many times a stalled solve may start again from a perturbed copy
       of the best parameters so far (a local solver's way out of a poor local minimum,
       such as particles curling into small loops of their own beside the drawn path).
@@ -803,7 +904,7 @@ def fit(
     z = jax.tree.map(_from_bounded, dyn, lower, upper) if reparameterize else dyn
 
     if solver in LEAST_SQUARES and jacobian == "auto":
-        n_res = jax.eval_shape(problem.residuals, z).shape[0]
+        n_res = _num_residuals(problem, z)
         n_par = sum(x.size for x in jax.tree.leaves(z))
         jacobian = "fwd" if n_par <= n_res else "bwd"
     forward = solver in LEAST_SQUARES and jacobian in ("fwd", "matrix-free")
@@ -826,6 +927,7 @@ def fit(
     state, summary = stepper.init(z)
     history = [float(summary[0])]
     if not math.isfinite(history[0]):
+        _checked_summary(problem, z)  # raises the check that failed, naming it
         raise ValueError("fit: the loss is NaN or inf at the starting parameters.")
     step = 0
     earlier_seconds = 0.0  # the wall time of the runs this one resumes

@@ -9,6 +9,7 @@ quadrature order) compiles again.
 
 import dataclasses
 import math
+from typing import Any
 
 import equinox as eqx
 import jax
@@ -17,6 +18,7 @@ import numpy as np
 
 from .._advect._advect import advect
 from .._advect._emitters import ParticleBuffer, emit, step_particles
+from .._compilation import StoredJit
 from .._field._base import prepare
 from .._misc import safe_normalize
 from .._scene._scene import Scene
@@ -88,8 +90,7 @@ def _field_points(field, out: list) -> None:
             out.append(np.asarray(v).reshape(1, 3))
 
 
-@eqx.filter_jit
-def _inspect(field, t, center, radius, length, origin, normal, size, seeds, t0, dt, config):
+def _inspect_impl(field, t, center, radius, length, origin, normal, size, seeds, t0, dt, config):
     n_traces, trace_steps, arrow_res, n_steps = config
     field = prepare(field)
     traces = streamlines(field, center, radius, n_traces, length, t, steps=trace_steps)
@@ -109,8 +110,7 @@ def _inspect(field, t, center, radius, length, origin, normal, size, seeds, t0, 
     return traces, arrows, paths
 
 
-@eqx.filter_jit
-def _advance(field, emitters, buffer, key, k0, n, t0, dt, max_per_step):
+def _advance_impl(field, emitters, buffer, key, k0, n, t0, dt, max_per_step):
     # Frames k0 .. k0 + n - 1 of the animation `simulate_particles` runs: the same
     # per-frame keys, so seeking to a frame gives what playing to it gives.
     field = prepare(field)
@@ -132,6 +132,24 @@ def _advance(field, emitters, buffer, key, k0, n, t0, dt, max_per_step):
         return buf
 
     return jax.lax.fori_loop(0, n, body, buffer)
+
+
+# The preview's programs are kept on disk (`flowjax._compilation.StoredJit`), so that the
+# editor opens a scene of a known structure without compiling; traced with the value
+# checks as NaN, so a result that is not finite is computed again by the checked twin,
+# which raises the check's message.
+_inspect = StoredJit(_inspect_impl, "preview-inspect")
+_advance = StoredJit(_advance_impl, "preview-advance", out_like=lambda f, e, buffer, *_: buffer)
+_inspect_checked = eqx.filter_jit(_inspect_impl)
+_advance_checked = eqx.filter_jit(_advance_impl)
+
+
+def _finite(tree: Any) -> bool:
+    return all(
+        bool(np.isfinite(np.asarray(x)).all())
+        for x in jax.tree.leaves(tree)
+        if eqx.is_array(x) and jnp.issubdtype(x.dtype, jnp.inexact)
+    )
 
 
 def _bucket(m: int) -> int:
@@ -206,7 +224,7 @@ class Preview:
     def inspect(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The traces, arrows and target paths in the current field, at the current time."""
         config = (self.n_traces, self.trace_steps, self.arrow_resolution, self.scene.n_steps)
-        out = _inspect(
+        args = (
             self.field,
             self.t0 + self.frame * self.dt,
             self.disc_center,
@@ -220,7 +238,10 @@ class Preview:
             jnp.asarray(self.scene.dt, self.t0.dtype),
             config,
         )
-        return tuple(np.asarray(x) for x in out)  # type: ignore[return-value]
+        out = tuple(np.asarray(x) for x in _inspect(*args))
+        if not _finite(out):
+            out = tuple(np.asarray(x) for x in _inspect_checked(*args))
+        return out  # type: ignore[return-value]
 
     def step(self, n: int = 1) -> None:
         """Play `n` frames of the particle animation in the current field (wrapping to the
@@ -239,7 +260,7 @@ class Preview:
         self.frame = frame
 
     def _run(self, buffer, k0: int, n: int):
-        return _advance(
+        args = (
             self.field,
             self.emitters,
             buffer,
@@ -250,6 +271,10 @@ class Preview:
             self.dt,
             self.max_per_step,
         )
+        out = _advance(*args)
+        if not _finite(out):
+            out = _advance_checked(*args)
+        return out
 
     def particles(self) -> np.ndarray:
         """The live particles' positions, shape `(n, 3)`."""

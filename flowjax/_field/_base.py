@@ -10,7 +10,15 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
 from .._custom_types import Param, Point, Points, Scalar, TimeLike, Vector
-from .._misc import as_param, at_time, constant_checks, is_prechecked, mark_prechecked
+from .._misc import (
+    as_param,
+    at_time,
+    branched_error_if,
+    constant_checks,
+    filter_jit,
+    is_prechecked,
+    mark_prechecked,
+)
 
 
 def as_point(x: ArrayLike, owner: str = "field") -> Point:
@@ -199,7 +207,7 @@ class Superposition(AbstractField):
         if not bads:
             return weights
         preds = jnp.stack(bads)
-        return eqx.branched_error_if(weights, jnp.any(preds), jnp.argmax(preds), msgs)
+        return branched_error_if(weights, jnp.any(preds), jnp.argmax(preds), msgs)
 
     def __call__(self, x: Point, t: TimeLike = 0.0) -> Vector:
         x = as_point(x, "Superposition")
@@ -321,7 +329,7 @@ def _precheck(field: AbstractField) -> AbstractField:
         return field
     dynamic, static = eqx.partition(field, eqx.is_array)
     preds = jnp.stack(bads)
-    dynamic = eqx.branched_error_if(dynamic, jnp.any(preds), jnp.argmax(preds), msgs)
+    dynamic = branched_error_if(dynamic, jnp.any(preds), jnp.argmax(preds), msgs)
     field = eqx.combine(dynamic, static)
     for node in _fields_in(field):
         if _is_checked(node):
@@ -355,8 +363,8 @@ def _sample_impl(field, points, t, chunk_size):
 # (`AbstractField._arithmetic_bound`). A CPU without 512-bit vectors uses its widest;
 # other backends never see the option.
 _CPU_WIDE = {"xla_cpu_prefer_vector_width": 512}
-_sample_default = eqx.filter_jit(_sample_impl)
-_sample_wide = eqx.filter_jit(_sample_impl, compiler_options=_CPU_WIDE)
+_sample_default = filter_jit(_sample_impl)
+_sample_wide = filter_jit(_sample_impl, compiler_options=_CPU_WIDE)
 
 
 def _top_level() -> bool:

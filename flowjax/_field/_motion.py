@@ -7,7 +7,7 @@ import jax.numpy as jnp
 from jaxtyping import ArrayLike
 
 from .._custom_types import Param, Point, TimeLike, Vector
-from .._misc import as_param, check_shape, param_at
+from .._misc import as_param, check_shape, error_if, param_at
 from ._base import AbstractField, as_point
 from ._point import rotation_matrix
 
@@ -49,7 +49,7 @@ class RigidMotion(AbstractField):
     def __call__(self, x: Point, t: TimeLike = 0.0) -> Vector:
         x = as_point(x, "RigidMotion")
         axis = param_at(self, "axis", t, (3,))
-        axis = eqx.error_if(axis, ~jnp.any(axis != 0), "RigidMotion: `axis` must be nonzero.")
+        axis = error_if(axis, ~jnp.any(axis != 0), "RigidMotion: `axis` must be nonzero.")
         rot = rotation_matrix(axis, param_at(self, "angle", t, ())).astype(x.dtype)
         c = param_at(self, "center", t, (3,))
         local = rot.T @ (x - c - param_at(self, "translation", t, (3,))) + c

@@ -33,7 +33,7 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
 from .._custom_types import Param, ScalarLike
-from .._misc import as_param, at_time, is_concrete
+from .._misc import as_param, at_time, error_if, is_concrete
 from ._base import Superposition
 from ._point import Dipole, Sink, Source, Uniform
 
@@ -58,7 +58,7 @@ def _positive(value: Any, name: str, owner: str) -> Array:
         if not (np.isfinite(arr) and arr > 0):
             raise ValueError(f"{owner}: `{name}` must be finite and positive, got {value!r}.")
     else:
-        arr = eqx.error_if(arr, ~(arr > 0), f"{owner}: `{name}` must be positive.")
+        arr = error_if(arr, ~(arr > 0), f"{owner}: `{name}` must be positive.")
     return arr
 
 
@@ -269,7 +269,7 @@ def rankine_body_parameters(
             f"{owner}: a Rankine ovoid is longer than it is wide; need `radius` < "
             f"`half_length`, got {float(r)} and {float(length)} (use flow_around_sphere)."
         )
-    q = eqx.error_if(r / length, ~(r < length), f"{owner}: need `radius` < `half_length`.")
+    q = error_if(r / length, ~(r < length), f"{owner}: need `radius` < `half_length`.")
     lam, kappa = _shape_for_aspect(q)
     d = length / lam
     return kappa * u * d * d, 2.0 * d
@@ -342,7 +342,7 @@ def rankine_body(
     speed = jnp.sqrt(jnp.sum(u * u))
     if is_concrete(speed) and not speed > 0:
         raise ValueError(f"{owner}: `velocity` must be nonzero.")
-    speed = eqx.error_if(speed, ~(speed > 0), f"{owner}: `velocity` must be nonzero.")
+    speed = error_if(speed, ~(speed > 0), f"{owner}: `velocity` must be nonzero.")
     m = _positive(strength, "strength", owner)
     d = 0.5 * _positive(separation, "separation", owner)
     e = u / speed

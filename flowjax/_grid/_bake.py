@@ -2,7 +2,6 @@
 
 from typing import Literal
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -10,7 +9,7 @@ from jaxtyping import Array, Float
 
 from .._custom_types import TimeLike
 from .._field._base import AbstractField, sample
-from .._misc import gauss_legendre, is_concrete
+from .._misc import error_if, filter_jit, gauss_legendre, is_concrete
 from ._field import CurlGridField, GridField, Outside, check_outside
 from ._lattice import Grid
 
@@ -38,7 +37,7 @@ def _checked(out: Array, count: Array, where: Array, total: int, what: str) -> A
     if is_concrete(count):
         _raise_bad(count, where, total, what)
         return out
-    return eqx.error_if(out, count > 0, f"bake: `field` returned NaN or inf at {what}.")
+    return error_if(out, count > 0, f"bake: `field` returned NaN or inf at {what}.")
 
 
 def _extended_axes(grid: Grid, pad: int) -> list[Float[Array, " n"]]:
@@ -111,13 +110,13 @@ def _quasi_interpolant(nodes: Float[Array, "nx+4 ny+4 nz+4 c"]) -> Float[Array, 
     return out
 
 
-@eqx.filter_jit
+@filter_jit
 def _bake_curl(field, grid, t, order, chunk_size):
     nodes, count, where = _potential_nodes(field, grid, t, order, chunk_size)
     return _quasi_interpolant(nodes), count, where
 
 
-@eqx.filter_jit
+@filter_jit
 def _bake_nodes(field, grid, t, chunk_size):
     points = grid.points()
     values = sample(field, points, t, chunk_size=chunk_size)

@@ -7,7 +7,7 @@ from jaxtyping import Array, Float, PRNGKeyArray
 
 from .._custom_types import TimeLike
 from .._field._base import AbstractField
-from .._misc import is_concrete
+from .._misc import filter_jit, is_concrete
 from ._field import _AbstractGridField
 from ._lattice import Grid
 
@@ -41,7 +41,7 @@ class DivergenceReport(eqx.Module):
         return f"DivergenceReport({body})"
 
 
-@eqx.filter_jit
+@filter_jit
 def _report(field, points, t, chunk_size) -> DivergenceReport:
     def one(x):
         j = jax.jacfwd(lambda p: field(p, t))(x)

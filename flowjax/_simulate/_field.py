@@ -11,7 +11,7 @@ from jaxtyping import Array, ArrayLike, Float
 from .._custom_types import Point, TimeLike, Vector
 from .._field._base import AbstractField, as_point
 from .._grid._lattice import Grid
-from .._misc import check_finite, is_concrete
+from .._misc import check_finite, error_if, is_concrete
 from ._interp import (
     catmull_rom_axis,
     flat_indices,
@@ -304,7 +304,7 @@ class SimulatedField(AbstractField):
                     f"{tn[k + 1]:g} after times[{k}] = {tn[k]:g}."
                 )
         else:
-            times = eqx.error_if(
+            times = error_if(
                 times,
                 ~jnp.all(jnp.isfinite(times)) | jnp.any(jnp.diff(times) <= 0),
                 f"{_OWNER}: `times` must be finite and strictly increasing.",

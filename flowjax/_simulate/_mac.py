@@ -21,7 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
-from .._misc import as_param, is_concrete
+from .._misc import as_param, error_if, is_concrete
 
 Kind = Literal["periodic", "free-slip", "no-slip", "open"]
 KINDS = ("periodic", "free-slip", "no-slip", "open")
@@ -258,7 +258,7 @@ def check_wall_velocity(value: Array, what: str) -> Array:
                 "(axis, side, component)."
             )
         return value
-    return eqx.error_if(value, ~jnp.all(jnp.isfinite(value)), f"{what} holds NaN or inf.")
+    return error_if(value, ~jnp.all(jnp.isfinite(value)), f"{what} holds NaN or inf.")
 
 
 # -- padding and operators -----------------------------------------------------------------

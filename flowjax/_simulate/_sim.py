@@ -28,7 +28,7 @@ from jaxtyping import Array, ArrayLike, Bool, Float, Int
 from .._advect._advect import scan_steps
 from .._design._regions import AbstractRegion
 from .._field._base import AbstractField, prepare, sample
-from .._misc import as_param, at_time, is_concrete
+from .._misc import as_param, at_time, error_if, filter_jit, is_concrete
 from ._advection import (
     METHODS as ADVECTION_METHODS,
     advect_quantity,
@@ -1001,7 +1001,7 @@ class Simulation(eqx.Module):
         else:
             over = cfl > self.max_cfl
             if self.cfl == "error":
-                state = eqx.error_if(state, over, _MESSAGES[SimulationStatus.CFL_EXCEEDED])
+                state = error_if(state, over, _MESSAGES[SimulationStatus.CFL_EXCEEDED])
             new = self._step(state, dt)
         status = _first(new.status, jnp.where(over, SimulationStatus.CFL_EXCEEDED, 0))
         return eqx.tree_at(lambda s: (s.cfl, s.status), new, (cfl, status))
@@ -1023,7 +1023,7 @@ def _check_value(value: Array, bad, what: str) -> Array:
             arr = np.asarray(value)
             raise ValueError(f"{what}, got {str(arr[()]) if arr.ndim == 0 else arr.tolist()}.")
         return value
-    return eqx.error_if(value, bad(value), f"{what}.")
+    return error_if(value, bad(value), f"{what}.")
 
 
 def _check_dt(dt: ArrayLike, dtype, owner: str) -> Array:
@@ -1067,7 +1067,7 @@ def _check_boundary_values(grid: MACGrid, boundary: Boundary) -> Boundary:
                     "or open a side)."
                 )
         else:
-            v = eqx.error_if(
+            v = error_if(
                 v,
                 leaks(v),
                 "Simulation: the walls' normal velocities move a net volume out of the closed box.",
@@ -1128,7 +1128,7 @@ def _max_divergence(sim: Simulation, state: FluidState) -> Array:
     return jnp.max(jnp.abs(div)) * jnp.min(sim.grid.spacing)
 
 
-@eqx.filter_jit
+@filter_jit
 def _simulate(sim, state, n_frames, dt, steps_per_frame, checkpoint, throw):
     # `simulate` checked a concrete `dt`; this checks one traced by a caller's `jit`, once.
     dt = _check_dt(dt, dt.dtype, "simulate")
@@ -1158,7 +1158,7 @@ def _simulate(sim, state, n_frames, dt, steps_per_frame, checkpoint, throw):
         for code, message in _MESSAGES.items():
             if code == SimulationStatus.CFL_EXCEEDED and sim.cfl != "error":
                 continue
-            status = eqx.error_if(status, status == code, message)
+            status = error_if(status, status == code, message)
     return SimulationRecord(
         times, velocity, density, temperature, cfl, div, status, final, sim.grid, sim.boundary
     )

@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float, Int
 
-from .._misc import gauss_legendre, is_concrete, safe_norm
+from .._misc import error_if, gauss_legendre, is_concrete, safe_norm
 
 DEGREE = 3
 
@@ -209,13 +209,13 @@ class BSpline(eqx.Module):
 
     def _checked_knots(self) -> Float[Array, " m+4"]:
         k = self.knots
-        return eqx.error_if(k, jnp.any(jnp.diff(k) < 0), "BSpline: `knots` must be non-decreasing.")
+        return error_if(k, jnp.any(jnp.diff(k) < 0), "BSpline: `knots` must be non-decreasing.")
 
     def _checked(self) -> tuple[Float[Array, "m 3"], Float[Array, " m+4"]]:
         # Values are checked once per call here, not once per parameter value below: each
         # check is a branch in the compiled program.
         self._fixed("evaluate")
-        cp = eqx.error_if(
+        cp = error_if(
             self.control_points,
             ~jnp.all(jnp.isfinite(self.control_points)),
             "BSpline: `control_points` hold NaN or inf.",

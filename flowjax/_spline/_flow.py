@@ -12,7 +12,7 @@ from jaxtyping import Array, ArrayLike, Float
 from .._custom_types import Point, TimeLike, Vector
 from .._field._base import AbstractField, as_point
 from .._field._directed import Profile, directed_sum_many, directed_velocity
-from .._misc import at_time, safe_norm, safe_normalize
+from .._misc import at_time, branched_error_if, safe_norm, safe_normalize
 from ._bspline import BSpline
 
 
@@ -189,7 +189,7 @@ class SplineFlow(AbstractField):
         c, radius, extent = along(self.strength), along(self.radius), along(self.axial_extent)
         # The three checks as one branch in the compiled program, first failure reported.
         bads = jnp.stack([~jnp.all(radius > 0), ~jnp.all(extent > 0), ~jnp.all(jnp.isfinite(c))])
-        radius, extent, c = eqx.branched_error_if(
+        radius, extent, c = branched_error_if(
             (radius, extent, c),
             jnp.any(bads),
             jnp.argmax(bads),

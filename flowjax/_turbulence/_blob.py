@@ -8,7 +8,7 @@ from jaxtyping import Array, Float
 
 from .._custom_types import Param, Point, TimeLike, Vector
 from .._field._base import AbstractField, as_point
-from .._misc import as_param, at_time, check_finite, check_shape, tiny
+from .._misc import as_param, at_time, check_finite, check_shape, error_if, tiny
 
 PEAK_SPEED_FACTOR = (6.0 / 7.0) ** 3 / math.sqrt(7.0)
 """`max_q q (1 - q^2)^3 = (6/7)^3 / sqrt(7)`, about 0.2380, reached at `q = 1 / sqrt(7)`:
@@ -97,11 +97,11 @@ class VortexBlob(AbstractField):
         axis = check_finite(at_time(self.axis, t), "axis", "VortexBlob")
         s = check_finite(at_time(self.strength, t), "strength", "VortexBlob")
         radius = at_time(self.radius, t)
-        radius = eqx.error_if(
+        radius = error_if(
             radius, ~(radius > 0) | ~jnp.isfinite(radius), "VortexBlob: `radius` must be > 0."
         )
         ax2 = jnp.sum(axis * axis)
-        axis = eqx.error_if(axis, ax2 <= tiny(ax2.dtype), "VortexBlob: `axis` must be nonzero.")
+        axis = error_if(axis, ax2 <= tiny(ax2.dtype), "VortexBlob: `axis` must be nonzero.")
         e = axis / jnp.sqrt(jnp.maximum(ax2, tiny(ax2.dtype)))
         out = blob_velocities(x - p, e, radius, s)
         return out.astype(jnp.result_type(x, out))

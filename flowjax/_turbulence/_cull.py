@@ -27,6 +27,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, Int
 
+from .._misc import filter_jit
+
 # The cells are a hair larger than `max radius / s`, so that a support sphere spans at
 # most `2 s + 1` cells along each axis even after rounding: the stencil of candidate cells
 # of a vortex has a static size.
@@ -142,7 +144,7 @@ def _packed(position, axis, radius, weight) -> Float[Array, "c 8"]:
 
 # Jitted: called eagerly (outside `jit`), its many small operations would each be
 # dispatched and compiled on their own (7 s against 1.6 s for one table, measured).
-@eqx.filter_jit
+@filter_jit
 def build_table(
     position: Float[Array, "c 3"],
     axis: Float[Array, "c 3"],
@@ -328,7 +330,7 @@ def dense_velocities(points, position, axis, radius, weight) -> Float[Array, "n 
     return map_chunks(lambda x: _blob_sum(x, *cols), points, chunk)
 
 
-@eqx.filter_jit
+@filter_jit
 def table_velocities(table: VortexTable, points: Float[Array, "n 3"]) -> Float[Array, "n 3"]:
     """The sum of the table's vortices at many points: culled while nothing overflowed,
     culled plus the spilled vortices while at most `SPILL` did, else the dense sum."""

@@ -14,7 +14,7 @@ from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
 from .._advect import rk4_step
 from .._custom_types import Point, TimeLike, Vector
 from .._field._base import AbstractField, as_point
-from .._misc import is_concrete
+from .._misc import error_if, filter_jit, is_concrete
 from ._blob import blob_velocities
 from ._cull import (
     MAX_TABLE_SIZE,
@@ -537,7 +537,7 @@ class Turbulence(eqx.Module):
         dtype = state.position.dtype
         t = state.time
         dt = jnp.asarray(dt, dtype)
-        dt = eqx.error_if(dt, ~(dt > 0), "Turbulence.step: `dt` must be positive.")
+        dt = error_if(dt, ~(dt > 0), "Turbulence.step: `dt` must be positive.")
         was_alive = state.alive
         if mean_field is None:
             position = state.position
@@ -588,7 +588,7 @@ class Turbulence(eqx.Module):
         return TurbulentField(state)
 
 
-@eqx.filter_jit
+@filter_jit
 def _simulate(turbulence, mean_field, key, t0, dt, n_steps):
     init = turbulence.init(t0)
 

@@ -8,7 +8,7 @@ import jax.random as jr
 from jaxtyping import Array, PRNGKeyArray
 
 from .._custom_types import Param, Scalar, TimeLike
-from .._misc import as_param, at_time, check_shape, is_concrete
+from .._misc import as_param, at_time, check_shape, error_if, is_concrete
 from ._sampling import (
     AbstractDistribution,
     AxisDistribution,
@@ -193,7 +193,7 @@ class TurbulentSource(eqx.Module):
         dt = jnp.asarray(dt)
         overlap = jnp.minimum(t + dt, self.stop) - jnp.maximum(t, self.start)
         rate = at_time(self.rate, t + 0.5 * dt)
-        rate = eqx.error_if(
+        rate = error_if(
             rate, ~(rate >= 0) | ~jnp.isfinite(rate), "TurbulentSource: `rate` must be >= 0."
         )
         return rate * jnp.maximum(overlap, 0.0)
@@ -219,8 +219,8 @@ class TurbulentSource(eqx.Module):
             radius = self.radius.quantile(u[:, 6])
             strength = self.strength.quantile(u[:, 7])
         lifetime = self.lifetime.quantile(u[:, 8])
-        radius = eqx.error_if(radius, ~jnp.all(radius > 0), "TurbulentSource: radius must be > 0.")
-        lifetime = eqx.error_if(
+        radius = error_if(radius, ~jnp.all(radius > 0), "TurbulentSource: radius must be > 0.")
+        lifetime = error_if(
             lifetime, ~jnp.all(lifetime > 0), "TurbulentSource: lifetime must be > 0."
         )
 

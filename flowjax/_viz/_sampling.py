@@ -15,7 +15,7 @@ from jaxtyping import Array, ArrayLike, Float
 from .._advect._step import rk4_step
 from .._custom_types import TimeLike
 from .._field._base import AbstractField, curl, divergence, sample
-from .._misc import is_concrete, safe_normalize
+from .._misc import filter_jit, is_concrete, safe_normalize
 
 Quantity = Literal["speed", "divergence", "vorticity", "normal"]
 
@@ -146,7 +146,7 @@ def sample_plane(field: AbstractField, plane: Plane, t: TimeLike = 0.0) -> Float
     return sample(field, plane.points(), t)
 
 
-@eqx.filter_jit
+@filter_jit
 def _pointwise(field, points, t, quantity):
     if quantity == "divergence":
         fn = divergence
@@ -215,7 +215,7 @@ def disc_seeds(
     return center + rho[:, None] * (jnp.cos(theta)[:, None] * e1 + jnp.sin(theta)[:, None] * e2)
 
 
-@eqx.filter_jit
+@filter_jit
 def _trace(field, center, radius, length, t, n, steps):
     # Where v(center) = 0 there is no flow direction, and any disc will do.
     normal = safe_normalize(field(center, t), jnp.array([0.0, 0.0, 1.0], center.dtype))
