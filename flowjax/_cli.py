@@ -1096,7 +1096,7 @@ def build_parser() -> argparse.ArgumentParser:
         action="append",
         metavar="NAME",
         help="run only this suite (repeatable): spline, preview, turbulence, gradient, "
-        "compile, design, simulate, render, edit",
+        "compile, design, simulate, render, edit, startup",
     )
     bench.add_argument("--json", metavar="PATH", help="also write the results as JSON")
     bench.add_argument(

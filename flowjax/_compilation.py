@@ -276,6 +276,25 @@ def _evict(folder: Path) -> None:
         total -= size
 
 
+def memory_key(*parts: Any) -> Any:
+    """A hashable key of what a program of `parts` is compiled from, for this process:
+    the pytree structure (static fields included, functions by identity), the leaves
+    that are not arrays, and the arrays' shapes and dtypes."""
+    leaves, treedef = jax.tree.flatten(parts)
+    statics = tuple(None if isinstance(x, jax.Array | np.ndarray) else x for x in leaves)
+    avals = tuple(
+        (tuple(x.shape), np.dtype(x.dtype), bool(getattr(x, "weak_type", False)))
+        for x in leaves
+        if isinstance(x, jax.Array | np.ndarray)
+    )
+    key: Any = (treedef, statics, avals, jax.config.jax_enable_x64)
+    try:
+        hash(key)
+    except TypeError:
+        key = (treedef, repr(statics), avals, jax.config.jax_enable_x64)
+    return key
+
+
 class StoredJit:
     """A jitted function whose compiled programs are also kept on disk and found by the
     structure of the arguments (`structure_key`), so that another process calling it
@@ -306,15 +325,7 @@ class StoredJit:
         dynamic = [isinstance(x, jax.Array | np.ndarray) for x in leaves]
         arrays = [x for x, d in zip(leaves, dynamic) if d]
         statics = [None if d else x for x, d in zip(leaves, dynamic)]
-        avals = tuple(
-            (tuple(x.shape), np.dtype(x.dtype), bool(getattr(x, "weak_type", False)))
-            for x in arrays
-        )
-        mem_key: Any = (treedef, tuple(statics), avals)
-        try:
-            hash(mem_key)
-        except TypeError:
-            mem_key = (treedef, repr(statics), avals)
+        mem_key = memory_key(*args)
         entry = self._programs.get(mem_key)
         flat_out = None
         if entry is None:

@@ -190,3 +190,20 @@ def test_a_second_fit_process_loads_the_first_ones_programs(tmp_path):
     assert [p.stat().st_mtime_ns >= m for p, m in zip(stored, mtimes)] == [True, True]
     assert sorted((tmp_path / "cache" / "programs").glob("*.program")) == stored
     assert reports[0]["loss_history"] == reports[1]["loss_history"]
+
+
+@pytest.mark.slow
+def test_the_startup_benchmark_measures_every_command_cold_and_warm():
+    from flowjax._bench import _startup
+
+    rows = _startup.run()
+    assert [r["name"].split(",")[0] for r in rows] == [
+        "flowjax check",
+        "first fit step",
+        "first fit step",
+        "flowjax edit ready",
+        "flowjax edit ready",
+    ]
+    for r in rows:
+        assert r["unit"] == "s" and 0 < r["value"] < 600 and r["baseline_value"] > 0
+        assert r["ratio"] == pytest.approx(r["baseline_value"] / r["value"])

@@ -21,6 +21,7 @@ SUITES: dict[str, str] = {
     "simulate": "_simulate",
     "render": "_render",
     "edit": "_edit",
+    "startup": "_startup",
 }
 
 

@@ -24,6 +24,7 @@ from .._compilation import (
     compile_for_storage,
     forget_program,
     load_program,
+    memory_key,
     save_program,
     structure_key,
 )
@@ -326,15 +327,7 @@ class _Problem(eqx.Module):
         return out
 
     def residuals(self, z: PyTree) -> Array:
-        field = self.field(z)
-        parts = []
-        for tgt, (off, _) in zip(self.targets, self.offsets(field)):
-            # weight * mean over distances of distance^2 = sum of these squared.
-            parts.append(math.sqrt(tgt.weight / off.shape[0]) * off.reshape(-1))
-        for reg in self.regularizers:
-            r = reg.residuals(field)
-            parts.append(math.sqrt(reg.weight / max(r.size, 1)) * r)
-        return jnp.concatenate(parts)
+        return self.residuals_and_summary(z)[0]
 
     def loss(self, z: PyTree) -> Array:
         r = self.residuals(z)
@@ -344,11 +337,18 @@ class _Problem(eqx.Module):
         """`(loss, rms, max, status, particle_max)`: the loss, each target's rms and
         largest distance, and per target the `ParticleStatus` and the largest distance
         of each of its particles."""
+        return self.residuals_and_summary(z)[1]
+
+    def residuals_and_summary(self, z: PyTree) -> tuple[Array, tuple]:
+        """The residuals and the summary from one advection of the particles."""
         field = self.field(z)
         offsets = self.offsets(field)
+        parts = []
         loss = jnp.zeros((), jax.tree.leaves(z)[0].dtype)
         rms, big, statuses, per_particle = [], [], [], []
         for tgt, (off, status) in zip(self.targets, offsets):
+            # weight * mean over distances of distance^2 = sum of these squared.
+            parts.append(math.sqrt(tgt.weight / off.shape[0]) * off.reshape(-1))
             d2 = jnp.sum(off * off, axis=-1)
             loss = loss + tgt.weight * jnp.mean(d2)
             rms.append(jnp.sqrt(jnp.mean(d2)))
@@ -360,8 +360,10 @@ class _Problem(eqx.Module):
             statuses.append(status)
         for reg in self.regularizers:
             r = reg.residuals(field)
+            parts.append(math.sqrt(reg.weight / max(r.size, 1)) * r)
             loss = loss + reg.weight * jnp.sum(r * r) / max(r.size, 1)
-        return loss, jnp.stack(rms), jnp.stack(big), tuple(statuses), tuple(per_particle)
+        summary = (loss, jnp.stack(rms), jnp.stack(big), tuple(statuses), tuple(per_particle))
+        return jnp.concatenate(parts), summary
 
 
 def _optimistix_solver(name: str, rtol: float, atol: float, learning_rate: float, matrix_free):
@@ -396,7 +398,9 @@ def _import_jaxopt():
 
 
 def _residual_fn(z, problem: "_Problem"):
-    return problem.residuals(z), None
+    # The summary rides along as the solver's auxiliary output: a least-squares solver's
+    # state holds the one of its accepted parameters, with no second advection.
+    return problem.residuals_and_summary(z)
 
 
 def _loss_fn(z, problem: "_Problem"):
@@ -421,6 +425,9 @@ def _checked_summary(problem, z):
     return problem.summary(z)
 
 
+_PROGRAMS: dict[Any, dict[str, Any]] = {}
+
+
 class _StoredOptx:
     """An optimistix solver's `init` and `step` as two programs of flat array leaves,
     loaded from the stored programs (`flowjax._compilation`) when a problem of the same
@@ -434,10 +441,11 @@ class _StoredOptx:
         p_dyn, self.p_static = eqx.partition(problem, eqx.is_array)
         self.p_leaves, self.p_def = jax.tree.flatten(p_dyn)
         z_leaves, self.z_def = jax.tree.flatten(z0)
-        self.key = structure_key(
-            "fit-optimistix", config, fn.__name__, options, problem, self.z_def, z_leaves
-        )
-        self.programs: dict[str, Any] = {}
+        parts = ("fit-optimistix", config, fn.__name__, options, problem, self.z_def, z_leaves)
+        self.key = structure_key(*parts)
+        # This process's programs for problems of this structure (a second fit of the
+        # scene, with other values, reuses them).
+        self.programs = _PROGRAMS.setdefault(memory_key(*parts), {})
         self.state_parts = None  # (treedef, static part) once init has been traced
 
     def _problem_and_z(self, p_leaves, z_leaves):
@@ -447,9 +455,11 @@ class _StoredOptx:
     def _init_flat(self, p_leaves, z_leaves):
         problem, z = self._problem_and_z(p_leaves, z_leaves)
         with checks_as_nan():
-            f_struct = jax.eval_shape(lambda z: self.fn(z, problem)[0], z)
-            state = self.solver.init(self.fn, z, problem, self.options, f_struct, None, _TAGS)
-            summary = problem.summary(z)
+            f_struct, aux_struct = jax.eval_shape(lambda z: self.fn(z, problem), z)
+            state = self.solver.init(self.fn, z, problem, self.options, f_struct, aux_struct, _TAGS)
+            # A Gauss-Newton solver's first step evaluates the starting parameters (and
+            # returns them): the summary comes from it, and this program advects nothing.
+            summary = None if self.fn is _residual_fn else problem.summary(z)
         s_dyn, s_static = eqx.partition(state, eqx.is_array)
         s_leaves, s_def = jax.tree.flatten(s_dyn)
         self.state_parts = (s_def, s_static)
@@ -463,7 +473,10 @@ class _StoredOptx:
         with checks_as_nan():
             z, state, _ = self.solver.step(fn, z, problem, options, state, _TAGS)
             done, _ = self.solver.terminate(fn, z, problem, options, state, _TAGS)
-            summary = problem.summary(z)
+            # A Gauss-Newton state keeps the residual function's output at its accepted
+            # parameters (`_residual_fn`: with the summary); a minimiser's does not.
+            aux = getattr(state, "aux", None)
+            summary = aux if fn is _residual_fn and aux is not None else problem.summary(z)
         return jax.tree.leaves(z), jax.tree.leaves(eqx.filter(state, eqx.is_array)), done, summary
 
     def _run(self, which: str, *args):
@@ -489,7 +502,20 @@ class _StoredOptx:
         return program(*args)
 
     def init(self, z):
-        return self._run("init", self.p_leaves, jax.tree.leaves(z))
+        z_leaves = jax.tree.leaves(z)
+        s_leaves, summary = self._run("init", self.p_leaves, z_leaves)
+        if summary is None:  # a Gauss-Newton solver: its first step is the evaluation
+            z_first, s_leaves, _, summary = self._run("step", self.p_leaves, z_leaves, s_leaves)
+            if not all(np.array_equal(a, b) for a, b in zip(z_first, z_leaves)):
+                raise AssertionError("fit: the solver's first step moved the parameters.")
+        return s_leaves, summary
+
+    def summary(self, z):
+        """The summary at `z` as the steps compute it (for a Gauss-Newton solver, from the
+        same program: a resumed fit reports what an uninterrupted one does, bit for bit)."""
+        if self.fn is _residual_fn:
+            return self.init(z)[1]
+        return _summary(self.problem, z)
 
     def step(self, z, s_leaves):
         out = self._run("step", self.p_leaves, jax.tree.leaves(z), s_leaves)
@@ -515,7 +541,7 @@ class _Stepper:
                 options = {}
             config = (name, float(rtol), float(atol), float(learning_rate), matrix_free)
             stored = _StoredOptx(config, solver, fn, problem, z0, options)
-            self._init, self._step = stored.init, stored.step
+            self._init, self._step, self.summary = stored.init, stored.step, stored.summary
         else:
             jaxopt = _import_jaxopt()
             kw: dict[str, Any] = {}
