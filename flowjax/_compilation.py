@@ -10,6 +10,7 @@ by the structure of its arguments instead, so that nothing is traced.
 import functools
 import hashlib
 import importlib.metadata
+import json
 import os
 import pickle
 import re
@@ -274,6 +275,26 @@ def _evict(folder: Path) -> None:
             break
         path.unlink(missing_ok=True)
         total -= size
+
+
+def remember(key: str | None, compute: Callable[[], Any]) -> Any:
+    """`compute()`, a small JSON value, kept beside the stored programs under `key`
+    (what is otherwise found by tracing, such as a problem's residual count)."""
+    folder = _programs()
+    path = None if key is None or folder is None else folder / f"{key}.json"
+    if path is not None:
+        try:
+            return json.loads(path.read_text())["value"]
+        except (OSError, ValueError, KeyError):
+            pass
+    value = compute()
+    if path is not None:
+        try:
+            folder.mkdir(parents=True, exist_ok=True)
+            _write_atomically(path, json.dumps({"value": value}).encode())
+        except OSError:
+            pass
+    return value
 
 
 def memory_key(*parts: Any) -> Any:

@@ -25,6 +25,7 @@ from .._compilation import (
     forget_program,
     load_program,
     memory_key,
+    remember,
     save_program,
     structure_key,
 )
@@ -436,8 +437,11 @@ class _StoredOptx:
     The solver state is held as its array leaves; its structure lives in the programs.
     """
 
-    def __init__(self, config, solver, fn, problem, z0, options):
-        self.solver, self.fn, self.problem, self.options = solver, fn, problem, options
+    def __init__(self, config, make_solver, fn, problem, z0, options):
+        # Built when first traced: a stored program needs no solver object (building one
+        # runs a few small eager computations, 0.2 s in a new process).
+        self._make_solver, self._solver = make_solver, None
+        self.fn, self.problem, self.options = fn, problem, options
         p_dyn, self.p_static = eqx.partition(problem, eqx.is_array)
         self.p_leaves, self.p_def = jax.tree.flatten(p_dyn)
         z_leaves, self.z_def = jax.tree.flatten(z0)
@@ -447,6 +451,12 @@ class _StoredOptx:
         # scene, with other values, reuses them).
         self.programs = _PROGRAMS.setdefault(memory_key(*parts), {})
         self.state_parts = None  # (treedef, static part) once init has been traced
+
+    @property
+    def solver(self):
+        if self._solver is None:
+            self._solver = self._make_solver()
+        return self._solver
 
     def _problem_and_z(self, p_leaves, z_leaves):
         problem = eqx.combine(jax.tree.unflatten(self.p_def, p_leaves), self.p_static)
@@ -532,7 +542,6 @@ class _Stepper:
         self.summary = lambda z: _summary(problem, z)
         if name in LEAST_SQUARES or name in OPTIMISTIX_MINIMISERS:
             matrix_free = jacobian == "matrix-free"
-            solver = _optimistix_solver(name, rtol, atol, learning_rate, matrix_free)
             if name in LEAST_SQUARES:
                 fn = _residual_fn
                 options = {"jac": "bwd" if jacobian == "bwd" else "fwd"}
@@ -540,7 +549,9 @@ class _Stepper:
                 fn = _loss_fn
                 options = {}
             config = (name, float(rtol), float(atol), float(learning_rate), matrix_free)
-            stored = _StoredOptx(config, solver, fn, problem, z0, options)
+            stored = _StoredOptx(
+                config, lambda: _optimistix_solver(*config), fn, problem, z0, options
+            )
             self._init, self._step, self.summary = stored.init, stored.step, stored.summary
         else:
             jaxopt = _import_jaxopt()
@@ -930,7 +941,10 @@ def fit(
     z = jax.tree.map(_from_bounded, dyn, lower, upper) if reparameterize else dyn
 
     if solver in LEAST_SQUARES and jacobian == "auto":
-        n_res = _num_residuals(problem, z)
+        n_res = remember(
+            structure_key("fit-residual-count", problem, z),
+            lambda: _num_residuals(problem, z),
+        )
         n_par = sum(x.size for x in jax.tree.leaves(z))
         jacobian = "fwd" if n_par <= n_res else "bwd"
     forward = solver in LEAST_SQUARES and jacobian in ("fwd", "matrix-free")
