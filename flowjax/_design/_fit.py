@@ -427,6 +427,13 @@ def _checked_summary(problem, z):
 
 
 _PROGRAMS: dict[Any, dict[str, Any]] = {}
+_STATE_PARTS: dict[Any, dict[str, tuple]] = {}
+
+
+def _signature(leaves) -> str:
+    # The shapes and dtypes of a solver state's array leaves (arrays or tracers).
+    text = ";".join(f"{jnp.dtype(x.dtype).str}{tuple(x.shape)}" for x in leaves)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
 class _StoredOptx:
@@ -438,9 +445,9 @@ class _StoredOptx:
     """
 
     def __init__(self, config, make_solver, fn, problem, z0, options):
-        # Built when first traced: a stored program needs no solver object (building one
-        # runs a few small eager computations, 0.2 s in a new process).
-        self._make_solver, self._solver = make_solver, None
+        # Built when traced: a stored program needs no solver object (building one runs
+        # a few small eager computations, 0.2 s in a new process).
+        self._make_solver = make_solver
         self.fn, self.problem, self.options = fn, problem, options
         p_dyn, self.p_static = eqx.partition(problem, eqx.is_array)
         self.p_leaves, self.p_def = jax.tree.flatten(p_dyn)
@@ -449,14 +456,18 @@ class _StoredOptx:
         self.key = structure_key(*parts)
         # This process's programs for problems of this structure (a second fit of the
         # scene, with other values, reuses them).
-        self.programs = _PROGRAMS.setdefault(memory_key(*parts), {})
-        self.state_parts = None  # (treedef, static part) once init has been traced
+        self.programs_key = memory_key(*parts)
+        self.programs = _PROGRAMS.setdefault(self.programs_key, {})
+        # The solver state's structure by the shapes of its array leaves (a state may
+        # change its structure after the first step: the Jacobian's closed-over values),
+        # learned when a program is traced.
+        self.state_parts: dict[str, tuple] = _STATE_PARTS.setdefault(self.programs_key, {})
 
     @property
     def solver(self):
-        if self._solver is None:
-            self._solver = self._make_solver()
-        return self._solver
+        # Built inside each trace: arrays a solver holds (a learning rate) are then part
+        # of the program, not values it closes over (which a stored program cannot keep).
+        return self._make_solver()
 
     def _problem_and_z(self, p_leaves, z_leaves):
         problem = eqx.combine(jax.tree.unflatten(self.p_def, p_leaves), self.p_static)
@@ -470,26 +481,42 @@ class _StoredOptx:
             # A Gauss-Newton solver's first step evaluates the starting parameters (and
             # returns them): the summary comes from it, and this program advects nothing.
             summary = None if self.fn is _residual_fn else problem.summary(z)
+        return self._flat_state(state), summary
+
+    def _flat_state(self, state):
         s_dyn, s_static = eqx.partition(state, eqx.is_array)
         s_leaves, s_def = jax.tree.flatten(s_dyn)
-        self.state_parts = (s_def, s_static)
-        return s_leaves, summary
+        self.state_parts[_signature(s_leaves)] = (s_def, s_static)
+        return s_leaves
 
     def _step_flat(self, p_leaves, z_leaves, s_leaves):
         problem, z = self._problem_and_z(p_leaves, z_leaves)
-        s_def, s_static = self.state_parts
+        s_def, s_static = self.state_parts[_signature(s_leaves)]
         state = eqx.combine(jax.tree.unflatten(s_def, s_leaves), s_static)
         fn, options = self.fn, self.options
         with checks_as_nan():
-            z, state, _ = self.solver.step(fn, z, problem, options, state, _TAGS)
-            done, _ = self.solver.terminate(fn, z, problem, options, state, _TAGS)
+            solver = self.solver
+            z, state, _ = solver.step(fn, z, problem, options, state, _TAGS)
+            done, _ = solver.terminate(fn, z, problem, options, state, _TAGS)
             # A Gauss-Newton state keeps the residual function's output at its accepted
             # parameters (`_residual_fn`: with the summary); a minimiser's does not.
             aux = getattr(state, "aux", None)
             summary = aux if fn is _residual_fn and aux is not None else problem.summary(z)
-        return jax.tree.leaves(z), jax.tree.leaves(eqx.filter(state, eqx.is_array)), done, summary
+        return jax.tree.leaves(z), self._flat_state(state), done, summary
+
+    def _learn_state(self, p_leaves, z_leaves, signature: str) -> None:
+        # The structure of a state whose programs were loaded, not traced: trace (without
+        # compiling) init, then steps, until a state of this signature comes out.
+        s_leaves = jax.eval_shape(self._init_flat, p_leaves, z_leaves)[0]
+        for _ in range(3):
+            if signature in self.state_parts:
+                return
+            s_leaves = jax.eval_shape(self._step_flat, p_leaves, z_leaves, s_leaves)[1]
+        raise AssertionError("fit: the solver state's structure keeps changing.")
 
     def _run(self, which: str, *args):
+        if which == "step":  # one program per structure of the state
+            which = f"step-{_signature(args[2])}"
         program = self.programs.get(which)
         if program is not None:
             return program(*args)
@@ -503,8 +530,8 @@ class _StoredOptx:
             else:
                 self.programs[which] = found[0]
                 return out
-        if which == "step" and self.state_parts is None:
-            jax.eval_shape(self._init_flat, *args[:2])  # the state's structure
+        if which != "init" and which[5:] not in self.state_parts:
+            self._learn_state(args[0], args[1], which[5:])
         flat = self._init_flat if which == "init" else self._step_flat
         program = compile_for_storage(jax.jit(flat).lower(*args))
         save_program(key, program)
