@@ -8,6 +8,7 @@ equations of Gates (1994) to the functions that implement them.
 from . import _interrupt  # noqa: F401  # isort: skip
 
 import importlib.metadata
+from typing import TYPE_CHECKING
 
 from ._advect import (
     AbstractEmitter as AbstractEmitter,
@@ -184,6 +185,9 @@ try:
     __version__ = importlib.metadata.version("flowjax-design")
 except importlib.metadata.PackageNotFoundError:  # running from a source tree
     __version__ = "0.0.0"
+
+if TYPE_CHECKING:  # for type checkers and the API docs; at run time `__getattr__` below
+    from ._edit import Editor as Editor
 
 
 def __getattr__(name: str):
