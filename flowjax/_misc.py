@@ -2,6 +2,7 @@
 
 import contextlib
 import functools
+import threading
 import weakref
 from collections.abc import Callable, Iterator, Sequence
 from typing import Any
@@ -14,13 +15,27 @@ from jaxtyping import Array, Float
 
 _SQRT_TINY = {jnp.dtype("float32"): 1e-18, jnp.dtype("float64"): 1e-140}
 
-# How the value checks of this package are traced: raising with their message (equinox's
-# host callback), or, inside `checks_as_nan`, as NaN in the checked value.
-_CHECKS_AS_NAN = [False]
+# How the value checks of this package are traced, per thread (the editor fits in one
+# thread while another draws): raising with their message (equinox's host callback), or,
+# inside `checks_as_nan`, as NaN in the checked value.
+_MODE = threading.local()
+
+
+def _as_nan() -> bool:
+    return getattr(_MODE, "as_nan", False)
 
 
 @contextlib.contextmanager
-def checks_as_nan() -> Iterator[None]:
+def _checks(as_nan: bool) -> Iterator[None]:
+    previous = _as_nan()
+    _MODE.as_nan = as_nan
+    try:
+        yield
+    finally:
+        _MODE.as_nan = previous
+
+
+def checks_as_nan() -> contextlib.AbstractContextManager[None]:
     """While tracing inside this context, a failed value check of flowjax turns the
     floating leaves of the checked value into NaN instead of raising.
 
@@ -29,12 +44,7 @@ def checks_as_nan() -> Iterator[None]:
     does not keep programs with host callbacks (and so with a raising check). Rerun
     the computation outside the context for the check's message.
     """
-    previous = _CHECKS_AS_NAN[0]
-    _CHECKS_AS_NAN[0] = True
-    try:
-        yield
-    finally:
-        _CHECKS_AS_NAN[0] = previous
+    return _checks(True)
 
 
 def filter_jit(fn: Callable | None = None, **jit_kwargs: Any) -> Any:
@@ -47,12 +57,8 @@ def filter_jit(fn: Callable | None = None, **jit_kwargs: Any) -> Any:
         return functools.partial(filter_jit, **jit_kwargs)
 
     def traced(as_nan: bool, *args, **kwargs):
-        previous = _CHECKS_AS_NAN[0]
-        _CHECKS_AS_NAN[0] = as_nan
-        try:
+        with _checks(as_nan):
             return fn(*args, **kwargs)
-        finally:
-            _CHECKS_AS_NAN[0] = previous
 
     traced.__name__ = getattr(fn, "__name__", "traced")  # as JAX's logs name the program
     traced.__qualname__ = getattr(fn, "__qualname__", "traced")
@@ -60,7 +66,7 @@ def filter_jit(fn: Callable | None = None, **jit_kwargs: Any) -> Any:
 
     @functools.wraps(fn)
     def call(*args, **kwargs):
-        return traced(_CHECKS_AS_NAN[0], *args, **kwargs)
+        return traced(_as_nan(), *args, **kwargs)
 
     call._cached = traced._cached  # type: ignore[attr-defined]  # as eqx.filter_jit's
     return call
@@ -79,14 +85,14 @@ def _poison(x: Any, pred: Any) -> Any:
 
 def error_if(x: Any, pred: Any, msg: str) -> Any:
     """`eqx.error_if`, or NaN in `x` inside `checks_as_nan`."""
-    if _CHECKS_AS_NAN[0]:
+    if _as_nan():
         return _poison(x, pred)
     return eqx.error_if(x, pred, msg)
 
 
 def branched_error_if(x: Any, pred: Any, index: Any, msgs: Sequence[str]) -> Any:
     """`eqx.branched_error_if`, or NaN in `x` inside `checks_as_nan`."""
-    if _CHECKS_AS_NAN[0]:
+    if _as_nan():
         return _poison(x, pred)
     return eqx.branched_error_if(x, pred, index, msgs)
 

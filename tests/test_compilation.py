@@ -6,6 +6,7 @@ import json
 import os
 import subprocess
 import sys
+import threading
 from pathlib import Path
 
 import equinox as eqx
@@ -68,6 +69,26 @@ def test_a_program_traced_raising_is_not_reused_with_checks_as_nan():
     assert np.isnan(outer(x)[0])
     with pytest.raises(eqx.EquinoxRuntimeError):
         checked(x)  # and the raising trace is still there
+
+
+def test_checks_as_nan_in_one_thread_leaves_another_raising():
+    # The editor traces a fit in a background thread while its page is drawn.
+    inside, release = threading.Event(), threading.Event()
+
+    def hold():
+        with checks_as_nan():
+            inside.set()
+            release.wait(30)
+
+    worker = threading.Thread(target=hold)
+    worker.start()
+    try:
+        assert inside.wait(30)
+        with pytest.raises(eqx.EquinoxRuntimeError, match="`x` must be positive"):
+            eqx.filter_jit(lambda x: _positive(x) + 0.0)(jnp.array([-2.0]))
+    finally:
+        release.set()
+        worker.join()
 
 
 def test_structure_keys_follow_structure_not_values():
