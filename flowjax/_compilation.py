@@ -78,7 +78,8 @@ def enable_compilation_cache(
     if folder is None:
         return None
     try:
-        (folder / "jax").mkdir(parents=True, exist_ok=True)
+        folder.mkdir(mode=0o700, parents=True, exist_ok=True)
+        (folder / "jax").mkdir(mode=0o700, exist_ok=True)
     except OSError:
         return None
     if not os.access(folder / "jax", os.W_OK):
@@ -101,6 +102,14 @@ def _programs() -> Path | None:
     folder = _FOLDER[0]
     # Off again if the JAX cache was since moved or turned off.
     if folder is None or jax.config.jax_compilation_cache_dir != str(folder / "jax"):
+        return None
+    # The stored programs are machine code that is loaded and run: only from a folder
+    # that no one else can write to.
+    try:
+        st = folder.stat()
+    except OSError:
+        return None
+    if st.st_uid != os.getuid() or st.st_mode & 0o022:
         return None
     return folder / "programs"
 
@@ -253,7 +262,7 @@ def save_program(key: str | None, compiled: Any, meta: Any = None) -> bool:
                 "meta": meta,
             }
         )
-        folder.mkdir(parents=True, exist_ok=True)
+        folder.mkdir(mode=0o700, exist_ok=True)
         _write_atomically(folder / f"{key}.program", data)
         _evict(folder)
     except Exception:
@@ -290,7 +299,7 @@ def remember(key: str | None, compute: Callable[[], Any]) -> Any:
     value = compute()
     if path is not None:
         try:
-            folder.mkdir(parents=True, exist_ok=True)
+            folder.mkdir(mode=0o700, exist_ok=True)
             _write_atomically(path, json.dumps({"value": value}).encode())
         except OSError:
             pass

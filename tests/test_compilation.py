@@ -120,6 +120,21 @@ def test_the_default_folder_and_its_environment_variable(monkeypatch, tmp_path):
     assert C.default_cache_dir() == Path.home() / ".cache" / "flowjax"
 
 
+def test_no_program_is_stored_in_or_loaded_from_a_folder_others_can_write(cache):
+    stored = C.StoredJit(lambda x: x + 1.0, "test-shared-folder")
+    stored(jnp.zeros(2))
+    assert len(list((cache / "programs").glob("*.program"))) == 1
+    key = C.structure_key("test-shared-folder", (jnp.zeros(2),))
+    assert C.load_program(key) is not None
+    cache.chmod(0o777)
+    try:
+        assert C._programs() is None
+        assert C.load_program(key) is None
+    finally:
+        cache.chmod(0o700)
+    assert C.load_program(key) is not None
+
+
 def test_an_unwritable_folder_turns_the_cache_off(tmp_path):
     blocker = tmp_path / "file"
     blocker.write_text("not a folder")
