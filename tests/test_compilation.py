@@ -2,11 +2,13 @@
 that let JAX keep them: what is loaded computes what was compiled, a program of another
 structure is never taken for it, and a failed check still names itself."""
 
+import gc
 import json
 import os
 import subprocess
 import sys
 import threading
+import warnings
 from pathlib import Path
 
 import equinox as eqx
@@ -232,7 +234,12 @@ def test_a_second_fit_process_loads_the_first_ones_programs(tmp_path):
 def test_the_startup_benchmark_measures_every_command_cold_and_warm():
     from flowjax._bench import _startup
 
-    rows = _startup.run()
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", ResourceWarning)
+        rows = _startup.run()
+        gc.collect()
+    # The editor's output pipe is closed (a leaked one surfaced in a later test).
+    assert not [w for w in caught if issubclass(w.category, ResourceWarning)]
     assert [r["name"].split(",")[0] for r in rows] == [
         "flowjax check",
         "first fit step",

@@ -43,31 +43,33 @@ def _fit(scene: str, out: Path, env: dict, cwd: Path) -> tuple[float, float]:
 def _edit_ready(scene: str, env: dict, cwd: Path) -> float:
     cmd = [sys.executable, "-m", "flowjax", "edit", scene, "--port", "0"]
     start = time.perf_counter()
-    proc = subprocess.Popen(
-        cmd, env=env, cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
-    )
-    try:
-        sel = selectors.DefaultSelector()
-        sel.register(proc.stdout, selectors.EVENT_READ)
-        lines = []
-        while time.perf_counter() - start < 300:
-            if not sel.select(timeout=1.0):
-                if proc.poll() is not None:
-                    break
-                continue
-            line = proc.stdout.readline()
-            if not line:
-                break
-            lines.append(line)
-            if "http://" in line:
-                return time.perf_counter() - start
-        raise RuntimeError(f"flowjax edit never served: {''.join(lines)[-400:]}")
-    finally:
-        proc.send_signal(signal.SIGINT)
+    with (
+        subprocess.Popen(
+            cmd, env=env, cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+        ) as proc,
+        selectors.DefaultSelector() as sel,
+    ):
         try:
-            proc.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            proc.kill()
+            sel.register(proc.stdout, selectors.EVENT_READ)
+            lines = []
+            while time.perf_counter() - start < 300:
+                if not sel.select(timeout=1.0):
+                    if proc.poll() is not None:
+                        break
+                    continue
+                line = proc.stdout.readline()
+                if not line:
+                    break
+                lines.append(line)
+                if "http://" in line:
+                    return time.perf_counter() - start
+            raise RuntimeError(f"flowjax edit never served: {''.join(lines)[-400:]}")
+        finally:
+            proc.send_signal(signal.SIGINT)
+            try:
+                proc.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                proc.kill()
 
 
 def run(*, quick: bool = False) -> list[dict]:
