@@ -447,3 +447,44 @@ def test_targets_sharing_seeds_are_advected_once():
     batched = _Problem(*args, seeds, blocks).residuals(dyn)
     separate = _Problem(*args).residuals(dyn)
     np.testing.assert_allclose(np.asarray(batched), np.asarray(separate), rtol=1e-6, atol=1e-7)
+
+
+class _Nonlinear(eqx.Module):
+    # Stands in for a fit's problem: residuals of a pytree of parameters of two shapes,
+    # and a summary with an integer status (as the particles' `ParticleStatus`).
+    a: jax.Array
+
+    def residuals_and_summary(self, z):
+        r = jnp.concatenate(
+            [jnp.sin(z["m"] @ self.a).reshape(-1), jnp.exp(z["s"]) * jnp.sum(z["m"] ** 2, 0)]
+        )
+        return r, (jnp.sum(r * r), jnp.zeros(3, jnp.int32))
+
+    def residuals(self, z):
+        return self.residuals_and_summary(z)[0]
+
+
+def test_the_one_pass_jacobian_is_the_jacobian():
+    # The fit's forward-mode Jacobian (one scan for the primal and every tangent, behind a
+    # custom JVP) against JAX's own Jacobian of the plain residuals.
+    from flowjax._design._fit import _residual_fn, _residual_fn_jacfwd
+
+    rng = np.random.default_rng(3)
+    problem = _Nonlinear(jnp.asarray(rng.normal(size=(3, 4)), jnp.float32))
+    z = {"m": jnp.asarray(rng.normal(size=(2, 3)), jnp.float32), "s": jnp.float32(0.3)}
+    expected = jax.jacfwd(lambda z: _residual_fn(z, problem)[0])(z)
+
+    @jax.jit
+    def through_linearize(z):
+        (r, summary), lin = jax.linearize(lambda z: _residual_fn_jacfwd(z, problem), z)
+        basis = jax.vmap(lambda m, s: lin({"m": m, "s": s})[0], in_axes=(0, None))
+        dm = basis(jnp.eye(6, dtype=jnp.float32).reshape(6, 2, 3), jnp.float32(0.0))
+        ds = lin({"m": jnp.zeros((2, 3), jnp.float32), "s": jnp.float32(1.0)})[0]
+        return r, summary, dm, ds
+
+    r, summary, dm, ds = through_linearize(z)
+    np.testing.assert_allclose(r, problem.residuals(z), rtol=1e-6)
+    assert summary[1].dtype == jnp.int32
+    by_column = np.asarray(expected["m"]).reshape(11, 6).T  # d r / d m_j, one row per j
+    np.testing.assert_allclose(dm, by_column, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(ds, expected["s"], rtol=1e-5)
