@@ -410,7 +410,7 @@ def _residual_fn_jacfwd(z, problem: "_Problem"):
     `jax.linearize` (optimistix's `jac="fwd"`) would split the advection into a primal
     scan that stores its intermediates and a tangent scan that reads them; here one scan
     carries the primal and every tangent, and the linear part is a product with the
-    Jacobian. The step compiles in half the time and runs faster.
+    Jacobian (the demo's step compiled in 3.2 s instead of 4.0 s, and ran as fast).
     """
 
     @jax.custom_jvp
