@@ -50,6 +50,7 @@ from ._design import (
     Smoothness as Smoothness,
     Sphere as Sphere,
     TargetError as TargetError,
+    choose_jacobian as choose_jacobian,
     fit as fit,
     parameter_spec as parameter_spec,
 )

@@ -496,6 +496,11 @@ def run_fit(
     if sol.total_wall_seconds > sol.wall_seconds + 0.05:
         wall += f" ({sol.total_wall_seconds:.1f} s with the runs before --resume)"
     print(f"  {sol.iterations} steps of {sol.solver} in {wall}")
+    if sol.jacobian is not None:
+        print(
+            f"  Jacobian: {sol.jacobian} ({sol.num_parameters} parameters, "
+            f"{sol.num_residuals} residuals)"
+        )
     print(
         f"tolerance: relative rms error {100 * sol.relative_rms_error:.2f}% (the scene's "
         f"tolerance {100 * tolerance:g}%: {'met' if met else 'NOT met'})"

@@ -274,6 +274,33 @@ def test_partition_of_unity(x64, kind):
     np.testing.assert_allclose(np.asarray(_evaluate(same, u)), np.tile([1.0, -2, 3], (u.size, 1)))
 
 
+@pytest.mark.parametrize("kind", ["uniform", "nonuniform", "repeated", "clamped", "closed"])
+def test_quadrature_spans_are_the_spans_a_search_finds(x64, kind):
+    # The nodes' spans, known without a search, are those `span` finds; at a zero-length
+    # segment (repeated knot) the weights are zero and the basis there is finite.
+    rng = np.random.default_rng(9)
+    n = 9
+    points = rng.normal(size=(n, 3))
+    if kind == "uniform":
+        spline = flowjax.BSpline(points)
+    elif kind in ("nonuniform", "repeated"):
+        spline = flowjax.BSpline(points, _random_knots(rng, n, kind == "repeated"))
+    else:
+        spline = flowjax.BSpline(points, **{kind: True})
+    u, w = spline.quadrature(4)
+    known = spline.quadrature_spans(4)
+    searched = np.asarray(jax.vmap(spline.span)(u))
+    live = np.asarray(w) > 0
+    np.testing.assert_array_equal(known[live], searched[live])
+    for i, b, db in zip(*jax.vmap(spline.basis_with_derivative)(u, jnp.asarray(known))):
+        assert np.all(np.isfinite(np.asarray(b))) and np.all(np.isfinite(np.asarray(db)))
+    np.testing.assert_allclose(
+        np.asarray(jax.vmap(spline.basis_with_derivative)(u, jnp.asarray(known))[1])[live],
+        np.asarray(jax.vmap(spline.basis_with_derivative)(u)[1])[live],
+        atol=1e-12,
+    )
+
+
 # ---------------------------------------------------------------------------------------
 # Arc length.
 

@@ -13,7 +13,11 @@ import pytest
 
 import flowjax
 from flowjax._design._fit import _from_bounded, _to_bounded
-from flowjax._design._targets import point_polyline_distance, resample_polyline
+from flowjax._design._targets import (
+    point_polyline_distance,
+    point_polyline_offset,
+    resample_polyline,
+)
 from flowjax._io._checkpoint import load_checkpoint
 
 U_TRUE = np.array([0.6, -0.2, 0.3])
@@ -55,6 +59,21 @@ def test_jacobian_strategies_agree(jacobian):
     field = flowjax.Uniform([0.0, 0.0, 0.0])
     sol = flowjax.fit(field, [_timed_target()], dt=DT, jacobian=jacobian, max_steps=50)
     np.testing.assert_allclose(np.asarray(sol.field.velocity), U_TRUE, atol=2e-3)
+
+
+def test_auto_jacobian_is_chosen_by_cost_and_reported():
+    # A reverse-mode row costs about two forward-mode columns; a Jacobian past the dense
+    # limit is never formed.
+    assert flowjax.choose_jacobian(56, 3200) == "fwd"
+    assert flowjax.choose_jacobian(160, 120) == "fwd"  # more parameters, still cheaper
+    assert flowjax.choose_jacobian(241, 120) == "bwd"
+    assert flowjax.choose_jacobian(500, 10**6) == "matrix-free"
+    field = flowjax.Uniform([0.0, 0.0, 0.0])
+    sol = flowjax.fit(field, [_timed_target()], dt=DT, max_steps=1)
+    # Three keyframes of one particle: 9 residuals, for a velocity's 3 parameters.
+    assert (sol.jacobian, sol.num_parameters, sol.num_residuals) == ("fwd", 3, 9)
+    assert sol.report()["jacobian"] == "fwd"
+    assert flowjax.fit(field, [_timed_target()], dt=DT, solver="adam", max_steps=1).jacobian is None
 
 
 def test_only_selected_parameters_move():
@@ -195,6 +214,32 @@ def test_point_polyline_distance_matches_brute_force():
         brute = np.min(np.linalg.norm(dense - x, axis=1))
         got = float(point_polyline_distance(jnp.asarray(x), jnp.asarray(path)))
         assert got == pytest.approx(brute, abs=2e-3)
+
+
+def test_point_polyline_offset_derivatives(x64):
+    # Nearest to a segment's inside, the offset's Jacobian in `x` is the projection off the
+    # segment, `I - t t^T`; in the path's points, forward and reverse mode agree with
+    # central differences (only the nearest segment's ends move it).
+    path = jnp.array([[0.0, 0, 0], [2.0, 0, 0], [2.0, 3.0, 1.0], [-1.0, 1.0, 0.5]])
+    x = jnp.array([1.2, 0.4, -0.3])
+    jac = jax.jacfwd(point_polyline_offset)(x, path)
+    t = np.array([1.0, 0, 0])
+    np.testing.assert_allclose(np.asarray(jac), np.eye(3) - np.outer(t, t), atol=1e-12)
+    np.testing.assert_allclose(
+        np.asarray(jax.jacrev(point_polyline_offset)(x, path)), np.asarray(jac), atol=1e-12
+    )
+    for y in (x, jnp.array([2.5, 2.0, 1.5]), jnp.array([0.3, 1.0, 0.2])):
+        fwd = np.asarray(jax.jacfwd(point_polyline_offset, argnums=1)(y, path))
+        rev = np.asarray(jax.jacrev(point_polyline_offset, argnums=1)(y, path))
+        eps, fd = 1e-6, np.zeros_like(fwd)
+        for idx in np.ndindex(*path.shape):
+            dp = jnp.zeros_like(path).at[idx].set(eps)
+            fd[(slice(None), *idx)] = (
+                np.asarray(point_polyline_offset(y, path + dp))
+                - np.asarray(point_polyline_offset(y, path - dp))
+            ) / (2 * eps)
+        np.testing.assert_allclose(fwd, fd, atol=1e-7)
+        np.testing.assert_allclose(rev, fd, atol=1e-7)
 
 
 def test_resample_polyline_is_even_in_arc_length():

@@ -129,3 +129,13 @@ def test_design_walkthrough_notebook_runs(tmp_path, monkeypatch):
     assert drawn.result == "success"  # from the drawn start: the 2% goal in about 7 steps
     assert drawn.relative_rms_error < straight.relative_rms_error
     assert "figure-eight-fitted.toml" in written(tmp_path / "out" / "design_walkthrough")
+
+
+def test_jacobian_modes(tmp_path, monkeypatch):
+    out = tmp_path / "modes.json"
+    monkeypatch.setattr(sys, "argv", ["jacobian_modes.py", "--quick", "--json", str(out)])
+    load("jacobian_modes").main()
+    rows = json.loads(out.read_text())
+    assert [r["jacobian"] for r in rows] == ["fwd", "bwd"]
+    assert all(r["num_parameters"] == 24 and r["num_residuals"] == 36 for r in rows)
+    assert all(r["step_seconds"] > 0 for r in rows)

@@ -6,7 +6,9 @@ largest relative rms error of its targets (value) and, in the notes, the result,
 steps, the cold wall time (the first fit of the scene in this process, compilation
 included) and the warm one (the same scene loaded again and fitted: the compiled step is
 reused). Goals: success at <= 2% relative rms error, <= 30 s cold and <= 10 s warm; the
-demo (`hose`) <= 5 s warm.
+demo (`hose`) <= 5 s warm. Then the demo's solver step against its arithmetic bound, and
+the keyframed scene with 6, 40 and 64 control points fitted with a forward-mode and a
+reverse-mode Jacobian: the choice of `jacobian="auto"` should be the faster (within 10%).
 
 `--quick` fits three scenes for at most 3 steps (a smoke test; goals not judged).
 """
@@ -105,6 +107,47 @@ def step_time_and_bound(name: str = "hose", steps: int = 5) -> dict:
     }
 
 
+JACOBIAN_CONTROL_POINTS = (6, 40, 64)
+
+
+def jacobian_choice(control_points: int, steps: int = 5) -> dict:
+    """One solver step of the keyframed scene with `control_points` per spline, with a
+    forward-mode and a reverse-mode Jacobian (warm: the median time between steps), and
+    what `jacobian="auto"` picks ([`flowjax.choose_jacobian`][])."""
+    import tempfile
+    from pathlib import Path
+
+    import numpy as np
+
+    import flowjax
+
+    text = Path(flowjax.example_scene("keyframed")).read_text()
+    if "control_points = 6" not in text:
+        raise RuntimeError("bench: the keyframed scene no longer has 6 control points.")
+    with tempfile.TemporaryDirectory(prefix="flowjax-bench-jacobian-") as tmp:
+        path = Path(tmp) / "keyframed.toml"
+        path.write_text(text.replace("control_points = 6", f"control_points = {control_points}"))
+        scene = flowjax.load_scene(path)
+    kw = scene.fit_arguments()
+    kw.pop("checkpoint_every", None)
+    kw["stop_when_reached"] = False
+    out = {"control_points": control_points}
+    for jac in ("fwd", "bwd"):
+        flowjax.fit(scene.field, scene.targets, **{**kw, "jacobian": jac, "max_steps": 1})
+        ticks: list[float] = []
+        sol = flowjax.fit(
+            scene.field,
+            scene.targets,
+            **{**kw, "jacobian": jac, "max_steps": steps},
+            callback=lambda i, loss: ticks.append(time.perf_counter()),
+        )
+        out[jac] = float(np.median(np.diff(ticks)))
+    out["n_par"], out["n_res"] = sol.num_parameters, sol.num_residuals
+    auto = flowjax.fit(scene.field, scene.targets, **{**kw, "max_steps": 0})
+    out["auto"] = auto.jacobian
+    return out
+
+
 def run(*, quick: bool = False, names=None) -> list[dict]:
     import flowjax
 
@@ -156,4 +199,25 @@ def run(*, quick: bool = False, names=None) -> list[dict]:
             ),
         )
     )
+    if not quick:
+        for cp in JACOBIAN_CONTROL_POINTS:
+            j = jacobian_choice(cp)
+            best = min(j["fwd"], j["bwd"])
+            rows.append(
+                row(
+                    SUITE,
+                    f"design: jacobian, {j['n_par']} parameters, {j['n_res']} residuals",
+                    j[j["auto"]] if j["auto"] in j else float("nan"),
+                    "s",
+                    baseline="the faster of fwd and bwd",
+                    baseline_value=best,
+                    ratio=best / j[j["auto"]] if j["auto"] in j else None,
+                    goal="auto within 1.1x of the faster",
+                    met=j["auto"] in j and j[j["auto"]] <= 1.1 * best,
+                    notes=(
+                        f"keyframed, {cp} control points: fwd {j['fwd']:.3g} s, bwd "
+                        f"{j['bwd']:.3g} s per step; auto picks {j['auto']}"
+                    ),
+                )
+            )
     return rows

@@ -7,6 +7,12 @@ The scene is the demo's (`hose`). Every figure is the wall time of a fresh
 on the fit's own clock (from the scene loaded to the first step done, what the progress
 bar shows). The baseline is `python -c "import jax"` in the same run: no flowjax command
 can start sooner.
+
+The processes run with their compiled bytecode written to (and read from) a temporary
+folder, filled by one `import flowjax` first: what an installed flowjax has (`pip
+install` compiles it). Without it, a process with `PYTHONDONTWRITEBYTECODE` set (or a
+source tree it cannot write) compiles flowjax's 70 modules from source every time, about
+0.2 s.
 """
 
 import json
@@ -82,6 +88,9 @@ def run(*, quick: bool = False) -> list[dict]:
     with tempfile.TemporaryDirectory(prefix="flowjax-bench-startup-") as tmp:
         tmp = Path(tmp)
         env = dict(os.environ, FLOWJAX_CACHE_DIR=str(tmp / "cache"))
+        env.pop("PYTHONDONTWRITEBYTECODE", None)
+        env["PYTHONPYCACHEPREFIX"] = str(tmp / "bytecode")
+        _wall([sys.executable, "-c", "import flowjax"], env, cwd)  # as `pip install` does
         base, _ = _wall([sys.executable, "-c", "import jax"], env, cwd)
         baseline = dict(baseline="python -c 'import jax'", baseline_value=base)
 

@@ -1,6 +1,7 @@
 from ._fit import (
     FitSolution as FitSolution,
     TargetError as TargetError,
+    choose_jacobian as choose_jacobian,
     fit as fit,
     parameter_spec as parameter_spec,
 )

@@ -100,7 +100,10 @@ class FitSolution(eqx.Module):
     - `iterations`: solver steps, those of the runs before a `resume` included.
     - `wall_seconds`: the wall time of this call; `total_wall_seconds`: with the runs
       this one resumed from (as stored in the checkpoint).
-    - `solver`.
+    - `solver`; `jacobian`: how a least-squares solver formed its Jacobian (`fwd`, `bwd`
+      or `matrix-free`: what `jacobian="auto"` chose), else `None`.
+    - `num_parameters`, `num_residuals`: the fitted values, and the residuals of a
+      least-squares fit (`None` for the other solvers).
     - `result`: one of `success`, `targets_not_reached`, `max_steps`, `nan`,
       `cancelled`, `unresolved` (some target's particles were stopped at a singular
       core: see each target's `flagged`), `diverged` (some particles ended more than
@@ -123,6 +126,9 @@ class FitSolution(eqx.Module):
     solver: str
     result: str
     message: str
+    jacobian: str | None = None
+    num_parameters: int = 0
+    num_residuals: int | None = None
 
     @property
     def success(self) -> bool:
@@ -144,6 +150,9 @@ class FitSolution(eqx.Module):
             "result": self.result,
             "message": self.message,
             "solver": self.solver,
+            "jacobian": self.jacobian,
+            "num_parameters": self.num_parameters,
+            "num_residuals": self.num_residuals,
             "iterations": self.iterations,
             "wall_seconds": self.wall_seconds,
             "total_wall_seconds": self.total_wall_seconds,
@@ -365,6 +374,27 @@ class _Problem(eqx.Module):
             loss = loss + reg.weight * jnp.sum(r * r) / max(r.size, 1)
         summary = (loss, jnp.stack(rms), jnp.stack(big), tuple(statuses), tuple(per_particle))
         return jnp.concatenate(parts), summary
+
+
+# One reverse-mode row of a fit's Jacobian costs about two forward-mode columns: measured
+# by `flowjax bench --suite design` (its "jacobian" rows) on the keyframed scene with 6,
+# 40 and 64 control points (24, 160 and 256 parameters against 120 residuals), forward
+# mode was 20x, 1.45x and 0.94x the speed of reverse mode.
+REVERSE_ROW_COST = 2.0
+# A dense Jacobian beyond this (and the solver's factorization of it, as large again) is
+# not formed: matrix-free steps need only Jacobian-vector products.
+DENSE_JACOBIAN_BYTES = 2**30
+
+
+def choose_jacobian(n_par: int, n_res: int, itemsize: int = 4) -> str:
+    """What `jacobian="auto"` picks for a least-squares fit of `n_par` parameters and
+    `n_res` residuals: `fwd` (one forward-mode column per parameter) unless the `n_res`
+    reverse-mode rows cost less at `REVERSE_ROW_COST` columns each (`bwd`), and
+    `matrix-free` only when the dense Jacobian would pass `DENSE_JACOBIAN_BYTES`
+    (matrix-free steps were slower in every measured case: see docs/performance.md)."""
+    if n_par * n_res * itemsize > DENSE_JACOBIAN_BYTES:
+        return "matrix-free"
+    return "fwd" if n_par <= REVERSE_ROW_COST * n_res else "bwd"
 
 
 def _optimistix_solver(name: str, rtol: float, atol: float, learning_rate: float, matrix_free):
@@ -882,8 +912,10 @@ def fit(
       the usual case); `bwd` with one reverse pass per residual; `matrix-free` never
       forms it and solves each step with conjugate gradients on the normal equations
       (Levenberg-Marquardt) or LSMR (Gauss-Newton), using only Jacobian-vector
-      products, for residual counts in the many thousands with many parameters.
-      `auto` picks `fwd` or `bwd` by counting.
+      products, for Jacobians too large to store. `auto` picks by measured cost
+      (`flowjax.choose_jacobian`): `fwd` unless the parameters outnumber twice the
+      residuals (a reverse-mode row costs about two forward-mode columns), and
+      `matrix-free` only when the dense Jacobian would pass 1 GiB.
     - `tolerance`: the relative rms error (rms distance / target size) below which every
       target counts as reached; `result` is `success` only then.
     - `stop_when_reached`: stop as soon as every target is reached (the animator asked
@@ -1008,13 +1040,16 @@ def fit(
     problem = make_problem(checkpoint=False)
     z = jax.tree.map(_from_bounded, dyn, lower, upper) if reparameterize else dyn
 
-    if solver in LEAST_SQUARES and jacobian == "auto":
+    n_par = sum(x.size for x in jax.tree.leaves(z))
+    n_res = None
+    if solver in LEAST_SQUARES:
         n_res = remember(
             structure_key("fit-residual-count", problem, z),
             lambda: _num_residuals(problem, z),
         )
-        n_par = sum(x.size for x in jax.tree.leaves(z))
-        jacobian = "fwd" if n_par <= n_res else "bwd"
+        if jacobian == "auto":
+            itemsize = jnp.dtype(jax.tree.leaves(z)[0].dtype).itemsize
+            jacobian = choose_jacobian(n_par, n_res, itemsize)
     forward = solver in LEAST_SQUARES and jacobian in ("fwd", "matrix-free")
     problem = make_problem(checkpoint=not forward)
     stepper = _Stepper(
@@ -1183,4 +1218,7 @@ def fit(
         solver=solver,
         result=result,
         message=RESULTS[result] if message is None else message,
+        jacobian=jacobian if solver in LEAST_SQUARES else None,
+        num_parameters=int(n_par),
+        num_residuals=n_res,
     )

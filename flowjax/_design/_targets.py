@@ -26,12 +26,23 @@ def _safe_len(v: Array) -> Array:
 
 
 def point_polyline_offset(x: Float[Array, "3"], path: Float[Array, "k 3"]) -> Float[Array, "3"]:
-    """The vector from the nearest point of the polyline through `path` to `x`."""
-    a, b = path[:-1], path[1:]
-    ab = b - a
-    s = jnp.clip(jnp.sum((x - a) * ab, -1) / (jnp.sum(ab * ab, -1) + _EPS), 0.0, 1.0)
-    off = x - a - s[:, None] * ab
-    return off[jnp.argmin(jnp.sum(off * off, -1))]
+    """The vector from the nearest point of the polyline through `path` to `x`.
+
+    The nearest segment is found from the values alone, and the offset is then formed
+    from that segment: the same value and derivatives (the choice is locally constant),
+    but a derivative costs one segment instead of all of them (in a fit's forward-mode
+    Jacobian, a tangent per parameter for every segment and trajectory point made the
+    target cost as much as the advection).
+    """
+
+    def to_segments(x, path):
+        a, ab = path[:-1], path[1:] - path[:-1]
+        s = jnp.clip(jnp.sum((x - a) * ab, -1) / (jnp.sum(ab * ab, -1) + _EPS), 0.0, 1.0)
+        return x - a - s[..., None] * ab
+
+    off = to_segments(jax.lax.stop_gradient(x), jax.lax.stop_gradient(path))
+    i = jnp.argmin(jnp.sum(off * off, -1))
+    return to_segments(x, jax.lax.dynamic_slice_in_dim(path, i, 2))[0]
 
 
 def point_polyline_distance(x: Float[Array, "3"], path: Float[Array, "k 3"]) -> Float[Array, ""]:

@@ -245,13 +245,18 @@ class BSpline(eqx.Module):
         return self._basis(self._checked_knots(), jnp.asarray(u, dtype=self.knots.dtype))
 
     def basis_with_derivative(
-        self, u: Float[ArrayLike, ""]
+        self, u: Float[ArrayLike, ""], span: Int[ArrayLike, ""] | None = None
     ) -> tuple[Int[Array, ""], Float[Array, "4"], Float[Array, "4"]]:
         """`(i, B, dB/du)`: the basis of [`flowjax.BSpline.basis`][] and its derivative,
-        so a point and its tangent come from one basis evaluation."""
+        so a point and its tangent come from one basis evaluation.
+
+        `span`, when the caller knows it (as for the nodes of
+        [`flowjax.BSpline.quadrature`][], see `quadrature_spans`), is used instead of
+        searching the knots for it.
+        """
         knots = self._checked_knots()
         u = jnp.asarray(u, dtype=self.knots.dtype)
-        i = self.span(jax.lax.stop_gradient(u))
+        i = self.span(jax.lax.stop_gradient(u)) if span is None else jnp.asarray(span, jnp.int32)
         b, db = jax.jvp(lambda v: basis_functions(knots, i, v), (u,), (jnp.ones_like(u),))
         return i, b, db
 
@@ -305,6 +310,12 @@ class BSpline(eqx.Module):
         u = lo[:, None] + (hi - lo)[:, None] * jnp.asarray(xi, self.knots.dtype)
         w = (hi - lo)[:, None] * jnp.asarray(wi, self.knots.dtype)
         return u.reshape(-1), w.reshape(-1)
+
+    def quadrature_spans(self, order: int) -> np.ndarray:
+        """The knot span of each node of `quadrature(order)`: segment `s` is the span
+        `3 + s` (known without a search, as the nodes lie inside their segments; a
+        segment of zero length has zero weights and a basis of zeros)."""
+        return np.repeat(np.arange(self.num_segments, dtype=np.int32) + DEGREE, order)
 
     def insert_knot(self, u: float) -> "BSpline":
         """The same curve with one more knot at `u` and one more control point

@@ -176,7 +176,8 @@ class SplineFlow(AbstractField):
         spline = self.spline
         points, _ = spline._checked()
         u, w = spline.quadrature(self.order)
-        span, b, db = jax.vmap(spline.basis_with_derivative)(u)
+        spans = jnp.asarray(spline.quadrature_spans(self.order))
+        span, b, db = jax.vmap(spline.basis_with_derivative)(u, spans)
         blend = jax.vmap(spline.blend, in_axes=(0, 0, None))
         pos = blend(span, b, points)
         tangent = blend(span, db, points)
