@@ -30,7 +30,7 @@ from .._compilation import (
     structure_key,
 )
 from .._field._base import AbstractField
-from .._misc import checks_as_nan
+from .._misc import checks_as_nan, filter_jit
 from ._targets import AbstractRegularizer, AbstractTarget
 
 Solver = Literal[
@@ -221,8 +221,13 @@ def parameter_spec(field: AbstractField, params: Any = None) -> PyTree[bool]:
 
 
 def _bound_trees(params: PyTree, bounds: Sequence[Bound]) -> tuple[PyTree, PyTree]:
-    lower = jax.tree.map(lambda x: jnp.full_like(x, -jnp.inf), params)
-    upper = jax.tree.map(lambda x: jnp.full_like(x, jnp.inf), params)
+    # Filled on the host: an eager `jnp.full_like` compiles a program per shape (a few
+    # tens of milliseconds each before the first step).
+    def full(x, value):
+        return jnp.asarray(np.full(np.shape(x), value, jnp.dtype(x.dtype)))
+
+    lower = jax.tree.map(lambda x: full(x, -np.inf), params)
+    upper = jax.tree.map(lambda x: full(x, np.inf), params)
     for i, b in enumerate(bounds):
         if not (isinstance(b, tuple | list) and len(b) == 3 and callable(b[0])):
             raise ValueError(f"fit: `bounds[{i}]` must be (where, lower, upper), got {b!r}.")
@@ -241,8 +246,8 @@ def _bound_trees(params: PyTree, bounds: Sequence[Bound]) -> tuple[PyTree, PyTre
             raise ValueError(
                 f"fit: the initial value selected by `bounds[{i}]` lies outside [{lo}, {hi}]."
             )
-        lower = eqx.tree_at(where, lower, jnp.full_like(leaf, lo))
-        upper = eqx.tree_at(where, upper, jnp.full_like(leaf, hi))
+        lower = eqx.tree_at(where, lower, full(leaf, lo))
+        upper = eqx.tree_at(where, upper, full(leaf, hi))
     return lower, upper
 
 
@@ -351,6 +356,11 @@ class _Problem(eqx.Module):
 
     def residuals_and_summary(self, z: PyTree) -> tuple[Array, tuple]:
         """The residuals and the summary from one advection of the particles."""
+        # Jitted: a fit traces it once, and its Jacobian and the solver's step transform
+        # that trace instead of running this Python again (0.3-0.4 s a trace, cold).
+        return _residuals_and_summary(self, z)
+
+    def _residuals_and_summary(self, z: PyTree) -> tuple[Array, tuple]:
         field = self.field(z)
         offsets = self.offsets(field)
         parts = []
@@ -374,6 +384,11 @@ class _Problem(eqx.Module):
             loss = loss + reg.weight * jnp.sum(r * r) / max(r.size, 1)
         summary = (loss, jnp.stack(rms), jnp.stack(big), tuple(statuses), tuple(per_particle))
         return jnp.concatenate(parts), summary
+
+
+@filter_jit
+def _residuals_and_summary(problem: _Problem, z: PyTree) -> tuple[Array, tuple]:
+    return problem._residuals_and_summary(z)
 
 
 # One reverse-mode row of a fit's Jacobian costs about two forward-mode columns: measured
