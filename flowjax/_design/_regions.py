@@ -4,9 +4,10 @@ import abc
 
 import equinox as eqx
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
-from .._misc import as_param, check_shape
+from .._misc import as_param, check_shape, is_concrete
 
 
 class AbstractRegion(eqx.Module):
@@ -45,6 +46,8 @@ class Sphere(AbstractRegion):
 
     @property
     def size(self) -> Float[Array, ""]:
+        if is_concrete(self.radius):  # on the host: no program compiled for it
+            return jnp.asarray(2.0 * np.asarray(self.radius))
         return 2.0 * self.radius
 
 
@@ -73,6 +76,8 @@ class Box(AbstractRegion):
 
     @property
     def size(self) -> Float[Array, ""]:
+        if is_concrete(self.upper) and is_concrete(self.lower):  # on the host
+            return jnp.asarray(np.linalg.norm(np.asarray(self.upper) - np.asarray(self.lower)))
         return jnp.linalg.norm(self.upper - self.lower)
 
 
