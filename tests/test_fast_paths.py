@@ -19,8 +19,17 @@ from flowjax._turbulence._cull import CELL_MARGIN, culled_velocities, dense_velo
 from .helpers import moving_turbulence
 
 
+@eqx.filter_jit
 def per_point(field, x, t=0.0):
+    # One compiled program: evaluated op by op, the per-point formula compiles each of its
+    # primitives on its own (seconds per test).
     return jax.vmap(lambda p: field(p, t))(x)
+
+
+@eqx.filter_jit
+def evaluate_many(field, x, t=0.0):
+    # `field.evaluate_many` compiled as one program (as `sample` and `advect` run it).
+    return field.evaluate_many(x, t)
 
 
 def splines(key, n=3, offset=0.0, profile="smooth", order=6):
@@ -43,7 +52,7 @@ def test_spline_superposition_matches_per_point(x64, getkey, profile, offset):
     field = flowjax.Superposition(fs + [flowjax.Uniform([0.1, 0.0, 0.0])], [1.0, -0.5, 2.0, 1.0])
     x = jr.uniform(getkey(), (300, 3), minval=-1.2, maxval=1.2) + offset
     ref = per_point(field, x)
-    got = field.evaluate_many(x, 0.0)
+    got = evaluate_many(field, x, 0.0)
     assert float(jnp.max(jnp.abs(ref))) > 1e-2  # the points see the flow
     np.testing.assert_allclose(got, ref, rtol=0, atol=1e-12 * float(jnp.max(jnp.abs(ref))))
     # The same through `sample` with chunks that do not divide the points.
@@ -56,8 +65,8 @@ def test_directed_flow_sum_and_prepare(x64, getkey):
     assert isinstance(prepared, flowjax.DirectedFlowSum)
     x = jr.normal(getkey(), (700, 3))
     ref = per_point(flow, x)
-    np.testing.assert_allclose(prepared.evaluate_many(x), ref, atol=1e-13)
-    np.testing.assert_allclose(flow.evaluate_many(x), ref, atol=1e-13)
+    np.testing.assert_allclose(evaluate_many(prepared, x), ref, atol=1e-13)
+    np.testing.assert_allclose(evaluate_many(flow, x), ref, atol=1e-13)
 
 
 @pytest.mark.slow
@@ -69,7 +78,7 @@ def test_moving_spline_and_time_weights(x64, getkey):
     field = flowjax.Superposition([flow], [lambda t: jnp.cos(t)])
     x = jr.uniform(getkey(), (300, 3), minval=-1.5, maxval=1.5)
     for t in (0.0, 0.7, 1.6):
-        np.testing.assert_allclose(field.evaluate_many(x, t), per_point(field, x, t), atol=1e-12)
+        np.testing.assert_allclose(evaluate_many(field, x, t), per_point(field, x, t), atol=1e-12)
 
 
 def test_advect_matches_per_point_rk4(x64, getkey):
@@ -100,11 +109,11 @@ def test_gradient_matches_per_point(x64, getkey):
 
     def loss(p, fast):
         f = eqx.combine(p, static)
-        v = f.evaluate_many(x, 0.0) if fast else per_point(f, x)
+        v = evaluate_many(f, x, 0.0) if fast else per_point(f, x)
         return jnp.sum(jnp.sin(v))
 
-    g_fast = jax.grad(loss)(params, True)
-    g_ref = jax.grad(loss)(params, False)
+    g_fast = eqx.filter_jit(jax.grad(loss))(params, True)
+    g_ref = eqx.filter_jit(jax.grad(loss))(params, False)
     for a, b in zip(jax.tree.leaves(g_fast), jax.tree.leaves(g_ref)):
         np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-11)
 
@@ -178,7 +187,7 @@ def test_turbulent_flow_culled_with_moving_vortices(x64, getkey):
             assert int(flow.grid_overflow(t)) == 0
             ref = per_point(flow, x, t)
             assert float(jnp.max(jnp.abs(ref))) > 1e-3
-            np.testing.assert_allclose(flow.evaluate_many(x, t), ref, atol=1e-12)
+            np.testing.assert_allclose(evaluate_many(flow, x, t), ref, atol=1e-12)
     frame = jax.tree.map(lambda a: a[-1], states)
     field = flowjax.TurbulentField(frame, cull=True)
     np.testing.assert_allclose(flowjax.sample(field, x), per_point(field, x), atol=1e-12)

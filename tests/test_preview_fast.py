@@ -11,6 +11,7 @@ cells, far from the origin, after overflow, through `advect` and through `jax.gr
 
 import functools
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import jax.random as jr
@@ -31,8 +32,17 @@ from flowjax._turbulence._cull import (
 from .helpers import moving_turbulence
 
 
+@eqx.filter_jit
 def per_point(field, x, t=0.0):
+    # One compiled program: evaluated op by op, the per-point formula compiles each of its
+    # primitives on its own (seconds per test).
     return jax.vmap(lambda p: field(p, t))(x)
+
+
+@eqx.filter_jit
+def evaluate_many(field, x, t=0.0):
+    # `field.evaluate_many` compiled as one program (as `sample` and `advect` run it).
+    return field.evaluate_many(x, t)
 
 
 def vortices(key, c, lo=0.0, hi=1.0, radius=(0.05, 0.2)):
@@ -165,7 +175,7 @@ def test_field_advect_and_grad_match_dense(x64, getkey):
     x = jr.uniform(getkey(), (300, 3), minval=-0.2, maxval=1.2)
     ref = per_point(dense, x)
     assert float(jnp.max(jnp.abs(ref))) > 1e-2
-    np.testing.assert_allclose(culled.evaluate_many(x), ref, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(evaluate_many(culled, x), ref, rtol=0, atol=1e-12)
     np.testing.assert_allclose(flowjax.sample(culled, x), ref, rtol=0, atol=1e-12)
     mean = flowjax.Uniform([0.3, 0.1, 0.0])
     paths = [flowjax.advect(mean + f, x, 0.0, 1 / 30, 4, checkpoint=False) for f in (culled, dense)]
@@ -186,8 +196,8 @@ def test_grad_through_culled_advect_matches_dense(x64, getkey):
         f = mean + flowjax.TurbulentField(s, cull=cull)
         return jnp.sum(flowjax.advect(f, x, 0.0, 1 / 30, 3)[-1] ** 2)
 
-    g_cull = jax.grad(loss, argnums=(0, 1))(state.strength, state.position, True)
-    g_dense = jax.grad(loss, argnums=(0, 1))(state.strength, state.position, False)
+    g_cull = eqx.filter_jit(jax.grad(loss, argnums=(0, 1)))(state.strength, state.position, True)
+    g_dense = eqx.filter_jit(jax.grad(loss, argnums=(0, 1)))(state.strength, state.position, False)
     assert float(jnp.max(jnp.abs(g_dense[0]))) > 1e-6
     for a, b in zip(g_cull, g_dense):
         np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-12)
@@ -211,7 +221,7 @@ def test_turbulent_flow_table_per_time(x64, getkey):
         assert int(flow.grid_overflow(t)) == 0
         ref = per_point(flow, x, t)
         assert float(jnp.max(jnp.abs(ref))) > 1e-3
-        np.testing.assert_allclose(flow.evaluate_many(x, t), ref, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(evaluate_many(flow, x, t), ref, rtol=0, atol=1e-12)
 
 
 def test_table_size_is_checked():
@@ -270,7 +280,7 @@ def test_grid_field_batched_equals_per_point(x64, getkey, outside):
     fallback = flowjax.Uniform([0.3, -0.1, 0.2]) if outside == "fallback" else None
     field = flowjax.GridField(grid, values, outside=outside, fallback=fallback)
     x = lattice_points(getkey(), grid)
-    got = field.evaluate_many(x)
+    got = evaluate_many(field, x)
     assert got.dtype == jnp.float64
     np.testing.assert_allclose(got, per_point(field, x), rtol=0, atol=1e-12)
     np.testing.assert_allclose(flowjax.sample(field, x), got, rtol=0, atol=1e-12)
@@ -297,7 +307,7 @@ def test_curl_grid_field_batched_equals_per_point(x64, getkey, outside):
     fallback = flowjax.Uniform([0.3, -0.1, 0.2]) if outside == "fallback" else None
     field = flowjax.CurlGridField(grid, potential, outside=outside, fallback=fallback)
     x = lattice_points(getkey(), grid)
-    got = field.evaluate_many(x)
+    got = evaluate_many(field, x)
     assert got.dtype == jnp.float64
     scale = float(jnp.max(jnp.abs(got)))
     np.testing.assert_allclose(got, per_point(field, x), rtol=0, atol=1e-12 * scale)
@@ -306,7 +316,7 @@ def test_curl_grid_field_batched_equals_per_point(x64, getkey, outside):
         # Still exactly divergence-free through the batched path (forward-mode Jacobian
         # of the batch, point by point), inside the box.
         inside = x[np.asarray(grid.contains(x))][:16]
-        jac = jax.vmap(jax.jacfwd(lambda p: field.evaluate_many(p[None])[0]))(inside)
+        jac = jax.jit(jax.vmap(jax.jacfwd(lambda p: field.evaluate_many(p[None])[0])))(inside)
         div = jnp.trace(jac, axis1=-2, axis2=-1)
         assert float(jnp.max(jnp.abs(div))) < 1e-10 * float(jnp.max(jnp.abs(jac)))
 
@@ -322,11 +332,11 @@ def test_curl_grid_field_batched_gradients(x64, getkey):
 
     def loss(potential, x, many):
         f = flowjax.CurlGridField(grid, potential)
-        v = f.evaluate_many(x) if many else per_point(f, x)
+        v = evaluate_many(f, x) if many else per_point(f, x)
         return jnp.sum(weights * v)
 
-    fast = jax.grad(loss, argnums=(0, 1))(potential, x, True)
-    slow = jax.grad(loss, argnums=(0, 1))(potential, x, False)
+    fast = eqx.filter_jit(jax.grad(loss, argnums=(0, 1)))(potential, x, True)
+    slow = eqx.filter_jit(jax.grad(loss, argnums=(0, 1)))(potential, x, False)
     for a, b in zip(fast, slow):
         np.testing.assert_allclose(a, b, rtol=0, atol=1e-10 * float(jnp.max(jnp.abs(b))))
 
@@ -342,12 +352,12 @@ def test_grid_field_batched_gradients(x64, getkey):
 
     def loss(values, lower, x, many):
         f = flowjax.GridField(flowjax.Grid(lower, grid.upper, grid.shape), values)
-        v = f.evaluate_many(x) if many else per_point(f, x)
+        v = evaluate_many(f, x) if many else per_point(f, x)
         return jnp.sum(weights * v)
 
     args = (values, grid.lower, x)
-    fast = jax.grad(loss, argnums=(0, 1, 2))(*args, True)
-    slow = jax.grad(loss, argnums=(0, 1, 2))(*args, False)
+    fast = eqx.filter_jit(jax.grad(loss, argnums=(0, 1, 2)))(*args, True)
+    slow = eqx.filter_jit(jax.grad(loss, argnums=(0, 1, 2)))(*args, False)
     assert float(jnp.max(jnp.abs(fast[2]))) > 1e-3
     for a, b in zip(fast, slow):
         np.testing.assert_allclose(a, b, rtol=0, atol=1e-12)
