@@ -251,17 +251,20 @@ def test_uniform_basis_matrix(x64):
     np.testing.assert_allclose(np.sum(tt @ M_PRINTED, axis=1) - 1.0, t**3, atol=1e-14)
 
 
+def _spline_of_kind(rng, n: int, kind: str) -> flowjax.BSpline:
+    points = rng.normal(size=(n, 3))
+    if kind == "uniform":
+        return flowjax.BSpline(points)
+    if kind in ("nonuniform", "repeated"):
+        return flowjax.BSpline(points, _random_knots(rng, n, kind == "repeated"))
+    return flowjax.BSpline(points, **{kind: True})
+
+
 @pytest.mark.parametrize("kind", ["uniform", "nonuniform", "repeated", "clamped", "closed"])
 def test_partition_of_unity(x64, kind):
     rng = np.random.default_rng(8)
     n = 9
-    points = rng.normal(size=(n, 3))
-    if kind == "uniform":
-        spline = flowjax.BSpline(points)
-    elif kind in ("nonuniform", "repeated"):
-        spline = flowjax.BSpline(points, _random_knots(rng, n, kind == "repeated"))
-    else:
-        spline = flowjax.BSpline(points, **{kind: True})
+    spline = _spline_of_kind(rng, n, kind)
     lo, hi = (float(d) for d in spline.domain)
     u = jnp.asarray(np.concatenate([rng.uniform(lo, hi, 20), [lo, hi]]))
     _, b = _basis(spline, u)
@@ -280,25 +283,16 @@ def test_quadrature_spans_are_the_spans_a_search_finds(x64, kind):
     # segment (repeated knot) the weights are zero and the basis there is finite.
     rng = np.random.default_rng(9)
     n = 9
-    points = rng.normal(size=(n, 3))
-    if kind == "uniform":
-        spline = flowjax.BSpline(points)
-    elif kind in ("nonuniform", "repeated"):
-        spline = flowjax.BSpline(points, _random_knots(rng, n, kind == "repeated"))
-    else:
-        spline = flowjax.BSpline(points, **{kind: True})
+    spline = _spline_of_kind(rng, n, kind)
     u, w = spline.quadrature(4)
     known = spline.quadrature_spans(4)
     searched = np.asarray(jax.vmap(spline.span)(u))
     live = np.asarray(w) > 0
     np.testing.assert_array_equal(known[live], searched[live])
-    for i, b, db in zip(*jax.vmap(spline.basis_with_derivative)(u, jnp.asarray(known))):
-        assert np.all(np.isfinite(np.asarray(b))) and np.all(np.isfinite(np.asarray(db)))
-    np.testing.assert_allclose(
-        np.asarray(jax.vmap(spline.basis_with_derivative)(u, jnp.asarray(known))[1])[live],
-        np.asarray(jax.vmap(spline.basis_with_derivative)(u)[1])[live],
-        atol=1e-12,
-    )
+    _, b, db = (np.asarray(a) for a in jax.vmap(spline.basis_with_derivative)(u, known))
+    assert np.all(np.isfinite(b)) and np.all(np.isfinite(db))
+    b_searched = np.asarray(jax.vmap(spline.basis_with_derivative)(u)[1])
+    np.testing.assert_allclose(b[live], b_searched[live], atol=1e-12)
 
 
 # ---------------------------------------------------------------------------------------
