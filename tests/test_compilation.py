@@ -158,13 +158,13 @@ def _fit(max_steps=30):
 def test_a_stored_fit_program_is_loaded_without_tracing_and_computes_the_same(cache, monkeypatch):
     first = _fit()
     programs = sorted((cache / "programs").glob("*.program"))
-    assert len(programs) == 2  # the solver's init and step
+    assert len(programs) == 3  # the Jacobian, the solver's init and its step
 
     def no_tracing(*args, **kwargs):
         raise AssertionError("traced although a stored program was there")
 
-    monkeypatch.setattr(F._StoredOptx, "_init_flat", no_tracing)
-    monkeypatch.setattr(F._StoredOptx, "_step_flat", no_tracing)
+    for name in ("_jac_flat", "_init_flat", "_step_flat"):
+        monkeypatch.setattr(F._StoredGaussNewton, name, no_tracing)
     again = _fit()
     assert np.array_equal(again.loss_history, first.loss_history)
     assert np.array_equal(np.asarray(again.field.velocity), np.asarray(first.field.velocity))
@@ -223,9 +223,9 @@ def test_a_second_fit_process_loads_the_first_ones_programs(tmp_path):
         if run == "cold":
             stored = sorted((tmp_path / "cache" / "programs").glob("*.program"))
             mtimes = [p.stat().st_mtime_ns for p in stored]
-    assert len(stored) == 2
+    assert len(stored) == 3  # the Jacobian, the solver's init and its step
     # The warm run used them as they were (not compiled and written again).
-    assert [p.stat().st_mtime_ns >= m for p, m in zip(stored, mtimes)] == [True, True]
+    assert [p.stat().st_mtime_ns >= m for p, m in zip(stored, mtimes)] == [True] * 3
     assert sorted((tmp_path / "cache" / "programs").glob("*.program")) == stored
     assert reports[0]["loss_history"] == reports[1]["loss_history"]
 

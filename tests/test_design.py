@@ -509,27 +509,39 @@ class _Nonlinear(eqx.Module):
         return self.residuals_and_summary(z)[0]
 
 
-def test_the_one_pass_jacobian_is_the_jacobian():
-    # The fit's forward-mode Jacobian (one scan for the primal and every tangent, behind a
-    # custom JVP) against JAX's own Jacobian of the plain residuals.
-    from flowjax._design._fit import _residual_fn, _residual_fn_jacfwd
+@pytest.mark.parametrize("mode", ["fwd", "bwd"])
+def test_the_jacobian_program_and_what_the_solver_step_sees(x64, mode):
+    # The Jacobian program's Jacobian (forward mode: one pass carrying every tangent)
+    # against central differences, and the solver step's residual function: the values
+    # given, and a linearization that is the product with the Jacobian given.
+    from flowjax._design._fit import _fixed_residuals, _StoredGaussNewton
 
     rng = np.random.default_rng(3)
-    problem = _Nonlinear(jnp.asarray(rng.normal(size=(3, 4)), jnp.float32))
-    z = {"m": jnp.asarray(rng.normal(size=(2, 3)), jnp.float32), "s": jnp.float32(0.3)}
-    expected = jax.jacfwd(lambda z: _residual_fn(z, problem)[0])(z)
-
-    @jax.jit
-    def through_linearize(z):
-        (r, summary), lin = jax.linearize(lambda z: _residual_fn_jacfwd(z, problem), z)
-        basis = jax.vmap(lambda m, s: lin({"m": m, "s": s})[0], in_axes=(0, None))
-        dm = basis(jnp.eye(6, dtype=jnp.float32).reshape(6, 2, 3), jnp.float32(0.0))
-        ds = lin({"m": jnp.zeros((2, 3), jnp.float32), "s": jnp.float32(1.0)})[0]
-        return r, summary, dm, ds
-
-    r, summary, dm, ds = through_linearize(z)
-    np.testing.assert_allclose(r, problem.residuals(z), rtol=1e-6)
+    problem = _Nonlinear(jnp.asarray(rng.normal(size=(3, 4)), jnp.float64))
+    z = {"m": jnp.asarray(rng.normal(size=(2, 3))), "s": jnp.float64(0.3)}
+    stored = _StoredGaussNewton(None, None, problem, z, mode)
+    z_leaves = jax.tree.leaves(z)
+    r, jac, summary = jax.jit(stored._jac_flat)(stored.p_leaves, z_leaves)
+    np.testing.assert_allclose(r, problem.residuals(z), rtol=1e-12)
     assert summary[1].dtype == jnp.int32
-    by_column = np.asarray(expected["m"]).reshape(11, 6).T  # d r / d m_j, one row per j
-    np.testing.assert_allclose(dm, by_column, rtol=1e-5, atol=1e-6)
-    np.testing.assert_allclose(ds, expected["s"], rtol=1e-5)
+    eps = 1e-6
+    for leaf, j in zip(range(len(z_leaves)), jac):
+        x = np.asarray(z_leaves[leaf])
+        for idx in np.ndindex(*x.shape):
+            step = np.zeros_like(x)
+            step[idx] = eps
+            hi = list(z_leaves)
+            lo = list(z_leaves)
+            hi[leaf], lo[leaf] = x + step, x - step
+            fd = (
+                problem.residuals(jax.tree.unflatten(stored.z_def, hi))
+                - problem.residuals(jax.tree.unflatten(stored.z_def, lo))
+            ) / (2 * eps)
+            np.testing.assert_allclose(np.asarray(j)[(slice(None), *idx)], fd, atol=1e-8)
+
+    fn = _fixed_residuals(r, jac, summary)
+    (r2, summary2), lin = jax.linearize(lambda z: fn(z, None), z)
+    np.testing.assert_array_equal(r2, r)
+    dz = {"m": jnp.asarray(rng.normal(size=(2, 3))), "s": jnp.float64(-0.7)}
+    expected = np.tensordot(jac[0], dz["m"], axes=2) + np.asarray(jac[1]) * -0.7
+    np.testing.assert_allclose(lin(dz)[0], expected, rtol=1e-12)

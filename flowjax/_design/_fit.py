@@ -8,6 +8,7 @@ interrupted and resumed, while compiling once.
 import hashlib
 import math
 import re
+import threading
 import time
 import warnings
 from collections.abc import Callable, Sequence
@@ -449,38 +450,26 @@ def _residual_fn(z, problem: "_Problem"):
     return problem.residuals_and_summary(z)
 
 
-def _residual_fn_jacfwd(z, problem: "_Problem"):
-    """`_residual_fn` whose derivative is its Jacobian built in one forward pass.
-
-    `jax.linearize` (optimistix's `jac="fwd"`) would split the advection into a primal
-    scan that stores its intermediates and a tangent scan that reads them; here one scan
-    carries the primal and every tangent, and the linear part is a product with the
-    Jacobian (the demo's step compiled in 3.2 s instead of 4.0 s, and ran as fast).
-    """
+def _fixed_residuals(r, jac_leaves, summary):
+    """A residual function for the solver's step whose value is `(r, summary)` and whose
+    derivative is the product with `jac_leaves` (one per parameter array, each of shape
+    `r.shape + leaf.shape`): the residuals and the Jacobian at the trial parameters,
+    which the Jacobian program computed (see `_StoredGaussNewton`)."""
 
     @jax.custom_jvp
     def residuals(z):
-        return problem.residuals_and_summary(z)
+        return r, summary
 
     @residuals.defjvp
     def jvp(primals, tangents):
-        (z,), (dz,) = primals, tangents
-
-        def with_aux(z):
-            r, summary = problem.residuals_and_summary(z)
-            return r, (r, summary)
-
-        jac, (r, summary) = jax.jacfwd(with_aux, has_aux=True)(z)
-        dr = sum(
-            jnp.tensordot(j, d, axes=d.ndim)
-            for j, d in zip(jax.tree.leaves(jac), jax.tree.leaves(dz))
-        )
+        (dz,) = tangents
+        dr = sum(jnp.tensordot(j, d, axes=d.ndim) for j, d in zip(jac_leaves, jax.tree.leaves(dz)))
         return (r, summary), (dr, jax.tree.map(_zero_tangent, summary))
 
-    return residuals(z)
+    return lambda z, args: residuals(z)
 
 
-_LEAST_SQUARES_FNS = (_residual_fn, _residual_fn_jacfwd)
+_LEAST_SQUARES_FNS = (_residual_fn,)
 
 
 def _zero_tangent(x):
@@ -521,42 +510,57 @@ def _signature(leaves) -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
-class _StoredOptx:
-    """An optimistix solver's `init` and `step` as two programs of flat array leaves,
-    loaded from the stored programs (`flowjax._compilation`) when a problem of the same
-    structure was compiled before: a second fit of a scene starts without tracing.
+class _StoredPrograms:
+    """What the stored solvers share: the problem as flat array leaves, the key of its
+    structure (`flowjax._compilation`), this process's programs for problems of that
+    structure (a second fit of the scene, with other values, reuses them), and the
+    solver states' structures by the shapes of their array leaves (a state may change its
+    structure after the first step: the Jacobian's closed-over values), learned when a
+    program is traced."""
 
-    The solver state is held as its array leaves; its structure lives in the programs.
-    """
-
-    def __init__(self, config, make_solver, fn, problem, z0, options):
-        # Built when traced: a stored program needs no solver object (building one runs
-        # a few small eager computations, 0.2 s in a new process).
+    def __init__(self, make_solver, problem, z0, parts: tuple):
+        # The solver is built inside each trace: arrays it holds (a learning rate) are then
+        # part of the program, not values it closes over (which a stored program cannot
+        # keep), and a stored program needs none (building one runs a few small eager
+        # computations, 0.2 s in a new process).
         self._make_solver = make_solver
-        self.fn, self.problem, self.options = fn, problem, options
+        self.problem = problem
         p_dyn, self.p_static = eqx.partition(problem, eqx.is_array)
         self.p_leaves, self.p_def = jax.tree.flatten(p_dyn)
         z_leaves, self.z_def = jax.tree.flatten(z0)
-        parts = ("fit-optimistix", config, fn.__name__, options, problem, self.z_def, z_leaves)
+        parts = (*parts, problem, self.z_def, z_leaves)
         self.key = structure_key(*parts)
-        # This process's programs for problems of this structure (a second fit of the
-        # scene, with other values, reuses them).
         self.programs_key = memory_key(*parts)
         self.programs = _PROGRAMS.setdefault(self.programs_key, {})
-        # The solver state's structure by the shapes of its array leaves (a state may
-        # change its structure after the first step: the Jacobian's closed-over values),
-        # learned when a program is traced.
         self.state_parts: dict[str, tuple] = _STATE_PARTS.setdefault(self.programs_key, {})
 
     @property
     def solver(self):
-        # Built inside each trace: arrays a solver holds (a learning rate) are then part
-        # of the program, not values it closes over (which a stored program cannot keep).
         return self._make_solver()
 
     def _problem_and_z(self, p_leaves, z_leaves):
         problem = eqx.combine(jax.tree.unflatten(self.p_def, p_leaves), self.p_static)
         return problem, jax.tree.unflatten(self.z_def, z_leaves)
+
+    def _flat_state(self, state):
+        s_dyn, s_static = eqx.partition(state, eqx.is_array)
+        s_leaves, s_def = jax.tree.flatten(s_dyn)
+        self.state_parts[_signature(s_leaves)] = (s_def, s_static)
+        return s_leaves
+
+
+class _StoredOptx(_StoredPrograms):
+    """An optimistix solver's `init` and `step` as two programs of flat array leaves,
+    loaded from the stored programs (`flowjax._compilation`) when a problem of the same
+    structure was compiled before: a second fit of a scene starts without tracing.
+    Used for the minimisers and the matrix-free least-squares solvers.
+
+    The solver state is held as its array leaves; its structure lives in the programs.
+    """
+
+    def __init__(self, config, make_solver, fn, problem, z0, options):
+        self.fn, self.options = fn, options
+        super().__init__(make_solver, problem, z0, ("fit-optimistix", config, fn.__name__, options))
 
     def _init_flat(self, p_leaves, z_leaves):
         problem, z = self._problem_and_z(p_leaves, z_leaves)
@@ -567,12 +571,6 @@ class _StoredOptx:
             # returns them): the summary comes from it, and this program advects nothing.
             summary = None if self.fn in _LEAST_SQUARES_FNS else problem.summary(z)
         return self._flat_state(state), summary
-
-    def _flat_state(self, state):
-        s_dyn, s_static = eqx.partition(state, eqx.is_array)
-        s_leaves, s_def = jax.tree.flatten(s_dyn)
-        self.state_parts[_signature(s_leaves)] = (s_def, s_static)
-        return s_leaves
 
     def _step_flat(self, p_leaves, z_leaves, s_leaves):
         problem, z = self._problem_and_z(p_leaves, z_leaves)
@@ -645,6 +643,196 @@ class _StoredOptx:
         return jax.tree.unflatten(self.z_def, z_leaves), s_leaves, done, summary
 
 
+class _StoredGaussNewton(_StoredPrograms):
+    """A Gauss-Newton-type solver (Levenberg-Marquardt, Gauss-Newton, dogleg) whose dense
+    Jacobian is a program of its own.
+
+    A step is two programs: `jac`, the residuals, their Jacobian (forward mode, one scan
+    carrying the primal and every tangent; or reverse mode) and the summary at the trial
+    parameters; and `step`, optimistix's update given them, through a residual function
+    that returns those values and whose derivative is the product with that Jacobian
+    (`_fixed_residuals`; optimistix evaluates the function once per step, at the trial
+    parameters). The two compile at once on two threads, and the solver's `init`, which
+    traces its residual function to learn the state's structure, traces no advection.
+    Programs are kept as `_StoredOptx` keeps its own (`flowjax._compilation`).
+    """
+
+    def __init__(self, config, make_solver, problem, z0, mode: str):
+        self.mode = mode
+        super().__init__(make_solver, problem, z0, ("fit-gauss-newton", config, mode))
+        # Where the trial parameters sit among a state's leaves, per state signature.
+        self.y_index: dict[str, list[int]] = {}
+
+    def _jac_flat(self, p_leaves, y_leaves):
+        problem, y = self._problem_and_z(p_leaves, y_leaves)
+
+        def with_aux(y):
+            r, summary = problem.residuals_and_summary(y)
+            return r, (r, summary)
+
+        transform = jax.jacfwd if self.mode == "fwd" else jax.jacrev
+        with checks_as_nan():
+            jac, (r, summary) = transform(with_aux, has_aux=True)(y)
+        return r, jax.tree.leaves(jac), summary
+
+    def _init_flat(self, p_leaves, z_leaves, r, jac_leaves, summary):
+        problem, z = self._problem_and_z(p_leaves, z_leaves)
+        fn = _fixed_residuals(r, jac_leaves, summary)
+        with checks_as_nan():
+            f_struct, aux_struct = jax.eval_shape(lambda z: fn(z, problem), z)
+            state = self.solver.init(fn, z, problem, {"jac": "fwd"}, f_struct, aux_struct, _TAGS)
+        return self._flat_state(state)
+
+    def _step_flat(self, p_leaves, z_leaves, s_leaves, r, jac_leaves, summary):
+        problem, z = self._problem_and_z(p_leaves, z_leaves)
+        s_def, s_static = self.state_parts[_signature(s_leaves)]
+        state = eqx.combine(jax.tree.unflatten(s_def, s_leaves), s_static)
+        fn, options = _fixed_residuals(r, jac_leaves, summary), {"jac": "fwd"}
+        with checks_as_nan():
+            solver = self.solver
+            z, state, _ = solver.step(fn, z, problem, options, state, _TAGS)
+            done, _ = solver.terminate(fn, z, problem, options, state, _TAGS)
+        # The state keeps the summary of the parameters it accepted.
+        return jax.tree.leaves(z), self._flat_state(state), done, state.aux
+
+    def _jac_out(self):
+        """The shapes of the Jacobian program's outputs (stored with the program)."""
+        return jax.tree.unflatten(
+            self.programs["jac-out"][0],
+            [
+                jax.ShapeDtypeStruct(shape, dtype, weak_type=weak)
+                for shape, dtype, weak in self.programs["jac-out"][1]
+            ],
+        )
+
+    def _load(self, which: str):
+        key = None if self.key is None else f"{self.key}-{which}"
+        found = load_program(key)
+        if found is None:
+            return None
+        if which == "jac":
+            self.programs["jac-out"] = found[1]
+        return found[0]
+
+    def _compile(self, which: str, lowered, meta=None):
+        program = compile_for_storage(lowered)
+        save_program(None if self.key is None else f"{self.key}-{which}", program, meta)
+        self.programs[which] = program
+        return program
+
+    def _call(self, which: str, *args):
+        # This process's program, else a stored one (compiled anew if it fails to run).
+        program = self.programs.get(which)
+        if program is None:
+            program = self._load(which)
+            if program is not None:
+                try:
+                    out = program(*args)
+                except Exception:  # stored by another build of XLA, say
+                    forget_program(None if self.key is None else f"{self.key}-{which}")
+                else:
+                    self.programs[which] = program
+                    return out
+            self._prepare(which, args)
+            program = self.programs[which]
+        return program(*args)
+
+    def _prepare(self, which: str, args) -> None:
+        # Compile `which` (and, for the first call, the others with it: the Jacobian on
+        # a second thread while this one traces and compiles the init and step).
+        p_leaves, z_leaves = args[0], args[1]
+        worker = None
+        if "jac-out" not in self.programs:
+            traced = jax.jit(self._jac_flat).trace(p_leaves, z_leaves)
+            out = traced.out_info
+            leaves, treedef = jax.tree.flatten(out)
+            meta = (
+                treedef,
+                [(tuple(x.shape), jnp.dtype(x.dtype).str, bool(x.weak_type)) for x in leaves],
+            )
+            self.programs["jac-out"] = meta
+            lowered = traced.lower()
+            worker = threading.Thread(target=self._compile, args=("jac", lowered, meta))
+            worker.start()
+        jac_out = self._jac_out()
+        try:
+            if which == "init" or which == "jac":
+                if "init" not in self.programs and self._load_into("init") is None:
+                    lowered = jax.jit(self._init_flat).lower(p_leaves, z_leaves, *jac_out)
+                    self._compile("init", lowered)
+                s_struct = jax.eval_shape(self._init_flat, p_leaves, z_leaves, *jac_out)
+                which_step = f"step-{_signature(s_struct)}"
+                if which_step not in self.programs and self._load_into(which_step) is None:
+                    lowered = jax.jit(self._step_flat).lower(p_leaves, z_leaves, s_struct, *jac_out)
+                    self._compile(which_step, lowered)
+            else:  # a step of a state structure not met before
+                if which[5:] not in self.state_parts:
+                    self._learn_state(p_leaves, z_leaves, which[5:])
+                self._compile(which, jax.jit(self._step_flat).lower(*args))
+        finally:
+            if worker is not None:
+                worker.join()
+        if which == "jac" and "jac" not in self.programs:
+            if self._load_into("jac") is None:
+                self._compile("jac", jax.jit(self._jac_flat).lower(p_leaves, z_leaves))
+
+    def _load_into(self, which: str):
+        program = self._load(which)
+        if program is not None:
+            self.programs[which] = program
+        return program
+
+    def _learn_state(self, p_leaves, z_leaves, signature: str) -> None:
+        jac_out = self._jac_out()
+        s_leaves = jax.eval_shape(self._init_flat, p_leaves, z_leaves, *jac_out)
+        for _ in range(3):
+            if signature in self.state_parts:
+                return
+            s_leaves = jax.eval_shape(self._step_flat, p_leaves, z_leaves, s_leaves, *jac_out)[1]
+        raise AssertionError("fit: the solver state's structure keeps changing.")
+
+    def _trial(self, z_leaves, s_leaves):
+        # The state's trial parameters (where the solver evaluates next), as leaves.
+        sig = _signature(s_leaves)
+        if sig not in self.y_index:
+            if sig not in self.state_parts:
+                self._learn_state(self.p_leaves, z_leaves, sig)
+            s_def, s_static = self.state_parts[sig]
+            state = eqx.combine(jax.tree.unflatten(s_def, list(range(len(s_leaves)))), s_static)
+            self.y_index[sig] = list(jax.tree.leaves(state.y_eval))
+        return [s_leaves[i] for i in self.y_index[sig]]
+
+    def _jacobian(self, y_leaves):
+        return self._call("jac", self.p_leaves, y_leaves)
+
+    def init(self, z):
+        z_leaves = jax.tree.leaves(z)
+        r, jac_leaves, summary = self._jacobian(z_leaves)
+        s_leaves = self._call("init", self.p_leaves, z_leaves, r, jac_leaves, summary)
+        # The first step is the evaluation of the start: the state's trial point is `z`.
+        out = self._step(z_leaves, s_leaves, (r, jac_leaves, summary))
+        z_first, s_leaves, _, summary = out
+        if not all(np.array_equal(a, b) for a, b in zip(z_first, z_leaves)):
+            raise AssertionError("fit: the solver's first step moved the parameters.")
+        return s_leaves, summary
+
+    def _step(self, z_leaves, s_leaves, evaluated=None):
+        if evaluated is None:
+            evaluated = self._jacobian(self._trial(z_leaves, s_leaves))
+        r, jac_leaves, summary = evaluated
+        which = f"step-{_signature(s_leaves)}"
+        return self._call(which, self.p_leaves, z_leaves, s_leaves, r, jac_leaves, summary)
+
+    def summary(self, z):
+        """The summary at `z` as the steps compute it (a resumed fit reports what an
+        uninterrupted one does, bit for bit)."""
+        return self.init(z)[1]
+
+    def step(self, z, s_leaves):
+        z_leaves, s_leaves, done, summary = self._step(jax.tree.leaves(z), s_leaves)
+        return jax.tree.unflatten(self.z_def, z_leaves), s_leaves, done, summary
+
+
 class _Stepper:
     """One solver behind a uniform `init / step / done` interface (not a pytree)."""
 
@@ -654,17 +842,17 @@ class _Stepper:
         self.summary = lambda z: _summary(problem, z)
         if name in LEAST_SQUARES or name in OPTIMISTIX_MINIMISERS:
             matrix_free = jacobian == "matrix-free"
-            if name in LEAST_SQUARES:
-                # The Jacobian in one forward pass, unless reverse mode or matrix-free.
-                fn = _residual_fn_jacfwd if jacobian == "fwd" else _residual_fn
-                options = {"jac": "bwd" if jacobian == "bwd" else "fwd"}
-            else:
-                fn = _loss_fn
-                options = {}
             config = (name, float(rtol), float(atol), float(learning_rate), matrix_free)
-            stored = _StoredOptx(
-                config, lambda: _optimistix_solver(*config), fn, problem, z0, options
-            )
+            if name in LEAST_SQUARES and not matrix_free:
+                # The dense Jacobian as a program of its own (forward or reverse mode).
+                stored = _StoredGaussNewton(
+                    config, lambda: _optimistix_solver(*config), problem, z0, jacobian
+                )
+            else:
+                fn, options = (_residual_fn, {"jac": "fwd"}) if matrix_free else (_loss_fn, {})
+                stored = _StoredOptx(
+                    config, lambda: _optimistix_solver(*config), fn, problem, z0, options
+                )
             self._init, self._step, self.summary = stored.init, stored.step, stored.summary
         else:
             jaxopt = _import_jaxopt()
