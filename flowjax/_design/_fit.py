@@ -752,7 +752,10 @@ class _StoredGaussNewton(_StoredPrograms):
             )
             self.programs["jac-out"] = meta
             lowered = traced.lower()
-            worker = threading.Thread(target=self._compile, args=("jac", lowered, meta))
+            # A daemon: an interrupted fit does not wait for it (its program is kept).
+            worker = threading.Thread(
+                target=self._compile, args=("jac", lowered, meta), daemon=True
+            )
             worker.start()
         jac_out = self._jac_out()
         try:
@@ -769,9 +772,14 @@ class _StoredGaussNewton(_StoredPrograms):
                 if which[5:] not in self.state_parts:
                     self._learn_state(p_leaves, z_leaves, which[5:])
                 self._compile(which, jax.jit(self._step_flat).lower(*args))
-        finally:
-            if worker is not None:
+        except BaseException as e:
+            # Ctrl-C ends a command within two seconds (the compile goes on in its daemon
+            # thread); any other error waits for it, so no compile outlives the process.
+            if worker is not None and not isinstance(e, KeyboardInterrupt):
                 worker.join()
+            raise
+        if worker is not None:
+            worker.join()
         if which == "jac" and "jac" not in self.programs:
             if self._load_into("jac") is None:
                 self._compile("jac", jax.jit(self._jac_flat).lower(p_leaves, z_leaves))
