@@ -395,7 +395,7 @@ def _residuals_and_summary(problem: _Problem, z: PyTree) -> tuple[Array, tuple]:
 # One reverse-mode row of a fit's Jacobian costs about two forward-mode columns: measured
 # by `flowjax bench --suite design` (its "jacobian" rows) on the keyframed scene with 6,
 # 40 and 64 control points (24, 160 and 256 parameters against 120 residuals), forward
-# mode was 20x, 1.45x and 0.94x the speed of reverse mode.
+# mode ran at 11-20x, 1.45-2.7x and 0.92-1.06x the speed of reverse mode (three runs).
 REVERSE_ROW_COST = 2.0
 # A dense Jacobian beyond this (and the solver's factorization of it, as large again) is
 # not formed: matrix-free steps need only Jacobian-vector products.
@@ -407,7 +407,8 @@ def choose_jacobian(n_par: int, n_res: int, itemsize: int = 4) -> str:
     `n_res` residuals: `fwd` (one forward-mode column per parameter) unless the `n_res`
     reverse-mode rows cost less at `REVERSE_ROW_COST` columns each (`bwd`), and
     `matrix-free` only when the dense Jacobian would pass `DENSE_JACOBIAN_BYTES`
-    (matrix-free steps were slower in every measured case: see docs/performance.md)."""
+    (matrix-free steps were slower, or made no progress, in every measured case: see
+    docs/performance.md)."""
     if n_par * n_res * itemsize > DENSE_JACOBIAN_BYTES:
         return "matrix-free"
     return "fwd" if n_par <= REVERSE_ROW_COST * n_res else "bwd"
