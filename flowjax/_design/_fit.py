@@ -395,7 +395,7 @@ def _residuals_and_summary(problem: _Problem, z: PyTree) -> tuple[Array, tuple]:
 # One reverse-mode row of a fit's Jacobian costs about two forward-mode columns: measured
 # by `flowjax bench --suite design` (its "jacobian" rows) on the keyframed scene with 6,
 # 40 and 64 control points (24, 160 and 256 parameters against 120 residuals), forward
-# mode ran at 11-20x, 1.45-2.7x and 0.92-1.06x the speed of reverse mode (three runs).
+# mode ran at 11-20x, 1.45-2.7x and 0.92-1.01x the speed of reverse mode (three runs).
 REVERSE_ROW_COST = 2.0
 # A dense Jacobian beyond this (and the solver's factorization of it, as large again) is
 # not formed: matrix-free steps need only Jacobian-vector products.
