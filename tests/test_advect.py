@@ -419,3 +419,122 @@ def test_step_bound_argument_is_checked():
             flowjax.advect_particles(field, jnp.zeros((1, 3)), 0.0, 0.1, 3, step_bound=bad)
     with pytest.raises(ValueError, match="step_bound"):
         flowjax.advect(field, jnp.zeros((1, 3)), 0.0, 0.1, 3, step_bound=0.0)
+
+
+# -- one evaluation path: every integration loop steps through the batched evaluation ----
+
+
+_BATCHES: list[int] = []
+
+
+class BatchOnly(flowjax.AbstractField):
+    """A rigid rotation about z plus a stream up z, which records the batch sizes it is
+    asked for and refuses to be evaluated one point at a time (outside `vmap`)."""
+
+    tag: str = eqx.field(static=True)  # a new tag is a new trace
+
+    def __call__(self, x, t=0.0):
+        raise AssertionError("a loop evaluated the field point by point")
+
+    def evaluate_many(self, points, t=0.0):
+        _BATCHES.append(points.shape[0])
+        return jnp.stack([-points[:, 1], points[:, 0], jnp.ones_like(points[:, 0])], -1)
+
+
+def _entry_points(field, x):
+    # Every public loop that integrates a field, with `x` (N, 3) as its particles.
+    n = x.shape[0]
+    box = jnp.array([[-9.0, -9.0, -9.0], [9.0, 9.0, 9.0]])
+    emitter = flowjax.PointEmitter([0.0, 0.0, 0.0], rate=60.0, lifetime=1.0)
+    buffer = flowjax.ParticleBuffer.empty(n)
+    sphere = flowjax.Sphere(center=[0.0, 0.0, 0.0], radius=1.0)
+    source = flowjax.TurbulentSource(sphere, rate=20.0, radius=0.2, strength=1.0)
+    key = jax.random.key(0)
+    return {
+        "advect": lambda: flowjax.advect(field, x, 0.0, 0.1, 2),
+        "advect unchecked": lambda: flowjax.advect(field, x, 0.0, 0.1, 2, step_bound=None),
+        "advect euler": lambda: flowjax.advect(field, x, 0.0, 0.1, 2, method="euler"),
+        "advect midpoint": lambda: flowjax.advect(field, x, 0.0, 0.1, 2, method="midpoint"),
+        "advect heun": lambda: flowjax.advect(field, x, 0.0, 0.1, 2, method="heun"),
+        "advect translated": lambda: flowjax.advect(
+            flowjax.translate(field, [1.0, 0, 0]), x, 0.0, 0.1, 2
+        ),
+        "advect rotated": lambda: flowjax.advect(
+            flowjax.rotate(field, [1.0, 0, 0], 0.3) + flowjax.Uniform([0.1, 0, 0]), x, 0.0, 0.1, 2
+        ),
+        "advect_particles": lambda: flowjax.advect_particles(field, x, 0.0, 0.1, 2, bounds=box),
+        "advect_particles euler": lambda: flowjax.advect_particles(
+            field, x, 0.0, 0.1, 2, method="euler"
+        ),
+        "step_particles": lambda: flowjax.step_particles(
+            flowjax.emit(buffer, emitter, key, 0.0, 0.1), field, 0.1, 0.1
+        ),
+        "simulate_particles": lambda: flowjax.simulate_particles(
+            field, emitter, key, 0.0, 0.1, 2, capacity=n
+        ),
+        "sample": lambda: flowjax.sample(field, x),
+        "simulate_turbulence": lambda: flowjax.simulate_turbulence(
+            source, field, key, 0.0, 0.1, 2, capacity=n
+        ),
+        "streamlines": lambda: flowjax.streamlines(field, [0.5, 0.0, 0.0], 0.2, n, 1.0, steps=3),
+        "advect_mesh": lambda: flowjax.advect_mesh(
+            field, flowjax.Mesh(x[:3], jnp.array([[0, 1, 2]])), 0.0, 0.1, 2
+        ),
+        "advect tsit5": lambda: flowjax.advect(field, x, 0.0, 0.1, 2, method="tsit5"),
+    }
+
+
+@pytest.mark.parametrize("entry", list(_entry_points(BatchOnly(""), jnp.zeros((1, 3)))))
+def test_every_integration_loop_reaches_the_batched_evaluation(entry):
+    # The fast path is a property of the field, not of the entry point: every loop asks
+    # `evaluate_many` for all its particles at once (a field's batched kernel), never the
+    # per-point `__call__`. Emitted particles, which start at their own release times
+    # within a frame, and adaptive solves, where each particle has its own step sizes,
+    # are evaluated one particle per batch.
+    _BATCHES.clear()
+    n = 24
+    x = jax.random.uniform(jax.random.key(1), (n, 3), minval=-1.0, maxval=1.0)
+    out = _entry_points(BatchOnly(entry), x)[entry]()
+    calls = list(_BATCHES)
+    assert all(
+        np.all(np.isfinite(leaf)) for leaf in jax.tree.leaves(out) if eqx.is_inexact_array(leaf)
+    )
+    assert calls, entry
+    big = {"advect_mesh": 3, "advect tsit5": 1}.get(entry, n)
+    assert max(calls) >= big, (entry, calls)
+
+
+def test_diffrax_solver_and_controller_objects(x64):
+    # Any diffrax solver object is solved as the named adaptive methods are; with a
+    # constant step of `dt` (one per frame) diffrax's Heun is flowjax's "heun" step.
+    import diffrax
+
+    field = Swirl(jnp.asarray(1.3), jnp.asarray(0.8))
+    x0 = _points(5)
+    by_name = flowjax.advect(field, x0, 0.0, 0.1, 6, method="tsit5")
+    by_object = flowjax.advect(field, x0, 0.0, 0.1, 6, method=diffrax.Tsit5())
+    np.testing.assert_array_equal(by_object, by_name)
+    heun = flowjax.advect(
+        field,
+        x0,
+        0.0,
+        0.1,
+        6,
+        method=diffrax.Heun(),
+        stepsize_controller=diffrax.ConstantStepSize(),
+    )
+    np.testing.assert_allclose(
+        heun, flowjax.advect(field, x0, 0.0, 0.1, 6, method="heun"), atol=1e-12
+    )
+    loose = diffrax.PIDController(rtol=1e-3, atol=1e-3)
+    traj = flowjax.advect_particles(
+        field, x0, 0.0, 0.1, 6, diffrax.Dopri5(), stepsize_controller=loose
+    )
+    assert int(traj.count(flowjax.ParticleStatus.ALIVE)) == x0.shape[0]
+    np.testing.assert_allclose(traj.positions, by_name, atol=1e-2)
+    with pytest.raises(ValueError, match="`method` must be one of .* or a diffrax solver"):
+        flowjax.advect(field, x0, 0.0, 0.1, 2, method=object())
+    with pytest.raises(ValueError, match="`stepsize_controller` is for the adaptive"):
+        flowjax.advect(field, x0, 0.0, 0.1, 2, stepsize_controller=loose)
+    with pytest.raises(ValueError, match="`stepsize_controller` must be a diffrax"):
+        flowjax.advect(field, x0, 0.0, 0.1, 2, method="tsit5", stepsize_controller=1e-3)

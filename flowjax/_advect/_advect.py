@@ -18,9 +18,9 @@ from ._step import (
     euler_step,
     heun_step,
     midpoint_step,
-    rk4_disagreement,
     rk4_step,
     rk4_step_checked,
+    velocities,
 )
 
 FIXED_STEPS: dict[str, Callable] = {
@@ -40,9 +40,10 @@ _ADAPTIVE_SOLVERS: dict[str, str] = {
 }
 METHODS = tuple(FIXED_STEPS) + tuple(_ADAPTIVE_SOLVERS)
 
-Method = Literal[
-    "rk4", "euler", "midpoint", "heun", "adaptive", "tsit5", "dopri5", "dopri8", "bosh3"
-]
+Method = (
+    Literal["rk4", "euler", "midpoint", "heun", "adaptive", "tsit5", "dopri5", "dopri8", "bosh3"]
+    | Any  # a diffrax solver object
+)
 Checkpoint = bool | int
 Bounds = tuple[Float[ArrayLike, "3"], Float[ArrayLike, "3"]] | Float[ArrayLike, "2 3"]
 # The default bound on a step's disagreement, about `|dt| |grad v|` (`pair_disagreement`):
@@ -112,10 +113,45 @@ def check_n_steps(n_steps: Any, owner: str) -> int:
     return int(n_steps)
 
 
-def check_method(method: Any, owner: str) -> str:
-    if method not in METHODS:
-        raise ValueError(f"{owner}: `method` must be one of {METHODS}, got {method!r}.")
+def is_fixed(method: Any) -> bool:
+    """Whether `method` names one of flowjax's fixed steps (one step per frame)."""
+    return isinstance(method, str) and method in FIXED_STEPS
+
+
+def check_method(method: Any, owner: str) -> "str | diffrax.AbstractSolver":  # noqa: F821
+    if isinstance(method, str):
+        if method not in METHODS:
+            raise ValueError(f"{owner}: `method` must be one of {METHODS}, got {method!r}.")
+        return method
+    import diffrax
+
+    if not isinstance(method, diffrax.AbstractSolver):
+        raise ValueError(
+            f"{owner}: `method` must be one of {METHODS} or a diffrax solver (for example "
+            f"`diffrax.Tsit5()`), got {type(method).__name__}."
+        )
     return method
+
+
+def check_controller(controller: Any, method: Any, owner: str):
+    """`stepsize_controller`: `None`, or a diffrax step-size controller for a diffrax
+    solver (the fixed steps take one step per frame and have none)."""
+    if controller is None:
+        return None
+    import diffrax
+
+    if not isinstance(controller, diffrax.AbstractStepSizeController):
+        raise ValueError(
+            f"{owner}: `stepsize_controller` must be a diffrax step-size controller (for "
+            f"example `diffrax.PIDController(rtol=1e-6, atol=1e-6)`), got "
+            f"{type(controller).__name__}."
+        )
+    if is_fixed(method):
+        raise ValueError(
+            f"{owner}: `stepsize_controller` is for the adaptive methods and diffrax "
+            f"solvers; the fixed step {method!r} takes one step per frame."
+        )
+    return controller
 
 
 def check_checkpoint(checkpoint: Any, owner: str) -> Checkpoint:
@@ -174,10 +210,11 @@ def check_bounds(bounds: Any, dtype, owner: str) -> Float[Array, "2 3"] | None:
     return b
 
 
-def inside(x: Float[Array, "3"], bounds: Float[Array, "2 3"] | None) -> Bool[Array, ""]:
+def inside(x: Float[Array, "*n 3"], bounds: Float[Array, "2 3"] | None) -> Bool[Array, "*n"]:
+    """Whether each point of `x` lies in the box `bounds` (every point does without one)."""
     if bounds is None:
-        return jnp.array(True)
-    return jnp.all((x >= bounds[0]) & (x <= bounds[1]))
+        return jnp.ones(x.shape[:-1], bool)
+    return jnp.all((x >= bounds[0]) & (x <= bounds[1]), axis=-1)
 
 
 # -- the time loop -------------------------------------------------------------------------
@@ -205,72 +242,11 @@ def _frame_times(t0, dt, n_steps):
     return t0 + dt * jnp.arange(n_steps + 1, dtype=dt.dtype)
 
 
-class _AllParticles(eqx.Module):
-    # `field` evaluated at every particle of an `(N, 3)` array at once.
-    field: AbstractField
-
-    def __call__(self, x, t):
-        return self.field.evaluate_many(x, t).astype(x.dtype)
-
-
-def _rk4_stages(field, x, t, dt):
-    # The classical RK4 step with its four stages as a `lax.scan`, so the field is traced
-    # and compiled once per step rather than four times (a 20-primitive scene compiled
-    # about 3x faster, measured); the same step as `rk4_step` to round-off.
-    a = jnp.asarray([0.0, 0.5, 0.5, 1.0], x.dtype)
-    b = jnp.asarray([1.0, 2.0, 2.0, 1.0], x.dtype) / 6.0
-
-    def stage(carry, ab):
-        k_prev, acc = carry
-        ai, bi = ab
-        k = field(x + (ai * dt) * k_prev, t + ai * dt)
-        return (k, acc + bi * k), None
-
-    zero = jnp.zeros_like(x)
-    (_, acc), _ = jax.lax.scan(stage, (zero, zero), (a, b))
-    return x + dt * acc
-
-
-def _rk4_stages_checked(field, x, k1, t, dt, t_next, h):
-    # `_rk4_stages` given the first stage `k1 = field(x, t)`, with one more evaluation,
-    # `k_end = field(x_new, t_next)`: the next step's first stage, so a run evaluates the
-    # field four times per step as before, and the step's `rk4_disagreement` compares
-    # two pairs of velocities of one instant. The step's arithmetic is the same (the
-    # positions agree to round-off: the compiler may fuse it differently).
-    #
-    # `h` (shape `(N, 1)`) steps the positions; the times still step by `dt`. A particle
-    # with `h = 0` evaluates every stage where it is, so a frozen particle never samples
-    # (nor differentiates at) the singular point it was stopped before; the others have
-    # `h = dt`.
-    dtype = x.dtype
-    a = jnp.asarray([0.5, 0.5, 1.0, 0.0], dtype)
-    b = jnp.asarray([2.0, 2.0, 1.0, 0.0], dtype) / 6.0
-    ts = jnp.stack([t + a[0] * dt, t + a[1] * dt, t + a[2] * dt, t_next])
-    last = jnp.asarray([False, False, False, True])
-
-    def stage(carry, inputs):
-        k_prev, acc = carry
-        ai, bi, ti, is_last = inputs
-        # The last point is the new position, written as below so it is the same number.
-        point = jnp.where(is_last, x + h * acc, x + (ai * h) * k_prev)
-        k = field(point, ti)
-        acc = jnp.where(is_last, acc, acc + bi * k)
-        return (k, acc), k
-
-    zero = jnp.zeros_like(x)
-    acc0 = zero + (1.0 / 6.0) * k1
-    (_, acc), ks = jax.lax.scan(stage, (k1, acc0), (a, b, ts, last))
-    x_new = x + h * acc
-    k2, k3, k4, k_end = ks
-    return x_new, k_end, rk4_disagreement(dt, x, k1, k2, k3, k4, k_end)
-
-
 @filter_jit
 def _advect_fixed(field, x0, t0, dt, n_steps: int, method: str, checkpoint: Checkpoint, step_bound):
-    field = prepare(field)
-    # Every stage evaluates all particles at once, so batched fast paths apply
-    # (`AbstractField.evaluate_many`); the step's arithmetic is the same per particle.
-    many = _AllParticles(field)
+    # Every stage evaluates all particles at once through the step engine (`_step`), so
+    # the field's batched kernels apply; the step's arithmetic is the same per particle.
+    v = velocities(prepare(field))
     alive = int(ParticleStatus.ALIVE)
 
     if method == "rk4" and step_bound is not None:
@@ -282,19 +258,19 @@ def _advect_fixed(field, x0, t0, dt, n_steps: int, method: str, checkpoint: Chec
             t = t0 + k.astype(dt.dtype) * dt
             t_next = t0 + (k + 1).astype(dt.dtype) * dt
             h = jnp.where(stopped, jnp.zeros_like(dt), dt)[:, None]
-            x_new, k_end, d = _rk4_stages_checked(many, x, k1, t, dt, t_next, h)
+            x_new, k_end, d = rk4_step_checked(v, x, k1, t, dt, t_next, h)
             stopped = stopped | (d > step_bound)
             x = jnp.where(stopped[:, None], x, x_new)
             return (x, k_end, stopped), x
 
-        carry0 = (x0, many(x0, t0), jnp.zeros(x0.shape[:1], bool))
+        carry0 = (x0, v(x0, t0), jnp.zeros(x0.shape[:1], bool))
         (_, _, stopped), xs = scan_steps(body, carry0, n_steps, checkpoint)
         status = jnp.where(stopped, int(ParticleStatus.UNRESOLVED), alive)
     else:
-        step = _rk4_stages if method == "rk4" else FIXED_STEPS[method]
+        step = FIXED_STEPS[method]
 
         def body(x, k):
-            x = step(many, x, t0 + k.astype(dt.dtype) * dt, dt)
+            x = step(v, x, t0 + k.astype(dt.dtype) * dt, dt)
             return x, x
 
         _, xs = scan_steps(body, x0, n_steps, checkpoint)
@@ -310,14 +286,20 @@ def _adjoint(checkpoint: Checkpoint) -> "diffrax.AbstractAdjoint":  # noqa: F821
     return diffrax.RecursiveCheckpointAdjoint(None if checkpoint is True else checkpoint)
 
 
-def _solve_adaptive(field, x0, t0, dt, n_steps, method, rtol, atol, max_steps, checkpoint, throw):
+def _solve_adaptive(
+    field, x0, t0, dt, n_steps, method, controller, rtol, atol, max_steps, checkpoint, throw
+):
     import diffrax
 
-    field = prepare(field)
+    v = velocities(prepare(field))
     ts = _frame_times(t0, dt, n_steps)
-    term = diffrax.ODETerm(lambda t, y, args: field(y, t))
-    solver = getattr(diffrax, _ADAPTIVE_SOLVERS[method])()
-    controller = diffrax.PIDController(rtol=rtol, atol=atol)
+    term = diffrax.ODETerm(lambda t, y, args: v(y, t))
+    if isinstance(method, str):
+        solver = getattr(diffrax, _ADAPTIVE_SOLVERS[method])()
+    else:
+        solver = method
+    if controller is None:
+        controller = diffrax.PIDController(rtol=rtol, atol=atol)
 
     # One solve per particle (vmapped), so every particle meets the tolerances on its
     # own, rather than all sharing the step size of the hardest one.
@@ -342,9 +324,11 @@ def _solve_adaptive(field, x0, t0, dt, n_steps, method, rtol, atol, max_steps, c
 
 
 @filter_jit
-def _advect_adaptive(field, x0, t0, dt, n_steps, method, rtol, atol, max_steps, checkpoint):
+def _advect_adaptive(
+    field, x0, t0, dt, n_steps, method, controller, rtol, atol, max_steps, checkpoint
+):
     ys, _ = _solve_adaptive(
-        field, x0, t0, dt, n_steps, method, rtol, atol, max_steps, checkpoint, True
+        field, x0, t0, dt, n_steps, method, controller, rtol, atol, max_steps, checkpoint, True
     )
     return ys
 
@@ -361,7 +345,7 @@ def _prepare(field, positions, t0, dt, n_steps, method, checkpoint, owner):
     checkpoint = check_checkpoint(checkpoint, owner)
     t0 = check_time(t0, "t0", x.dtype, owner)
     dt = check_time(dt, "dt", x.dtype, owner)
-    if method in _ADAPTIVE_SOLVERS and n_steps > 0 and is_concrete(dt) and float(dt) == 0.0:
+    if not is_fixed(method) and n_steps > 0 and is_concrete(dt) and float(dt) == 0.0:
         raise ValueError(f"{owner}: `dt` must be nonzero for the adaptive method {method!r}.")
     return x, t0, dt, n_steps, method, checkpoint
 
@@ -379,6 +363,7 @@ def advect(
     atol: float = 1e-6,
     max_steps: int | None = None,
     step_bound: float | None = STEP_BOUND,
+    stepsize_controller: "diffrax.AbstractStepSizeController | None" = None,  # noqa: F821
 ) -> Float[Array, "n_steps+1 *N 3"]:
     """Advect massless particles through a field: integrate `dx/dt = v(x, t)`.
 
@@ -409,13 +394,18 @@ def advect(
       order; the default), `"heun"` or `"midpoint"` (second order), `"euler"` (first);
       or an adaptive diffrax solver, `"adaptive"` (= `"tsit5"`), `"dopri5"`,
       `"dopri8"` or `"bosh3"`, which takes its own steps to meet `rtol`/`atol` for each
-      particle and interpolates the output at the frame times.
+      particle and interpolates the output at the frame times; or any diffrax solver
+      object (`diffrax.Tsit5()`, `diffrax.Kvaerno5()`, ...), solved the same way.
     - `checkpoint`: `True` (checkpointed scan, about `sqrt(n_steps)` checkpoints), a
       number of checkpoints, or `False` (plain scan: fastest backward pass for short
       runs, stores every intermediate, and supports forward mode). For the adaptive
       methods this selects `diffrax.RecursiveCheckpointAdjoint` (or
       `diffrax.DirectAdjoint` for `False`).
     - `rtol`, `atol`: tolerances of the adaptive methods (`diffrax.PIDController`).
+    - `stepsize_controller`: for the adaptive methods and diffrax solvers, a diffrax
+      step-size controller of your own in place of `PIDController(rtol, atol)` (for
+      example `diffrax.ConstantStepSize()` with a solver that has no error estimate,
+      which then takes one step of `dt` per frame).
     - `max_steps`: the adaptive methods' step budget per particle (default
       `4096 + 16 n_steps`); running out raises an error.
     - `step_bound`: the largest `|dt| |grad v|` an `"rk4"` step may have, estimated
@@ -454,6 +444,7 @@ def advect(
         atol=atol,
         max_steps=max_steps,
         step_bound=step_bound,
+        stepsize_controller=stepsize_controller,
         owner="advect",
     )
     return out
@@ -472,6 +463,7 @@ def advect_with_status(
     atol=1e-6,
     max_steps=None,
     step_bound=STEP_BOUND,
+    stepsize_controller=None,
     owner="advect",
 ) -> tuple[Array, Int[Array, "*N"]]:
     """[`flowjax.advect`][] and the [`flowjax.ParticleStatus`][] of each particle
@@ -484,17 +476,28 @@ def advect_with_status(
         field, positions, t0, dt, n_steps, method, checkpoint, owner
     )
     step_bound = check_step_bound(step_bound, owner)
+    controller = check_controller(stepsize_controller, method, owner)
     single = x.ndim == 1
     x = x.reshape(-1, 3)
     status = jnp.full(x.shape[:1], int(ParticleStatus.ALIVE), jnp.int32)
     if n_steps == 0 or x.shape[0] == 0:
         out = jnp.broadcast_to(x[None], (n_steps + 1, *x.shape))
-    elif method in FIXED_STEPS:
+    elif is_fixed(method):
         out, status = _advect_fixed(field, x, t0, dt, n_steps, method, checkpoint, step_bound)
     else:
         max_steps = _default_max_steps(n_steps) if max_steps is None else int(max_steps)
         out = _advect_adaptive(
-            field, x, t0, dt, n_steps, method, float(rtol), float(atol), max_steps, checkpoint
+            field,
+            x,
+            t0,
+            dt,
+            n_steps,
+            method,
+            controller,
+            float(rtol),
+            float(atol),
+            max_steps,
+            checkpoint,
         )
     out = error_if(
         out,
@@ -509,48 +512,59 @@ def advect_with_status(
 
 
 def checked_step(method: str, step_bound: float | None) -> Callable:
-    """The step of `method` as `(field, x, k1, t, dt, t_next) -> (x_new, k_end,
+    """The step of `method` as `(field, x, k1, t, dt, t_next, h) -> (x_new, k_end,
     disagreement)`, where `k1 = field(x, t)` and `k_end = field(x_new, t_next)` (see
-    `rk4_step_checked`). Only `"rk4"` with a `step_bound` is checked; the others pass
-    `k1` through and report no disagreement."""
+    `rk4_step_checked`; `h` as in `rk4_step`). Only `"rk4"` with a `step_bound` is
+    checked; the others pass `k1` through and report no disagreement."""
     if method == "rk4" and step_bound is not None:
         return rk4_step_checked
     step = FIXED_STEPS[method]
 
-    def plain(field, x, k1, t, dt, t_next):
-        x_new = step(field, x, t, dt)
+    def plain(field, x, k1, t, dt, t_next, h):
+        x_new = step(field, x, t, dt, h)
         return x_new, k1, jnp.zeros(x_new.shape[:-1], x_new.dtype)
 
     return plain
 
 
 def first_stage(field, x, t, method: str, step_bound: float | None):
-    """`field(x, t)` for one particle when `checked_step` uses it, else zeros."""
+    """`field(x, t)` at every particle of `x` when `checked_step` uses it, else zeros."""
     if method == "rk4" and step_bound is not None:
-        return field(x, t)
+        return velocities(field)(x, t)
     return jnp.zeros_like(x)
+
+
+def _lengths(mask, dt, x):
+    # The position step of each particle: `dt` where `mask`, else 0 (it stays put).
+    dt = jnp.asarray(dt, x.dtype)
+    return jnp.where(mask, dt, jnp.zeros_like(dt))[..., None]
 
 
 @eqx.filter_custom_vjp
 def guarded_step(inputs, step, alive, step_bound):
-    """One step that is only taken where it is finite and resolved.
+    """One step of every particle that is only taken where it is finite and resolved.
 
-    `inputs` is `(field, x, k1, t, dt, t_next)` and `step` a `checked_step`. Returns
-    `(x_out, k_out, ok, unresolved)`: the new position and the first stage of the next
-    step where the step was taken (`ok`), else `x` and `k1`; `unresolved` where its
-    disagreement exceeded `step_bound` (and the step was finite: a non-finite step is
-    neither taken nor counted as unresolved).
+    `inputs` is `(field, x, k1, t, dt, t_next)` with `x`, `k1` of shape `(N, 3)` (or one
+    particle, `(3,)`), `alive` of shape `(N,)`, and `step` a `checked_step`: all
+    particles step at once through the field's batched evaluation, the ones not alive
+    with `h = 0`. Returns `(x_out, k_out, ok, unresolved)`: the new position and the
+    first stage of the next step where the step was taken (`ok`), else `x` and `k1`;
+    `unresolved` where its disagreement exceeded `step_bound` (and the step was finite:
+    a non-finite step is neither taken nor counted as unresolved).
 
     Its gradient is that of the step where the step was taken and the identity where
     it was not, with the rejected step's (possibly NaN) derivatives never touched: a
-    plain `where` would give `0 * NaN = NaN` gradients for every parameter.
+    plain `where` would give `0 * NaN = NaN` gradients for every parameter. The
+    backward pass steps the rejected particles with `h = 0`, so they contribute the
+    derivatives of the field where they stand, times a zero cotangent.
     """
     field, x, k1, t, dt, t_next = inputs
-    x_new, k_end, disagreement = step(field, x, k1, t, dt, t_next)
-    finite = alive & jnp.all(jnp.isfinite(x_new)) & jnp.all(jnp.isfinite(k_end))
+    x_new, k_end, disagreement = step(field, x, k1, t, dt, t_next, _lengths(alive, dt, x))
+    finite = alive & jnp.all(jnp.isfinite(x_new), -1) & jnp.all(jnp.isfinite(k_end), -1)
     unresolved = finite & (disagreement > (jnp.inf if step_bound is None else step_bound))
     ok = finite & ~unresolved
-    return jnp.where(ok, x_new, x), jnp.where(ok, k_end, k1), ok, unresolved
+    taken = ok[..., None]
+    return jnp.where(taken, x_new, x), jnp.where(taken, k_end, k1), ok, unresolved
 
 
 @guarded_step.def_fwd
@@ -565,10 +579,14 @@ def _guarded_step_bwd(ok, grad_obj, perturbed, inputs, step, alive, step_bound):
     # `None` is a symbolic zero (an output nothing depends on).
     ct_x = jnp.zeros_like(x) if grad_obj[0] is None else grad_obj[0]
     ct_k = jnp.zeros_like(k1) if grad_obj[1] is None else grad_obj[1]
-    _, vjp = eqx.filter_vjp(lambda *a: step(*a)[:2], field, x, k1, t, dt, t_next)
-    cts = vjp((jnp.where(ok, ct_x, 0.0), jnp.where(ok, ct_k, 0.0)))
-    cf, cx, ck, ct, cdt, ctn = jax.tree.map(lambda c: jnp.where(ok, c, jnp.zeros_like(c)), cts)
-    return cf, cx + jnp.where(ok, 0.0, ct_x), ck + jnp.where(ok, 0.0, ct_k), ct, cdt, ctn
+    taken = ok[..., None]
+
+    def taken_step(field, x, k1, t, dt, t_next):
+        return step(field, x, k1, t, dt, t_next, _lengths(ok, dt, x))[:2]
+
+    _, vjp = eqx.filter_vjp(taken_step, field, x, k1, t, dt, t_next)
+    cf, cx, ck, ct, cdt, ctn = vjp((jnp.where(taken, ct_x, 0.0), jnp.where(taken, ct_k, 0.0)))
+    return cf, cx + jnp.where(taken, 0.0, ct_x), ck + jnp.where(taken, 0.0, ct_k), ct, cdt, ctn
 
 
 class Trajectories(eqx.Module):
@@ -626,31 +644,23 @@ def step_status(alive, ok, unresolved, left) -> Int[Array, "..."]:
 
 @filter_jit
 def _particles_fixed(field, x0, t0, dt, n_steps, method, checkpoint, bounds, alive0, step_bound):
-    field = prepare(field)
+    v = velocities(prepare(field))
     step = checked_step(method, step_bound)
-
-    def one(x, k1, alive, t, t_next):
-        x_new, k_next, ok, unresolved = guarded_step(
-            (field, x, k1, t, dt, t_next), step, alive, step_bound
-        )
-        left = ok & ~inside(x_new, bounds)
-        return x_new, k_next, step_status(alive, ok, unresolved, left)
-
-    step_all = jax.vmap(one, in_axes=(0, 0, 0, None, None))
 
     def body(carry, k):
         x, k1, status = carry
         alive = status == int(ParticleStatus.ALIVE)
         t = t0 + k.astype(dt.dtype) * dt
         t_next = t0 + (k + 1).astype(dt.dtype) * dt
-        x, k1, new = step_all(x, k1, alive, t, t_next)
-        status = jnp.where(alive, new, status)
+        x, k1, ok, unresolved = guarded_step((v, x, k1, t, dt, t_next), step, alive, step_bound)
+        left = ok & ~inside(x, bounds)
+        status = jnp.where(alive, step_status(alive, ok, unresolved, left), status)
         return (x, k1, status), (x, status == int(ParticleStatus.ALIVE))
 
     status0 = jnp.where(alive0, int(ParticleStatus.ALIVE), int(ParticleStatus.OUT_OF_BOUNDS))
     status0 = status0.astype(jnp.int32)
     # The first stage of each step is the last evaluation of the step before.
-    k0 = jax.vmap(lambda p: first_stage(field, p, t0, method, step_bound))(x0)
+    k0 = first_stage(v, x0, t0, method, step_bound)
     (_, _, status), (xs, alive) = scan_steps(body, (x0, k0, status0), n_steps, checkpoint)
     positions = jnp.concatenate([x0[None], xs])
     alive = jnp.concatenate([alive0[None], alive])
@@ -669,15 +679,27 @@ def _freeze(ys, good):
 
 @filter_jit
 def _particles_adaptive(
-    field, x0, t0, dt, n_steps, method, rtol, atol, max_steps, checkpoint, bounds, alive0
+    field,
+    x0,
+    t0,
+    dt,
+    n_steps,
+    method,
+    controller,
+    rtol,
+    atol,
+    max_steps,
+    checkpoint,
+    bounds,
+    alive0,
 ):
     ys, solved = _solve_adaptive(
-        field, x0, t0, dt, n_steps, method, rtol, atol, max_steps, checkpoint, False
+        field, x0, t0, dt, n_steps, method, controller, rtol, atol, max_steps, checkpoint, False
     )
     finite = jnp.all(jnp.isfinite(ys), axis=-1)
     # A failed solve leaves inf in the frames it did not reach; freeze at the last one.
     positions, reached = _freeze(jnp.where(finite[..., None], ys, x0[None]), finite)
-    inb = jax.vmap(jax.vmap(lambda x: inside(x, bounds)))(positions)
+    inb = inside(positions, bounds)
     alive = reached & jnp.cumprod(inb.astype(jnp.int32), axis=0).astype(bool)
     alive = alive & alive0[None]
     # An out-of-bounds particle is frozen at the first frame found outside.
@@ -713,6 +735,7 @@ def advect_particles(
     max_steps: int | None = None,
     throw: bool = False,
     step_bound: float | None = STEP_BOUND,
+    stepsize_controller: "diffrax.AbstractStepSizeController | None" = None,  # noqa: F821
 ) -> Trajectories:
     """Advect particles with a per-particle status: the reliable companion of [`flowjax.advect`][].
 
@@ -733,7 +756,8 @@ def advect_particles(
     **Arguments:**
 
     - `field`, `positions` (shape `(N, 3)`), `t0`, `dt`, `n_steps`, `method`,
-      `checkpoint`, `rtol`, `atol`, `max_steps`: as [`flowjax.advect`][]. With an
+      `checkpoint`, `rtol`, `atol`, `max_steps`, `stepsize_controller`: as
+      [`flowjax.advect`][] (a diffrax solver object is taken as `method`). With an
       adaptive method a particle whose solve fails (for instance at a NaN velocity, which
       the step size controller cannot get past) is flagged `SOLVER_FAILED`, and the
       other particles are unaffected.
@@ -759,10 +783,11 @@ def advect_particles(
         field, positions, t0, dt, n_steps, method, checkpoint, owner
     )
     step_bound = check_step_bound(step_bound, owner)
+    controller = check_controller(stepsize_controller, method, owner)
     if x.ndim != 2:
         raise ValueError(f"{owner}: `positions` must have shape (N, 3), got {x.shape}.")
     b = check_bounds(bounds, x.dtype, owner)
-    alive0 = jax.vmap(lambda p: inside(p, b))(x) if x.shape[0] else jnp.zeros((0,), bool)
+    alive0 = inside(x, b)
     if n_steps == 0 or x.shape[0] == 0:
         status = jnp.where(alive0, int(ParticleStatus.ALIVE), int(ParticleStatus.OUT_OF_BOUNDS))
         out = Trajectories(
@@ -771,7 +796,7 @@ def advect_particles(
             jnp.broadcast_to(alive0[None], (n_steps + 1, x.shape[0])),
             status.astype(jnp.int32),
         )
-    elif method in FIXED_STEPS:
+    elif is_fixed(method):
         out = _particles_fixed(field, x, t0, dt, n_steps, method, checkpoint, b, alive0, step_bound)
     else:
         max_steps = _default_max_steps(n_steps) if max_steps is None else int(max_steps)
@@ -782,6 +807,7 @@ def advect_particles(
             dt,
             n_steps,
             method,
+            controller,
             float(rtol),
             float(atol),
             max_steps,

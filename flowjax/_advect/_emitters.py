@@ -16,7 +16,7 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
 
 from .._custom_types import Param, Point, TimeLike
-from .._field._base import AbstractField
+from .._field._base import AbstractField, prepare
 from .._misc import (
     as_param,
     at_time,
@@ -41,9 +41,11 @@ from ._advect import (
     first_stage,
     guarded_step,
     inside,
+    is_fixed,
     scan_steps,
 )
 from ._mesh import Mesh, sample_surface
+from ._step import velocities
 
 
 class AbstractEmitter(eqx.Module):
@@ -415,12 +417,15 @@ def _emit(buffer, emitters, key, t_a, t_b, field, method, max_per_step, step_bou
         alive, unresolved = valid, jnp.zeros_like(valid)
         k_new = jnp.zeros_like(pos)
         if field is not None:
-            # Carry each new particle for the part of the frame it has lived.
+            # Carry each new particle for the part of the frame it has lived: each from
+            # its own release time, so one particle per batched evaluation (there are
+            # a few per frame; the buffer's particles step all at once).
             step = checked_step(method, step_bound)
+            v = velocities(field)
 
             def carry(x, s, h, a):
-                k1 = first_stage(field, x, s, method, step_bound)
-                return guarded_step((field, x, k1, s, h, t_b), step, a, step_bound)
+                k1 = first_stage(v, x, s, method, step_bound)
+                return guarded_step((v, x, k1, s, h, t_b), step, a, step_bound)
 
             pos, k_new, alive, unresolved = jax.vmap(carry)(pos, tau, remaining, valid)
         u = jax.random.uniform(k_life, (max_per_step,), dtype, -1.0, 1.0)
@@ -529,7 +534,7 @@ def emit(
     emitters = _as_emitters(emitters, owner)
     if field is not None:
         check_field(field, owner)
-    if method not in FIXED_STEPS:
+    if not is_fixed(method):
         raise ValueError(f"{owner}: `method` must be one of {tuple(FIXED_STEPS)}, got {method!r}.")
     dtype = buffer.positions.dtype
     t = check_time(t, "t", dtype, owner)
@@ -543,6 +548,7 @@ def emit(
 
 @filter_jit
 def _emit_jit(buffer, emitters, key, t_a, t_b, field, method, max_per_step, step_bound):
+    field = None if field is None else prepare(field)
     out = _emit(buffer, emitters, key, t_a, t_b, field, method, max_per_step, step_bound)
     extra = _overflow_beyond_max(emitters, t_a, t_b, max_per_step)
     return eqx.tree_at(lambda b: b.dropped, out, out.dropped + extra)
@@ -552,16 +558,18 @@ def _step(buffer, field, t, dt, method, bounds, step_bound, kk=None, t_next=None
     # `kk`: the field at every slot's position at `t` (the last evaluation of the step
     # before); computed when not given. Returns the buffer and the field at the new
     # positions at `t_next` (default `t + dt`), the next step's first stages.
+    # Every live particle steps at once through the field's batched evaluation.
     step = checked_step(method, step_bound)
+    v = velocities(field)
     alive = buffer.alive
     t_next = t + dt if t_next is None else t_next
     if kk is None:
-        kk = jax.vmap(lambda p: first_stage(field, p, t, method, step_bound))(buffer.positions)
-    x, kk, ok, unres = jax.vmap(
-        lambda x, k, a: guarded_step((field, x, k, t, dt, t_next), step, a, step_bound)
-    )(buffer.positions, kk, alive)
+        kk = first_stage(v, buffer.positions, t, method, step_bound)
+    x, kk, ok, unres = guarded_step(
+        (v, buffer.positions, kk, t, dt, t_next), step, alive, step_bound
+    )
     bad = alive & ~ok & ~unres
-    left = ok & ~jax.vmap(lambda p: inside(p, bounds))(x)
+    left = ok & ~inside(x, bounds)
     ages = jnp.where(alive, buffer.ages + dt, buffer.ages)
     expired = ok & ~left & (ages >= buffer.lifetimes)
     status = jnp.where(
@@ -596,7 +604,7 @@ def _step(buffer, field, t, dt, method, bounds, step_bound, kk=None, t_next=None
 
 @filter_jit
 def _step_jit(buffer, field, t, dt, method, bounds, step_bound):
-    return _step(buffer, field, t, dt, method, bounds, step_bound)[0]
+    return _step(buffer, prepare(field), t, dt, method, bounds, step_bound)[0]
 
 
 def step_particles(
@@ -633,7 +641,7 @@ def step_particles(
     owner = "step_particles"
     buffer = _check_buffer(buffer, owner)
     check_field(field, owner)
-    if method not in FIXED_STEPS:
+    if not is_fixed(method):
         raise ValueError(f"{owner}: `method` must be one of {tuple(FIXED_STEPS)}, got {method!r}.")
     dtype = buffer.positions.dtype
     t = check_time(t, "t", dtype, owner)
@@ -649,6 +657,8 @@ def _simulate(
 ):
     # Each step's last evaluation, the field at the new positions, is carried as the
     # next step's first stage: four evaluations per particle per frame.
+    field = prepare(field)
+
     def body(carry, k):
         buf, kk = carry
         t_a = t0 + k.astype(dt.dtype) * dt
@@ -660,7 +670,7 @@ def _simulate(
         buf = eqx.tree_at(lambda b: b.dropped, buf, buf.dropped + extra)
         return (buf, kk), buf
 
-    kk0 = jax.vmap(lambda p: first_stage(field, p, t0, method, step_bound))(buffer.positions)
+    kk0 = first_stage(field, buffer.positions, t0, method, step_bound)
     _, frames = scan_steps(body, (buffer, kk0), n_steps, checkpoint)
     return jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), buffer, frames)
 
@@ -723,7 +733,7 @@ def simulate_particles(
     check_field(field, owner)
     emitters = _as_emitters(emitters, owner)
     n_steps = check_n_steps(n_steps, owner)
-    if method not in FIXED_STEPS:
+    if not is_fixed(method):
         raise ValueError(f"{owner}: `method` must be one of {tuple(FIXED_STEPS)}, got {method!r}.")
     if buffer is None:
         buffer = ParticleBuffer.empty(capacity)

@@ -138,6 +138,7 @@ def advect_mesh(
     checkpoint: Checkpoint = True,
     rtol: float = 1e-6,
     atol: float = 1e-6,
+    stepsize_controller: "diffrax.AbstractStepSizeController | None" = None,  # noqa: F821
 ) -> Mesh:
     """Carry a mesh with the flow: every vertex is advected as a particle.
 
@@ -150,8 +151,8 @@ def advect_mesh(
 
     - `field`: any [`flowjax.AbstractField`][].
     - `mesh`: a [`flowjax.Mesh`][] with vertices of shape `(V, 3)`.
-    - `t0`, `dt`, `n_steps`, `method`, `checkpoint`, `rtol`, `atol`: as
-      [`flowjax.advect`][].
+    - `t0`, `dt`, `n_steps`, `method`, `checkpoint`, `rtol`, `atol`,
+      `stepsize_controller`: as [`flowjax.advect`][].
 
     **Returns:** a [`flowjax.Mesh`][] with vertices of shape `(n_steps + 1, V, 3)`, one
     mesh per frame (frame 0 is the input), and the same faces.
@@ -171,7 +172,16 @@ def advect_mesh(
             f"{mesh.vertices.shape}; advect one frame at a time."
         )
     xs = advect(
-        field, mesh.vertices, t0, dt, n_steps, method, checkpoint=checkpoint, rtol=rtol, atol=atol
+        field,
+        mesh.vertices,
+        t0,
+        dt,
+        n_steps,
+        method,
+        checkpoint=checkpoint,
+        rtol=rtol,
+        atol=atol,
+        stepsize_controller=stepsize_controller,
     )
     return Mesh(xs, mesh.faces)
 

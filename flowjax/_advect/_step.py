@@ -1,39 +1,108 @@
-"""One explicit step of the particle ODE `dx/dt = v(x, t)`."""
+"""The step engine: one explicit step of the particle ODE `dx/dt = v(x, t)`, for one
+particle or for all of them at once through the field's batched evaluation."""
 
 import functools
+from collections.abc import Callable
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from .._custom_types import TimeLike
+from .._field._base import AbstractField
 
 
-def rk4_step(field, x: Float[Array, "3"], t: TimeLike, dt: TimeLike) -> Float[Array, "3"]:
-    """The classical fourth-order Runge-Kutta step for one particle at `x`, time `t`."""
-    k1 = field(x, t)
-    k2 = field(x + 0.5 * dt * k1, t + 0.5 * dt)
-    k3 = field(x + 0.5 * dt * k2, t + 0.5 * dt)
-    k4 = field(x + dt * k3, t + dt)
-    return x + (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+class Velocities(eqx.Module):
+    """A field's velocities at every point of an array of points at once.
+
+    The step engine's one way into a field: it calls
+    [`flowjax.AbstractField.evaluate_many`][], so every integration loop (advection,
+    particle buffers and emitters, turbulence's vortices, streamlines) reaches the
+    field's batched kernels. Takes points of shape `(3,)` or `(..., 3)`.
+    """
+
+    field: AbstractField
+
+    def __call__(self, x: Float[Array, "*n 3"], t: TimeLike) -> Float[Array, "*n 3"]:
+        flat = x.reshape(-1, 3)
+        return self.field.evaluate_many(flat, t).astype(x.dtype).reshape(x.shape)
 
 
-def euler_step(field, x: Float[Array, "3"], t: TimeLike, dt: TimeLike) -> Float[Array, "3"]:
+def velocities(field: AbstractField | Callable) -> Callable:
+    """`field` as a function of `(points, t)` for the step engine: a flowjax field through
+    its batched evaluation ([`Velocities`][]); any other callable (a velocity function of
+    its own, say a normalized one for streamlines) as it is."""
+    if isinstance(field, AbstractField):
+        return Velocities(field)
+    return field
+
+
+def _step_lengths(dt, h, x):
+    # `h`: how far the positions step (`dt` unless given, for example per particle, shape
+    # `(N, 1)`); the times step by `dt`.
+    return jnp.asarray(dt, x.dtype) if h is None else h
+
+
+def rk4_step(
+    field, x: Float[Array, "*n 3"], t: TimeLike, dt: TimeLike, h=None
+) -> Float[Array, "*n 3"]:
+    """The classical fourth-order Runge-Kutta step from `x` at time `t`.
+
+    `x` is one particle, shape `(3,)`, or many, shape `(N, 3)`: all are stepped at once
+    through the field's batched evaluation. `field` is a flowjax field or any function
+    `(points, t) -> velocities` of the same shape. The four stages are a `lax.scan`, so
+    the field is traced and compiled once per step rather than four times (a
+    20-primitive scene compiled about 3x faster). `h` (optional, for example shape
+    `(N, 1)`) is how far the positions step, where it differs from `dt` (a particle
+    with `h = 0` stays where it is, and every stage evaluates the field there).
+    """
+    v = velocities(field)
+    x = jnp.asarray(x)
+    dtype = x.dtype
+    dt = jnp.asarray(dt, dtype)
+    h = _step_lengths(dt, h, x)
+    a = jnp.asarray([0.0, 0.5, 0.5, 1.0], dtype)
+    b = jnp.asarray([1.0, 2.0, 2.0, 1.0], dtype) / 6.0
+
+    def stage(carry, ab):
+        k_prev, acc = carry
+        ai, bi = ab
+        k = v(x + (ai * h) * k_prev, t + ai * dt)
+        return (k, acc + bi * k), None
+
+    zero = jnp.zeros_like(x)
+    (_, acc), _ = jax.lax.scan(stage, (zero, zero), (a, b))
+    return x + h * acc
+
+
+def euler_step(
+    field, x: Float[Array, "*n 3"], t: TimeLike, dt: TimeLike, h=None
+) -> Float[Array, "*n 3"]:
     """The forward Euler step (first order; for comparison and cheap previews)."""
-    return x + dt * field(x, t)
+    v = velocities(field)
+    return x + _step_lengths(dt, h, x) * v(x, t)
 
 
-def midpoint_step(field, x: Float[Array, "3"], t: TimeLike, dt: TimeLike) -> Float[Array, "3"]:
+def midpoint_step(
+    field, x: Float[Array, "*n 3"], t: TimeLike, dt: TimeLike, h=None
+) -> Float[Array, "*n 3"]:
     """The explicit midpoint step (second order, two evaluations)."""
-    k1 = field(x, t)
-    return x + dt * field(x + 0.5 * dt * k1, t + 0.5 * dt)
+    v = velocities(field)
+    h = _step_lengths(dt, h, x)
+    k1 = v(x, t)
+    return x + h * v(x + 0.5 * h * k1, t + 0.5 * dt)
 
 
-def heun_step(field, x: Float[Array, "3"], t: TimeLike, dt: TimeLike) -> Float[Array, "3"]:
+def heun_step(
+    field, x: Float[Array, "*n 3"], t: TimeLike, dt: TimeLike, h=None
+) -> Float[Array, "*n 3"]:
     """Heun's step, the explicit trapezoidal rule (second order, two evaluations)."""
-    k1 = field(x, t)
-    k2 = field(x + dt * k1, t + dt)
-    return x + (0.5 * dt) * (k1 + k2)
+    v = velocities(field)
+    h = _step_lengths(dt, h, x)
+    k1 = v(x, t)
+    k2 = v(x + h * k1, t + dt)
+    return x + (0.5 * h) * (k1 + k2)
 
 
 # -- whether a step resolves the flow -----------------------------------------------------
@@ -105,18 +174,38 @@ def rk4_disagreement(dt, x, k1, k2, k3, k4, k_end) -> Array:
     return jnp.maximum(mid, end)
 
 
-def rk4_step_checked(field, x, k1, t, dt, t_next):
+def rk4_step_checked(field, x, k1, t, dt, t_next, h=None):
     """One RK4 step from `x` at time `t`, given its first stage `k1 = field(x, t)`.
 
     The arithmetic is that of `rk4_step` (to round-off: the compiler may fuse it
-    differently). Returns `(x_new, k_end,
-    disagreement)` with `k_end = field(x_new, t_next)` (`t_next`: the time `t + dt` as
-    the caller computes frame times), the next step's first stage, and the step's
-    `rk4_disagreement`.
+    differently), with one more evaluation, `k_end = field(x_new, t_next)` (`t_next`:
+    the time `t + dt` as the caller computes frame times): the next step's first stage,
+    so a run evaluates the field four times per step, and the step's
+    `rk4_disagreement` compares two pairs of velocities of one instant. Returns
+    `(x_new, k_end, disagreement)`. `h` as in `rk4_step`: a particle with `h = 0`
+    evaluates every stage where it is, so a frozen particle never samples (nor
+    differentiates at) the singular point it was stopped before.
     """
-    k2 = field(x + 0.5 * dt * k1, t + 0.5 * dt)
-    k3 = field(x + 0.5 * dt * k2, t + 0.5 * dt)
-    k4 = field(x + dt * k3, t + dt)
-    x_new = x + (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
-    k_end = field(x_new, t_next)
+    v = velocities(field)
+    dtype = x.dtype
+    dt = jnp.asarray(dt, dtype)
+    h = _step_lengths(dt, h, x)
+    a = jnp.asarray([0.5, 0.5, 1.0, 0.0], dtype)
+    b = jnp.asarray([2.0, 2.0, 1.0, 0.0], dtype) / 6.0
+    ts = jnp.stack([t + a[0] * dt, t + a[1] * dt, t + a[2] * dt, jnp.asarray(t_next, dtype)])
+    last = jnp.asarray([False, False, False, True])
+
+    def stage(carry, inputs):
+        k_prev, acc = carry
+        ai, bi, ti, is_last = inputs
+        # The last point is the new position, written as below so it is the same number.
+        point = jnp.where(is_last, x + h * acc, x + (ai * h) * k_prev)
+        k = v(point, ti)
+        acc = jnp.where(is_last, acc, acc + bi * k)
+        return (k, acc), k
+
+    acc0 = jnp.zeros_like(x) + (1.0 / 6.0) * k1
+    (_, acc), ks = jax.lax.scan(stage, (k1, acc0), (a, b, ts, last))
+    x_new = x + h * acc
+    k2, k3, k4, k_end = ks
     return x_new, k_end, rk4_disagreement(dt, x, k1, k2, k3, k4, k_end)

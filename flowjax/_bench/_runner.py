@@ -13,6 +13,7 @@ from ._common import ROW_KEYS, machine, peak_flops, row
 # Suite name -> module in this package (each has `run(*, quick=False) -> list[dict]`).
 SUITES: dict[str, str] = {
     "spline": "_spline",
+    "paths": "_paths",
     "preview": "_preview",
     "turbulence": "_turbulence",
     "gradient": "_gradient",

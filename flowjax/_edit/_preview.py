@@ -98,7 +98,7 @@ def _inspect_impl(field, t, center, radius, length, origin, normal, size, seeds,
     s = jnp.linspace(-0.5, 0.5, arrow_res, dtype=origin.dtype) * size
     grid = origin + s[:, None, None] * e1 + s[None, :, None] * e2
     grid = grid.reshape(-1, 3)
-    v = jax.vmap(lambda x: field(x, t))(grid)
+    v = field.evaluate_many(grid, t)
     speed = jnp.linalg.norm(v, axis=-1)
     # The longest arrow spans one grid cell, whatever the speeds.
     scale = size / max(arrow_res - 1, 1) / jnp.maximum(jnp.max(speed), 1e-12)

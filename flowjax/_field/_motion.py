@@ -4,7 +4,7 @@ from typing import ClassVar
 
 import equinox as eqx
 import jax.numpy as jnp
-from jaxtyping import ArrayLike
+from jaxtyping import Array, ArrayLike, Float
 
 from .._custom_types import Param, Point, TimeLike, Vector
 from .._misc import as_param, check_shape, error_if, param_at
@@ -46,14 +46,25 @@ class RigidMotion(AbstractField):
         for name, shape in (("translation", (3,)), ("axis", (3,)), ("angle", ()), ("center", (3,))):
             check_shape(name, getattr(self, name), shape, "RigidMotion")
 
-    def __call__(self, x: Point, t: TimeLike = 0.0) -> Vector:
-        x = as_point(x, "RigidMotion")
+    def _frame(self, t: TimeLike, dtype) -> tuple[Float[Array, "3 3"], Vector, Vector]:
+        # The rotation `R`, the centre `c` and the translation `T` at time `t`.
         axis = param_at(self, "axis", t, (3,))
         axis = error_if(axis, ~jnp.any(axis != 0), "RigidMotion: `axis` must be nonzero.")
-        rot = rotation_matrix(axis, param_at(self, "angle", t, ())).astype(x.dtype)
-        c = param_at(self, "center", t, (3,))
-        local = rot.T @ (x - c - param_at(self, "translation", t, (3,))) + c
-        return rot @ self.field(local, t)
+        rot = rotation_matrix(axis, param_at(self, "angle", t, ())).astype(dtype)
+        return rot, param_at(self, "center", t, (3,)), param_at(self, "translation", t, (3,))
+
+    def __call__(self, x: Point, t: TimeLike = 0.0) -> Vector:
+        x = as_point(x, "RigidMotion")
+        rot, c, shift = self._frame(t, x.dtype)
+        return rot @ self.field(rot.T @ (x - c - shift) + c, t)
+
+    def evaluate_many(self, points: Float[Array, "n 3"], t: TimeLike = 0.0) -> Float[Array, "n 3"]:
+        """The moved field at many points: the points taken into the field's frame, the
+        field's own batched evaluation there, the velocities turned back (`x R` is
+        `R^T x` for each row)."""
+        rot, c, shift = self._frame(t, points.dtype)
+        local = (points - (c + shift)) @ rot + c
+        return self.field.evaluate_many(local, t) @ rot.T
 
 
 def translate(field: AbstractField, offset: Param | ArrayLike) -> RigidMotion:

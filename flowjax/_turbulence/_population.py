@@ -105,7 +105,8 @@ def _poisson_quantile(u: Array, lam: Array, max_count: int) -> Int[Array, ""]:
 
     `N = #{k : F(k) <= u}` over `k < max_count` (so the result saturates at `max_count`).
     The probabilities are summed from log space, `log p_k = k log(lam) - lam - log k!`,
-    which neither underflows for large `lam` nor needs a rejection loop. The CDF is
+    which needs no rejection loop, scaled by the largest before `exp`, so that no `lam`
+    underflows them all. The CDF is
     divided by its last value so that it ends at exactly 1: otherwise a `u` within
     round-off of 1 could exceed every rounded `F(k)` and give `max_count` births.
     """
@@ -116,7 +117,10 @@ def _poisson_quantile(u: Array, lam: Array, max_count: int) -> Int[Array, ""]:
         np.concatenate([[0.0], np.cumsum(np.log(np.arange(1.0, max_count)))])[:max_count], lam.dtype
     )
     safe = jnp.where(lam > 0, lam, 1.0)
-    pmf = jnp.exp(jnp.asarray(k, lam.dtype) * jnp.log(safe) - safe - log_fact)
+    log_pmf = jnp.asarray(k, lam.dtype) * jnp.log(safe) - safe - log_fact
+    # Relative to the largest term: where `lam` is far beyond `max_count` every term
+    # underflows (`lam = 6000`, `max_count = 4016`: `exp(-372)`), and the draw saturates.
+    pmf = jnp.exp(log_pmf - jnp.max(log_pmf))
     cdf = jnp.cumsum(pmf)
     cdf = cdf / cdf[-1]
     n = jnp.sum(cdf <= u, dtype=jnp.int32)
@@ -542,7 +546,8 @@ class Turbulence(eqx.Module):
         if mean_field is None:
             position = state.position
         else:
-            moved = jax.vmap(lambda p: rk4_step(mean_field, p, t, dt))(state.position)
+            # All vortices at once through the mean field's batched evaluation.
+            moved = rk4_step(mean_field, state.position, t, dt)
             position = jnp.where(was_alive[:, None], moved.astype(dtype), state.position)
         age = jnp.where(was_alive, state.age + dt, state.age)
         alive = was_alive & (age < state.lifetime)

@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
-from .._advect._step import rk4_step
+from .._advect._step import rk4_step, velocities
 from .._custom_types import TimeLike
 from .._field._base import AbstractField, curl, divergence, sample
 from .._misc import filter_jit, is_concrete, safe_normalize
@@ -217,25 +217,24 @@ def disc_seeds(
 
 @filter_jit
 def _trace(field, center, radius, length, t, n, steps):
+    v = velocities(field)
     # Where v(center) = 0 there is no flow direction, and any disc will do.
-    normal = safe_normalize(field(center, t), jnp.array([0.0, 0.0, 1.0], center.dtype))
+    normal = safe_normalize(v(center, t), jnp.array([0.0, 0.0, 1.0], center.dtype))
     seeds = disc_seeds(center, normal, radius, n)
     ds = length / steps
 
     def unit_velocity(x, _):
         # dx/ds = v / |v|: arc-length parametrization. Zero (not NaN) where v = 0, so a
         # streamline that reaches a stagnation point stops there.
-        return safe_normalize(field(x, t))
+        return safe_normalize(v(x, t))
 
     def step(x, _):
+        # Every streamline at once, through the field's batched evaluation.
         x = rk4_step(unit_velocity, x, 0.0, ds)
         return x, x
 
-    def one(x0):
-        _, path = jax.lax.scan(step, x0, None, length=steps)
-        return jnp.concatenate([x0[None], path], axis=0)
-
-    return jax.vmap(one)(seeds)
+    _, path = jax.lax.scan(step, seeds, None, length=steps)
+    return jnp.swapaxes(jnp.concatenate([seeds[None], path], axis=0), 0, 1)
 
 
 def streamlines(
