@@ -54,6 +54,30 @@ def test_fit_adam_and_projected_gradient_decrease_the_loss():
         assert sol.loss_history[-1] < 0.1 * sol.loss_history[0], solver
 
 
+def test_solver_objects():
+    # optimistix and optax objects in place of the names: a least-squares solver with a
+    # linear solver of the user's choosing, a minimiser, an optax optimizer.
+    import lineax as lx
+    import optax
+    import optimistix as optx
+
+    field = flowjax.Uniform([0.0, 0.0, 0.0])
+    for solver, name in (
+        (optx.LevenbergMarquardt(1e-6, 1e-8, linear_solver=lx.QR()), "LevenbergMarquardt"),
+        (optx.BFGS(1e-6, 1e-8), "BFGS"),
+        (optax.adam(0.05), "OptaxMinimiser"),
+    ):
+        sol = flowjax.fit(field, [_timed_target()], dt=DT, solver=solver, max_steps=200)
+        assert sol.solver == name
+        assert sol.result == "success" and sol.relative_rms_error < 0.02, name
+        # A fit stops once the targets are within 2%; the least-squares one goes further.
+        atol = 2e-3 if name == "LevenbergMarquardt" else 2e-2
+        np.testing.assert_allclose(np.asarray(sol.field.velocity), U_TRUE, atol=atol)
+        assert (sol.jacobian is not None) == (name == "LevenbergMarquardt")
+    with pytest.raises(ValueError, match="`solver` must be one of .* optimistix"):
+        flowjax.fit(field, [_timed_target()], dt=DT, solver=object())
+
+
 @pytest.mark.parametrize("jacobian", ["fwd", "bwd", "matrix-free"])
 def test_jacobian_strategies_agree(jacobian):
     field = flowjax.Uniform([0.0, 0.0, 0.0])

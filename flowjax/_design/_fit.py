@@ -13,7 +13,7 @@ import time
 import warnings
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, NamedTuple
 
 import equinox as eqx
 import jax
@@ -436,6 +436,58 @@ def _optimistix_solver(name: str, rtol: float, atol: float, learning_rate: float
     raise AssertionError(name)
 
 
+class _SolverChoice(NamedTuple):
+    # `name`: what the report and checkpoints call it (the string given, or the class's
+    # name); `kind`: "least_squares", "minimiser" or "jaxopt"; `make`: builds the
+    # optimistix solver (`None` for jaxopt's, built around the loss); `key`: what the
+    # stored programs are keyed by.
+    name: str
+    kind: str
+    make: Callable[[], Any] | None
+    key: Any
+
+
+def _as_solver(solver: Any, rtol: float, atol: float, learning_rate: float, jacobian: str):
+    """`fit`'s `solver`: a name, an optimistix solver object or an optax optimizer."""
+    if isinstance(solver, str):
+        if solver not in SOLVERS:
+            raise ValueError(
+                f"fit: unknown `solver` {solver!r}; choose one of {', '.join(SOLVERS)}, or "
+                "pass an optimistix solver or an optax optimizer."
+            )
+        kind = (
+            "least_squares"
+            if solver in LEAST_SQUARES
+            else "minimiser"
+            if solver in OPTIMISTIX_MINIMISERS
+            else "jaxopt"
+        )
+        if kind == "jaxopt":
+            return _SolverChoice(solver, kind, None, solver)
+        config = (solver, float(rtol), float(atol), float(learning_rate), jacobian == "matrix-free")
+        return _SolverChoice(solver, kind, lambda: _optimistix_solver(*config), config)
+    import optax
+    import optimistix as optx
+
+    if isinstance(solver, optax.GradientTransformation):
+        # An optax optimizer is run as optimistix runs one, to `rtol`/`atol`.
+        solver = optx.OptaxMinimiser(solver, rtol, atol)
+    if isinstance(solver, optx.AbstractLeastSquaresSolver):
+        kind = "least_squares"
+    elif isinstance(solver, optx.AbstractMinimiser):
+        kind = "minimiser"
+    else:
+        raise ValueError(
+            f"fit: `solver` must be one of {', '.join(SOLVERS)}, an optimistix least-squares "
+            f"solver or minimiser, or an optax optimizer; got {type(solver).__name__}."
+        )
+    # The stored programs are keyed by the solver's structure and every value it holds
+    # (an array in it, a learning rate say, is a constant of the programs).
+    values = jax.tree.map(lambda a: np.asarray(a).tolist() if eqx.is_array(a) else a, solver)
+    key = ("object", values, jacobian == "matrix-free")
+    return _SolverChoice(type(solver).__name__, kind, lambda: solver, key)
+
+
 def _import_jaxopt():
     with warnings.catch_warnings():
         # jaxopt announces at import that it is no longer developed; it still works.
@@ -845,23 +897,20 @@ class _StoredGaussNewton(_StoredPrograms):
 class _Stepper:
     """One solver behind a uniform `init / step / done` interface (not a pytree)."""
 
-    def __init__(self, name, problem, z0, *, rtol, atol, learning_rate, jacobian, max_steps):
+    def __init__(self, choice, problem, z0, *, atol, learning_rate, jacobian, max_steps):
+        name = choice.name
         self.name = name
         # The errors at given parameters (after restoring a checkpoint).
         self.summary = lambda z: _summary(problem, z)
-        if name in LEAST_SQUARES or name in OPTIMISTIX_MINIMISERS:
+        if choice.kind != "jaxopt":
             matrix_free = jacobian == "matrix-free"
-            config = (name, float(rtol), float(atol), float(learning_rate), matrix_free)
-            if name in LEAST_SQUARES and not matrix_free:
+            if choice.kind == "least_squares" and not matrix_free:
                 # The dense Jacobian as a program of its own (forward or reverse mode).
-                stored = _StoredGaussNewton(
-                    config, lambda: _optimistix_solver(*config), problem, z0, jacobian
-                )
+                stored = _StoredGaussNewton(choice.key, choice.make, problem, z0, jacobian)
             else:
-                fn, options = (_residual_fn, {"jac": "fwd"}) if matrix_free else (_loss_fn, {})
-                stored = _StoredOptx(
-                    config, lambda: _optimistix_solver(*config), fn, problem, z0, options
-                )
+                least_squares = choice.kind == "least_squares"
+                fn, options = (_residual_fn, {"jac": "fwd"}) if least_squares else (_loss_fn, {})
+                stored = _StoredOptx(choice.key, choice.make, fn, problem, z0, options)
             self._init, self._step, self.summary = stored.init, stored.step, stored.summary
         else:
             jaxopt = _import_jaxopt()
@@ -1071,7 +1120,7 @@ def fit(
     params: Any = None,
     bounds: Sequence[Bound] = (),
     regularizers: Sequence[AbstractRegularizer] = (),
-    solver: Solver = "levenberg-marquardt",
+    solver: Solver | Any = "levenberg-marquardt",
     max_steps: int = 100,
     rtol: float = 1e-6,
     atol: float = 1e-8,
@@ -1116,7 +1165,13 @@ def fit(
     - `solver`: optimistix least squares (`levenberg-marquardt`, `gauss-newton`,
       `dogleg`), optimistix minimisers (`bfgs`, `adam` through
       `optimistix.OptaxMinimiser`), or jaxopt (`lbfgs`, `lbfgsb`,
-      `projected-gradient`).
+      `projected-gradient`); or a solver object of your own: any optimistix
+      least-squares solver (`optimistix.LevenbergMarquardt(rtol, atol,
+      linear_solver=...)`, `optimistix.IndirectLevenbergMarquardt(...)`), any optimistix
+      minimiser, or an optax optimizer (run through `optimistix.OptaxMinimiser` with
+      `rtol`, `atol`). An object's own tolerances and settings are used; `jacobian` still
+      says how a least-squares solver's Jacobian is formed. The report and checkpoints
+      name it by its class.
     - `max_steps`, `rtol`, `atol`: solver limits and tolerances.
     - `learning_rate`: for `adam` and `projected-gradient`.
     - `jacobian`: for the least-squares solvers. `fwd` builds the Jacobian with one
@@ -1181,10 +1236,10 @@ def fit(
     for i, reg in enumerate(regularizers):
         if not isinstance(reg, AbstractRegularizer):
             raise ValueError(f"fit: `regularizers[{i}]` is not a regularizer.")
-    if solver not in SOLVERS:
-        raise ValueError(f"fit: unknown `solver` {solver!r}; choose one of {', '.join(SOLVERS)}.")
     if jacobian not in ("auto", "fwd", "bwd", "matrix-free"):
         raise ValueError(f"fit: unknown `jacobian` {jacobian!r}.")
+    choice = _as_solver(solver, rtol, atol, learning_rate, jacobian)
+    least_squares = choice.kind == "least_squares"
     if not (dt > 0 and math.isfinite(dt)):
         raise ValueError(f"fit: `dt` must be positive, got {dt}.")
     if max_steps < 0:
@@ -1216,7 +1271,7 @@ def fit(
     spec = parameter_spec(field, params)
     dyn, static = eqx.partition(field, spec)
     lower, upper = _bound_trees(dyn, bounds)
-    reparameterize = bool(bounds) and solver not in BOUNDED_NATIVELY
+    reparameterize = bool(bounds) and choice.name not in BOUNDED_NATIVELY
 
     def make_problem(checkpoint: bool) -> _Problem:
         return _Problem(
@@ -1242,10 +1297,10 @@ def fit(
     ck = None
     if resume and checkpoint is not None and Path(checkpoint).exists():
         ck = load_checkpoint(checkpoint)
-        if ck["solver"] != solver:
+        if ck["solver"] != choice.name:
             raise ValueError(
                 f"fit: checkpoint {checkpoint} was written by solver {ck['solver']!r}, not "
-                f"{solver!r}."
+                f"{choice.name!r}."
             )
         _check_fingerprint(checkpoint, ck["fingerprint"], fingerprint)
 
@@ -1254,7 +1309,7 @@ def fit(
 
     n_par = sum(x.size for x in jax.tree.leaves(z))
     n_res = None
-    if solver in LEAST_SQUARES:
+    if least_squares:
         n_res = remember(
             structure_key("fit-residual-count", problem, z),
             lambda: _num_residuals(problem, z),
@@ -1262,13 +1317,13 @@ def fit(
         if jacobian == "auto":
             itemsize = jnp.dtype(jax.tree.leaves(z)[0].dtype).itemsize
             jacobian = choose_jacobian(n_par, n_res, itemsize)
-    forward = solver in LEAST_SQUARES and jacobian in ("fwd", "matrix-free")
+            choice = _as_solver(solver, rtol, atol, learning_rate, jacobian)
+    forward = least_squares and jacobian in ("fwd", "matrix-free")
     problem = make_problem(checkpoint=not forward)
     stepper = _Stepper(
-        solver,
+        choice,
         problem,
         z,
-        rtol=rtol,
         atol=atol,
         learning_rate=learning_rate,
         jacobian=jacobian,
@@ -1307,7 +1362,7 @@ def fit(
         if checkpoint is not None:
             save_checkpoint(
                 checkpoint,
-                solver=solver,
+                solver=choice.name,
                 step=step,
                 params=_leaves(z),
                 state=_leaves(state),
@@ -1427,10 +1482,10 @@ def fit(
         iterations=step,
         wall_seconds=wall,
         total_wall_seconds=earlier_seconds + wall,
-        solver=solver,
+        solver=choice.name,
         result=result,
         message=RESULTS[result] if message is None else message,
-        jacobian=jacobian if solver in LEAST_SQUARES else None,
+        jacobian=jacobian if least_squares else None,
         num_parameters=int(n_par),
         num_residuals=n_res,
     )
