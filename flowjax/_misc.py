@@ -3,7 +3,6 @@
 import contextlib
 import functools
 import threading
-import weakref
 from collections.abc import Callable, Iterator, Sequence
 from typing import Any
 
@@ -178,19 +177,32 @@ def zero_vector(value: Array) -> Array:
     return sq <= tiny(sq.dtype)
 
 
-# Modules whose constant parameters were checked once by `flowjax.prepare`, by `id`, with a weak
-# reference so that a later object reusing the `id` is not taken for one of them.
-_PRECHECKED: dict[int, weakref.ref] = {}
+# Whether the evaluation being traced is that of a prepared field (`flowjax.prepare`),
+# whose constant parameters passed their checks when it was prepared: set at trace time
+# by the prepared field itself, for the nodes inside it, per thread.
+_CONSTANTS_CHECKED = threading.local()
 
 
-def _forget(key: int) -> Callable[[Any], None]:
-    return lambda _: _PRECHECKED.pop(key, None)
+@contextlib.contextmanager
+def constants_checked() -> Iterator[None]:
+    """Within: the constant parameters of the modules evaluated were checked already (a
+    prepared field sets this around its evaluation)."""
+    before = getattr(_CONSTANTS_CHECKED, "on", False)
+    _CONSTANTS_CHECKED.on = True
+    try:
+        yield
+    finally:
+        _CONSTANTS_CHECKED.on = before
 
 
 def is_prechecked(module: Any) -> bool:
-    """Whether `module` is an output of `flowjax.prepare` (its constant parameters passed)."""
-    ref = _PRECHECKED.get(id(module))
-    return ref is not None and ref() is module
+    """Whether `module` is evaluated inside a prepared field that checked its constant
+    parameters (see `flowjax.prepare`): a module with checks of its own
+    (`_param_specs`, or constant weights)."""
+    checks = hasattr(type(module), "_param_specs") or hasattr(
+        type(module), "_constant_weight_checks"
+    )
+    return checks and getattr(_CONSTANTS_CHECKED, "on", False)
 
 
 def checked_params(module: Any, specs: Sequence[ParamSpec], t: Any) -> tuple[Array, ...]:
@@ -230,14 +242,6 @@ def constant_checks(module: Any) -> tuple[list[Array], list[str]]:
             bads.append(bad(jnp.asarray(param)))
             msgs.append(message)
     return bads, msgs
-
-
-def mark_prechecked(module: Any) -> None:
-    """Remember that the constant parameters of `module` passed their checks, so that
-    `checked_params` does not check them again. Only for a module whose array leaves
-    are outputs of that check (so every use of them depends on it)."""
-    key = id(module)
-    _PRECHECKED[key] = weakref.ref(module, _forget(key))
 
 
 def check_shape(name: str, value: Any, shape: tuple[int, ...], owner: str) -> None:

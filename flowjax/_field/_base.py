@@ -15,9 +15,9 @@ from .._misc import (
     at_time,
     branched_error_if,
     constant_checks,
+    constants_checked,
     filter_jit,
     is_prechecked,
-    mark_prechecked,
 )
 
 
@@ -76,11 +76,13 @@ class AbstractField(eqx.Module):
     def evaluate_many(self, points: Float[Array, "n 3"], t: TimeLike = 0.0) -> Float[Array, "n 3"]:
         """The velocities at many points at one time: `jax.vmap(self)(points, t)`.
 
-        [`flowjax.sample`][] and the fixed-step methods of [`flowjax.advect`][] call this.
-        Fields with a faster arrangement for many points at once override it (a spline
-        primitive's quadrature sum as two small matrix products around fused elementwise
-        work, turbulence culled through a spatial hash); the result is the same field to
-        round-off.
+        [`flowjax.sample`][] and every integration loop call this (advection, particle
+        buffers and emitters, turbulence's vortices, streamlines: each steps all its
+        particles at once). Fields with a faster arrangement for many points at once
+        override it (a spline primitive's quadrature sum as two small matrix products
+        around fused elementwise work, turbulence culled through a spatial hash, a rigid
+        motion passing the moved points on to its field); the result is the same field
+        to round-off.
 
         **Arguments:**
 
@@ -240,6 +242,36 @@ def _overrides_prepare(node: Any) -> bool:
     return isinstance(node, AbstractField) and type(node).prepare is not AbstractField.prepare
 
 
+class Prepared(AbstractField):
+    """A field as [`flowjax.prepare`][] returns it (users call `prepare`, not this): the
+    work that depends on neither `x` nor `t` done, and the constant parameters of every
+    primitive and the constant weights of every superposition inside checked, once.
+
+    Evaluating it checks only the time-varying parameters: it tells the fields inside,
+    while they are traced, that their constants passed. The state is this node of the
+    pytree, so it survives `jax.tree.map`, `eqx.partition` and `eqx.combine`; the
+    entry points ([`flowjax.advect`][], [`flowjax.sample`][], ...) prepare what they are
+    given again (a prepared field is unwrapped and checked anew), so parameters replaced
+    after preparing are still checked there.
+
+    **Arguments:**
+
+    - `field`: the prepared field inside.
+    """
+
+    _arithmetic_bound: ClassVar[bool] = True
+
+    field: AbstractField
+
+    def __call__(self, x: Point, t: TimeLike = 0.0) -> Vector:
+        with constants_checked():
+            return self.field(x, t)
+
+    def evaluate_many(self, points: Float[Array, "n 3"], t: TimeLike = 0.0) -> Float[Array, "n 3"]:
+        with constants_checked():
+            return self.field.evaluate_many(points, t)
+
+
 def prepare(field: AbstractField) -> AbstractField:
     """Apply [`flowjax.AbstractField.prepare`][] to every field inside `field` (inside
     superpositions, rigid motions and any other container) that has work to precompute.
@@ -247,14 +279,19 @@ def prepare(field: AbstractField) -> AbstractField:
     The constant parameter values of the point primitives and the constant superposition
     weights inside are checked here, once, with a single branch (time-varying ones at
     every evaluation): evaluating the result under `vmap` and `scan` carries no per-point
-    checks of them. Errors still name the parameter.
+    checks of them. Errors still name the parameter. The result is the same field inside
+    a wrapper that says so while it is evaluated (the state is part of the pytree, so it
+    survives `jax.tree.map` and `eqx.partition`); preparing it again checks its
+    parameters again.
     """
+    if isinstance(field, Prepared):
+        field = field.field
     nodes = [n for n in jax.tree.leaves(field, is_leaf=_overrides_prepare) if _overrides_prepare(n)]
     prepared = iter(_prepare_batched(nodes))
     field = jax.tree.map(
         lambda n: next(prepared) if _overrides_prepare(n) else n, field, is_leaf=_overrides_prepare
     )
-    return _precheck(field)
+    return Prepared(_precheck(field))
 
 
 def _prepare_batched(nodes: list[AbstractField]) -> list[AbstractField]:
@@ -329,12 +366,9 @@ def _precheck(field: AbstractField) -> AbstractField:
         return field
     dynamic, static = eqx.partition(field, eqx.is_array)
     preds = jnp.stack(bads)
+    # Every array of the result is an output of the check, so every use depends on it.
     dynamic = branched_error_if(dynamic, jnp.any(preds), jnp.argmax(preds), msgs)
-    field = eqx.combine(dynamic, static)
-    for node in _fields_in(field):
-        if _is_checked(node):
-            mark_prechecked(node)
-    return field
+    return eqx.combine(dynamic, static)
 
 
 def _flat_call(field: AbstractField, points: Float[Array, "n 3"], t: Array, chunk_size: int):
