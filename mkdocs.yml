@@ -50,6 +50,7 @@ nav:
       - Performance and scale: performance.md
   - Thesis map: thesis-map.md
   - Experiments: experiments.md
+  - Changelog: changelog.md
   - API:
       - Fields and operators: api/fields.md
       - Point primitives: api/primitives.md

@@ -99,8 +99,8 @@ def run(name: str, strategy: str, max_steps: int | None):
     curve = []
     start = time.perf_counter()
 
-    def record(step, loss):
-        curve.append((time.perf_counter() - start, loss))
+    def record(s):
+        curve.append((time.perf_counter() - start, s.loss))
 
     field = scene.field
     if strategy.startswith("straight"):
@@ -126,8 +126,8 @@ def run(name: str, strategy: str, max_steps: int | None):
             offset = curve[-1][0] if curve else 0.0
             begin = time.perf_counter()
 
-            def record2(step, loss):
-                curve.append((offset + time.perf_counter() - begin, loss))
+            def record2(s):
+                curve.append((offset + time.perf_counter() - begin, s.loss))
 
             sol = flowjax.fit(field, scene.targets, callback=record2, **kw)
             steps += sol.iterations

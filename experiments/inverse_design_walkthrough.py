@@ -153,7 +153,7 @@ start = time.perf_counter()
 sol = flowjax.fit(
     scene.field,
     scene.targets,
-    callback=lambda step, loss: losses.append(loss),
+    callback=lambda s: losses.append(s.loss),
     **scene.fit_arguments(max_steps=steps),
 )
 print(f"{sol.result}: {sol.message}")

@@ -71,7 +71,7 @@ def measure(field, targets, jacobian: str, steps: int) -> dict:
         field,
         targets,
         max_steps=steps,
-        callback=lambda i, loss: ticks.append(time.perf_counter()),
+        callback=lambda s: ticks.append(time.perf_counter()),
         **kw,
     )
     return {

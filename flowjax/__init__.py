@@ -43,6 +43,7 @@ from ._design import (
     AvoidTarget as AvoidTarget,
     Box as Box,
     FitSolution as FitSolution,
+    FitStep as FitStep,
     KineticEnergy as KineticEnergy,
     Magnitude as Magnitude,
     PathTarget as PathTarget,

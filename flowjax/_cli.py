@@ -350,7 +350,7 @@ def run_fit(
         sol = fit(
             scene.field,
             scene.targets,
-            callback=lambda step, loss: bar.update(step, f"loss {loss:.3e}"),
+            callback=lambda s: bar.update(s.step, f"loss {s.loss:.3e}"),
             checkpoint=checkpoint,
             resume=resume,
             **kwargs,

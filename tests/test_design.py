@@ -54,6 +54,20 @@ def test_fit_adam_and_projected_gradient_decrease_the_loss():
         assert sol.loss_history[-1] < 0.1 * sol.loss_history[0], solver
 
 
+def test_the_callback_sees_every_step_and_its_fields():
+    seen = []
+    field = flowjax.Uniform([0.0, 0.0, 0.0])
+    sol = flowjax.fit(field, [_timed_target()], dt=DT, callback=seen.append, max_steps=30)
+    assert [s.step for s in seen] == list(range(1, sol.iterations + 1))
+    np.testing.assert_allclose([s.loss for s in seen], sol.loss_history[1:])
+    assert all(s.max_steps == 30 and s.seconds > 0 for s in seen)
+    assert seen[-1].best_loss == min(sol.loss_history)
+    np.testing.assert_array_equal(seen[-1].field.velocity, sol.field.velocity)
+    np.testing.assert_array_equal(seen[-1].best_field.velocity, sol.field.velocity)
+    with pytest.raises(ValueError, match="`callback` must take one argument"):
+        flowjax.fit(field, [_timed_target()], dt=DT, callback=lambda: None)
+
+
 def test_solver_objects():
     # optimistix and optax objects in place of the names: a least-squares solver with a
     # linear solver of the user's choosing, a minimiser, an optax optimizer.
@@ -214,8 +228,8 @@ def test_interrupt_and_resume_reach_the_same_result(tmp_path):
 
     ck = tmp_path / "ck.npz"
 
-    def interrupt(step, loss):
-        if step == 2:
+    def interrupt(s):
+        if s.step == 2:
             raise KeyboardInterrupt
 
     part = flowjax.fit(field, [target], checkpoint=ck, callback=interrupt, **kw)
@@ -484,11 +498,12 @@ def test_restarts_resume_bit_for_bit(tmp_path):
     ck = tmp_path / "ck.npz"
     stop_at = full.iterations // 2 + 1
 
-    def interrupt(step, loss):
+    def interrupt(step, loss):  # the two-argument form, deprecated, still works
         if step == stop_at:
             raise KeyboardInterrupt
 
-    part = _stalling_fit(checkpoint=ck, callback=interrupt, **kw)
+    with pytest.warns(DeprecationWarning, match="callback"):
+        part = _stalling_fit(checkpoint=ck, callback=interrupt, **kw)
     assert part.result == "cancelled"
     resumed = _stalling_fit(checkpoint=ck, resume=True, **kw)
     assert resumed.iterations == full.iterations

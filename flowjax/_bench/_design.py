@@ -75,7 +75,7 @@ def step_time_and_bound(name: str = "hose", steps: int = 5) -> dict:
     flowjax.fit(scene.field, scene.targets, **{**kw, "max_steps": 1})  # compile
     ticks = []
     flowjax.fit(
-        scene.field, scene.targets, callback=lambda i, loss: ticks.append(time.perf_counter()), **kw
+        scene.field, scene.targets, callback=lambda s: ticks.append(time.perf_counter()), **kw
     )
     # The median time between steps: the step itself, without the fit's set-up.
     per_step = float(np.median(np.diff(ticks)))
@@ -139,7 +139,7 @@ def jacobian_choice(control_points: int, steps: int = 5) -> dict:
             scene.field,
             scene.targets,
             **{**kw, "jacobian": jac, "max_steps": steps},
-            callback=lambda i, loss: ticks.append(time.perf_counter()),
+            callback=lambda s: ticks.append(time.perf_counter()),
         )
         out[jac] = float(np.median(np.diff(ticks)))
     out["n_par"], out["n_res"] = sol.num_parameters, sol.num_residuals

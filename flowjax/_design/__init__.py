@@ -1,5 +1,6 @@
 from ._fit import (
     FitSolution as FitSolution,
+    FitStep as FitStep,
     TargetError as TargetError,
     choose_jacobian as choose_jacobian,
     fit as fit,

@@ -6,6 +6,7 @@ interrupted and resumed, while compiling once.
 """
 
 import hashlib
+import inspect
 import math
 import re
 import threading
@@ -87,6 +88,57 @@ class TargetError(eqx.Module):
     relative_rms_error: float
     flagged: tuple[int, ...] = ()
     runaway: tuple[int, ...] = ()
+
+
+class FitStep(eqx.Module):
+    """What the `callback` of [`flowjax.fit`][] receives after every solver step.
+
+    - `step`: steps done (those of the runs before a `resume` included); `max_steps`.
+    - `loss`: the loss after this step; `best_loss`: the lowest loss so far.
+    - `field`: the field at the current parameters; `best_field`: at the best ones (with
+      `restarts`, or a solver whose loss goes up and down, they differ).
+    - `seconds`: wall time since this call of `fit` started, compilation included.
+
+    Raising `KeyboardInterrupt` from the callback stops the fit as Ctrl-C does (result
+    `cancelled`, the progress saved to any `checkpoint`).
+    """
+
+    step: int
+    max_steps: int
+    loss: float
+    best_loss: float
+    field: AbstractField
+    best_field: AbstractField
+    seconds: float
+
+
+def _step_callback(callback: Any) -> Callable[[FitStep], None] | None:
+    # `callback(step, loss)`, the form before `FitStep`, still works for one release.
+    if callback is None:
+        return None
+    if not callable(callback):
+        raise ValueError(f"fit: `callback` must be callable, got {type(callback).__name__}.")
+    try:
+        signature = inspect.signature(callback)
+    except (TypeError, ValueError):  # a builtin: assume the current form
+        return callback
+    try:
+        signature.bind(None)
+        return callback
+    except TypeError:
+        pass
+    try:
+        signature.bind(None, None)
+    except TypeError:
+        raise ValueError("fit: `callback` must take one argument, a flowjax.FitStep.") from None
+    warnings.warn(
+        "fit: a `callback(step, loss)` of two arguments is deprecated and will not be "
+        "called so after the next release: it now receives one flowjax.FitStep "
+        "(`s.step`, `s.loss`, `s.field`, ...).",
+        DeprecationWarning,
+        stacklevel=3,
+    )
+    return lambda s: callback(s.step, s.loss)
 
 
 class FitSolution(eqx.Module):
@@ -1127,7 +1179,7 @@ def fit(
     learning_rate: float = 1e-2,
     jacobian: Literal["auto", "fwd", "bwd", "matrix-free"] = "auto",
     tolerance: float = 0.02,
-    callback: Callable[[int, float], None] | None = None,
+    callback: Callable[[FitStep], None] | None = None,
     checkpoint: str | Path | None = None,
     checkpoint_every: int = 5,
     resume: bool = False,
@@ -1187,7 +1239,10 @@ def fit(
       target counts as reached; `result` is `success` only then.
     - `stop_when_reached`: stop as soon as every target is reached (the animator asked
       for `tolerance`, not for more), rather than when the solver converges.
-    - `callback`: called as `callback(step, loss)` after every step.
+    - `callback`: called as `callback(s)` after every step with a [`flowjax.FitStep`][]
+      `s`: the step, the loss, the current and best fields and the time (a progress
+      bar, a preview that follows the fit, a cancel button that raises
+      `KeyboardInterrupt`).
     - `checkpoint`: a file to save progress to every `checkpoint_every` steps and on
       interruption; with `resume=True` the fit continues from it, and reaches the same
       result (and report) as an uninterrupted run. The checkpoint holds a fingerprint
@@ -1238,6 +1293,7 @@ def fit(
             raise ValueError(f"fit: `regularizers[{i}]` is not a regularizer.")
     if jacobian not in ("auto", "fwd", "bwd", "matrix-free"):
         raise ValueError(f"fit: unknown `jacobian` {jacobian!r}.")
+    on_step = _step_callback(callback)
     choice = _as_solver(solver, rtol, atol, learning_rate, jacobian)
     least_squares = choice.kind == "least_squares"
     if not (dt > 0 and math.isfinite(dt)):
@@ -1420,8 +1476,18 @@ def fit(
                         best_z, best_loss, best_summary = z, history[-1], summary
             # Called once the step (and any restart) is complete, so that an interrupt
             # raised here keeps a consistent state to resume from.
-            if callback is not None:
-                callback(step, step_loss)
+            if on_step is not None:
+                on_step(
+                    FitStep(
+                        step,
+                        max_steps,
+                        step_loss,
+                        best_loss,
+                        problem.field(z),
+                        problem.field(best_z),
+                        time.perf_counter() - start,
+                    )
+                )
             if checkpoint is not None and step % checkpoint_every == 0:
                 save()
     except KeyboardInterrupt:

@@ -3,27 +3,13 @@ preview following the fit, and a cancel that keeps the best parameters found so 
 
 import dataclasses
 import math
-import tempfile
 import threading
 import time
 from collections.abc import Callable
-from pathlib import Path
 from typing import Any
 
-import equinox as eqx
-import jax
-
-from .._design._fit import (
-    BOUNDED_NATIVELY,
-    _bound_trees,
-    _from_bounded,
-    _restore,
-    _to_bounded,
-    fit,
-    parameter_spec,
-)
+from .._design._fit import FitStep, fit
 from .._field._base import AbstractField
-from .._io._checkpoint import load_checkpoint
 from .._scene._scene import Scene
 
 
@@ -66,25 +52,6 @@ class FitOutcome:
     seconds: float
 
 
-def field_from_checkpoint(field: AbstractField, fit_kwargs: dict, path: str | Path):
-    """The field and loss stored in a [`flowjax.fit`][] checkpoint, for a fit of `field`
-    with the keyword arguments `fit_kwargs` (as `Scene.fit_arguments` gives them).
-
-    The checkpoint holds the solver's own variables, which for bounded parameters are
-    unconstrained; they are mapped back exactly as `fit` does.
-    """
-    ck = load_checkpoint(path)
-    spec = parameter_spec(field, fit_kwargs.get("params"))
-    dyn, static = eqx.partition(field, spec)
-    bounds = list(fit_kwargs.get("bounds", ()))
-    lower, upper = _bound_trees(dyn, bounds)
-    reparameterize = bool(bounds) and fit_kwargs.get("solver") not in BOUNDED_NATIVELY
-    z0 = jax.tree.map(_from_bounded, dyn, lower, upper) if reparameterize else dyn
-    z = _restore(z0, ck["params"], "parameters")
-    params = jax.tree.map(_to_bounded, z, lower, upper) if reparameterize else z
-    return eqx.combine(params, static), float(ck["history"][-1]), int(ck["step"])
-
-
 class _Cancelled(KeyboardInterrupt):
     # `fit` ends cleanly on KeyboardInterrupt (result "cancelled"), saving its progress.
     pass
@@ -102,10 +69,10 @@ class FitWorker:
     - `overrides`: keyword arguments of `flowjax.fit` that replace the scene's
       (`max_steps=20`, `solver="adam"`, ...).
 
-    The fit checkpoints every step into a temporary folder; after each step the
-    parameters of the step before are read back from it, so the preview can follow the
-    fit and [`FitWorker.cancel`][] can keep the best parameters seen, which for
-    solvers whose loss goes up and down (`adam`) need not be the last ones.
+    After each step `fit`'s callback hands over the current and the best field
+    ([`flowjax.FitStep`][]), so the preview can follow the fit and
+    [`FitWorker.cancel`][] can keep the best parameters seen, which for solvers whose
+    loss goes up and down (`adam`) need not be the last ones.
     """
 
     def __init__(
@@ -126,9 +93,7 @@ class FitWorker:
         self.scene = scene
         self.on_progress = on_progress
         self.on_done = on_done
-        overrides.setdefault("checkpoint_every", 1)
         self.kwargs = scene.fit_arguments(**overrides)
-        self.kwargs["checkpoint_every"] = 1
         self._cancel = threading.Event()
         self._thread: threading.Thread | None = None
         self.outcome: FitOutcome | None = None
@@ -167,83 +132,64 @@ class FitWorker:
     def _run(self) -> None:
         start = time.perf_counter()
         max_steps = int(self.kwargs["max_steps"])
-        with tempfile.TemporaryDirectory(prefix="flowjax-edit-fit-") as tmp:
-            checkpoint = Path(tmp) / "checkpoint.npz"
-            read = {"step": -1}
 
-            def callback(step: int, loss: float) -> None:
-                # The checkpoint now holds the parameters after step - 1.
-                if checkpoint.exists():
-                    try:
-                        field, ck_loss, ck_step = field_from_checkpoint(
-                            self.scene.field, self.kwargs, checkpoint
-                        )
-                    except (OSError, ValueError):
-                        field = None
-                    if field is not None and ck_step != read["step"]:
-                        read["step"] = ck_step
-                        self._offer(ck_loss, field)
-                if self.on_progress is not None:
-                    best = self._best
-                    self.on_progress(
-                        FitProgress(
-                            step,
-                            max_steps,
-                            float(loss),
-                            best[0] if best else math.inf,
-                            best[1] if best else None,
-                            time.perf_counter() - start,
-                        )
-                    )
-                if self._cancel.is_set():
-                    raise _Cancelled
-
-            try:
-                if self._cancel.is_set():
-                    raise _Cancelled
-                sol = fit(
-                    self.scene.field,
-                    self.scene.targets,
-                    callback=callback,
-                    checkpoint=checkpoint,
-                    **self.kwargs,
-                )
-            except KeyboardInterrupt:  # cancelled before the first step finished
-                self.outcome = FitOutcome(
-                    self.scene.field,
-                    math.nan,
-                    (),
-                    "cancelled",
-                    "cancelled before the first step",
-                    0,
-                    time.perf_counter() - start,
-                )
-            except (ValueError, RuntimeError) as e:
-                first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        def callback(s: FitStep) -> None:
+            self._offer(s.best_loss, s.best_field)
+            if self.on_progress is not None:
                 best = self._best
-                self.outcome = FitOutcome(
-                    best[1] if best else self.scene.field,
-                    best[0] if best else math.nan,
-                    (),
-                    "error",
-                    first,
-                    0,
-                    time.perf_counter() - start,
+                self.on_progress(
+                    FitProgress(
+                        s.step,
+                        max_steps,
+                        float(s.loss),
+                        best[0] if best else math.inf,
+                        best[1] if best else None,
+                        time.perf_counter() - start,
+                    )
                 )
-            else:
-                history = tuple(float(x) for x in sol.loss_history)
-                self._offer(history[0], self.scene.field)
-                if sol.result != "nan":
-                    self._offer(history[-1], sol.field)
-                loss, field = self._best if self._best else (history[-1], sol.field)
-                self.outcome = FitOutcome(
-                    field,
-                    loss,
-                    history,
-                    sol.result,
-                    sol.message,
-                    sol.iterations,
-                    time.perf_counter() - start,
-                )
+            if self._cancel.is_set():
+                raise _Cancelled
+
+        try:
+            if self._cancel.is_set():
+                raise _Cancelled
+            sol = fit(self.scene.field, self.scene.targets, callback=callback, **self.kwargs)
+        except KeyboardInterrupt:  # cancelled before the first step finished
+            self.outcome = FitOutcome(
+                self.scene.field,
+                math.nan,
+                (),
+                "cancelled",
+                "cancelled before the first step",
+                0,
+                time.perf_counter() - start,
+            )
+        except (ValueError, RuntimeError) as e:
+            first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+            best = self._best
+            self.outcome = FitOutcome(
+                best[1] if best else self.scene.field,
+                best[0] if best else math.nan,
+                (),
+                "error",
+                first,
+                0,
+                time.perf_counter() - start,
+            )
+        else:
+            history = tuple(float(x) for x in sol.loss_history)
+            self._offer(history[0], self.scene.field)
+            if sol.result != "nan":
+                self._offer(history[-1], sol.field)
+            loss, field = self._best if self._best else (history[-1], sol.field)
+            self.outcome = FitOutcome(
+                field,
+                loss,
+                history,
+                sol.result,
+                sol.message,
+                sol.iterations,
+                time.perf_counter() - start,
+            )
         if self.on_done is not None:
             self.on_done(self.outcome)
