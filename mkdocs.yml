@@ -35,6 +35,7 @@ nav:
   - Overview: index.md
   - Getting started: getting-started.md
   - Concepts: concepts.md
+  - Architecture: architecture.md
   - Tutorials:
       - tutorials/index.md
       - Design a flow with splines: tutorials/splines.md

@@ -106,7 +106,7 @@ def main() -> None:
             )
     print(f"load average {os.getloadavg()}")
     if args.json:
-        from flowjax._io._atomic import atomic_write_bytes
+        from flowjax._files._atomic import atomic_write_bytes
 
         atomic_write_bytes(args.json, json.dumps(rows, indent=2).encode())
 

@@ -24,7 +24,7 @@ import flowjax
 from flowjax._bench._common import best_time, block
 from flowjax._bench._spline import scene
 from flowjax._bench._turbulence import vortex_state
-from flowjax._io._checkpoint import atomic_write_bytes
+from flowjax._files._atomic import atomic_write_bytes
 
 
 def timed(fn):

@@ -37,11 +37,9 @@ from ._compilation import (
     enable_compilation_cache as enable_compilation_cache,
 )
 from ._design import (
-    AbstractRegion as AbstractRegion,
     AbstractRegularizer as AbstractRegularizer,
     AbstractTarget as AbstractTarget,
     AvoidTarget as AvoidTarget,
-    Box as Box,
     FitSolution as FitSolution,
     FitStep as FitStep,
     KineticEnergy as KineticEnergy,
@@ -49,7 +47,6 @@ from ._design import (
     PathTarget as PathTarget,
     ReachTarget as ReachTarget,
     Smoothness as Smoothness,
-    Sphere as Sphere,
     TargetError as TargetError,
     choose_jacobian as choose_jacobian,
     fit as fit,
@@ -57,6 +54,8 @@ from ._design import (
 )
 from ._field import (
     AbstractField as AbstractField,
+    AbstractRegion as AbstractRegion,
+    Box as Box,
     Dipole as Dipole,
     DirectedFlow as DirectedFlow,
     GeneralizedUniform as GeneralizedUniform,
@@ -64,6 +63,7 @@ from ._field import (
     RigidMotion as RigidMotion,
     Sink as Sink,
     Source as Source,
+    Sphere as Sphere,
     Superposition as Superposition,
     Uniform as Uniform,
     curl as curl,

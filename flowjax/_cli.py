@@ -207,7 +207,7 @@ def _unfinished_checkpoint(checkpoint: Path, max_steps: int) -> int | None:
     """The step of an unfinished fit's checkpoint (interrupted, or stopped by a failure);
     `None` when there is none or when its fit finished (converged, reached its targets or
     took its `max_steps`), so that starting over loses nothing."""
-    from ._io._checkpoint import load_checkpoint
+    from ._files._checkpoint import load_checkpoint
 
     if not checkpoint.exists():
         return None
@@ -222,7 +222,7 @@ def _unfinished_checkpoint(checkpoint: Path, max_steps: int) -> int | None:
 
 def _saved_progress(checkpoint: Path, resume_command: str) -> str:
     """What a fit interrupted now leaves behind, as printed on exit."""
-    from ._io._checkpoint import load_checkpoint
+    from ._files._checkpoint import load_checkpoint
 
     try:
         step = int(load_checkpoint(checkpoint)["step"])
@@ -293,7 +293,7 @@ def run_fit(
 ) -> int:
     from . import __version__
     from ._design import fit
-    from ._io._files import write_json
+    from ._files._write import write_json
     from ._scene import save_scene
 
     checkpoint = out / "checkpoint.npz"
@@ -549,7 +549,7 @@ def _strategy_hints(scene) -> list[str]:
 
 
 def _prepare_out(out: str) -> Path | None:
-    from ._io._files import ensure_writable_dir
+    from ._files._write import ensure_writable_dir
 
     try:
         return ensure_writable_dir(out)
@@ -634,9 +634,9 @@ def _cmd_render(args: argparse.Namespace) -> int:
 
     import numpy as np
 
-    from ._io._files import write_json
+    from ._files._write import write_json
     from ._io._plot import plot_trajectories, render_frames, write_gif
-    from ._render._scene_outputs import simulate_scene, write_scene_outputs
+    from ._scene._render import simulate_scene, write_scene_outputs
 
     scene, code = _scene_or_exit(args.scene)
     if scene is None:
@@ -789,7 +789,7 @@ _STOPPED = {
 
 def _cmd_bench(args: argparse.Namespace) -> int:
     from ._bench import SUITES, format_markdown, format_table, run_suites, write_json
-    from ._io._atomic import atomic_write_bytes, check_writable
+    from ._files._atomic import atomic_write_bytes, check_writable
 
     for name in args.suite or []:
         if name not in SUITES:

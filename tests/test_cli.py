@@ -214,7 +214,7 @@ def test_unreachable_target_is_reported_honestly(tmp_path, capsys):
 
 
 def test_failure_mid_fit_leaves_the_last_good_checkpoint(tmp_path, monkeypatch, capsys):
-    from flowjax._io._checkpoint import load_checkpoint
+    from flowjax._files._checkpoint import load_checkpoint
 
     scene = tiny(tmp_path, max_steps=3)
     real = cli.Progress.update

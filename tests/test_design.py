@@ -18,7 +18,7 @@ from flowjax._design._targets import (
     point_polyline_offset,
     resample_polyline,
 )
-from flowjax._io._checkpoint import load_checkpoint
+from flowjax._files._checkpoint import load_checkpoint
 
 U_TRUE = np.array([0.6, -0.2, 0.3])
 SEEDS = np.array([[0.0, 0.0, 0.0], [0.1, 0.2, -0.1]])

@@ -310,7 +310,7 @@ def test_a_failed_save_leaves_the_old_file(breeze, monkeypatch):
     def broken(src, dst):
         raise OSError(28, "No space left on device")
 
-    monkeypatch.setattr("flowjax._io._atomic.os.replace", broken)
+    monkeypatch.setattr("flowjax._files._atomic.os.replace", broken)
     with pytest.raises(ValueError, match="No space left"):
         m.save()
     assert breeze.read_bytes() == original

@@ -7,7 +7,7 @@ import traceback
 from collections.abc import Sequence
 from typing import Any
 
-from .._io._checkpoint import atomic_write_bytes
+from .._files._atomic import atomic_write_bytes
 from ._common import ROW_KEYS, machine, peak_flops, row
 
 # Suite name -> module in this package (each has `run(*, quick=False) -> list[dict]`).

@@ -6,7 +6,6 @@ from ._fit import (
     fit as fit,
     parameter_spec as parameter_spec,
 )
-from ._regions import AbstractRegion as AbstractRegion, Box as Box, Sphere as Sphere
 from ._targets import (
     AbstractRegularizer as AbstractRegularizer,
     AbstractTarget as AbstractTarget,

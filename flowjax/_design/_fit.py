@@ -1277,7 +1277,7 @@ def fit(
 
     **Returns:** a [`flowjax.FitSolution`][].
     """
-    from .._io._checkpoint import load_checkpoint, save_checkpoint
+    from .._files._checkpoint import load_checkpoint, save_checkpoint
 
     start = time.perf_counter()
     if not isinstance(field, AbstractField):

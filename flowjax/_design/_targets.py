@@ -14,9 +14,9 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
 from .._field._base import AbstractField, sample
+from .._field._regions import AbstractRegion, as_region
 from .._misc import is_concrete
 from .._spline._bspline import BSpline
-from ._regions import AbstractRegion, as_region
 
 _EPS = 1e-12
 

@@ -19,3 +19,4 @@ from ._point import (
     Uniform as Uniform,
     rotation_matrix as rotation_matrix,
 )
+from ._regions import AbstractRegion as AbstractRegion, Box as Box, Sphere as Sphere

@@ -11,7 +11,7 @@ import equinox as eqx
 import numpy as np
 from jaxtyping import Bool, Float, Int
 
-from ._checkpoint import atomic_write_bytes
+from .._files._atomic import atomic_write_bytes
 
 CACHE_FORMAT = "flowjax-particle-cache"
 CACHE_VERSION = 1

@@ -13,7 +13,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from ._atomic import atomic_write_with
+from .._files._atomic import atomic_write_with
 
 PixelType = Literal["half", "float"]
 _DTYPES = {"half": np.float16, "float": np.float32}
@@ -213,7 +213,7 @@ def write_png(path: str | os.PathLike, image) -> Path:
 
     from PIL import Image
 
-    from ._checkpoint import atomic_write_bytes
+    from .._files._atomic import atomic_write_bytes
 
     buf = io.BytesIO()
     Image.fromarray(image.to_srgb8(), mode="RGBA").save(buf, format="png")

@@ -118,7 +118,7 @@ def write_velocity_npz(path: str | Path, lower, upper, velocity, times=None) -> 
     """Write a velocity lattice in the layout above, atomically."""
     import io
 
-    from ._checkpoint import atomic_write_bytes
+    from .._files._atomic import atomic_write_bytes
 
     arrays = {
         "lower": np.asarray(lower),

@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from ._checkpoint import atomic_write_bytes
+from .._files._atomic import atomic_write_bytes
 
 
 def _figure(view: str, dpi: int, size=(7.0, 5.5)):
@@ -138,7 +138,7 @@ def plot_trajectories(
     Drawn with [`flowjax.plot_trajectories`][] (paths) plus the target regions, saved
     with [`flowjax.save_figure`][] (atomically).
     """
-    from .. import save_figure
+    from .._viz import save_figure
 
     fig, ax = _figure(view, dpi)
     _draw_paths(ax, trajectories, targets, view, title)
@@ -152,7 +152,7 @@ def plot_trajectories(
 def _draw_paths(ax, trajectories: dict[str, np.ndarray], targets, view: str, title: str) -> None:
     """The targets' regions, then each set of paths with [`flowjax.plot_trajectories`][]
     (the target paths, dashed, with the first)."""
-    from .. import plot_trajectories as viz_trajectories
+    from .._viz import plot_trajectories as viz_trajectories
 
     draw_targets(ax, [t for t in targets if type(t).__name__ != "PathTarget"], view)
     paths = [t for t in targets if type(t).__name__ == "PathTarget"]
@@ -313,7 +313,7 @@ def plot_design(
     from matplotlib.figure import Figure
     from matplotlib.ticker import MaxNLocator
 
-    from .. import save_figure
+    from .._viz import save_figure
 
     before, after = np.asarray(before, float), np.asarray(after, float)
     fig = Figure(figsize=(15.0, 5.6), dpi=dpi, layout="constrained")
@@ -431,6 +431,6 @@ def write_gif(path: str | Path, frame_files: Sequence[Path], fps: float) -> Path
     """Assemble PNG frames into an animated GIF with [`flowjax.write_animation`][]."""
     import imageio.v3 as iio
 
-    from .. import write_animation
+    from .._viz import write_animation
 
     return write_animation([iio.imread(p) for p in frame_files], path, fps=fps)

@@ -30,7 +30,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from ._atomic import atomic_write_with
+from .._files._atomic import atomic_write_with
 
 UpAxis = Literal["Z", "Y"]
 _APERTURE_MM = 36.0

@@ -11,7 +11,6 @@ from typing import Any
 import jax.numpy as jnp
 import numpy as np
 
-from .._design._regions import Box, Sphere
 from .._design._targets import (
     AvoidTarget,
     KineticEnergy,
@@ -20,6 +19,7 @@ from .._design._targets import (
     ReachTarget,
     Smoothness,
 )
+from .._field._regions import Box, Sphere
 from ._kinds import build_spline, float_dtype, read_spline
 from ._limits import LIMITS
 from ._read import BAD, Reader, is_bad, join

@@ -655,17 +655,17 @@ def _read_source(r: Reader, v: Any, path: str):
 
 
 def _make_distribution(v):
-    import flowjax
+    from .._turbulence import LogNormal, UniformRange
 
     if isinstance(v, tuple):
         kind, a, b = v
-        return flowjax.UniformRange(a, b) if kind == "uniform" else flowjax.LogNormal(a, b)
+        return UniformRange(a, b) if kind == "uniform" else LogNormal(a, b)
     return v
 
 
 def _make_source(t: dict):
-    # Through the public namespace: the turbulence family's own modules may be reorganized.
-    import flowjax
+    from .._field._regions import Box, Sphere
+    from .._turbulence import AxisDistribution, KolmogorovSpectrum, TurbulentSource
 
     dtype = float_dtype()
     r = Reader("")
@@ -673,28 +673,24 @@ def _make_source(t: dict):
     if reg["kind"] == "point":
         region = jnp.asarray(reg["position"], dtype)
     elif reg["kind"] == "sphere":
-        region = flowjax.Sphere(
-            jnp.asarray(reg["center"], dtype), jnp.asarray(reg["radius"], dtype)
-        )
+        region = Sphere(jnp.asarray(reg["center"], dtype), jnp.asarray(reg["radius"], dtype))
     else:
-        region = flowjax.Box(jnp.asarray(reg["lower"], dtype), jnp.asarray(reg["upper"], dtype))
+        region = Box(jnp.asarray(reg["lower"], dtype), jnp.asarray(reg["upper"], dtype))
     kw: dict[str, Any] = {}
     if "spectrum" in t:
-        kw["spectrum"] = flowjax.KolmogorovSpectrum(
-            **{k: float(v) for k, v in t["spectrum"].items()}
-        )
+        kw["spectrum"] = KolmogorovSpectrum(**{k: float(v) for k, v in t["spectrum"].items()})
     else:
         kw["radius"] = _make_distribution(_read_distribution(r, t["radius"], "", True))
         kw["strength"] = _make_distribution(_read_distribution(r, t["strength"], "", False))
     if "axis" in t:
         a = t["axis"]
-        kw["axis"] = flowjax.AxisDistribution(**a) if isinstance(a, dict) else jnp.asarray(a, dtype)
+        kw["axis"] = AxisDistribution(**a) if isinstance(a, dict) else jnp.asarray(a, dtype)
     for k in ("growth", "fade_in", "fade_out", "start", "stop"):
         if k in t:
             kw[k] = float(t[k])
     rate = r.param(t["rate"], "rate", ())
     lifetime = _make_distribution(_read_distribution(r, t.get("lifetime", 1.0), "", True))
-    return flowjax.TurbulentSource(region, to_param(rate), lifetime, **kw)
+    return TurbulentSource(region, to_param(rate), lifetime, **kw)
 
 
 _TURBULENCE_KEYS = ("sources", "seed", "capacity", "carried", "interpolate")
@@ -727,7 +723,7 @@ def _read_turbulence(r: Reader, t: dict, path: str, ctx: BuildContext):
 def _build_turbulence(spec, ctx: BuildContext):
     import jax.random as jr
 
-    from flowjax import TurbulentFlow, simulate_turbulence
+    from .._turbulence import TurbulentFlow, simulate_turbulence
 
     sources = [_make_source(s) for s in spec["sources"]]
     mean = ctx.mean_field if spec.get("carried", True) else None

@@ -1033,7 +1033,7 @@ def save_scene(scene: Scene, path: str | Path) -> None:
     - `scene`: a [`flowjax.Scene`][].
     - `path`: the `.toml` file to write.
     """
-    from .._io._files import write_text
+    from .._files._write import write_text
 
     path = Path(path)
     text = dumps(scene_document(scene, path.parent))

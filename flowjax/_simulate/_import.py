@@ -347,7 +347,7 @@ def save_simulation(path: str | Path, field: SimulatedField) -> None:
     - `path`: the `.npz` file to write.
     - `field`: a [`flowjax.SimulatedField`][] (concrete, not traced inside `jit`).
     """
-    from .._io._checkpoint import atomic_write_bytes
+    from .._files._atomic import atomic_write_bytes
     from .._misc import is_concrete
 
     if not isinstance(field, SimulatedField):

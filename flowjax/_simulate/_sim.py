@@ -26,8 +26,8 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 from .._advect._advect import scan_steps
-from .._design._regions import AbstractRegion
 from .._field._base import AbstractField, prepare, sample
+from .._field._regions import AbstractRegion
 from .._misc import as_param, at_time, error_if, filter_jit, is_concrete
 from ._advection import (
     METHODS as ADVECTION_METHODS,

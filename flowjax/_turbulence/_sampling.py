@@ -18,7 +18,7 @@ from jax.scipy.special import ndtri
 from jaxtyping import Array, ArrayLike, Float, PRNGKeyArray
 
 from .._custom_types import Param, TimeLike
-from .._design import Box, Sphere
+from .._field._regions import Box, Sphere
 from .._misc import as_param, at_time, check_shape, is_concrete, safe_normalize
 from ._blob import PEAK_SPEED_FACTOR
 

@@ -10,7 +10,7 @@ from typing import Any
 
 import numpy as np
 
-from .._io._checkpoint import atomic_write_bytes
+from .._files._atomic import atomic_write_bytes
 
 _ANIMATION_FORMATS = (".gif", ".mp4")
 

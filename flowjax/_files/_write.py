@@ -6,7 +6,7 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-from ._checkpoint import atomic_write_bytes
+from ._atomic import atomic_write_bytes
 
 
 def write_text(path: str | Path, text: str) -> None:

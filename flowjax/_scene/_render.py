@@ -148,13 +148,13 @@ def particle_rgb(o, frames: SceneFrames):
     """The colours of every particle in every frame, shape `(T, N, 3)`, scene-linear."""
     import jax.numpy as jnp
 
-    from ._color import id_colors, particle_colors
+    from .._render._color import id_colors, particle_colors
 
     T, N = frames.alive.shape
     if N == 0:
         return np.zeros((T, 0, 3))
     if isinstance(o.color, tuple):
-        from ._image import srgb_to_linear
+        from .._render._image import srgb_to_linear
 
         return np.broadcast_to(srgb_to_linear(np.asarray(o.color, float)), (T, N, 3))
     if o.color == "id":
@@ -170,7 +170,7 @@ def particle_rgb(o, frames: SceneFrames):
 
 
 def _motion(camera, frames: SceneFrames, k: int) -> np.ndarray:
-    from ._color import motion_vectors
+    from .._render._color import motion_vectors
 
     T = frames.positions.shape[0]
     cur = frames.positions[k]
@@ -204,9 +204,9 @@ def write_scene_outputs(
     from .._advect._mesh_io import write_mesh_sequence
     from .._io._cache import write_particle_cache, write_point_cloud_sequence
     from .._io._exr import write_png, write_render_exr, write_velocity_exr
-    from ._image import RenderedImage, srgb_to_linear
-    from ._raster import rasterize_mesh
-    from ._splat import splat_particles
+    from .._render._image import RenderedImage, srgb_to_linear
+    from .._render._raster import rasterize_mesh
+    from .._render._splat import splat_particles
 
     o = scene.output
     files: list[Path] = []
@@ -345,7 +345,7 @@ def _nearest(a, b):
     # The nearer of two opaque renders at every pixel (a scene with several meshes).
     import jax.numpy as jnp
 
-    from ._image import RenderedImage
+    from .._render._image import RenderedImage
 
     front = (b.depth < a.depth)[..., None]
     return RenderedImage(jnp.where(front, b.rgba, a.rgba), jnp.minimum(a.depth, b.depth), None)

@@ -1,0 +1,78 @@
+"""The package's layers: each private package imports only from its own layer and those
+below, counting imports inside functions too, so the library never depends on the
+application (the scene format, the command line, the editor, the benchmarks).
+
+Read from the source with `ast`: nothing is imported, so the test pins the layer order
+and not any module's contents. docs/architecture.md draws the same layers.
+"""
+
+import ast
+import pathlib
+
+import flowjax
+
+ROOT = pathlib.Path(flowjax.__file__).parent
+
+# Bottom to top. Within a layer, packages may use each other.
+LAYERS = (
+    ("core", ("_custom_types", "_misc", "_time", "_compilation", "_interrupt", "_files")),
+    ("fields", ("_field", "_spline", "_grid")),
+    ("motion", ("_advect", "_turbulence", "_simulate")),
+    ("design", ("_design",)),
+    ("output", ("_io", "_viz", "_render", "_parallel")),
+    ("application", ("_scene", "_edit", "_bench", "_cli", "__main__")),
+)
+LEVEL = {name: i for i, (_, names) in enumerate(LAYERS) for name in names}
+# The application's entry points may use the public namespace, which never imports them.
+MAY_USE_FACADE = ("_bench", "_cli", "__main__")
+
+
+def _package(path: pathlib.Path) -> str:
+    parts = path.relative_to(ROOT).with_suffix("").parts
+    return parts[0]
+
+
+def _imports(path: pathlib.Path):
+    """`(line, target package)` for every import of flowjax in `path` ("" = the facade)."""
+    here = list(path.relative_to(ROOT).parts[:-1])
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.ImportFrom) and node.level > 0:
+            base = here[: len(here) - (node.level - 1)]
+            full = base + [p for p in (node.module or "").split(".") if p]
+            if full:
+                yield node.lineno, full[0]
+            else:  # `from .. import name`: the facade, or one of its packages
+                for alias in node.names:
+                    yield node.lineno, alias.name if alias.name in LEVEL else ""
+        elif isinstance(node, ast.ImportFrom) and (node.module or "").split(".")[0] == "flowjax":
+            parts = node.module.split(".")
+            yield node.lineno, parts[1] if len(parts) > 1 else ""
+        elif isinstance(node, ast.Import):
+            for alias in node.names:
+                parts = alias.name.split(".")
+                if parts[0] == "flowjax":
+                    yield node.lineno, parts[1] if len(parts) > 1 else ""
+
+
+def test_every_package_has_a_layer():
+    packages = {_package(p) for p in ROOT.rglob("*.py")} - {"__init__"}
+    assert packages <= set(LEVEL), sorted(packages - set(LEVEL))
+
+
+def test_no_package_imports_from_a_layer_above_it():
+    wrong = []
+    for path in sorted(ROOT.rglob("*.py")):
+        source = _package(path)
+        if source == "__init__":
+            continue  # the public namespace re-exports every layer
+        for line, target in _imports(path):
+            where = f"{path.relative_to(ROOT)}:{line}"
+            if target == "":
+                if source not in MAY_USE_FACADE:
+                    wrong.append(f"{where} imports the public `flowjax` namespace")
+            elif target in LEVEL and LEVEL[target] > LEVEL[source]:
+                wrong.append(
+                    f"{where}: {source} ({LAYERS[LEVEL[source]][0]}) imports {target} "
+                    f"({LAYERS[LEVEL[target]][0]})"
+                )
+    assert not wrong, "\n".join(wrong)
