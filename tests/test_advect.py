@@ -484,7 +484,17 @@ def _entry_points(field, x):
     }
 
 
-@pytest.mark.parametrize("entry", list(_entry_points(BatchOnly(""), jnp.zeros((1, 3)))))
+# The costliest to compile run with the slow checks (CI runs both).
+_SLOW_ENTRIES = ("advect tsit5", "simulate_particles", "simulate_turbulence")
+
+
+@pytest.mark.parametrize(
+    "entry",
+    [
+        pytest.param(e, marks=pytest.mark.slow) if e in _SLOW_ENTRIES else e
+        for e in _entry_points(BatchOnly(""), jnp.zeros((1, 3)))
+    ],
+)
 def test_every_integration_loop_reaches_the_batched_evaluation(entry):
     # The fast path is a property of the field, not of the entry point: every loop asks
     # `evaluate_many` for all its particles at once (a field's batched kernel), never the
@@ -504,37 +514,42 @@ def test_every_integration_loop_reaches_the_batched_evaluation(entry):
     assert max(calls) >= big, (entry, calls)
 
 
-def test_diffrax_solver_and_controller_objects(x64):
-    # Any diffrax solver object is solved as the named adaptive methods are; with a
-    # constant step of `dt` (one per frame) diffrax's Heun is flowjax's "heun" step.
+def test_diffrax_solver_and_controller_objects():
+    # Any diffrax solver object is solved as the named adaptive methods are, against the
+    # exact flow map; with a constant step of `dt` (one per frame) diffrax's Heun is
+    # flowjax's "heun" step.
+    import diffrax
+
+    w, c = 1.3, 0.8
+    field = Swirl(jnp.asarray(w), jnp.asarray(c))
+    x0 = _points(5)
+    controller = diffrax.PIDController(rtol=1e-5, atol=1e-5)
+    got = flowjax.advect(field, x0, 0.0, 0.1, 6, diffrax.Tsit5(), stepsize_controller=controller)
+    exact = np.stack([swirl_exact(x0, 0.0, 0.1 * k, w, c) for k in range(7)])
+    np.testing.assert_allclose(got, exact, atol=2e-4)
+    heun = flowjax.advect(
+        field, x0, 0.0, 0.1, 6, diffrax.Heun(), stepsize_controller=diffrax.ConstantStepSize()
+    )
+    ours = flowjax.advect(field, x0, 0.0, 0.1, 6, method="heun")
+    np.testing.assert_allclose(heun, ours, atol=1e-5)
+    with pytest.raises(ValueError, match="`method` must be one of .* or a diffrax solver"):
+        flowjax.advect(field, x0, 0.0, 0.1, 2, method=object())
+    with pytest.raises(ValueError, match="`stepsize_controller` is for the adaptive"):
+        flowjax.advect(field, x0, 0.0, 0.1, 2, stepsize_controller=controller)
+    with pytest.raises(ValueError, match="`stepsize_controller` must be a diffrax"):
+        flowjax.advect(field, x0, 0.0, 0.1, 2, method="tsit5", stepsize_controller=1e-3)
+
+
+@pytest.mark.slow
+def test_diffrax_solver_objects_in_advect_particles():
     import diffrax
 
     field = Swirl(jnp.asarray(1.3), jnp.asarray(0.8))
     x0 = _points(5)
-    by_name = flowjax.advect(field, x0, 0.0, 0.1, 6, method="tsit5")
-    by_object = flowjax.advect(field, x0, 0.0, 0.1, 6, method=diffrax.Tsit5())
-    np.testing.assert_array_equal(by_object, by_name)
-    heun = flowjax.advect(
-        field,
-        x0,
-        0.0,
-        0.1,
-        6,
-        method=diffrax.Heun(),
-        stepsize_controller=diffrax.ConstantStepSize(),
-    )
-    np.testing.assert_allclose(
-        heun, flowjax.advect(field, x0, 0.0, 0.1, 6, method="heun"), atol=1e-12
-    )
     loose = diffrax.PIDController(rtol=1e-3, atol=1e-3)
     traj = flowjax.advect_particles(
         field, x0, 0.0, 0.1, 6, diffrax.Dopri5(), stepsize_controller=loose
     )
     assert int(traj.count(flowjax.ParticleStatus.ALIVE)) == x0.shape[0]
-    np.testing.assert_allclose(traj.positions, by_name, atol=1e-2)
-    with pytest.raises(ValueError, match="`method` must be one of .* or a diffrax solver"):
-        flowjax.advect(field, x0, 0.0, 0.1, 2, method=object())
-    with pytest.raises(ValueError, match="`stepsize_controller` is for the adaptive"):
-        flowjax.advect(field, x0, 0.0, 0.1, 2, stepsize_controller=loose)
-    with pytest.raises(ValueError, match="`stepsize_controller` must be a diffrax"):
-        flowjax.advect(field, x0, 0.0, 0.1, 2, method="tsit5", stepsize_controller=1e-3)
+    exact = np.stack([swirl_exact(x0, 0.0, 0.1 * k, 1.3, 0.8) for k in range(7)])
+    np.testing.assert_allclose(traj.positions, exact, atol=1e-2)

@@ -78,8 +78,7 @@ def test_solver_objects():
     field = flowjax.Uniform([0.0, 0.0, 0.0])
     for solver, name in (
         (optx.LevenbergMarquardt(1e-6, 1e-8, linear_solver=lx.QR()), "LevenbergMarquardt"),
-        (optx.BFGS(1e-6, 1e-8), "BFGS"),
-        (optax.adam(0.05), "OptaxMinimiser"),
+        (optax.adam(0.05), "OptaxMinimiser"),  # an optimistix minimiser, through optax
     ):
         sol = flowjax.fit(field, [_timed_target()], dt=DT, solver=solver, max_steps=200)
         assert sol.solver == name

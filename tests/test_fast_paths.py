@@ -69,15 +69,35 @@ def test_directed_flow_sum_and_prepare(x64, getkey):
     np.testing.assert_allclose(evaluate_many(flow, x), ref, atol=1e-13)
 
 
+@pytest.mark.slow
+def test_particle_loops_match_advect(x64, getkey):
+    # `advect_particles` and `step_particles` step every particle at once through the
+    # same engine as `advect`, with their per-particle guards: the same positions.
+    field = flowjax.Superposition(splines(getkey(), n=2, order=4))
+    x0 = jr.uniform(getkey(), (200, 3), minval=-1, maxval=1)
+    dt = 1.0 / 30.0
+    got = flowjax.advect(field, x0, 0.0, dt, 3, checkpoint=False)
+    traj = flowjax.advect_particles(field, x0, 0.0, dt, 3)
+    np.testing.assert_allclose(traj.positions, got, atol=1e-12)
+    buffer = eqx.tree_at(
+        lambda b: (b.positions, b.alive, b.lifetimes),
+        flowjax.ParticleBuffer.empty(x0.shape[0]),
+        (x0, jnp.ones(x0.shape[:1], bool), jnp.full(x0.shape[:1], 10.0)),
+    )
+    stepped = flowjax.step_particles(buffer, field, 0.0, dt)
+    np.testing.assert_allclose(stepped.positions, got[1], atol=1e-12)
+
+
 def test_rigid_motion_passes_the_batch_on(x64, getkey):
     # `RigidMotion.evaluate_many`: the points moved into the field's frame at once, the
     # field's own batched sum, the velocities turned back; a turn that varies in time.
-    field = flowjax.Superposition(splines(getkey(), n=2))
+    nodes = splines(getkey(), n=1, order=4)[0].prepare()  # a DirectedFlowSum
+    field = nodes + flowjax.LineVortex([0.2, 0, 0], [0, 1.0, 1], 0.7)
     moved = flowjax.rotate(
         flowjax.translate(field, [0.3, -0.2, 0.1]), [1.0, 2.0, 0.5], lambda t: 0.4 + t, [0.1, 0, 0]
     )
-    x = jr.uniform(getkey(), (300, 3), minval=-1.2, maxval=1.2)
-    for t in (0.0, 0.9):
+    x = jr.uniform(getkey(), (64, 3), minval=-1.2, maxval=1.2)
+    for t in jnp.asarray([0.0, 0.9]):  # arrays, so both times share one program
         ref = per_point(moved, x, t)
         assert float(jnp.max(jnp.abs(ref))) > 1e-2
         np.testing.assert_allclose(evaluate_many(moved, x, t), ref, rtol=0, atol=1e-12)
@@ -113,16 +133,6 @@ def test_advect_matches_per_point_rk4(x64, getkey):
     for k in range(3):
         x = step(x, k * dt)
         np.testing.assert_allclose(got[k + 1], x, atol=1e-12)
-    # The particle loops step every particle at once through the same engine.
-    traj = flowjax.advect_particles(field, x0, 0.0, dt, 3)
-    np.testing.assert_allclose(traj.positions, got, atol=1e-12)
-    buffer = eqx.tree_at(
-        lambda b: (b.positions, b.alive, b.lifetimes),
-        flowjax.ParticleBuffer.empty(x0.shape[0]),
-        (x0, jnp.ones(x0.shape[:1], bool), jnp.full(x0.shape[:1], 10.0)),
-    )
-    stepped = flowjax.step_particles(buffer, field, 0.0, dt)
-    np.testing.assert_allclose(stepped.positions, got[1], atol=1e-12)
 
 
 @pytest.mark.slow

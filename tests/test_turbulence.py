@@ -459,7 +459,7 @@ def test_a_rate_far_beyond_the_capacity_fills_it_and_counts_the_rest():
     # Expected births per step far past what is counted exactly (2 capacity + 16): every
     # term of the Poisson CDF underflows unless scaled, which once gave no births at all.
     turb = flowjax.Turbulence(make_source(rate=5000.0 * CAPACITY / DT), capacity=CAPACITY)
-    state = turb.step(turb.init(0.0), None, DT, jr.key(0))
+    state = eqx.filter_jit(turb.step)(turb.init(0.0), None, DT, jr.key(0))
     assert int(jnp.sum(state.alive)) == CAPACITY
     assert int(state.spawned) == CAPACITY
     assert int(state.overflow) > CAPACITY
