@@ -279,7 +279,7 @@ def test_demo_meets_the_goal(tmp_path, capsys):
 
 # -- Ctrl-C ------------------------------------------------------------------------------------
 
-_INTERRUPT_MODULE = Path(cli.__file__).with_name("_interrupt.py")
+_INTERRUPT_MODULE = Path(flowjax.__file__).with_name("_interrupt.py")
 
 
 def _interrupt_after(cmd, ready, delay=0.0, timeout=120):

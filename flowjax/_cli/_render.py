@@ -1,0 +1,173 @@
+"""`flowjax render`: advect a scene's particles and write plots and frames."""
+
+import argparse
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from .._scene._limits import LIMITS, check_memory
+from ._common import (
+    EXIT_INVALID,
+    EXIT_OK,
+    EXIT_USAGE,
+    Progress,
+    _error,
+    _prepare_out,
+    _scene_or_exit,
+)
+
+
+def _cmd_render(args: argparse.Namespace) -> int:
+    import importlib.util
+
+    import numpy as np
+
+    from .._files._write import write_json
+    from .._io._plot import plot_trajectories, render_frames, write_gif
+    from .._scene._render import simulate_scene, write_scene_outputs
+
+    scene, code = _scene_or_exit(args.scene)
+    if scene is None:
+        return code
+    o = scene.output
+    frames = o.frames if args.frames is None else args.frames
+    if not 1 <= frames <= LIMITS["output.frames"]:
+        _error(f"--frames must be in [1, {LIMITS['output.frames']:,}], got {frames}")
+        return EXIT_USAGE
+    if args.frames is not None:
+        from .._scene._read import Reader
+        from .._scene._scene import scene_memory
+
+        r = Reader(f"--frames {frames}: {scene.path}")
+        check_memory(
+            r,
+            scene_memory(
+                scene._entries,
+                scene.n_steps,
+                scene.targets,
+                scene.regularizers,
+                o,
+                emitters=bool(scene.emitters),
+                frames=frames,
+            ),
+        )
+        if r.problems:
+            print("\n".join(r.problems), file=sys.stderr)
+            return EXIT_INVALID
+    render = set(o.render) if args.what is None else set(args.what)
+    # Everything that can be known before advecting is checked first.
+    if "velocity_exr" in render and o.velocity is None:
+        _error(
+            f"{scene.path}:output.velocity: missing: velocity_exr needs an [output.velocity] "
+            "table with a plane or grid"
+        )
+        return EXIT_INVALID
+    if "usd" in render and importlib.util.find_spec("pxr") is None:
+        _error(
+            "USD output needs usd-core, which is not installed: "
+            "pip install 'flowjax-design[usd]' (or pip install usd-core)"
+        )
+        return EXIT_INVALID
+    if scene.seeds.shape[0] == 0 and not scene.emitters and not o.meshes:
+        _error(f"{scene.path}: nothing to render: the scene has no seeds, emitters or meshes")
+        return EXIT_INVALID
+    out = _prepare_out(args.out)
+    if out is None:
+        return EXIT_INVALID
+    start = time.perf_counter()
+    print(
+        f"render: advecting {scene.seeds.shape[0]} seeds, {len(scene.emitters)} emitters and "
+        f"{len(o.meshes)} meshes for {frames} frames (dt = {o.dt:g} s)",
+        file=sys.stderr,
+    )
+    data = simulate_scene(scene, frames, o.dt)
+    if data.dropped:
+        print(
+            f"render: {data.dropped} emitted particles found no free slot; raise [output] capacity",
+            file=sys.stderr,
+        )
+    for status, count in sorted(data.stopped.items()):
+        print(
+            f"render: {count} particles stopped early: {_STOPPED.get(status, status)}",
+            file=sys.stderr,
+        )
+    positions, times, alive = data.positions, data.times, data.alive
+    traced = positions[:, : data.n_traced]
+    files: list[Any] = []
+    if "trajectories" in render and traced.shape[1]:
+        files.append(
+            plot_trajectories(
+                out / "trajectories.png",
+                {"particles": traced},
+                scene.targets,
+                title=f"{scene.name or 'scene'}: {frames} frames",
+                view=o.view,
+                dpi=o.dpi,
+            )
+        )
+    frame_files: list[Path] = []
+    if ("frames" in render or "animation" in render) and positions.shape[1]:
+        bar = Progress(positions.shape[0], "render frames")
+        try:
+            frame_files = render_frames(
+                out / "frames",
+                positions,
+                times,
+                scene.targets,
+                alive=alive,
+                view=o.view,
+                dpi=o.dpi,
+                progress=bar.update,
+            )
+        finally:
+            bar.close()
+        files.append(out / "frames" / "frame_*.png")
+    if "animation" in render and frame_files:
+        files.append(write_gif(out / "animation.gif", frame_files, 1.0 / o.dt))
+    if render & {"exr", "motion_vectors"}:
+        bar = Progress(positions.shape[0], "render exr")
+        try:
+            extra = write_scene_outputs(scene, data, out, render, progress=bar.update)
+        finally:
+            bar.close()
+    else:
+        extra = write_scene_outputs(scene, data, out, render)
+    seen = set(files)
+    for f in map(Path, extra):
+        # One line per folder of frames.
+        if f.parent.name in ("renders", "motion", "velocity"):
+            f = f.parent / f"*{f.suffix}"
+        if f not in seen:
+            seen.add(f)
+            files.append(f)
+    summary = {
+        "scene": str(scene.path),
+        "frames": int(frames),
+        "dt": o.dt,
+        "seeds": int(traced.shape[1]),
+        "emitters": len(scene.emitters),
+        "meshes": [m.name for m in o.meshes],
+        "outputs": sorted(render),
+        "particles_alive_at_end": int(np.sum(alive[-1])),
+        "particles_stopped": dict(data.stopped),
+        "wall_seconds": time.perf_counter() - start,
+        "files": [str(f) for f in files],
+    }
+    write_json(out / "render.json", summary)
+    print(
+        f"render: {frames + 1} frames, {summary['particles_alive_at_end']} particles alive at "
+        f"the end, in {summary['wall_seconds']:.1f} s; wrote:"
+    )
+    for f in [*files, out / "render.json"]:
+        print(f"  {f}")
+    return EXIT_OK
+
+
+_STOPPED = {
+    "nonfinite": "the flow was NaN or inf where they were (nonfinite)",
+    "out_of_bounds": "they left the bounding box (out_of_bounds)",
+    "solver_failed": "the adaptive solver gave up (solver_failed)",
+    "expired": "they outlived their lifetime (expired)",
+    "unresolved": "a step could not resolve the flow, as at a singular core (unresolved)",
+}
