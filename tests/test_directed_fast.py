@@ -15,7 +15,8 @@ import numpy as np
 import pytest
 
 from flowjax._bench._spline import numpy_reference
-from flowjax._field._directed import _gaussian_exp2, directed_sum_many, directed_velocity
+from flowjax._field._directed import directed_sum_many, directed_velocity
+from flowjax._kernels._directed import _gaussian_exp2
 
 
 def reference_sum(x, positions, directions, weights, a, b):

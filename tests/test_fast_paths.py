@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 import flowjax
-from flowjax._turbulence._cull import CELL_MARGIN, culled_velocities, dense_velocities
+from flowjax._kernels._cull import CELL_MARGIN, culled_velocities, dense_velocities
 
 from .helpers import moving_turbulence
 

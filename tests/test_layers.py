@@ -16,6 +16,7 @@ ROOT = pathlib.Path(flowjax.__file__).parent
 # Bottom to top. Within a layer, packages may use each other.
 LAYERS = (
     ("core", ("_custom_types", "_misc", "_time", "_compilation", "_interrupt", "_files")),
+    ("kernels", ("_kernels",)),
     ("fields", ("_field", "_spline", "_grid")),
     ("motion", ("_advect", "_turbulence", "_simulate")),
     ("design", ("_design",)),

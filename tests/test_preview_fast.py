@@ -19,8 +19,7 @@ import numpy as np
 import pytest
 
 import flowjax
-from flowjax._turbulence._blob import blob_velocities
-from flowjax._turbulence._cull import (
+from flowjax._kernels._cull import (
     CELL_MARGIN,
     SPILL,
     build_table,
@@ -28,6 +27,7 @@ from flowjax._turbulence._cull import (
     dense_velocities,
     table_velocities,
 )
+from flowjax._turbulence._blob import blob_velocities
 
 from .helpers import moving_turbulence
 

@@ -14,15 +14,15 @@ from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
 from .._advect import rk4_step
 from .._custom_types import Point, TimeLike, Vector
 from .._field._base import AbstractField, as_point
-from .._misc import error_if, filter_jit, is_concrete
-from ._blob import blob_velocities
-from ._cull import (
+from .._kernels._cull import (
     MAX_TABLE_SIZE,
     VortexTable,
     build_table,
     dense_velocities,
     table_velocities,
 )
+from .._misc import error_if, filter_jit, is_concrete
+from ._blob import blob_velocities
 from ._source import NUM_UNIFORMS, TurbulentSource
 
 # The per-vortex attributes a source draws at birth (see `TurbulentSource.sample_vortices`).

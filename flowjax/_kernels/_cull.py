@@ -28,6 +28,7 @@ import numpy as np
 from jaxtyping import Array, Float, Int
 
 from .._misc import filter_jit
+from ._chunks import chunk_size, map_chunks
 
 # The cells are a hair larger than `max radius / s`, so that a support sphere spans at
 # most `2 s + 1` cells along each axis even after rounding: the stencil of candidate cells
@@ -42,9 +43,9 @@ _PRIMES = np.array([73856093, 19349663, 83492791], dtype=np.uint32)
 # cells over the table (the low bits of the XOR alone collided often: up to 47 entries in
 # a bucket whose cells held at most 25, measured).
 _GOLDEN = np.uint32(2654435769)
-# Points evaluated together: 2048 points' windows stay in cache (on a 2-core CPU, 512 to
-# 16384 measured the same to within the noise; with rows of attributes, 512 or 8192 were
-# 1.5x slower).
+# Points evaluated together on the CPU: 2048 points' windows stay in cache (on a 2-core
+# CPU, 512 to 16384 measured the same to within the noise; with rows of attributes, 512
+# or 8192 were 1.5x slower). Other backends take larger chunks (`chunk_size`).
 POINT_CHUNK = 2048
 # Vortices that do not fit in the table, up to this many, are summed at every point
 # besides the culled sum (still exact); only beyond it is the whole batch dense.
@@ -311,17 +312,6 @@ def _table_chunk(table: VortexTable, x):
     return _window_sum(x, *cols[:7], mine.astype(x.dtype))
 
 
-def map_chunks(fn, points: Float[Array, "n 3"], chunk: int) -> Float[Array, "n 3"]:
-    """`fn` over `points` in chunks of `chunk` (a `lax.map`; the last chunk is padded with
-    copies of the first point, which are cut off again)."""
-    n = points.shape[0]
-    if n <= chunk:
-        return fn(points)
-    pad = (-n) % chunk
-    padded = jnp.concatenate([points, jnp.broadcast_to(points[:1], (pad, 3))])
-    return jax.lax.map(fn, padded.reshape(-1, chunk, 3)).reshape(-1, 3)[:n]
-
-
 def dense_velocities(points, position, axis, radius, weight) -> Float[Array, "n 3"]:
     """Every vortex at every point (the reference the culled sum equals), in chunks of
     points so that memory stays bounded."""
@@ -338,10 +328,11 @@ def table_velocities(table: VortexTable, points: Float[Array, "n 3"]) -> Float[A
     spill = [table.spill[:, j] for j in range(8)]
 
     def culled(x):
-        return map_chunks(lambda p: _table_chunk(table, p), x, POINT_CHUNK)
+        return map_chunks(lambda p: _table_chunk(table, p), x, chunk_size(POINT_CHUNK))
 
     def with_spill(x):
-        return map_chunks(lambda p: _table_chunk(table, p) + _blob_sum(p, *spill), x, POINT_CHUNK)
+        chunk = chunk_size(POINT_CHUNK)
+        return map_chunks(lambda p: _table_chunk(table, p) + _blob_sum(p, *spill), x, chunk)
 
     def dense(x):
         return dense_velocities(x, *table.vortices)
