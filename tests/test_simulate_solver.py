@@ -114,7 +114,8 @@ def test_projection_divergence(x64, dim, kind, obstacle):
             velocity=jnp.full((dim,), 0.3),
         )
     sim = flowjax.Simulation(grid, BOUNDARIES[kind](dim), obstacles=obstacles)
-    assert sim.pressure == ("cg" if obstacle or kind == "open" else "spectral")
+    expected = flowjax.CGPressure if obstacle or kind == "open" else flowjax.SpectralPressure
+    assert isinstance(sim.pressure, expected)
     rng = np.random.default_rng(0)
     faces = tuple(jnp.asarray(rng.normal(size=grid.face_shape(d))) for d in range(dim))
     before = float(jnp.max(jnp.abs(sim.divergence(faces))))
@@ -125,7 +126,7 @@ def test_projection_divergence(x64, dim, kind, obstacle):
         assert 0 < int(jnp.sum(solid)) < solid.size
         div = jnp.where(solid, 0.0, div)
     # FFT/DCT: exact to round-off; CG: its 1e-12 relative tolerance.
-    tol = 1e-13 if sim.pressure == "spectral" else 1e-11
+    tol = 1e-13 if isinstance(sim.pressure, flowjax.SpectralPressure) else 1e-11
     assert float(jnp.max(jnp.abs(div))) < tol * before
     # Projecting twice changes nothing (a projection), and the walls' normal velocity is
     # the walls'.
@@ -292,6 +293,49 @@ def test_gradient_matches_finite_differences(x64, with_obstacle):
     )
     np.testing.assert_allclose(grad, fd, rtol=1e-5)
     assert float(jnp.abs(grad[0])) > 0
+
+
+# -- schemes as objects ------------------------------------------------------------------------
+
+
+class _Upwind(flowjax.AbstractAdvection):
+    # A scheme of a user's own: plain semi-Lagrangian written through the protocol.
+    needs_forward = False
+
+    def __call__(self, q, back, forward, read):
+        return read(q, back)
+
+
+class _Jacobi(flowjax.AbstractPressure):
+    # A pressure solver of a user's own: the CG solve with a tighter tolerance of its own.
+    def solve(self, rhs, h, boundary, solid, face_open, cg):
+        return flowjax.CGPressure().solve(
+            rhs, h, boundary, solid, face_open, flowjax.CGSettings(rtol=1e-7)
+        )
+
+
+def test_advection_and_pressure_schemes_are_objects():
+    # The names are shorthands for the objects, and a scheme of one's own is taken as a
+    # built-in one: the same run, and a divergence-free projection.
+    grid = flowjax.MACGrid([0.0, 0.0], [1.0, 1.0], (12, 12))
+    lid = flowjax.Boundary.lid_driven(2)
+
+    def run(**kw):
+        sim = flowjax.Simulation(grid, lid, viscosity=0.01, **kw)
+        return sim, flowjax.simulate(sim, sim.init(), n_frames=3, dt=0.02)
+
+    _, by_name = run(advection="semi-lagrangian", pressure="cg")
+    sim, by_object = run(advection=flowjax.SemiLagrangian(), pressure=flowjax.CGPressure())
+    own_sim, own = run(advection=_Upwind(), pressure=_Jacobi())
+    for a, b in zip(by_name.state.velocity, by_object.state.velocity):
+        np.testing.assert_array_equal(a, b)
+    for a, b in zip(by_name.state.velocity, own.state.velocity):
+        np.testing.assert_allclose(a, b, atol=1e-5)
+    assert int(own.status) == 0 and isinstance(own_sim.pressure, _Jacobi)
+    with pytest.raises(ValueError, match="`advection` must be one of .*AbstractAdvection"):
+        flowjax.Simulation(grid, lid, advection="upwind")
+    with pytest.raises(ValueError, match="`pressure` must be .*AbstractPressure"):
+        flowjax.Simulation(grid, lid, pressure=object())
 
 
 # -- bad input ---------------------------------------------------------------------------------
@@ -498,7 +542,7 @@ def test_nan_force_with_viscosity_between_walls_is_reported():
     # status OK. It must be reported as the velocity becoming non-finite, as without
     # viscosity, and the steps before it stay finite and divergence-free.
     sim = _walled(flowjax.Boundary.closed(2, "no-slip"))
-    assert sim.pressure == "spectral"  # only the viscosity solve is CG here
+    assert isinstance(sim.pressure, flowjax.SpectralPressure)  # only viscosity uses CG here
     state = sim.init()
     for _ in range(2):  # t = 0 and 0.05: the force is finite
         state = _step(sim, state)

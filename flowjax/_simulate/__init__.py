@@ -1,5 +1,11 @@
 """The grid fluid solver family and stored runs as fields (Gates 1994, sections 1.2.3, 4.6)."""
 
+from ._advection import (
+    BFECC as BFECC,
+    AbstractAdvection as AbstractAdvection,
+    MacCormack as MacCormack,
+    SemiLagrangian as SemiLagrangian,
+)
 from ._field import SimulatedField as SimulatedField
 from ._import import load_simulation as load_simulation, save_simulation as save_simulation
 from ._mac import Boundary as Boundary, MACGrid as MACGrid
@@ -14,4 +20,9 @@ from ._sim import (
     SmokeSource as SmokeSource,
     simulate as simulate,
 )
-from ._solve import CGSettings as CGSettings
+from ._solve import (
+    AbstractPressure as AbstractPressure,
+    CGPressure as CGPressure,
+    CGSettings as CGSettings,
+    SpectralPressure as SpectralPressure,
+)

@@ -17,15 +17,19 @@ and the midpoints, the traced points and MacCormack's first estimate are materia
 them; see `flowjax._simulate._mac.interpolate` and the performance guide.
 """
 
+import abc
 from collections.abc import Callable, Sequence
+from typing import ClassVar
 
+import equinox as eqx
 import jax.numpy as jnp
+from equinox import AbstractClassVar
 from jaxtyping import Array
 
 from .._misc import materialize
 from ._mac import Boundary, Faces, MACGrid, _take, index_coordinates, interpolate, pad_cells
 
-METHODS = ("semi-lagrangian", "maccormack", "bfecc")
+METHODS = ("semi-lagrangian", "maccormack", "bfecc")  # the names `Simulation` takes
 
 # Points are kept as one array per axis (struct of arrays): see `interpolate`.
 Points = list[Array]
@@ -92,6 +96,80 @@ def _sampler(grid: MACGrid, boundary: Boundary, component: int | None):
     return read
 
 
+class AbstractAdvection(eqx.Module):
+    """A scheme that carries a grid quantity with the flow over one step.
+
+    `Simulation(advection=...)` takes one. A scheme of your own subclasses this: set
+    `needs_forward` (whether it reads the forward trace too), and write `__call__`.
+
+    **Arguments of `__call__`:**
+
+    - `q`: the quantity on its grid points (a velocity component or a cell scalar).
+    - `back`: where the flow carries those points over `-dt` (one array per axis).
+    - `forward`: over `+dt`, or `None` when `needs_forward` is false.
+    - `read`: `read(values, points, with_range=False)` interpolates `values` (same
+      layout as `q`) at `points`; with `with_range=True` it also returns the smallest
+      and largest value each interpolation read (for a clamping limiter).
+
+    **Returns:** the advected quantity, the shape of `q`.
+    """
+
+    needs_forward: AbstractClassVar[bool]
+
+    @abc.abstractmethod
+    def __call__(self, q: Array, back: Points, forward: Points | None, read: Callable) -> Array:
+        raise NotImplementedError
+
+
+class SemiLagrangian(AbstractAdvection):
+    """Plain semi-Lagrangian advection (Stam 1999): the quantity read at the back-traced
+    point. First order; never creates new extrema."""
+
+    needs_forward: ClassVar[bool] = False
+
+    def __call__(self, q, back, forward, read):
+        return read(q, back)
+
+
+class MacCormack(AbstractAdvection):
+    """MacCormack advection (Selle et al. 2008): the error of a forward-then-backward
+    round trip estimates twice the error of one trace, and half of it is subtracted;
+    clamped to the values the back-trace read. Second order where the flow is smooth."""
+
+    needs_forward: ClassVar[bool] = True
+
+    def __call__(self, q, back, forward, read):
+        hat, lo, hi = read(q, back, with_range=True)
+        # Materialise `hat` before reading it again: otherwise XLA may fuse its
+        # computation into the next gather and recompute it for each of the 2^dim
+        # corners read.
+        hat = materialize(hat)
+        tilde = read(hat, forward)
+        return jnp.clip(hat + 0.5 * (q - tilde), lo, hi)
+
+
+class BFECC(AbstractAdvection):
+    """Back and Forth Error Compensation and Correction (Kim et al. 2005): the quantity
+    corrected by half the round trip's error, then advected; clamped to the values the
+    first back-trace read. Second order where the flow is smooth."""
+
+    needs_forward: ClassVar[bool] = True
+
+    def __call__(self, q, back, forward, read):
+        hat, lo, hi = read(q, back, with_range=True)
+        hat = materialize(hat)
+        tilde = read(hat, forward)
+        corrected = materialize(q + 0.5 * (q - tilde))
+        return jnp.clip(read(corrected, back), lo, hi)
+
+
+SCHEMES: dict[str, type[AbstractAdvection]] = {
+    "semi-lagrangian": SemiLagrangian,
+    "maccormack": MacCormack,
+    "bfecc": BFECC,
+}
+
+
 def advect_quantity(
     q: Array,
     back: Points,
@@ -99,31 +177,10 @@ def advect_quantity(
     grid: MACGrid,
     boundary: Boundary,
     component: int | None,
-    method: str,
+    scheme: AbstractAdvection,
 ) -> Array:
-    """Advect `q`; `back` (and for the second-order methods `forward`) are where the flow
-    carries the points where `q` is stored over `-dt` (and `+dt`), one array per axis.
-
-    **Arguments:**
-
-    - `component`: the velocity component `q` is (its face layout and wall ghosts), or
-      `None` for a cell-centred scalar.
-    - `method`: `"semi-lagrangian"`, `"maccormack"` or `"bfecc"`.
-    """
-    read = _sampler(grid, boundary, component)
-    if method == "semi-lagrangian":
-        return read(q, back)
-    hat, lo, hi = read(q, back, with_range=True)
-    # Materialise `hat` before reading it again: otherwise XLA may fuse its computation
-    # into the next gather and recompute it for each of the 2^dim corners read.
-    hat = materialize(hat)
-    if method == "maccormack":
-        # The error of a forward-then-backward round trip estimates twice the error of
-        # one trace; subtract half of it.
-        tilde = read(hat, forward)
-        new = hat + 0.5 * (q - tilde)
-    else:  # bfecc
-        tilde = read(hat, forward)
-        corrected = materialize(q + 0.5 * (q - tilde))
-        new = read(corrected, back)
-    return jnp.clip(new, lo, hi)
+    """Advect `q` with `scheme`; `back` (and for the second-order schemes `forward`) are
+    where the flow carries the points where `q` is stored over `-dt` (and `+dt`), one
+    array per axis. `component`: the velocity component `q` is (its face layout and wall
+    ghosts), or `None` for a cell-centred scalar."""
+    return scheme(q, back, forward, _sampler(grid, boundary, component))

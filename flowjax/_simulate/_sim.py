@@ -31,6 +31,8 @@ from .._field._regions import AbstractRegion
 from .._misc import as_param, at_time, error_if, filter_jit, is_concrete
 from ._advection import (
     METHODS as ADVECTION_METHODS,
+    SCHEMES as ADVECTION_SCHEMES,
+    AbstractAdvection,
     advect_quantity,
     pad_faces,
     trace,
@@ -49,7 +51,9 @@ from ._mac import (
     side_masks,
     vector_laplacian,
 )
-from ._solve import CGSettings, diffuse, project
+from ._solve import AbstractPressure, CGPressure, CGSettings, SpectralPressure, diffuse, project
+
+_PRESSURE: dict[str, type[AbstractPressure]] = {"spectral": SpectralPressure, "cg": CGPressure}
 
 
 class SimulationStatus(enum.IntEnum):
@@ -498,15 +502,19 @@ class Simulation(eqx.Module):
     - `viscosity`: the kinematic viscosity `nu`, or `None` for inviscid flow (no solve).
     - `viscosity_scheme`: `"backward-euler"` (first order in time, damps every mode) or
       `"crank-nicolson"` (second order; stiff modes are not damped).
-    - `advection`: `"maccormack"` (default), `"bfecc"` or `"semi-lagrangian"`.
+    - `advection`: a scheme, [`flowjax.MacCormack`][] (the default, also
+      `"maccormack"`), [`flowjax.BFECC`][] (`"bfecc"`), [`flowjax.SemiLagrangian`][]
+      (`"semi-lagrangian"`) or one of your own ([`flowjax.AbstractAdvection`][]).
     - `obstacles`: [`flowjax.Obstacle`][]s.
     - `sources`: [`flowjax.SmokeSource`][]s.
     - `buoyancy`: a [`flowjax.Buoyancy`][], or `None`.
     - `forces`: accelerations added each step: constants of shape `(dim,)` (gravity),
       `flowjax.AbstractField`s or callables `(x, t) -> (3,)` evaluated at the faces.
     - `guidance`: a [`flowjax.Guidance`][] toward a designed field, or `None`.
-    - `pressure`: `"auto"` (spectral without obstacles or open sides, CG otherwise),
-      `"spectral"` or `"cg"`.
+    - `pressure`: the projection's solver: `"auto"` (spectral without obstacles or open
+      sides, CG otherwise), [`flowjax.SpectralPressure`][] (`"spectral"`),
+      [`flowjax.CGPressure`][] (`"cg"`) or one of your own
+      ([`flowjax.AbstractPressure`][]).
     - `cg`: a `CGSettings` with the conjugate-gradient tolerances.
     - `max_cfl`: the largest CFL number (cells moved per step) accepted.
     - `cfl`: what a larger one does: `"flag"` (continue, set
@@ -541,8 +549,8 @@ class Simulation(eqx.Module):
     guidance: Guidance | None
     cg: CGSettings
     viscosity_scheme: str = eqx.field(static=True)
-    advection: str = eqx.field(static=True)
-    pressure: str = eqx.field(static=True)
+    advection: AbstractAdvection
+    pressure: AbstractPressure
     max_cfl: float = eqx.field(static=True)
     cfl: str = eqx.field(static=True)
     max_substeps: int = eqx.field(static=True)
@@ -555,13 +563,13 @@ class Simulation(eqx.Module):
         *,
         viscosity: float | Float[ArrayLike, ""] | None = None,
         viscosity_scheme: str = "backward-euler",
-        advection: str = "maccormack",
+        advection: "str | AbstractAdvection" = "maccormack",
         obstacles: Obstacle | list[Obstacle] | tuple[Obstacle, ...] | None = None,
         sources: SmokeSource | list[SmokeSource] | tuple[SmokeSource, ...] | None = None,
         buoyancy: Buoyancy | None = None,
         forces: Any = None,
         guidance: Guidance | None = None,
-        pressure: str = "auto",
+        pressure: "str | AbstractPressure" = "auto",
         cg: CGSettings | None = None,
         max_cfl: float = 5.0,
         cfl: str = "flag",
@@ -598,9 +606,12 @@ class Simulation(eqx.Module):
                 f"got {viscosity_scheme!r}."
             )
         self.viscosity_scheme = viscosity_scheme
-        if advection not in ADVECTION_METHODS:
+        if isinstance(advection, str) and advection in ADVECTION_SCHEMES:
+            advection = ADVECTION_SCHEMES[advection]()
+        if not isinstance(advection, AbstractAdvection):
             raise ValueError(
-                f"Simulation: `advection` must be one of {ADVECTION_METHODS}, got {advection!r}."
+                f"Simulation: `advection` must be one of {ADVECTION_METHODS} or a "
+                f"flowjax.AbstractAdvection (flowjax.MacCormack(), ...), got {advection!r}."
             )
         self.advection = advection
         self.obstacles = _as_tuple(obstacles, (Obstacle,), "obstacles")
@@ -639,17 +650,20 @@ class Simulation(eqx.Module):
         if guidance is not None and not isinstance(guidance, Guidance):
             raise ValueError("Simulation: `guidance` must be a flowjax.Guidance or None.")
         self.guidance = guidance
-        if pressure not in ("auto", "spectral", "cg"):
+        if isinstance(pressure, str) and pressure == "auto":
+            pressure = "cg" if (self.obstacles or boundary.has_open) else "spectral"
+        if isinstance(pressure, str) and pressure in _PRESSURE:
+            pressure = _PRESSURE[pressure]()
+        if not isinstance(pressure, AbstractPressure):
             raise ValueError(
-                f"Simulation: `pressure` must be 'auto', 'spectral' or 'cg', got {pressure!r}."
+                "Simulation: `pressure` must be 'auto', 'spectral', 'cg' or a "
+                f"flowjax.AbstractPressure (flowjax.CGPressure(), ...), got {pressure!r}."
             )
-        if pressure == "spectral" and (self.obstacles or boundary.has_open):
+        if isinstance(pressure, SpectralPressure) and (self.obstacles or boundary.has_open):
             raise ValueError(
                 "Simulation: `pressure='spectral'` needs a box without obstacles or open "
                 "sides (their Poisson problem is not separable); use 'cg' or 'auto'."
             )
-        if pressure == "auto":
-            pressure = "cg" if (self.obstacles or boundary.has_open) else "spectral"
         self.pressure = pressure
         self.cg = CGSettings() if cg is None else cg
         if not (isinstance(max_cfl, int | float) and max_cfl > 0):
@@ -896,7 +910,7 @@ class Simulation(eqx.Module):
         def vel(x):
             return velocity_at(padded, grid, bnd, x)
 
-        second = self.advection != "semi-lagrangian"
+        second = self.advection.needs_forward
         new = []
         for d in range(dim):
             x = point_axes(grid, d)

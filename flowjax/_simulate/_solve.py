@@ -18,6 +18,8 @@ residual. Three solvers, chosen per boundary:
   left is the CG tolerance (`1e-12` relative in float64).
 """
 
+import abc
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -186,30 +188,42 @@ def _cg(matvec, rhs: Array, diag: Array, settings: CGSettings) -> tuple[Array, A
     return x, jax.lax.stop_gradient(failed)
 
 
-def project(
-    faces: Faces,
-    h: Array,
-    boundary: Boundary,
-    solid: Bool[Array, "*cells"] | None,
-    face_open: Faces | None,
-    method: str,
-    cg: CGSettings,
-) -> tuple[Faces, Array, Array]:
-    """Make `faces` discretely divergence-free: `u - G phi` with `D G phi = D u`.
+class AbstractPressure(eqx.Module):
+    """How the pressure projection solves its Poisson problem, `L phi = D u` (`L = D G`
+    with the walls, obstacles and open sides of the boundary).
 
-    The faces closed by walls and obstacles must already hold the walls' and obstacles'
-    normal velocity; they are left as they are.
+    `Simulation(pressure=...)` takes one. A solver of your own subclasses this and
+    writes `solve`.
 
-    **Returns:** the projected faces, `phi` (the pressure times `dt / rho`), and whether
-    the iterative solve failed to converge.
+    **Arguments of `solve`:** `rhs` (the divergence `D u`, one value per cell), `h` (the
+    cell size per axis), `boundary`, `solid` (the obstacles' cells, or `None`),
+    `face_open` (the faces open to the outside, or `None`), `cg` (the simulation's
+    [`flowjax.CGSettings`][]).
+
+    **Returns:** `(phi, failed)`: the solution per cell, and whether an iterative solve
+    failed to converge (a boolean scalar).
     """
-    rhs = divergence(faces, h)
-    periodic = tuple(boundary.is_periodic(a) for a in range(rhs.ndim))
-    if method == "spectral":
-        phi = spectral_solve(rhs, h, periodic, shift=0.0, scale=-1.0)
-        failed = jnp.array(False)
+
+    @abc.abstractmethod
+    def solve(self, rhs, h, boundary, solid, face_open, cg) -> tuple[Array, Array]:
+        raise NotImplementedError
+
+
+class SpectralPressure(AbstractPressure):
+    """The exact solve by fast transforms (FFT for periodic axes, DCT for walls): for a
+    box without obstacles or open sides, whose Poisson problem is separable."""
+
+    def solve(self, rhs, h, boundary, solid, face_open, cg):
+        periodic = tuple(boundary.is_periodic(a) for a in range(rhs.ndim))
         # `shift - scale * L` with scale -1 is `L`: phi solves `L phi = rhs`.
-    else:
+        return spectral_solve(rhs, h, periodic, shift=0.0, scale=-1.0), jnp.array(False)
+
+
+class CGPressure(AbstractPressure):
+    """Preconditioned conjugate gradients (Jacobi) to the tolerances of the simulation's
+    `cg` settings: any boundary, obstacles and open sides included."""
+
+    def solve(self, rhs, h, boundary, solid, face_open, cg):
         fluid = jnp.ones(rhs.shape, bool) if solid is None else ~solid
         weights = face_weights(rhs.shape, boundary, face_open)
         diag = sum(
@@ -234,6 +248,28 @@ def project(
 
         phi, failed = _cg(matvec, b, diag, cg)
         phi = jnp.where(fluid, phi, 0.0)
+        return phi, failed
+
+
+def project(
+    faces: Faces,
+    h: Array,
+    boundary: Boundary,
+    solid: Bool[Array, "*cells"] | None,
+    face_open: Faces | None,
+    pressure: AbstractPressure,
+    cg: CGSettings,
+) -> tuple[Faces, Array, Array]:
+    """Make `faces` discretely divergence-free: `u - G phi` with `D G phi = D u`.
+
+    The faces closed by walls and obstacles must already hold the walls' and obstacles'
+    normal velocity; they are left as they are.
+
+    **Returns:** the projected faces, `phi` (the pressure times `dt / rho`), and whether
+    the iterative solve failed to converge.
+    """
+    rhs = divergence(faces, h)
+    phi, failed = pressure.solve(rhs, h, boundary, solid, face_open, cg)
     grad = gradient(phi, h, boundary, face_open)
     return tuple(u - g for u, g in zip(faces, grad)), phi, failed
 
