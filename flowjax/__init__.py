@@ -47,7 +47,7 @@ from ._design import (
     PathTarget as PathTarget,
     ReachTarget as ReachTarget,
     Smoothness as Smoothness,
-    TargetError as TargetError,
+    TargetReport as TargetReport,
     choose_jacobian as choose_jacobian,
     fit as fit,
     parameter_spec as parameter_spec,
@@ -105,7 +105,7 @@ from ._io._exr import (
 )
 from ._io._usd import write_usd as write_usd
 from ._parallel import (
-    particle_mesh as particle_mesh,
+    device_mesh as device_mesh,
     sharded_advect as sharded_advect,
     sharded_advect_particles as sharded_advect_particles,
     sharded_bake as sharded_bake,
@@ -199,6 +199,11 @@ if TYPE_CHECKING:  # for type checkers and the API docs; at run time `__getattr_
     from ._edit import Editor as Editor
 
 
+# Names renamed in this release, kept working until the next with a warning (see the
+# changelog): old name -> new name.
+_RENAMED = {"particle_mesh": "device_mesh", "TargetError": "TargetReport"}
+
+
 def __getattr__(name: str):
     # The editor (the application's browser interface) is imported when first used, not
     # by every `import flowjax`: the command line's `check` and `fit` start sooner.
@@ -206,4 +211,14 @@ def __getattr__(name: str):
         from ._edit import Editor
 
         return Editor
+    if name in _RENAMED:
+        import warnings
+
+        new = _RENAMED[name]
+        warnings.warn(
+            f"flowjax.{name} is now flowjax.{new}; the old name goes in the next release.",
+            DeprecationWarning,
+            stacklevel=2,
+        )
+        return globals()[new]
     raise AttributeError(f"module 'flowjax' has no attribute {name!r}")

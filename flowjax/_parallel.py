@@ -27,7 +27,7 @@ from ._misc import filter_jit
 AXIS = "particles"
 
 
-def particle_mesh(devices: Sequence[Any] | None = None) -> Mesh:
+def device_mesh(devices: Sequence[Any] | None = None) -> Mesh:
     """A one-dimensional device mesh whose axis, `"particles"`, splits particles.
 
     **Arguments:**
@@ -38,23 +38,23 @@ def particle_mesh(devices: Sequence[Any] | None = None) -> Mesh:
     **Returns:** a `jax.sharding.Mesh`.
 
     ```python
-    mesh = flowjax.particle_mesh()
+    mesh = flowjax.device_mesh()
     xs = flowjax.sharded_advect(field, x0, 0.0, 1 / 30, 120, mesh=mesh)
     ```
     """
     devices = jax.devices() if devices is None else list(devices)
     if not devices:
-        raise ValueError("particle_mesh: `devices` is empty.")
+        raise ValueError("device_mesh: `devices` is empty.")
     return Mesh(np.asarray(devices), (AXIS,))
 
 
 def _mesh(mesh: Mesh | None, owner: str) -> Mesh:
     if mesh is None:
-        return particle_mesh()
+        return device_mesh()
     if not isinstance(mesh, Mesh) or AXIS not in mesh.axis_names:
         raise ValueError(
             f"{owner}: `mesh` must be a jax.sharding.Mesh with an axis named {AXIS!r} "
-            "(see flowjax.particle_mesh)."
+            "(see flowjax.device_mesh)."
         )
     return mesh
 
@@ -144,12 +144,12 @@ def sharded_sample(
     **Arguments:**
 
     - `field`, `points` (shape `(N, 3)`), `t`, `chunk_size`: as [`flowjax.sample`][].
-    - `mesh`: a mesh from [`flowjax.particle_mesh`][] (default: all devices).
+    - `mesh`: a mesh from [`flowjax.device_mesh`][] (default: all devices).
 
     **Returns:** the velocities, shape `(N, 3)`, sharded along the particle axis.
 
     ```python
-    v = flowjax.sharded_sample(field, points, t=0.5, mesh=flowjax.particle_mesh())
+    v = flowjax.sharded_sample(field, points, t=0.5, mesh=flowjax.device_mesh())
     ```
     """
     owner = "sharded_sample"
@@ -181,12 +181,12 @@ def sharded_advect(
 
     - `field`, `positions` (shape `(N, 3)`), `t0`, `dt`, `n_steps`, `method`, and any
       keyword of [`flowjax.advect`][].
-    - `mesh`: a mesh from [`flowjax.particle_mesh`][] (default: all devices).
+    - `mesh`: a mesh from [`flowjax.device_mesh`][] (default: all devices).
 
     **Returns:** shape `(n_steps + 1, N, 3)`, sharded along the particle axis.
 
     ```python
-    xs = flowjax.sharded_advect(field, x0, 0.0, 1 / 30, 120, mesh=flowjax.particle_mesh())
+    xs = flowjax.sharded_advect(field, x0, 0.0, 1 / 30, 120, mesh=flowjax.device_mesh())
     ```
     """
     owner = "sharded_advect"
@@ -213,7 +213,7 @@ def sharded_advect_particles(
     """[`flowjax.advect_particles`][] with the particles split across the devices of `mesh`.
 
     **Arguments:** as [`flowjax.advect_particles`][], plus `mesh` (a mesh from
-    [`flowjax.particle_mesh`][]; default all devices). `throw=True` is not supported
+    [`flowjax.device_mesh`][]; default all devices). `throw=True` is not supported
     here (check `status` of the result instead).
 
     **Returns:** a [`flowjax.Trajectories`][], the same as on one device.
@@ -250,13 +250,13 @@ def sharded_bake(
     The node velocities are the same as on one device.
 
     **Arguments:** `field`, `grid`, `t`, `outside`, `fallback` as [`flowjax.bake`][]
-    with `method="trilinear"`; `mesh` a mesh from [`flowjax.particle_mesh`][].
+    with `method="trilinear"`; `mesh` a mesh from [`flowjax.device_mesh`][].
 
     **Returns:** a [`flowjax.GridField`][].
 
     ```python
     grid = flowjax.Grid(lower=[-1.0] * 3, upper=[1.0] * 3, shape=(128, 128, 128))
-    mean = flowjax.sharded_bake(field, grid, mesh=flowjax.particle_mesh())
+    mean = flowjax.sharded_bake(field, grid, mesh=flowjax.device_mesh())
     ```
     """
     owner = "sharded_bake"

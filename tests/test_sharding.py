@@ -32,7 +32,7 @@ SCRIPT = textwrap.dedent(
         + flowjax.Uniform([0.2, 0.0, 0.1])
     )
     x = jnp.asarray(rng.uniform(-1, 1, (1001, 3)))  # not a multiple of 4
-    mesh = flowjax.particle_mesh()
+    mesh = flowjax.device_mesh()
     assert mesh.shape["particles"] == 4
 
     a, b = flowjax.sample(field, x), flowjax.sharded_sample(field, x, mesh=mesh)
@@ -56,7 +56,7 @@ SCRIPT = textwrap.dedent(
     np.testing.assert_allclose(b.values, a.values, rtol=0, atol=1e-13)
 
     # Two devices of the four: a mesh over a subset.
-    two = flowjax.particle_mesh(jax.devices()[:2])
+    two = flowjax.device_mesh(jax.devices()[:2])
     b = flowjax.sharded_sample(field, x, mesh=two)
     np.testing.assert_allclose(b, flowjax.sample(field, x), atol=1e-13)
     print("OK")

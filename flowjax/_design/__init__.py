@@ -1,7 +1,7 @@
 from ._fit import (
     FitSolution as FitSolution,
     FitStep as FitStep,
-    TargetError as TargetError,
+    TargetReport as TargetReport,
     choose_jacobian as choose_jacobian,
     fit as fit,
     parameter_spec as parameter_spec,

@@ -69,7 +69,7 @@ RESULTS = {
 Bound = tuple[Callable[[Any], Any], float | None, float | None]
 
 
-class TargetError(eqx.Module):
+class TargetReport(eqx.Module):
     """The errors of one target after a fit, in scene units.
 
     - `name`, `rms_error`, `max_error`, `target_size`, `relative_rms_error`.
@@ -146,7 +146,7 @@ class FitSolution(eqx.Module):
 
     - `field`: the fitted field (the whole scene, fixed parts included).
     - `loss_history`: the loss after each accepted step (the first entry is the start).
-    - `targets`: a [`flowjax.TargetError`][] per target.
+    - `targets`: a [`flowjax.TargetReport`][] per target.
     - `rms_error`, `max_error`: over all targets' distances (scene units).
     - `target_size`: the size used to make errors relative (the largest target's).
     - `relative_rms_error`: the largest per-target `rms_error / target_size`.
@@ -168,7 +168,7 @@ class FitSolution(eqx.Module):
 
     field: AbstractField
     loss_history: np.ndarray
-    targets: tuple[TargetError, ...]
+    targets: tuple[TargetReport, ...]
     rms_error: float
     max_error: float
     target_size: float
@@ -1506,7 +1506,7 @@ def fit(
         flagged = np.flatnonzero(np.asarray(status) != int(ParticleStatus.ALIVE))
         runaway = np.flatnonzero(~(np.asarray(far, float) <= runaway_bound * size))
         errors.append(
-            TargetError(
+            TargetReport(
                 t.name,
                 float(r),
                 float(m),
