@@ -143,19 +143,19 @@ def at_time(
 def param_at(module: Any, name: str, t: Any, shape: tuple[int, ...]) -> Array:
     """The parameter `module.<name>` at time `t`, its shape and finiteness checked.
 
-    Errors name the parameter and the module's class. A constant parameter of a module
-    that `flowjax.prepare` already checked is not checked again.
+    Errors name the parameter and the module's class. (A primitive that declares its
+    parameters in a schema checks them with `checked_params` instead, once per
+    `flowjax.prepare` for constant ones.)
     """
     owner = type(module).__name__
     param = getattr(module, name)
     value = at_time(param, t, shape, name, owner)
-    if not callable(param) and is_prechecked(module):
-        return value
     return check_finite(value, name, owner)
 
 
-# A parameter check: `(name, shape, bad, message)`, with `bad(value)` a boolean scalar
-# that is true where the value is wrong, and `message` naming the parameter.
+# A parameter check, made from a primitive's schema: `(name, shape, bad, message)`, with
+# `bad(value)` a boolean scalar that is true where the value is wrong, and `message`
+# naming the parameter.
 ParamSpec = tuple[str, tuple[int, ...], Callable[[Array], Array], str]
 
 
@@ -195,53 +195,10 @@ def constants_checked() -> Iterator[None]:
         _CONSTANTS_CHECKED.on = before
 
 
-def is_prechecked(module: Any) -> bool:
-    """Whether `module` is evaluated inside a prepared field that checked its constant
-    parameters (see `flowjax.prepare`): a module with checks of its own
-    (`_param_specs`, or constant weights)."""
-    checks = hasattr(type(module), "_param_specs") or hasattr(
-        type(module), "_constant_weight_checks"
-    )
-    return checks and getattr(_CONSTANTS_CHECKED, "on", False)
-
-
-def checked_params(module: Any, specs: Sequence[ParamSpec], t: Any) -> tuple[Array, ...]:
-    """The parameters named in `specs` at time `t`, their values checked with one branch.
-
-    Every check of one evaluation is a single `eqx.branched_error_if` (one branch in the
-    compiled program rather than one per check), raising the message of the first check
-    in `specs` that fails. Constant parameters of a module that `flowjax.prepare` already
-    checked are not checked again: time-varying ones are checked at every evaluation.
-    """
-    owner = type(module).__name__
-    skip_constant = is_prechecked(module)
-    values, bads, msgs = [], [], []
-    for name, shape, bad, message in specs:
-        param = getattr(module, name)
-        value = at_time(param, t, shape, name, owner)
-        values.append(value)
-        if isinstance(value, eqx.Module):
-            continue  # as `check_finite`: a module parameter checks itself
-        if callable(param) or not skip_constant:
-            bads.append(bad(value))
-            msgs.append(message)
-    if not bads:
-        return tuple(values)
-    preds = jnp.stack(bads)
-    return tuple(branched_error_if(values, jnp.any(preds), jnp.argmax(preds), msgs))
-
-
-def constant_checks(module: Any) -> tuple[list[Array], list[str]]:
-    """The checks of `module._param_specs()` (see `checked_params`) on its constant
-    parameters, as `(bads, messages)`: time-varying ones can only be checked when
-    evaluated."""
-    bads, msgs = [], []
-    for name, _, bad, message in module._param_specs():
-        param = getattr(module, name)
-        if not (callable(param) or isinstance(param, eqx.Module)):
-            bads.append(bad(jnp.asarray(param)))
-            msgs.append(message)
-    return bads, msgs
+def constants_are_checked() -> bool:
+    """Whether the evaluation being traced is inside a prepared field, whose constant
+    parameters were checked when it was prepared (see `constants_checked`)."""
+    return getattr(_CONSTANTS_CHECKED, "on", False)
 
 
 def check_shape(name: str, value: Any, shape: tuple[int, ...], owner: str) -> None:

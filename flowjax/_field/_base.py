@@ -14,11 +14,11 @@ from .._misc import (
     as_param,
     at_time,
     branched_error_if,
-    constant_checks,
+    constants_are_checked,
     constants_checked,
     filter_jit,
-    is_prechecked,
 )
+from ._schema import Declaration, check_declared, constant_checks, value_checks
 
 
 def as_point(x: ArrayLike, owner: str = "field") -> Point:
@@ -51,12 +51,26 @@ class AbstractField(eqx.Module):
     - `t`: the time, a scalar (scene seconds).
 
     **Returns:** the velocity at `x`, shape `(3,)` (scene units per second).
+
+    **Class attribute `schema`:** the primitive's parameters, a tuple of
+    [`flowjax.Parameter`][] (array parameters: shape, constraint, unit, whether a scene
+    may fit it, its default and the editor's range) and [`flowjax.Option`][] (static
+    choices), in the order of the scene format's keys. A primitive that declares one
+    gets its checks from it: the shapes and options when it is made, the values (with
+    one branch, once per [`flowjax.prepare`][] for constant ones) when it is evaluated
+    through `declared_values`. The scene format and the editor read it too. Fields that
+    are not primitives of a scene (sums, lattices, wrappers) declare none.
     """
+
+    schema: ClassVar[tuple[Declaration, ...]] = ()
 
     # Whether evaluating many points is bound by arithmetic (closed-form primitives),
     # not by memory reads (lattice lookups, vortex tables): `sample` compiles fields
     # made only of such parts with wider vectors on CPU. Subclasses opt in.
     _arithmetic_bound: ClassVar[bool] = False
+
+    def __check_init__(self):
+        check_declared(self)
 
     @abc.abstractmethod
     def __call__(self, x: Point, t: TimeLike = 0.0) -> Vector:
@@ -198,7 +212,7 @@ class Superposition(AbstractField):
     def _weights_at(self, t: TimeLike) -> list[Array]:
         # All weights checked with one branch (see `checked_params`); constant ones not
         # again when `prepare` has checked them.
-        skip_constant = is_prechecked(self)
+        skip_constant = constants_are_checked()
         weights, bads, msgs = [], [], []
         for i, w in enumerate(self.weights):
             c = at_time(w, t, (), f"weights[{i}]", "Superposition")
@@ -344,7 +358,7 @@ def _fields_in(tree: Any) -> list[AbstractField]:
 
 
 def _is_checked(node: AbstractField) -> bool:
-    return isinstance(node, Superposition) or hasattr(type(node), "_param_specs")
+    return isinstance(node, Superposition) or bool(value_checks(type(node)))
 
 
 def _precheck(field: AbstractField) -> AbstractField:

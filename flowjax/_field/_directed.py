@@ -10,19 +10,9 @@ from jaxtyping import Array, Float
 from .._custom_types import Param, Point, Scalar, TimeLike, Vector
 from .._kernels._chunks import chunk_size, map_chunks
 from .._kernels._directed import SUM_CHUNK, SUM_SPLIT, smooth_node_data, smooth_sum_chunk
-from .._misc import (
-    ParamSpec,
-    as_param,
-    check_shape,
-    checked_params,
-    nonfinite,
-    not_positive,
-    off_axis,
-    safe_normalize,
-    where_safe,
-    zero_vector,
-)
+from .._misc import as_param, off_axis, safe_normalize, where_safe
 from ._base import AbstractField, as_point
+from ._schema import Option, Parameter, declared_values
 
 Profile = Literal["smooth", "gates"]
 
@@ -105,6 +95,19 @@ class DirectedFlow(AbstractField):
     """
 
     _arithmetic_bound: ClassVar[bool] = True
+    # `a` and `b` are lengths for the smooth profile, lengths squared for Gates's.
+    schema: ClassVar = (
+        Parameter("position", (3,), unit="position"),
+        Parameter("direction", (3,), "nonzero", unit="direction", new=(1.0, 0.0, 0.0)),
+        Parameter(
+            "a", (), "positive", unit="length or length^2", required=False, default=1.0, new=0.5
+        ),
+        Parameter(
+            "b", (), "positive", unit="length or length^2", required=False, default=1.0, new=0.25
+        ),
+        Parameter("c", (), unit="length/time", required=False, default=1.0),
+        Option("profile", ("smooth", "gates"), "smooth"),
+    )
 
     position: Param = eqx.field(converter=as_param)
     direction: Param = eqx.field(converter=as_param)
@@ -113,29 +116,9 @@ class DirectedFlow(AbstractField):
     c: Param = eqx.field(default=1.0, converter=as_param)
     profile: Profile = eqx.field(default="smooth", static=True)
 
-    def __check_init__(self):
-        check_shape("position", self.position, (3,), "DirectedFlow")
-        check_shape("direction", self.direction, (3,), "DirectedFlow")
-        for name in ("a", "b", "c"):
-            check_shape(name, getattr(self, name), (), "DirectedFlow")
-        if self.profile not in ("smooth", "gates"):
-            raise ValueError(
-                f"DirectedFlow: `profile` must be 'smooth' or 'gates', got {self.profile!r}."
-            )
-
-    def _param_specs(self) -> tuple[ParamSpec, ...]:
-        return (
-            ("position", (3,), nonfinite, "DirectedFlow: `position` holds NaN or inf."),
-            ("direction", (3,), nonfinite, "DirectedFlow: `direction` holds NaN or inf."),
-            ("direction", (3,), zero_vector, "DirectedFlow: `direction` must be nonzero."),
-            ("a", (), not_positive, "DirectedFlow: `a` must be finite and positive."),
-            ("b", (), not_positive, "DirectedFlow: `b` must be finite and positive."),
-            ("c", (), nonfinite, "DirectedFlow: `c` holds NaN or inf."),
-        )
-
     def __call__(self, x: Point, t: TimeLike = 0.0) -> Vector:
         x = as_point(x, "DirectedFlow")
-        p, d, _, a, b, c = checked_params(self, self._param_specs(), t)
+        p, d, a, b, c = declared_values(self, t)
         return directed_velocity(x - p, safe_normalize(d), a, b, c, self.profile)
 
 

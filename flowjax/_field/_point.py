@@ -9,20 +9,9 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
 from .._custom_types import Param, Point, Scalar, TimeLike, Vector
-from .._misc import (
-    ParamSpec,
-    as_param,
-    check_shape,
-    checked_params,
-    nonfinite,
-    not_nonnegative,
-    off_axis,
-    param_at,
-    tiny,
-    where_safe,
-    zero_vector,
-)
+from .._misc import as_param, check_shape, off_axis, param_at, tiny, where_safe
 from ._base import AbstractField, as_point
+from ._schema import Option, Parameter, declared_values
 
 
 class Uniform(AbstractField):
@@ -36,18 +25,13 @@ class Uniform(AbstractField):
     """
 
     _arithmetic_bound: ClassVar[bool] = True
+    schema: ClassVar = (Parameter("velocity", (3,), unit="length/time", new=(1.0, 0.0, 0.0)),)
 
     velocity: Param = eqx.field(converter=as_param)
 
-    def __check_init__(self):
-        check_shape("velocity", self.velocity, (3,), "Uniform")
-
-    def _param_specs(self) -> tuple[ParamSpec, ...]:
-        return (("velocity", (3,), nonfinite, "Uniform: `velocity` holds NaN or inf."),)
-
     def __call__(self, x: Point, t: TimeLike = 0.0) -> Vector:
         x = as_point(x, "Uniform")
-        (u,) = checked_params(self, self._param_specs(), t)
+        (u,) = declared_values(self, t)
         return jnp.broadcast_to(u, x.shape).astype(jnp.result_type(x, u))
 
 
@@ -113,36 +97,31 @@ class _AbstractSourceLike(AbstractField):
 
     _arithmetic_bound: ClassVar[bool] = True
 
+    schema: ClassVar = (
+        Parameter("position", (3,), unit="position"),
+        Parameter("strength", (), unit="length^3/time", new=1.0),
+        Parameter(
+            "core_radius",
+            (),
+            "nonnegative",
+            unit="length",
+            required=False,
+            default=0.0,
+            new=0.1,
+        ),
+    )
+
     position: eqx.AbstractVar[Param]
     strength: eqx.AbstractVar[Param]
     core_radius: eqx.AbstractVar[Param]
-
-    def __check_init__(self):
-        name = type(self).__name__
-        check_shape("position", self.position, (3,), name)
-        check_shape("strength", self.strength, (), name)
-        check_shape("core_radius", self.core_radius, (), name)
 
     @abc.abstractmethod
     def _sign(self) -> float:
         raise NotImplementedError
 
-    def _param_specs(self) -> tuple[ParamSpec, ...]:
-        name = type(self).__name__
-        return (
-            ("position", (3,), nonfinite, f"{name}: `position` holds NaN or inf."),
-            ("strength", (), nonfinite, f"{name}: `strength` holds NaN or inf."),
-            (
-                "core_radius",
-                (),
-                not_nonnegative,
-                f"{name}: `core_radius` must be finite and >= 0.",
-            ),
-        )
-
     def __call__(self, x: Point, t: TimeLike = 0.0) -> Vector:
         x = as_point(x, type(self).__name__)
-        p, m, a = checked_params(self, self._param_specs(), t)
+        p, m, a = declared_values(self, t)
         return _source_velocity(x - p, self._sign() * m, a)
 
 
@@ -206,23 +185,17 @@ class Dipole(AbstractField):
     """
 
     _arithmetic_bound: ClassVar[bool] = True
+    schema: ClassVar = (
+        Parameter("position", (3,), unit="position"),
+        Parameter("moment", (3,), unit="length^4/time", new=(1.0, 0.0, 0.0)),
+    )
 
     position: Param = eqx.field(converter=as_param)
     moment: Param = eqx.field(converter=as_param)
 
-    def __check_init__(self):
-        check_shape("position", self.position, (3,), "Dipole")
-        check_shape("moment", self.moment, (3,), "Dipole")
-
-    def _param_specs(self) -> tuple[ParamSpec, ...]:
-        return (
-            ("position", (3,), nonfinite, "Dipole: `position` holds NaN or inf."),
-            ("moment", (3,), nonfinite, "Dipole: `moment` holds NaN or inf."),
-        )
-
     def __call__(self, x: Point, t: TimeLike = 0.0) -> Vector:
         x = as_point(x, "Dipole")
-        p, m = checked_params(self, self._param_specs(), t)
+        p, m = declared_values(self, t)
         r = x - p
         r2 = jnp.sum(r * r)
         ok = r2 > tiny(r2.dtype)
@@ -250,6 +223,21 @@ class LineVortex(AbstractField):
     """
 
     _arithmetic_bound: ClassVar[bool] = True
+    schema: ClassVar = (
+        Parameter("position", (3,), unit="position"),
+        Parameter("axis", (3,), "nonzero", unit="direction", new=(0.0, 0.0, 1.0)),
+        Parameter("strength", (), unit="length^2/time", new=1.0),
+        Parameter(
+            "core_radius",
+            (),
+            "nonnegative",
+            unit="length",
+            required=False,
+            default=0.0,
+            new=0.1,
+        ),
+        Option("core", ("rankine", "lamb-oseen"), "rankine"),
+    )
 
     position: Param = eqx.field(converter=as_param)
     axis: Param = eqx.field(converter=as_param)
@@ -257,33 +245,9 @@ class LineVortex(AbstractField):
     core_radius: Param = eqx.field(default=0.0, converter=as_param)
     core: CoreKind = eqx.field(default="rankine", static=True)
 
-    def __check_init__(self):
-        check_shape("position", self.position, (3,), "LineVortex")
-        check_shape("axis", self.axis, (3,), "LineVortex")
-        check_shape("strength", self.strength, (), "LineVortex")
-        check_shape("core_radius", self.core_radius, (), "LineVortex")
-        if self.core not in ("rankine", "lamb-oseen"):
-            raise ValueError(
-                f"LineVortex: `core` must be 'rankine' or 'lamb-oseen', got {self.core!r}."
-            )
-
-    def _param_specs(self) -> tuple[ParamSpec, ...]:
-        return (
-            ("position", (3,), nonfinite, "LineVortex: `position` holds NaN or inf."),
-            ("axis", (3,), nonfinite, "LineVortex: `axis` holds NaN or inf."),
-            ("strength", (), nonfinite, "LineVortex: `strength` holds NaN or inf."),
-            (
-                "core_radius",
-                (),
-                not_nonnegative,
-                "LineVortex: `core_radius` must be finite and >= 0.",
-            ),
-            ("axis", (3,), zero_vector, "LineVortex: `axis` must be nonzero."),
-        )
-
     def __call__(self, x: Point, t: TimeLike = 0.0) -> Vector:
         x = as_point(x, "LineVortex")
-        p, axis, k, a, _ = checked_params(self, self._param_specs(), t)
+        p, axis, k, a = declared_values(self, t)
         ax2 = jnp.sum(axis * axis)
         e = axis / jnp.sqrt(jnp.maximum(ax2, tiny(ax2.dtype)))
         r = x - p

@@ -12,6 +12,7 @@ from jaxtyping import Array, ArrayLike, Float
 from .._custom_types import Point, TimeLike, Vector
 from .._field._base import AbstractField, as_point
 from .._field._directed import Profile, directed_sum_many, directed_velocity
+from .._field._schema import UNBOUNDED, Option, Parameter
 from .._misc import at_time, branched_error_if, safe_norm, safe_normalize
 from ._bspline import BSpline
 
@@ -76,6 +77,26 @@ class SplineFlow(AbstractField):
     """
 
     _arithmetic_bound: ClassVar[bool] = True
+    # The values along the curve are checked where they are interpolated (`nodes`); the
+    # spline is a module of its own.
+    schema: ClassVar = (
+        Parameter(
+            "strength", (), unit="length/time", required=False, default=1.0, new=1.0, per_point=True
+        ),
+        Parameter(
+            "radius",
+            (),
+            "positive",
+            unit="length",
+            required=False,
+            default=1.0,
+            new=0.3,
+            per_point=True,
+        ),
+        Parameter("axial_extent", (), "positive", unit="length", required=False, per_point=True),
+        Option("order", range(1, UNBOUNDED), 4, editor_range=(1, 16)),
+        Option("profile", ("smooth", "gates"), "smooth"),
+    )
 
     spline: BSpline
     strength: Float[Array, "..."]
@@ -97,10 +118,6 @@ class SplineFlow(AbstractField):
             raise ValueError(
                 f"SplineFlow: `spline` must be a BSpline, got {type(spline).__name__}."
             )
-        if not isinstance(order, int) or order < 1:
-            raise ValueError(f"SplineFlow: `order` must be a positive integer, got {order!r}.")
-        if profile not in ("smooth", "gates"):
-            raise ValueError(f"SplineFlow: `profile` must be 'smooth' or 'gates', got {profile!r}.")
         n = spline.num_control_points
         dtype = spline.knots.dtype
         self.spline = spline

@@ -1,6 +1,7 @@
 """The vortex blob: a compactly supported, exactly divergence-free swirl (Gates 1994, 4.5)."""
 
 import math
+from typing import ClassVar
 
 import equinox as eqx
 import jax.numpy as jnp
@@ -8,7 +9,8 @@ from jaxtyping import Array, Float
 
 from .._custom_types import Param, Point, TimeLike, Vector
 from .._field._base import AbstractField, as_point
-from .._misc import as_param, at_time, check_finite, check_shape, error_if, tiny
+from .._field._schema import Parameter, declared_values
+from .._misc import as_param, tiny
 
 PEAK_SPEED_FACTOR = (6.0 / 7.0) ** 3 / math.sqrt(7.0)
 """`max_q q (1 - q^2)^3 = (6/7)^3 / sqrt(7)`, about 0.2380, reached at `q = 1 / sqrt(7)`:
@@ -80,28 +82,22 @@ class VortexBlob(AbstractField):
     ```
     """
 
+    schema: ClassVar = (
+        Parameter("position", (3,), unit="position"),
+        Parameter("axis", (3,), "nonzero", unit="direction", new=(0.0, 0.0, 1.0)),
+        Parameter("radius", (), "positive", unit="length", new=0.3),
+        Parameter("strength", (), unit="1/time", new=1.0),
+    )
+
     position: Param = eqx.field(converter=as_param)
     axis: Param = eqx.field(converter=as_param)
     radius: Param = eqx.field(converter=as_param)
     strength: Param = eqx.field(converter=as_param)
 
-    def __check_init__(self):
-        check_shape("position", self.position, (3,), "VortexBlob")
-        check_shape("axis", self.axis, (3,), "VortexBlob")
-        check_shape("radius", self.radius, (), "VortexBlob")
-        check_shape("strength", self.strength, (), "VortexBlob")
-
     def __call__(self, x: Point, t: TimeLike = 0.0) -> Vector:
         x = as_point(x, "VortexBlob")
-        p = check_finite(at_time(self.position, t), "position", "VortexBlob")
-        axis = check_finite(at_time(self.axis, t), "axis", "VortexBlob")
-        s = check_finite(at_time(self.strength, t), "strength", "VortexBlob")
-        radius = at_time(self.radius, t)
-        radius = error_if(
-            radius, ~(radius > 0) | ~jnp.isfinite(radius), "VortexBlob: `radius` must be > 0."
-        )
+        p, axis, radius, s = declared_values(self, t)
         ax2 = jnp.sum(axis * axis)
-        axis = error_if(axis, ax2 <= tiny(ax2.dtype), "VortexBlob: `axis` must be nonzero.")
         e = axis / jnp.sqrt(jnp.maximum(ax2, tiny(ax2.dtype)))
         out = blob_velocities(x - p, e, radius, s)
         return out.astype(jnp.result_type(x, out))
