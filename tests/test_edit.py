@@ -268,10 +268,20 @@ def test_a_scene_keeps_one_primitive(tmp_path):
         m.delete_primitive(0)
 
 
-def test_controls_cover_the_kinds_values():
-    from flowjax._edit._model import stale_controls
+def test_controls_cover_the_kinds_values(breeze):
+    from flowjax._edit._model import NEW_KINDS
+    from flowjax._scene._kinds import KINDS
 
-    assert stale_controls() == []  # the editor knows every point kind's keys
+    # Every kind's controls are its schema's: one per key a new primitive gives or the
+    # format fills in, in the order of the scene format's keys.
+    m = SceneModel.from_file(breeze)
+    for kind in set(NEW_KINDS) - {"turbulence"}:  # (simulated when added: slow)
+        name = m.unique_name(kind)
+        m.add_primitive(new_primitive(kind, name))
+        labels = [c.label for c in m.controls(name)]
+        keys = [k for k in KINDS[kind].keys if k in labels]
+        assert labels == ["weight", *keys], kind
+        assert {d.name for d in KINDS[kind].schema if getattr(d, "required", False)} <= set(labels)
     m = SceneModel.from_file(flowjax.example_scene("hose"))
     labels = {c.label: c for c in m.controls(0)}
     assert {"weight", "strength", "radius", "order", "profile"} <= set(labels)

@@ -946,13 +946,20 @@ class Editor:
         gui = self.server.gui
         if c.kind == "scalar":
             self._add_number(
-                c.path, c.label, c.value, positive=c.positive, nonnegative=c.nonnegative
+                c.path,
+                c.label,
+                c.value,
+                positive=c.positive,
+                nonnegative=c.nonnegative,
+                editor_range=c.editor_range,
             )
         elif c.kind == "vector":
             self._add_vector(c.path, c.label, c.value)
         elif c.kind == "integer":
-            # The quadrature order: Gauss-Legendre nodes per spline segment.
-            h = gui.add_slider(c.label, 1, 16, 1, int(c.value))
+            # An integer option (a spline's quadrature order), over its declared range.
+            v = int(c.value)
+            lo, hi = c.editor_range or (1, 16)
+            h = gui.add_slider(c.label, min(lo, v), max(hi, v), 1, v)
             self._bind(h, c.path, int)
         elif c.kind == "choice":
             h = gui.add_dropdown(c.label, c.choices, initial_value=str(c.value))
@@ -968,12 +975,18 @@ class Editor:
         else:  # keyframes: shown, edited in the file
             gui.add_markdown(f"`{c.label}`: keyframed (edit in the scene file)")
 
-    def _add_number(self, path, label, value, *, positive=False, nonnegative=False) -> None:
+    def _add_number(
+        self, path, label, value, *, positive=False, nonnegative=False, editor_range=None
+    ) -> None:
         gui = self.server.gui
         v = float(value)
         if label == "weight":
             # A blending weight c_i (eq. 4.19): 0 switches the primitive off.
             h = gui.add_slider(label, min(0.0, v), max(2.0, v), 0.001, v)
+        elif editor_range is not None:
+            # The range the primitive's schema declares, widened to hold the value.
+            lo, hi = min(editor_range[0], v), max(editor_range[1], v)
+            h = gui.add_slider(label, lo, hi, (hi - lo) / 1000.0 or 0.001, v)
         elif label in _SLIDERS:
             # Strengths, radii, rates: a slider up to four times the starting value
             # (larger values are for the scene file; the range is set when the

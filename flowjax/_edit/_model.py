@@ -21,7 +21,8 @@ from typing import Any
 
 import numpy as np
 
-from .._scene._kinds import KINDS, Choice, Param, float_dtype
+from .._field._schema import Option, Parameter
+from .._scene._kinds import KINDS, float_dtype
 from .._scene._read import SceneError, describe, is_number
 from .._scene._scene import Scene, _load_document, load_scene, save_scene, scene_document
 
@@ -184,6 +185,8 @@ class Control:
       point), `"integer"`, `"choice"` or `"keyframes"` (read-only in the editor).
     - `value`: its current value; `choices`: for `"choice"`.
     - `positive`, `nonnegative`: the sign the scene format requires.
+    - `editor_range`: `(low, high)` for the slider, as the primitive's schema declares
+      it, or `None` for the editor's own choice.
     """
 
     path: DocPath
@@ -193,6 +196,7 @@ class Control:
     choices: tuple[str, ...] = ()
     positive: bool = False
     nonnegative: bool = False
+    editor_range: tuple[float, float] | None = None
 
 
 def _value_kind(value: Any, shape: tuple[int, ...]) -> str:
@@ -206,38 +210,25 @@ def _value_kind(value: Any, shape: tuple[int, ...]) -> str:
 
 
 # Defaults for a primitive added from the editor: a small, valid table of each kind,
-# placed at `at`, so the animator sees it at once and then shapes it.
+# placed at `at`, so the animator sees it at once and then shapes it. The point kinds'
+# come from their classes' schemas (`Parameter.new`).
 def new_primitive(kind: str, name: str, at: Sequence[float] = (0.0, 0.0, 0.0)) -> dict:
     """A new primitive table of `kind` named `name`, centred at `at`.
 
-    Spline flows get four control points along `+x`; point primitives a unit strength
-    and a small core; turbulence one source at `at`.
+    Point primitives get their schema's `new` values (a unit strength, a small core),
+    with positions at `at`; spline flows four control points along `+x`; turbulence
+    one source at `at`.
     """
     x, y, z = (float(v) for v in at)
     p = [x, y, z]
-    tables: dict[str, dict] = {
-        "uniform": {"velocity": [1.0, 0.0, 0.0]},
-        "source": {"position": p, "strength": 1.0, "core_radius": 0.1},
-        "sink": {"position": p, "strength": 1.0, "core_radius": 0.1},
-        "dipole": {"position": p, "moment": [1.0, 0.0, 0.0]},
-        "line_vortex": {
-            "position": p,
-            "axis": [0.0, 0.0, 1.0],
-            "strength": 1.0,
-            "core_radius": 0.1,
-        },
-        "directed_flow": {"position": p, "direction": [1.0, 0.0, 0.0], "a": 0.5, "b": 0.25},
-        "vortex_blob": {"position": p, "axis": [0.0, 0.0, 1.0], "radius": 0.3, "strength": 1.0},
-        "spline_flow": {
-            "strength": 1.0,
-            "radius": 0.3,
-            "order": 4,
-            "spline": {
-                "control_points": [[x + 0.5 * i, y, z] for i in range(4)],
-                "clamped": True,
-            },
-        },
-        "turbulence": {
+    if kind == "spline_flow":
+        table = _new_values(KINDS[kind].schema, p)
+        table["spline"] = {
+            "control_points": [[x + 0.5 * i, y, z] for i in range(4)],
+            "clamped": True,
+        }
+    elif kind == "turbulence":
+        table = {
             "sources": [
                 {
                     "region": {"kind": "sphere", "center": p, "radius": 0.3},
@@ -248,11 +239,26 @@ def new_primitive(kind: str, name: str, at: Sequence[float] = (0.0, 0.0, 0.0)) -
                 }
             ],
             "capacity": 64,
-        },
-    }
-    if kind not in tables:
-        raise EditError([f"kind: expected one of {', '.join(sorted(tables))}, got {kind!r}"])
-    return {"name": name, "kind": kind, "weight": 1.0, **tables[kind]}
+        }
+    elif kind in NEW_KINDS:
+        table = _new_values(KINDS[kind].schema, p)
+    else:
+        raise EditError([f"kind: expected one of {', '.join(sorted(NEW_KINDS))}, got {kind!r}"])
+    return {"name": name, "kind": kind, "weight": 1.0, **table}
+
+
+def _new_values(schema: tuple, at: list[float]) -> dict:
+    # Positions at `at`; every other parameter or option with a `new` value gets it (an
+    # integer option its default); the rest are left to their defaults.
+    out: dict[str, Any] = {}
+    for d in schema:
+        if isinstance(d, Parameter) and d.unit == "position":
+            out[d.name] = list(at)
+        elif isinstance(d, Parameter) and d.new is not None:
+            out[d.name] = plain(list(d.new) if isinstance(d.new, tuple) else d.new)
+        elif isinstance(d, Option) and d.is_integer:
+            out[d.name] = d.default
+    return out
 
 
 NEW_KINDS = (
@@ -279,6 +285,29 @@ def new_emitter(kind: str, at: Sequence[float] = (0.0, 0.0, 0.0), rate: float = 
     if kind not in tables:
         raise EditError([f"kind: expected one of {', '.join(tables)}, got {kind!r}"])
     return {"kind": kind, **tables[kind], "rate": float(rate), "lifetime": 3.0}
+
+
+def _controls_of(d: Parameter | Option, table: dict, base: DocPath) -> list[Control]:
+    # A key the table gives, or one the format fills in (required, or with a default).
+    if d.name not in table and isinstance(d, Parameter) and d.default is None and not d.required:
+        return []
+    path = (*base, d.name)
+    v = table.get(d.name, d.default)
+    if isinstance(d, Option):
+        if d.is_integer:
+            return [Control(path, d.name, "integer", v, editor_range=d.editor_range)]
+        return [Control(path, d.name, "choice", v, tuple(d.choices))]
+    return [
+        Control(
+            path,
+            d.name,
+            _value_kind(v, d.shape),
+            v,
+            positive=d.constraint == "positive",
+            nonnegative=d.constraint == "nonnegative",
+            editor_range=d.editor_range,
+        )
+    ]
 
 
 class SceneModel:
@@ -377,42 +406,11 @@ class SceneModel:
                 table.get("weight", 1.0),
             )
         ]
-        if kind == "spline_flow":
-            for key, positive in (("strength", False), ("radius", True), ("axial_extent", True)):
-                if key in table or key != "axial_extent":
-                    v = table.get(key, 1.0)
-                    out.append(Control((*base, key), key, _value_kind(v, ()), v, positive=positive))
-            out.append(Control((*base, "order"), "order", "integer", table.get("order", 4)))
-            out.append(
-                Control(
-                    (*base, "profile"),
-                    "profile",
-                    "choice",
-                    table.get("profile", "smooth"),
-                    ("smooth", "gates"),
-                )
-            )
-            return out
-        # Kinds without editable numbers (imported lattices, stored simulations,
-        # turbulence, whose sources are gizmos) show their weight only.
-        decls = _POINT_DECLS.get(kind, ())
-        for d in decls:
-            if d.name not in table and not (isinstance(d, Param) and d.required):
-                continue
-            v = table.get(d.name)
-            if isinstance(d, Choice):
-                out.append(Control((*base, d.name), d.name, "choice", v or d.choices[0], d.choices))
-            else:
-                out.append(
-                    Control(
-                        (*base, d.name),
-                        d.name,
-                        _value_kind(v, d.shape),
-                        v,
-                        positive=d.positive,
-                        nonnegative=d.nonnegative,
-                    )
-                )
+        # Kinds without declared parameters (imported lattices, stored simulations,
+        # turbulence, whose sources are gizmos) show their weight only; a spline's
+        # control points are gizmos too.
+        for d in KINDS[kind].schema if kind in KINDS else ():
+            out += _controls_of(d, table, base)
         return out
 
     # -- editing ----------------------------------------------------------------------------
@@ -593,51 +591,3 @@ class SceneModel:
         self.version += 1
         for fn in self._listeners:
             fn(self)
-
-
-def _decls() -> dict[str, tuple]:
-    out = {}
-    # The registry does not keep its declarations; restate the shapes and signs from the
-    # scene format, checked against the registry's keys below.
-    s, v = (lambda n, **k: Param(n, (), **k)), (lambda n, **k: Param(n, (3,), **k))
-    out["uniform"] = (v("velocity"),)
-    out["source"] = (
-        v("position"),
-        s("strength"),
-        s("core_radius", required=False, nonnegative=True),
-    )
-    out["sink"] = out["source"]
-    out["dipole"] = (v("position"), v("moment"))
-    out["line_vortex"] = (
-        v("position"),
-        v("axis"),
-        s("strength"),
-        s("core_radius", required=False, nonnegative=True),
-        Choice("core", ("rankine", "lamb-oseen")),
-    )
-    out["directed_flow"] = (
-        v("position"),
-        v("direction"),
-        s("a", required=False, positive=True),
-        s("b", required=False, positive=True),
-        s("c", required=False),
-        Choice("profile", ("smooth", "gates")),
-    )
-    out["vortex_blob"] = (v("position"), v("axis"), s("radius", positive=True), s("strength"))
-    out["imported"] = ()
-    out["turbulence"] = ()
-    return out
-
-
-def stale_controls() -> list[str]:
-    """The kinds whose keys in the scene format differ from the editor's controls for
-    them (the editor then shows only their weight); empty when all is in step."""
-    return [
-        kind
-        for kind, decls in _ALL_DECLS.items()
-        if decls and (kind not in KINDS or tuple(d.name for d in decls) != KINDS[kind].keys)
-    ]
-
-
-_ALL_DECLS = _decls()
-_POINT_DECLS = {k: v for k, v in _ALL_DECLS.items() if k not in stale_controls()}

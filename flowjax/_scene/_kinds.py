@@ -4,6 +4,8 @@ A new primitive slots into the scene format by adding one [`Kind`][] to `KINDS`:
 `read` checks a `[[primitives]]` table and returns a normalized spec (or `BAD`), `build`
 makes the field, `save` writes a field of that kind back as a table, and `fittable` maps
 the names a scene's `fit = [...]` list may use to the parameter of the built primitive.
+A primitive class that declares its parameters (its `schema`, see
+[`flowjax.AbstractField`][]) gets all four from `_point_kind(name, cls)`.
 Nothing is ever looked up by a name taken from a file except through this fixed table.
 """
 
@@ -19,6 +21,7 @@ import numpy as np
 from .._field._base import AbstractField, Superposition
 from .._field._directed import DirectedFlow
 from .._field._point import Dipole, LineVortex, Sink, Source, Uniform
+from .._field._schema import Declaration, Option, Parameter, parameters
 from .._simulate._field import SimulatedField
 from .._spline._bspline import BSpline
 from .._spline._flow import SplineFlow
@@ -102,40 +105,50 @@ class Kind:
     # Built after the others, from their sum (turbulence is carried by the mean flow).
     needs_mean: bool = False
 
-
-@dataclass(frozen=True)
-class Param:
-    """A parameter of a point primitive: its shape, default and sign constraint."""
-
-    name: str
-    shape: tuple[int, ...]
-    required: bool = True
-    positive: bool = False
-    nonnegative: bool = False
+    @property
+    def schema(self) -> tuple[Declaration, ...]:
+        """The declared parameters of the kind's primitive (its class's `schema`): empty
+        for kinds whose tables describe files or populations rather than parameters."""
+        return self.cls[0].schema if self.cls else ()
 
 
-@dataclass(frozen=True)
-class Choice:
-    """A static string option of a primitive (a profile, a core model)."""
+def _read_parameter(r: Reader, value: Any, path: str, p: Parameter):
+    return r.param(
+        value,
+        path,
+        p.shape,
+        positive=p.constraint == "positive",
+        nonnegative=p.constraint == "nonnegative",
+        nonzero=p.constraint == "nonzero",
+    )
 
-    name: str
-    choices: tuple[str, ...]
+
+def _getter(name: str) -> Callable[[Any], Any]:
+    return lambda p: getattr(p, name)
 
 
-def _point_kind(name: str, cls: type, decls: tuple[Param | Choice, ...]) -> Kind:
+def _fittable(schema: tuple[Declaration, ...]) -> dict[str, Callable[[Any], Any]]:
+    return {p.name: _getter(p.name) for p in parameters(schema) if p.fittable}
+
+
+def _point_kind(name: str, cls: type) -> Kind:
+    """The kind of a primitive whose table is exactly its class's `schema`: one key per
+    declaration, parameters a constant or a keyframe table, options a choice."""
+    decls = cls.schema
+
     def read(r: Reader, t: dict, path: str, ctx: BuildContext):
         spec, ok = {}, True
         for d in decls:
             if d.name not in t:
-                if isinstance(d, Param) and d.required:
+                if isinstance(d, Parameter) and d.required:
                     r.problem(join(path, d.name), "missing (required)")
                     ok = False
                 continue
             p = join(path, d.name)
-            if isinstance(d, Choice):
+            if isinstance(d, Option):
                 v = r.choice(t[d.name], p, d.choices)
             else:
-                v = r.param(t[d.name], p, d.shape, positive=d.positive, nonnegative=d.nonnegative)
+                v = _read_parameter(r, t[d.name], p, d)
             ok = ok and v is not BAD
             spec[d.name] = v
         return spec if ok else BAD
@@ -148,27 +161,17 @@ def _point_kind(name: str, cls: type, decls: tuple[Param | Choice, ...]) -> Kind
         out = {}
         for d in decls:
             v = getattr(obj, d.name)
-            out[d.name] = v if isinstance(d, Choice) else to_toml(v)
+            out[d.name] = v if isinstance(d, Option) else to_toml(v)
         return out
 
-    fittable = {
-        d.name: (lambda n: lambda p: getattr(p, n))(d.name) for d in decls if isinstance(d, Param)
-    }
-    return Kind(name, (cls,), tuple(d.name for d in decls), read, build, save, fittable)
-
-
-def _v(name, **kw):
-    return Param(name, (3,), **kw)
-
-
-def _s(name, **kw):
-    return Param(name, (), **kw)
+    keys = tuple(d.name for d in decls)
+    return Kind(name, (cls,), keys, read, build, save, _fittable(decls))
 
 
 # -- the spline flow -------------------------------------------------------------------------
 
 _SPLINE_KEYS = ("control_points", "knots", "clamped", "closed")
-_SPLINE_FLOW_KEYS = ("spline", "strength", "radius", "axial_extent", "order", "profile")
+_SPLINE_FLOW_KEYS = ("spline", *(d.name for d in SplineFlow.schema))
 
 
 _FROM_TARGET_KEYS = ("from_target", "control_points")
@@ -276,6 +279,17 @@ def _per_point(r: Reader, t: dict, key: str, path: str, n: int | None, default=N
     return arr
 
 
+_SIGN_WORDS = {"positive": "positive values", "nonnegative": "values >= 0"}
+
+
+def _signed(v: np.ndarray, constraint: str) -> bool:
+    if constraint == "positive":
+        return bool(np.all(v > 0))
+    if constraint == "nonnegative":
+        return bool(np.all(v >= 0))
+    return True
+
+
 def _read_spline_flow(r: Reader, t: dict, path: str, ctx: BuildContext):
     n0 = len(r.problems)
     spline = BAD
@@ -290,31 +304,27 @@ def _read_spline_flow(r: Reader, t: dict, path: str, ctx: BuildContext):
         n = spline["count"]
     else:
         n = spline["control_points"].shape[0]
-    # Along a drawn target, what is not given is chosen from the path when it is built.
-    strength = _per_point(r, t, "strength", path, n, default=None if drawn else 1.0)
-    radius = _per_point(r, t, "radius", path, n, default=None if drawn else 1.0)
-    extent = _per_point(r, t, "axial_extent", path, n)
-    for key, v in (("radius", radius), ("axial_extent", extent)):
-        if v is not None and v is not BAD and not np.all(v > 0):
-            r.problem(join(path, key), f"expected positive values, got {v.tolist()}")
-    order = (
-        None
-        if drawn and "order" not in t
-        else r.integer(
-            t.get("order", 4), join(path, "order"), minimum=1, maximum=LIMITS["spline_flow.order"]
-        )
-    )
-    profile = r.choice(t.get("profile", "smooth"), join(path, "profile"), ("smooth", "gates"))
+    spec: dict[str, Any] = {"spline": spline}
+    for d in SplineFlow.schema:
+        key = join(path, d.name)
+        if isinstance(d, Parameter):
+            # Along a drawn target, what is not given is chosen from the path when it is
+            # built.
+            v = _per_point(r, t, d.name, path, n, default=None if drawn else d.default)
+            if v is not None and v is not BAD and not _signed(v, d.constraint):
+                r.problem(key, f"expected {_SIGN_WORDS[d.constraint]}, got {v.tolist()}")
+        elif d.is_integer:
+            # Chosen from the path along a drawn target, unless given.
+            v = None
+            if not (drawn and d.name not in t):
+                top = min(d.choices.stop - 1, LIMITS[f"spline_flow.{d.name}"])
+                v = r.integer(t.get(d.name, d.default), key, minimum=d.choices.start, maximum=top)
+        else:
+            v = r.choice(t.get(d.name, d.default), key, d.choices)
+        spec[d.name] = v
     if len(r.problems) > n0:
         return BAD
-    return {
-        "spline": spline,
-        "strength": strength,
-        "radius": radius,
-        "axial_extent": extent,
-        "order": order,
-        "profile": profile,
-    }
+    return spec
 
 
 def _from_target(spec: dict, ctx: "BuildContext") -> None:
@@ -758,49 +768,12 @@ def _save_turbulence(obj, spec, ctx):
 
 def _registry() -> dict[str, Kind]:
     kinds = [
-        _point_kind("uniform", Uniform, (_v("velocity"),)),
-        _point_kind(
-            "source",
-            Source,
-            (
-                _v("position"),
-                _s("strength"),
-                _s("core_radius", required=False, nonnegative=True),
-            ),
-        ),
-        _point_kind(
-            "sink",
-            Sink,
-            (
-                _v("position"),
-                _s("strength"),
-                _s("core_radius", required=False, nonnegative=True),
-            ),
-        ),
-        _point_kind("dipole", Dipole, (_v("position"), _v("moment"))),
-        _point_kind(
-            "line_vortex",
-            LineVortex,
-            (
-                _v("position"),
-                _v("axis"),
-                _s("strength"),
-                _s("core_radius", required=False, nonnegative=True),
-                Choice("core", ("rankine", "lamb-oseen")),
-            ),
-        ),
-        _point_kind(
-            "directed_flow",
-            DirectedFlow,
-            (
-                _v("position"),
-                _v("direction"),
-                _s("a", required=False, positive=True),
-                _s("b", required=False, positive=True),
-                _s("c", required=False),
-                Choice("profile", ("smooth", "gates")),
-            ),
-        ),
+        _point_kind("uniform", Uniform),
+        _point_kind("source", Source),
+        _point_kind("sink", Sink),
+        _point_kind("dipole", Dipole),
+        _point_kind("line_vortex", LineVortex),
+        _point_kind("directed_flow", DirectedFlow),
         Kind(
             "spline_flow",
             (SplineFlow,),
@@ -810,9 +783,7 @@ def _registry() -> dict[str, Kind]:
             _save_spline_flow,
             {
                 "control_points": lambda p: p.spline.control_points,
-                "strength": lambda p: p.strength,
-                "radius": lambda p: p.radius,
-                "axial_extent": lambda p: p.axial_extent,
+                **_fittable(SplineFlow.schema),
             },
         ),
         Kind("imported", (), ("file", "outside"), _read_imported, _build_imported, _save_imported),
@@ -824,11 +795,7 @@ def _registry() -> dict[str, Kind]:
             _build_simulated,
             _save_simulated,
         ),
-        _point_kind(
-            "vortex_blob",
-            VortexBlob,
-            (_v("position"), _v("axis"), _s("radius", positive=True), _s("strength")),
-        ),
+        _point_kind("vortex_blob", VortexBlob),
         Kind(
             "turbulence",
             (),

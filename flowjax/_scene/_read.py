@@ -329,11 +329,15 @@ class Reader:
         *,
         positive: bool = False,
         nonnegative: bool = False,
+        nonzero: bool = False,
     ) -> np.ndarray | KeyframeSpec | Any:
-        """A constant of `shape`, or a keyframe table of such values."""
+        """A constant of `shape`, or a keyframe table of such values (`nonzero`: a vector
+        that is not zero, each key's too)."""
         const_words = _shape_words(shape, 1)
         if isinstance(value, dict):
-            return self.keyframes(value, path, shape, positive=positive, nonnegative=nonnegative)
+            return self.keyframes(
+                value, path, shape, positive=positive, nonnegative=nonnegative, nonzero=nonzero
+            )
         desc = f"{const_words} or a keyframe table"
         if shape == ():
             if not is_number(value):
@@ -343,13 +347,15 @@ class Reader:
         arr = self.array(value, path, shape)
         if arr is BAD:
             return BAD
-        return self._sign(arr, path, positive, nonnegative)
+        return self._sign(arr, path, positive, nonnegative, nonzero)
 
-    def _sign(self, arr, path, positive, nonnegative):
+    def _sign(self, arr, path, positive, nonnegative, nonzero=False):
         if positive and not np.all(arr > 0):
             return self.problem(path, f"expected positive values, got {_show(arr)}")
         if nonnegative and not np.all(arr >= 0):
             return self.problem(path, f"expected values >= 0, got {_show(arr)}")
+        if nonzero and np.any(_zero_vectors(arr)):
+            return self.problem(path, f"expected a nonzero vector, got {_show(arr)}")
         return arr
 
     def keyframes(
@@ -360,6 +366,7 @@ class Reader:
         *,
         positive: bool = False,
         nonnegative: bool = False,
+        nonzero: bool = False,
     ) -> KeyframeSpec | Any:
         t = self.table(
             value,
@@ -403,7 +410,7 @@ class Reader:
                 what=f"one value per key: {_shape_words((k, *shape), 1)}",
             )
             if values is not BAD:
-                values = self._sign(values, join(path, "values"), positive, nonnegative)
+                values = self._sign(values, join(path, "values"), positive, nonnegative, nonzero)
         interp = "cubic"
         if "interpolation" in t:
             interp = self.choice(t["interpolation"], join(path, "interpolation"), INTERPOLATIONS)
@@ -428,6 +435,16 @@ def _all_numbers(value: Any) -> bool:
     if isinstance(value, list):
         return all(_all_numbers(v) for v in value)
     return is_number(value)
+
+
+def _zero_vectors(arr: np.ndarray) -> np.ndarray:
+    # As the primitives judge a direction: zero in the scene's float dtype.
+    from .._misc import tiny
+
+    dtype = np.dtype(_scene_float())
+    a = np.asarray(arr, dtype)
+    with np.errstate(under="ignore", over="ignore"):
+        return np.sum(a * a, axis=-1) <= tiny(dtype)
 
 
 def _show(arr: np.ndarray) -> str:
