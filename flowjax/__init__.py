@@ -60,6 +60,8 @@ from ._field import (
     DirectedFlow as DirectedFlow,
     GeneralizedUniform as GeneralizedUniform,
     LineVortex as LineVortex,
+    Option as Option,
+    Parameter as Parameter,
     RigidMotion as RigidMotion,
     Sink as Sink,
     Source as Source,

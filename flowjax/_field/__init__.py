@@ -20,3 +20,4 @@ from ._point import (
     rotation_matrix as rotation_matrix,
 )
 from ._regions import AbstractRegion as AbstractRegion, Box as Box, Sphere as Sphere
+from ._schema import Option as Option, Parameter as Parameter
