@@ -180,3 +180,30 @@ def test_declarations_refuse_unknown_constraints():
         flowjax.Parameter("x", (), "negative")  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="vector"):
         flowjax.Parameter("x", (), "nonzero")
+
+
+def test_the_scene_format_page_lists_the_schemas():
+    # docs/scene-format.md's table of point primitives: keys in order, required ones
+    # bold, optional parameters with their default (an option's choices are quoted).
+    import pathlib
+    import re
+
+    page = pathlib.Path(__file__).parents[1] / "docs" / "scene-format.md"
+    rows = {}
+    for line in page.read_text().splitlines():
+        m = re.match(r"\| `(\w+)` \| (.*) \| \[`flowjax\.\w+`\]\[\] \|$", line)
+        if m:
+            rows[m.group(1)] = m.group(2)
+    point_kinds = [k for k in DECLARED if k != "spline_flow"]
+    assert set(point_kinds) <= set(rows)
+    for kind in point_kinds:
+        listed = re.findall(r"(\*\*)?`(\w+)`(\*\*)?(?: \(([^)`]*)\))?", rows[kind])
+        listed = [(name, bool(bold), default) for bold, name, _, default in listed]
+        expected = []
+        for d in KINDS[kind].schema:
+            if isinstance(d, flowjax.Parameter):
+                default = "" if d.required else f"{d.default:g}"
+                expected.append((d.name, d.required, default))
+            else:
+                expected.append((d.name, False, ""))
+        assert listed == expected, kind
