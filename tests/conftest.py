@@ -45,6 +45,29 @@ hypothesis.settings.register_profile(
 )
 hypothesis.settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
 
+# Compile mode. The default suite compiles some seven thousand small programs that each run
+# once or twice, so XLA's backend compiler is most of its time. It compiles them with XLA's
+# cheap settings (no LLVM optimization pipeline, no expensive passes, the older CPU fusion
+# emitters), which change neither the operations nor their floating-point semantics: the
+# checks are of the numerics, not of the machine code. `FLOWJAX_TEST_COMPILE=default`
+# compiles as users' programs are compiled; CI runs the slow suite that way, so both
+# settings are exercised on every change. Set before JAX starts its CPU backend.
+FAST_XLA_FLAGS = (
+    "--xla_backend_optimization_level=0",
+    "--xla_llvm_disable_expensive_passes=true",
+    "--xla_cpu_use_fusion_emitters=false",
+)
+COMPILE_MODE = os.environ.setdefault("FLOWJAX_TEST_COMPILE", "fast")
+if COMPILE_MODE not in ("fast", "default"):
+    raise ValueError(f"FLOWJAX_TEST_COMPILE must be 'fast' or 'default', got {COMPILE_MODE!r}")
+if COMPILE_MODE == "fast":
+    os.environ["XLA_FLAGS"] = " ".join((os.environ.get("XLA_FLAGS", ""), *FAST_XLA_FLAGS)).strip()
+
+
+def pytest_report_header(config):
+    return f"flowjax: XLA compile mode {COMPILE_MODE!r} (FLOWJAX_TEST_COMPILE)"
+
+
 # The command line keeps compiled programs in a per-user folder (flowjax/_compilation.py).
 # The tests use one of their own, fresh for each run and shared by the xdist workers (they
 # inherit this process's environment): nothing is written to the user's cache, and the

@@ -13,6 +13,8 @@ from ._image import RenderedImage
 
 # Face-window contributions evaluated per scan step: bounds the memory of large windows.
 _CHUNK_CONTRIBUTIONS = 1 << 21
+# Depths within this many ulps of the nearest count as the nearest (see `face_pass`).
+_DEPTH_ULPS = 16
 
 
 def _window(camera: Camera, tri_xy: np.ndarray, ok: np.ndarray) -> tuple[int, int]:
@@ -189,7 +191,12 @@ def _raster(camera, mesh, col, light_dir, ambient, two_sided, window):
     def face_pass(winner, c):
         pixel, depth = fragments(c)
         face = jnp.repeat(c[6], per)
-        front = depth <= zbuf.at[pixel].get(mode="fill", fill_value=-np.inf)
+        # The depth is computed again here, and a compiler may fuse the two passes
+        # differently (an FMA in one and not the other): allow a few ulps, or a face
+        # loses its own pixels. Faces that close in depth are z-fighting anyway, and the
+        # highest face index wins them, as it wins exact ties.
+        nearest = zbuf.at[pixel].get(mode="fill", fill_value=-np.inf)
+        front = depth <= nearest + _DEPTH_ULPS * jnp.finfo(dtype).eps * jnp.abs(nearest)
         return winner.at[jnp.where(front, pixel, H * W)].max(face, mode="drop"), None
 
     winner, _ = jax.lax.scan(face_pass, jnp.full((H * W,), -1, jnp.int32), chunks)
