@@ -123,11 +123,34 @@ def x64():
         yield
 
 
+# Every jitted program keeps its machine code mapped until JAX's caches let it go, and
+# the kernel limits a process's memory mappings (`vm.max_map_count`, 65530 by default):
+# a whole suite's programs in one process ran into it, and XLA then crashed while
+# compiling. Clearing the caches after every module cost the suite a third of its compile
+# time (the small programs of eager operations were compiled again in every module), so
+# they are cleared only when a worker's mappings pass half the limit.
+_MAPS = "/proc/self/maps"
+_MAX_MAPS = "/proc/sys/vm/max_map_count"
+
+
+def _mapping_budget() -> int | None:
+    try:
+        with open(_MAX_MAPS) as f:
+            return int(f.read()) // 2
+    except (OSError, ValueError):  # not Linux: no such limit to stay under
+        return None
+
+
+_BUDGET = _mapping_budget()
+
+
+def _mappings() -> int:
+    with open(_MAPS, "rb") as f:
+        return sum(1 for _ in f)
+
+
 @pytest.fixture(autouse=True, scope="module")
 def _release_compiled_programs():
-    # Every jitted program keeps its machine code mapped until JAX's caches let it go.
-    # Hundreds of test modules' programs in one process exhausted the kernel's limit
-    # on memory mappings (`vm.max_map_count`, 65530 by default), and XLA then crashed
-    # while compiling. Each module starts from empty caches instead.
     yield
-    jax.clear_caches()
+    if _BUDGET is not None and _mappings() > _BUDGET:
+        jax.clear_caches()

@@ -18,6 +18,10 @@ import pytest
 import flowjax
 import flowjax._cli as cli
 
+# Not in the default suite (a browser takes its own half minute to start): CI runs these
+# with `-m browser`, and there a missing browser fails.
+pytestmark = pytest.mark.browser
+
 CHROMIUM = Path("/usr/bin/chromium")
 ARGS = [
     "--no-sandbox",

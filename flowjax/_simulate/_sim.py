@@ -703,9 +703,13 @@ class Simulation(eqx.Module):
             for d in range(self.grid.dim)
         )
 
+    # The public one-shot methods are jit-compiled (once per simulation structure): run
+    # eagerly, each of their operations, and the conjugate-gradient loop, would be
+    # compiled on its own at every new shape.
+    @filter_jit
     def project(self, faces: Faces, t: ArrayLike = 0.0) -> Faces:
         """The divergence-free part of `faces` under this simulation's walls and obstacles
-        (at time `t`): the pressure projection alone."""
+        (at time `t`): the pressure projection alone. jit-compiled."""
         faces = self.check_faces(faces, "faces")
         t = jnp.asarray(t, self.grid.lower.dtype)
         solid, face_open, touch = self._obstacles(t)
@@ -715,9 +719,10 @@ class Simulation(eqx.Module):
         )
         return apply_walls(faces, self.boundary)
 
+    @filter_jit
     def divergence(self, faces: Faces) -> Array:
         """The discrete divergence `D u` at the cell centres (zero in obstacles' cells is
-        not enforced: read it on the fluid cells)."""
+        not enforced: read it on the fluid cells). jit-compiled."""
         faces = self.check_faces(faces, "faces")
         return divergence(faces, self.grid.spacing)
 
