@@ -113,7 +113,7 @@ def tutorial_figures(
 
 
 def _save(fig, out: pathlib.Path, name: str) -> pathlib.Path:
-    return flowjax.save_figure(fig, out / name, dpi=DPI, palette=True)
+    return flowjax.viz.write_figure(fig, out / name, dpi=DPI, palette=True)
 
 
 def _single(field, *, axes="xy", extent=SQUARE, point=True, title="", size=(5.2, 4.4)):
@@ -125,7 +125,7 @@ def _single(field, *, axes="xy", extent=SQUARE, point=True, title="", size=(5.2,
 def _uniform(out):
     fig, axes = figure_grid(2, size=(4.6, 4.2), dpi=DPI)
     uniform = flowjax.Uniform([0.6, 0.3, 0.0])
-    flowjax.plot_arrows(uniform, flowjax.Plane(ORIGIN, "xy", SQUARE, 11), ax=axes[0, 0])
+    flowjax.viz.plot_arrows(uniform, flowjax.viz.Plane(ORIGIN, "xy", SQUARE, 11), ax=axes[0, 0])
     axes[0, 0].set_title("Uniform (0.6, 0.3, 0)")
     shear = flowjax.GeneralizedUniform(
         [0.3, 0.0, 0.0], fx=lambda y, z, t: 0.5 * jnp.sin(jnp.pi * y), fy=lambda x, z, t: 0.2 * x
@@ -260,8 +260,10 @@ def _sphere(out):
     fig, axes = figure_grid(size=(6.0, 4.4), dpi=DPI)
     ax = axes[0, 0]
     extent = (-2.0, 2.0, -1.5, 1.5)
-    flowjax.plot_slice(flow, flowjax.Plane(ORIGIN, "xz", extent, 96), ax=ax, vmax=1.5)
-    flowjax.plot_streamlines(flow, flowjax.Plane(ORIGIN, "xz", extent, 96), ax=ax, density=1.2)
+    flowjax.viz.plot_slice(flow, flowjax.viz.Plane(ORIGIN, "xz", extent, 96), ax=ax, vmax=1.5)
+    flowjax.viz.plot_streamlines(
+        flow, flowjax.viz.Plane(ORIGIN, "xz", extent, 96), ax=ax, density=1.2
+    )
     ax.add_patch(_circle((0.0, 0.0), 0.5, fill=True, color="0.5", ls="-", zorder=3))
     ax.set_title("flow_around_sphere: Uniform + Dipole, U = 1")
     return [_save(fig, out, "concepts_flow_around_sphere.png")]
@@ -278,8 +280,8 @@ def _superposition(out):
     _flow_picture(axes[0, 1], drain, ORIGIN, "xy", extent, point=True, title="Sink + LineVortex")
     # The divergence of the sum, by automatic differentiation: round-off only, away from
     # the cores, where the finite sink core removes fluid on purpose.
-    plane = flowjax.Plane([0.0, 0.0, 0.3], "xy", extent, 96)
-    flowjax.plot_slice(
+    plane = flowjax.viz.Plane([0.0, 0.0, 0.3], "xy", extent, 96)
+    flowjax.viz.plot_slice(
         drain, plane, "divergence", ax=axes[0, 2], title="div v of Sink + LineVortex, z = 0.3"
     )
     return [_save(fig, out, "concepts_superposition.png")]
@@ -320,9 +322,9 @@ def _keyframes(out):
     ax.set_title("weight c(t) of the vortex")
     ax.legend(fontsize=8)
     for ax, ti in zip(axes[0, 1:], times):
-        plane = flowjax.Plane(ORIGIN, "xy", SQUARE, 64)
-        flowjax.plot_slice(flow, plane, t=ti, ax=ax, vmin=0.0, vmax=0.6, colorbar=False)
-        flowjax.plot_streamlines(flow, plane, t=ti, ax=ax, density=0.7, linewidth=0.7)
+        plane = flowjax.viz.Plane(ORIGIN, "xy", SQUARE, 64)
+        flowjax.viz.plot_slice(flow, plane, t=ti, ax=ax, vmin=0.0, vmax=0.6, colorbar=False)
+        flowjax.viz.plot_streamlines(flow, plane, t=ti, ax=ax, density=0.7, linewidth=0.7)
         ax.set_title(f"t = {ti} s")
     return [_save(fig, out, "concepts_keyframes.png")]
 

@@ -10,7 +10,7 @@ potential flow is exact, each shown as the thesis's FLOW program showed flows (s
   uniform stream plus a source and an equal sink on the stream axis, sized with
   `flowjax.rankine_body_parameters` and drawn with `flowjax.rankine_body_radius`.
 
-Top row: 3D particle traces (`flowjax.streamlines` from a disc normal to the flow,
+Top row: 3D particle traces (`flowjax.viz.streamlines` from a disc normal to the flow,
 upstream of the body) around the body. Bottom row: the symmetry plane `z = 0`, coloured by
 the speed over `U`, with the in-plane streamlines and the arrow grid, and the body's
 outline.
@@ -148,17 +148,17 @@ def traces_panel(ax, lines, profile_z, profile_r, title):
 
 
 def plane_panel(ax, flow, outline, title):
-    fine = flowjax.Plane([0.0, 0.0, 0.0], "xy", EXTENT, (160, 100))
-    coarse = flowjax.Plane([0.0, 0.0, 0.0], "xy", EXTENT, (21, 13))
+    fine = flowjax.viz.Plane([0.0, 0.0, 0.0], "xy", EXTENT, (160, 100))
+    coarse = flowjax.viz.Plane([0.0, 0.0, 0.0], "xy", EXTENT, (21, 13))
     # Inside the body the formula continues into the singular field of the dipole (or
     # source and sink), which has no meaning: fix the colours to the outer flow and
     # cover the inside.
-    flowjax.plot_slice(
+    flowjax.viz.plot_slice(
         flow, fine, "speed", ax=ax, vmin=0.0, vmax=1.6 * U, cmap="Blues", colorbar=False
     )
     ax.figure.colorbar(ax.images[-1], ax=ax, shrink=0.62, label="speed |v| / U")
     pts = np.asarray(coarse.points())
-    v = np.asarray(flowjax.sample_plane(flow, coarse))
+    v = np.asarray(flowjax.viz.sample_plane(flow, coarse))
     outside = ~outline.contains_points(pts[..., :2].reshape(-1, 2)).reshape(pts.shape[:2])
     # Arrows to scale: U spans 80% of the grid spacing.
     spacing = (EXTENT[1] - EXTENT[0]) / (coarse.points().shape[1] - 1)
@@ -203,7 +203,7 @@ def main(argv=None) -> None:
     # Particle traces of section 5.1.2: a disc normal to the velocity, upstream.
     upstream = jnp.array([UPSTREAM, 0.0, 0.0])
     lines = {
-        name: np.asarray(flowjax.streamlines(flow, upstream, 1.0, args.traces, 5.3, steps=265))
+        name: np.asarray(flowjax.viz.streamlines(flow, upstream, 1.0, args.traces, 5.3, steps=265))
         for name, flow in (("sphere", sphere), ("rankine", rankine))
     }
 
@@ -267,7 +267,7 @@ def main(argv=None) -> None:
         "Rankine ovoid: symmetry plane z = 0",
     )
     fig.suptitle("Figure 5.1: flow around an object (uniform stream + dipole; + source and sink)")
-    path = flowjax.save_figure(
+    path = flowjax.viz.write_figure(
         fig, args.out / "fig5_1_flow_around_sphere.png", dpi=DPI, palette=True
     )
     plt.close(fig)

@@ -262,7 +262,7 @@ def main(argv=None) -> None:
                 f"{np.max(np.abs(v / v[0] - 1)):.2e}"
             )
 
-    paths = flowjax.write_mesh_sequence(frames, None, args.out / "obj", "skull_{:04d}.obj")
+    paths = flowjax.io.write_mesh_sequence(frames, None, args.out / "obj", "skull_{:04d}.obj")
 
     colours = face_colours(vertices[0], faces, origin)
     box = view_box(vertices, curve, VIEW)
@@ -285,14 +285,14 @@ def main(argv=None) -> None:
         fontsize=9,
     )
     fig.subplots_adjust(0.004, 0.004, 0.996, 1 - 0.35 / fig.get_figheight(), 0.01, 0.01)
-    flowjax.save_figure(fig, args.out / "liquid_skull_frames.png", dpi=100, palette=True)
+    flowjax.viz.write_figure(fig, args.out / "liquid_skull_frames.png", dpi=100, palette=True)
     plt.close(fig)
 
     gif = [
         frame_image(vertices[k], faces, colours, curve, axis, on[k], k, box)
         for k in range(0, n_steps + 1, 2)
     ]
-    flowjax.write_animation(gif, args.out / "liquid_skull.gif", fps=FPS / 2)
+    flowjax.viz.write_animation(gif, args.out / "liquid_skull.gif", fps=FPS / 2)
     print(
         f"wrote {len(shown)} frames, liquid_skull_frames.png, liquid_skull.gif and "
         f"{len(paths)} OBJ files to {args.out} ({time.perf_counter() - start:.1f} s in all)"

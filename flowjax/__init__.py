@@ -7,8 +7,8 @@ equations of Gates (1994) to the functions that implement them.
 # First: in the `flowjax` command only, Ctrl-C while the libraries load prints one line.
 from . import _interrupt  # noqa: F401  # isort: skip
 
-import importlib.metadata
-from typing import TYPE_CHECKING
+import importlib.metadata as _metadata
+from typing import TYPE_CHECKING as _TYPE_CHECKING
 
 from ._advect import (
     AbstractEmitter as AbstractEmitter,
@@ -24,13 +24,10 @@ from ._advect import (
     advect_mesh as advect_mesh,
     advect_particles as advect_particles,
     emit as emit,
-    load_mesh as load_mesh,
     mesh_area as mesh_area,
     mesh_volume as mesh_volume,
     simulate_particles as simulate_particles,
     step_particles as step_particles,
-    write_mesh as write_mesh,
-    write_mesh_sequence as write_mesh_sequence,
 )
 from ._compilation import (
     default_cache_dir as default_cache_dir,
@@ -92,36 +89,6 @@ from ._grid import (
     bake as bake,
     lattice_divergence as lattice_divergence,
 )
-from ._io._cache import (
-    ParticleCache as ParticleCache,
-    load_particle_cache as load_particle_cache,
-    write_particle_cache as write_particle_cache,
-    write_point_cloud_sequence as write_point_cloud_sequence,
-)
-from ._io._exr import (
-    write_exr as write_exr,
-    write_multipart_exr as write_multipart_exr,
-    write_png as write_png,
-    write_render_exr as write_render_exr,
-    write_velocity_exr as write_velocity_exr,
-)
-from ._io._usd import write_usd as write_usd
-from ._parallel import (
-    device_mesh as device_mesh,
-    sharded_advect as sharded_advect,
-    sharded_advect_particles as sharded_advect_particles,
-    sharded_bake as sharded_bake,
-    sharded_sample as sharded_sample,
-)
-from ._render import (
-    Camera as Camera,
-    RenderedImage as RenderedImage,
-    id_colors as id_colors,
-    motion_vectors as motion_vectors,
-    particle_colors as particle_colors,
-    rasterize_mesh as rasterize_mesh,
-    splat_particles as splat_particles,
-)
 from ._scene import (
     FitSettings as FitSettings,
     OutputSettings as OutputSettings,
@@ -179,31 +146,75 @@ from ._turbulence import (
     VortexBlob as VortexBlob,
     simulate_turbulence as simulate_turbulence,
 )
-from ._viz import (
-    Plane as Plane,
-    plane_quantity as plane_quantity,
-    plot_arrows as plot_arrows,
-    plot_slice as plot_slice,
-    plot_streamlines as plot_streamlines,
-    plot_trajectories as plot_trajectories,
-    sample_plane as sample_plane,
-    save_figure as save_figure,
-    streamlines as streamlines,
-    write_animation as write_animation,
-)
+
+# The peripheral namespaces (as `equinox.nn`): imported here so that `flowjax.io.write_exr`
+# works after `import flowjax`.
+from . import io as io, parallel as parallel, render as render, viz as viz  # isort: skip
 
 try:
-    __version__ = importlib.metadata.version("flowjax-design")
-except importlib.metadata.PackageNotFoundError:  # running from a source tree
+    __version__ = _metadata.version("flowjax-design")
+except _metadata.PackageNotFoundError:  # running from a source tree
     __version__ = "0.0.0"
 
-if TYPE_CHECKING:  # for type checkers and the API docs; at run time `__getattr__` below
+if _TYPE_CHECKING:  # for type checkers and the API docs; at run time `__getattr__` below
     from ._edit import Editor as Editor
 
 
-# Names renamed in this release, kept working until the next with a warning (see the
-# changelog): old name -> new name.
-_RENAMED = {"particle_mesh": "device_mesh", "TargetError": "TargetReport"}
+# Names that moved to a sub-namespace in this release: sub-namespace -> names. They keep
+# working at the top level, with a warning, until the next release (see the changelog).
+_MOVED = {
+    "io": (
+        "ParticleCache",
+        "load_mesh",
+        "load_particle_cache",
+        "write_exr",
+        "write_mesh",
+        "write_mesh_sequence",
+        "write_multipart_exr",
+        "write_particle_cache",
+        "write_png",
+        "write_point_cloud_sequence",
+        "write_render_exr",
+        "write_usd",
+        "write_velocity_exr",
+    ),
+    "parallel": (
+        "device_mesh",
+        "sharded_advect",
+        "sharded_advect_particles",
+        "sharded_bake",
+        "sharded_sample",
+    ),
+    "render": (
+        "Camera",
+        "RenderedImage",
+        "id_colors",
+        "motion_vectors",
+        "particle_colors",
+        "rasterize_mesh",
+        "splat_particles",
+    ),
+    "viz": (
+        "Plane",
+        "plane_quantity",
+        "plot_arrows",
+        "plot_slice",
+        "plot_streamlines",
+        "plot_trajectories",
+        "sample_plane",
+        "streamlines",
+        "write_animation",
+    ),
+}
+
+# Names renamed or moved in this release, kept working until the next with a warning (see
+# the changelog): old name -> its new path below `flowjax`.
+_RENAMED = {
+    "particle_mesh": "parallel.device_mesh",
+    "TargetError": "TargetReport",
+    "save_figure": "viz.write_figure",
+    **{name: f"{module}.{name}" for module, names in _MOVED.items() for name in names},
+}
 
 
 def __getattr__(name: str):
@@ -222,5 +233,8 @@ def __getattr__(name: str):
             DeprecationWarning,
             stacklevel=2,
         )
-        return globals()[new]
+        value = globals()[new.split(".")[0]]
+        for part in new.split(".")[1:]:
+            value = getattr(value, part)
+        return value
     raise AttributeError(f"module 'flowjax' has no attribute {name!r}")

@@ -38,8 +38,8 @@ def device_mesh(devices: Sequence[Any] | None = None) -> Mesh:
     **Returns:** a `jax.sharding.Mesh`.
 
     ```python
-    mesh = flowjax.device_mesh()
-    xs = flowjax.sharded_advect(field, x0, 0.0, 1 / 30, 120, mesh=mesh)
+    mesh = flowjax.parallel.device_mesh()
+    xs = flowjax.parallel.sharded_advect(field, x0, 0.0, 1 / 30, 120, mesh=mesh)
     ```
     """
     devices = jax.devices() if devices is None else list(devices)
@@ -54,7 +54,7 @@ def _mesh(mesh: Mesh | None, owner: str) -> Mesh:
     if not isinstance(mesh, Mesh) or AXIS not in mesh.axis_names:
         raise ValueError(
             f"{owner}: `mesh` must be a jax.sharding.Mesh with an axis named {AXIS!r} "
-            "(see flowjax.device_mesh)."
+            "(see flowjax.parallel.device_mesh)."
         )
     return mesh
 
@@ -144,12 +144,12 @@ def sharded_sample(
     **Arguments:**
 
     - `field`, `points` (shape `(N, 3)`), `t`, `chunk_size`: as [`flowjax.sample`][].
-    - `mesh`: a mesh from [`flowjax.device_mesh`][] (default: all devices).
+    - `mesh`: a mesh from [`flowjax.parallel.device_mesh`][] (default: all devices).
 
     **Returns:** the velocities, shape `(N, 3)`, sharded along the particle axis.
 
     ```python
-    v = flowjax.sharded_sample(field, points, t=0.5, mesh=flowjax.device_mesh())
+    v = flowjax.parallel.sharded_sample(field, points, t=0.5, mesh=flowjax.parallel.device_mesh())
     ```
     """
     owner = "sharded_sample"
@@ -181,12 +181,13 @@ def sharded_advect(
 
     - `field`, `positions` (shape `(N, 3)`), `t0`, `dt`, `n_steps`, `method`, and any
       keyword of [`flowjax.advect`][].
-    - `mesh`: a mesh from [`flowjax.device_mesh`][] (default: all devices).
+    - `mesh`: a mesh from [`flowjax.parallel.device_mesh`][] (default: all devices).
 
     **Returns:** shape `(n_steps + 1, N, 3)`, sharded along the particle axis.
 
     ```python
-    xs = flowjax.sharded_advect(field, x0, 0.0, 1 / 30, 120, mesh=flowjax.device_mesh())
+    mesh = flowjax.parallel.device_mesh()
+    xs = flowjax.parallel.sharded_advect(field, x0, 0.0, 1 / 30, 120, mesh=mesh)
     ```
     """
     owner = "sharded_advect"
@@ -213,13 +214,13 @@ def sharded_advect_particles(
     """[`flowjax.advect_particles`][] with the particles split across the devices of `mesh`.
 
     **Arguments:** as [`flowjax.advect_particles`][], plus `mesh` (a mesh from
-    [`flowjax.device_mesh`][]; default all devices). `throw=True` is not supported
+    [`flowjax.parallel.device_mesh`][]; default all devices). `throw=True` is not supported
     here (check `status` of the result instead).
 
     **Returns:** a [`flowjax.Trajectories`][], the same as on one device.
 
     ```python
-    out = flowjax.sharded_advect_particles(field, x0, 0.0, 1 / 30, 120,
+    out = flowjax.parallel.sharded_advect_particles(field, x0, 0.0, 1 / 30, 120,
                                            bounds=([-5] * 3, [5] * 3))
     ```
     """
@@ -250,13 +251,13 @@ def sharded_bake(
     The node velocities are the same as on one device.
 
     **Arguments:** `field`, `grid`, `t`, `outside`, `fallback` as [`flowjax.bake`][]
-    with `method="trilinear"`; `mesh` a mesh from [`flowjax.device_mesh`][].
+    with `method="trilinear"`; `mesh` a mesh from [`flowjax.parallel.device_mesh`][].
 
     **Returns:** a [`flowjax.GridField`][].
 
     ```python
     grid = flowjax.Grid(lower=[-1.0] * 3, upper=[1.0] * 3, shape=(128, 128, 128))
-    mean = flowjax.sharded_bake(field, grid, mesh=flowjax.device_mesh())
+    mean = flowjax.parallel.sharded_bake(field, grid, mesh=flowjax.parallel.device_mesh())
     ```
     """
     owner = "sharded_bake"

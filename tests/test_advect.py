@@ -476,7 +476,9 @@ def _entry_points(field, x):
         "simulate_turbulence": lambda: flowjax.simulate_turbulence(
             source, field, key, 0.0, 0.1, 2, capacity=n
         ),
-        "streamlines": lambda: flowjax.streamlines(field, [0.5, 0.0, 0.0], 0.2, n, 1.0, steps=3),
+        "streamlines": lambda: flowjax.viz.streamlines(
+            field, [0.5, 0.0, 0.0], 0.2, n, 1.0, steps=3
+        ),
         "advect_mesh": lambda: flowjax.advect_mesh(
             field, flowjax.Mesh(x[:3], jnp.array([[0, 1, 2]])), 0.0, 0.1, 2
         ),

@@ -22,7 +22,7 @@ def read(path, part=0):
 def test_channels_pixel_types_and_values(tmp_path):
     rng = np.random.default_rng(0)
     a, b = rng.normal(size=(2, 7, 5))
-    path = flowjax.write_exr(
+    path = flowjax.io.write_exr(
         tmp_path / "x.exr",
         {"vel.X": a, "speed": b},
         pixel_type={"vel.X": "half", "speed": "float"},
@@ -39,10 +39,12 @@ def test_channels_pixel_types_and_values(tmp_path):
 
 
 def test_render_exr_and_png(tmp_path):
-    cam = flowjax.Camera([0, -5, 0], [0, 0, 0], [0, 0, 1], fov=40, width=48, height=32)
-    img = flowjax.splat_particles(cam, jnp.asarray([[0.0, 0, 0], [0.3, 1, 0.2]]), (0.2, 0.5, 1.0))
+    cam = flowjax.render.Camera([0, -5, 0], [0, 0, 0], [0, 0, 1], fov=40, width=48, height=32)
+    img = flowjax.render.splat_particles(
+        cam, jnp.asarray([[0.0, 0, 0], [0.3, 1, 0.2]]), (0.2, 0.5, 1.0)
+    )
     for pixel_type, want in (("half", OpenEXR.HALF), ("float", OpenEXR.FLOAT)):
-        path = flowjax.write_render_exr(
+        path = flowjax.io.write_render_exr(
             tmp_path / f"r_{pixel_type}.exr", img, pixel_type=pixel_type
         )
         px, types, head, _ = read(path)
@@ -54,7 +56,7 @@ def test_render_exr_and_png(tmp_path):
         )
         np.testing.assert_array_equal(px["Z"], np.asarray(img.depth))
         assert head["dataWindow"][1].tolist() == [47, 31]  # width x height
-    png = flowjax.write_png(tmp_path / "r.png", img)
+    png = flowjax.io.write_png(tmp_path / "r.png", img)
     from PIL import Image
 
     im = np.asarray(Image.open(png))
@@ -63,14 +65,14 @@ def test_render_exr_and_png(tmp_path):
 
 
 def test_motion_vector_channels(tmp_path):
-    cam = flowjax.Camera([0, -5, 0], [0, 0, 0], [0, 0, 1], fov=40, width=40, height=40)
+    cam = flowjax.render.Camera([0, -5, 0], [0, 0, 0], [0, 0, 1], fov=40, width=40, height=40)
     cur = jnp.asarray([[0.0, 0.0, 0.0]])
-    mv = flowjax.motion_vectors(cam, cur, next=jnp.asarray([[0.1, 0.0, 0.0]]))
-    img = flowjax.splat_particles(
+    mv = flowjax.render.motion_vectors(cam, cur, next=jnp.asarray([[0.1, 0.0, 0.0]]))
+    img = flowjax.render.splat_particles(
         cam, cur, composite="depth", kernel="disc", opacity=1.0, radius=0.05, attributes=mv
     )
     names = ("forward.u", "forward.v", "backward.u", "backward.v")
-    path = flowjax.write_render_exr(
+    path = flowjax.io.write_render_exr(
         tmp_path / "m.exr", img, pixel_type="float", extra_channels=names
     )
     px, types, _, _ = read(path)
@@ -89,10 +91,10 @@ def test_velocity_on_a_plane(tmp_path):
     grid = flowjax.Grid([-1, -1, -1], [1, 1, 1], (5, 5, 5))
     # Trilinear interpolation reproduces a linear field exactly: v = (x, 2 y, z).
     field = linear_field(grid, lambda p: p * np.array([1.0, 2.0, 1.0]))
-    plane = flowjax.Plane(
+    plane = flowjax.viz.Plane(
         origin=[0, 0.25, 0], axes="xz", extent=(-0.45, 0.45, -0.7, 0.8), resolution=(6, 9)
     )
-    (path,) = flowjax.write_velocity_exr(tmp_path / "v.exr", field, plane, t=0.5)
+    (path,) = flowjax.io.write_velocity_exr(tmp_path / "v.exr", field, plane, t=0.5)
     px, types, head, _ = read(path)
     assert set(px) == {"vel.X", "vel.Y", "vel.Z", "speed", "div"}
     assert all(t == OpenEXR.FLOAT for t in types.values())
@@ -109,7 +111,7 @@ def test_velocity_on_a_plane(tmp_path):
         px["speed"], np.sqrt(px["vel.X"] ** 2 + 0.25 + px["vel.Z"] ** 2), rtol=1e-6
     )
     assert head["flowjax.time"] == 0.5
-    (half,) = flowjax.write_velocity_exr(
+    (half,) = flowjax.io.write_velocity_exr(
         tmp_path / "h.exr", field, plane, pixel_type="half", divergence=False
     )
     px, types, _, _ = read(half)
@@ -119,7 +121,7 @@ def test_velocity_on_a_plane(tmp_path):
 def test_velocity_volume_multipart_and_slices(tmp_path):
     grid = flowjax.Grid([0, 0, 0], [1, 2, 3], (3, 4, 5))
     field = linear_field(grid, lambda p: np.stack([p[..., 1], -p[..., 0], p[..., 2] * 0], -1))
-    (path,) = flowjax.write_velocity_exr(tmp_path / "vol.exr", field, grid)
+    (path,) = flowjax.io.write_velocity_exr(tmp_path / "vol.exr", field, grid)
     with OpenEXR.File(str(path), separate_channels=True) as f:
         assert [p.name() for p in f.parts] == [f"z{k:04d}" for k in range(5)]
     pts = np.asarray(grid.points())
@@ -133,21 +135,21 @@ def test_velocity_volume_multipart_and_slices(tmp_path):
         assert head["flowjax.z"] == pytest.approx(0.75 * k)
         np.testing.assert_allclose(head["flowjax.upper"], [1, 2, 3])
         assert head["flowjax.shape"].tolist() == [3, 4, 5]
-    files = flowjax.write_velocity_exr(tmp_path / "s.exr", field, grid, layout="slices")
+    files = flowjax.io.write_velocity_exr(tmp_path / "s.exr", field, grid, layout="slices")
     assert [p.name for p in files] == [f"s_z{k:04d}.exr" for k in range(5)]
     assert all(p.is_file() for p in files)
 
 
 def test_bad_values_and_paths(tmp_path):
     with pytest.raises(ValueError, match="half-float range"):
-        flowjax.write_exr(tmp_path / "a.exr", {"x": np.full((2, 2), 1e6)})
+        flowjax.io.write_exr(tmp_path / "a.exr", {"x": np.full((2, 2), 1e6)})
     with pytest.raises(ValueError, match="NaN"):
-        flowjax.write_exr(tmp_path / "a.exr", {"x": np.full((2, 2), np.nan)})
+        flowjax.io.write_exr(tmp_path / "a.exr", {"x": np.full((2, 2), np.nan)})
     with pytest.raises(ValueError, match="pixel_type"):
-        flowjax.write_exr(tmp_path / "a.exr", {"x": np.zeros((2, 2))}, pixel_type="double")
+        flowjax.io.write_exr(tmp_path / "a.exr", {"x": np.zeros((2, 2))}, pixel_type="double")
     blocker = tmp_path / "file"
     blocker.write_text("not a folder")
     target = blocker / "sub" / "a.exr"
     with pytest.raises(ValueError, match=str(target)):
-        flowjax.write_exr(target, {"x": np.zeros((2, 2))})
+        flowjax.io.write_exr(target, {"x": np.zeros((2, 2))})
     assert sorted(p.name for p in tmp_path.iterdir()) == ["file"]

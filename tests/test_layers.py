@@ -1,6 +1,8 @@
 """The package's layers: each private package imports only from its own layer and those
 below, counting imports inside functions too, so the library never depends on the
-application (the scene format, the command line, the editor, the benchmarks).
+application (the scene format, the command line, the editor, the benchmarks). The public
+modules (the facade: `flowjax/__init__.py` and its sub-namespaces) import only private
+packages, and no private package imports them.
 
 Read from the source with `ast`: nothing is imported, so the test pins the layer order
 and not any module's contents. docs/architecture.md draws the same layers.
@@ -24,6 +26,8 @@ LAYERS = (
     ("application", ("_scene", "_edit", "_bench", "_cli", "__main__")),
 )
 LEVEL = {name: i for i, (_, names) in enumerate(LAYERS) for name in names}
+# The public modules: `flowjax` itself and the sub-namespaces it imports (`flowjax.io`, ...).
+FACADE = ("__init__", "io", "parallel", "render", "viz")
 # The application's entry points may use the public namespace, which never imports them.
 MAY_USE_FACADE = ("_bench", "_cli", "__main__")
 
@@ -41,31 +45,47 @@ def _imports(path: pathlib.Path):
             base = here[: len(here) - (node.level - 1)]
             full = base + [p for p in (node.module or "").split(".") if p]
             if full:
-                yield node.lineno, full[0]
+                yield node.lineno, _facade_or(full[0])
             else:  # `from .. import name`: the facade, or one of its packages
                 for alias in node.names:
                     yield node.lineno, alias.name if alias.name in LEVEL else ""
         elif isinstance(node, ast.ImportFrom) and (node.module or "").split(".")[0] == "flowjax":
             parts = node.module.split(".")
-            yield node.lineno, parts[1] if len(parts) > 1 else ""
+            yield node.lineno, _facade_or(parts[1]) if len(parts) > 1 else ""
         elif isinstance(node, ast.Import):
             for alias in node.names:
                 parts = alias.name.split(".")
                 if parts[0] == "flowjax":
-                    yield node.lineno, parts[1] if len(parts) > 1 else ""
+                    yield node.lineno, _facade_or(parts[1]) if len(parts) > 1 else ""
+
+
+def _facade_or(name: str) -> str:
+    return "" if name in FACADE else name
 
 
 def test_every_package_has_a_layer():
-    packages = {_package(p) for p in ROOT.rglob("*.py")} - {"__init__"}
+    packages = {_package(p) for p in ROOT.rglob("*.py")} - set(FACADE)
     assert packages <= set(LEVEL), sorted(packages - set(LEVEL))
+
+
+def test_the_public_modules_import_only_private_packages():
+    wrong = []
+    for name in FACADE:
+        path = ROOT / f"{name}.py"
+        for line, target in _imports(path):
+            if name == "__init__" and target == "":
+                continue  # the top level imports its sub-namespaces
+            if target not in LEVEL:
+                wrong.append(f"{path.name}:{line} imports {target or 'a public module'}")
+    assert not wrong, "\n".join(wrong)
 
 
 def test_no_package_imports_from_a_layer_above_it():
     wrong = []
     for path in sorted(ROOT.rglob("*.py")):
         source = _package(path)
-        if source == "__init__":
-            continue  # the public namespace re-exports every layer
+        if source in FACADE:
+            continue  # the public namespace re-exports every layer (checked above)
         for line, target in _imports(path):
             where = f"{path.relative_to(ROOT)}:{line}"
             if target == "":

@@ -126,27 +126,27 @@ def test_write_sequence_and_reload(fmt, tmp_path):
     ball = trimesh.creation.icosphere(1, 0.5)
     v = np.stack([ball.vertices + [0.0, 0.0, 0.1 * k] for k in range(3)]).astype(np.float32)
     frames = flowjax.Mesh(v, ball.faces)
-    paths = flowjax.write_mesh_sequence(frames, None, tmp_path / "seq", f"f_{{:03d}}.{fmt}")
+    paths = flowjax.io.write_mesh_sequence(frames, None, tmp_path / "seq", f"f_{{:03d}}.{fmt}")
     assert [p.name for p in paths] == [f"f_{k:03d}.{fmt}" for k in range(3)]
     assert sorted(os.listdir(tmp_path / "seq")) == [p.name for p in paths]  # no temp files
     for k, p in enumerate(paths):
-        back = flowjax.load_mesh(p)
+        back = flowjax.io.load_mesh(p)
         np.testing.assert_allclose(back.vertices, v[k], rtol=0, atol=1e-6)
         np.testing.assert_array_equal(back.faces, ball.faces)
         # An independent reader agrees on the geometry.
         ref = trimesh.load(p, process=False, force="mesh")
         np.testing.assert_allclose(ref.volume, flowjax.mesh_volume(back), rtol=1e-5)
     # Vertices and faces, an explicit format, a start number; overwriting is fine.
-    again = flowjax.write_mesh_sequence(v, ball.faces, tmp_path / "seq", "g{}.dat", fmt, start=7)
+    again = flowjax.io.write_mesh_sequence(v, ball.faces, tmp_path / "seq", "g{}.dat", fmt, start=7)
     assert [p.name for p in again] == ["g7.dat", "g8.dat", "g9.dat"]
-    flowjax.write_mesh_sequence([frames.frame(0)], None, tmp_path / "seq", f"f_{{:03d}}.{fmt}")
-    np.testing.assert_allclose(flowjax.load_mesh(paths[0]).vertices, v[0], atol=1e-6)
+    flowjax.io.write_mesh_sequence([frames.frame(0)], None, tmp_path / "seq", f"f_{{:03d}}.{fmt}")
+    np.testing.assert_allclose(flowjax.io.load_mesh(paths[0]).vertices, v[0], atol=1e-6)
 
 
 def test_writes_are_atomic(tmp_path, monkeypatch):
     box = trimesh.creation.box()
     mesh = flowjax.Mesh(box.vertices, box.faces)
-    path = flowjax.write_mesh(mesh, tmp_path / "box.obj")
+    path = flowjax.io.write_mesh(mesh, tmp_path / "box.obj")
     before = path.read_bytes()
 
     def fail(src, dst):
@@ -155,7 +155,7 @@ def test_writes_are_atomic(tmp_path, monkeypatch):
     monkeypatch.setattr(os, "replace", fail)
     bigger = flowjax.Mesh(2.0 * box.vertices, box.faces)
     with pytest.raises(OSError, match="disk full"):
-        flowjax.write_mesh(bigger, path)
+        flowjax.io.write_mesh(bigger, path)
     # The old file is whole and the temporary file is gone.
     assert path.read_bytes() == before
     assert os.listdir(tmp_path) == ["box.obj"]
@@ -164,19 +164,19 @@ def test_writes_are_atomic(tmp_path, monkeypatch):
 def test_io_errors_are_clear(tmp_path):
     box = trimesh.creation.box()
     with pytest.raises(FileNotFoundError, match="missing.obj"):
-        flowjax.load_mesh(tmp_path / "missing.obj")
+        flowjax.io.load_mesh(tmp_path / "missing.obj")
     with pytest.raises(ValueError, match="obj or .ply"):
-        flowjax.load_mesh(tmp_path / "mesh.stl")
+        flowjax.io.load_mesh(tmp_path / "mesh.stl")
     (tmp_path / "empty.obj").write_text("# nothing here\n")
     with pytest.raises(ValueError, match="empty.obj"):
-        flowjax.load_mesh(tmp_path / "empty.obj")
+        flowjax.io.load_mesh(tmp_path / "empty.obj")
     bad = np.stack([box.vertices, np.full_like(box.vertices, np.nan)])
     with pytest.raises(ValueError, match="frame 1"):
-        flowjax.write_mesh_sequence(bad, box.faces, tmp_path / "out")
+        flowjax.io.write_mesh_sequence(bad, box.faces, tmp_path / "out")
     assert not (tmp_path / "out").exists() or not os.listdir(tmp_path / "out")
     with pytest.raises(ValueError, match="faces"):
-        flowjax.write_mesh_sequence(bad[:1], None, tmp_path / "out")
+        flowjax.io.write_mesh_sequence(bad[:1], None, tmp_path / "out")
     with pytest.raises(ValueError, match="pattern"):
-        flowjax.write_mesh_sequence(np.zeros_like(bad), box.faces, tmp_path / "out", "same.obj")
+        flowjax.io.write_mesh_sequence(np.zeros_like(bad), box.faces, tmp_path / "out", "same.obj")
     with pytest.raises(ValueError, match="format"):
-        flowjax.write_mesh_sequence(box.vertices[None], box.faces, tmp_path / "out", "a{}.stl")
+        flowjax.io.write_mesh_sequence(box.vertices[None], box.faces, tmp_path / "out", "a{}.stl")

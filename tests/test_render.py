@@ -58,7 +58,7 @@ CAMERAS = [
 
 @pytest.mark.parametrize("spec", CAMERAS)
 def test_project_matches_opengl_matrices(spec, getkey):
-    cam = flowjax.Camera(**spec, width=320, height=200, near=0.1, far=100.0)
+    cam = flowjax.render.Camera(**spec, width=320, height=200, near=0.1, far=100.0)
     rng = np.random.default_rng(0)
     pts = np.asarray(spec["target"]) + rng.normal(size=(50, 3))
     xy, depth = cam.project(jnp.asarray(pts))
@@ -73,13 +73,13 @@ def test_project_matches_opengl_matrices(spec, getkey):
 @pytest.mark.parametrize("composite", ["weighted", "depth"])
 def test_point_lands_at_the_analytic_pixel_with_its_depth(spec, composite):
     w, h = 160, 100
-    cam = flowjax.Camera(**spec, width=w, height=h, near=0.1, far=100.0)
+    cam = flowjax.render.Camera(**spec, width=w, height=h, near=0.1, far=100.0)
     eye = np.asarray(spec["position"], float)
     for row, col, d in [(37, 101, 4.0), (5, 3, 7.5), (80, 150, 2.25)]:
         p = gl_unproject(
             eye, spec["target"], spec["up"], spec["fov"], w, h, (col + 0.5, row + 0.5), d
         )
-        img = flowjax.splat_particles(
+        img = flowjax.render.splat_particles(
             cam,
             jnp.asarray([p]),
             (1.0, 0.5, 0.25),
@@ -104,7 +104,7 @@ def test_point_lands_at_the_analytic_pixel_with_its_depth(spec, composite):
 
 
 def test_orthographic_projection_is_parallel():
-    cam = flowjax.Camera(
+    cam = flowjax.render.Camera(
         [0, -10, 0],
         [0, 0, 0],
         [0, 0, 1],
@@ -127,7 +127,7 @@ def shoelace(xy):
 
 @pytest.mark.parametrize("projection", ["perspective", "orthographic"])
 def test_triangle_coverage_matches_the_analytic_area(projection):
-    cam = flowjax.Camera(
+    cam = flowjax.render.Camera(
         [0.3, -6, 0.2],
         [0, 0, 0],
         [0, 0, 1],
@@ -141,7 +141,7 @@ def test_triangle_coverage_matches_the_analytic_area(projection):
     for _ in range(4):
         tri = rng.uniform(-1.2, 1.2, size=(3, 3))
         mesh = flowjax.Mesh(jnp.asarray(tri, jnp.float32), jnp.asarray([[0, 1, 2]]))
-        img = flowjax.rasterize_mesh(cam, mesh)
+        img = flowjax.render.rasterize_mesh(cam, mesh)
         xy, _ = cam.project(jnp.asarray(tri))
         area = shoelace(np.asarray(xy, float))
         perimeter = np.sum(np.linalg.norm(np.asarray(xy) - np.roll(np.asarray(xy), 1, 0), axis=1))
@@ -151,7 +151,7 @@ def test_triangle_coverage_matches_the_analytic_area(projection):
 
 
 def test_quad_of_two_triangles_has_no_holes():
-    cam = flowjax.Camera(
+    cam = flowjax.render.Camera(
         [0, -5, 0],
         [0, 0, 0],
         [0, 0, 1],
@@ -162,14 +162,14 @@ def test_quad_of_two_triangles_has_no_holes():
     )
     # The square [-1, 1]^2 in x, z: 100 x 100 pixels exactly, pixel edges on its sides.
     v = jnp.asarray([[-1, 0, -1], [1, 0, -1], [1, 0, 1], [-1, 0, 1.0]])
-    img = flowjax.rasterize_mesh(cam, flowjax.Mesh(v, jnp.asarray([[0, 1, 2], [0, 2, 3]])))
+    img = flowjax.render.rasterize_mesh(cam, flowjax.Mesh(v, jnp.asarray([[0, 1, 2], [0, 2, 3]])))
     alpha = np.asarray(img.alpha)
     assert alpha.sum() == 100 * 100
     assert np.all(alpha[50:150, 50:150] == 1)
 
 
 def test_lambert_shading_is_n_dot_l():
-    cam = flowjax.Camera([0, -5, 0], [0, 0, 0], [0, 0, 1], fov=40, width=64, height=64)
+    cam = flowjax.render.Camera([0, -5, 0], [0, 0, 0], [0, 0, 1], fov=40, width=64, height=64)
     tri = np.array([[-1, 0.3, -1], [1, -0.2, -1], [0, 0.1, 1.0]])
     n = np.cross(tri[1] - tri[0], tri[2] - tri[0])
     n /= np.linalg.norm(n)
@@ -179,10 +179,10 @@ def test_lambert_shading_is_n_dot_l():
     albedo = np.array([0.9, 0.6, 0.3])
     for light in ([0.3, -1.0, 0.5], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]):
         l_unit = np.asarray(light) / np.linalg.norm(light)
-        img = flowjax.rasterize_mesh(cam, mesh, albedo, light=light, ambient=0.0)
+        img = flowjax.render.rasterize_mesh(cam, mesh, albedo, light=light, ambient=0.0)
         rgb = np.asarray(img.rgba)[32, 32, :3]
         np.testing.assert_allclose(rgb, albedo * max(n @ l_unit, 0.0), rtol=1e-5, atol=1e-7)
-        img = flowjax.rasterize_mesh(cam, mesh, albedo, light=light, ambient=0.25)
+        img = flowjax.render.rasterize_mesh(cam, mesh, albedo, light=light, ambient=0.25)
         rgb = np.asarray(img.rgba)[32, 32, :3]
         np.testing.assert_allclose(
             rgb, albedo * (0.25 + 0.75 * max(n @ l_unit, 0.0)), rtol=1e-5, atol=1e-7
@@ -190,15 +190,15 @@ def test_lambert_shading_is_n_dot_l():
 
 
 def test_z_buffer_keeps_the_nearest_face_in_any_order():
-    cam = flowjax.Camera([0, -5, 0], [0, 0, 0], [0, 0, 1], fov=40, width=80, height=60)
+    cam = flowjax.render.Camera([0, -5, 0], [0, 0, 0], [0, 0, 1], fov=40, width=80, height=60)
     near = [[-1, -1, -1], [1, -1, -1], [0, -1, 1]]  # depth 4
     far_ = [[-1.5, 1, -1.5], [1.5, 1, -1.5], [0, 1, 1.5]]  # depth 6, larger
     v = jnp.asarray(near + far_, jnp.float32)
     colors = jnp.asarray([[1.0, 0, 0], [0, 0, 1.0]])
-    a = flowjax.rasterize_mesh(
+    a = flowjax.render.rasterize_mesh(
         cam, flowjax.Mesh(v, jnp.asarray([[0, 1, 2], [3, 4, 5]])), colors, ambient=1.0
     )
-    b = flowjax.rasterize_mesh(
+    b = flowjax.render.rasterize_mesh(
         cam, flowjax.Mesh(v, jnp.asarray([[3, 4, 5], [0, 1, 2]])), colors[::-1], ambient=1.0
     )
     np.testing.assert_array_equal(np.asarray(a.rgba), np.asarray(b.rgba))
@@ -210,9 +210,11 @@ def test_z_buffer_keeps_the_nearest_face_in_any_order():
 
 
 def test_tilted_face_depth_is_perspective_correct():
-    cam = flowjax.Camera([0, -5, 0], [0, 0, 0], [0, 0, 1], fov=50, width=120, height=120)
+    cam = flowjax.render.Camera([0, -5, 0], [0, 0, 0], [0, 0, 1], fov=50, width=120, height=120)
     tri = np.array([[-2, -1, -2], [2, 3, -2], [0, 1, 2.0]])  # a plane tilted in depth
-    img = flowjax.rasterize_mesh(cam, flowjax.Mesh(jnp.asarray(tri), jnp.asarray([[0, 1, 2]])))
+    img = flowjax.render.rasterize_mesh(
+        cam, flowjax.Mesh(jnp.asarray(tri), jnp.asarray([[0, 1, 2]]))
+    )
     rows, cols = np.nonzero(np.asarray(img.alpha))
     n = np.cross(tri[1] - tri[0], tri[2] - tri[0])
     for i, j in list(zip(rows, cols))[::97]:
@@ -228,16 +230,16 @@ def test_tilted_face_depth_is_perspective_correct():
 @pytest.mark.parametrize("composite", ["weighted", "depth"])
 @pytest.mark.parametrize("kernel", ["gaussian", "disc"])
 def test_compositing_is_independent_of_particle_order(composite, kernel):
-    cam = flowjax.Camera([0, -4, 0.5], [0, 0, 0], [0, 0, 1], fov=50, width=96, height=64)
+    cam = flowjax.render.Camera([0, -4, 0.5], [0, 0, 0], [0, 0, 1], fov=50, width=96, height=64)
     rng = np.random.default_rng(2)
     n = 3000
     pts = rng.normal(size=(n, 3)) * 0.5
     col = rng.uniform(size=(n, 3))
     perm = rng.permutation(n)
-    a = flowjax.splat_particles(
+    a = flowjax.render.splat_particles(
         cam, jnp.asarray(pts), jnp.asarray(col), radius=0.03, kernel=kernel, composite=composite
     )
-    b = flowjax.splat_particles(
+    b = flowjax.render.splat_particles(
         cam,
         jnp.asarray(pts[perm]),
         jnp.asarray(col[perm]),
@@ -250,11 +252,11 @@ def test_compositing_is_independent_of_particle_order(composite, kernel):
 
 
 def test_weighted_alpha_is_one_minus_product_of_transmittances():
-    cam = flowjax.Camera([0, -5, 0], [0, 0, 0], [0, 0, 1], fov=40, width=64, height=64)
+    cam = flowjax.render.Camera([0, -5, 0], [0, 0, 0], [0, 0, 1], fov=40, width=64, height=64)
     # Two particles on the ray through pixel (20, 40), at depths 3 and 6.
     eye = np.array([0, -5.0, 0])
     p = [gl_unproject(eye, [0, 0, 0], [0, 0, 1], 40, 64, 64, (40.5, 20.5), d) for d in (3, 6)]
-    img = flowjax.splat_particles(
+    img = flowjax.render.splat_particles(
         cam,
         jnp.asarray(p),
         jnp.asarray([[1.0, 0, 0], [0, 1.0, 0]]),
@@ -270,7 +272,7 @@ def test_weighted_alpha_is_one_minus_product_of_transmittances():
         (1 - 0.7 * 0.4) * np.array([w[0], w[1], 0]) / w.sum(),
         rtol=1e-4,
     )
-    hard = flowjax.splat_particles(
+    hard = flowjax.render.splat_particles(
         cam,
         jnp.asarray(p),
         jnp.asarray([[1.0, 0, 0], [0, 1.0, 0]]),
@@ -282,17 +284,17 @@ def test_weighted_alpha_is_one_minus_product_of_transmittances():
 
 
 def test_particles_behind_a_mesh_are_hidden_and_composited_over_it():
-    cam = flowjax.Camera([0, -5, 0], [0, 0, 0], [0, 0, 1], fov=40, width=64, height=64)
+    cam = flowjax.render.Camera([0, -5, 0], [0, 0, 0], [0, 0, 1], fov=40, width=64, height=64)
     quad = jnp.asarray([[-3, 0, -3], [3, 0, -3], [3, 0, 3], [-3, 0, 3.0]])
-    wall = flowjax.rasterize_mesh(
+    wall = flowjax.render.rasterize_mesh(
         cam, flowjax.Mesh(quad, jnp.asarray([[0, 1, 2], [0, 2, 3]])), (0.0, 0.0, 1.0), ambient=1.0
     )
-    behind = flowjax.splat_particles(
+    behind = flowjax.render.splat_particles(
         cam, jnp.asarray([[0.0, 1.0, 0.0]]), (1.0, 0, 0), radius=0.05, background=wall
     )
     np.testing.assert_array_equal(np.asarray(behind.rgba), np.asarray(wall.rgba))
     p = gl_unproject(np.array([0, -5.0, 0]), [0, 0, 0], [0, 0, 1], 40, 64, 64, (32.5, 32.5), 4)
-    front = flowjax.splat_particles(
+    front = flowjax.render.splat_particles(
         cam, jnp.asarray([p]), (1.0, 0, 0), radius=1e-6, opacity=0.5, background=wall
     )
     # Premultiplied "over": 0.5 red + (1 - 0.5) blue, alpha 1, depth of the particle.
@@ -302,38 +304,40 @@ def test_particles_behind_a_mesh_are_hidden_and_composited_over_it():
 
 
 def test_dead_and_clipped_particles_are_not_drawn():
-    cam = flowjax.Camera(
+    cam = flowjax.render.Camera(
         [0, -5, 0], [0, 0, 0], [0, 0, 1], fov=40, width=32, height=32, near=1.0, far=8.0
     )
     pts = jnp.asarray([[0.0, 0, 0], [0, -4.5, 0], [0, 4, 0], [0, -10, 0]])
-    img = flowjax.splat_particles(cam, pts, alive=jnp.asarray([False, True, True, True]))
+    img = flowjax.render.splat_particles(cam, pts, alive=jnp.asarray([False, True, True, True]))
     assert float(img.alpha.sum()) == 0.0  # dead, nearer than near, beyond far, behind
 
 
 def test_motion_vectors_follow_nukes_convention():
-    cam = flowjax.Camera([0, -5, 0], [0, 0, 0], [0, 0, 1], fov=40, width=100, height=100)
+    cam = flowjax.render.Camera([0, -5, 0], [0, 0, 0], [0, 0, 1], fov=40, width=100, height=100)
     f = 50 / np.tan(np.deg2rad(20))
     cur = jnp.asarray([[0.0, 0.0, 0.0]])
     nxt = jnp.asarray([[0.1, 0.0, 0.2]])  # right and up
     prv = jnp.asarray([[-0.1, 0.0, 0.0]])
-    mv = np.asarray(flowjax.motion_vectors(cam, cur, prv, nxt))[0]
+    mv = np.asarray(flowjax.render.motion_vectors(cam, cur, prv, nxt))[0]
     np.testing.assert_allclose(mv, [f * 0.1 / 5, f * 0.2 / 5, -f * 0.1 / 5, 0.0], rtol=1e-5)
-    np.testing.assert_array_equal(np.asarray(flowjax.motion_vectors(cam, cur)), np.zeros((1, 4)))
+    np.testing.assert_array_equal(
+        np.asarray(flowjax.render.motion_vectors(cam, cur)), np.zeros((1, 4))
+    )
 
 
 def test_colours():
     import matplotlib
 
-    c = np.asarray(flowjax.particle_colors(jnp.asarray([0.0, 1.0, 2.0]), vmin=0.0, vmax=2.0))
+    c = np.asarray(flowjax.render.particle_colors(jnp.asarray([0.0, 1.0, 2.0]), vmin=0.0, vmax=2.0))
     srgb = np.asarray(matplotlib.colormaps["viridis"]([0.0, 1.0])[:, :3])
     lin = np.where(srgb <= 0.04045, srgb / 12.92, ((srgb + 0.055) / 1.055) ** 2.4)
     np.testing.assert_allclose(c[[0, 2]], lin, rtol=1e-5, atol=1e-6)
     ids = jnp.arange(50)
-    a = np.asarray(flowjax.id_colors(ids))
-    np.testing.assert_array_equal(a[7], np.asarray(flowjax.id_colors(jnp.asarray([7])))[0])
+    a = np.asarray(flowjax.render.id_colors(ids))
+    np.testing.assert_array_equal(a[7], np.asarray(flowjax.render.id_colors(jnp.asarray([7])))[0])
     assert len(np.unique(np.round(a, 3), axis=0)) == 50
     # A PNG shows the colormap's own colours: linear -> sRGB undoes the conversion.
-    img = flowjax.RenderedImage(
+    img = flowjax.render.RenderedImage(
         jnp.asarray(np.concatenate([lin[:1], [[1.0]]], 1)[None]), jnp.zeros((1, 1))
     )
     np.testing.assert_allclose(img.to_srgb8()[0, 0, :3], np.round(srgb[0] * 255), atol=1)
@@ -341,17 +345,17 @@ def test_colours():
 
 def test_camera_and_renderer_errors_name_the_argument():
     with pytest.raises(ValueError, match="`up`"):
-        flowjax.Camera([0, 0, 5], [0, 0, 0], up=[0, 0, 1])
+        flowjax.render.Camera([0, 0, 5], [0, 0, 0], up=[0, 0, 1])
     with pytest.raises(ValueError, match="`fov`"):
-        flowjax.Camera(fov=180)
+        flowjax.render.Camera(fov=180)
     with pytest.raises(ValueError, match="`near`"):
-        flowjax.Camera(near=2.0, far=1.0)
+        flowjax.render.Camera(near=2.0, far=1.0)
     with pytest.raises(ValueError, match="`projection`"):
-        flowjax.Camera(projection="fisheye")
-    cam = flowjax.Camera(width=8, height=8)
+        flowjax.render.Camera(projection="fisheye")
+    cam = flowjax.render.Camera(width=8, height=8)
     with pytest.raises(ValueError, match="`positions`"):
-        flowjax.splat_particles(cam, jnp.zeros((4, 2)))
+        flowjax.render.splat_particles(cam, jnp.zeros((4, 2)))
     with pytest.raises(ValueError, match="`composite`"):
-        flowjax.splat_particles(cam, jnp.zeros((4, 3)), composite="additive")
+        flowjax.render.splat_particles(cam, jnp.zeros((4, 3)), composite="additive")
     with pytest.raises(ValueError, match="`mesh`"):
-        flowjax.rasterize_mesh(cam, jnp.zeros((3, 3)))
+        flowjax.render.rasterize_mesh(cam, jnp.zeros((3, 3)))

@@ -56,7 +56,7 @@ TET_F = np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]])
 
 def write_scene(folder, text=SCENE):
     folder.mkdir(parents=True, exist_ok=True)
-    flowjax.write_mesh(flowjax.Mesh(TET_V, TET_F), folder / "tet.obj")
+    flowjax.io.write_mesh(flowjax.Mesh(TET_V, TET_F), folder / "tet.obj")
     path = folder / "s.toml"
     path.write_text(text)
     return path
@@ -94,10 +94,10 @@ def test_meshes_and_cache_follow_the_analytic_flow(rendered):
     times = 0.1 * np.arange(4)
     for k, t in enumerate(times):
         for fmt in ("obj", "ply"):
-            m = flowjax.load_mesh(rendered / "meshes" / "tet" / f"tet_{k:04d}.{fmt}")
+            m = flowjax.io.load_mesh(rendered / "meshes" / "tet" / f"tet_{k:04d}.{fmt}")
             np.testing.assert_allclose(np.asarray(m.vertices), TET_V + WIND * t, atol=1e-6)
             np.testing.assert_array_equal(np.asarray(m.faces), TET_F)
-    cache = flowjax.load_particle_cache(rendered / "particles.npz")
+    cache = flowjax.io.load_particle_cache(rendered / "particles.npz")
     assert cache.num_frames == 4 and cache.fps == pytest.approx(10.0)
     np.testing.assert_allclose(cache.times, times, atol=1e-12)
     np.testing.assert_allclose(cache.positions, SEEDS + WIND * times[:, None, None], atol=1e-6)
@@ -192,7 +192,7 @@ def test_new_output_keys_round_trip(tmp_path):
     assert o.usd.file == "anim.usda" and o.usd.up_axis == "Z"
     assert o.meshes[0].name == "tet" and o.meshes[0].file == (tmp_path / "a" / "tet.obj").resolve()
     cam = o.camera.to_camera()
-    assert isinstance(cam, flowjax.Camera) and cam.height == 32
+    assert isinstance(cam, flowjax.render.Camera) and cam.height == 32
     # Saved elsewhere, the mesh path is rewritten and everything reads back equal.
     b = tmp_path / "b" / "deeper" / "s.toml"
     flowjax.save_scene(s1, b)

@@ -32,32 +32,32 @@ SCRIPT = textwrap.dedent(
         + flowjax.Uniform([0.2, 0.0, 0.1])
     )
     x = jnp.asarray(rng.uniform(-1, 1, (1001, 3)))  # not a multiple of 4
-    mesh = flowjax.device_mesh()
+    mesh = flowjax.parallel.device_mesh()
     assert mesh.shape["particles"] == 4
 
-    a, b = flowjax.sample(field, x), flowjax.sharded_sample(field, x, mesh=mesh)
+    a, b = flowjax.sample(field, x), flowjax.parallel.sharded_sample(field, x, mesh=mesh)
     assert b.shape == a.shape
     np.testing.assert_allclose(b, a, rtol=0, atol=1e-13)
 
     a = flowjax.advect(field, x, 0.0, 1 / 30, 6)
-    b = flowjax.sharded_advect(field, x, 0.0, 1 / 30, 6, mesh=mesh)
+    b = flowjax.parallel.sharded_advect(field, x, 0.0, 1 / 30, 6, mesh=mesh)
     assert b.shape == a.shape
     np.testing.assert_allclose(b, a, rtol=0, atol=1e-13)
 
     box = ([-1.05] * 3, [1.05] * 3)
     a = flowjax.advect_particles(field, x, 0.0, 1 / 30, 6, bounds=box)
-    b = flowjax.sharded_advect_particles(field, x, 0.0, 1 / 30, 6, mesh=mesh, bounds=box)
+    b = flowjax.parallel.sharded_advect_particles(field, x, 0.0, 1 / 30, 6, mesh=mesh, bounds=box)
     np.testing.assert_allclose(b.positions, a.positions, rtol=0, atol=1e-13)
     assert np.array_equal(b.status, a.status) and np.array_equal(b.alive, a.alive)
     assert int(a.count(flowjax.ParticleStatus.OUT_OF_BOUNDS)) > 0  # the box matters
 
     grid = flowjax.Grid(lower=[-1.0] * 3, upper=[1.0] * 3, shape=(9, 10, 11))
-    a, b = flowjax.bake(field, grid), flowjax.sharded_bake(field, grid, mesh=mesh)
+    a, b = flowjax.bake(field, grid), flowjax.parallel.sharded_bake(field, grid, mesh=mesh)
     np.testing.assert_allclose(b.values, a.values, rtol=0, atol=1e-13)
 
     # Two devices of the four: a mesh over a subset.
-    two = flowjax.device_mesh(jax.devices()[:2])
-    b = flowjax.sharded_sample(field, x, mesh=two)
+    two = flowjax.parallel.device_mesh(jax.devices()[:2])
+    b = flowjax.parallel.sharded_sample(field, x, mesh=two)
     np.testing.assert_allclose(b, flowjax.sample(field, x), atol=1e-13)
     print("OK")
     """
@@ -87,6 +87,6 @@ def test_bad_mesh_is_named():
     field = flowjax.Uniform([1.0, 0.0, 0.0])
     mesh = Mesh(np.asarray(jax.devices()), ("other",))
     with pytest.raises(ValueError, match="mesh"):
-        flowjax.sharded_sample(field, jnp.zeros((4, 3)), mesh=mesh)
+        flowjax.parallel.sharded_sample(field, jnp.zeros((4, 3)), mesh=mesh)
     with pytest.raises(ValueError, match="positions"):
-        flowjax.sharded_advect(field, jnp.zeros((4, 2)), 0.0, 0.1, 2)
+        flowjax.parallel.sharded_advect(field, jnp.zeros((4, 2)), 0.0, 0.1, 2)

@@ -26,7 +26,7 @@ def particles(T=4, N=5):
 @pytest.mark.parametrize("suffix", [".usda", ".usdc"])
 def test_points_time_samples_fps_axes_and_ids(tmp_path, suffix):
     pos, vel, alive, ids = particles()
-    path = flowjax.write_usd(
+    path = flowjax.io.write_usd(
         tmp_path / f"p{suffix}",
         fps=24,
         points=pos,
@@ -64,7 +64,7 @@ def test_points_time_samples_fps_axes_and_ids(tmp_path, suffix):
 
 def test_y_up_rotates_positions_and_velocities(tmp_path):
     pos, vel, alive, ids = particles()
-    path = flowjax.write_usd(
+    path = flowjax.io.write_usd(
         tmp_path / "y.usda", fps=30, points=pos, velocities=vel, up_axis="Y", start_frame=0
     )
     stage = Usd.Stage.Open(str(path))
@@ -84,10 +84,10 @@ def test_mesh_and_camera(tmp_path):
     faces = np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]])
     frames = np.stack([verts + [0.1 * k, 0, 0] for k in range(3)])
     mesh = flowjax.Mesh(jnp.asarray(frames), jnp.asarray(faces))
-    cam = flowjax.Camera(
+    cam = flowjax.render.Camera(
         [3, -4, 2], [0, 0, 0.5], [0, 0, 1], fov=35, width=640, height=360, near=0.1, far=50
     )
-    path = flowjax.write_usd(tmp_path / "m.usda", fps=12, meshes={"tet": mesh}, camera=cam)
+    path = flowjax.io.write_usd(tmp_path / "m.usda", fps=12, meshes={"tet": mesh}, camera=cam)
     stage = Usd.Stage.Open(str(path))
     m = UsdGeom.Mesh(stage.GetPrimAtPath("/World/meshes/tet"))
     assert m.GetSubdivisionSchemeAttr().Get() == UsdGeom.Tokens.none
@@ -113,16 +113,16 @@ def test_mesh_and_camera(tmp_path):
 
 def test_errors(tmp_path, monkeypatch):
     with pytest.raises(ValueError, match="`fps`"):
-        flowjax.write_usd(tmp_path / "a.usda", fps=0, points=np.zeros((1, 2, 3)))
+        flowjax.io.write_usd(tmp_path / "a.usda", fps=0, points=np.zeros((1, 2, 3)))
     with pytest.raises(ValueError, match="suffix|end in"):
-        flowjax.write_usd(tmp_path / "a.abc", fps=24, points=np.zeros((1, 2, 3)))
+        flowjax.io.write_usd(tmp_path / "a.abc", fps=24, points=np.zeros((1, 2, 3)))
     with pytest.raises(ValueError, match="`up_axis`"):
-        flowjax.write_usd(tmp_path / "a.usda", fps=24, points=np.zeros((1, 2, 3)), up_axis="X")
+        flowjax.io.write_usd(tmp_path / "a.usda", fps=24, points=np.zeros((1, 2, 3)), up_axis="X")
     blocker = tmp_path / "f"
     blocker.write_text("")
     with pytest.raises(ValueError, match="cannot write"):
-        flowjax.write_usd(blocker / "a.usda", fps=24, points=np.zeros((1, 2, 3)))
+        flowjax.io.write_usd(blocker / "a.usda", fps=24, points=np.zeros((1, 2, 3)))
     monkeypatch.setitem(sys.modules, "pxr", None)
     with pytest.raises(ImportError, match=r"flowjax-design\[usd\]"):
-        flowjax.write_usd(tmp_path / "a.usda", fps=24, points=np.zeros((1, 2, 3)))
+        flowjax.io.write_usd(tmp_path / "a.usda", fps=24, points=np.zeros((1, 2, 3)))
     assert sorted(p.name for p in tmp_path.iterdir()) == ["f"]

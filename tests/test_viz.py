@@ -28,7 +28,7 @@ def test_seeds_lie_on_the_disc_normal_to_the_flow(x64):
     d = _unit([0.3, -1.0, 0.5])
     center = np.array([0.2, 0.4, -0.1])
     radius, n = 0.7, 25
-    lines = np.asarray(flowjax.streamlines(flowjax.Uniform(2.5 * d), center, radius, n, 1.0))
+    lines = np.asarray(flowjax.viz.streamlines(flowjax.Uniform(2.5 * d), center, radius, n, 1.0))
     assert lines.shape == (n, 101, 3)
     offsets = lines[:, 0] - center
     np.testing.assert_allclose(offsets @ d, 0.0, atol=1e-13)  # in the plane normal to v
@@ -47,14 +47,14 @@ def test_uniform_flow_gives_straight_lines_of_the_given_length(x64):
     length, steps = 2.75, 40
     for speed in (0.01, 1.0, 30.0):  # arc length, not time: the speed doesn't matter
         lines = np.asarray(
-            flowjax.streamlines(flowjax.Uniform(speed * d), center, 0.3, 6, length, steps=steps)
+            flowjax.viz.streamlines(flowjax.Uniform(speed * d), center, 0.3, 6, length, steps=steps)
         )
         s = np.linspace(0.0, length, steps + 1)
         np.testing.assert_allclose(lines, lines[:, :1] + s[None, :, None] * d, atol=1e-12)
         arc = np.sum(np.linalg.norm(np.diff(lines, axis=1), axis=-1), axis=1)
         np.testing.assert_allclose(arc, length, rtol=1e-13)
     # A negative length traces upstream.
-    back = np.asarray(flowjax.streamlines(flowjax.Uniform(d), center, 0.0, 1, -1.0, steps=4))
+    back = np.asarray(flowjax.viz.streamlines(flowjax.Uniform(d), center, 0.0, 1, -1.0, steps=4))
     np.testing.assert_allclose(back[0, -1], center - d, atol=1e-13)
 
 
@@ -62,7 +62,7 @@ def test_line_vortex_streamlines_are_circles(x64):
     vortex = flowjax.LineVortex([0.0, 0.0, 0.0], [0.0, 0.0, 1.0], 1.3)
     center = np.array([1.0, 0.0, 0.4])
     radius, length, steps = 0.4, 2 * np.pi, 200
-    lines = np.asarray(flowjax.streamlines(vortex, center, radius, 9, length, steps=steps))
+    lines = np.asarray(flowjax.viz.streamlines(vortex, center, radius, 9, length, steps=steps))
     # The disc is normal to v = theta-hat = y at the centre: it spans x and z.
     np.testing.assert_allclose(lines[:, 0, 1], 0.0, atol=1e-13)
     rho = np.hypot(lines[..., 0], lines[..., 1])
@@ -81,13 +81,13 @@ def test_line_vortex_streamlines_are_circles(x64):
 def test_stagnation_points_give_no_nan():
     # Zero flow everywhere: the disc falls back to the plane normal to z and nothing moves.
     still = flowjax.Uniform([0.0, 0.0, 0.0])
-    lines = np.asarray(flowjax.streamlines(still, [1.0, 2.0, 3.0], 0.5, 5, 1.0, steps=8))
+    lines = np.asarray(flowjax.viz.streamlines(still, [1.0, 2.0, 3.0], 0.5, 5, 1.0, steps=8))
     assert np.all(np.isfinite(lines))
     np.testing.assert_allclose(lines[:, 0, 2], 3.0)
     np.testing.assert_allclose(lines, np.repeat(lines[:, :1], 9, axis=1))
     # A sink: lines run into it and stop there, without NaN.
     sink = flowjax.Sink([0.0, 0.0, 0.0], 1.0)
-    lines = np.asarray(flowjax.streamlines(sink, [0.5, 0.0, 0.0], 0.1, 4, 3.0, steps=60))
+    lines = np.asarray(flowjax.viz.streamlines(sink, [0.5, 0.0, 0.0], 0.1, 4, 3.0, steps=60))
     assert np.all(np.isfinite(lines))
     assert np.all(np.linalg.norm(lines[:, -1], axis=-1) < 0.1)
 
@@ -95,21 +95,21 @@ def test_stagnation_points_give_no_nan():
 def test_streamlines_bad_input():
     field = flowjax.Uniform([1.0, 0.0, 0.0])
     with pytest.raises(ValueError, match="field"):
-        flowjax.streamlines(lambda x, t: x, [0.0, 0, 0], 1.0, 4, 1.0)
+        flowjax.viz.streamlines(lambda x, t: x, [0.0, 0, 0], 1.0, 4, 1.0)
     with pytest.raises(ValueError, match="center"):
-        flowjax.streamlines(field, [0.0, 0], 1.0, 4, 1.0)
+        flowjax.viz.streamlines(field, [0.0, 0], 1.0, 4, 1.0)
     with pytest.raises(ValueError, match="center"):
-        flowjax.streamlines(field, [0.0, np.nan, 0.0], 1.0, 4, 1.0)
+        flowjax.viz.streamlines(field, [0.0, np.nan, 0.0], 1.0, 4, 1.0)
     with pytest.raises(ValueError, match="radius"):
-        flowjax.streamlines(field, [0.0, 0, 0], -1.0, 4, 1.0)
+        flowjax.viz.streamlines(field, [0.0, 0, 0], -1.0, 4, 1.0)
     with pytest.raises(ValueError, match="`n`"):
-        flowjax.streamlines(field, [0.0, 0, 0], 1.0, 0, 1.0)
+        flowjax.viz.streamlines(field, [0.0, 0, 0], 1.0, 0, 1.0)
     with pytest.raises(ValueError, match="`n`"):
-        flowjax.streamlines(field, [0.0, 0, 0], 1.0, 2.5, 1.0)
+        flowjax.viz.streamlines(field, [0.0, 0, 0], 1.0, 2.5, 1.0)
     with pytest.raises(ValueError, match="length"):
-        flowjax.streamlines(field, [0.0, 0, 0], 1.0, 4, np.inf)
+        flowjax.viz.streamlines(field, [0.0, 0, 0], 1.0, 4, np.inf)
     with pytest.raises(ValueError, match="steps"):
-        flowjax.streamlines(field, [0.0, 0, 0], 1.0, 4, 1.0, steps=0)
+        flowjax.viz.streamlines(field, [0.0, 0, 0], 1.0, 4, 1.0, steps=0)
 
 
 # ---------------------------------------------------------------------------------------
@@ -117,7 +117,7 @@ def test_streamlines_bad_input():
 
 
 def test_plane_geometry():
-    plane = flowjax.Plane(
+    plane = flowjax.viz.Plane(
         [1.0, 2.0, 3.0], [[0.0, 2.0, 0.0], [0.0, 0.0, -3.0]], (-1, 1, 0, 2), (5, 3)
     )
     pts = np.asarray(plane.points())
@@ -127,15 +127,15 @@ def test_plane_geometry():
     np.testing.assert_allclose(np.asarray(plane.normal), [-1.0, 0.0, 0.0])
     np.testing.assert_allclose(np.asarray(plane.project(jnp.array([1.0, 2.0, 3.0]))), [2, -3, -1])
     with pytest.raises(ValueError, match="axes"):
-        flowjax.Plane(axes=[[1.0, 0, 0], [1.0, 1, 0]])
+        flowjax.viz.Plane(axes=[[1.0, 0, 0], [1.0, 1, 0]])
     with pytest.raises(ValueError, match="axes"):
-        flowjax.Plane(axes="xw")
+        flowjax.viz.Plane(axes="xw")
     with pytest.raises(ValueError, match="extent"):
-        flowjax.Plane(extent=(1, -1, 0, 1))
+        flowjax.viz.Plane(extent=(1, -1, 0, 1))
     with pytest.raises(ValueError, match="resolution"):
-        flowjax.Plane(resolution=1)
+        flowjax.viz.Plane(resolution=1)
     with pytest.raises(ValueError, match="origin"):
-        flowjax.Plane(origin=[0.0, 0.0])
+        flowjax.viz.Plane(origin=[0.0, 0.0])
 
 
 def test_plane_quantities_against_analytic_values(x64):
@@ -143,23 +143,25 @@ def test_plane_quantities_against_analytic_values(x64):
     vortex = flowjax.LineVortex(
         [0.0, 0.0, 0.0], [0.0, 0.0, 1.0], k, core_radius=a, core="lamb-oseen"
     )
-    plane = flowjax.Plane([0.0, 0.0, 0.2], "xy", (-1, 1, -1, 1), 9)
+    plane = flowjax.viz.Plane([0.0, 0.0, 0.2], "xy", (-1, 1, -1, 1), 9)
     pts = np.asarray(plane.points())
     r2 = pts[..., 0] ** 2 + pts[..., 1] ** 2
     # Lamb-Oseen: v = k / r (1 - exp(-r^2 / a^2)), vorticity 2 k / a^2 exp(-r^2 / a^2).
-    vort = np.asarray(flowjax.plane_quantity(vortex, plane, "vorticity"))
+    vort = np.asarray(flowjax.viz.plane_quantity(vortex, plane, "vorticity"))
     np.testing.assert_allclose(vort, 2 * k / a**2 * np.exp(-r2 / a**2), atol=1e-10)
-    speed = np.asarray(flowjax.plane_quantity(vortex, plane, "speed"))
+    speed = np.asarray(flowjax.viz.plane_quantity(vortex, plane, "speed"))
     r = np.sqrt(np.where(r2 > 0, r2, 1.0))
     np.testing.assert_allclose(
         speed, np.where(r2 > 0, k / r * -np.expm1(-r2 / a**2), 0.0), atol=1e-12
     )
-    div = np.asarray(flowjax.plane_quantity(vortex, plane, "divergence"))
+    div = np.asarray(flowjax.viz.plane_quantity(vortex, plane, "divergence"))
     np.testing.assert_allclose(div, 0.0, atol=1e-12)
-    through = np.asarray(flowjax.plane_quantity(flowjax.Uniform([1.0, 2.0, 3.0]), plane, "normal"))
+    through = np.asarray(
+        flowjax.viz.plane_quantity(flowjax.Uniform([1.0, 2.0, 3.0]), plane, "normal")
+    )
     np.testing.assert_allclose(through, 3.0)
     with pytest.raises(ValueError, match="quantity"):
-        flowjax.plane_quantity(vortex, plane, "pressure")
+        flowjax.viz.plane_quantity(vortex, plane, "pressure")
 
 
 # ---------------------------------------------------------------------------------------
@@ -178,51 +180,55 @@ def spline_flow():
 
 
 def test_plots_write_pngs(tmp_path, spline_flow):
-    plane = flowjax.Plane([0.0, 0.0, 0.0], "xy", (-2, 2, -1.5, 1.5), 16)
+    plane = flowjax.viz.Plane([0.0, 0.0, 0.0], "xy", (-2, 2, -1.5, 1.5), 16)
     source = flowjax.Source([0.0, 0.0, 0.0], 1.0, core_radius=0.1)
     figures = {
-        "arrows": flowjax.plot_arrows(spline_flow, plane),
-        "arrows_unit": flowjax.plot_arrows(source, plane, normalize=True, color="k"),
-        "speed": flowjax.plot_slice(spline_flow, plane),
-        "speed_log": flowjax.plot_slice(source, plane, log=True),
-        "divergence": flowjax.plot_slice(spline_flow, plane, "divergence"),
-        "vorticity": flowjax.plot_slice(spline_flow, plane, "vorticity", colorbar=False),
-        "normal": flowjax.plot_slice(spline_flow, plane, "normal"),
-        "streamlines": flowjax.plot_streamlines(spline_flow, plane, color=None, vary_width=True),
-        "still": flowjax.plot_streamlines(flowjax.Uniform([0.0, 0.0, 0.0]), plane),
+        "arrows": flowjax.viz.plot_arrows(spline_flow, plane),
+        "arrows_unit": flowjax.viz.plot_arrows(source, plane, normalize=True, color="k"),
+        "speed": flowjax.viz.plot_slice(spline_flow, plane),
+        "speed_log": flowjax.viz.plot_slice(source, plane, log=True),
+        "divergence": flowjax.viz.plot_slice(spline_flow, plane, "divergence"),
+        "vorticity": flowjax.viz.plot_slice(spline_flow, plane, "vorticity", colorbar=False),
+        "normal": flowjax.viz.plot_slice(spline_flow, plane, "normal"),
+        "streamlines": flowjax.viz.plot_streamlines(
+            spline_flow, plane, color=None, vary_width=True
+        ),
+        "still": flowjax.viz.plot_streamlines(flowjax.Uniform([0.0, 0.0, 0.0]), plane),
     }
     for name, fig in figures.items():
-        path = flowjax.save_figure(fig, tmp_path / f"{name}.png")
+        path = flowjax.viz.write_figure(fig, tmp_path / f"{name}.png")
         assert _is_png(path), name
     # Overlays: one figure, several layers.
-    fig = flowjax.plot_slice(spline_flow, plane, title="overlay")
+    fig = flowjax.viz.plot_slice(spline_flow, plane, title="overlay")
     ax = fig.axes[0]
-    flowjax.plot_streamlines(spline_flow, plane, ax=ax)
-    flowjax.plot_arrows(spline_flow, plane, ax=ax)
-    assert _is_png(flowjax.save_figure(fig, tmp_path / "overlay.png", palette=True))
+    flowjax.viz.plot_streamlines(spline_flow, plane, ax=ax)
+    flowjax.viz.plot_arrows(spline_flow, plane, ax=ax)
+    assert _is_png(flowjax.viz.write_figure(fig, tmp_path / "overlay.png", palette=True))
     with pytest.raises(ValueError, match="plane"):
-        flowjax.plot_arrows(spline_flow, plane="xy")
+        flowjax.viz.plot_arrows(spline_flow, plane="xy")
     with pytest.raises(ValueError, match="log"):
-        flowjax.plot_slice(spline_flow, plane, "vorticity", log=True)
+        flowjax.viz.plot_slice(spline_flow, plane, "vorticity", log=True)
 
 
 def test_plot_trajectories(tmp_path, spline_flow):
-    lines = np.asarray(flowjax.streamlines(spline_flow, [-1.5, -1.0, 0.0], 0.2, 5, 2.0, steps=20))
+    lines = np.asarray(
+        flowjax.viz.streamlines(spline_flow, [-1.5, -1.0, 0.0], 0.2, 5, 2.0, steps=20)
+    )
     traj = np.swapaxes(lines, 0, 1)  # (frames, n, 3)
     target = np.stack([np.linspace(-2, 2, 10), np.zeros(10), np.zeros(10)], 1)
     for i, (targets, view) in enumerate(
         [(None, "xy"), (target, "xz"), ([target, target + 1], "3d"), (target[None], "yz")]
     ):
-        fig = flowjax.plot_trajectories(traj, targets, view=view, title=view)
-        assert _is_png(flowjax.save_figure(fig, tmp_path / f"traj{i}.png"))
-    fig = flowjax.plot_trajectories(traj[:, 0])  # one particle, (frames, 3)
-    assert _is_png(flowjax.save_figure(fig, tmp_path / "one.png"))
+        fig = flowjax.viz.plot_trajectories(traj, targets, view=view, title=view)
+        assert _is_png(flowjax.viz.write_figure(fig, tmp_path / f"traj{i}.png"))
+    fig = flowjax.viz.plot_trajectories(traj[:, 0])  # one particle, (frames, 3)
+    assert _is_png(flowjax.viz.write_figure(fig, tmp_path / "one.png"))
     with pytest.raises(ValueError, match="trajectories"):
-        flowjax.plot_trajectories(np.zeros((4, 2)))
+        flowjax.viz.plot_trajectories(np.zeros((4, 2)))
     with pytest.raises(ValueError, match="targets"):
-        flowjax.plot_trajectories(traj, np.zeros((4, 2)))
+        flowjax.viz.plot_trajectories(traj, np.zeros((4, 2)))
     with pytest.raises(ValueError, match="view"):
-        flowjax.plot_trajectories(traj, view="top")
+        flowjax.viz.plot_trajectories(traj, view="top")
 
 
 # ---------------------------------------------------------------------------------------
@@ -230,13 +236,13 @@ def test_plot_trajectories(tmp_path, spline_flow):
 
 
 def _small_figure():
-    return flowjax.plot_trajectories(np.zeros((2, 3)))
+    return flowjax.viz.plot_trajectories(np.zeros((2, 3)))
 
 
-def test_save_figure_is_atomic(tmp_path, monkeypatch):
+def test_write_figure_is_atomic(tmp_path, monkeypatch):
     fig = _small_figure()
     target = tmp_path / "fig.png"
-    flowjax.save_figure(fig, target)
+    flowjax.viz.write_figure(fig, target)
     before = target.read_bytes()
 
     # A write that fails before the rename leaves the old file as it was, and no temporary.
@@ -245,34 +251,34 @@ def test_save_figure_is_atomic(tmp_path, monkeypatch):
 
     monkeypatch.setattr(os, "replace", broken_replace)
     with pytest.raises(ValueError, match="fig.png"):
-        flowjax.save_figure(fig, target, dpi=50)
+        flowjax.viz.write_figure(fig, target, dpi=50)
     monkeypatch.undo()
     assert target.read_bytes() == before
     assert sorted(p.name for p in tmp_path.iterdir()) == ["fig.png"]
     # Missing folders are created.
-    assert _is_png(flowjax.save_figure(fig, tmp_path / "a" / "b" / "fig.png"))
+    assert _is_png(flowjax.viz.write_figure(fig, tmp_path / "a" / "b" / "fig.png"))
     with pytest.raises(ValueError, match="suffix"):
-        flowjax.save_figure(fig, tmp_path / "fig.unknown")
+        flowjax.viz.write_figure(fig, tmp_path / "fig.unknown")
     with pytest.raises(ValueError, match="fig"):
-        flowjax.save_figure("not a figure", tmp_path / "x.png")
+        flowjax.viz.write_figure("not a figure", tmp_path / "x.png")
 
 
-def test_save_figure_into_a_folder_that_cannot_exist(tmp_path):
+def test_write_figure_into_a_folder_that_cannot_exist(tmp_path):
     blocker = tmp_path / "file"
     blocker.write_text("a file, not a folder")
     with pytest.raises(ValueError, match="cannot write .*fig.png"):
-        flowjax.save_figure(_small_figure(), blocker / "sub" / "fig.png")
+        flowjax.viz.write_figure(_small_figure(), blocker / "sub" / "fig.png")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["file"]
 
 
 @pytest.mark.skipif(os.name != "posix" or os.geteuid() == 0, reason="root can write anywhere")
-def test_save_figure_into_a_read_only_folder(tmp_path):
+def test_write_figure_into_a_read_only_folder(tmp_path):
     folder = tmp_path / "ro"
     folder.mkdir()
     folder.chmod(0o500)
     try:
         with pytest.raises(ValueError, match="cannot write"):
-            flowjax.save_figure(_small_figure(), folder / "fig.png")
+            flowjax.viz.write_figure(_small_figure(), folder / "fig.png")
         assert list(folder.iterdir()) == []
     finally:
         folder.chmod(0o700)
@@ -280,26 +286,26 @@ def test_save_figure_into_a_read_only_folder(tmp_path):
 
 def test_write_animation_gif(tmp_path):
     frames = [
-        flowjax.plot_trajectories(np.array([[0.0, 0, 0], [np.cos(a), np.sin(a), 0]]))
+        flowjax.viz.plot_trajectories(np.array([[0.0, 0, 0], [np.cos(a), np.sin(a), 0]]))
         for a in np.linspace(0, np.pi, 3)
     ]
-    path = flowjax.write_animation(frames, tmp_path / "anim.gif", fps=5)
+    path = flowjax.viz.write_animation(frames, tmp_path / "anim.gif", fps=5)
     movie = iio.imread(path, index=None)
     assert movie.shape[0] == 3
     # Arrays work too: float images in [0, 1] and uint8 greyscale.
     ramp = np.linspace(0, 1, 32 * 32).reshape(32, 32)
-    path = flowjax.write_animation(
+    path = flowjax.viz.write_animation(
         [np.stack([ramp] * 3, -1), (255 * ramp.T).astype(np.uint8)], tmp_path / "arrays.gif"
     )
     assert iio.imread(path, index=None).shape[:3] == (2, 32, 32)
     with pytest.raises(ValueError, match="same size"):
-        flowjax.write_animation([np.zeros((4, 4)), np.zeros((5, 4))], tmp_path / "x.gif")
+        flowjax.viz.write_animation([np.zeros((4, 4)), np.zeros((5, 4))], tmp_path / "x.gif")
     with pytest.raises(ValueError, match="empty"):
-        flowjax.write_animation([], tmp_path / "x.gif")
+        flowjax.viz.write_animation([], tmp_path / "x.gif")
     with pytest.raises(ValueError, match=r"\.gif or \.mp4"):
-        flowjax.write_animation([np.zeros((4, 4))], tmp_path / "x.avi")
+        flowjax.viz.write_animation([np.zeros((4, 4))], tmp_path / "x.avi")
     with pytest.raises(ValueError, match="NaN"):
-        flowjax.write_animation([np.full((4, 4), np.nan)], tmp_path / "x.gif")
+        flowjax.viz.write_animation([np.full((4, 4), np.nan)], tmp_path / "x.gif")
     assert not (tmp_path / "x.gif").exists()
 
 
@@ -310,7 +316,7 @@ def test_write_animation_gif(tmp_path):
 )
 def test_write_animation_mp4_without_a_plugin_says_so(tmp_path):
     with pytest.raises(ValueError, match="imageio-ffmpeg"):
-        flowjax.write_animation([np.zeros((4, 4))], tmp_path / "x.mp4")
+        flowjax.viz.write_animation([np.zeros((4, 4))], tmp_path / "x.mp4")
     assert list(tmp_path.iterdir()) == []
 
 

@@ -141,7 +141,7 @@ def write_mesh_sequence(
 
     ```python
     frames = flowjax.advect_mesh(field, mesh, 0.0, 1 / 24, 96)
-    flowjax.write_mesh_sequence(frames, None, "out/skull", "skull_{:04d}.ply")
+    flowjax.io.write_mesh_sequence(frames, None, "out/skull", "skull_{:04d}.ply")
     ```
     """
     owner = "write_mesh_sequence"

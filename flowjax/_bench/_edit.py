@@ -105,7 +105,7 @@ def run(*, quick: bool = False) -> list[dict]:
             buf = flowjax.simulate_particles(
                 s.field, emitters, editor.preview.key, s.t0, s.output.dt, frame, capacity
             )
-            lines = flowjax.streamlines(
+            lines = flowjax.viz.streamlines(
                 s.field,
                 editor.preview.disc_center,
                 editor.preview.disc_radius,

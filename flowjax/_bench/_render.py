@@ -25,7 +25,7 @@ def _timeit(fn, repeats: int) -> float:
 
 
 def numpy_splat(camera, positions, colors, radius, opacity, R, composite):
-    """The algorithm of `flowjax.splat_particles` (gaussian kernel) in plain, vectorised
+    """The algorithm of `flowjax.render.splat_particles` (gaussian kernel) in plain, vectorised
     NumPy (float64): the same window, kernel, weights and compositing, with the kernel
     evaluated only at the pixels inside a splat's disc, `np.bincount` for the sums and
     `np.minimum.at` / `np.maximum.at` for the depth test (nearest depth, then the highest
@@ -88,7 +88,7 @@ def run(*, quick: bool = False) -> list[dict]:
     n = 20_000 if quick else 100_000
     repeats = 2 if quick else 5
     width, height = 640, 360
-    cam = flowjax.Camera(
+    cam = flowjax.render.Camera(
         [0, -5, 1], [0, 0, 0], [0, 0, 1], fov=40, width=width, height=height, near=0.1, far=50.0
     )
     rng = np.random.default_rng(0)
@@ -100,7 +100,7 @@ def run(*, quick: bool = False) -> list[dict]:
     for composite in ("weighted", "depth"):
 
         def ours():
-            img = flowjax.splat_particles(cam, jpos, jcol, radius=0.01, composite=composite)
+            img = flowjax.render.splat_particles(cam, jpos, jcol, radius=0.01, composite=composite)
             jax.block_until_ready(img.rgba)
             return img
 
@@ -132,7 +132,7 @@ def run(*, quick: bool = False) -> list[dict]:
     mesh = flowjax.Mesh(jnp.asarray(sphere.vertices, jnp.float32), jnp.asarray(sphere.faces))
 
     def raster():
-        img = flowjax.rasterize_mesh(cam, mesh, light=[1, -1, 2])
+        img = flowjax.render.rasterize_mesh(cam, mesh, light=[1, -1, 2])
         jax.block_until_ready(img.rgba)
 
     t_mesh = _timeit(raster, repeats)

@@ -18,7 +18,7 @@ CACHE_VERSION = 1
 
 
 class ParticleCache(eqx.Module):
-    """Particles frame by frame, as [`flowjax.load_particle_cache`][] reads them.
+    """Particles frame by frame, as [`flowjax.io.load_particle_cache`][] reads them.
 
     Rows are particle slots: row `i` of every frame is the same slot, and `ids` says
     which particle sits in it (emitters reuse the slots of expired particles).
@@ -35,7 +35,7 @@ class ParticleCache(eqx.Module):
     - `version`: the format version of the file.
 
     ```python
-    cache = flowjax.load_particle_cache("particles.npz")
+    cache = flowjax.io.load_particle_cache("particles.npz")
     cache.positions.shape  # (T, N, 3)
     ```
     """
@@ -94,13 +94,13 @@ def write_particle_cache(
     - `alive`: shape `(T, N)` (default all true).
     - `ages`: shape `(T, N)` (default `times - times[0]`).
 
-    **Returns:** `path`, as a `Path`. Read it with [`flowjax.load_particle_cache`][] or
+    **Returns:** `path`, as a `Path`. Read it with [`flowjax.io.load_particle_cache`][] or
     with plain NumPy (`np.load(path)`; the layout is in the particle cache guide).
 
     ```python
     frames = flowjax.simulate_particles(field, emitter, key, 0.0, 1 / 24, 48, 1000)
     times = 1 / 24 * jnp.arange(49)
-    flowjax.write_particle_cache("particles.npz", frames.positions, times,
+    flowjax.io.write_particle_cache("particles.npz", frames.positions, times,
                                  ids=frames.ids, alive=frames.alive, ages=frames.ages)
     ```
     """
@@ -156,7 +156,7 @@ def write_particle_cache(
 
 def load_particle_cache(path: str | os.PathLike) -> ParticleCache:
     """Read a particle cache written by `flowjax render` (`[output] render = ["cache"]`)
-    or [`flowjax.write_particle_cache`][].
+    or [`flowjax.io.write_particle_cache`][].
 
     The file is read with `allow_pickle=False`; a file of another format or a newer
     version is refused with a `ValueError` naming it.
@@ -165,10 +165,10 @@ def load_particle_cache(path: str | os.PathLike) -> ParticleCache:
 
     - `path`: the `.npz` file.
 
-    **Returns:** a [`flowjax.ParticleCache`][].
+    **Returns:** a [`flowjax.io.ParticleCache`][].
 
     ```python
-    cache = flowjax.load_particle_cache("out/render/particles.npz")
+    cache = flowjax.io.load_particle_cache("out/render/particles.npz")
     live = cache.frame(10)  # dict of positions, velocities, ids, ages
     ```
     """
@@ -244,7 +244,7 @@ def write_point_cloud_sequence(
     **Returns:** the paths written, in frame order.
 
     ```python
-    flowjax.write_point_cloud_sequence("out/points", frames.positions, alive=frames.alive,
+    flowjax.io.write_point_cloud_sequence("out/points", frames.positions, alive=frames.alive,
                                        ids=frames.ids)
     ```
     """

@@ -96,7 +96,7 @@ def write_exr(
     **Returns:** `path`, as a `Path`. ZIP compression, as most compositors expect.
 
     ```python
-    flowjax.write_exr("speed.exr", {"speed": speed}, pixel_type="float")
+    flowjax.io.write_exr("speed.exr", {"speed": speed}, pixel_type="float")
     ```
     """
     import OpenEXR
@@ -124,11 +124,11 @@ def write_multipart_exr(
     part_headers: Mapping[str, Mapping[str, Any]] | None = None,
 ) -> Path:
     """Write a multi-part OpenEXR file: one named part per entry of `parts`, each a
-    dict of channels as in [`flowjax.write_exr`][]. `header` goes in every part,
+    dict of channels as in [`flowjax.io.write_exr`][]. `header` goes in every part,
     `part_headers[name]` in that part only. **Returns:** `path`, as a `Path`.
 
     ```python
-    flowjax.write_multipart_exr("layers.exr", {"near": {"Z": z0}, "far": {"Z": z1}})
+    flowjax.io.write_multipart_exr("layers.exr", {"near": {"Z": z0}, "far": {"Z": z1}})
     ```
     """
     import OpenEXR
@@ -160,14 +160,14 @@ def write_render_exr(
     extra_channels: tuple[str, ...] | None = None,
     header: Mapping[str, Any] | None = None,
 ) -> Path:
-    """Write a [`flowjax.RenderedImage`][] as an OpenEXR file: `R, G, B, A` (scene-linear,
+    """Write a [`flowjax.render.RenderedImage`][] as an OpenEXR file: `R, G, B, A` (scene-linear,
     premultiplied alpha, as EXR expects) in `pixel_type`, and `Z` (the depth along the
     view in scene units, the camera's `far` where empty) always as 32-bit float.
 
     **Arguments:**
 
     - `path`: the `.exr` file.
-    - `image`: a [`flowjax.RenderedImage`][].
+    - `image`: a [`flowjax.render.RenderedImage`][].
     - `pixel_type`: `"half"` or `"float"` for the colour channels.
     - `extra_channels`: names for the image's `extra` channels (written as float), for
       example `("forward.u", "forward.v", "backward.u", "backward.v")`; default none.
@@ -176,8 +176,8 @@ def write_render_exr(
     **Returns:** `path`, as a `Path`.
 
     ```python
-    image = flowjax.splat_particles(camera, positions)
-    flowjax.write_render_exr("frame_0001.exr", image, header={"flowjax.frame": 1})
+    image = flowjax.render.splat_particles(camera, positions)
+    flowjax.io.write_render_exr("frame_0001.exr", image, header={"flowjax.frame": 1})
     ```
     """
     owner = "write_render_exr"
@@ -201,12 +201,12 @@ def write_render_exr(
 
 
 def write_png(path: str | os.PathLike, image) -> Path:
-    """Write a [`flowjax.RenderedImage`][] as an 8-bit sRGB PNG with straight alpha
+    """Write a [`flowjax.render.RenderedImage`][] as an 8-bit sRGB PNG with straight alpha
     (what image viewers expect; the EXR holds the linear, premultiplied values),
     atomically. **Returns:** `path`, as a `Path`.
 
     ```python
-    flowjax.write_png("frame_0001.png", flowjax.splat_particles(camera, positions))
+    flowjax.io.write_png("frame_0001.png", flowjax.render.splat_particles(camera, positions))
     ```
     """
     import io
@@ -246,7 +246,7 @@ def write_velocity_exr(
     autodiff, [`flowjax.divergence`][]: zero to round-off for an incompressible
     field, Gates 1994, eq. 3.10).
 
-    - On a [`flowjax.Plane`][]: one image of `resolution[1]` rows and
+    - On a [`flowjax.viz.Plane`][]: one image of `resolution[1]` rows and
       `resolution[0]` columns, column `j` at `s = s_j` and row 0 at the **top**
       (`r = r_max`), so the picture is the plane seen from the side its normal
       points to. For an axis-aligned slice through the nodes of a baked grid, use a
@@ -264,7 +264,7 @@ def write_velocity_exr(
 
     - `path`: the `.exr` file.
     - `field`: any [`flowjax.AbstractField`][] (for example a [`flowjax.GridField`][]).
-    - `where`: a [`flowjax.Plane`][] or a [`flowjax.Grid`][].
+    - `where`: a [`flowjax.viz.Plane`][] or a [`flowjax.Grid`][].
     - `t`: the time.
     - `pixel_type`: `"float"` (default: velocities need the precision) or `"half"`.
     - `divergence`: also write `div`.
@@ -273,8 +273,8 @@ def write_velocity_exr(
     **Returns:** the paths written.
 
     ```python
-    plane = flowjax.Plane(origin=[0, 0, 0.5], axes="xz", extent=(-2, 2, 0, 2), resolution=256)
-    flowjax.write_velocity_exr("slice.exr", scene.field, plane, t=1.0)
+    plane = flowjax.viz.Plane(origin=[0, 0, 0.5], axes="xz", extent=(-2, 2, 0, 2), resolution=256)
+    flowjax.io.write_velocity_exr("slice.exr", scene.field, plane, t=1.0)
     ```
     """
     import jax.numpy as jnp
@@ -316,7 +316,7 @@ def write_velocity_exr(
         return [write_exr(path, _velocity_channels(vel, div), pixel_type=pixel_type, header=head)]
     if not isinstance(where, Grid):
         raise ValueError(
-            f"{owner}: `where` must be a flowjax.Plane or a flowjax.Grid, got "
+            f"{owner}: `where` must be a flowjax.viz.Plane or a flowjax.Grid, got "
             f"{type(where).__name__}."
         )
     pts = np.asarray(where.points())  # (nx, ny, nz, 3)

@@ -135,10 +135,10 @@ def plot_trajectories(
 ) -> Path:
     """Plot particle paths (`name -> array (frames, n, 3)`) against the targets, to a PNG.
 
-    Drawn with [`flowjax.plot_trajectories`][] (paths) plus the target regions, saved
-    with [`flowjax.save_figure`][] (atomically).
+    Drawn with [`flowjax.viz.plot_trajectories`][] (paths) plus the target regions, saved
+    with [`flowjax.viz.write_figure`][] (atomically).
     """
-    from .._viz import save_figure
+    from .._viz import write_figure
 
     fig, ax = _figure(view, dpi)
     _draw_paths(ax, trajectories, targets, view, title)
@@ -146,11 +146,11 @@ def plot_trajectories(
     _set_limits(ax, lo, hi, view)
     _label_axes(ax, view)
     ax.legend(loc="upper left", fontsize=8)
-    return save_figure(fig, path)
+    return write_figure(fig, path)
 
 
 def _draw_paths(ax, trajectories: dict[str, np.ndarray], targets, view: str, title: str) -> None:
-    """The targets' regions, then each set of paths with [`flowjax.plot_trajectories`][]
+    """The targets' regions, then each set of paths with [`flowjax.viz.plot_trajectories`][]
     (the target paths, dashed, with the first)."""
     from .._viz import plot_trajectories as viz_trajectories
 
@@ -307,13 +307,13 @@ def plot_design(
       [`flowjax.ParticleBuffer`][]): its live particles over the last few frames are
       drawn as a stream, lighter with age.
 
-    Written atomically with [`flowjax.save_figure`][]; returns `path`.
+    Written atomically with [`flowjax.viz.write_figure`][]; returns `path`.
     """
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
     from matplotlib.ticker import MaxNLocator
 
-    from .._viz import save_figure
+    from .._viz import write_figure
 
     before, after = np.asarray(before, float), np.asarray(after, float)
     fig = Figure(figsize=(15.0, 5.6), dpi=dpi, layout="constrained")
@@ -381,7 +381,7 @@ def plot_design(
     loss_ax.legend(loc="best", fontsize=8)
     if title:
         fig.suptitle(title, fontsize=13)
-    return save_figure(fig, path)
+    return write_figure(fig, path)
 
 
 def render_frames(
@@ -428,7 +428,7 @@ def render_frames(
 
 
 def write_gif(path: str | Path, frame_files: Sequence[Path], fps: float) -> Path:
-    """Assemble PNG frames into an animated GIF with [`flowjax.write_animation`][]."""
+    """Assemble PNG frames into an animated GIF with [`flowjax.viz.write_animation`][]."""
     import imageio.v3 as iio
 
     from .._viz import write_animation

@@ -101,7 +101,7 @@ def write_usd(
     - `widths`: particle diameters, a number or shape `(N,)`.
     - `meshes`: name to [`flowjax.Mesh`][] (vertices `(V, 3)`, or `(T, V, 3)` as
       [`flowjax.advect_mesh`][] returns).
-    - `camera`: a [`flowjax.Camera`][] to add as `/World/camera`, or `None`.
+    - `camera`: a [`flowjax.render.Camera`][] to add as `/World/camera`, or `None`.
     - `start_frame`: the time code of the first frame (1, as Blender and Houdini start).
     - `up_axis`: `"Z"` (flowjax's axes) or `"Y"` (rotated for Y-up applications).
     - `meters_per_unit`: the length of a scene unit in metres.
@@ -109,7 +109,7 @@ def write_usd(
     **Returns:** `path`, as a `Path`.
 
     ```python
-    flowjax.write_usd("particles.usdc", fps=24, points=buf.positions, ids=buf.ids,
+    flowjax.io.write_usd("particles.usdc", fps=24, points=buf.positions, ids=buf.ids,
                       alive=buf.alive, velocities=velocities)
     ```
     """

@@ -61,7 +61,7 @@ class Camera(eqx.Module):
     - `ortho_height`: the height of the view in scene units (orthographic).
 
     ```python
-    camera = flowjax.Camera(position=[4, -6, 3], target=[0, 0, 0.5], up=[0, 0, 1],
+    camera = flowjax.render.Camera(position=[4, -6, 3], target=[0, 0, 0.5], up=[0, 0, 1],
                             fov=40, width=640, height=360)
     xy, depth = camera.project(jnp.array([[0.0, 0.0, 0.5]]))  # the centre of the image
     ```

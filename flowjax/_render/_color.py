@@ -49,7 +49,7 @@ def particle_colors(
 
     ```python
     speed = jnp.linalg.norm(flowjax.sample(field, positions, t), axis=-1)
-    colors = flowjax.particle_colors(speed, vmin=0.0, vmax=2.0)
+    colors = flowjax.render.particle_colors(speed, vmin=0.0, vmax=2.0)
     ```
     """
     v = jnp.asarray(values)
@@ -71,7 +71,7 @@ def id_colors(ids: Int[ArrayLike, " N"]) -> Float[Array, "N 3"]:
     every frame whatever slot it sits in.
 
     ```python
-    colors = flowjax.id_colors(buffer.ids)  # a ParticleBuffer's ids, one frame
+    colors = flowjax.render.id_colors(buffer.ids)  # a ParticleBuffer's ids, one frame
     ```
     """
     ids = jnp.asarray(ids)
@@ -101,16 +101,16 @@ def motion_vectors(
 
     **Arguments:**
 
-    - `camera`: a [`flowjax.Camera`][].
+    - `camera`: a [`flowjax.render.Camera`][].
     - `current`: particle positions at this frame, shape `(N, 3)`.
     - `previous`, `next`: the same particles (same rows) at the neighbouring frames.
 
     **Returns:** shape `(N, 4)`, pixels per frame.
 
     ```python
-    mv = flowjax.motion_vectors(camera, positions[k], positions[k - 1], positions[k + 1])
-    image = flowjax.splat_particles(camera, positions[k], composite="depth", attributes=mv)
-    flowjax.write_render_exr("motion.exr", image, pixel_type="float",
+    mv = flowjax.render.motion_vectors(camera, positions[k], positions[k - 1], positions[k + 1])
+    image = flowjax.render.splat_particles(camera, positions[k], composite="depth", attributes=mv)
+    flowjax.io.write_render_exr("motion.exr", image, pixel_type="float",
                              extra_channels=("forward.u", "forward.v", "backward.u", "backward.v"))
     ```
     """

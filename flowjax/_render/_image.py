@@ -20,9 +20,9 @@ class RenderedImage(eqx.Module):
       compositing as the colour (for example motion vectors), or `None`.
 
     ```python
-    image = flowjax.splat_particles(camera, positions)
+    image = flowjax.render.splat_particles(camera, positions)
     image.rgba.shape, image.depth.shape  # (360, 640, 4), (360, 640)
-    flowjax.write_png("preview.png", image)
+    flowjax.io.write_png("preview.png", image)
     ```
     """
 

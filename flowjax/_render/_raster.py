@@ -60,7 +60,7 @@ def rasterize_mesh(
 
     **Arguments:**
 
-    - `camera`: a [`flowjax.Camera`][].
+    - `camera`: a [`flowjax.render.Camera`][].
     - `mesh`: a [`flowjax.Mesh`][] with vertices of shape `(V, 3)` (one frame).
     - `color`: scene-linear RGB, shape `(3,)` or one per face `(F, 3)`.
     - `light`: the direction towards the light, shape `(3,)`; default a headlight
@@ -68,17 +68,17 @@ def rasterize_mesh(
     - `ambient`: the shading floor, in `[0, 1]`.
     - `two_sided`: light back faces as front faces.
 
-    **Returns:** a [`flowjax.RenderedImage`][] (alpha 1 where a face is drawn).
+    **Returns:** a [`flowjax.render.RenderedImage`][] (alpha 1 where a face is drawn).
 
     ```python
-    image = flowjax.rasterize_mesh(camera, mesh, (0.9, 0.3, 0.2), light=[1, -1, 2])
-    image = flowjax.splat_particles(camera, positions, background=image)
+    image = flowjax.render.rasterize_mesh(camera, mesh, (0.9, 0.3, 0.2), light=[1, -1, 2])
+    image = flowjax.render.splat_particles(camera, positions, background=image)
     ```
     """
     owner = "rasterize_mesh"
     if not isinstance(camera, Camera):
         raise ValueError(
-            f"{owner}: `camera` must be a flowjax.Camera, got {type(camera).__name__}."
+            f"{owner}: `camera` must be a flowjax.render.Camera, got {type(camera).__name__}."
         )
     if not isinstance(mesh, Mesh):
         raise ValueError(f"{owner}: `mesh` must be a flowjax.Mesh, got {type(mesh).__name__}.")

@@ -43,7 +43,7 @@ def _background(owner: str, background, camera: Camera, n_extra: int):
         return None
     if not isinstance(background, RenderedImage):
         raise ValueError(
-            f"{owner}: `background` must be a flowjax.RenderedImage, got "
+            f"{owner}: `background` must be a flowjax.render.RenderedImage, got "
             f"{type(background).__name__}."
         )
     if background.rgba.shape != (camera.height, camera.width, 4):
@@ -92,15 +92,15 @@ def splat_particles(
 
     The depth pass holds the depth of the nearest particle covering a pixel, and the
     camera's `far` where none does. With a `background` (for example a mesh from
-    [`flowjax.rasterize_mesh`][]), particles behind its depth are hidden and the
+    [`flowjax.render.rasterize_mesh`][]), particles behind its depth are hidden and the
     result is composited over it.
 
     **Arguments:**
 
-    - `camera`: a [`flowjax.Camera`][].
+    - `camera`: a [`flowjax.render.Camera`][].
     - `positions`: shape `(N, 3)`.
     - `colors`: scene-linear RGB, shape `(N, 3)` or `(3,)` (see
-      [`flowjax.particle_colors`][]).
+      [`flowjax.render.particle_colors`][]).
     - `alive`: shape `(N,)`; particles where it is false are not drawn (as the
       `alive` of a [`flowjax.ParticleBuffer`][]).
     - `radius`, `opacity`: numbers or shape `(N,)`.
@@ -110,20 +110,20 @@ def splat_particles(
     - `attributes`: extra per-particle values, shape `(N, C)`, composited like the
       colour and returned unpremultiplied in `extra` (0 where nothing is drawn): the
       motion-vector pass uses this.
-    - `background`: a [`flowjax.RenderedImage`][] of the camera's size, or `None`.
+    - `background`: a [`flowjax.render.RenderedImage`][] of the camera's size, or `None`.
 
-    **Returns:** a [`flowjax.RenderedImage`][].
+    **Returns:** a [`flowjax.render.RenderedImage`][].
 
     ```python
-    camera = flowjax.Camera([0, -5, 1], [0, 0, 1], fov=40, width=640, height=360)
-    image = flowjax.splat_particles(camera, buffer.positions, alive=buffer.alive)
-    flowjax.write_render_exr("frame_0000.exr", image)
+    camera = flowjax.render.Camera([0, -5, 1], [0, 0, 1], fov=40, width=640, height=360)
+    image = flowjax.render.splat_particles(camera, buffer.positions, alive=buffer.alive)
+    flowjax.io.write_render_exr("frame_0000.exr", image)
     ```
     """
     owner = "splat_particles"
     if not isinstance(camera, Camera):
         raise ValueError(
-            f"{owner}: `camera` must be a flowjax.Camera, got {type(camera).__name__}."
+            f"{owner}: `camera` must be a flowjax.render.Camera, got {type(camera).__name__}."
         )
     x = _check_points(owner, "positions", positions)
     n = x.shape[0]

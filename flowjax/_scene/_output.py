@@ -35,7 +35,7 @@ _MESH_KEYS = ("name", "file", "advect", "color")
 
 @dataclasses.dataclass(frozen=True)
 class CameraSettings:
-    """The `[output.camera]` table: the arguments of [`flowjax.Camera`][] of the same
+    """The `[output.camera]` table: the arguments of [`flowjax.render.Camera`][] of the same
     names. `to_camera()` builds it."""
 
     position: tuple[float, float, float]
@@ -59,10 +59,10 @@ class CameraSettings:
 class VelocitySettings:
     """The `[output.velocity]` table: where `velocity_exr` samples the flow.
 
-    - `plane`: `(origin, axes, extent, resolution)` for a [`flowjax.Plane`][], or `None`.
+    - `plane`: `(origin, axes, extent, resolution)` for a [`flowjax.viz.Plane`][], or `None`.
     - `grid`: `(lower, upper, shape)` for a [`flowjax.Grid`][], or `None`.
     - `every`: write every `every`-th frame; `pixel_type`, `divergence`, `layout`:
-      the arguments of [`flowjax.write_velocity_exr`][].
+      the arguments of [`flowjax.io.write_velocity_exr`][].
     """
 
     plane: tuple | None = None
@@ -73,7 +73,7 @@ class VelocitySettings:
     layout: str = "multipart"
 
     def where(self):
-        """The [`flowjax.Plane`][] or [`flowjax.Grid`][] to sample on."""
+        """The [`flowjax.viz.Plane`][] or [`flowjax.Grid`][] to sample on."""
         if self.plane is not None:
             from .._viz._sampling import Plane
 
@@ -87,7 +87,7 @@ class VelocitySettings:
 
 @dataclasses.dataclass(frozen=True)
 class UsdSettings:
-    """The `[output.usd]` table: the file name and the arguments of [`flowjax.write_usd`][]."""
+    """The `[output.usd]` table: the file name and the arguments of [`flowjax.io.write_usd`][]."""
 
     file: str = "scene.usdc"
     up_axis: str = "Z"

@@ -2,7 +2,7 @@
 
 It advects the scene's particles (targets' seeds and emitters) and meshes once, then
 hands the frames to the writers (PNG plots, EXR, USD, OBJ/PLY, the particle cache).
-The numerics are the library's (advection, [`flowjax.splat_particles`][], ...).
+The numerics are the library's (advection, [`flowjax.render.splat_particles`][], ...).
 """
 
 import dataclasses

@@ -163,7 +163,7 @@ class OutputSettings:
     - `camera`: the preview camera (`[output.camera]` or `[camera]`), or `None` for
       one framing the particles.
     - `color`: `"speed"`, `"age"`, `"id"` or an RGB triple; `radius`, `opacity`,
-      `composite`: the particle splats of [`flowjax.splat_particles`][];
+      `composite`: the particle splats of [`flowjax.render.splat_particles`][];
       `pixel_type`: `"half"` or `"float"` for the EXR colour channels.
     - `velocity`: where `velocity_exr` samples the flow (`[output.velocity]`), or `None`.
     - `usd`: the `[output.usd]` settings. `meshes`: the `[[output.meshes]]`.

@@ -1,4 +1,4 @@
-from ._output import save_figure as save_figure, write_animation as write_animation
+from ._output import write_animation as write_animation, write_figure as write_figure
 from ._plot import (
     plot_arrows as plot_arrows,
     plot_slice as plot_slice,

@@ -19,7 +19,7 @@ import numpy as np
 from .._field._base import Superposition
 from .._field._point import LineVortex, Sink, Source
 from .._spline import BSpline, SplineFlow
-from ._output import save_figure
+from ._output import write_figure
 from ._plot import figure_grid, plot_arrows, plot_slice, plot_streamlines, plot_trajectories
 from ._sampling import Plane, streamlines
 
@@ -81,7 +81,7 @@ def _draw_spline(ax, spline: BSpline, view=(0, 1), label=True) -> None:
 
 
 def _save(fig, out: Path, name: str) -> Path:
-    return save_figure(fig, out / name, dpi=DPI, palette=True)
+    return write_figure(fig, out / name, dpi=DPI, palette=True)
 
 
 def _point_primitives(out: Path) -> list[Path]:

@@ -15,7 +15,7 @@ from .._files._atomic import atomic_write_bytes
 _ANIMATION_FORMATS = (".gif", ".mp4")
 
 
-def save_figure(
+def write_figure(
     fig: Any, path: str | os.PathLike, *, dpi: int | None = None, palette: bool = False
 ) -> Path:
     """Write a matplotlib figure to `path`, atomically.
@@ -26,7 +26,7 @@ def save_figure(
 
     **Arguments:**
 
-    - `fig`: a matplotlib `Figure` (what the `flowjax.plot_*` functions return).
+    - `fig`: a matplotlib `Figure` (what the `flowjax.viz.plot_*` functions return).
     - `path`: the file to write; the format comes from its suffix (`.png`, `.pdf`,
       `.svg`, ...).
     - `dpi`: resolution; default the figure's own.
@@ -41,17 +41,17 @@ def save_figure(
     path = Path(path)
     if not hasattr(fig, "savefig"):
         raise ValueError(
-            f"save_figure: `fig` must be a matplotlib Figure, got {type(fig).__name__}."
+            f"write_figure: `fig` must be a matplotlib Figure, got {type(fig).__name__}."
         )
     fmt = path.suffix.lower().lstrip(".")
     supported = fig.canvas.get_supported_filetypes()
     if fmt not in supported:
         raise ValueError(
-            f"save_figure: cannot tell the format of {path} from its suffix; use one of "
+            f"write_figure: cannot tell the format of {path} from its suffix; use one of "
             f"{', '.join('.' + k for k in sorted(supported))}."
         )
     if palette and fmt != "png":
-        raise ValueError(f"save_figure: `palette=True` needs a .png path, got {path}.")
+        raise ValueError(f"write_figure: `palette=True` needs a .png path, got {path}.")
     buf = io.BytesIO()
     fig.savefig(buf, format=fmt, dpi=dpi if dpi is not None else "figure")
     data = buf.getvalue()

@@ -53,7 +53,9 @@ def _check(field: Any, plane: Any, owner: str) -> Plane:
     if plane is None:
         return Plane()
     if not isinstance(plane, Plane):
-        raise ValueError(f"{owner}: `plane` must be a flowjax.Plane, got {type(plane).__name__}.")
+        raise ValueError(
+            f"{owner}: `plane` must be a flowjax.viz.Plane, got {type(plane).__name__}."
+        )
     return plane
 
 
@@ -83,7 +85,7 @@ def plot_arrows(
     **Arguments:**
 
     - `field`: any [`flowjax.AbstractField`][].
-    - `plane`: a [`flowjax.Plane`][] (default: the `xy` plane, `[-1, 1]^2`, 32 x 32).
+    - `plane`: a [`flowjax.viz.Plane`][] (default: the `xy` plane, `[-1, 1]^2`, 32 x 32).
     - `t`: the time.
     - `ax`: matplotlib axes to draw into; default a new figure.
     - `normalize`: draw every arrow the same length (direction only), coloured by
@@ -143,7 +145,7 @@ def plot_slice(
     **Arguments:**
 
     - `field`: any [`flowjax.AbstractField`][].
-    - `plane`: a [`flowjax.Plane`][].
+    - `plane`: a [`flowjax.viz.Plane`][].
     - `quantity`: `"speed"` (`|v|`), `"divergence"` (`div v`, which shows where a
       field is not incompressible: zero to round-off everywhere for flowjax's
       primitives), `"vorticity"` (the component of `curl v` along the plane's normal,
@@ -214,12 +216,12 @@ def plot_streamlines(
 
     These are streamlines of the projected field: for a plane that contains the flow
     (a symmetry plane, say) they are the streamlines themselves; elsewhere they ignore
-    the flow through the plane. For true 3D streamlines use [`flowjax.streamlines`][].
+    the flow through the plane. For true 3D streamlines use [`flowjax.viz.streamlines`][].
 
     **Arguments:**
 
     - `field`: any [`flowjax.AbstractField`][].
-    - `plane`: a [`flowjax.Plane`][]; its grid is where the field is sampled.
+    - `plane`: a [`flowjax.viz.Plane`][]; its grid is where the field is sampled.
     - `t`: the time.
     - `ax`: matplotlib axes to draw into; default a new figure.
     - `density`: `streamplot`'s line density.

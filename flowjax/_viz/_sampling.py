@@ -53,7 +53,7 @@ class Plane(eqx.Module):
     - `resolution`: grid points along each axis, an int or `(n_s, n_r)`.
 
     ```python
-    plane = flowjax.Plane(origin=[0, 0, 0.5], axes="xy", extent=(-2, 2, -1, 1), resolution=32)
+    plane = flowjax.viz.Plane(origin=[0, 0, 0.5], axes="xy", extent=(-2, 2, -1, 1), resolution=32)
     plane.points().shape  # (32, 32, 3): rows along r, columns along s
     ```
     """
@@ -138,7 +138,7 @@ def sample_plane(field: AbstractField, plane: Plane, t: TimeLike = 0.0) -> Float
     **Arguments:**
 
     - `field`: any [`flowjax.AbstractField`][].
-    - `plane`: a [`flowjax.Plane`][].
+    - `plane`: a [`flowjax.viz.Plane`][].
     - `t`: the time.
 
     **Returns:** the velocities, shape `(n_r, n_s, 3)` (rows along the plane's second axis).
@@ -163,7 +163,7 @@ def plane_quantity(
     **Arguments:**
 
     - `field`: any [`flowjax.AbstractField`][].
-    - `plane`: a [`flowjax.Plane`][].
+    - `plane`: a [`flowjax.viz.Plane`][].
     - `quantity`: one of
         - `"speed"`: `|v|`;
         - `"divergence"`: `div v` by autodiff ([`flowjax.divergence`][]): zero, to
@@ -273,7 +273,7 @@ def streamlines(
     **Returns:** the polylines, shape `(n, steps + 1, 3)`, starting at the seeds.
 
     ```python
-    lines = flowjax.streamlines(flow, center=[0.0, 0.0, 0.0], radius=0.2, n=16, length=3.0)
+    lines = flowjax.viz.streamlines(flow, center=[0.0, 0.0, 0.0], radius=0.2, n=16, length=3.0)
     ```
     """
     if not isinstance(field, AbstractField):
