@@ -3,6 +3,7 @@
 import contextlib
 import functools
 import threading
+import warnings
 from collections.abc import Callable, Iterator, Sequence
 from typing import Any
 
@@ -299,3 +300,34 @@ def materialize(tree):
         )
 
     return jax.lax.platform_dependent(tree, cpu=on_cpu, default=lambda t: t)
+
+
+def warn_renamed(old: str, new: str, stacklevel: int = 3) -> None:
+    """The `DeprecationWarning` of a name renamed in this release (kept until the next)."""
+    warnings.warn(
+        f"{old} is now {new}; the old name goes in the next release.",
+        DeprecationWarning,
+        stacklevel=stacklevel,
+    )
+
+
+def renamed_keywords(**renames: str) -> Callable:
+    """Let a function take the old names of its renamed keywords (`old="new"`), with
+    [`warn_renamed`][], until the next release."""
+
+    def decorate(fn: Callable) -> Callable:
+        @functools.wraps(fn)
+        def wrapper(*args, **kwargs):
+            for old, new in renames.items():
+                if old in kwargs:
+                    if new in kwargs:
+                        raise TypeError(
+                            f"{fn.__name__}: pass `{new}`, not both `{new}` and `{old}`."
+                        )
+                    warn_renamed(f"{fn.__name__}'s `{old}`", f"`{new}`")
+                    kwargs[new] = kwargs.pop(old)
+            return fn(*args, **kwargs)
+
+        return wrapper
+
+    return decorate

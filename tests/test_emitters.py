@@ -124,10 +124,36 @@ def test_emitter_shapes_are_sampled_uniformly():
     assert uniform((p[on_x, 1] + 1.0) / 2.0) and uniform((p[on_x, 2] + 2.0) / 4.0)
 
 
+def test_sample_is_the_deprecated_name_of_draw():
+    # `.sample` was a random draw while `flowjax.sample` evaluates a field.
+    disc = flowjax.DiscEmitter([0.0, 0.0, 0.0], [0.0, 0.0, 1.0], 1.0, rate=1.0)
+    key = jax.random.key(1)
+    with pytest.warns(DeprecationWarning, match="DiscEmitter.sample is now DiscEmitter.draw"):
+        old = disc.sample(key, 0.0)
+    np.testing.assert_array_equal(old, disc.draw(key, 0.0))
+
+
+def test_an_emitter_written_for_the_last_release_still_works():
+    with pytest.warns(DeprecationWarning, match="Fixed.sample is now Fixed.draw"):
+
+        class Fixed(flowjax.AbstractEmitter):
+            rate: Array = eqx.field(default=10.0, converter=jnp.asarray)
+            lifetime: Array = eqx.field(default=jnp.inf, converter=jnp.asarray)
+            lifetime_spread: Array = eqx.field(default=0.0, converter=jnp.asarray)
+            start: Array = eqx.field(default=0.0, converter=jnp.asarray)
+            stop: Array = eqx.field(default=jnp.inf, converter=jnp.asarray)
+
+            def sample(self, key, t):
+                return jnp.array([1.0, 2.0, 3.0])
+
+    buf = flowjax.emit(flowjax.ParticleBuffer.empty(4), Fixed(), jax.random.key(0), 0.0, 0.25)
+    np.testing.assert_array_equal(buf.positions[buf.alive], [[1.0, 2.0, 3.0]] * 2)
+
+
 def test_a_huge_disc_normal_is_normalized_without_overflow():
     # 1.8e19 squared is past float32's range; the direction is still +x.
     disc = flowjax.DiscEmitter([0.0, 0.0, 0.0], [1.8e19, 0.0, 0.0], 1.0, rate=1.0)
-    p = jax.vmap(lambda k: disc.sample(k, 0.0))(jax.random.split(jax.random.key(0), 64))
+    p = jax.vmap(lambda k: disc.draw(k, 0.0))(jax.random.split(jax.random.key(0), 64))
     assert np.all(np.isfinite(p))
     np.testing.assert_allclose(p[:, 0], 0.0, atol=1e-6)
     assert np.max(np.hypot(p[:, 1], p[:, 2])) > 0.5

@@ -239,7 +239,7 @@ def test_log_uniform_spectrum_limit():
 def test_kolmogorov_radius_and_peak_speed():
     k_min, u0 = 2.0, 0.7
     spectrum = flowjax.KolmogorovSpectrum(k_min, 50.0, velocity=u0)
-    radius, strength = (np.asarray(a) for a in spectrum.sample(jr.key(2), (6,)))
+    radius, strength = (np.asarray(a) for a in spectrum.draw(jr.key(2), (6,)))
     for r, s in zip(radius, strength):
         blob = flowjax.VortexBlob([0.0, 0.0, 0.0], [0.0, 0.0, 1.0], r, s)
         rho = np.linspace(0.0, r, 2001)
@@ -252,27 +252,46 @@ def test_kolmogorov_radius_and_peak_speed():
 
 def test_axis_distribution():
     n = 20000
-    iso = np.asarray(flowjax.AxisDistribution().sample(jr.key(3), n), np.float64)
+    iso = np.asarray(flowjax.AxisDistribution().draw(jr.key(3), n), np.float64)
     np.testing.assert_allclose(np.linalg.norm(iso, axis=-1), 1.0, atol=1e-6)
     # Uniform on the sphere: zero mean, second moments I / 3 (standard error ~ 0.3/sqrt(n)).
     np.testing.assert_allclose(iso.mean(0), 0.0, atol=5 / np.sqrt(3 * n))
     np.testing.assert_allclose(iso.T @ iso / n, np.eye(3) / 3, atol=5 * 0.3 / np.sqrt(n))
     mean = np.array([1.0, 1.0, 0.0]) / np.sqrt(2)
     for kappa in (0.5, 4.0, 50.0):
-        axes = flowjax.AxisDistribution(2 * mean, kappa).sample(jr.key(4), n)
+        axes = flowjax.AxisDistribution(2 * mean, kappa).draw(jr.key(4), n)
         cos = np.asarray(axes, np.float64) @ mean
         # von Mises-Fisher in 3D: E[cos] = coth(kappa) - 1/kappa.
         want = 1 / np.tanh(kappa) - 1 / kappa
         assert abs(cos.mean() - want) < 5 * cos.std() / np.sqrt(n)
-    sym = np.asarray(flowjax.AxisDistribution(mean, 50.0, symmetric=True).sample(jr.key(5), n))
+    sym = np.asarray(flowjax.AxisDistribution(mean, 50.0, symmetric=True).draw(jr.key(5), n))
     frac = np.mean(sym @ mean > 0)
     assert abs(frac - 0.5) < 5 * 0.5 / np.sqrt(n)
 
 
+@pytest.mark.parametrize(
+    "sampler, arg",
+    [
+        (flowjax.UniformRange(-1.0, 3.0), (5,)),
+        (flowjax.LogNormal(0.3, 0.5), (5,)),
+        (flowjax.AxisDistribution(), 5),
+        (flowjax.KolmogorovSpectrum(4.0, 16.0), (5,)),
+    ],
+    ids=lambda x: type(x).__name__,
+)
+def test_sample_is_the_deprecated_name_of_draw(sampler, arg):
+    # `.sample` was a random draw while `flowjax.sample` evaluates a field.
+    name = type(sampler).__name__
+    with pytest.warns(DeprecationWarning, match=f"{name}.sample is now {name}.draw"):
+        old = sampler.sample(jr.key(8), arg)
+    for a, b in zip(jax.tree.leaves(old), jax.tree.leaves(sampler.draw(jr.key(8), arg))):
+        np.testing.assert_array_equal(a, b)
+
+
 def test_scalar_distributions():
-    u = np.asarray(flowjax.UniformRange(-1.0, 3.0).sample(jr.key(6), (20000,)), np.float64)
+    u = np.asarray(flowjax.UniformRange(-1.0, 3.0).draw(jr.key(6), (20000,)), np.float64)
     assert scipy.stats.kstest(u, scipy.stats.uniform(-1.0, 4.0).cdf).statistic < 0.0115
-    ln = np.asarray(flowjax.LogNormal(0.3, 0.5).sample(jr.key(7), (20000,)), np.float64)
+    ln = np.asarray(flowjax.LogNormal(0.3, 0.5).draw(jr.key(7), (20000,)), np.float64)
     ref = scipy.stats.lognorm(s=0.5, scale=0.3)
     assert scipy.stats.kstest(ln, ref.cdf).statistic < 0.0115
     with pytest.raises(ValueError, match="low <= high"):

@@ -26,6 +26,7 @@ from .._misc import (
     is_concrete,
     safe_normalize,
     tiny,
+    warn_renamed,
 )
 from ._advect import (
     FIXED_STEPS,
@@ -59,7 +60,7 @@ class AbstractEmitter(eqx.Module):
     Each particle's lifetime is drawn uniformly from
     `lifetime * [1 - lifetime_spread, 1 + lifetime_spread]`.
 
-    Subclasses say where a particle appears: `sample(key, t)` returns one point.
+    Subclasses say where a particle appears: `draw(key, t)` returns one random point.
     """
 
     rate: eqx.AbstractVar[Array]
@@ -69,9 +70,22 @@ class AbstractEmitter(eqx.Module):
     stop: eqx.AbstractVar[Array]
 
     @abc.abstractmethod
-    def sample(self, key: PRNGKeyArray, t: TimeLike) -> Point:
-        """One release position at time `t`, for the random key `key`."""
+    def draw(self, key: PRNGKeyArray, t: TimeLike) -> Point:
+        """One random release position at time `t`, for the random key `key`."""
         raise NotImplementedError
+
+    def sample(self, key: PRNGKeyArray, t: TimeLike) -> Point:
+        """Deprecated: the old name of [`flowjax.AbstractEmitter.draw`][] (until the next
+        release)."""
+        warn_renamed(f"{type(self).__name__}.sample", f"{type(self).__name__}.draw")
+        return self.draw(key, t)
+
+    def __init_subclass__(cls, **kwargs):
+        super().__init_subclass__(**kwargs)
+        # An emitter written for the last release implements `sample`: it becomes `draw`.
+        if "sample" in cls.__dict__ and "draw" not in cls.__dict__:
+            warn_renamed(f"{cls.__name__}.sample", f"{cls.__name__}.draw")
+            cls.draw = cls.__dict__["sample"]
 
     def released(self, t_a: Array, t_b: Array) -> tuple[Int[Array, ""], Int[Array, ""]]:
         """The indices `[j_lo, j_hi)` of the particles released in `[t_a, t_b)`."""
@@ -137,7 +151,7 @@ class PointEmitter(AbstractEmitter):
         check_shape("position", self.position, (3,), "PointEmitter")
         _check_common(self, "PointEmitter")
 
-    def sample(self, key: PRNGKeyArray, t: TimeLike) -> Point:
+    def draw(self, key: PRNGKeyArray, t: TimeLike) -> Point:
         return jnp.asarray(at_time(self.position, t))
 
 
@@ -183,7 +197,7 @@ class DiscEmitter(AbstractEmitter):
         if is_concrete(self.radius) and not callable(self.radius) and not self.radius >= 0:
             raise ValueError(f"DiscEmitter: `radius` must be >= 0, got {self.radius}.")
 
-    def sample(self, key: PRNGKeyArray, t: TimeLike) -> Point:
+    def draw(self, key: PRNGKeyArray, t: TimeLike) -> Point:
         c = jnp.asarray(at_time(self.center, t))
         n = jnp.asarray(at_time(self.normal, t))
         # Scaled by its largest component first, so a huge normal cannot overflow its square.
@@ -226,7 +240,7 @@ class SphereEmitter(AbstractEmitter):
         if is_concrete(self.radius) and not callable(self.radius) and not self.radius >= 0:
             raise ValueError(f"SphereEmitter: `radius` must be >= 0, got {self.radius}.")
 
-    def sample(self, key: PRNGKeyArray, t: TimeLike) -> Point:
+    def draw(self, key: PRNGKeyArray, t: TimeLike) -> Point:
         c = jnp.asarray(at_time(self.center, t))
         k_d, k_r = jax.random.split(key)
         # A normalized Gaussian vector is uniform on the sphere.
@@ -266,7 +280,7 @@ class MeshEmitter(AbstractEmitter):
             raise ValueError("MeshEmitter: `mesh` has no faces.")
         _check_common(self, "MeshEmitter")
 
-    def sample(self, key: PRNGKeyArray, t: TimeLike) -> Point:
+    def draw(self, key: PRNGKeyArray, t: TimeLike) -> Point:
         return sample_surface(key, self.mesh.vertices, self.mesh.faces)
 
 
@@ -412,7 +426,7 @@ def _emit(buffer, emitters, key, t_a, t_b, field, method, max_per_step, step_bou
         tau = em.start + ((j_lo + j).astype(dtype) + 0.5) / jnp.where(em.rate > 0, em.rate, 1.0)
         tau = jnp.where(valid, tau, t_a)
         k_pos, k_life = jax.random.split(jax.random.fold_in(key, e_idx))
-        pos = jax.vmap(em.sample)(jax.random.split(k_pos, max_per_step), tau)
+        pos = jax.vmap(em.draw)(jax.random.split(k_pos, max_per_step), tau)
         remaining = (t_b - tau).astype(dtype)
         alive, unresolved = valid, jnp.zeros_like(valid)
         k_new = jnp.zeros_like(pos)

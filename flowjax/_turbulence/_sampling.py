@@ -19,7 +19,14 @@ from jaxtyping import Array, ArrayLike, Float, PRNGKeyArray
 
 from .._custom_types import Param, TimeLike
 from .._field._regions import Box, Sphere
-from .._misc import as_param, at_time, check_shape, is_concrete, safe_normalize
+from .._misc import (
+    as_param,
+    at_time,
+    check_shape,
+    is_concrete,
+    safe_normalize,
+    warn_renamed,
+)
 from ._blob import PEAK_SPEED_FACTOR
 
 
@@ -45,9 +52,14 @@ class AbstractDistribution(eqx.Module):
     def quantile(self, u: Float[Array, "..."]) -> Float[Array, "..."]:
         raise NotImplementedError
 
-    def sample(self, key: PRNGKeyArray, shape: tuple[int, ...]) -> Float[Array, "..."]:
-        """Independent draws of shape `shape`."""
+    def draw(self, key: PRNGKeyArray, shape: tuple[int, ...]) -> Float[Array, "..."]:
+        """Independent random draws of shape `shape`."""
         return self.quantile(jr.uniform(key, shape, dtype=jnp.result_type(float)))
+
+    def sample(self, key: PRNGKeyArray, shape: tuple[int, ...]) -> Float[Array, "..."]:
+        """Deprecated: the old name of `draw` (until the next release)."""
+        warn_renamed(f"{type(self).__name__}.sample", f"{type(self).__name__}.draw")
+        return self.draw(key, shape)
 
 
 class UniformRange(AbstractDistribution):
@@ -157,9 +169,14 @@ class AxisDistribution(eqx.Module):
         if is_concrete(self.mean) and float(jnp.sum(self.mean**2)) == 0.0:
             raise ValueError("AxisDistribution: `mean` must be nonzero.")
 
-    def sample(self, key: PRNGKeyArray, n: int) -> Float[Array, "n 3"]:
-        """`n` independent unit axes, shape `(n, 3)`."""
+    def draw(self, key: PRNGKeyArray, n: int) -> Float[Array, "n 3"]:
+        """`n` independent random unit axes, shape `(n, 3)`."""
         return self.from_uniform(jr.uniform(key, (n, 3), dtype=self.mean.dtype))
+
+    def sample(self, key: PRNGKeyArray, n: int) -> Float[Array, "n 3"]:
+        """Deprecated: the old name of `draw` (until the next release)."""
+        warn_renamed("AxisDistribution.sample", "AxisDistribution.draw")
+        return self.draw(key, n)
 
     def from_uniform(self, u: Float[Array, "n 3"]) -> Float[Array, "n 3"]:
         """Unit axes from uniform numbers on `[0, 1)`, three per axis."""
@@ -266,11 +283,19 @@ class KolmogorovSpectrum(eqx.Module):
         """`u(k) = velocity (k / k_min)^((1 + exponent) / 2)`."""
         return self.velocity * (jnp.asarray(k) / self.k_min) ** (0.5 * (1.0 + self.exponent))
 
+    def draw(
+        self, key: PRNGKeyArray, shape: tuple[int, ...]
+    ) -> tuple[Float[Array, "..."], Float[Array, "..."]]:
+        """Random `(radius, strength)` arrays of shape `shape`, for
+        [`flowjax.VortexBlob`][]s."""
+        return self.from_uniform(jr.uniform(key, shape, dtype=self.k_min.dtype))
+
     def sample(
         self, key: PRNGKeyArray, shape: tuple[int, ...]
     ) -> tuple[Float[Array, "..."], Float[Array, "..."]]:
-        """`(radius, strength)` arrays of shape `shape`, for [`flowjax.VortexBlob`][]s."""
-        return self.from_uniform(jr.uniform(key, shape, dtype=self.k_min.dtype))
+        """Deprecated: the old name of `draw` (until the next release)."""
+        warn_renamed("KolmogorovSpectrum.sample", "KolmogorovSpectrum.draw")
+        return self.draw(key, shape)
 
     def from_uniform(self, u: Float[Array, "..."]) -> tuple[Float[Array, "..."], Array]:
         """`(radius, strength)` from uniform numbers on `[0, 1)`, one per vortex."""
