@@ -84,11 +84,11 @@ def main(argv=None):
     results = []
     for label, w in runs:
         sim = build(args.n, w)
-        record = flowjax.simulate(sim, sim.init(), n_frames=n_frames, dt=1.0 / FPS)
+        record = flowjax.simulate(sim, sim.init(), n_steps=n_frames, dt=1.0 / FPS)
         results.append((label, w, sim, record))
     # The free run without any guidance term, to compare with w = 0.
     free = build(args.n, None)
-    free_record = flowjax.simulate(free, free.init(), n_frames=n_frames, dt=1.0 / FPS)
+    free_record = flowjax.simulate(free, free.init(), n_steps=n_frames, dt=1.0 / FPS)
 
     fig, axes = plt.subplots(1, len(results), figsize=(2.6 * len(results), 2.9))
     for ax, (label, _, _, record) in zip(axes, results):

@@ -340,7 +340,7 @@ def write_plume_run(path, n: int = 16, spin_up: float = 7.0, every: int = 5) -> 
     )
     first = int(round(spin_up * FPS))
     record = flowjax.simulate(
-        sim, sim.init(), n_frames=first + FRAMES, dt=1.0 / FPS, checkpoint=False
+        sim, sim.init(), n_steps=first + FRAMES, dt=1.0 / FPS, checkpoint=False
     )
     keep = np.arange(first, first + FRAMES + 1, every)
     faces = tuple(np.asarray(v)[keep] for v in record.velocity)

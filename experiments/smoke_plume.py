@@ -63,13 +63,13 @@ def main(argv=None):
     n_frames = max(int(round(args.seconds * FPS)), 4)
     state = sim.init()
     start = time.perf_counter()
-    record = flowjax.simulate(sim, state, n_frames=n_frames, dt=1.0 / FPS, checkpoint=False)
+    record = flowjax.simulate(sim, state, n_steps=n_frames, dt=1.0 / FPS, checkpoint=False)
     jax.block_until_ready(record.density)
     first = time.perf_counter() - start
     # Time the steps again, compiled.
     start = time.perf_counter()
     jax.block_until_ready(
-        flowjax.simulate(sim, state, n_frames=n_frames, dt=1.0 / FPS, checkpoint=False).density
+        flowjax.simulate(sim, state, n_steps=n_frames, dt=1.0 / FPS, checkpoint=False).density
     )
     per_step = (time.perf_counter() - start) / n_frames
 

@@ -313,7 +313,7 @@ def warn_renamed(old: str, new: str, stacklevel: int = 3) -> None:
 
 def renamed_keywords(**renames: str) -> Callable:
     """Let a function take the old names of its renamed keywords (`old="new"`), with
-    [`warn_renamed`][], until the next release."""
+    `warn_renamed`, until the next release."""
 
     def decorate(fn: Callable) -> Callable:
         @functools.wraps(fn)
@@ -322,9 +322,9 @@ def renamed_keywords(**renames: str) -> Callable:
                 if old in kwargs:
                     if new in kwargs:
                         raise TypeError(
-                            f"{fn.__name__}: pass `{new}`, not both `{new}` and `{old}`."
+                            f"{fn.__qualname__}: pass `{new}`, not both `{new}` and `{old}`."
                         )
-                    warn_renamed(f"{fn.__name__}'s `{old}`", f"`{new}`")
+                    warn_renamed(f"{fn.__qualname__}'s `{old}`", f"`{new}`")
                     kwargs[new] = kwargs.pop(old)
             return fn(*args, **kwargs)
 

@@ -50,7 +50,7 @@ def taylor_green_error(n, time_order=2, advection="maccormack", t_end=1.0):
     )
     field = TaylorGreen(NU)
     steps = n // 2  # dt proportional to h: CFL about 0.58
-    record = flowjax.simulate(sim, sim.init(field), n_frames=steps, dt=t_end / steps)
+    record = flowjax.simulate(sim, sim.init(field), n_steps=steps, dt=t_end / steps)
     assert int(record.status) == 0
     return rms_error(sim, record.state.velocity, field, t_end), record
 
@@ -178,7 +178,7 @@ def test_gaussian_carried_by_uniform_flow():
 
     state = sim.init(lambda p, t: jnp.array([0.8, 0.5, 0.0]), density=gaussian(c0))
     t_end = 1.25  # one full turn in x plus a bit, 0.625 of a turn in y
-    record = flowjax.simulate(sim, state, n_frames=50, dt=t_end / 50)
+    record = flowjax.simulate(sim, state, n_steps=50, dt=t_end / 50)
     rho = np.asarray(record.state.density)
     expected = gaussian(c0 + speed * t_end)
     # Centroid (circular mean, for the periodic box).
@@ -216,13 +216,13 @@ def test_guidance_continuum(x64):
         return jnp.array([jnp.cos(p[1]), 0.5 * jnp.sin(p[0]), 0.0])
 
     free = flowjax.Simulation(grid, boundary, viscosity=0.02)
-    record_free = flowjax.simulate(free, free.init(initial), n_frames=4, dt=0.1)
+    record_free = flowjax.simulate(free, free.init(initial), n_steps=4, dt=0.1)
 
     def guided(w):
         sim = flowjax.Simulation(
             grid, boundary, viscosity=0.02, guidance=flowjax.Guidance(designed, weight=w)
         )
-        return sim, flowjax.simulate(sim, sim.init(initial), n_frames=4, dt=0.1)
+        return sim, flowjax.simulate(sim, sim.init(initial), n_steps=4, dt=0.1)
 
     # w = 0: exactly the free run.
     _, record0 = guided(0.0)
@@ -250,7 +250,7 @@ def test_guidance_continuum(x64):
         viscosity=0.02,
         guidance=flowjax.Guidance(designed, weight=lambda x, t: (x[0] < np.pi).astype(float)),
     )
-    rec = flowjax.simulate(sim_half, sim_half.init(initial), n_frames=4, dt=0.1)
+    rec = flowjax.simulate(sim_half, sim_half.init(initial), n_steps=4, dt=0.1)
     assert float(jnp.max(rec.divergence)) < 1e-13
 
 
@@ -281,7 +281,7 @@ def test_gradient_matches_finite_differences(x64, with_obstacle):
             buoyancy=flowjax.Buoyancy(alpha=0.1, beta=beta),
             obstacles=obstacles,
         )
-        record = flowjax.simulate(sim, sim.init(), n_frames=3, dt=0.05, checkpoint=2)
+        record = flowjax.simulate(sim, sim.init(), n_steps=3, dt=0.05, checkpoint=2)
         u = record.state.velocity
         return jnp.sum(u[1] ** 2) + jnp.sum(record.state.density * grid.cell_centers()[..., 1])
 
@@ -322,7 +322,7 @@ def test_advection_and_pressure_schemes_are_objects():
 
     def run(**kw):
         sim = flowjax.Simulation(grid, lid, viscosity=0.01, **kw)
-        return sim, flowjax.simulate(sim, sim.init(), n_frames=3, dt=0.02)
+        return sim, flowjax.simulate(sim, sim.init(), n_steps=3, dt=0.02)
 
     _, by_name = run(advection="semi-lagrangian", pressure="cg")
     sim, by_object = run(advection=flowjax.SemiLagrangian(), pressure=flowjax.CGPressure())
@@ -341,6 +341,23 @@ def test_advection_and_pressure_schemes_are_objects():
 # -- bad input ---------------------------------------------------------------------------------
 
 
+def test_n_frames_is_the_deprecated_name_of_n_steps():
+    # One vocabulary with advect, simulate_particles and simulate_turbulence: `n_steps`
+    # recorded steps after the initial state.
+    grid = flowjax.MACGrid([0.0, 0.0], [1.0, 1.0], (8, 8))
+    sim = flowjax.Simulation(grid, flowjax.Boundary.periodic(2))
+    new = flowjax.simulate(sim, sim.init(), n_steps=2, dt=0.1)
+    with pytest.warns(DeprecationWarning, match="simulate's `n_frames` is now `n_steps`"):
+        old = flowjax.simulate(sim, sim.init(), n_frames=2, dt=0.1)
+    np.testing.assert_array_equal(old.times, new.times)
+    assert old.times.shape == (3,)
+    with pytest.warns(DeprecationWarning, match="Simulation.run's `n_frames` is now `n_steps`"):
+        ran = sim.run(sim.init(), n_frames=2, dt=0.1)
+    np.testing.assert_array_equal(ran.times, new.times)
+    with pytest.raises(TypeError, match="not both `n_steps` and `n_frames`"):
+        flowjax.simulate(sim, sim.init(), n_steps=2, n_frames=2)
+
+
 def test_bad_input_errors():
     grid = flowjax.MACGrid([0.0, 0.0], [1.0, 1.0], (8, 8))
     sim = flowjax.Simulation(grid, flowjax.Boundary.periodic(2))
@@ -353,7 +370,7 @@ def test_bad_input_errors():
     state = sim.init()
     bad = eqx.tree_at(lambda s: s.velocity, state, (jnp.zeros((8, 8)), jnp.zeros((8, 9))))
     with pytest.raises(ValueError, match=r"`state.velocity\[0\]` must have shape \(9, 8\)"):
-        flowjax.simulate(sim, bad, n_frames=1)
+        flowjax.simulate(sim, bad, n_steps=1)
     with pytest.raises(ValueError, match="MACGrid: `lower` must have shape"):
         flowjax.MACGrid([0.0, 0.0, 0.0], [1.0, 1.0], (8, 8))
     with pytest.raises(ValueError, match="Boundary: `kinds\\[0\\]` is periodic on one side"):
@@ -361,9 +378,9 @@ def test_bad_input_errors():
     with pytest.raises(ValueError, match="`boundary` must be a flowjax.Boundary with 2 axes"):
         flowjax.Simulation(grid, flowjax.Boundary.periodic(3))
     with pytest.raises(ValueError, match="`dt` must be a positive finite"):
-        flowjax.simulate(sim, state, n_frames=1, dt=-0.1)
-    with pytest.raises(ValueError, match="`n_frames` must be a positive Python int"):
-        flowjax.simulate(sim, state, n_frames=0)
+        flowjax.simulate(sim, state, n_steps=1, dt=-0.1)
+    with pytest.raises(ValueError, match="`n_steps` must be a positive Python int"):
+        flowjax.simulate(sim, state, n_steps=0)
     with pytest.raises(ValueError, match="pressure='spectral'` needs a box without obstacles"):
         flowjax.Simulation(
             grid, pressure="spectral", obstacles=flowjax.Obstacle(jnp.zeros((8, 8), bool))
@@ -379,17 +396,17 @@ def test_cfl_policies():
 
     dt = 1.0  # about 30 cells per step
     flag = flowjax.Simulation(grid, flowjax.Boundary.periodic(2), max_cfl=4.0)
-    record = flowjax.simulate(flag, flag.init(swirl), n_frames=2, dt=dt)
+    record = flowjax.simulate(flag, flag.init(swirl), n_steps=2, dt=dt)
     assert int(record.status) == flowjax.SimulationStatus.CFL_EXCEEDED
     assert float(record.cfl[1]) > 20
     error = flowjax.Simulation(grid, flowjax.Boundary.periodic(2), max_cfl=4.0, cfl="error")
     message = r"CFL number of 3\d\.\d on the initial state, past `max_cfl` = 4"
     with pytest.raises(ValueError, match=message):
-        flowjax.simulate(error, error.init(swirl), n_frames=2, dt=dt)
+        flowjax.simulate(error, error.init(swirl), n_steps=2, dt=dt)
     sub = flowjax.Simulation(
         grid, flowjax.Boundary.periodic(2), max_cfl=4.0, cfl="substep", max_substeps=10
     )
-    record = flowjax.simulate(sub, sub.init(swirl), n_frames=2, dt=dt)
+    record = flowjax.simulate(sub, sub.init(swirl), n_steps=2, dt=dt)
     assert int(record.status) == 0
     assert float(record.cfl[1]) > 20  # the step's CFL number, split into substeps below 4
 
@@ -403,8 +420,8 @@ def test_nonfinite_state_is_reported():
 
     sim = flowjax.Simulation(grid, flowjax.Boundary.closed(2), forces=blows_up)
     with pytest.raises(Exception, match="the velocity became NaN or inf"):
-        jax.block_until_ready(flowjax.simulate(sim, sim.init(), n_frames=5, dt=0.1))
-    record = flowjax.simulate(sim, sim.init(), n_frames=5, dt=0.1, throw=False)
+        jax.block_until_ready(flowjax.simulate(sim, sim.init(), n_steps=5, dt=0.1))
+    record = flowjax.simulate(sim, sim.init(), n_steps=5, dt=0.1, throw=False)
     assert int(record.status) == flowjax.SimulationStatus.NONFINITE_VELOCITY
     assert np.all(np.isfinite(np.asarray(record.velocity[0][:2])))
 
@@ -416,11 +433,11 @@ def test_values_do_not_retrace():
         return flowjax.Simulation(grid, flowjax.Boundary.lid_driven(2, speed), viscosity=nu)
 
     sim = make(0.01, 1.0)
-    flowjax.simulate(sim, sim.init(), n_frames=2, dt=0.05)
+    flowjax.simulate(sim, sim.init(), n_steps=2, dt=0.05)
     traced = flowjax._simulate._sim._simulate._cached._cache_size()
     for nu, speed, dt in ((0.02, 0.5, 0.04), (0.005, 2.0, 0.01)):
         sim = make(nu, speed)
-        flowjax.simulate(sim, sim.init(), n_frames=2, dt=dt)
+        flowjax.simulate(sim, sim.init(), n_steps=2, dt=dt)
     assert flowjax._simulate._sim._simulate._cached._cache_size() == traced
 
 
@@ -447,7 +464,7 @@ def cavity_centreline_error(n):
     frames = 20
     steps = int(round(20.0 / dt)) // frames  # to t = 20: steady
     record = flowjax.simulate(
-        sim, sim.init(), n_frames=frames, dt=dt, steps_per_frame=steps, checkpoint=False
+        sim, sim.init(), n_steps=frames, dt=dt, steps_per_frame=steps, checkpoint=False
     )
     u = np.asarray(record.state.velocity[0])
     change = np.max(np.abs(u - np.asarray(record.velocity[0][-2])))
@@ -473,7 +490,7 @@ def test_record_to_simulated_field():
     # time the field reads back the stored face value.
     grid = flowjax.MACGrid([0.0, 0.0], [TWO_PI, TWO_PI], (16, 16))
     sim = flowjax.Simulation(grid, flowjax.Boundary.periodic(2), viscosity=NU)
-    record = flowjax.simulate(sim, sim.init(TaylorGreen(NU)), n_frames=3, dt=0.1)
+    record = flowjax.simulate(sim, sim.init(TaylorGreen(NU)), n_steps=3, dt=0.1)
     field = record.to_field()
     assert isinstance(field, flowjax.SimulatedField)
     x_face = grid.face_centers(0)[5, 3]
@@ -530,7 +547,7 @@ def test_nonfinite_wall_speed_is_refused():
             flowjax.Simulation(sim.grid, bad, viscosity=0.01)
         sim_bad = eqx.tree_at(lambda s: s.boundary, sim, bad)
         with pytest.raises(ValueError, match=r"Simulation: `boundary.velocity` must be finite"):
-            flowjax.simulate(sim_bad, state, n_frames=1, dt=0.05, throw=False)
+            flowjax.simulate(sim_bad, state, n_steps=1, dt=0.05, throw=False)
         # ...and a step that meets one anyway (the lid reaches the viscosity solve) reports
         # it, where it used to return a fluid at rest with status OK.
         new = _step(sim_bad, state)

@@ -28,7 +28,7 @@ from jaxtyping import Array, ArrayLike, Bool, Float, Int
 from .._advect._advect import scan_steps
 from .._field._base import AbstractField, prepare, sample
 from .._field._regions import AbstractRegion
-from .._misc import as_param, at_time, error_if, filter_jit, is_concrete
+from .._misc import as_param, at_time, error_if, filter_jit, is_concrete, renamed_keywords
 from ._advection import (
     METHODS as ADVECTION_METHODS,
     SCHEMES as ADVECTION_SCHEMES,
@@ -79,7 +79,7 @@ class SimulationStatus(enum.IntEnum):
     **Example:**
 
     ```python
-    record = flowjax.simulate(sim, state, n_frames=10, dt=0.5, throw=False)
+    record = flowjax.simulate(sim, state, n_steps=10, dt=0.5, throw=False)
     flowjax.SimulationStatus(int(record.status)).name  # e.g. "CFL_EXCEEDED"
     ```
     """
@@ -422,7 +422,7 @@ class SimulationRecord(eqx.Module):
     **Example:**
 
     ```python
-    record = flowjax.simulate(sim, sim.init(), n_frames=30, dt=1 / 30)
+    record = flowjax.simulate(sim, sim.init(), n_steps=30, dt=1 / 30)
     record.density[-1]  # the smoke at the last frame
     flowjax.save_simulation("run.npz", record.to_field())
     ```
@@ -534,7 +534,7 @@ class Simulation(eqx.Module):
     ```python
     grid = flowjax.MACGrid([0.0, 0.0], [1.0, 1.0], (64, 64))
     sim = flowjax.Simulation(grid, flowjax.Boundary.lid_driven(2), viscosity=0.01)
-    record = flowjax.simulate(sim, sim.init(), n_frames=100, dt=0.01)
+    record = flowjax.simulate(sim, sim.init(), n_steps=100, dt=0.01)
     field = record.to_field()  # a flowjax.SimulatedField
     ```
     """
@@ -1020,9 +1020,10 @@ class Simulation(eqx.Module):
         status = _first(new.status, jnp.where(over, SimulationStatus.CFL_EXCEEDED, 0))
         return eqx.tree_at(lambda s: (s.cfl, s.status), new, (cfl, status))
 
-    def run(self, state: FluidState, n_frames: int, dt: ArrayLike = 1.0 / 30.0, **kwargs):
-        """`flowjax.simulate(self, state, n_frames, dt, **kwargs)`."""
-        return simulate(self, state, n_frames, dt, **kwargs)
+    @renamed_keywords(n_frames="n_steps")
+    def run(self, state: FluidState, n_steps: int, dt: ArrayLike = 1.0 / 30.0, **kwargs):
+        """`flowjax.simulate(self, state, n_steps, dt, **kwargs)`."""
+        return simulate(self, state, n_steps, dt, **kwargs)
 
 
 def _first(status: Array, new: Array) -> Array:
@@ -1143,7 +1144,7 @@ def _max_divergence(sim: Simulation, state: FluidState) -> Array:
 
 
 @filter_jit
-def _simulate(sim, state, n_frames, dt, steps_per_frame, checkpoint, throw):
+def _simulate(sim, state, n_steps, dt, steps_per_frame, checkpoint, throw):
     # `simulate` checked a concrete `dt`; this checks one traced by a caller's `jit`, once.
     dt = _check_dt(dt, dt.dtype, "simulate")
 
@@ -1161,12 +1162,12 @@ def _simulate(sim, state, n_frames, dt, steps_per_frame, checkpoint, throw):
         )
         return s, (frame(s), cfl)
 
-    final, (frames, cfls) = scan_steps(one_frame, state, n_frames, checkpoint)
+    final, (frames, cfls) = scan_steps(one_frame, state, n_steps, checkpoint)
     first = frame(state)
     stacked = jax.tree.map(lambda a, b: jnp.concatenate([a[None], b], axis=0), first, frames)
     velocity, density, temperature, div = stacked
     cfl = jnp.concatenate([state.cfl[None], cfls])
-    times = state.time + dt * steps_per_frame * jnp.arange(n_frames + 1, dtype=dt.dtype)
+    times = state.time + dt * steps_per_frame * jnp.arange(n_steps + 1, dtype=dt.dtype)
     status = final.status
     if throw:
         for code, message in _MESSAGES.items():
@@ -1178,10 +1179,11 @@ def _simulate(sim, state, n_frames, dt, steps_per_frame, checkpoint, throw):
     )
 
 
+@renamed_keywords(n_frames="n_steps")
 def simulate(
     sim: Simulation,
     state: FluidState | None = None,
-    n_frames: int = 1,
+    n_steps: int = 1,
     dt: ArrayLike = 1.0 / 30.0,
     *,
     steps_per_frame: int = 1,
@@ -1193,22 +1195,30 @@ def simulate(
     jit-compiled (once per simulation structure, frame count and step count: changing
     `dt` or any value inside `sim` or `state` does not recompile) and differentiable:
     the frames are a checkpointed scan (`equinox.internal.scan(kind="checkpointed")`),
-    so reverse mode stores `O(sqrt(n_frames))` states.
+    so reverse mode stores `O(sqrt(n_steps))` states.
+
+    As in [`flowjax.advect`][], [`flowjax.simulate_particles`][] and
+    [`flowjax.simulate_turbulence`][], `n_steps` counts the recorded steps (frames) after
+    the initial state and the record holds `n_steps + 1` of them; `dt` is the step of
+    the integrator, and `steps_per_frame` of them make one recorded step (default 1, when
+    the frames are `dt` apart as in the other three).
 
     **Arguments:**
 
     - `sim`: the simulation.
     - `state`: the initial [`flowjax.FluidState`][]; default `sim.init()` (at rest).
-    - `n_frames`: frames to record after the initial one.
-    - `dt`: the time step (scene seconds).
-    - `steps_per_frame`: steps between recorded frames.
-    - `checkpoint`: `True` (about `sqrt(n_frames)` checkpoints), a number of
+    - `n_steps`: the frames to record after the initial one. (Its old name, `n_frames`,
+      still works, with a `DeprecationWarning`, until the next release.)
+    - `dt`: the time step of the solver (scene seconds).
+    - `steps_per_frame`: solver steps between recorded frames; the frames are
+      `dt * steps_per_frame` apart.
+    - `checkpoint`: `True` (about `sqrt(n_steps)` checkpoints), a number of
       checkpoints, or `False` (a plain scan).
     - `throw`: raise on a non-finite state or a failed solve (and a CFL number past
       `max_cfl` when `sim.cfl == "error"`); with `False` the problem is reported in
       `record.status` only.
 
-    **Returns:** a [`flowjax.SimulationRecord`][] with `n_frames + 1` frames;
+    **Returns:** a [`flowjax.SimulationRecord`][] with `n_steps + 1` frames;
     `record.to_field()` is the flow as a `flowjax.SimulatedField`.
 
     **Example:**
@@ -1220,7 +1230,7 @@ def simulate(
         sources=flowjax.SmokeSource(flowjax.Sphere([0.5, 0.5, 0.1], 0.08), 1.0, 4.0),
         buoyancy=flowjax.Buoyancy(alpha=0.1, beta=1.0),
     )
-    record = flowjax.simulate(sim, sim.init(), n_frames=90, dt=1 / 30)
+    record = flowjax.simulate(sim, sim.init(), n_steps=90, dt=1 / 30)
     ```
     """
     if not isinstance(sim, Simulation):
@@ -1228,7 +1238,7 @@ def simulate(
     if state is None:
         state = sim.init()
     state = sim.check_state(state)
-    for name, value in (("n_frames", n_frames), ("steps_per_frame", steps_per_frame)):
+    for name, value in (("n_steps", n_steps), ("steps_per_frame", steps_per_frame)):
         if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 1:
             raise ValueError(f"simulate: `{name}` must be a positive Python int, got {value!r}.")
     dt = _check_dt(dt, sim.grid.lower.dtype, "simulate")
@@ -1243,4 +1253,4 @@ def simulate(
                 f"simulate: `dt` = {float(dt):g} gives a CFL number of {cfl:.3g} on the initial "
                 f"state, past `max_cfl` = {sim.max_cfl:g}; lower `dt` or use cfl='substep'."
             )
-    return _simulate(sim, state, int(n_frames), dt, int(steps_per_frame), checkpoint, throw)
+    return _simulate(sim, state, int(n_steps), dt, int(steps_per_frame), checkpoint, throw)

@@ -627,7 +627,8 @@ def simulate_turbulence(
     - `turbulence`: a [`flowjax.Turbulence`][], or source(s) to build one with `capacity`.
     - `mean_field`: the mean flow carrying the vortices, or `None`.
     - `key`: a `jax.random` key; the same key gives the same history.
-    - `t0`: the start time. `dt`: the step, `> 0`. `n_steps`: the number of steps.
+    - `t0`: the start time. `dt`: the step, `> 0`. `n_steps`: the number of steps (frames)
+      after the initial state.
     - `capacity`: the number of vortex slots, when `turbulence` is not a `Turbulence`.
 
     **Returns:** a [`flowjax.TurbulenceState`][] stacked over `n_steps + 1` frames, at
