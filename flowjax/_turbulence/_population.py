@@ -39,7 +39,8 @@ _BIRTH_FIELDS = (
 
 
 class TurbulenceState(eqx.Module):
-    """The vortices alive at one time: a fixed-capacity population with an alive mask.
+    """The data (not a field): the vortices alive at one time, or stacked over the frames
+    of [`flowjax.simulate_turbulence`][]; a fixed-capacity population with an alive mask.
 
     Every array has a leading axis of size `capacity` (one slot per possible vortex), so
     the state has fixed shapes and steps inside `jit` and `jax.lax.scan`. Each vortex is a
@@ -230,7 +231,8 @@ def _check_state(state, owner: str, stacked: bool) -> None:
 
 
 class TurbulentField(AbstractField):
-    """The turbulent velocity of one population of vortices, frozen at its time.
+    """The field of one [`flowjax.TurbulenceState`][], frozen at its time: the same
+    velocity for every `t` (what [`flowjax.Turbulence`][]`.field` returns).
 
     `v_t(x) = sum_i envelope_i strength_i (a_i x r_i) phi(|r_i| / R_i)` over the alive
     vortices `i` (each a [`flowjax.VortexBlob`][] with its current radius and envelope),
@@ -343,7 +345,8 @@ class _TabledTurbulence(AbstractField):
 
 
 class TurbulentFlow(AbstractField):
-    """The turbulent field `v_t(x, t)` of a precomputed vortex history (Gates 1994, eq. 4.19).
+    """The field of a whole vortex history, `v_t(x, t)` (Gates 1994, eq. 4.19): it moves
+    with `t`, where a [`flowjax.TurbulentField`][] is one frame frozen.
 
     Looks up the frame of `states` (from [`flowjax.simulate_turbulence`][]) for time `t`.
     With `interpolate=True` (the default), between frames `i` and `i + 1` each vortex alive
@@ -432,8 +435,11 @@ class TurbulentFlow(AbstractField):
 
 
 class Turbulence(eqx.Module):
-    """A population of stochastic vortices emitted by turbulent sources and carried by the
-    mean flow: Gates (1994), section 4.5 and figure 4.9.
+    """The stepper (not a field): the sources and the capacity that take one
+    [`flowjax.TurbulenceState`][] to the next. Gates (1994), section 4.5 and figure 4.9.
+
+    A population of stochastic vortices emitted by turbulent sources and carried by the
+    mean flow.
 
     The population has a fixed `capacity` (array shapes never change, so it steps inside
     `jit` and `jax.lax.scan`, and changing any parameter value never retraces). One step

@@ -38,7 +38,10 @@ def _concrete(x) -> float | None:
 
 
 class TurbulentSource(eqx.Module):
-    """A place where turbulence is born: vortices appear stochastically in space and time.
+    """Where, how often and how large vortices are born (not a field): the input of a
+    [`flowjax.Turbulence`][] or [`flowjax.simulate_turbulence`][].
+
+    Vortices appear stochastically in space and time.
 
     Gates (1994), section 4.5: "flows corresponding to vortex flow can be generated where
     stochastic motion is desired and these flows can be advected with the mean flow
