@@ -63,9 +63,9 @@ nav:
       - Simulated fields: api/simulated-fields.md
       - Grid fluid simulation: api/simulation.md
       - Turbulence: api/turbulence.md
-      - Sharding across devices: api/parallel.md
-      - Visualization: api/visualization.md
-      - Output (EXR, USD, caches, renderer): api/output.md
+      - Sharding across devices (flowjax.parallel): api/parallel.md
+      - Visualization (flowjax.viz): api/visualization.md
+      - Rendering and files (flowjax.render, flowjax.io): api/output.md
       - Inverse design: api/design.md
       - Scene files: api/scene.md
       - The editor: api/editor.md

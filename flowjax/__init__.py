@@ -1,6 +1,9 @@
 """flowjax: differentiable design and control of incompressible flow for computer animation.
 
-Every name here is public; nothing else is. See the documentation for the map from the
+Every name here is public, and so are those of the four sub-namespaces it imports: the core
+is at the top, and `flowjax.io` (files for other programs), `flowjax.render` (the preview
+renderer), `flowjax.viz` (streamlines and plots) and `flowjax.parallel` (sharding across
+devices) hold the rest. Nothing else is public. See the documentation for the map from the
 equations of Gates (1994) to the functions that implement them.
 """
 
