@@ -45,13 +45,14 @@ hypothesis.settings.register_profile(
 )
 hypothesis.settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
 
-# Compile mode. The default suite compiles some seven thousand small programs that each run
+# Compile mode. The default suite compiles some five thousand small programs that each run
 # once or twice, so XLA's backend compiler is most of its time. It compiles them with XLA's
 # cheap settings (no LLVM optimization pipeline, no expensive passes, the older CPU fusion
 # emitters), which change neither the operations nor their floating-point semantics: the
-# checks are of the numerics, not of the machine code. `FLOWJAX_TEST_COMPILE=default`
-# compiles as users' programs are compiled; CI runs the slow suite that way, so both
-# settings are exercised on every change. Set before JAX starts its CPU backend.
+# checks are of the numerics, not of the machine code (a check that passed only with the
+# optimized code would be a bug in the code, as the rasterizer's exact depth comparison
+# was). `FLOWJAX_TEST_COMPILE=default` compiles as users' programs are compiled; CI runs
+# the main job (`flowjax demo`) that way. Set before JAX starts its CPU backend.
 FAST_XLA_FLAGS = (
     "--xla_backend_optimization_level=0",
     "--xla_llvm_disable_expensive_passes=true",

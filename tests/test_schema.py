@@ -132,6 +132,13 @@ def _cases():
                     yield kind, d.name, i
 
 
+# One compiled evaluation per primitive structure: the bad values are leaves, so every
+# case of one kind shares a program (and the checks are those of a compiled call).
+@eqx.filter_jit
+def _evaluate(field, x):
+    return field(x)
+
+
 @pytest.mark.parametrize("kind, name, which", list(_cases()))
 def test_constraints_are_enforced_by_the_reader_and_the_field(kind, name, which, tmp_path):
     decl = {d.name: d for d in KINDS[kind].schema}[name]
@@ -147,9 +154,9 @@ def test_constraints_are_enforced_by_the_reader_and_the_field(kind, name, which,
     broken = eqx.tree_at(lambda f: getattr(f, name), prim, bad)
     words = f"{type(prim).__name__}: `{name}`"
     with pytest.raises(Exception, match=words):
-        jax.block_until_ready(broken(X))
+        jax.block_until_ready(_evaluate(broken, X))
     with pytest.raises(Exception, match=words):
-        jax.block_until_ready(flowjax.prepare(broken)(X))
+        jax.block_until_ready(_evaluate(flowjax.prepare(broken), X))
 
 
 @pytest.mark.parametrize("kind", DECLARED)

@@ -69,6 +69,11 @@ class AbstractField(eqx.Module):
     # made only of such parts with wider vectors on CPU. Subclasses opt in.
     _arithmetic_bound: ClassVar[bool] = False
 
+    # Whether `prepare` is pure array work (no decisions on concrete values, which `vmap`
+    # would hide), so that `flowjax.prepare` may prepare fields of one structure as one
+    # `vmap` over their stacked parameters. Subclasses that override `prepare` opt in.
+    _prepare_vmappable: ClassVar[bool] = False
+
     def __check_init__(self):
         check_declared(self)
 
@@ -319,7 +324,7 @@ def _prepare_batched(nodes: list[AbstractField]) -> list[AbstractField]:
         key = None
         # Only fields whose `prepare` is known to be pure array work (no decisions on
         # concrete values, which `vmap` would hide) opt in.
-        batchable = getattr(type(n), "_prepare_vmappable", False)
+        batchable = type(n)._prepare_vmappable
         if batchable and leaves and all(eqx.is_array(leaf) for leaf in leaves):
             key = (treedef, tuple((leaf.shape, leaf.dtype) for leaf in leaves))
             try:

@@ -253,7 +253,7 @@ class SplineFlow(AbstractField):
 
     # `prepare` is array work only, so the spline flows of a scene are prepared as one
     # `vmap` (see `flowjax.prepare`).
-    _prepare_vmappable = True
+    _prepare_vmappable: ClassVar[bool] = True
 
     def prepare(self) -> "AbstractField":
         """The quadrature nodes as a [`flowjax.DirectedFlowSum`][] (the same field).
