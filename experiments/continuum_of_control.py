@@ -115,11 +115,15 @@ def main(argv=None):
             f"{label:22s} {d:10.2e}  {d_raw:9.4f}   {float(jnp.max(record.divergence)):.2e}   "
             f"{flowjax.SimulationStatus(int(record.status)).name}"
         )
-    same = all(
-        bool(jnp.array_equal(a, b))
-        for a, b in zip(results[0][3].state.velocity, free_record.state.velocity)
+    # The guided run is another compiled program than the free one, so it may round a
+    # step differently (XLA promises no bit-identity across programs): round-off it is.
+    free_u, guided_u = free_record.state.velocity, results[0][3].state.velocity
+    scale = max(float(jnp.max(jnp.abs(b))) for b in free_u)
+    rel = max(float(jnp.max(jnp.abs(a - b))) for a, b in zip(guided_u, free_u)) / scale
+    same = rel <= 64 * float(jnp.finfo(free_u[0].dtype).eps)
+    lines.append(
+        f"w = 0 equals the unguided run to round-off: {same} (max difference {rel:.1e} of max |u|)"
     )
-    lines.append(f"w = 0 equals the unguided run exactly: {same}")
     sim1, record1 = results[WEIGHTS.index(1.0)][2], results[WEIGHTS.index(1.0)][3]
     projected = sim1.project(sim1.sample_faces(designed_flow(), record1.state.time))
     gap = max(float(jnp.max(jnp.abs(a - b))) for a, b in zip(record1.state.velocity, projected))

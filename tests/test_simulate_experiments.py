@@ -50,7 +50,7 @@ def test_continuum_of_control(tmp_path, capsys):
         p.name for p in tmp_path.iterdir() if p.stat().st_size > 0
     }
     out = capsys.readouterr().out
-    assert "w = 0 equals the unguided run exactly: True" in out
+    assert "w = 0 equals the unguided run to round-off: True" in out
     # From free (far from the modeled flow) to following it (its projection, exactly).
     assert distances[0] > 0.1 and distances[-1] < 1e-5
     assert all(a > b for a, b in zip(distances, distances[1:]))

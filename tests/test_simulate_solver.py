@@ -224,10 +224,12 @@ def test_guidance_continuum(x64):
         )
         return sim, flowjax.simulate(sim, sim.init(initial), n_steps=4, dt=0.1)
 
-    # w = 0: exactly the free run.
+    # w = 0: the free run, to round-off (the guided run is another compiled program, and
+    # XLA promises no bit-identity across programs: they may contract a product and a sum
+    # into one rounding in one and not the other).
     _, record0 = guided(0.0)
     for a, b in zip(record0.velocity, record_free.velocity):
-        np.testing.assert_array_equal(a, b)
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-14)
     # w = 1: exactly the projection of the designed flow on the grid, which is the
     # designed flow to the discretisation error.
     sim1, record1 = guided(1.0)

@@ -241,15 +241,15 @@ class Superposition(AbstractField):
         out = jnp.zeros_like(points)
         # Terms that are sums of directed flow primitives (spline flows) are merged into
         # one sum over all their nodes, so many splines cost one batched pass.
+        from ._directed import AbstractDirectedSum, directed_sum_many  # a subclass's module
+
         directed: dict[str, list] = {}
         for f, c in zip(self.fields, self._weights_at(t)):
-            terms = getattr(f, "directed_terms", None)
-            if terms is not None:
-                pos, d, wq, a, b = terms(t)
+            if isinstance(f, AbstractDirectedSum):
+                pos, d, wq, a, b = f.directed_terms(t)
                 directed.setdefault(f.profile, []).append((pos, d, c * wq, a, b))
             else:
                 out = out + c * f.evaluate_many(points, t)
-        from ._directed import directed_sum_many  # a subclass's module: imported late
 
         for profile, parts in directed.items():
             merged = [jnp.concatenate(arrays) for arrays in zip(*parts)]

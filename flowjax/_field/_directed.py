@@ -1,5 +1,6 @@
 """The directed flow primitive of Gates (1994), section 4.4.2, and a smooth variant."""
 
+import abc
 from typing import ClassVar, Literal
 
 import equinox as eqx
@@ -171,3 +172,34 @@ def directed_sum_many(
         return jnp.concatenate(parts) if split > 1 else parts[0]
 
     return map_chunks(body, points, chunk)
+
+
+class AbstractDirectedSum(AbstractField):
+    """A field that is a weighted sum of directed flow primitives (Gates 1994, eq. 4.17:
+    a spline primitive after quadrature): [`flowjax.SplineFlow`][] and
+    [`flowjax.DirectedFlowSum`][].
+
+    Its terms are declared by `directed_terms`, so that a
+    [`flowjax.Superposition`][] merges the terms of all its directed sums of one profile
+    into one batched sum (many spline flows cost one pass over the points), and its
+    `evaluate_many` is that batched sum.
+    """
+
+    profile: eqx.AbstractVar[Profile]
+
+    @abc.abstractmethod
+    def directed_terms(self, t: TimeLike = 0.0) -> tuple[Array, Array, Array, Array, Array]:
+        """`(positions, directions, weights, a, b)` of the terms at time `t`: node
+        positions and unit directions, shape `(q, 3)`, and per-node weights and profile
+        constants, shape `(q,)`."""
+
+    def evaluate_many(self, points: Float[Array, "n 3"], t: TimeLike = 0.0) -> Float[Array, "n 3"]:
+        """The sum at many points at once, shape `(n, 3)`: the same values as `__call__`
+        at each point, to round-off.
+
+        For the smooth profile, every (point, node) pair is one fused elementwise pass
+        and the sum over nodes is a matrix product, in chunks of points that stay in
+        cache: an order of magnitude faster than `jax.vmap` of `__call__` on CPU (see
+        the performance guide). Used by [`flowjax.sample`][] and [`flowjax.advect`][].
+        """
+        return directed_sum_many(points, *self.directed_terms(t), self.profile)

@@ -92,6 +92,12 @@ def _source_velocity(r: Float[Array, "3"], strength: Scalar, core: Scalar) -> Fl
     return strength * r * jnp.where(outside, inv_r3, jnp.where(a2 > 0, inv_a3, 0.0))
 
 
+# The finite core of a source, a sink or a line vortex: 0 is the singular primitive.
+_CORE_RADIUS = Parameter(
+    "core_radius", (), "nonnegative", unit="length", required=False, default=0.0, new=0.1
+)
+
+
 class _AbstractSourceLike(AbstractField):
     """Shared code of [`flowjax.Source`][] and [`flowjax.Sink`][]."""
 
@@ -100,15 +106,7 @@ class _AbstractSourceLike(AbstractField):
     schema: ClassVar = (
         Parameter("position", (3,), unit="position"),
         Parameter("strength", (), unit="length^3/time", new=1.0),
-        Parameter(
-            "core_radius",
-            (),
-            "nonnegative",
-            unit="length",
-            required=False,
-            default=0.0,
-            new=0.1,
-        ),
+        _CORE_RADIUS,
     )
 
     position: eqx.AbstractVar[Param]
@@ -227,15 +225,7 @@ class LineVortex(AbstractField):
         Parameter("position", (3,), unit="position"),
         Parameter("axis", (3,), "nonzero", unit="direction", new=(0.0, 0.0, 1.0)),
         Parameter("strength", (), unit="length^2/time", new=1.0),
-        Parameter(
-            "core_radius",
-            (),
-            "nonnegative",
-            unit="length",
-            required=False,
-            default=0.0,
-            new=0.1,
-        ),
+        _CORE_RADIUS,
         Option("core", ("rankine", "lamb-oseen"), "rankine"),
     )
 

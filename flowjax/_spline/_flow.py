@@ -11,7 +11,7 @@ from jaxtyping import Array, ArrayLike, Float
 
 from .._custom_types import Point, TimeLike, Vector
 from .._field._base import AbstractField, as_point
-from .._field._directed import Profile, directed_sum_many, directed_velocity
+from .._field._directed import AbstractDirectedSum, Profile, directed_velocity
 from .._field._schema import UNBOUNDED, Option, Parameter
 from .._misc import at_time, branched_error_if, safe_norm, safe_normalize
 from ._bspline import BSpline
@@ -29,7 +29,7 @@ def _per_point(name: str, value, n: int, dtype) -> Float[Array, "..."]:
     return arr
 
 
-class SplineFlow(AbstractField):
+class SplineFlow(AbstractDirectedSum):
     """A flow whose streamlines follow a cubic B-spline: Gates (1994), section 4.4.3, eq. 4.17.
 
     Directed flow primitives ([`flowjax.DirectedFlow`][]) are distributed along the
@@ -276,13 +276,8 @@ class SplineFlow(AbstractField):
         a superposition merges the nodes of all its spline flows into one batched sum."""
         return self.at(t).nodes()
 
-    def evaluate_many(self, points: Float[Array, "n 3"], t: TimeLike = 0.0) -> Float[Array, "n 3"]:
-        # The nodes at time `t` once, then the batched sum (see `DirectedFlowSum`).
-        pos, direction, weight, a, b = self.directed_terms(t)
-        return directed_sum_many(points, pos, direction, weight, a, b, self.profile)
 
-
-class DirectedFlowSum(AbstractField):
+class DirectedFlowSum(AbstractDirectedSum):
     """A weighted sum of directed flow primitives, `sum_q w_q v_dir(x - p_q; d_q, a_q, b_q)`.
 
     What a [`flowjax.SplineFlow`][] is after quadrature (eq. 4.17): the nodes computed
@@ -325,17 +320,6 @@ class DirectedFlowSum(AbstractField):
             lambda p, d, ai, bi: directed_velocity(x - p, d, ai, bi, one, self.profile)
         )(self.positions, self.directions, self.a, self.b)
         return jnp.tensordot(self.weights, per_node, axes=1)
-
-    def evaluate_many(self, points: Float[Array, "n 3"], t: TimeLike = 0.0) -> Float[Array, "n 3"]:
-        """The sum at many points at once, shape `(n, 3)`: the same values as `__call__`
-        at each point, to round-off.
-
-        For the smooth profile, every (point, node) pair is one fused elementwise pass
-        and the sum over nodes is a matrix product, in chunks of points that stay in
-        cache: an order of magnitude faster than `jax.vmap` of `__call__` on CPU (see
-        the performance guide). Used by [`flowjax.sample`][] and [`flowjax.advect`][].
-        """
-        return directed_sum_many(points, *self.directed_terms(t), self.profile)
 
     def directed_terms(self, t: TimeLike = 0.0) -> tuple[Array, Array, Array, Array, Array]:
         """`(positions, directions, weights, a, b)`: a superposition merges the terms of
