@@ -10,6 +10,7 @@ pick points a safe distance from them.
 """
 
 import dataclasses
+import itertools
 import math
 from collections.abc import Callable
 
@@ -19,6 +20,7 @@ import jax
 import jax.flatten_util
 import jax.numpy as jnp
 import numpy as np
+import pytest
 from jaxtyping import Array
 from scipy.spatial.transform import Rotation
 
@@ -48,6 +50,79 @@ def default_float() -> jnp.dtype:
 
 def as_points(points) -> Array:
     return jnp.asarray(np.asarray(points), dtype=default_float())
+
+
+# ---------------------------------------------------------------------------------------
+# Tiers. A check that is run over a cross product of settings (dimension x boundary x
+# obstacle, method x dtype) runs in the default suite on a *covering* subset, in which every
+# value of every setting occurs at least once, and in CI's slow suite on the rest of the
+# product: each setting is exercised by the README's test command, every combination by CI.
+
+
+def _covering(rows: list[tuple]) -> set[int]:
+    """Indices of a small subset of `rows` in which every (position, value) pair occurs.
+
+    Greedy: take the row that covers the most pairs not yet covered, preferring on ties
+    the row whose values have been taken least (so that the subset mixes the settings
+    rather than pairing one value of a name with all the others), then the first. Values
+    are compared by `repr`, so unhashable settings (arrays, functions) work.
+    """
+    pairs = [{(i, repr(v)) for i, v in enumerate(row)} for row in rows]
+    uncovered = set().union(*pairs)
+    used: dict = {}
+    keep: set[int] = set()
+
+    def score(k):
+        return (len(pairs[k] & uncovered), -sum(used.get(p, 0) for p in pairs[k]), -k)
+
+    while uncovered:
+        best = max((k for k in range(len(rows)) if k not in keep), key=score)
+        keep.add(best)
+        uncovered -= pairs[best]
+        for p in pairs[best]:
+            used[p] = used.get(p, 0) + 1
+    return keep
+
+
+def parametrize(argnames: str, argvalues, *, default=None, ids=None) -> pytest.MarkDecorator:
+    """`pytest.mark.parametrize`, with the cases outside the default tier marked `slow`.
+
+    **Arguments:**
+
+    - `argnames`, `argvalues`, `ids`: as for `pytest.mark.parametrize` (a list of tuples
+      for several names, of values for one).
+    - `default`: the cases the default suite runs: a list of values (of tuples for several
+      names). `None`: a covering subset, in which every value of every name occurs.
+    """
+    names = [n.strip() for n in argnames.split(",") if n.strip()]
+    rows = [tuple(v) if len(names) > 1 else (v,) for v in argvalues]
+    if default is None:
+        keep = _covering(rows)
+    else:
+        wanted = [tuple(d) if len(names) > 1 else (d,) for d in default]
+        keep = {i for i, row in enumerate(rows) if any(_same(row, w) for w in wanted)}
+        if len(keep) != len(wanted):
+            raise ValueError(f"parametrize: `default` {default!r} is not among the cases")
+    params = [
+        pytest.param(*row, marks=() if i in keep else pytest.mark.slow)
+        for i, row in enumerate(rows)
+    ]
+    return pytest.mark.parametrize(argnames, params, ids=ids)
+
+
+def product(**axes) -> pytest.MarkDecorator:
+    """[`parametrize`][] over the product of `axes` (name=values), covering in the default tier.
+
+    `@product(dim=[2, 3], kind=["a", "b", "c"])` runs three cases in the default suite
+    (each dimension and each kind at least once) and the other three in the slow suite.
+    """
+    names = list(axes)
+    rows = list(itertools.product(*axes.values()))
+    return parametrize(",".join(names), rows if len(names) > 1 else [r[0] for r in rows])
+
+
+def _same(row: tuple, wanted: tuple) -> bool:
+    return len(row) == len(wanted) and all(repr(a) == repr(b) for a, b in zip(row, wanted))
 
 
 # ---------------------------------------------------------------------------------------

@@ -278,8 +278,10 @@ def test_outside_zero_and_fallback(method):
     x = _inside(64, seed=8)
     inside = flowjax.sample(clamp, x)
     assert float(jnp.min(jnp.linalg.norm(inside, axis=-1))) > 0
-    np.testing.assert_array_equal(flowjax.sample(zero, x), inside)
-    np.testing.assert_array_equal(flowjax.sample(fall, x), inside)
+    # Inside, all three are the same lattice: equal to round-off (each is its own compiled
+    # program, which may fuse and round the interpolation differently).
+    np.testing.assert_allclose(flowjax.sample(zero, x), inside, rtol=1e-6, atol=1e-7)
+    np.testing.assert_allclose(flowjax.sample(fall, x), inside, rtol=1e-6, atol=1e-7)
 
 
 def _periodic_field() -> flowjax.AbstractField:

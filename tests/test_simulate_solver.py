@@ -11,6 +11,8 @@ import pytest
 import flowjax
 from flowjax._simulate._solve import _cg
 
+from .helpers import product
+
 NU = 0.05
 TWO_PI = 2 * np.pi
 
@@ -100,9 +102,7 @@ BOUNDARIES = {
 }
 
 
-@pytest.mark.parametrize("dim", [2, 3])
-@pytest.mark.parametrize("kind", list(BOUNDARIES))
-@pytest.mark.parametrize("obstacle", [False, True])
+@product(obstacle=[False, True], kind=list(BOUNDARIES), dim=[2, 3])
 def test_projection_divergence(x64, dim, kind, obstacle):
     shape = (12, 10, 8)[:dim]
     grid = flowjax.MACGrid(np.zeros(dim), [1.0, 1.2, 0.9][:dim], shape)
