@@ -1,6 +1,12 @@
 """Particle advection (`flowjax.advect`, `flowjax.advect_particles`): exact solutions, the
 order of each integrator, gradients against finite differences, bounded memory, no
-retracing, and never a NaN from `advect_particles`."""
+retracing, and never a NaN from `advect_particles`.
+
+Nearly all the cost of these checks is compiling: results are read back as NumPy and
+compared there, gradients and their finite differences are formed in one jitted program,
+and tests that can share a compiled advection (same field structure, particle count,
+method and number of steps) use the same one.
+"""
 
 import equinox as eqx
 import jax
@@ -58,13 +64,19 @@ def _points(n, seed=0):
     return np.stack([r * np.cos(a), r * np.sin(a), rng.uniform(-1, 1, n)], -1)
 
 
+def _device(x, dtype=np.float32):
+    # On the device without `jnp.asarray`, which compiles a staging program per shape.
+    return jax.device_put(np.asarray(x, dtype))
+
+
 def test_shapes_and_first_frame():
     field = Swirl(jnp.array(1.0), jnp.array(1.0))
-    x0 = jnp.asarray(_points(4), jnp.float32)
+    x0 = _device(_points(4))
     xs = flowjax.advect(field, x0, 0.0, 0.1, 5)
     assert xs.shape == (6, 4, 3) and xs.dtype == jnp.float32
+    xs = np.asarray(xs)
     np.testing.assert_array_equal(xs[0], x0)
-    one = flowjax.advect(field, x0[0], 0.0, 0.1, 5)
+    one = flowjax.advect(field, _device(_points(4)[0]), 0.0, 0.1, 5)
     assert one.shape == (6, 3)
     np.testing.assert_allclose(one, xs[:, 0], rtol=1e-6, atol=1e-7)
     assert flowjax.advect(field, x0, 0.0, 0.1, 0).shape == (1, 4, 3)
@@ -81,7 +93,7 @@ def test_order_of_convergence(method, order, x64):
     # time, so a stage evaluated at the wrong time would lower the order.
     w, c, t0 = 2.0, 0.8, 0.3
     field = Swirl(jnp.array(w), jnp.array(c))
-    x0 = _points(16, seed=1)
+    x0 = _device(_points(16, seed=1), np.float64)
     n, h = 40, 0.1
     coarse = np.asarray(flowjax.advect(field, x0, t0, h, n, method))[n // 2]
     fine = np.asarray(flowjax.advect(field, x0, t0, h / 2, n, method))[n]
@@ -94,7 +106,7 @@ def test_order_of_convergence(method, order, x64):
 def test_adaptive_matches_exact(x64):
     w, c = 2.0, 0.8
     field = Swirl(jnp.array(w), jnp.array(c))
-    x0 = _points(8, seed=2)
+    x0 = _device(_points(8, seed=2), np.float64)
     t0, dt, n = 0.25, 0.2, 10
     xs = np.asarray(flowjax.advect(field, x0, t0, dt, n, "tsit5", rtol=1e-10, atol=1e-10))
     exact = swirl_exact(x0[None], t0, t0 + dt * np.arange(n + 1)[:, None], w, c)
@@ -102,10 +114,11 @@ def test_adaptive_matches_exact(x64):
 
 
 def test_backward_in_time_returns():
+    # (The compiled advection of `test_shapes_and_first_frame`: `t0` and `dt` are traced.)
     field = Swirl(jnp.array(1.0), jnp.array(1.0))
-    x0 = jnp.asarray(_points(4), jnp.float32)
-    fwd = flowjax.advect(field, x0, 0.0, 0.1, 5)
-    back = flowjax.advect(field, fwd[-1], 0.5, -0.1, 5)
+    x0 = _device(_points(4))
+    fwd = np.asarray(flowjax.advect(field, x0, 0.0, 0.1, 5))
+    back = np.asarray(flowjax.advect(field, _device(fwd[-1]), 0.5, -0.1, 5))
     np.testing.assert_allclose(back[-1], x0, atol=1e-5)
 
 
@@ -114,7 +127,7 @@ def _flat_loss(field, x0, t0, dt, n, method, checkpoint):
     flat_p, unravel = jax.flatten_util.ravel_pytree(params)
     n_p = flat_p.size
     rng = np.random.default_rng(3)
-    cot = jnp.asarray(rng.normal(size=(n + 1, *x0.shape)))
+    cot = rng.normal(size=(n + 1, *x0.shape))
 
     def loss(z):
         f = eqx.combine(unravel(z[:n_p]), static)
@@ -122,26 +135,37 @@ def _flat_loss(field, x0, t0, dt, n, method, checkpoint):
         xs = flowjax.advect(f, x, t0, dt, n, method, checkpoint=checkpoint, rtol=1e-12, atol=1e-12)
         return jnp.sum(cot * xs)
 
-    return loss, jnp.concatenate([flat_p, jnp.asarray(x0).reshape(-1)])
+    z = np.concatenate([np.asarray(flat_p), np.asarray(x0).reshape(-1)])
+    return loss, z
+
+
+@eqx.filter_jit
+def _grads_and_central_differences(loss, z, others=(), step=1e-6):
+    # `jax.grad` of the loss (and of `others`, the same loss computed another way) and
+    # the loss's central differences, each parameter perturbed on its own by
+    # `step * max(1, |z_i|)`: one compiled program, all perturbations batched.
+    h = step * jnp.maximum(1.0, jnp.abs(z))
+    steps = jnp.diag(h)
+    up, down = jnp.split(jax.vmap(loss)(jnp.concatenate([z + steps, z - steps])), 2)
+    grads = [jax.grad(f)(z) for f in (loss, *others)]
+    return grads, (up - down) / (2 * h)
 
 
 @pytest.mark.parametrize(
-    "method, checkpoint",
-    [
-        ("rk4", True),
-        ("rk4", False),
-        pytest.param("midpoint", 3, marks=pytest.mark.slow),
-    ],
+    "method, checkpoints",
+    [("rk4", (False, True)), pytest.param("midpoint", (3,), marks=pytest.mark.slow)],
 )
-def test_gradients_match_finite_differences(method, checkpoint, x64):
+def test_gradients_match_finite_differences(method, checkpoints, x64):
     # With respect to the field's parameters and the initial positions at once, through
-    # every frame of the trajectory.
+    # every frame of the trajectory, by a plain and a checkpointed scan. Checkpointing
+    # changes how the gradient is formed, not the trajectory: one set of finite
+    # differences serves both.
     field = Swirl(jnp.array(1.5), jnp.array(0.7))
     x0 = _points(3, seed=4)
-    loss, z = _flat_loss(field, x0, 0.0, 0.1, 12, method, checkpoint)
-    grad = np.asarray(jax.grad(loss)(z))
-    fd = central_difference_gradient(lambda v: float(loss(jnp.asarray(v))), np.asarray(z))
-    np.testing.assert_allclose(grad, fd, rtol=1e-6, atol=1e-7)
+    (loss, z), *others = (_flat_loss(field, x0, 0.0, 0.1, 12, method, c) for c in checkpoints)
+    grads, fd = _grads_and_central_differences(loss, z, tuple(f for f, _ in others))
+    for checkpoint, grad in zip(checkpoints, grads):
+        np.testing.assert_allclose(grad, fd, rtol=1e-6, atol=1e-7, err_msg=f"{checkpoint=}")
 
 
 @pytest.mark.parametrize(
@@ -161,8 +185,11 @@ def test_gradients_through_primitives(method, checkpoint, rtol, x64):
     )
     x0 = _points(2, seed=5)
     loss, z = _flat_loss(field, x0, 0.0, 0.1, 8, method, checkpoint)
-    grad = np.asarray(jax.grad(loss)(z))
-    fd = central_difference_gradient(lambda v: float(loss(jnp.asarray(v))), np.asarray(z))
+    # The loss and its gradient jitted on their own: batched, the adaptive solves would
+    # all take the steps of the hardest.
+    grad = np.asarray(jax.jit(jax.grad(loss))(z))
+    loss = jax.jit(loss)
+    fd = central_difference_gradient(lambda v: float(loss(v)), z)
     np.testing.assert_allclose(grad, fd, rtol=rtol, atol=rtol * np.max(np.abs(fd)))
 
 
@@ -171,7 +198,7 @@ def test_checkpointing_bounds_gradient_memory():
     # step for the backward pass; the checkpointed scan keeps the trajectory and a few
     # states.
     field = Swirl(jnp.array(1.0), jnp.array(1.0))
-    x0 = jnp.asarray(_points(128), jnp.float32)
+    x0 = _device(_points(128))
     sizes = {}
     for checkpoint in (False, True):
 
@@ -210,14 +237,15 @@ def test_no_retrace_when_values_change():
 
 def test_advect_particles_freezes_at_nan_and_keeps_gradients():
     field = NanBeyond(jnp.array(1.0), edge=1.02)
-    x0 = jnp.array([[0.0, 0.0, 0.0], [-1.0, 1.0, 0.0], [-3.0, 2.0, 0.0]])
+    x0 = _device([[0.0, 0.0, 0.0], [-1.0, 1.0, 0.0], [-3.0, 2.0, 0.0]])
     out = flowjax.advect_particles(field, x0, 0.0, 0.1, 30)
-    assert np.all(np.isfinite(out.positions))
+    positions, alive = np.asarray(out.positions), np.asarray(out.alive)
+    assert np.all(np.isfinite(positions))
     # Particle 0 reaches x = 1 after 10 steps; the next step samples x = 1.05: frozen.
-    np.testing.assert_allclose(out.positions[10:, 0, 0], 1.0, atol=1e-5)
-    np.testing.assert_array_equal(out.alive[:, 0], np.arange(31) <= 10)
-    np.testing.assert_allclose(out.positions[20:, 1, 0], 1.0, atol=1e-5)
-    np.testing.assert_allclose(out.positions[:, 2, 0], -3.0 + 0.1 * np.arange(31), atol=1e-5)
+    np.testing.assert_allclose(positions[10:, 0, 0], 1.0, atol=1e-5)
+    np.testing.assert_array_equal(alive[:, 0], np.arange(31) <= 10)
+    np.testing.assert_allclose(positions[20:, 1, 0], 1.0, atol=1e-5)
+    np.testing.assert_allclose(positions[:, 2, 0], -3.0 + 0.1 * np.arange(31), atol=1e-5)
     expected = [flowjax.ParticleStatus.NONFINITE] * 2 + [flowjax.ParticleStatus.ALIVE]
     np.testing.assert_array_equal(out.status, expected)
     np.testing.assert_array_equal(out.last_frame, [10, 20, 30])
@@ -229,7 +257,7 @@ def test_advect_particles_freezes_at_nan_and_keeps_gradients():
         out = flowjax.advect_particles(f, x0, 0.0, 0.1, 30, checkpoint=False)
         return jnp.sum(out.positions[-1, :, 0])
 
-    g = jax.grad(loss)(field)
+    g = eqx.filter_jit(jax.grad(loss))(field)
     np.testing.assert_allclose(g.speed, 1.0 + 2.0 + 3.0, rtol=1e-5)
 
     with pytest.raises(Exception, match="advect_particles"):
@@ -241,46 +269,53 @@ def test_advect_particles_freezes_at_nan_and_keeps_gradients():
 @pytest.mark.slow
 def test_adaptive_particles_flag_failed_solves():
     field = NanBeyond(jnp.array(1.0), edge=1.02)
-    x0 = jnp.array([[0.0, 0.0, 0.0], [-1.0, 1.0, 0.0], [-3.0, 2.0, 0.0]])
+    x0 = _device([[0.0, 0.0, 0.0], [-1.0, 1.0, 0.0], [-3.0, 2.0, 0.0]])
     out = flowjax.advect_particles(field, x0, 0.0, 0.1, 30, "tsit5", max_steps=256)
-    assert np.all(np.isfinite(out.positions))
-    np.testing.assert_array_equal(out.status[:2], [flowjax.ParticleStatus.SOLVER_FAILED] * 2)
-    assert out.status[2] == flowjax.ParticleStatus.ALIVE
-    np.testing.assert_allclose(out.positions[-1, 2, 0], 0.0, atol=1e-5)
+    positions, status = np.asarray(out.positions), np.asarray(out.status)
+    assert np.all(np.isfinite(positions))
+    np.testing.assert_array_equal(status[:2], [flowjax.ParticleStatus.SOLVER_FAILED] * 2)
+    assert status[2] == flowjax.ParticleStatus.ALIVE
+    np.testing.assert_allclose(positions[-1, 2, 0], 0.0, atol=1e-5)
     # The failed particles are frozen below the NaN region, at the last frame reached.
-    assert np.all(out.positions[:, :2, 0] <= 1.02)
+    assert np.all(positions[:, :2, 0] <= 1.02)
 
 
 @pytest.mark.parametrize("method", ["rk4", pytest.param("tsit5", marks=pytest.mark.slow)])
 def test_advect_particles_bounds(method):
     field = flowjax.Uniform([1.0, 0.0, 0.0])
-    x0 = jnp.array([[0.0, 0.0, 0.0], [-0.5, 0.5, 0.0], [2.0, 0.0, 0.0]])
+    x0 = np.array([[0.0, 0.0, 0.0], [-0.5, 0.5, 0.0], [2.0, 0.0, 0.0]], np.float32)
     bounds = ([-1.0, -1.0, -1.0], [0.55, 1.0, 1.0])
-    out = flowjax.advect_particles(field, x0, 0.0, 0.1, 20, method, bounds=bounds)
+    out = flowjax.advect_particles(field, _device(x0), 0.0, 0.1, 20, method, bounds=bounds)
     s = flowjax.ParticleStatus
     np.testing.assert_array_equal(out.status, [s.OUT_OF_BOUNDS] * 3)
     # x = 0.6 at frame 6 is the first position outside; frozen there.
     np.testing.assert_array_equal(out.last_frame, [5, 10, -1])
-    np.testing.assert_allclose(out.positions[6:, 0, 0], 0.6, atol=1e-5)
-    np.testing.assert_allclose(out.positions[11:, 1, 0], 0.6, atol=1e-5)
-    np.testing.assert_allclose(out.positions[:, 2], np.broadcast_to(x0[2], (21, 3)))
+    positions = np.asarray(out.positions)
+    np.testing.assert_allclose(positions[6:, 0, 0], 0.6, atol=1e-5)
+    np.testing.assert_allclose(positions[11:, 1, 0], 0.6, atol=1e-5)
+    np.testing.assert_allclose(positions[:, 2], np.broadcast_to(x0[2], (21, 3)))
     assert int(out.n_alive) == 0
 
 
 def test_ten_thousand_frames_stay_bounded():
     # A Lamb-Oseen vortex moves every particle on a circle; 10,000 frames at 30 fps
     # (333 s, up to ~200 turns near the core) must keep every particle alive, inside the
-    # box and on its circle.
+    # box and on its circle. Running the frames is this test's cost, so it has 16
+    # particles, at radii spread evenly from near the core (r = 0.2, the fastest turning)
+    # to near the box (r = 1.5).
     vortex = flowjax.LineVortex([0.0, 0.0, 0.0], [0.0, 0.0, 1.0], 1.0, 0.5, core="lamb-oseen")
-    x0 = jnp.asarray(_points(200, seed=6), jnp.float32)
+    rng = np.random.default_rng(6)
+    r0 = np.linspace(0.2, 1.5, 16)
+    a = rng.uniform(0, 2 * np.pi, 16)
+    x0 = np.stack([r0 * np.cos(a), r0 * np.sin(a), rng.uniform(-1, 1, 16)], -1).astype(np.float32)
     bounds = ([-2.0, -2.0, -2.0], [2.0, 2.0, 2.0])
-    out = flowjax.advect_particles(vortex, x0, 0.0, 1 / 30, 10_000, bounds=bounds)
-    assert int(out.n_alive) == 200
-    assert np.all(np.isfinite(out.positions))
-    r0 = np.linalg.norm(np.asarray(x0)[:, :2], axis=-1)
-    r = np.linalg.norm(np.asarray(out.positions[-1])[:, :2], axis=-1)
-    np.testing.assert_allclose(r, r0, rtol=2e-3)
-    np.testing.assert_allclose(out.positions[-1, :, 2], x0[:, 2], atol=1e-6)
+    out = flowjax.advect_particles(vortex, _device(x0), 0.0, 1 / 30, 10_000, bounds=bounds)
+    assert int(out.n_alive) == 16
+    positions = np.asarray(out.positions)
+    assert np.all(np.isfinite(positions))
+    r = np.linalg.norm(positions[-1, :, :2], axis=-1)
+    np.testing.assert_allclose(r, np.linalg.norm(x0[:, :2], axis=-1), rtol=2e-3)
+    np.testing.assert_allclose(positions[-1, :, 2], x0[:, 2], atol=1e-6)
 
 
 def test_bad_arguments_are_named():
@@ -328,7 +363,7 @@ def test_sink_swallows_particles_at_the_analytic_time():
     d = rng.normal(size=(8, 3))
     d /= np.linalg.norm(d, axis=1, keepdims=True)
     r0 = np.array([0.06, 0.15, 0.17, 0.3, 0.5, 0.8, 0.95, 1.3])  # t* up to 1.05 s
-    x0 = np.asarray(sink.position) + r0[:, None] * d
+    x0 = _device(np.asarray(sink.position) + r0[:, None] * d)
     out = flowjax.advect_particles(sink, x0, 0.0, dt, n)
     s = flowjax.ParticleStatus
     t_star = r0**3 / (3 * m)
@@ -349,19 +384,24 @@ def test_sink_swallows_particles_at_the_analytic_time():
         np.testing.assert_allclose(r[k, i], exact, atol=1e-3 * r0[i])
 
     # `advect` (what fits use) stops them the same way. Their derivatives stay finite, in
-    # forward mode (the fits' Jacobians) and in reverse mode through `advect_particles`.
+    # forward mode (the fits' Jacobians: one JVP gives the trajectories and their
+    # derivative with respect to the strength, in every frame) and in reverse mode
+    # through `advect_particles`.
     def final(strength):
         f = flowjax.Sink(sink.position, strength)
         return flowjax.advect(f, x0, 0.0, dt, n, checkpoint=False)
 
-    np.testing.assert_allclose(final(jnp.asarray(m)), out.positions, atol=1e-6)
-    j = jax.jacfwd(lambda s_: final(s_)[-1])(jnp.asarray(m))
-    g = jax.grad(
-        lambda f: jnp.sum(
-            flowjax.advect_particles(f, x0, 0.0, dt, n, checkpoint=False).positions[-1] ** 2
+    m_ = jnp.asarray(m, jnp.float32)
+    xs, j = jax.jit(lambda s_: jax.jvp(final, (s_,), (jnp.ones_like(s_),)))(m_)
+    np.testing.assert_allclose(xs, out.positions, atol=1e-6)
+    g = eqx.filter_jit(
+        jax.grad(
+            lambda f: jnp.sum(
+                flowjax.advect_particles(f, x0, 0.0, dt, n, checkpoint=False).positions[-1] ** 2
+            )
         )
     )(sink)
-    assert np.all(np.isfinite(j)) and np.isfinite(g.strength)
+    assert np.all(np.isfinite(np.asarray(j))) and np.isfinite(g.strength)
     assert all(np.all(np.isfinite(leaf)) for leaf in jax.tree.leaves(g))
 
 
@@ -385,16 +425,19 @@ def test_particles_next_to_singular_points_are_stopped_not_thrown(field):
     # particle 1.67e6 away, "alive". Far particles must be untouched (to round-off).
     near = np.array([[1e-4, 0.0, 0.0], [0.0, 3e-4, 2e-4], [2e-3, 1e-3, 1e-3]])
     far = _points(6, seed=2) * 2.0 + np.array([3.0, 0.0, 0.0])
-    x0 = jnp.asarray(np.concatenate([near, far]), jnp.float32)
+    x0 = _device(np.concatenate([near, far]))
     out = flowjax.advect_particles(field, x0, 0.0, 1 / 30, 10)
     s = flowjax.ParticleStatus
-    np.testing.assert_array_equal(out.status[:3], s.UNRESOLVED)
-    np.testing.assert_array_equal(out.status[3:], s.ALIVE)
-    moves = np.linalg.norm(np.diff(np.asarray(out.positions), axis=0), axis=-1)
+    status, positions = np.asarray(out.status), np.asarray(out.positions)
+    np.testing.assert_array_equal(status[:3], s.UNRESOLVED)
+    np.testing.assert_array_equal(status[3:], s.ALIVE)
+    moves = np.linalg.norm(np.diff(positions, axis=0), axis=-1)
     assert np.max(moves) < 0.5
-    old = flowjax.advect_particles(field, x0, 0.0, 1 / 30, 10, step_bound=None)
-    assert np.max(np.abs(np.asarray(old.positions[:, :3]))) > 1e3  # what it used to do
-    np.testing.assert_allclose(out.positions[:, 3:], old.positions[:, 3:], rtol=1e-6, atol=1e-6)
+    old = np.asarray(
+        flowjax.advect_particles(field, x0, 0.0, 1 / 30, 10, step_bound=None).positions
+    )
+    assert np.max(np.abs(old[:, :3])) > 1e3  # what it used to do
+    np.testing.assert_allclose(positions[:, 3:], old[:, 3:], rtol=1e-6, atol=1e-6)
 
 
 def test_steep_or_switched_fields_that_are_resolved_are_not_flagged():
@@ -406,7 +449,7 @@ def test_steep_or_switched_fields_that_are_resolved_are_not_flagged():
     core = flowjax.LineVortex([0.0, 0.0, 0.0], [0.0, 0.0, 1.0], 1.0, 0.2, core="lamb-oseen")
     # Between two equal sources at +-1, the origin is a stagnation point.
     pair = flowjax.Source([1.0, 0.0, 0.0], 1.0) + flowjax.Source([-1.0, 0.0, 0.0], 1.0)
-    x0 = jnp.asarray(np.concatenate([_points(12, seed=7) * 0.3, np.zeros((1, 3))]), jnp.float32)
+    x0 = _device(np.concatenate([_points(12, seed=7) * 0.3, np.zeros((1, 3))]))
     for field in (gust + core, pair):
         out = flowjax.advect_particles(field, x0, 0.0, 1 / 30, 30)
         np.testing.assert_array_equal(out.status, flowjax.ParticleStatus.ALIVE)
@@ -442,7 +485,9 @@ class BatchOnly(flowjax.AbstractField):
 
 
 def _entry_points(field, x):
-    # Every public loop that integrates a field, with `x` (N, 3) as its particles.
+    # Every public loop that integrates a field, with `x` (N, 3) as its particles. The
+    # emitter releases at most 7 particles a frame (60/s for 0.1 s, and one more): given,
+    # so that the loops can also be traced without being run.
     n = x.shape[0]
     box = jnp.array([[-9.0, -9.0, -9.0], [9.0, 9.0, 9.0]])
     emitter = flowjax.PointEmitter([0.0, 0.0, 0.0], rate=60.0, lifetime=1.0)
@@ -467,10 +512,10 @@ def _entry_points(field, x):
             field, x, 0.0, 0.1, 2, method="euler"
         ),
         "step_particles": lambda: flowjax.step_particles(
-            flowjax.emit(buffer, emitter, key, 0.0, 0.1), field, 0.1, 0.1
+            flowjax.emit(buffer, emitter, key, 0.0, 0.1, max_per_step=7), field, 0.1, 0.1
         ),
         "simulate_particles": lambda: flowjax.simulate_particles(
-            field, emitter, key, 0.0, 0.1, 2, capacity=n
+            field, emitter, key, 0.0, 0.1, 2, capacity=n, max_per_step=7
         ),
         "sample": lambda: flowjax.sample(field, x),
         "simulate_turbulence": lambda: flowjax.simulate_turbulence(
@@ -486,40 +531,84 @@ def _entry_points(field, x):
     }
 
 
-# The costliest to compile run with the slow checks (CI runs both).
-_SLOW_ENTRIES = ("advect tsit5", "simulate_particles", "simulate_turbulence")
+_ENTRIES = list(_entry_points(BatchOnly(""), jnp.zeros((1, 3))))
+
+
+def _batches_asked_for(entry, tag, run):
+    # The batch sizes `entry` asks the field for, when it is traced (`run=False`: only
+    # traced, which is when the field's code runs, so nothing is compiled) or run.
+    _BATCHES.clear()
+    n = 24
+    x = jax.random.uniform(jax.random.key(1), (n, 3), minval=-1.0, maxval=1.0)
+    call = _entry_points(BatchOnly(tag), x)[entry]
+    out = call() if run else eqx.filter_make_jaxpr(call)()
+    calls = list(_BATCHES)
+    assert calls, entry
+    # Emitted particles, which start at their own release times within a frame, and
+    # adaptive solves, where each particle has its own step sizes, are evaluated one
+    # particle per batch.
+    big = {"advect_mesh": 3, "advect tsit5": 1}.get(entry, n)
+    assert max(calls) >= big, (entry, calls)
+    return out
 
 
 @pytest.mark.parametrize(
     "entry",
-    [
-        pytest.param(e, marks=pytest.mark.slow) if e in _SLOW_ENTRIES else e
-        for e in _entry_points(BatchOnly(""), jnp.zeros((1, 3)))
-    ],
+    # Tracing diffrax's adaptive solve takes seconds: with the slow checks (CI runs both).
+    [pytest.param(e, marks=pytest.mark.slow) if e == "advect tsit5" else e for e in _ENTRIES],
 )
 def test_every_integration_loop_reaches_the_batched_evaluation(entry):
     # The fast path is a property of the field, not of the entry point: every loop asks
     # `evaluate_many` for all its particles at once (a field's batched kernel), never the
-    # per-point `__call__`. Emitted particles, which start at their own release times
-    # within a frame, and adaptive solves, where each particle has its own step sizes,
-    # are evaluated one particle per batch.
-    _BATCHES.clear()
-    n = 24
-    x = jax.random.uniform(jax.random.key(1), (n, 3), minval=-1.0, maxval=1.0)
-    out = _entry_points(BatchOnly(entry), x)[entry]()
-    calls = list(_BATCHES)
+    # per-point `__call__`. The loops are traced, not run: the field is evaluated while
+    # they are traced. `test_every_integration_loop_runs_on_the_batched_evaluation` (slow)
+    # also runs them.
+    _batches_asked_for(entry, entry, run=False)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("entry", _ENTRIES)
+def test_every_integration_loop_runs_on_the_batched_evaluation(entry):
+    # As above, run: the loops produce finite output through the batched evaluation alone.
+    # (A tag of its own, so that no trace of the test above is reused.) In the default
+    # suite each loop is run, and its output checked, by its own tests: this file and
+    # test_emitters.py, test_turbulence.py, test_viz.py and test_mesh.py.
+    out = _batches_asked_for(entry, f"{entry} (run)", run=True)
     assert all(
         np.all(np.isfinite(leaf)) for leaf in jax.tree.leaves(out) if eqx.is_inexact_array(leaf)
     )
-    assert calls, entry
-    big = {"advect_mesh": 3, "advect tsit5": 1}.get(entry, n)
-    assert max(calls) >= big, (entry, calls)
 
 
 def test_diffrax_solver_and_controller_objects():
-    # Any diffrax solver object is solved as the named adaptive methods are, against the
-    # exact flow map; with a constant step of `dt` (one per frame) diffrax's Heun is
-    # flowjax's "heun" step.
+    # Any diffrax solver object is solved as the named adaptive methods are, with a
+    # step-size controller of one's own: with a constant step of `dt` (one per frame)
+    # diffrax's Heun is flowjax's "heun" step (which `test_order_of_convergence` checks
+    # against the exact flow map). Were the controller ignored, the default adaptive
+    # controller (1e-6) would be ~1e-3 away from one Heun step per frame.
+    import diffrax
+
+    field = Swirl(jnp.asarray(1.3), jnp.asarray(0.8))
+    x0 = _device(_points(5))
+    heun = flowjax.advect(
+        field, x0, 0.0, 0.1, 6, diffrax.Heun(), stepsize_controller=diffrax.ConstantStepSize()
+    )
+    ours = flowjax.advect(field, x0, 0.0, 0.1, 6, method="heun")
+    np.testing.assert_allclose(heun, ours, atol=1e-5)
+    controller = diffrax.PIDController(rtol=1e-5, atol=1e-5)
+    with pytest.raises(ValueError, match="`method` must be one of .* or a diffrax solver"):
+        flowjax.advect(field, x0, 0.0, 0.1, 2, method=object())
+    with pytest.raises(ValueError, match="`stepsize_controller` is for the adaptive"):
+        flowjax.advect(field, x0, 0.0, 0.1, 2, stepsize_controller=controller)
+    with pytest.raises(ValueError, match="`stepsize_controller` must be a diffrax"):
+        flowjax.advect(field, x0, 0.0, 0.1, 2, method="tsit5", stepsize_controller=1e-3)
+
+
+@pytest.mark.slow
+def test_diffrax_adaptive_solver_object_matches_exact():
+    # An adaptive diffrax solver object with its controller, against the exact flow map.
+    # (In the default suite, `test_adaptive_matches_exact` checks the adaptive solve
+    # against it, and `test_diffrax_solver_and_controller_objects` the solver and
+    # controller objects.)
     import diffrax
 
     w, c = 1.3, 0.8
@@ -529,17 +618,6 @@ def test_diffrax_solver_and_controller_objects():
     got = flowjax.advect(field, x0, 0.0, 0.1, 6, diffrax.Tsit5(), stepsize_controller=controller)
     exact = np.stack([swirl_exact(x0, 0.0, 0.1 * k, w, c) for k in range(7)])
     np.testing.assert_allclose(got, exact, atol=2e-4)
-    heun = flowjax.advect(
-        field, x0, 0.0, 0.1, 6, diffrax.Heun(), stepsize_controller=diffrax.ConstantStepSize()
-    )
-    ours = flowjax.advect(field, x0, 0.0, 0.1, 6, method="heun")
-    np.testing.assert_allclose(heun, ours, atol=1e-5)
-    with pytest.raises(ValueError, match="`method` must be one of .* or a diffrax solver"):
-        flowjax.advect(field, x0, 0.0, 0.1, 2, method=object())
-    with pytest.raises(ValueError, match="`stepsize_controller` is for the adaptive"):
-        flowjax.advect(field, x0, 0.0, 0.1, 2, stepsize_controller=controller)
-    with pytest.raises(ValueError, match="`stepsize_controller` must be a diffrax"):
-        flowjax.advect(field, x0, 0.0, 0.1, 2, method="tsit5", stepsize_controller=1e-3)
 
 
 @pytest.mark.slow

@@ -107,10 +107,20 @@ def test_check_lists_every_problem(tmp_path, capsys):
     assert f'{bad}:primitives[0].strenght: unknown key; did you mean "strength"?' in out
 
 
-def test_fit_writes_report_and_fitted_scene(tmp_path, capsys):
-    scene = tiny(tmp_path)
+def test_fit_writes_report_fitted_scene_and_design_plot(tmp_path, capsys):
+    from PIL import Image
+
+    # The tiny scene with a stream from a disc at the seeds (rendering only: the design
+    # plot draws it), fitted for the three steps of `--max-steps` (the scene says five).
+    # One command for every file the fit writes: each costs its plots (about a second).
+    emitter = '[[emitters]]\nkind = "disc"\ncenter = [0.0, 0.0, 0.0]\nnormal = [1.0, 0.0, 0.0]\n'
+    emitter += "radius = 0.05\nrate = 60.0\nlifetime = 1.0\n"
+    scene = tiny(tmp_path, max_steps=5)
+    scene.write_text(
+        scene.read_text().replace("[output]\n", "[output]\ncapacity = 128\n") + emitter
+    )
     out = tmp_path / "out"
-    code = cli.main(["fit", str(scene), "--out", str(out)])
+    code = cli.main(["fit", str(scene), "--out", str(out), "--max-steps", "3"])
     captured = capsys.readouterr()
     report = json.loads((out / "report.json").read_text())
     assert REPORT_KEYS <= set(report)
@@ -134,6 +144,14 @@ def test_fit_writes_report_and_fitted_scene(tmp_path, capsys):
     assert report["loss_history"][-1] < report["loss_history"][0]
     for name in ("before.png", "after.png"):
         assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # The design problem, drawn with the emitter stream.
+    assert f"  {out / 'design.png'}" in captured.out.splitlines()
+    with Image.open(out / "design.png") as im:
+        assert im.format == "PNG"
+        width, height = im.size
+        pixels = np.asarray(im.convert("L"), float)
+    assert width > 2 * height  # before | after | loss, side by side
+    assert pixels.std() > 10  # not blank
     assert not [p for p in out.iterdir() if p.name.startswith(".")]  # no temporary files
 
 
@@ -449,30 +467,6 @@ def test_check_prints_what_a_drawn_spline_chose(capsys):
     out = capsys.readouterr().out
     assert "spline from target 'loop'" in out
     assert "control points" in out and "strength" in out and "radius" in out
-
-
-def test_fit_draws_the_design_problem_with_the_emitter_stream(tmp_path, capsys):
-    from PIL import Image
-
-    # The tiny scene with a stream from a disc at the seeds (rendering only).
-    emitter = '[[emitters]]\nkind = "disc"\ncenter = [0.0, 0.0, 0.0]\nnormal = [1.0, 0.0, 0.0]\n'
-    emitter += "radius = 0.05\nrate = 60.0\nlifetime = 1.0\n"
-    scene = tiny(tmp_path)
-    scene.write_text(
-        scene.read_text().replace("[output]\n", "[output]\ncapacity = 128\n") + emitter
-    )
-    out = tmp_path / "out"
-    cli.main(["fit", str(scene), "--out", str(out), "--max-steps", "1"])
-    assert f"  {out / 'design.png'}" in capsys.readouterr().out.splitlines()
-    for name in ("before.png", "after.png"):  # still written
-        assert (out / name).exists()
-    with Image.open(out / "design.png") as im:
-        assert im.format == "PNG"
-        width, height = im.size
-        pixels = np.asarray(im.convert("L"), float)
-    assert width > 2 * height  # before | after | loss, side by side
-    assert pixels.std() > 10  # not blank
-    assert not [p for p in out.iterdir() if p.name.startswith(".")]  # written atomically
 
 
 def test_a_fit_that_stops_short_suggests_the_drawn_start(tmp_path, capsys):

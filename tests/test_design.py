@@ -20,6 +20,8 @@ from flowjax._design._targets import (
 )
 from flowjax._files._checkpoint import load_checkpoint
 
+from .helpers import parametrize
+
 U_TRUE = np.array([0.6, -0.2, 0.3])
 SEEDS = np.array([[0.0, 0.0, 0.0], [0.1, 0.2, -0.1]])
 DT = 0.1
@@ -32,8 +34,14 @@ def _timed_target():
     return flowjax.PathTarget(path, SEEDS[:1], times=times, name="keys")
 
 
-@pytest.mark.parametrize(
-    "solver", ["levenberg-marquardt", "gauss-newton", "dogleg", "bfgs", "lbfgs", "lbfgsb"]
+# Every solver fits here; each jaxopt solver compiles a program of its own for every fit
+# (5-10 s), so lbfgsb's unbounded fit is slow: `test_bounds_are_respected[lbfgsb]` fits
+# with lbfgsb in the default suite and checks that it converges to the optimum (at the
+# bounds, and in the unbounded component).
+@parametrize(
+    "solver",
+    ["levenberg-marquardt", "gauss-newton", "dogleg", "bfgs", "lbfgs", "lbfgsb"],
+    default=["levenberg-marquardt", "gauss-newton", "dogleg", "bfgs", "lbfgs"],
 )
 def test_fit_recovers_uniform_velocity(solver):
     field = flowjax.Uniform([0.0, 0.0, 0.0])
@@ -45,13 +53,16 @@ def test_fit_recovers_uniform_velocity(solver):
     assert sol.iterations >= 1
 
 
-def test_fit_adam_and_projected_gradient_decrease_the_loss():
+# Projected gradient's case is slow: `test_bounds_are_respected[projected-gradient]` runs it
+# in the default suite, to the minimum of the loss over the box (which lies inside it in
+# one component). Adam at this learning rate shares its programs with the other tests' fits.
+@parametrize("solver, lr", [("adam", 0.05), ("projected-gradient", 0.5)], default=[("adam", 0.05)])
+def test_fit_adam_and_projected_gradient_decrease_the_loss(solver, lr):
     field = flowjax.Uniform([0.0, 0.0, 0.0])
-    for solver, lr in (("adam", 0.05), ("projected-gradient", 0.5)):
-        sol = flowjax.fit(
-            field, [_timed_target()], dt=DT, solver=solver, max_steps=60, learning_rate=lr
-        )
-        assert sol.loss_history[-1] < 0.1 * sol.loss_history[0], solver
+    sol = flowjax.fit(
+        field, [_timed_target()], dt=DT, solver=solver, max_steps=60, learning_rate=lr
+    )
+    assert sol.loss_history[-1] < 0.1 * sol.loss_history[0], solver
 
 
 def test_the_callback_sees_every_step_and_its_fields():
@@ -110,7 +121,11 @@ def test_auto_jacobian_is_chosen_by_cost_and_reported():
     # Three keyframes of one particle: 9 residuals, for a velocity's 3 parameters.
     assert (sol.jacobian, sol.num_parameters, sol.num_residuals) == ("fwd", 3, 9)
     assert sol.report()["jacobian"] == "fwd"
-    assert flowjax.fit(field, [_timed_target()], dt=DT, solver="adam", max_steps=1).jacobian is None
+    # (Adam at the learning rate of the other tests' fits, whose programs it shares.)
+    adam = flowjax.fit(
+        field, [_timed_target()], dt=DT, solver="adam", max_steps=1, learning_rate=0.05
+    )
+    assert adam.jacobian is None
 
 
 def test_only_selected_parameters_move():
@@ -132,23 +147,35 @@ def test_only_selected_parameters_move():
 
 @pytest.mark.parametrize("solver", ["levenberg-marquardt", "lbfgsb", "projected-gradient"])
 def test_bounds_are_respected(solver):
-    # The unconstrained optimum has strength 2; bounded to [0.1, 1] it must end at 1.
+    # The unconstrained optimum is (2, 0.3, -2); bounded to [-1, 1] the fit must end at
+    # (1, 0.3, -1): at the upper bound in x, the lower in z, and where it would be anyway
+    # in y (in uniform flow the components' errors are independent). The loss there is
+    # mean(t^2) * (1^2 + 1^2) over the keyframes.
     times = np.array([0.5, 1.0])
     field = flowjax.Uniform([0.5, 0.5, 0.5])
-    path = times[:, None] * np.array([2.0, 0.0, 0.0])
+    path = times[:, None] * np.array([2.0, 0.3, -2.0])
     target = flowjax.PathTarget(path, np.zeros((1, 3)), times=times)
+    # Only projected gradient uses a learning rate; the others keep the default, which
+    # makes the least-squares fit's programs those of `_stalling_fit` (the same problem
+    # structure: shapes, bounds, solver settings).
+    kw = {"learning_rate": 0.5} if solver == "projected-gradient" else {}
     sol = flowjax.fit(
         field,
         [target],
         dt=DT,
         solver=solver,
-        bounds=[(lambda f: f.velocity, 0.1, 1.0)],
+        bounds=[(lambda f: f.velocity, -1.0, 1.0)],
         max_steps=100,
-        learning_rate=0.5,
+        **kw,
     )
     v = np.asarray(sol.field.velocity)
-    assert np.all(v >= 0.1 - 1e-6) and np.all(v <= 1.0 + 1e-6)
-    assert v[0] == pytest.approx(1.0, abs=2e-2)
+    assert np.all(v >= -1.0 - 1e-6) and np.all(v <= 1.0 + 1e-6)
+    # The bounded components approach their bounds (a reparameterized fit only
+    # asymptotically); the free one reaches its optimum.
+    assert v[0] == pytest.approx(1.0, abs=2e-2) and v[2] == pytest.approx(-1.0, abs=2e-2)
+    assert v[1] == pytest.approx(0.3, abs=2e-3)
+    assert sol.loss_history[-1] == pytest.approx(np.mean(times**2) * 2.0, rel=1e-2)
+    assert sol.loss_history[-1] < sol.loss_history[0]
     assert sol.result != "success"  # the target is out of reach within the bounds
 
 
@@ -156,9 +183,9 @@ def test_bound_transform_round_trips():
     y = np.array([0.2, 3.0, -4.0, 7.0])
     lo = np.array([0.0, 1.0, -np.inf, -np.inf])
     hi = np.array([1.0, np.inf, -1.0, np.inf])
-    np.testing.assert_allclose(
-        np.asarray(_to_bounded(_from_bounded(y, lo, hi), lo, hi)), y, rtol=1e-5
-    )
+    # One compiled program (eagerly, each of the transform's operations compiles its own).
+    there_and_back = jax.jit(_to_bounded)(_from_bounded(y, lo, hi), lo, hi)
+    np.testing.assert_allclose(np.asarray(there_and_back), y, rtol=1e-5)
 
 
 def test_unreachable_target_is_reported_honestly():
@@ -199,7 +226,10 @@ def test_nan_stops_the_fit_with_last_good_parameters(tmp_path):
     assert ck.exists()
 
 
-@pytest.mark.parametrize("solver", ["levenberg-marquardt", "bfgs"])
+# BFGS's line search is slow (a minimiser's programs of its own for this field, 3-5 s):
+# the default suite checks the rejection of non-finite trial steps with Levenberg-Marquardt's
+# trust region, and fits with BFGS in `test_fit_recovers_uniform_velocity[bfgs]`.
+@parametrize("solver", ["levenberg-marquardt", "bfgs"], default=["levenberg-marquardt"])
 def test_a_trial_step_into_nan_is_rejected_by_a_trust_region_or_line_search(solver):
     # The same broken field: these solvers reject the non-finite trial steps and move to
     # the edge of where the field is finite, never accepting a NaN.
@@ -247,36 +277,43 @@ def test_point_polyline_distance_matches_brute_force():
     dense = np.concatenate(
         [a + np.linspace(0, 1, 2001)[:, None] * (b - a) for a, b in zip(path[:-1], path[1:])]
     )
-    for x in rng.normal(size=(20, 3)):
-        brute = np.min(np.linalg.norm(dense - x, axis=1))
-        got = float(point_polyline_distance(jnp.asarray(x), jnp.asarray(path)))
-        assert got == pytest.approx(brute, abs=2e-3)
+    xs = rng.normal(size=(20, 3))
+    brute = np.min(np.linalg.norm(dense[None] - xs[:, None], axis=-1), axis=1)
+    got = jax.jit(jax.vmap(point_polyline_distance, (0, None)))(xs, path)  # one program
+    np.testing.assert_allclose(np.asarray(got), brute, rtol=0, atol=2e-3)
 
 
 def test_point_polyline_offset_derivatives(x64):
     # Nearest to a segment's inside, the offset's Jacobian in `x` is the projection off the
     # segment, `I - t t^T`; in the path's points, forward and reverse mode agree with
     # central differences (only the nearest segment's ends move it).
-    path = jnp.array([[0.0, 0, 0], [2.0, 0, 0], [2.0, 3.0, 1.0], [-1.0, 1.0, 0.5]])
-    x = jnp.array([1.2, 0.4, -0.3])
-    jac = jax.jacfwd(point_polyline_offset)(x, path)
+    # Everything in one compiled program: the central differences perturb each of the
+    # path's 12 coordinates on its own, as a batch.
+    path = np.array([[0.0, 0, 0], [2.0, 0, 0], [2.0, 3.0, 1.0], [-1.0, 1.0, 0.5]])
+    points = np.array([[1.2, 0.4, -0.3], [2.5, 2.0, 1.5], [0.3, 1.0, 0.2]])
+    eps = 1e-6
+    steps = eps * np.eye(path.size).reshape(path.size, *path.shape)
+
+    @jax.jit
+    def derivatives(points, path, steps):
+        offset = point_polyline_offset
+        in_x = jax.jacfwd(offset)(points[0], path), jax.jacrev(offset)(points[0], path)
+        fwd = jax.vmap(jax.jacfwd(offset, argnums=1), (0, None))(points, path)
+        rev = jax.vmap(jax.jacrev(offset, argnums=1), (0, None))(points, path)
+
+        def central(y):  # d offset_i / d path_jk, shape (3, 4, 3)
+            f = jax.vmap(lambda p: offset(y, p))
+            return ((f(path + steps) - f(path - steps)) / (2 * eps)).T.reshape(3, *path.shape)
+
+        return in_x, fwd, rev, jax.vmap(central)(points)
+
+    (jac, jac_rev), fwd, rev, fd = jax.tree.map(np.asarray, derivatives(points, path, steps))
     t = np.array([1.0, 0, 0])
-    np.testing.assert_allclose(np.asarray(jac), np.eye(3) - np.outer(t, t), atol=1e-12)
-    np.testing.assert_allclose(
-        np.asarray(jax.jacrev(point_polyline_offset)(x, path)), np.asarray(jac), atol=1e-12
-    )
-    for y in (x, jnp.array([2.5, 2.0, 1.5]), jnp.array([0.3, 1.0, 0.2])):
-        fwd = np.asarray(jax.jacfwd(point_polyline_offset, argnums=1)(y, path))
-        rev = np.asarray(jax.jacrev(point_polyline_offset, argnums=1)(y, path))
-        eps, fd = 1e-6, np.zeros_like(fwd)
-        for idx in np.ndindex(*path.shape):
-            dp = jnp.zeros_like(path).at[idx].set(eps)
-            fd[(slice(None), *idx)] = (
-                np.asarray(point_polyline_offset(y, path + dp))
-                - np.asarray(point_polyline_offset(y, path - dp))
-            ) / (2 * eps)
-        np.testing.assert_allclose(fwd, fd, atol=1e-7)
-        np.testing.assert_allclose(rev, fd, atol=1e-7)
+    np.testing.assert_allclose(jac, np.eye(3) - np.outer(t, t), atol=1e-12)
+    np.testing.assert_allclose(jac_rev, jac, atol=1e-12)
+    assert np.abs(fd).max() > 0.1  # the differences see the nearest segment move
+    np.testing.assert_allclose(fwd, fd, atol=1e-7)
+    np.testing.assert_allclose(rev, fd, atol=1e-7)
 
 
 def test_resample_polyline_is_even_in_arc_length():
@@ -289,37 +326,46 @@ def test_time_free_coverage_penalizes_covering_half_the_path():
     path = np.array([[0.0, 0, 0], [2.0, 0, 0]])
     seeds = np.zeros((1, 3))
     target = flowjax.PathTarget(path, seeds, coverage_samples=21)
-    times = jnp.linspace(0.0, 1.0, 11)
-    half = jnp.stack([times, 0 * times, 0 * times], -1)[:, None, :]  # reaches x = 1
+    times = np.linspace(0.0, 1.0, 11, dtype=np.float32)
+    half = np.stack([times, 0 * times, 0 * times], -1)[:, None, :]  # reaches x = 1
     whole = 2.0 * half  # reaches x = 2
-    d_half, d_whole = target.distances(half, times), target.distances(whole, times)
-    assert float(jnp.max(d_whole)) < 0.11  # half the trajectory's point spacing
-    assert float(jnp.max(d_half)) == pytest.approx(1.0, abs=1e-3)  # the far end, uncovered
+    # Both trajectories through one compiled program.
+    distances = eqx.filter_jit(jax.vmap(lambda tgt, traj: tgt.distances(traj, times), (None, 0)))
+    d_half, d_whole = np.asarray(distances(target, np.stack([half, whole])))
+    assert np.max(d_whole) < 0.11  # half the trajectory's point spacing
+    assert np.max(d_half) == pytest.approx(1.0, abs=1e-3)  # the far end, uncovered
 
 
 def test_reach_and_avoid_distances():
     box = flowjax.Box([1.0, -1, -1], [2.0, 1, 1])
-    traj = jnp.array([[[0.0, 0, 0]], [[0.5, 0, 0]], [[1.5, 0, 0]]])
-    times = jnp.array([0.0, 1.0, 2.0])
+    traj = np.array([[[0.0, 0, 0]], [[0.5, 0, 0]], [[1.5, 0, 0]]], np.float32)
+    times = np.array([0.0, 1.0, 2.0], np.float32)
     reach = flowjax.ReachTarget(box, np.zeros((1, 3)))
-    assert float(reach.distances(traj, times)[0]) == 0.0
     early = flowjax.ReachTarget(box, np.zeros((1, 3)), time=1.0)
-    assert float(early.distances(traj, times)[0]) == pytest.approx(0.5, abs=1e-5)
     avoid = flowjax.AvoidTarget(flowjax.Sphere([1.5, 0, 0], 0.25), np.zeros((1, 3)), margin=0.1)
-    d = np.asarray(avoid.distances(traj, times))
-    np.testing.assert_allclose(d, [0.0, 0.0, 0.35], atol=1e-5)
+    # The three targets' distances from one compiled program.
+    distances = eqx.filter_jit(lambda targets, x, t: [tgt.distances(x, t) for tgt in targets])
+    d_reach, d_early, d_avoid = map(np.asarray, distances((reach, early, avoid), traj, times))
+    assert float(d_reach[0]) == 0.0
+    assert float(d_early[0]) == pytest.approx(0.5, abs=1e-5)
+    np.testing.assert_allclose(d_avoid, [0.0, 0.0, 0.35], atol=1e-5)
 
 
 def test_regularizers():
     spline = flowjax.BSpline(jnp.array([[0, 0, 0], [1, 0, 0], [2, 0, 0], [3, 0, 0.0]]))
     flow = flowjax.SplineFlow(spline, strength=2.0)
     smooth = flowjax.Smoothness(lambda f: f.spline.control_points)
-    np.testing.assert_allclose(np.asarray(smooth.residuals(flow)), 0.0, atol=1e-6)
     mag = flowjax.Magnitude(lambda f: f.strength, reference=0.5)
-    np.testing.assert_allclose(np.asarray(mag.residuals(flow)), [1.5])
-    ke = flowjax.KineticEnergy(jnp.zeros((2, 3)))
+    ke = flowjax.KineticEnergy(np.zeros((2, 3), np.float32))
     u = flowjax.Uniform([3.0, 4.0, 0.0])
-    assert float(jnp.sum(ke.residuals(u) ** 2)) == pytest.approx(50.0)
+    # The three regularizers' residuals from one compiled program.
+    residuals = eqx.filter_jit(
+        lambda flow, u: (smooth.residuals(flow), mag.residuals(flow), ke.residuals(u))
+    )
+    r_smooth, r_mag, r_ke = (np.asarray(r) for r in residuals(flow, u))
+    np.testing.assert_allclose(r_smooth, 0.0, atol=1e-6)
+    np.testing.assert_allclose(r_mag, [1.5])
+    assert float(np.sum(r_ke**2)) == pytest.approx(50.0)
 
 
 def test_bad_input_errors():
@@ -354,15 +400,21 @@ class _CountsTraces(flowjax.AbstractField):
 
 def test_steps_never_retrace():
     # The solver step is compiled once per fit: ten steps trace the field exactly as
-    # often as two, so changing the parameter values between steps never retraces.
-    counts = []
-    for max_steps in (2, 10):
-        counter = []
-        field = _CountsTraces(jnp.zeros(3), counter)
-        target = _timed_target()
-        flowjax.fit(field, [target], dt=DT, max_steps=max_steps, stop_when_reached=False)
-        counts.append(len(counter))
-    assert counts[0] == counts[1] > 0
+    # often as two, so changing the parameter values between steps never retraces. (One
+    # fit, counted after its second step and at its end.)
+    counter = []
+    after_two = []
+
+    def count(s):
+        if s.step == 2:
+            after_two.append(len(counter))
+
+    field = _CountsTraces(jnp.zeros(3), counter)
+    sol = flowjax.fit(
+        field, [_timed_target()], dt=DT, max_steps=10, stop_when_reached=False, callback=count
+    )
+    assert sol.iterations > 4  # the solver went on well past two steps
+    assert after_two == [len(counter)] and len(counter) > 0
 
 
 def test_path_target_accepts_a_spline():
@@ -401,11 +453,21 @@ def test_fit_reports_the_particles_stopped_at_a_singular_core():
     assert report["n_flagged"] == 1 and report["targets"][0]["flagged_particles"] == [0]
 
     # Residuals far past any sensible size are named too (here the target is out of
-    # reach and the bound is set low).
-    far = flowjax.PathTarget(np.array([[50.0, 0, 0], [60.0, 0, 0]]), SEEDS, times=[0.5, 1.0])
-    sol = flowjax.fit(flowjax.Uniform([0.0, 0.0, 0.0]), [far], dt=DT, max_steps=0, runaway_bound=2)
+    # reach and the bound is set low). The same scene and target shapes, from seeds clear
+    # of the core: the fit reuses the programs compiled above.
+    far = flowjax.PathTarget(
+        np.array([[50.0, 0, 0], [60.0, 0, 0]]),
+        np.array([[0.0, 1.0, 0.0], [0.0, -1.0, 0.0]]),
+        times=times,
+        name="stream",
+    )
+    sol = flowjax.fit(
+        field, [far], dt=1 / 30, max_steps=0, params=lambda f: f.fields[1].velocity,
+        runaway_bound=2,
+    )  # fmt: skip
     assert sol.result == "diverged" and sol.targets[0].runaway == (0, 1)
-    assert "'path': particles 0, 1" in sol.message
+    assert sol.n_flagged == 0
+    assert "'stream': particles 0, 1" in sol.message
 
 
 def _resume_problem():
@@ -560,7 +622,10 @@ def test_the_jacobian_program_and_what_the_solver_step_sees(x64, mode):
     stored = _StoredGaussNewton(None, None, problem, z, mode)
     z_leaves = jax.tree.leaves(z)
     r, jac, summary = jax.jit(stored._jac_flat)(stored.p_leaves, z_leaves)
-    np.testing.assert_allclose(r, problem.residuals(z), rtol=1e-12)
+    # The residuals as one compiled program, run for every difference (eagerly, each of
+    # their operations would compile one of its own).
+    residuals = jax.jit(lambda z: problem.residuals(z))
+    np.testing.assert_allclose(r, residuals(z), rtol=1e-12)
     assert summary[1].dtype == jnp.int32
     eps = 1e-6
     for leaf, j in zip(range(len(z_leaves)), jac):
@@ -572,14 +637,20 @@ def test_the_jacobian_program_and_what_the_solver_step_sees(x64, mode):
             lo = list(z_leaves)
             hi[leaf], lo[leaf] = x + step, x - step
             fd = (
-                problem.residuals(jax.tree.unflatten(stored.z_def, hi))
-                - problem.residuals(jax.tree.unflatten(stored.z_def, lo))
+                np.asarray(residuals(jax.tree.unflatten(stored.z_def, hi)))
+                - np.asarray(residuals(jax.tree.unflatten(stored.z_def, lo)))
             ) / (2 * eps)
             np.testing.assert_allclose(np.asarray(j)[(slice(None), *idx)], fd, atol=1e-8)
 
     fn = _fixed_residuals(r, jac, summary)
-    (r2, summary2), lin = jax.linearize(lambda z: fn(z, None), z)
-    np.testing.assert_array_equal(r2, r)
+
+    @jax.jit
+    def linearized(z, dz):
+        (r2, _), lin = jax.linearize(lambda z: fn(z, None), z)
+        return r2, lin(dz)[0]
+
     dz = {"m": jnp.asarray(rng.normal(size=(2, 3))), "s": jnp.float64(-0.7)}
+    r2, lin_dz = linearized(z, dz)
+    np.testing.assert_array_equal(r2, r)
     expected = np.tensordot(jac[0], dz["m"], axes=2) + np.asarray(jac[1]) * -0.7
-    np.testing.assert_allclose(lin(dz)[0], expected, rtol=1e-12)
+    np.testing.assert_allclose(lin_dz, expected, rtol=1e-12)

@@ -1,7 +1,6 @@
 """flowjax's design suite: the shipped inverse-design scenes, each from a naive start."""
 
-import subprocess
-import sys
+import importlib.util
 from pathlib import Path
 
 import pytest
@@ -12,13 +11,15 @@ ROOT = Path(__file__).resolve().parent.parent
 SUITE = [n for n in flowjax.example_names() if n != "hose"]
 
 
-def test_the_shipped_scenes_are_what_the_generator_writes():
-    out = subprocess.run(
-        [sys.executable, str(ROOT / "experiments" / "design_suite.py"), "--check"],
-        capture_output=True,
-        text=True,
+def test_the_shipped_scenes_are_what_the_generator_writes(capsys):
+    # `python experiments/design_suite.py --check`, in this process (a new interpreter
+    # would spend a few seconds importing JAX and SciPy before comparing text files).
+    spec = importlib.util.spec_from_file_location(
+        "design_suite", ROOT / "experiments" / "design_suite.py"
     )
-    assert out.returncode == 0, out.stderr
+    generator = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(generator)
+    assert generator.main(["--check"]) == 0, capsys.readouterr().err
 
 
 def test_the_suite_has_ten_scenes_that_start_naive():

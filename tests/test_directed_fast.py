@@ -5,12 +5,17 @@
 (`jax.vmap` of `directed_velocity` summed over the nodes), and every kind of derivative
 (JVP, VJP, `jacfwd`, `jacrev`, `hessian`) against plain autodiff of a per-pair
 implementation. The float32 exponential it uses is checked against NumPy's float64 `exp`.
+
+Each check is one jitted program: the sum is not jitted itself, and evaluated (or
+differentiated) op by op it compiles each of its many small operations on its own. The
+inputs are drawn with NumPy, for the same reason.
 """
+
+import functools
 
 import jax
 import jax.flatten_util
 import jax.numpy as jnp
-import jax.random as jr
 import numpy as np
 import pytest
 
@@ -48,40 +53,53 @@ def reference_pairs(x, positions, directions, weights, a, b):
     return jax.vmap(lambda xi: jnp.sum(per_node(xi, positions, directions, weights, a, b), 0))(x)
 
 
-def random_nodes(key, q, offset=0.0):
-    k = jr.split(key, 5)
-    positions = jr.uniform(k[0], (q, 3), minval=-1.0, maxval=1.0) + offset
-    d = jr.normal(k[1], (q, 3))
-    directions = d / jnp.linalg.norm(d, axis=-1, keepdims=True)
-    weights = jr.normal(k[2], (q,))
-    a = jr.uniform(k[3], (q,), minval=0.3, maxval=1.2)
-    b = jr.uniform(k[4], (q,), minval=0.3, maxval=1.2)
+def random_nodes(rng, q, offset=0.0):
+    positions = rng.uniform(-1.0, 1.0, (q, 3)) + offset
+    d = rng.normal(size=(q, 3))
+    directions = d / np.linalg.norm(d, axis=-1, keepdims=True)
+    weights = rng.normal(size=q)
+    a = rng.uniform(0.3, 1.2, q)
+    b = rng.uniform(0.3, 1.2, q)
     return positions, directions, weights, a, b
 
 
+def as_arrays(values, dtype):
+    # NumPy arrays go into the jitted checks as they are (`jnp.asarray` would compile a
+    # staging program per shape).
+    return tuple(np.asarray(v, dtype) for v in values)
+
+
 def relative(got, ref):
-    return float(jnp.max(jnp.abs(got - ref)) / jnp.max(jnp.abs(ref)))
+    got, ref = np.asarray(got), np.asarray(ref)
+    return float(np.max(np.abs(got - ref)) / np.max(np.abs(ref)))
 
 
-@pytest.mark.parametrize("offset", [0.0, 50.0])
+@functools.partial(jax.jit, static_argnames="chunk")
+def fast_and_reference(x, nodes, chunk):
+    return directed_sum_many(x, *nodes, "smooth", chunk=chunk), reference_sum(x, *nodes)
+
+
 @pytest.mark.parametrize("n, chunk", [(37, 1024), (300, 64), (300, 33)])
-def test_values_match_per_point(x64, getkey, offset, n, chunk):
-    # One chunk, chunks that do not divide the points, and an odd chunk (not split in two).
-    nodes = random_nodes(getkey(), 13, offset)
-    x = jr.uniform(getkey(), (n, 3), minval=-1.5, maxval=1.5) + offset
-    ref = reference_sum(x, *nodes)
-    got = directed_sum_many(x, *nodes, "smooth", chunk=chunk)
-    assert float(jnp.max(jnp.abs(ref))) > 1e-2
-    assert relative(got, ref) < 1e-12
+def test_values_match_per_point(x64, n, chunk):
+    # One chunk, chunks that do not divide the points, and an odd chunk (not split in two);
+    # near the origin and far from it (where the offsets must be formed exactly, so that
+    # nothing cancels). Both offsets run the same compiled program.
+    rng = np.random.default_rng(n + chunk)
+    for offset in (0.0, 50.0):
+        nodes = as_arrays(random_nodes(rng, 13, offset), np.float64)
+        x = rng.uniform(-1.5, 1.5, (n, 3)) + offset
+        got, ref = fast_and_reference(x, nodes, chunk)
+        assert np.max(np.abs(np.asarray(ref))) > 1e-2
+        assert relative(got, ref) < 1e-12, offset
 
 
 @pytest.fixture
-def problem(x64, getkey):
-    nodes = random_nodes(getkey(), 7)
-    x = jr.uniform(getkey(), (23, 3), minval=-1.0, maxval=1.0)
-    args = (x, *nodes)
-    tangents = tuple(jr.normal(getkey(), v.shape) for v in args)
-    cotangent = jr.normal(getkey(), (23, 3))
+def problem(x64):
+    rng = np.random.default_rng(7)
+    x = rng.uniform(-1.0, 1.0, (23, 3))
+    args = as_arrays((x, *random_nodes(rng, 7)), np.float64)
+    tangents = as_arrays([rng.normal(size=v.shape) for v in args], np.float64)
+    cotangent = rng.normal(size=(23, 3))
     return args, tangents, cotangent
 
 
@@ -89,33 +107,40 @@ def fast(*args):
     return directed_sum_many(*args, "smooth", chunk=8)
 
 
+def unit(fn):
+    # Directions normalized inside, as a spline flow's are.
+    def normalized(x, p, d, *rest):
+        return fn(x, p, d / jnp.linalg.norm(d, axis=-1, keepdims=True), *rest)
+
+    return normalized
+
+
+fast_unit, reference_sum_unit = unit(fast), unit(reference_sum)
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def jvp_and_vjp(fn, args, tangents, cotangent):
+    _, jvp = jax.jvp(fn, args, tangents)
+    vjp = jax.vjp(fn, *args)[1](cotangent)
+    return jvp, vjp
+
+
 def test_jvp_and_vjp(problem):
     args, tangents, cotangent = problem
-    _, t_fast = jax.jvp(fast, args, tangents)
-    _, t_ref = jax.jvp(reference_pairs, args, tangents)
+    t_fast, v_fast = jvp_and_vjp(fast, args, tangents, cotangent)
+    t_ref, v_ref = jvp_and_vjp(reference_pairs, args, tangents, cotangent)
     assert relative(t_fast, t_ref) < 1e-10
-    v_fast = jax.vjp(fast, *args)[1](cotangent)
-    v_ref = jax.vjp(reference_pairs, *args)[1](cotangent)
     for name, got, ref in zip(("x", "positions", "directions", "w", "a", "b"), v_fast, v_ref):
         assert relative(got, ref) < 1e-10, name
 
 
 def test_derivatives_match_per_point_for_unit_directions(problem):
-    # Directions normalized inside, as a spline flow's are: then the per-point
-    # `directed_velocity` has the same derivatives as the batched sum.
+    # With unit directions the per-point `directed_velocity` has the same derivatives as
+    # the batched sum.
     args, tangents, cotangent = problem
-
-    def unit(fn):
-        def normalized(x, p, d, *rest):
-            return fn(x, p, d / jnp.linalg.norm(d, axis=-1, keepdims=True), *rest)
-
-        return normalized
-
-    _, t_fast = jax.jvp(unit(fast), args, tangents)
-    _, t_ref = jax.jvp(unit(reference_sum), args, tangents)
+    t_fast, v_fast = jvp_and_vjp(fast_unit, args, tangents, cotangent)
+    t_ref, v_ref = jvp_and_vjp(reference_sum_unit, args, tangents, cotangent)
     assert relative(t_fast, t_ref) < 1e-10
-    v_fast = jax.vjp(unit(fast), *args)[1](cotangent)
-    v_ref = jax.vjp(unit(reference_sum), *args)[1](cotangent)
     for got, ref in zip(v_fast, v_ref):
         assert relative(got, ref) < 1e-10
 
@@ -124,14 +149,14 @@ def test_derivatives_match_per_point_for_unit_directions(problem):
 def test_jacobians_forward_and_reverse(problem):
     args, _, _ = problem
     argnums = tuple(range(6))
-    ref = jax.jacrev(reference_pairs, argnums=argnums)(*args)
+    ref = jax.jit(jax.jacrev(reference_pairs, argnums=argnums))(*args)
     for jac in (jax.jacfwd, jax.jacrev):
-        got = jac(fast, argnums=argnums)(*args)
+        got = jax.jit(jac(fast, argnums=argnums))(*args)
         for g, r in zip(got, ref):
             assert relative(g, r) < 1e-10
 
 
-@pytest.mark.slow  # 11 s: the first-order rules are checked in the default suite
+@pytest.mark.slow  # the first-order rules are checked in the default suite
 def test_hessian(problem):
     # Second derivatives differentiate the derivative rule itself: one Hessian with respect
     # to every argument at once (points, node positions, directions, weights, a, b).
@@ -141,39 +166,42 @@ def test_hessian(problem):
     def loss(fn):
         return lambda v: jnp.sum(jnp.sin(fn(*unravel(v))))
 
-    got = jax.hessian(loss(fast))(flat)
-    ref = jax.hessian(loss(reference_pairs))(flat)
+    got = jax.jit(jax.hessian(loss(fast)))(flat)
+    ref = jax.jit(jax.hessian(loss(reference_pairs)))(flat)
     assert relative(got, ref) < 1e-10
 
 
 def test_float32_exponential():
-    arg = jnp.linspace(-125.0, 0.0, 250_001, dtype=jnp.float32)
-    got = np.asarray(jax.jit(_gaussian_exp2)(arg), np.float64)
-    ref = np.exp2(np.asarray(arg, np.float64))
-    assert np.max(np.abs(got / ref - 1.0)) < 2e-7  # about the rounding of float32
+    # One program for all three sets of arguments.
+    arg = np.linspace(-125.0, 0.0, 250_001, dtype=np.float32)
+    ints = np.arange(-125.0, 1.0, dtype=np.float32)
+    extreme = np.asarray([-200.0, -1e30, -np.inf, np.nan], np.float32)
+    out = np.asarray(jax.jit(_gaussian_exp2)(np.concatenate([arg, ints, extreme])))
+    got, exact, far = np.split(out, [arg.size, arg.size + ints.size])
+    ref = np.exp2(arg.astype(np.float64))
+    assert np.max(np.abs(got.astype(np.float64) / ref - 1.0)) < 2e-7  # about float32 rounding
     # Integer exponents are exact; the polynomial meets them from both sides.
-    ints = jnp.arange(-125.0, 1.0, dtype=jnp.float32)
-    np.testing.assert_array_equal(
-        np.asarray(jax.jit(_gaussian_exp2)(ints)), 2.0 ** np.asarray(ints)
-    )
+    np.testing.assert_array_equal(exact, 2.0**ints)
     # Far below: a tiny positive number, never a NaN or an overflow; NaN propagates.
-    extreme = jax.jit(_gaussian_exp2)(jnp.asarray([-200.0, -1e30, -jnp.inf, jnp.nan], jnp.float32))
-    assert np.all(np.asarray(extreme[:3]) < 3e-38) and np.all(np.asarray(extreme[:3]) > 0)
-    assert np.isnan(np.asarray(extreme[3]))
+    assert np.all(far[:3] < 3e-38) and np.all(far[:3] > 0)
+    assert np.isnan(far[3])
 
 
-def test_float32_sum_matches_float64(getkey):
+def test_float32_sum_matches_float64():
     # The float32 path (its own exponential, two halves per chunk) to float32 accuracy.
-    nodes = random_nodes(getkey(), 40)
-    x = jr.uniform(getkey(), (2100, 3), minval=-1.5, maxval=1.5)
-    got = directed_sum_many(x, *nodes, "smooth")
+    rng = np.random.default_rng(3)
+    nodes64 = random_nodes(rng, 40)
+    x64 = rng.uniform(-1.5, 1.5, (2100, 3))
+    x, nodes = x64.astype(np.float32), as_arrays(nodes64, np.float32)
+    got = jax.jit(lambda x, nodes: directed_sum_many(x, *nodes, "smooth"))(x, nodes)
     assert got.dtype == jnp.float32
-    # The benchmark's NumPy reference, straight from the formula, in float64.
-    ref = numpy_reference(np.asarray(x, np.float64), [np.asarray(v, np.float64) for v in nodes])
+    # The benchmark's NumPy reference, straight from the formula, in float64 (of the same
+    # float32 inputs).
+    ref = numpy_reference(x.astype(np.float64), [v.astype(np.float64) for v in nodes])
     assert np.max(np.abs(np.asarray(got, np.float64) - ref)) / np.max(np.abs(ref)) < 2e-6
 
 
-def test_sample_gives_the_same_values_at_top_level_and_inside_a_trace(getkey):
+def test_sample_gives_the_same_values_at_top_level_and_inside_a_trace():
     # `sample` compiles arithmetic-bound fields with CPU-specific options at top level
     # only; inside a user's jit, vmap or grad it must still work and agree to round-off.
     import equinox as eqx
@@ -181,20 +209,24 @@ def test_sample_gives_the_same_values_at_top_level_and_inside_a_trace(getkey):
     import flowjax
     from flowjax._field._base import _wide_vectors
 
-    field = flowjax.SplineFlow(
-        flowjax.BSpline(jr.uniform(getkey(), (5, 3), minval=-1.0, maxval=1.0)), radius=0.4
-    ) + flowjax.Uniform([0.1, 0.0, 0.0])
-    x = jr.uniform(getkey(), (300, 3), minval=-1.2, maxval=1.2)
+    rng = np.random.default_rng(11)
+    control = rng.uniform(-1.0, 1.0, (5, 3)).astype(np.float32)
+    field = flowjax.SplineFlow(flowjax.BSpline(control), radius=0.4) + flowjax.Uniform(
+        [0.1, 0.0, 0.0]
+    )
+    x = rng.uniform(-1.2, 1.2, (300, 3)).astype(np.float32)
     top = flowjax.sample(field, x)
     inside = jax.jit(lambda: flowjax.sample(field, x))()
-    batched = jax.vmap(lambda p: flowjax.sample(field, p))(x.reshape(3, 100, 3))
+    batched = jax.vmap(lambda p: flowjax.sample(field, p))(jax.device_put(x.reshape(3, 100, 3)))
     np.testing.assert_allclose(inside, top, rtol=1e-5, atol=1e-6)
-    np.testing.assert_allclose(batched.reshape(-1, 3), top, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(batched).reshape(-1, 3), top, rtol=1e-5, atol=1e-6)
     spline = field.fields[0]
     g = jax.grad(lambda s: jnp.sum(flowjax.sample(eqx.tree_at(lambda f: f.strength, spline, s), x)))
-    assert bool(jnp.all(jnp.isfinite(g(spline.strength))))
-    # Which fields get the option: closed-form parts only, and only outside a trace.
+    assert np.all(np.isfinite(np.asarray(g(spline.strength))))
+    # Which fields get the option: closed-form parts only, and only outside a trace. (A
+    # lattice of velocities is not closed-form; its values do not matter here, so it is
+    # built directly rather than baked.)
     assert _wide_vectors(field) == (jax.default_backend() == "cpu")
-    grid = flowjax.Grid(lower=[-1.0] * 3, upper=[1.0] * 3, shape=(8, 8, 8))
-    assert not _wide_vectors(flowjax.bake(field, grid) + field)
+    grid = flowjax.Grid(lower=[-1.0] * 3, upper=[1.0] * 3, shape=(2, 2, 2))
+    assert not _wide_vectors(flowjax.GridField(grid, np.zeros((2, 2, 2, 3), np.float32)) + field)
     assert not jax.jit(lambda: jnp.asarray(_wide_vectors(field)))()

@@ -108,6 +108,15 @@ def _same(a, b):
     )
 
 
+# The fields' values at a point, from one compiled program per list of fields (eagerly,
+# every operation of every primitive compiles a program of its own).
+_values_at = eqx.filter_jit(lambda fields, x: [f(x, 0.0) for f in fields])
+
+
+def _values(fields, x):
+    return [np.asarray(v) for v in _values_at(list(fields), np.asarray(x, np.float32))]
+
+
 # -- the model ---------------------------------------------------------------------------------
 
 
@@ -129,11 +138,10 @@ def test_edits_become_the_scenes_values(breeze):
     np.testing.assert_array_equal(np.asarray(spring.position), [0.5, 0.25, -0.125])
     assert float(m.scene.field.weights[0]) == 0.75
     # The field is the weighted sum of independently built primitives.
-    x = jnp.array([0.3, -0.2, 0.4])
-    expect = 0.75 * flowjax.Uniform(jnp.array([1.0, 0.0, 0.0]))(x, 0.0) + flowjax.Source(
-        jnp.array([0.5, 0.25, -0.125]), jnp.asarray(2.25), jnp.asarray(0.1)
-    )(x, 0.0)
-    np.testing.assert_allclose(m.scene.field(x, 0.0), expect, rtol=1e-6)
+    wind = flowjax.Uniform(jnp.array([1.0, 0.0, 0.0]))
+    source = flowjax.Source(jnp.array([0.5, 0.25, -0.125]), jnp.asarray(2.25), jnp.asarray(0.1))
+    v, v_wind, v_source = _values([m.scene.field, wind, source], [0.3, -0.2, 0.4])
+    np.testing.assert_allclose(v, 0.75 * v_wind + v_source, rtol=1e-6)
 
 
 def test_a_bad_edit_is_refused_and_changes_nothing(breeze):
@@ -170,21 +178,26 @@ def test_undo_redo_and_one_drag_is_one_step(breeze):
 
 def test_add_and_delete_primitives_and_emitters(breeze):
     m = SceneModel.from_file(breeze)
-    x = jnp.array([0.4, 0.3, -0.2])
-    v0 = np.asarray(m.scene.field(x, 0.0))
+    before = m.scene.field
     name = m.unique_name("vortex")
     i = m.add_primitive(new_primitive("line_vortex", name, at=(0.5, 0.5, 0.0)))
     assert m.scene.primitives[i] == name and m.scene.kinds[i] == "line_vortex"
+    added = m.scene.field
     vortex = flowjax.LineVortex(
         jnp.array([0.5, 0.5, 0.0]), jnp.array([0.0, 0.0, 1.0]), jnp.asarray(1.0), jnp.asarray(0.1)
     )
-    np.testing.assert_allclose(m.scene.field(x, 0.0), v0 + vortex(x, 0.0), rtol=1e-5, atol=1e-7)
     m.delete_primitive(i)
-    np.testing.assert_array_equal(np.asarray(m.scene.field(x, 0.0)), v0)
+    deleted = m.scene.field
     for kind in ("spline_flow", "source", "dipole", "directed_flow", "vortex_blob", "uniform"):
         j = m.add_primitive(new_primitive(kind, m.unique_name(kind)))
         assert m.scene.kinds[j] == kind
-    assert np.all(np.isfinite(np.asarray(eqx.filter_jit(m.scene.field)(x, 0.0))))
+    # Every field the edits made, evaluated at the end (fields are values: an edit builds
+    # a new one), through one program.
+    fields = [before, added, vortex, deleted, m.scene.field]
+    v0, v_added, v_vortex, v_deleted, v_all = _values(fields, [0.4, 0.3, -0.2])
+    np.testing.assert_allclose(v_added, v0 + v_vortex, rtol=1e-5, atol=1e-7)
+    np.testing.assert_array_equal(v_deleted, v0)
+    assert np.all(np.isfinite(v_all))
     n = len(m.scene.emitters)
     m.add_emitter(new_emitter("sphere", at=(0.0, 1.0, 0.0)))
     assert len(m.scene.emitters) == n + 1
@@ -343,18 +356,19 @@ def test_apply_field_is_one_undoable_edit(breeze):
 
 def test_seek_is_the_librarys_particle_animation(breeze):
     scene = flowjax.load_scene(breeze)
-    p = Preview(scene, capacity=256, n_traces=4, trace_steps=8, arrow_resolution=3)
+    # The editor's capacity for the breeze (and the preview's default traces and arrows):
+    # this file's breeze previews share their compiled programs with its editors'.
+    p = Preview(scene, capacity=128)
     p.seek(7)
     ref = flowjax.simulate_particles(
-        scene.field, list(scene.emitters), p.key, scene.t0, scene.output.dt, 7, 256
+        scene.field, list(scene.emitters), p.key, scene.t0, scene.output.dt, 7, 128
     )
-    np.testing.assert_array_equal(np.asarray(p.buffer.alive), np.asarray(ref.alive[-1]))
-    np.testing.assert_allclose(
-        np.asarray(p.buffer.positions), np.asarray(ref.positions[-1]), rtol=1e-6, atol=1e-6
-    )
-    assert p.particles().shape[0] == int(np.sum(ref.alive[-1])) > 0
+    alive, positions = np.asarray(ref.alive)[-1], np.asarray(ref.positions)[-1]
+    np.testing.assert_array_equal(np.asarray(p.buffer.alive), alive)
+    np.testing.assert_allclose(np.asarray(p.buffer.positions), positions, rtol=1e-6, atol=1e-6)
+    assert p.particles().shape[0] == int(np.sum(alive)) > 0
     p.step()  # playing one more frame is seeking to it
-    q = Preview(scene, capacity=256, n_traces=4, trace_steps=8, arrow_resolution=3)
+    q = Preview(scene, capacity=128)
     q.seek(8)
     np.testing.assert_allclose(p.particles(), q.particles(), rtol=1e-6, atol=1e-6)
 
@@ -388,7 +402,7 @@ def test_traces_and_arrows_in_a_uniform_flow(tmp_path):
 
 def test_value_edits_reuse_the_compiled_preview(breeze):
     m = SceneModel.from_file(breeze)
-    p = Preview(m.scene, capacity=64, n_traces=4, trace_steps=8, arrow_resolution=3)
+    p = Preview(m.scene, capacity=128)  # as the editor's (see test_seek_...)
     p.snapshot()
     p.step()
     sizes = (_preview._inspect.cache_size(), _preview._advance.cache_size())

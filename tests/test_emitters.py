@@ -1,5 +1,10 @@
 """Emitters and particle buffers: exact release counts and sub-frame timing, uniform
-sampling of each emitter's shape, overflow and NaN accounting, determinism, and jit."""
+sampling of each emitter's shape, overflow and NaN accounting, determinism, and jit.
+
+Compiling is nearly all the cost here: the results of a run are read back as NumPy once
+and checked there (each slice of a device array would compile a small program), and
+direct draws from an emitter are jitted.
+"""
 
 import equinox as eqx
 import jax
@@ -24,6 +29,10 @@ class NanBeyond(flowjax.AbstractField):
         return jnp.where(x[0] > self.edge, jnp.nan, v)
 
 
+def _numpy(tree):
+    return jax.tree.map(np.asarray, tree)
+
+
 def test_stream_counts_ages_and_positions_are_exact():
     # In a uniform stream U, a particle released at time tau sits at p + U (t - tau):
     # the partial first step puts new particles where they belong inside the frame.
@@ -35,22 +44,23 @@ def test_stream_counts_ages_and_positions_are_exact():
     steady = flowjax.PointEmitter([0.0, 2.0, 0.0], rate=7.3, start=0.4)
     dt, n = 0.1, 30
     frames = flowjax.simulate_particles(field, [short, steady], jax.random.key(0), 0.0, dt, n, 64)
+    frames = _numpy(frames)
     t = dt * np.arange(n + 1)
     released = np.ceil(10.0 * t - 0.5).clip(0) + np.ceil(7.3 * (t - 0.4) - 0.5).clip(0)
     np.testing.assert_array_equal(frames.next_id, released)
     assert int(frames.dropped[-1]) == 0 and not bool(frames.overflowed[-1])
-    alive_short = np.sum(np.asarray(frames.alive) & (np.asarray(frames.emitter) == 0), axis=1)
+    alive_short = np.sum(frames.alive & (frames.emitter == 0), axis=1)
     np.testing.assert_array_equal(alive_short[10:], 10)
     for k in (5, 17, 30):
-        alive = np.asarray(frames.alive[k])
-        pos = np.asarray(frames.positions[k])[alive]
-        age = np.asarray(frames.ages[k])[alive]
-        src = np.where(np.asarray(frames.emitter[k])[alive] == 0, 0.0, 2.0)
+        alive = frames.alive[k]
+        pos = frames.positions[k][alive]
+        age = frames.ages[k][alive]
+        src = np.where(frames.emitter[k][alive] == 0, 0.0, 2.0)
         expect = np.stack([u[0] * age, src + u[1] * age, np.zeros_like(age)], -1)
         np.testing.assert_allclose(pos, expect, atol=2e-5)
         assert np.all(age > 0) and np.all(age[src == 0.0] < 1.0)
         # Ids are unique and issued in release order: older particles have smaller ids.
-        ids = np.asarray(frames.ids[k])[alive]
+        ids = frames.ids[k][alive]
         assert len(set(ids.tolist())) == ids.size
         for e in (0.0, 2.0):
             sel = src == e
@@ -68,10 +78,12 @@ def test_overflow_is_counted_never_silent():
         buf = flowjax.emit(buf, em, jax.random.fold_in(key, k), 0.1 * k, 0.1, field)
     assert int(buf.n_alive) == 8
     assert int(buf.next_id) == 8 and int(buf.dropped) == 12 and bool(buf.overflowed)
-    # Releasing more in one frame than `max_per_step` allows also counts as dropped.
+    # Releasing more in one frame than `max_per_step` allows also counts as dropped: 5
+    # due, 3 released into the 8 free slots. (The emit program of the loop above, whose
+    # `max_per_step` is 3, 10/s for 0.1 s in float32 and one more; the rate is a value.)
     burst = flowjax.PointEmitter([0.0, 0.0, 0.0], rate=50.0)
-    one = flowjax.emit(flowjax.ParticleBuffer.empty(100), burst, key, 0.0, 0.1, max_per_step=2)
-    assert int(one.n_alive) == 2 and int(one.dropped) == 3
+    one = flowjax.emit(flowjax.ParticleBuffer.empty(8), burst, key, 0.0, 0.1, field, max_per_step=3)
+    assert int(one.n_alive) == 3 and int(one.dropped) == 2
 
 
 def test_emitter_shapes_are_sampled_uniformly():
@@ -129,8 +141,9 @@ def test_sample_is_the_deprecated_name_of_draw():
     disc = flowjax.DiscEmitter([0.0, 0.0, 0.0], [0.0, 0.0, 1.0], 1.0, rate=1.0)
     key = jax.random.key(1)
     with pytest.warns(DeprecationWarning, match="DiscEmitter.sample is now DiscEmitter.draw"):
-        old = disc.sample(key, 0.0)
-    np.testing.assert_array_equal(old, disc.draw(key, 0.0))
+        # One program (the warning is given when it is traced).
+        old, new = jax.jit(lambda k: (disc.sample(k, 0.0), disc.draw(k, 0.0)))(key)
+    np.testing.assert_array_equal(old, new)
 
 
 def test_an_emitter_written_for_the_last_release_still_works():
@@ -153,7 +166,12 @@ def test_an_emitter_written_for_the_last_release_still_works():
 def test_a_huge_disc_normal_is_normalized_without_overflow():
     # 1.8e19 squared is past float32's range; the direction is still +x.
     disc = flowjax.DiscEmitter([0.0, 0.0, 0.0], [1.8e19, 0.0, 0.0], 1.0, rate=1.0)
-    p = jax.vmap(lambda k: disc.draw(k, 0.0))(jax.random.split(jax.random.key(0), 64))
+    # One program, with the emitter an argument, as `emit` passes it. (Closed over, the
+    # normal would be a constant of the program, and XLA's constant folding of the
+    # scaled square overflows: `sum(n * n)` comes out 0 and the draw reports a zero
+    # normal.)
+    draws = jax.jit(lambda d, key: jax.vmap(lambda k: d.draw(k, 0.0))(jax.random.split(key, 64)))
+    p = np.asarray(draws(disc, jax.random.key(0)))
     assert np.all(np.isfinite(p))
     np.testing.assert_allclose(p[:, 0], 0.0, atol=1e-6)
     assert np.max(np.hypot(p[:, 1], p[:, 2])) > 0.5
@@ -164,13 +182,13 @@ def test_lifetimes_spread_and_determinism():
     disc = flowjax.DiscEmitter(
         [0.0, 0.0, 0.0], [0.0, 0.0, 1.0], 0.2, rate=200.0, lifetime=2.0, lifetime_spread=0.25
     )
-    a = flowjax.simulate_particles(field, disc, jax.random.key(4), 0.0, 0.1, 5, 128)
-    b = flowjax.simulate_particles(field, disc, jax.random.key(4), 0.0, 0.1, 5, 128)
-    c = flowjax.simulate_particles(field, disc, jax.random.key(5), 0.0, 0.1, 5, 128)
+    a = _numpy(flowjax.simulate_particles(field, disc, jax.random.key(4), 0.0, 0.1, 5, 128))
+    b = _numpy(flowjax.simulate_particles(field, disc, jax.random.key(4), 0.0, 0.1, 5, 128))
+    c = _numpy(flowjax.simulate_particles(field, disc, jax.random.key(5), 0.0, 0.1, 5, 128))
     for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
         np.testing.assert_array_equal(x, y)
     assert not np.allclose(a.positions[-1], c.positions[-1])
-    life = np.asarray(a.lifetimes[-1])[np.asarray(a.alive[-1])]
+    life = a.lifetimes[-1][a.alive[-1]]
     assert life.size == 100
     assert np.all((life >= 1.5) & (life <= 2.5))
     assert scipy.stats.kstest((life - 1.5), "uniform").pvalue > 1e-3
@@ -180,20 +198,23 @@ def test_nan_velocity_and_leaving_bounds_are_counted():
     field = NanBeyond(jnp.array(1.0), edge=1.02)
     em = flowjax.PointEmitter([0.0, 0.0, 0.0], rate=10.0)
     frames = flowjax.simulate_particles(field, em, jax.random.key(6), 0.0, 0.1, 30, 64)
+    n_alive = np.asarray(frames.n_alive)
+    frames = _numpy(frames)
     assert np.all(np.isfinite(frames.positions))
     # A particle released at tau is at x = t - tau. An RK4 step from x samples x + dt,
     # so the first position beyond 0.92 is the last: the step from it would meet NaN.
     last = frames.positions[-1][~frames.alive[-1] & (frames.ids[-1] >= 0)]
     assert np.all((last[:, 0] > 0.92 - 1e-5) & (last[:, 0] <= 1.02))
     # Nothing expires here: every particle released is alive or was removed, counted.
-    removed = np.asarray(frames.nonfinite)
-    np.testing.assert_array_equal(removed + np.asarray(frames.n_alive), frames.next_id)
+    removed = frames.nonfinite
+    np.testing.assert_array_equal(removed + n_alive, frames.next_id)
     assert removed[-1] >= 15
     # A slot keeps its last occupant's status until reused (here, at once by the next
     # release): step the last frame alone to see it.
-    last = jax.tree.map(lambda a: a[-1], frames)
-    after = flowjax.step_particles(last, field, 3.0, 0.1)
-    died = np.asarray(last.alive & ~after.alive)
+    last = jax.tree.map(lambda a: jax.device_put(a[-1]), frames)
+    after = _numpy(flowjax.step_particles(last, field, 3.0, 0.1))
+    last = _numpy(last)
+    died = last.alive & ~after.alive
     assert died.sum() == 1 and int(after.nonfinite) == int(last.nonfinite) + 1
     assert after.status[died][0] == flowjax.ParticleStatus.NONFINITE
     np.testing.assert_array_equal(after.positions[died], last.positions[died])
@@ -281,10 +302,12 @@ def test_particles_swallowed_by_a_sink_are_counted_never_thrown_out():
     dt, n = 1 / 30, 60
     # (The key as `simulate_scene` makes it, so that it reuses this compiled run.)
     frames = flowjax.simulate_particles(sink, [em], jax.random.PRNGKey(0), 0.0, dt, n, 32)
-    pos = np.asarray(frames.positions)[np.asarray(frames.ids) >= 0]
+    n_alive = np.asarray(frames.n_alive)
+    frames = _numpy(frames)
+    pos = frames.positions[frames.ids >= 0]
     assert np.all((pos[:, 0] > 0) & (pos[:, 0] <= 1.0)) and np.all(pos[:, 1:] == 0)
-    unresolved = np.asarray(frames.unresolved)
-    np.testing.assert_array_equal(unresolved + np.asarray(frames.n_alive), frames.next_id)
+    unresolved = frames.unresolved
+    np.testing.assert_array_equal(unresolved + n_alive, frames.next_id)
     # Released at (j + 1/2) / 10 s: by t, those with tau + 1.11 s <= t have been swallowed
     # (give or take the frame in which each is stopped).
     t = dt * np.arange(n + 1)
@@ -294,11 +317,11 @@ def test_particles_swallowed_by_a_sink_are_counted_never_thrown_out():
     # One frame at a time (the editor's way) removes the same particles at the same place.
     k = int(np.argmax(np.diff(unresolved) > 0))
     buf = jax.tree.map(lambda a: a[k], frames)
-    after = flowjax.step_particles(buf, sink, t[k], dt)
-    died = np.asarray(buf.alive & ~after.alive)
+    after = _numpy(flowjax.step_particles(jax.device_put(buf), sink, t[k], dt))
+    died = buf.alive & ~after.alive
     assert died.sum() == 1 and after.status[died][0] == flowjax.ParticleStatus.UNRESOLVED
     np.testing.assert_array_equal(after.positions[died], buf.positions[died])
-    same = np.asarray(after.alive)
+    same = after.alive
     np.testing.assert_allclose(after.positions[same], frames.positions[k + 1][same], atol=1e-6)
 
     # What `flowjax render` gets: the seeds' statuses and the counts of stopped particles.

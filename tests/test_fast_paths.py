@@ -4,7 +4,13 @@
 spline flow's quadrature sum as matrix products around fused elementwise work, and culls
 turbulence through a spatial hash grid. Both are checked against `jax.vmap` of the
 per-point `__call__`, which sums every node and every vortex, in float64.
+
+Each side of a comparison is one compiled program, and the inputs are drawn with NumPy:
+evaluated op by op, the per-point formulas, the quadrature of a spline flow and the
+random draws would each compile every small operation on its own.
 """
+
+import functools
 
 import equinox as eqx
 import jax
@@ -16,7 +22,7 @@ import pytest
 import flowjax
 from flowjax._kernels._cull import CELL_MARGIN, culled_velocities, dense_velocities
 
-from .helpers import moving_turbulence
+from .helpers import moving_turbulence, parametrize
 
 
 @eqx.filter_jit
@@ -32,49 +38,75 @@ def evaluate_many(field, x, t=0.0):
     return field.evaluate_many(x, t)
 
 
-def splines(key, n=3, offset=0.0, profile="smooth", order=6):
-    out = []
-    for k in jr.split(key, n):
-        cp = jr.uniform(k, (5, 3), minval=-1.0, maxval=1.0) + offset
-        out.append(
-            flowjax.SplineFlow(
-                flowjax.BSpline(cp), strength=1.3, radius=0.4, order=order, profile=profile
-            )
+@eqx.filter_jit
+def prepare(field):
+    # `field.prepare()` (a spline flow's quadrature) as one program.
+    return field.prepare()
+
+
+def uniform(rng, shape, lo, hi):
+    # Float64 NumPy draws on the device (`jax.device_put`: `jnp.asarray` would compile a
+    # staging program per shape).
+    return jax.device_put(rng.uniform(lo, hi, shape))
+
+
+def splines(rng, n=2, offset=0.0, profile="smooth", order=6):
+    return [
+        flowjax.SplineFlow(
+            flowjax.BSpline(uniform(rng, (5, 3), -1.0, 1.0) + offset),
+            strength=1.3,
+            radius=0.4,
+            order=order,
+            profile=profile,
         )
-    return out
+        for _ in range(n)
+    ]
 
 
-@pytest.mark.parametrize("profile", ["smooth", "gates"])
-@pytest.mark.parametrize("offset", [0.0, pytest.param(100.0, marks=pytest.mark.slow)])
-def test_spline_superposition_matches_per_point(x64, getkey, profile, offset):
-    # Far from the origin the offsets are formed exactly, so nothing cancels.
-    fs = splines(getkey(), offset=offset, profile=profile)
-    field = flowjax.Superposition(fs + [flowjax.Uniform([0.1, 0.0, 0.0])], [1.0, -0.5, 2.0, 1.0])
-    x = jr.uniform(getkey(), (300, 3), minval=-1.2, maxval=1.2) + offset
-    ref = per_point(field, x)
-    got = evaluate_many(field, x, 0.0)
-    assert float(jnp.max(jnp.abs(ref))) > 1e-2  # the points see the flow
-    np.testing.assert_allclose(got, ref, rtol=0, atol=1e-12 * float(jnp.max(jnp.abs(ref))))
-    # The same through `sample` with chunks that do not divide the points.
-    np.testing.assert_allclose(flowjax.sample(field, x, chunk_size=128), ref, atol=1e-12)
+@parametrize(
+    "profile, through_sample",
+    [("smooth", True), ("gates", False), ("gates", True)],
+    # How `sample` cuts the points into chunks does not depend on the profile.
+    default=[("smooth", True), ("gates", False)],
+)
+def test_spline_superposition_matches_per_point(x64, profile, through_sample):
+    # Two spline flows (their nodes merged into one batched sum) of different weights,
+    # and a stream. Near the origin, and far from it, where the offsets are formed
+    # exactly, so nothing cancels: the same compiled programs (only values differ).
+    for offset in (0.0, 100.0):
+        rng = np.random.default_rng(int(offset) + len(profile))
+        fs = splines(rng, offset=offset, profile=profile)
+        field = flowjax.Superposition(fs + [flowjax.Uniform([0.1, 0.0, 0.0])], [1.0, -0.5, 1.0])
+        x = uniform(rng, (300, 3), -1.2, 1.2) + offset
+        ref = np.asarray(per_point(field, x))
+        got = evaluate_many(field, x, 0.0)
+        scale = np.max(np.abs(ref))
+        assert scale > 1e-2, offset  # the points see the flow
+        np.testing.assert_allclose(got, ref, rtol=0, atol=1e-12 * scale)
+        if through_sample:
+            # The same through `sample` with chunks that do not divide the points.
+            sampled = flowjax.sample(field, x, chunk_size=128)
+            np.testing.assert_allclose(sampled, ref, atol=1e-12)
 
 
-def test_directed_flow_sum_and_prepare(x64, getkey):
-    (flow,) = splines(getkey(), n=1)
-    prepared = flow.prepare()
+def test_directed_flow_sum_and_prepare(x64):
+    rng = np.random.default_rng(1)
+    (flow,) = splines(rng, n=1)
+    prepared = prepare(flow)
     assert isinstance(prepared, flowjax.DirectedFlowSum)
-    x = jr.normal(getkey(), (700, 3))
+    x = jax.device_put(rng.normal(size=(700, 3)))
     ref = per_point(flow, x)
     np.testing.assert_allclose(evaluate_many(prepared, x), ref, atol=1e-13)
     np.testing.assert_allclose(evaluate_many(flow, x), ref, atol=1e-13)
 
 
 @pytest.mark.slow
-def test_particle_loops_match_advect(x64, getkey):
+def test_particle_loops_match_advect(x64):
     # `advect_particles` and `step_particles` step every particle at once through the
     # same engine as `advect`, with their per-particle guards: the same positions.
-    field = flowjax.Superposition(splines(getkey(), n=2, order=4))
-    x0 = jr.uniform(getkey(), (200, 3), minval=-1, maxval=1)
+    rng = np.random.default_rng(2)
+    field = flowjax.Superposition(splines(rng, n=1, order=4))
+    x0 = uniform(rng, (200, 3), -1.0, 1.0)
     dt = 1.0 / 30.0
     got = flowjax.advect(field, x0, 0.0, dt, 3, checkpoint=False)
     traj = flowjax.advect_particles(field, x0, 0.0, dt, 3)
@@ -88,36 +120,43 @@ def test_particle_loops_match_advect(x64, getkey):
     np.testing.assert_allclose(stepped.positions, got[1], atol=1e-12)
 
 
-def test_rigid_motion_passes_the_batch_on(x64, getkey):
+def test_rigid_motion_passes_the_batch_on(x64):
     # `RigidMotion.evaluate_many`: the points moved into the field's frame at once, the
     # field's own batched sum, the velocities turned back; a turn that varies in time.
-    nodes = splines(getkey(), n=1, order=4)[0].prepare()  # a DirectedFlowSum
+    rng = np.random.default_rng(3)
+    nodes = prepare(splines(rng, n=1)[0])  # a DirectedFlowSum
     field = nodes + flowjax.LineVortex([0.2, 0, 0], [0, 1.0, 1], 0.7)
     moved = flowjax.rotate(
         flowjax.translate(field, [0.3, -0.2, 0.1]), [1.0, 2.0, 0.5], lambda t: 0.4 + t, [0.1, 0, 0]
     )
-    x = jr.uniform(getkey(), (64, 3), minval=-1.2, maxval=1.2)
-    for t in jnp.asarray([0.0, 0.9]):  # arrays, so both times share one program
-        ref = per_point(moved, x, t)
-        assert float(jnp.max(jnp.abs(ref))) > 1e-2
+    x = uniform(rng, (64, 3), -1.2, 1.2)
+    for t in (0.0, 0.9):  # arrays, so both times share one program
+        t = jax.device_put(np.float64(t))
+        ref = np.asarray(per_point(moved, x, t))
+        assert np.max(np.abs(ref)) > 1e-2
         np.testing.assert_allclose(evaluate_many(moved, x, t), ref, rtol=0, atol=1e-12)
 
 
 @pytest.mark.slow
-def test_moving_spline_and_time_weights(x64, getkey):
-    cp0 = jr.uniform(getkey(), (5, 3), minval=-1, maxval=1)
-    frames = jnp.stack([cp0, cp0 + 0.3, cp0 - 0.2])
-    spline = flowjax.BSpline(flowjax.Keyframes(jnp.array([0.0, 1.0, 2.0]), frames))
+def test_moving_spline_and_time_weights(x64):
+    rng = np.random.default_rng(4)
+    cp0 = rng.uniform(-1.0, 1.0, (5, 3))
+    frames = jax.device_put(np.stack([cp0, cp0 + 0.3, cp0 - 0.2]))
+    spline = flowjax.BSpline(flowjax.Keyframes(jax.device_put(np.array([0.0, 1.0, 2.0])), frames))
     flow = flowjax.SplineFlow(spline, strength=lambda t: 1.0 + t, radius=0.5)
     field = flowjax.Superposition([flow], [lambda t: jnp.cos(t)])
-    x = jr.uniform(getkey(), (300, 3), minval=-1.5, maxval=1.5)
-    for t in (0.0, 0.7, 1.6):
+    x = uniform(rng, (300, 3), -1.5, 1.5)
+    for t in (0.0, 0.7, 1.6):  # arrays, so the times share one program
+        t = jax.device_put(np.float64(t))
         np.testing.assert_allclose(evaluate_many(field, x, t), per_point(field, x, t), atol=1e-12)
 
 
-def test_advect_matches_per_point_rk4(x64, getkey):
-    field = flowjax.Superposition(splines(getkey(), n=2, order=4))
-    x0 = jr.uniform(getkey(), (200, 3), minval=-1, maxval=1)
+def test_advect_matches_per_point_rk4(x64):
+    # One spline flow: the reference evaluates it per point at every stage (its
+    # quadrature too), so each flow is another four copies of it in the program.
+    rng = np.random.default_rng(2)
+    field = flowjax.Superposition(splines(rng, n=1, order=4))
+    x0 = uniform(rng, (200, 3), -1.0, 1.0)
     dt = 1.0 / 30.0
     got = flowjax.advect(field, x0, 0.0, dt, 3, checkpoint=False)
 
@@ -129,16 +168,17 @@ def test_advect_matches_per_point_rk4(x64, getkey):
         return x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
 
     step = jax.jit(jax.vmap(rk4, in_axes=(0, None)))
-    x = x0
+    got, x = np.asarray(got), x0
     for k in range(3):
         x = step(x, k * dt)
         np.testing.assert_allclose(got[k + 1], x, atol=1e-12)
 
 
 @pytest.mark.slow
-def test_gradient_matches_per_point(x64, getkey):
-    field = flowjax.Superposition(splines(getkey(), n=1, order=4))
-    x = jr.uniform(getkey(), (100, 3), minval=-1, maxval=1)
+def test_gradient_matches_per_point(x64):
+    rng = np.random.default_rng(5)
+    field = flowjax.Superposition(splines(rng, n=1, order=4))
+    x = uniform(rng, (100, 3), -1.0, 1.0)
     params, static = eqx.partition(field, eqx.is_inexact_array)
 
     def loss(p, fast):
@@ -155,60 +195,70 @@ def test_gradient_matches_per_point(x64, getkey):
 # -- turbulence ------------------------------------------------------------------------------
 
 
-def random_vortices(key, c, box=1.0, radius=(0.05, 0.2)):
-    k1, k2, k3, k4 = jr.split(key, 4)
-    position = jr.uniform(k1, (c, 3), minval=0.0, maxval=box)
-    axis = jr.normal(k2, (c, 3))
-    axis = axis / jnp.linalg.norm(axis, axis=1, keepdims=True)
-    r = jr.uniform(k3, (c,), minval=radius[0], maxval=radius[1])
-    w = jr.normal(k4, (c,))
+def random_vortices(rng, c, box=1.0, radius=(0.05, 0.2)):
+    position = rng.uniform(0.0, box, (c, 3))
+    axis = rng.normal(size=(c, 3))
+    axis = axis / np.linalg.norm(axis, axis=1, keepdims=True)
+    r = rng.uniform(radius[0], radius[1], c)
+    w = rng.normal(size=c)
     return position, axis, r, w
 
 
 def boundary_points(position, radius, h):
     # Points just inside and just outside each support sphere along the axes, and points
     # on the cell faces of the grid (multiples of the cell size).
-    e = jnp.eye(3)
+    e = np.eye(3)
     inside = (position[:, None, :] + (1 - 1e-9) * radius[:, None, None] * e).reshape(-1, 3)
     minus = (position[:, None, :] - (1 - 1e-9) * radius[:, None, None] * e).reshape(-1, 3)
     outside = (position[:, None, :] + (1 + 1e-9) * radius[:, None, None] * e).reshape(-1, 3)
-    faces = jnp.round(position / h) * h
-    return jnp.concatenate([inside, minus, outside, faces])
+    faces = np.round(position / h) * h
+    return np.concatenate([inside, minus, outside, faces])
 
 
-def test_culled_equals_dense_at_cell_boundaries(x64, getkey):
-    pos, axis, r, w = random_vortices(getkey(), 120)
-    # Vortices placed exactly on cell faces and corners too.
-    h = float(jnp.max(r)) * CELL_MARGIN
-    pos = pos.at[:20].set(jnp.round(pos[:20] / h) * h)
-    x = jnp.concatenate(
-        [jr.uniform(getkey(), (500, 3), minval=-0.2, maxval=1.2), boundary_points(pos, r, h)]
+@functools.partial(jax.jit, static_argnames=("cell_capacity", "table_size", "dense"))
+def culled_and_dense(x, vortices, cell_capacity, table_size, dense=True):
+    # The culled sum, its overflow count and (with `dense`) the dense reference, as one
+    # program.
+    got, overflow = culled_velocities(
+        x, *vortices, cell_capacity=cell_capacity, table_size=table_size
     )
-    ref = dense_velocities(x, pos, axis, r, w)
+    return got, overflow, dense_velocities(x, *vortices) if dense else None
+
+
+def test_culled_equals_dense_at_cell_boundaries(x64):
+    rng = np.random.default_rng(6)
+    pos, axis, r, w = random_vortices(rng, 120)
+    # Vortices placed exactly on cell faces and corners too.
+    h = float(np.max(r)) * CELL_MARGIN
+    pos[:20] = np.round(pos[:20] / h) * h
+    x = np.concatenate([rng.uniform(-0.2, 1.2, (500, 3)), boundary_points(pos, r, h)])
     # 120 vortices of radius up to 0.2 in a unit box: at most about 25 overlap one cell.
-    got, overflow = culled_velocities(x, pos, axis, r, w, cell_capacity=32, table_size=2048)
+    got, overflow, ref = culled_and_dense(x, (pos, axis, r, w), cell_capacity=32, table_size=2048)
     assert int(overflow) == 0
-    assert float(jnp.max(jnp.abs(ref))) > 1e-3
+    ref = np.asarray(ref)
+    assert np.max(np.abs(ref)) > 1e-3
     np.testing.assert_allclose(got, ref, rtol=0, atol=1e-13)
     # Per-point reference through the public blob too.
     blobs = flowjax.Superposition(
         [flowjax.VortexBlob(p, a, ri, wi) for p, a, ri, wi in zip(pos[:4], axis[:4], r[:4], w[:4])]
     )
-    got4, _ = culled_velocities(x, pos[:4], axis[:4], r[:4], w[:4], cell_capacity=8, table_size=256)
-    np.testing.assert_allclose(got4, per_point(blobs, x), atol=1e-13)
+    four = (pos[:4], axis[:4], r[:4], w[:4])
+    got4, _, _ = culled_and_dense(x, four, cell_capacity=8, table_size=256, dense=False)
+    np.testing.assert_allclose(got4, per_point(blobs, jax.device_put(x)), atol=1e-13)
 
 
 @pytest.mark.parametrize("c", [20, 40])
-def test_overflow_is_still_exact(x64, getkey, c):
+def test_overflow_is_still_exact(x64, c):
     # Every vortex overlaps the same cells: with 2 slots per cell at most 2 vortices
     # fit (fewer where cells share a bucket of the small table). 18 to 20 spilled
     # vortices are summed besides the culled sum; 38 to 40 (more than SPILL) make the
     # whole batch dense.
-    pos, axis, r, w = random_vortices(getkey(), c, box=0.05, radius=(0.2, 0.3))
-    x = jr.uniform(getkey(), (500, 3), minval=-0.3, maxval=0.4)
-    got, overflow = culled_velocities(x, pos, axis, r, w, cell_capacity=2, table_size=64)
+    rng = np.random.default_rng(c)
+    vortices = random_vortices(rng, c, box=0.05, radius=(0.2, 0.3))
+    x = rng.uniform(-0.3, 0.4, (500, 3))
+    got, overflow, ref = culled_and_dense(x, vortices, cell_capacity=2, table_size=64)
     assert c - 2 <= int(overflow) <= c
-    np.testing.assert_allclose(got, dense_velocities(x, pos, axis, r, w), atol=1e-13)
+    np.testing.assert_allclose(got, ref, atol=1e-13)
 
 
 @pytest.mark.slow
@@ -268,3 +318,27 @@ def test_bench_runner_turns_missing_and_failing_suites_into_rows(monkeypatch, tm
     assert json.loads(path.read_text())["rows"][0]["value"] is None  # NaN written as null
     with pytest.raises(ValueError, match="unknown suite"):
         _runner.run_suites(["nonsense"])
+
+
+def test_preparation_is_declared_not_detected():
+    # `flowjax.prepare` prepares the fields that declare work for it; a class that
+    # overrides `prepare` without declaring it is refused when it is defined, so it cannot
+    # be skipped silently.
+    assert flowjax.SplineFlow._has_preparation and flowjax.TurbulentField._has_preparation
+    assert not flowjax.Uniform._has_preparation and not flowjax.Superposition._has_preparation
+    with pytest.raises(TypeError, match="_has_preparation"):
+
+        class Undeclared(flowjax.AbstractField):
+            def __call__(self, x, t=0.0):
+                return x
+
+            def prepare(self):
+                return self
+
+    with pytest.raises(TypeError, match="_prepare_vmappable"):
+
+        class Vmappable(flowjax.AbstractField):
+            _prepare_vmappable = True
+
+            def __call__(self, x, t=0.0):
+                return x

@@ -3,11 +3,15 @@
 Every parameter is an array leaf (`eqx.partition(scene, eqx.is_inexact_array)`), so a
 jitted advection or sampling of the scene is traced once however its values change;
 `eqx.debug.assert_max_traces` raises on a second trace.
+
+Whether a value is traced or baked in is a property of the scene, not of the stepping
+method: the advection is the cheapest to compile that evaluates every primitive, one
+Euler step per frame without checkpointing (the default RK4 with its checkpointed scan
+takes about three times as long to compile, for the same check).
 """
 
 import equinox as eqx
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 import flowjax
@@ -17,11 +21,12 @@ from flowjax._bench._compile import twenty_primitives
 def test_twenty_primitive_scene_traces_once():
     field = twenty_primitives()
     assert len(field.fields) == 20
-    x0 = jnp.asarray(np.random.default_rng(0).uniform(-1, 1, (64, 3)), jnp.float32)
+    x0 = jax.device_put(np.random.default_rng(0).uniform(-1, 1, (64, 3)).astype(np.float32))
 
     @eqx.debug.assert_max_traces(max_traces=1)
     def counted(f, x):
-        return flowjax.advect(f, x, 0.0, 1.0 / 30.0, 3)[-1] + flowjax.sample(f, x)
+        xs = flowjax.advect(f, x, 0.0, 1.0 / 30.0, 3, method="euler", checkpoint=False)
+        return xs[-1] + flowjax.sample(f, x)
 
     run = eqx.filter_jit(counted)
 

@@ -3,6 +3,7 @@ scene spline flows drawn `from_target`."""
 
 import textwrap
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -46,8 +47,10 @@ def test_refine_keeps_the_curve_and_its_per_point_values():
     before = scipy.interpolate.BSpline(knots, np.concatenate([cp, strength], 1), 3)(u)
     after = scipy.interpolate.BSpline(t2, v2, 3)(u)
     np.testing.assert_allclose(after, before, atol=1e-12)
-    # And flowjax's own BSpline agrees on the refined (non-uniform) curve.
-    ours = flowjax.BSpline(jnp.asarray(v2[:, :3]), jnp.asarray(t2)).evaluate(jnp.asarray(u))
+    # And flowjax's own BSpline agrees on the refined (non-uniform) curve (built and
+    # evaluated in one compiled program: eagerly, each operation compiles its own).
+    evaluate = jax.jit(lambda cp, knots, u: flowjax.BSpline(cp, knots).evaluate(u))
+    ours = evaluate(v2[:, :3].astype(np.float32), t2.astype(np.float32), u.astype(np.float32))
     np.testing.assert_allclose(np.asarray(ours), before[:, :3], atol=1e-5)
 
 
@@ -84,19 +87,27 @@ def test_the_count_follows_the_turning():
 
 
 def test_from_path_chooses_strength_radius_and_stays_divergence_free():
-    s = jnp.linspace(0.0, 1.0, 50)
-    path = jnp.stack([3 * s, jnp.sin(3 * s), 0 * s], axis=1)
-    seeds = jnp.array([[0.0, 0.05, 0.0], [0.0, -0.05, 0.0], [0.0, 0.0, 0.05]])
+    s = np.linspace(0.0, 1.0, 50, dtype=np.float32)
+    path = np.stack([3 * s, np.sin(3 * s), 0 * s], axis=1)
+    seeds = np.array([[0.0, 0.05, 0.0], [0.0, -0.05, 0.0], [0.0, 0.0, 0.05]], np.float32)
     flow = flowjax.SplineFlow.from_path(path, 2.0, seeds=seeds)
     d = design_from_path(np.asarray(path), 2.0, seeds=np.asarray(seeds))
     np.testing.assert_allclose(flow.strength, path_length(np.asarray(path)) / 2.0, rtol=1e-6)
     spread = float(np.max(np.linalg.norm(seeds - seeds.mean(0), axis=1)))
     assert 1.5 * spread <= float(flow.radius) == pytest.approx(d["radius"])
     np.testing.assert_allclose(flow.spline.control_points, d["control_points"], atol=1e-6)
-    x = jnp.array([[1.0, 0.8, 0.1], [2.0, 0.5, -0.05], [0.5, 0.4, 0.0]])
-    div = jax.vmap(lambda p: jnp.trace(jax.jacfwd(lambda q: flow(q, 0.0))(p)))(x)
-    speed = jax.vmap(lambda p: jnp.linalg.norm(flow(p, 0.0)))(x)
+    x = np.array([[1.0, 0.8, 0.1], [2.0, 0.5, -0.05], [0.5, 0.4, 0.0]], np.float32)
+
+    @eqx.filter_jit  # one program (eagerly, every operation of the flow compiles its own)
+    @jax.vmap
+    def divergence_and_speed(x):
+        # The Jacobian and the velocity from one trace of the flow.
+        jac, v = jax.jacfwd(lambda q: (flow(q, 0.0),) * 2, has_aux=True)(x)
+        return jnp.trace(jac), jnp.linalg.norm(v)
+
+    div, speed = map(np.asarray, divergence_and_speed(x))
     assert np.all(np.abs(div) <= 1e-4 * (1 + np.max(speed)))
+    assert np.max(speed) > 0.1  # the points are in the flow, not beside it
     with pytest.raises(ValueError, match="duration"):
         flowjax.SplineFlow.from_path(path, 0.0)
     with pytest.raises(ValueError, match="control_points"):

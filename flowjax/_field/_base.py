@@ -69,10 +69,31 @@ class AbstractField(eqx.Module):
     # made only of such parts with wider vectors on CPU. Subclasses opt in.
     _arithmetic_bound: ClassVar[bool] = False
 
+    # Whether the field has work for `prepare` (a class that overrides `prepare` declares
+    # it, which `__init_subclass__` holds it to): `flowjax.prepare` prepares exactly the
+    # fields that declare it, wherever they sit in a pytree.
+    _has_preparation: ClassVar[bool] = False
+
     # Whether `prepare` is pure array work (no decisions on concrete values, which `vmap`
     # would hide), so that `flowjax.prepare` may prepare fields of one structure as one
     # `vmap` over their stacked parameters. Subclasses that override `prepare` opt in.
     _prepare_vmappable: ClassVar[bool] = False
+
+    def __init_subclass__(cls, **kwargs):
+        super().__init_subclass__(**kwargs)
+        # The declaration and the method agree, checked once when the class is made (not
+        # by inspecting methods whenever a field is prepared).
+        overrides = any(
+            "prepare" in vars(c)
+            for c in cls.__mro__
+            if c is not AbstractField and issubclass(c, AbstractField)
+        )
+        if overrides != cls._has_preparation or (cls._prepare_vmappable and not overrides):
+            raise TypeError(
+                f"{cls.__name__}: a field class that overrides `prepare` declares "
+                "`_has_preparation: ClassVar[bool] = True`, and only such a class sets "
+                "`_prepare_vmappable`."
+            )
 
     def __check_init__(self):
         check_declared(self)
@@ -257,8 +278,8 @@ class Superposition(AbstractField):
         return out
 
 
-def _overrides_prepare(node: Any) -> bool:
-    return isinstance(node, AbstractField) and type(node).prepare is not AbstractField.prepare
+def _prepares(node: Any) -> bool:
+    return isinstance(node, AbstractField) and node._has_preparation
 
 
 class Prepared(AbstractField):
@@ -305,11 +326,9 @@ def prepare(field: AbstractField) -> AbstractField:
     """
     if isinstance(field, Prepared):
         field = field.field
-    nodes = [n for n in jax.tree.leaves(field, is_leaf=_overrides_prepare) if _overrides_prepare(n)]
+    nodes = [n for n in jax.tree.leaves(field, is_leaf=_prepares) if _prepares(n)]
     prepared = iter(_prepare_batched(nodes))
-    field = jax.tree.map(
-        lambda n: next(prepared) if _overrides_prepare(n) else n, field, is_leaf=_overrides_prepare
-    )
+    field = jax.tree.map(lambda n: next(prepared) if _prepares(n) else n, field, is_leaf=_prepares)
     return Prepared(_precheck(field))
 
 

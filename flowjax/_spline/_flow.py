@@ -253,6 +253,7 @@ class SplineFlow(AbstractDirectedSum):
 
     # `prepare` is array work only, so the spline flows of a scene are prepared as one
     # `vmap` (see `flowjax.prepare`).
+    _has_preparation: ClassVar[bool] = True
     _prepare_vmappable: ClassVar[bool] = True
 
     def prepare(self) -> "AbstractField":

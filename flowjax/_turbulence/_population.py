@@ -3,6 +3,7 @@
 import math
 import warnings
 from collections.abc import Sequence
+from typing import ClassVar
 
 import equinox as eqx
 import jax
@@ -279,6 +280,8 @@ class TurbulentField(AbstractField):
     assert int(field.grid_overflow()) == 0
     ```
     """
+
+    _has_preparation: ClassVar[bool] = True  # the culling table
 
     state: TurbulenceState
     cull: bool | None = eqx.field(default=None, static=True)
