@@ -1,6 +1,8 @@
 """`flowjax.BSpline` against `scipy.interpolate.BSpline`, an independent Cox-de Boor recursion
 (Gates 1994, eq. 4.13-4.16) written here, and curves whose shape and length are known."""
 
+from typing import NamedTuple
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -8,6 +10,7 @@ import numpy as np
 import pytest
 import scipy.integrate
 import scipy.interpolate
+from jaxtyping import Array
 
 import flowjax
 
@@ -18,30 +21,66 @@ M_CORRECT = np.array([[-1, 3, -3, 1], [3, -6, 3, 0], [-3, 0, 3, 0], [1, 4, 1, 0]
 M_PRINTED = np.array([[-1, 3, 3, 1], [3, -6, 3, 0], [-3, 0, 3, 0], [1, 4, 1, 0]]) / 6.0
 
 
-# Evaluation is jitted once per curve structure: op-by-op dispatch would dominate the runtime.
-@eqx.filter_jit
-def _evaluate(spline, u):
-    return spline.evaluate(u)
+# Every check of a curve reads what it needs off one compiled program per curve structure
+# (the number of control points and `closed`: uniform, non-uniform and clamped knots are
+# all an array of knots), evaluated at a fixed number of parameters. Compiling is nearly
+# all of this file's cost, and op-by-op dispatch would compile a program per operation.
+N_PARAMETERS = 64
+
+
+class Curve(NamedTuple):
+    """What the checks read off a curve: at each parameter, the point and its first three
+    derivatives (`values`), the span and the four basis functions; for an open curve, the
+    arc length with 16 (the default) and 64 Gauss-Legendre nodes per segment; and for the
+    4-node rule, its nodes, weights, known spans, searched spans, basis and its derivative
+    at the known spans, and basis at the searched spans (`quadrature`)."""
+
+    values: list
+    span: Array
+    basis: Array
+    length: Array | None
+    length_64: Array | None
+    quadrature: tuple
 
 
 @eqx.filter_jit
-def _derivative(spline, u, nu):
-    return spline.evaluate(u) if nu == 0 else spline.derivative(u, nu)
+def _curve(spline, u):
+    values = [spline.evaluate(u)] + [spline.derivative(u, nu) for nu in (1, 2, 3)]
+    span, basis = jax.vmap(spline.basis)(u)
+    nodes, weights = spline.quadrature(4)
+    known = spline.quadrature_spans(4)
+    _, b, db = jax.vmap(spline.basis_with_derivative)(nodes, known)
+    quadrature = (
+        nodes,
+        weights,
+        known,
+        jax.vmap(spline.span)(nodes),
+        b,
+        db,
+        jax.vmap(spline.basis_with_derivative)(nodes)[1],
+    )
+    # (No test here reads the length of a closed curve of this size: not compiled for one.)
+    lengths = (None, None) if spline.closed else (spline.arc_length(), spline.arc_length(64))
+    return Curve(values, span, basis, *lengths, quadrature)
 
 
+def curve(spline, u) -> Curve:
+    """[`Curve`][] of `spline` at parameters `u` (at most `N_PARAMETERS`), as NumPy."""
+    u = np.atleast_1d(np.asarray(u, dtype=np.float64))
+    assert u.ndim == 1 and u.size <= N_PARAMETERS
+    padded = np.concatenate([u, np.full(N_PARAMETERS - u.size, u[0])])
+    out = jax.tree.map(np.asarray, _curve(spline, jax.device_put(padded)))
+    at_u = lambda a: a[: u.size]  # noqa: E731
+    return out._replace(
+        values=[at_u(v) for v in out.values], span=at_u(out.span), basis=at_u(out.basis)
+    )
+
+
+# Curves of other sizes (a Bezier segment, a loop of many points) need only their points
+# and length: one program each.
 @eqx.filter_jit
-def _all_derivatives(spline, u):
-    return [spline.evaluate(u)] + [spline.derivative(u, nu) for nu in (1, 2, 3)]
-
-
-@eqx.filter_jit
-def _basis(spline, u):
-    return jax.vmap(spline.basis)(u)
-
-
-@eqx.filter_jit
-def _arc_length(spline, order=16):
-    return spline.arc_length(order)
+def _points_and_length(spline, u, order=16):
+    return spline.evaluate(u), spline.arc_length(order)
 
 
 # ---------------------------------------------------------------------------------------
@@ -98,8 +137,7 @@ def _random_knots(rng, n, repeat=False):
 
 def _check_against_references(spline, knots, points, u, rtol):
     ref = scipy.interpolate.BSpline(knots, points, 3)
-    for nu, got in enumerate(_all_derivatives(spline, jnp.asarray(u))):
-        got = np.asarray(got)
+    for nu, got in enumerate(curve(spline, u).values):
         want = ref(u, nu=nu)
         scale = max(1.0, float(np.max(np.abs(want))))
         np.testing.assert_allclose(got, want, rtol=0, atol=rtol * scale, err_msg=f"scipy, nu={nu}")
@@ -144,13 +182,12 @@ def test_repeated_knot_at_the_ends_of_the_domain(x64):
     knots = np.array([0, 1, 2, 3, 3, 4, 5, 6, 7, 7, 8, 9, 10.0])
     spline = flowjax.BSpline(points, knots)
     lo, hi = 3.0, 7.0
-    got = np.asarray(_evaluate(spline, jnp.array([lo, hi])))
+    at_ends = curve(spline, [lo, hi])
     want = np.stack(
         [cox_de_boor_curve(knots, points, lo), cox_de_boor_curve(knots, points, hi - 1e-12)]
     )
-    np.testing.assert_allclose(got, want, atol=1e-10)
-    _, b = _basis(spline, jnp.array([lo, hi]))
-    np.testing.assert_allclose(np.asarray(jnp.sum(b, axis=1)), 1.0, atol=1e-14)
+    np.testing.assert_allclose(at_ends.values[0], want, atol=1e-10)
+    np.testing.assert_allclose(np.sum(at_ends.basis, axis=1), 1.0, atol=1e-14)
 
 
 def test_clamped_matches_references_and_interpolates_ends(x64):
@@ -161,11 +198,11 @@ def test_clamped_matches_references_and_interpolates_ends(x64):
     spline = flowjax.BSpline(points, clamped=True)
     np.testing.assert_array_equal(np.asarray(spline.knots), knots)
     _check_against_references(spline, knots, points, _interior(rng, 0, n - 3, 30, knots), 1e-12)
-    ends = jnp.array([0.0, n - 3.0])
-    np.testing.assert_allclose(np.asarray(_evaluate(spline, ends)), points[[0, -1]], atol=1e-14)
+    at_ends = curve(spline, [0.0, n - 3.0])
+    np.testing.assert_allclose(at_ends.values[0], points[[0, -1]], atol=1e-14)
     # A clamped end is tangent to the control polygon: Q'(0) = 3 (P1 - P0) / (t4 - t1).
     np.testing.assert_allclose(
-        np.asarray(_derivative(spline, ends, 1)),
+        at_ends.values[1],
         3 * np.stack([points[1] - points[0], points[-1] - points[-2]]),
         atol=1e-12,
     )
@@ -173,7 +210,7 @@ def test_clamped_matches_references_and_interpolates_ends(x64):
 
 def test_closed_is_periodic_and_c2_across_the_seam(x64):
     rng = np.random.default_rng(4)
-    n = 6
+    n = 9  # as the closed curves below, so one compilation
     points = rng.normal(size=(n, 3))
     spline = flowjax.BSpline(points, closed=True)
     lo, hi = (float(d) for d in spline.domain)
@@ -183,20 +220,22 @@ def test_closed_is_periodic_and_c2_across_the_seam(x64):
     knots = np.arange(-3.0, n + 3 + 1)
     u = _interior(rng, lo, hi, 30, knots)
     _check_against_references(spline, knots, wrapped, u, 1e-12)
+    # Then the seam u = n == u = 0 and points either side of it, h apart.
+    h = 1e-4
+    near_seam = [hi - 2 * h, hi - h, hi, lo, lo + h, lo + 2 * h]
+    at = curve(spline, np.concatenate([u, near_seam]))
     # scipy's periodic extrapolation of that spline agrees: the curve has period n.
     periodic = scipy.interpolate.BSpline(knots, wrapped, 3, extrapolate="periodic")
-    np.testing.assert_allclose(np.asarray(_evaluate(spline, u)), periodic(u - n), atol=1e-12)
-    np.testing.assert_allclose(np.asarray(_evaluate(spline, u)), periodic(u + n), atol=1e-12)
-    # Across the seam u = n == u = 0: value, first and second derivatives agree between the
-    # last segment's left limit and the first segment's right limit (the third jumps, as
-    # at any knot of a cubic spline).
-    seam = jnp.array([hi, lo])
+    np.testing.assert_allclose(at.values[0][: u.size], periodic(u - n), atol=1e-12)
+    np.testing.assert_allclose(at.values[0][: u.size], periodic(u + n), atol=1e-12)
+    # Across the seam: value, first and second derivatives agree between the last
+    # segment's left limit (at u = n) and the first segment's right limit (at u = 0); the
+    # third jumps, as at any knot of a cubic spline.
     for nu in (0, 1, 2):
-        left, right = np.asarray(_derivative(spline, seam, nu))
+        left, right = at.values[nu][u.size + 2], at.values[nu][u.size + 3]
         np.testing.assert_allclose(left, right, atol=1e-12, err_msg=f"nu={nu}")
     # The same by one-sided finite differences of the values on either side of the seam.
-    h = 1e-4
-    q = np.asarray(_evaluate(spline, jnp.array([hi - 2 * h, hi - h, hi, lo, lo + h, lo + 2 * h])))
+    q = at.values[0][u.size :]
     np.testing.assert_allclose(q[2], q[3], atol=1e-14)
     np.testing.assert_allclose((q[2] - q[1]) / h, (q[4] - q[3]) / h, atol=1e-3)
     d2_left = (q[2] - 2 * q[1] + q[0]) / h**2
@@ -206,21 +245,27 @@ def test_closed_is_periodic_and_c2_across_the_seam(x64):
 
 def test_extrapolation_continues_end_segments(x64):
     rng = np.random.default_rng(5)
-    points = rng.normal(size=(5, 3))
-    knots = np.arange(-3.0, 6)
-    u = jnp.array([-0.7, -0.1, 2.1, 2.9])
+    n = 9
+    points = rng.normal(size=(n, 3))
+    knots = np.arange(-3.0, n + 1)
+    u = np.array([-0.7, -0.1, n - 2.9, n - 2.1])  # either side of the domain [0, n - 3]
     ref = scipy.interpolate.BSpline(knots, points, 3, extrapolate=True)
-    np.testing.assert_allclose(
-        np.asarray(_evaluate(flowjax.BSpline(points), u)), ref(np.asarray(u)), atol=1e-12
-    )
+    np.testing.assert_allclose(curve(flowjax.BSpline(points), u).values[0], ref(u), atol=1e-12)
 
 
 def test_batched_shapes_and_default_dtype():
     spline = flowjax.BSpline(np.random.default_rng(6).normal(size=(5, 3)))
-    assert _evaluate(spline, 0.5).shape == (3,)
-    assert _evaluate(spline, jnp.zeros((2, 4))).shape == (2, 4, 3)
-    assert _derivative(spline, jnp.zeros((7,)), 2).shape == (7, 3)
-    assert _evaluate(spline, 0.5).dtype == jnp.float32
+
+    @eqx.filter_jit
+    def shapes(spline):
+        scalar = spline.evaluate(0.5)
+        return scalar, spline.evaluate(jnp.zeros((2, 4))), spline.derivative(jnp.zeros((7,)), 2)
+
+    scalar, grid, second = shapes(spline)
+    assert scalar.shape == (3,)
+    assert grid.shape == (2, 4, 3)
+    assert second.shape == (7, 3)
+    assert scalar.dtype == jnp.float32
 
 
 # ---------------------------------------------------------------------------------------
@@ -228,14 +273,14 @@ def test_batched_shapes_and_default_dtype():
 
 
 def test_uniform_basis_matrix(x64):
-    spline = flowjax.BSpline(np.zeros((8, 3)))
+    spline = flowjax.BSpline(np.zeros((9, 3)))
     rng = np.random.default_rng(7)
-    seg = np.repeat(np.arange(5), 6)
+    seg = np.repeat(np.arange(6), 5)
     t = rng.uniform(0.2, 1.0, seg.size)
-    i, b = _basis(spline, jnp.asarray(seg + t))
-    b = np.asarray(b)
+    at = curve(spline, seg + t)
+    i, b = at.span, at.basis
     # Segment Q_i (eq. 4.8) is the span starting at knot i and uses P_{i-3} .. P_i (eq. 4.10).
-    np.testing.assert_array_equal(np.asarray(i), seg + 3)
+    np.testing.assert_array_equal(i, seg + 3)
     tt = np.stack([t**3, t**2, t, np.ones_like(t)], 1)
     np.testing.assert_allclose(b, tt @ M_CORRECT, atol=1e-14)
     # The expanded basis functions of eq. 4.11, the third one with its sign corrected.
@@ -266,15 +311,15 @@ def test_partition_of_unity(x64, kind):
     n = 9
     spline = _spline_of_kind(rng, n, kind)
     lo, hi = (float(d) for d in spline.domain)
-    u = jnp.asarray(np.concatenate([rng.uniform(lo, hi, 20), [lo, hi]]))
-    _, b = _basis(spline, u)
-    np.testing.assert_allclose(np.asarray(jnp.sum(b, axis=1)), 1.0, atol=1e-12)
-    assert np.all(np.asarray(b) >= -1e-15)
+    u = np.concatenate([rng.uniform(lo, hi, 20), [lo, hi]])
+    b = curve(spline, u).basis
+    np.testing.assert_allclose(np.sum(b, axis=1), 1.0, atol=1e-12)
+    assert np.all(b >= -1e-15)
     # Hence a spline of identical control points is that point.
     same = eqx.tree_at(
-        lambda s: s.control_points, spline, jnp.tile(jnp.array([1.0, -2, 3]), (n, 1))
+        lambda s: s.control_points, spline, jax.device_put(np.tile([1.0, -2, 3], (n, 1)))
     )
-    np.testing.assert_allclose(np.asarray(_evaluate(same, u)), np.tile([1.0, -2, 3], (u.size, 1)))
+    np.testing.assert_allclose(curve(same, u).values[0], np.tile([1.0, -2, 3], (u.size, 1)))
 
 
 @pytest.mark.parametrize("kind", ["uniform", "nonuniform", "repeated", "clamped", "closed"])
@@ -284,14 +329,13 @@ def test_quadrature_spans_are_the_spans_a_search_finds(x64, kind):
     rng = np.random.default_rng(9)
     n = 9
     spline = _spline_of_kind(rng, n, kind)
-    u, w = spline.quadrature(4)
-    known = spline.quadrature_spans(4)
-    searched = np.asarray(jax.vmap(spline.span)(u))
-    live = np.asarray(w) > 0
+    # (The program evaluates `quadrature(4)`, `quadrature_spans(4)`, and the spans and
+    # bases at the nodes.)
+    _, w, known, searched, b, db, b_searched = curve(spline, 0.0).quadrature
+    np.testing.assert_array_equal(known, spline.quadrature_spans(4))
+    live = w > 0
     np.testing.assert_array_equal(known[live], searched[live])
-    _, b, db = (np.asarray(a) for a in jax.vmap(spline.basis_with_derivative)(u, known))
     assert np.all(np.isfinite(b)) and np.all(np.isfinite(db))
-    b_searched = np.asarray(jax.vmap(spline.basis_with_derivative)(u)[1])
     np.testing.assert_allclose(b[live], b_searched[live], atol=1e-12)
 
 
@@ -317,26 +361,22 @@ def test_arc_length_against_scipy_quad(x64):
     spline = flowjax.BSpline(points, knots)
     # |Q'| is the root of a polynomial, not a polynomial: Gauss-Legendre converges
     # quickly but not exactly.
-    np.testing.assert_allclose(float(_arc_length(spline)), want, rtol=2e-5)
-    np.testing.assert_allclose(float(_arc_length(spline, 64)), want, rtol=1e-10)
+    at = curve(spline, knots[3])
+    np.testing.assert_allclose(float(at.length), want, rtol=2e-5)
+    np.testing.assert_allclose(float(at.length_64), want, rtol=1e-10)
 
 
 def test_arc_length_of_a_straight_line(x64):
     # Equally spaced collinear control points: the uniform spline is the segment from
     # (P0 + 4 P1 + P2) / 6 = P1 to P_{n-2}, so its length is n - 3 spacings.
-    n, step = 8, np.array([0.3, -0.4, 1.2])
+    n, step = 9, np.array([0.3, -0.4, 1.2])
     points = np.arange(n)[:, None] * step + np.array([1.0, 2.0, 3.0])
-    spline = flowjax.BSpline(points)
-    np.testing.assert_allclose(
-        float(_arc_length(spline)), (n - 3) * np.linalg.norm(step), rtol=1e-13
-    )
-    ends = np.asarray(_evaluate(spline, jnp.array([0.0, n - 3.0])))
-    np.testing.assert_allclose(ends, points[[1, -2]], atol=1e-13)
+    at = curve(flowjax.BSpline(points), [0.0, n - 3.0])
+    np.testing.assert_allclose(float(at.length), (n - 3) * np.linalg.norm(step), rtol=1e-13)
+    np.testing.assert_allclose(at.values[0], points[[1, -2]], atol=1e-13)
     # Clamped: from P0 to P_{n-1} (with non-constant speed near the ends).
-    clamped = flowjax.BSpline(points, clamped=True)
-    np.testing.assert_allclose(
-        float(_arc_length(clamped)), (n - 1) * np.linalg.norm(step), rtol=1e-10
-    )
+    clamped = curve(flowjax.BSpline(points, clamped=True), 0.0)
+    np.testing.assert_allclose(float(clamped.length), (n - 1) * np.linalg.norm(step), rtol=1e-10)
 
 
 def test_arc_length_of_a_parabola(x64):
@@ -345,11 +385,10 @@ def test_arc_length_of_a_parabola(x64):
     points = np.array([[0, 0, 0], [1 / 3, 0, 0], [2 / 3, 1 / 3, 0], [1, 1, 0.0]])
     spline = flowjax.BSpline(points, clamped=True)
     t = np.linspace(0, 1, 9)
-    np.testing.assert_allclose(
-        np.asarray(_evaluate(spline, t)), np.stack([t, t**2, 0 * t], 1), atol=1e-14
-    )
+    on_curve, length = _points_and_length(spline, jax.device_put(t))
+    np.testing.assert_allclose(np.asarray(on_curve), np.stack([t, t**2, 0 * t], 1), atol=1e-14)
     exact = (2 * np.sqrt(5) + np.arcsinh(2)) / 4
-    np.testing.assert_allclose(float(_arc_length(spline)), exact, rtol=1e-12)
+    np.testing.assert_allclose(float(length), exact, rtol=1e-12)
 
 
 def test_arc_length_of_a_closed_loop_near_circle(x64):
@@ -360,10 +399,9 @@ def test_arc_length_of_a_closed_loop_near_circle(x64):
     points = radius * np.stack([np.cos(angle), np.sin(angle), 0 * angle], 1)
     spline = flowjax.BSpline(points, closed=True)
     shrink = (4 + 2 * np.cos(2 * np.pi / n)) / 6
-    np.testing.assert_allclose(
-        float(_arc_length(spline, 4)), 2 * np.pi * radius * shrink, rtol=1e-4
-    )
-    r = np.linalg.norm(np.asarray(_evaluate(spline, jnp.arange(n, dtype=float))), axis=1)
+    at_knots, length = _points_and_length(spline, jax.device_put(np.arange(n, dtype=float)), 4)
+    np.testing.assert_allclose(float(length), 2 * np.pi * radius * shrink, rtol=1e-4)
+    r = np.linalg.norm(np.asarray(at_knots), axis=1)
     np.testing.assert_allclose(r, radius * shrink, rtol=1e-12)
 
 
@@ -402,37 +440,48 @@ def test_bad_values_inside_jit_raise():
     def at_one_and_a_half(points, knots):
         return flowjax.BSpline(points, knots).evaluate(1.5)
 
-    good = jnp.arange(15.0).reshape(5, 3)
-    knots = jnp.arange(9.0)
-    assert np.all(np.isfinite(np.asarray(at_one_and_a_half(good, knots))))
+    good = np.arange(15.0).reshape(5, 3)
+    knots = np.arange(9.0)
+    assert np.all(np.isfinite(np.asarray(at_one_and_a_half(*jax.device_put((good, knots))))))
+    bad_points = good.copy()
+    bad_points[2, 1] = np.nan
     with pytest.raises(Exception, match="control_points"):
-        at_one_and_a_half(good.at[2, 1].set(jnp.nan), knots)
+        at_one_and_a_half(*jax.device_put((bad_points, knots)))
+    bad_knots = knots.copy()
+    bad_knots[4] = -1.0
     with pytest.raises(Exception, match="knots"):
-        at_one_and_a_half(good, knots.at[4].set(-1.0))
+        at_one_and_a_half(*jax.device_put((good, bad_knots)))
+
+
+# Parameters on and off a first segment whose control points coincide (see below).
+_DEGENERATE_U = [0.0, 0.5, 0.999, 1.5, 2.5]
+
+
+@eqx.filter_jit
+def _length_and_gradients(p, s):
+    """For the uniform curve of control points `p`: its points and first two derivatives
+    at `_DEGENERATE_U`, the gradients of its length and of `|Q(s)|^2` with respect to `p`
+    and `s`, and its length. One program for the two tests below."""
+    spline = flowjax.BSpline(p)
+    u = jnp.asarray(_DEGENERATE_U, p.dtype)
+    values = (spline.evaluate(u), spline.derivative(u), spline.derivative(u, 2))
+    grads = jax.grad(lambda p, s: flowjax.BSpline(p).arc_length(), (0, 1))(p, s)
+    grads_eval = jax.grad(lambda p, s: jnp.sum(flowjax.BSpline(p).evaluate(s) ** 2), (0, 1))(p, s)
+    return values, grads, grads_eval, spline.arc_length()
 
 
 def test_coincident_control_points_give_no_nan(x64):
     # All four points of the first segment coincide: the tangent vanishes along it.
-    points = jnp.array([[0.0, 0, 0]] * 4 + [[1.0, 0, 0], [1.0, 1, 0]])
-    spline = flowjax.BSpline(points)
-    u = jnp.array([0.0, 0.5, 0.999, 1.5, 2.5])
-
-    @eqx.filter_jit
-    def everything(p, s):
-        spline = flowjax.BSpline(p)
-        values = (spline.evaluate(u), spline.derivative(u), spline.derivative(u, 2))
-        grads = jax.grad(lambda p, s: flowjax.BSpline(p).arc_length(), (0, 1))(p, s)
-        grads_eval = jax.grad(lambda p, s: jnp.sum(flowjax.BSpline(p).evaluate(s) ** 2), (0, 1))(
-            p, s
-        )
-        return values, grads, grads_eval, spline.arc_length()
-
-    out = everything(points, jnp.asarray(0.5))
+    points = np.array([[0.0, 0, 0]] * 4 + [[1.0, 0, 0], [1.0, 1, 0]])
+    s = jax.device_put(np.float64(0.5))
+    out = _length_and_gradients(jax.device_put(points), s)
     for leaf in jax.tree_util.tree_leaves(out):
         assert np.all(np.isfinite(np.asarray(leaf)))
-    np.testing.assert_allclose(np.asarray(_derivative(spline, 0.5, 1)), 0.0, atol=1e-15)
+    tangent = np.asarray(out[0][1])
+    assert _DEGENERATE_U[1] == 0.5
+    np.testing.assert_allclose(tangent[1], 0.0, atol=1e-15)
     # All points equal: a point, of length zero (to round-off), with a finite gradient.
-    out = everything(jnp.ones((6, 3)), jnp.asarray(0.5))
+    out = _length_and_gradients(jax.device_put(np.ones((6, 3))), s)
     for leaf in jax.tree_util.tree_leaves(out):
         assert np.all(np.isfinite(np.asarray(leaf)))
     assert abs(float(out[-1])) < 1e-12
@@ -440,12 +489,14 @@ def test_coincident_control_points_give_no_nan(x64):
 
 def test_arc_length_gradient_matches_finite_differences(x64):
     rng = np.random.default_rng(10)
-    points = jnp.asarray(rng.normal(size=(6, 3)))
-    length = eqx.filter_jit(lambda p: flowjax.BSpline(p).arc_length())
-    g = np.asarray(jax.grad(length)(points)).ravel()
+    points = rng.normal(size=(6, 3))
+    s = jax.device_put(np.float64(0.5))
+
+    def length(p):
+        return float(_length_and_gradients(jax.device_put(p), s)[-1])
+
+    g = np.asarray(_length_and_gradients(jax.device_put(points), s)[1][0]).ravel()
     h = 1e-6
-    steps = h * jnp.eye(18).reshape(18, 6, 3)
-    fd = np.array(
-        [(float(length(points + e)) - float(length(points - e))) / (2 * h) for e in steps]
-    )
+    steps = h * np.eye(18).reshape(18, 6, 3)
+    fd = np.array([(length(points + e) - length(points - e)) / (2 * h) for e in steps])
     np.testing.assert_allclose(g, fd, atol=1e-7)

@@ -13,9 +13,27 @@ from .helpers import (
     FAST_COMPILE,
     Ramp,
     assert_divergence_free,
-    jacobians,
+    product,
     values,
 )
+
+# Each evaluation is one compiled program per field structure, dtype and number of points.
+# Point sets are padded (with their first point) to one of two sizes, and large ones are
+# evaluated in chunks of the larger, so that the checks of one primitive share programs
+# whatever their point counts.
+_SMALL, _LARGE = 32, 1280
+
+
+def _values(field, points, t=0.0) -> np.ndarray:
+    """[`values`][] at `points` (shape `(..., 3)`), evaluated on padded point sets."""
+    points = np.asarray(points, dtype=np.float64)
+    flat = points.reshape(-1, 3)
+    size = _SMALL if len(flat) <= _SMALL else _LARGE
+    padded = np.concatenate([flat, np.repeat(flat[:1], -len(flat) % size, axis=0)])
+    out = np.concatenate(
+        [values(field, chunk, t) for chunk in np.split(padded, len(padded) // size)]
+    )
+    return out[: len(flat)].reshape(*points.shape[:-1], 3)
 
 
 def _unit(v) -> np.ndarray:
@@ -53,10 +71,15 @@ def _gates_reference(x, p, direction, a, b, c):
 def _smooth_reference(rho, z, a, b, c):
     """`(v_rho, v_z)` from the stream function `psi = (c/2) rho^2 exp(-rho^2/b^2 - z^2/a^2)`."""
 
-    def psi(rho, z):
-        return c / 2 * rho**2 * jnp.exp(-(rho**2) / b**2 - z**2 / a**2)
+    # Differentiated by JAX, not by hand, in one small program (not one per operation).
+    @jax.jit
+    def gradient(rho, z):
+        def psi(rho, z):
+            return c / 2 * rho**2 * jnp.exp(-(rho**2) / b**2 - z**2 / a**2)
 
-    dpsi_drho, dpsi_dz = jax.vmap(jax.grad(psi, argnums=(0, 1)))(jnp.asarray(rho), jnp.asarray(z))
+        return jax.vmap(jax.grad(psi, argnums=(0, 1)))(rho, z)
+
+    dpsi_drho, dpsi_dz = gradient(jax.device_put(rho), jax.device_put(z))
     return -np.asarray(dpsi_dz) / rho, np.asarray(dpsi_drho) / rho
 
 
@@ -64,8 +87,7 @@ def _smooth_reference(rho, z, a, b, c):
 # Both profiles.
 
 
-@pytest.mark.parametrize("precision", ["float32", "float64"])
-@pytest.mark.parametrize("profile", ["smooth", "gates"])
+@product(profile=["smooth", "gates"], precision=["float32", "float64"])
 def test_divergence_free_off_axis(profile, precision, request):
     if precision == "float64":
         request.getfixturevalue("x64")
@@ -87,7 +109,7 @@ def test_direction_is_normalized(profile):
     points = _cylindrical_points(
         np.asarray(p), d, rng.uniform(0.2, 2, 16), rng.uniform(0, 6, 16), rng.normal(size=16)
     )
-    np.testing.assert_allclose(values(scaled, points), values(unit, points), rtol=2e-6, atol=1e-7)
+    np.testing.assert_allclose(_values(scaled, points), _values(unit, points), rtol=2e-6, atol=1e-7)
 
 
 # ---------------------------------------------------------------------------------------
@@ -104,7 +126,7 @@ def test_gates_matches_thesis_equations(x64):
             p, direction, rng.uniform(0.05, 3, 24), rng.uniform(0, 6.3, 24), 2 * rng.normal(size=24)
         )
         np.testing.assert_allclose(
-            values(field, points), _gates_reference(points, p, direction, a, b, c), rtol=1e-12
+            _values(field, points), _gates_reference(points, p, direction, a, b, c), rtol=1e-12
         )
 
 
@@ -136,7 +158,7 @@ def test_gates_is_zero_all_along_its_axis(precision, request):
     p, d = np.array([0.1, 0.2, 0.3]), _unit([1.0, 2.0, 3.0])
     field = flowjax.DirectedFlow(p.tolist(), d.tolist(), 1.0, 1.0, 1.0, profile="gates")
     on_axis = p + np.array([-1.1, 0.5, 1.7])[:, None] * d  # up to round-off in `x - p`
-    np.testing.assert_array_equal(values(field, on_axis), 0.0)
+    np.testing.assert_array_equal(_values(field, on_axis), 0.0)
 
 
 # ---------------------------------------------------------------------------------------
@@ -149,7 +171,7 @@ def test_smooth_matches_stream_function(x64):
     a, b, c = 0.7, 1.4, -0.9
     field = flowjax.DirectedFlow(p.tolist(), direction.tolist(), a, b, c)
     rho, theta, z = rng.uniform(0.05, 3, 24), rng.uniform(0, 6.3, 24), 1.5 * rng.normal(size=24)
-    v = values(field, _cylindrical_points(p, direction, rho, theta, z))
+    v = _values(field, _cylindrical_points(p, direction, rho, theta, z))
     e1, e2, e = _frame(direction)
     r_hat = np.cos(theta)[:, None] * e1 + np.sin(theta)[:, None] * e2
     v_rho, v_z = _smooth_reference(rho, z, a, b, c)
@@ -159,21 +181,21 @@ def test_smooth_matches_stream_function(x64):
 def test_smooth_speed_c_at_origin_and_decays(x64):
     p, d, a, b, c = np.array([0.2, 0.1, -0.4]), _unit([1.0, -1.0, 0.5]), 0.6, 0.9, 1.7
     field = flowjax.DirectedFlow(p.tolist(), d.tolist(), a, b, c)
-    np.testing.assert_allclose(values(field, p), c * d, rtol=1e-12)
+    np.testing.assert_allclose(_values(field, p), c * d, rtol=1e-12)
     # Along the axis: c exp(-z^2 / a^2) along the direction, decreasing in |z|.
     z = np.linspace(0, 4 * a, 9)
-    along = values(field, p + z[:, None] * d)
+    along = _values(field, p + z[:, None] * d)
     np.testing.assert_allclose(along, c * np.exp(-((z / a) ** 2))[:, None] * d, rtol=1e-12)
     speed = np.linalg.norm(along, axis=-1)
     assert np.all(np.diff(speed) < 0)
     # Across the axis: decreasing out to rho = b (where v_z changes sign), then tiny.
     rho = np.linspace(0, 0.95 * b, 8)
-    across = np.linalg.norm(values(field, _cylindrical_points(p, d, rho, 0.3, 0.0)), axis=-1)
+    across = np.linalg.norm(_values(field, _cylindrical_points(p, d, rho, 0.3, 0.0)), axis=-1)
     assert np.all(np.diff(across) < 0)
     far = _cylindrical_points(
         p, d, np.array([5 * b, 0.0, 4 * b]), 1.0, np.array([0.0, 5 * a, 4 * a])
     )
-    assert np.max(np.abs(values(field, far))) < 1e-6 * c
+    assert np.max(np.abs(_values(field, far))) < 1e-6 * c
 
 
 def _max_speed_on_grid(b_over_a):
@@ -183,7 +205,7 @@ def _max_speed_on_grid(b_over_a):
     field = flowjax.DirectedFlow(p.tolist(), d.tolist(), a, b, c)
     # The field is axisymmetric: a dense grid on a half-plane through the axis is enough.
     rho, z = np.meshgrid(np.linspace(0, 3 * b, 241), np.linspace(-3 * a, 3 * a, 241))
-    speed = np.linalg.norm(values(field, _cylindrical_points(p, d, rho, 0.0, z)), axis=-1)
+    speed = np.linalg.norm(_values(field, _cylindrical_points(p, d, rho, 0.0, z)), axis=-1)
     return speed.max() / c
 
 
@@ -212,13 +234,16 @@ def test_smooth_is_smooth_on_axis(x64):
     field = flowjax.DirectedFlow(p.tolist(), d.tolist(), 0.8, 0.6, 1.1)
     on_axis = p + np.array([0.0, 0.3, -0.5])[:, None] * d
     e1, _, _ = _frame(d)
-    # Continuous across the axis: J changes by O(offset) just off it.
-    j_on, j_near = jacobians(field, on_axis), jacobians(field, on_axis + 1e-9 * e1)
-    assert np.all(np.isfinite(j_on))
-    np.testing.assert_allclose(j_on, j_near, atol=1e-7)
-    v, derivatives = _value_and_derivatives(field, jnp.asarray(p))
+    # Every derivative is finite at the origin and on the axis, and the field is
+    # continuous across the axis: J changes by O(offset) just off it. (One program, for
+    # the point and its derivatives, at each point.)
+    points = np.concatenate([p[None], on_axis, on_axis + 1e-9 * e1])
+    derivatives = [_value_and_derivatives(field, jax.device_put(x))[1] for x in points]
     for leaf in jax.tree_util.tree_leaves(derivatives):
         assert np.all(np.isfinite(np.asarray(leaf)))
+    j = np.stack([np.asarray(jac_fwd) for jac_fwd, _, _ in derivatives])
+    j_on, j_near = j[1:4], j[4:]
+    np.testing.assert_allclose(j_on, j_near, atol=1e-7)
 
 
 @pytest.mark.parametrize("z0", [0.0, 0.4, -1.1])
@@ -231,7 +256,7 @@ def test_smooth_net_flux_through_perpendicular_plane_is_zero(z0, x64):
     rho, w_rho = 4 * b * (nodes + 1), 4 * b * weights
     theta = np.arange(8) * (2 * np.pi / 8)
     rho_g, theta_g = np.meshgrid(rho, theta, indexing="ij")
-    v_axial = values(field, _cylindrical_points(p, d, rho_g, theta_g, z0)) @ d
+    v_axial = _values(field, _cylindrical_points(p, d, rho_g, theta_g, z0)) @ d
     area = (w_rho * rho)[:, None] * (2 * np.pi / 8)
     flux, total = np.sum(area * v_axial), np.sum(area * np.abs(v_axial))
     assert total > 0.1 * c * b**2
@@ -244,11 +269,13 @@ def test_smooth_net_flux_through_perpendicular_plane_is_zero(z0, x64):
 
 def test_rotation_matrix_matches_scipy(x64):
     rng = np.random.default_rng(4)
-    for _ in range(5):
-        axis, angle = rng.normal(size=3) * rng.uniform(0.3, 3), rng.uniform(-4, 4)
+    axes = rng.normal(size=(5, 3)) * rng.uniform(0.3, 3, (5, 1))
+    angles = rng.uniform(-4, 4, 5)
+    # All five in one compiled call (eagerly, each operation would compile on its own).
+    got = jax.jit(jax.vmap(flowjax.rotation_matrix))(jax.device_put(axes), jax.device_put(angles))
+    for axis, angle, matrix in zip(axes, angles, np.asarray(got)):
         expected = Rotation.from_rotvec(_unit(axis) * angle).as_matrix()
-        got = flowjax.rotation_matrix(jnp.asarray(axis), jnp.asarray(angle))
-        np.testing.assert_allclose(got, expected, rtol=1e-12, atol=1e-14)
+        np.testing.assert_allclose(matrix, expected, rtol=1e-12, atol=1e-14)
 
 
 @pytest.mark.parametrize("profile, precision", [("smooth", "float32"), ("gates", "float64")])
@@ -279,7 +306,7 @@ def test_rigid_motion_keeps_divergence_zero(profile, precision, request):
     assert_divergence_free(moved, jnp.asarray(points, dtype=precision), t)
     # The moved field is the rotated velocity of the original at the original point.
     np.testing.assert_allclose(
-        values(moved, points, t), values(inner, local, t) @ rot.T, rtol=1e-4, atol=1e-5
+        _values(moved, points, t), _values(inner, local, t) @ rot.T, rtol=1e-4, atol=1e-5
     )
 
 
@@ -295,13 +322,13 @@ def test_rotating_z_directed_flow_about_y_points_it_along_x(profile, x64):
     points = _cylindrical_points(
         p, [1.0, 0.0, 0.0], rng.uniform(0.2, 2, 16), rng.uniform(0, 6.3, 16), rng.normal(size=16)
     )
-    np.testing.assert_allclose(values(turned, points), values(along_x, points), rtol=1e-10)
+    np.testing.assert_allclose(_values(turned, points), _values(along_x, points), rtol=1e-10)
     # About the world origin: the origin of the primitive turns too.
     moved_p = Rotation.from_rotvec([0.0, np.pi / 2, 0.0]).apply(p)
     along_x = flowjax.DirectedFlow(moved_p.tolist(), [1.0, 0.0, 0.0], a, b, c, profile=profile)
     turned = flowjax.rotate(along_z, [0.0, 1.0, 0.0], np.pi / 2)
     points = points - p + moved_p
-    np.testing.assert_allclose(values(turned, points), values(along_x, points), rtol=1e-10)
+    np.testing.assert_allclose(_values(turned, points), _values(along_x, points), rtol=1e-10)
 
 
 def test_time_varying_translation_moves_the_pattern(x64):
@@ -312,10 +339,12 @@ def test_time_varying_translation_moves_the_pattern(x64):
     points = np.random.default_rng(7).uniform(-1.5, 1.5, (16, 3))
     for t in (0.0, 0.5, 1.3):
         moved = flowjax.DirectedFlow((p + velocity * t).tolist(), d, 0.7, 0.8, 1.5)
-        np.testing.assert_allclose(values(moving, points, t), values(moved, points, t), rtol=1e-12)
         np.testing.assert_allclose(
-            values(moving, points, t), values(field, points - velocity * t, t), rtol=1e-12
+            _values(moving, points, t), _values(moved, points, t), rtol=1e-12
+        )
+        np.testing.assert_allclose(
+            _values(moving, points, t), _values(field, points - velocity * t, t), rtol=1e-12
         )
     # A trainable time-varying translation behaves the same.
     ramp = flowjax.translate(field, Ramp([0.0, 0.0, 0.0], velocity.tolist()))
-    np.testing.assert_allclose(values(ramp, points, 1.3), values(moving, points, 1.3), rtol=1e-12)
+    np.testing.assert_allclose(_values(ramp, points, 1.3), _values(moving, points, 1.3), rtol=1e-12)

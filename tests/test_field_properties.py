@@ -9,27 +9,38 @@ from hypothesis import given, settings
 
 import flowjax
 
+from . import helpers
 from .helpers import (
     COMPOUNDS,
-    FAST_COMPILE,
     PRIMITIVES,
     Scene,
     as_points,
     assert_divergence_free,
     assert_grads_match_fd,
     default_float,
+    parametrize,
+    product,
     safe_points,
-    scene_structures,
     scenes,
 )
 
 # Time-varying parameters have moved away from their t = 0 values by then.
 T = 0.7
 ALL_SCENES = {**PRIMITIVES, **COMPOUNDS}
-# Every example of a random scene compiles a new program (about a second on a small CPU),
-# so the heaviest property tests run half the profile's examples; every primitive is also
-# covered deterministically by the `_each_primitive` tests.
+# Each compound scene's terms are primitives checked on their own, so a compound checks the
+# machinery that sums and moves them. The default suite runs every primitive and one compound
+# per property, each compound in one of them (the operator-built sum for the divergence, the
+# moving rigid motion of a sum for the gradients), and the random scenes below, which are
+# mostly compounds; the slow suite runs the other compounds.
+DIVERGENCE_SCENES = parametrize("name", list(ALL_SCENES), default=[*PRIMITIVES, "algebra"])
+GRADIENT_SCENES = parametrize("name", list(ALL_SCENES), default=[*PRIMITIVES, "rigid-sum"])
+# Every example of a random scene compiles new programs (about a second on a small CPU),
+# and every primitive and a few compounds are covered deterministically by the
+# `_each_primitive` tests. So the default suite runs a few random scenes of each property,
+# and CI's slow suite the rest: together at least half the profile's examples, as before.
+FEW = settings(max_examples=max(2, settings.default.max_examples // 5))
 HALF = settings(max_examples=max(5, settings.default.max_examples // 2))
+REST = settings(max_examples=max(3, HALF.max_examples - FEW.max_examples))
 
 
 @pytest.fixture(params=["float32", "float64"])
@@ -40,25 +51,45 @@ def precision(request):
     return jnp.dtype(request.param)
 
 
-def _check_divergence(scene: Scene, dtype) -> None:
+def _check_divergence(scene: Scene, dtype, check_dtype: bool = True) -> None:
     assert default_float() == dtype
     field, clearance = scene.build()
     points = as_points(safe_points(clearance, T, 8, seed=scene.seed))
-    assert eqx.filter_eval_shape(field, points[0], T).dtype == dtype
+    if check_dtype:
+        assert eqx.filter_eval_shape(field, points[0], T).dtype == dtype
     assert_divergence_free(field, points, T)
 
 
-@pytest.mark.parametrize("name", ALL_SCENES)
+@DIVERGENCE_SCENES
 def test_divergence_free_each_primitive(name):
     # float32, where round-off is largest; the random scenes below run in both precisions.
+    # (The seeds change values only, so the dtype is that of the first.)
     for seed in range(3):
-        _check_divergence(Scene(ALL_SCENES[name], seed), jnp.dtype("float32"))
+        _check_divergence(Scene(ALL_SCENES[name], seed), jnp.dtype("float32"), seed == 0)
 
 
+def _check_divergence_and_no_retrace(scene: Scene, other_seed: int, dtype) -> None:
+    """Divergence-free with the scene's values and with other values of its structure, and
+    the second is the first's compiled program: new values do not retrace. (Both fields
+    are built from different Python floats; the time is an array.)"""
+    _check_divergence(scene, dtype)
+    programs = helpers._relative_divergence._cached._cache_size()
+    _check_divergence(Scene(scene.structure, other_seed), dtype, check_dtype=False)
+    assert helpers._relative_divergence._cached._cache_size() == programs, "retraced"
+
+
+@FEW
+@given(scene=scenes(), other_seed=st.integers(0, 2**31 - 1))
+def test_divergence_free_random_scenes(scene, other_seed, x64):
+    # float64 here; in float32 (as every primitive above) and more scenes in the slow suite.
+    _check_divergence_and_no_retrace(scene, other_seed, jnp.dtype("float64"))
+
+
+@pytest.mark.slow
 @HALF
-@given(scene=scenes())
-def test_divergence_free_random_scenes(scene, precision):
-    _check_divergence(scene, precision)
+@given(scene=scenes(), other_seed=st.integers(0, 2**31 - 1))
+def test_divergence_free_more_random_scenes(scene, other_seed, precision):
+    _check_divergence_and_no_retrace(scene, other_seed, precision)
 
 
 def _check_grads(scene: Scene) -> None:
@@ -67,31 +98,23 @@ def _check_grads(scene: Scene) -> None:
     assert_grads_match_fd(field, points, T, seed=scene.seed)
 
 
-@pytest.mark.parametrize("name", ALL_SCENES)
+@GRADIENT_SCENES
 def test_grads_match_finite_differences_each_primitive(name, x64):
     for seed in range(2):
         _check_grads(Scene(ALL_SCENES[name], seed))
 
 
-@HALF
+@FEW
 @given(scene=scenes())
 def test_grads_match_finite_differences_random_scenes(scene, x64):
     _check_grads(scene)
 
 
-@given(structure=scene_structures(), seeds=st.tuples(st.integers(0, 999), st.integers(0, 999)))
-def test_new_values_do_not_retrace(structure, seeds):
-    @eqx.filter_jit(compiler_options=FAST_COMPILE)
-    @eqx.debug.assert_max_traces(max_traces=1)
-    def evaluate(field, x, t):
-        return field(x, t)
-
-    first, _ = Scene(structure, seeds[0]).build()
-    second, _ = Scene(structure, seeds[1] + 1000).build()
-    # Both are built from (different) Python floats; only the values differ. (The time
-    # is an array: `filter_jit` treats a Python float argument as static, by design.)
-    evaluate(first, jnp.array([0.1, 0.2, 0.3]), jnp.asarray(0.0))
-    evaluate(second, jnp.array([-0.4, 0.5, 1.3]), jnp.asarray(T))
+@pytest.mark.slow
+@REST
+@given(scene=scenes())
+def test_grads_match_finite_differences_more_random_scenes(scene, x64):
+    _check_grads(scene)
 
 
 class _TraceCounter:
@@ -110,8 +133,7 @@ class _Counted(flowjax.AbstractField):
         return self.field(x, t)
 
 
-@pytest.mark.parametrize("chunk_size", [3, 65536])
-@pytest.mark.parametrize("name", ["sum", "rigid-sum"])
+@product(name=["sum", "rigid-sum"], chunk_size=[3, 65536])
 def test_sample_does_not_retrace_on_new_values(name, chunk_size):
     counter = _TraceCounter()
     rng = np.random.default_rng(0)
@@ -141,6 +163,7 @@ def test_ints_floats_and_arrays_share_a_trace(make):
     def evaluate(field, x):
         return field(x, 0.0)
 
+    # Traced and lowered, not compiled: a second trace is what would fail.
     x = jnp.array([1.0, 0.5, 0.2])
     for value in [2, 2.5, np.float32(3.0), np.float64(0.5), jnp.array(1.5), np.array(-1.0)]:
-        evaluate(make(value), x)
+        evaluate.lower(make(value), x)

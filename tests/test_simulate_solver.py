@@ -102,32 +102,41 @@ BOUNDARIES = {
 }
 
 
+def _max_abs(a) -> float:
+    # In NumPy: an eager `jnp.max(jnp.abs(...))` compiles two programs per shape.
+    return float(np.max(np.abs(np.asarray(a))))
+
+
+# The obstacle's cells, in one program (eagerly, a program per operation).
+_solid = eqx.filter_jit(lambda obstacles, grid, t: obstacles.solid(grid, t))
+
+
 @product(obstacle=[False, True], kind=list(BOUNDARIES), dim=[2, 3])
 def test_projection_divergence(x64, dim, kind, obstacle):
     shape = (12, 10, 8)[:dim]
     grid = flowjax.MACGrid(np.zeros(dim), [1.0, 1.2, 0.9][:dim], shape)
     obstacles = None
     if obstacle:
-        center = jnp.array([0.45, 0.6, 0.45])[:dim]
+        center = np.array([0.45, 0.6, 0.45])[:dim]
         obstacles = flowjax.Obstacle(
             lambda x, t: jnp.linalg.norm(x[:dim] - center) - 0.25,
-            velocity=jnp.full((dim,), 0.3),
+            velocity=np.full((dim,), 0.3),
         )
     sim = flowjax.Simulation(grid, BOUNDARIES[kind](dim), obstacles=obstacles)
     expected = flowjax.CGPressure if obstacle or kind == "open" else flowjax.SpectralPressure
     assert isinstance(sim.pressure, expected)
     rng = np.random.default_rng(0)
-    faces = tuple(jnp.asarray(rng.normal(size=grid.face_shape(d))) for d in range(dim))
-    before = float(jnp.max(jnp.abs(sim.divergence(faces))))
+    faces = tuple(jax.device_put(rng.normal(size=grid.face_shape(d))) for d in range(dim))
+    before = _max_abs(sim.divergence(faces))
     projected = sim.project(faces)
-    div = sim.divergence(projected)
+    div = np.asarray(sim.divergence(projected))
     if obstacle:
-        solid = obstacles.solid(grid, jnp.array(0.0))
-        assert 0 < int(jnp.sum(solid)) < solid.size
-        div = jnp.where(solid, 0.0, div)
+        solid = np.asarray(_solid(obstacles, grid, jax.device_put(np.float64(0.0))))
+        assert 0 < int(np.sum(solid)) < solid.size
+        div = np.where(solid, 0.0, div)
     # FFT/DCT: exact to round-off; CG: its 1e-12 relative tolerance.
     tol = 1e-13 if isinstance(sim.pressure, flowjax.SpectralPressure) else 1e-11
-    assert float(jnp.max(jnp.abs(div))) < tol * before
+    assert _max_abs(div) < tol * before
     # Projecting twice changes nothing (a projection), and the walls' normal velocity is
     # the walls'.
     again = sim.project(projected)
@@ -137,10 +146,11 @@ def test_projection_divergence(x64, dim, kind, obstacle):
     for d in range(dim):
         if not lid.is_periodic(d):
             low, high = lid.kinds[d]
+            u = np.asarray(projected[d])
             if low != "open":
-                np.testing.assert_allclose(jnp.take(projected[d], 0, axis=d), 0.0, atol=1e-12)
+                np.testing.assert_allclose(np.take(u, 0, axis=d), 0.0, atol=1e-12)
             if high != "open":
-                np.testing.assert_allclose(jnp.take(projected[d], -1, axis=d), 0.0, atol=1e-12)
+                np.testing.assert_allclose(np.take(u, -1, axis=d), 0.0, atol=1e-12)
 
 
 def test_projection_of_divergence_free_field_is_identity(x64):
@@ -154,8 +164,8 @@ def test_projection_of_divergence_free_field_is_identity(x64):
     psi = np.outer(np.sin(np.pi * xs) ** 2, np.sin(np.pi * xs) ** 2)  # zero on the walls
     u = np.diff(psi, axis=1) / h  # u = d psi / dy on x-faces
     v = -np.diff(psi, axis=0) / h
-    faces = (jnp.asarray(u), jnp.asarray(v))
-    assert float(jnp.max(jnp.abs(sim.divergence(faces)))) < 1e-12
+    faces = (jax.device_put(u), jax.device_put(v))
+    assert _max_abs(sim.divergence(faces)) < 1e-12
     for a, b in zip(sim.project(faces), faces):
         np.testing.assert_allclose(a, b, atol=1e-12)
 
@@ -316,15 +326,37 @@ class _Jacobi(flowjax.AbstractPressure):
         )
 
 
+# A run of a lid-driven cavity, which the tests below share: each simulation structure is
+# one compiled program of several seconds, and every value here is an array leaf of it
+# (`test_values_do_not_retrace`), so runs of other speeds, viscosities and time steps reuse
+# it. With viscosity between walls, both the viscosity and the pressure solves are CG.
+_LID_GRID = ([0.0, 0.0], [1.0, 1.0], (12, 12))
+_LID_STEPS = 3
+
+
+def _lid_simulation(viscosity=0.01, speed=1.0, advection="semi-lagrangian", pressure="cg"):
+    return flowjax.Simulation(
+        flowjax.MACGrid(*_LID_GRID),
+        flowjax.Boundary.lid_driven(2, speed),
+        viscosity=viscosity,
+        advection=advection,
+        pressure=pressure,
+    )
+
+
 def test_advection_and_pressure_schemes_are_objects():
     # The names are shorthands for the objects, and a scheme of one's own is taken as a
     # built-in one: the same run, and a divergence-free projection.
-    grid = flowjax.MACGrid([0.0, 0.0], [1.0, 1.0], (12, 12))
+    grid = flowjax.MACGrid(*_LID_GRID)
     lid = flowjax.Boundary.lid_driven(2)
 
+    # The three runs start from one initial state (the fluid at rest), made once: each
+    # scheme's `init` would compile its own projection.
+    start = _lid_simulation().init()
+
     def run(**kw):
-        sim = flowjax.Simulation(grid, lid, viscosity=0.01, **kw)
-        return sim, flowjax.simulate(sim, sim.init(), n_steps=3, dt=0.02)
+        sim = _lid_simulation(**kw)
+        return sim, flowjax.simulate(sim, start, n_steps=_LID_STEPS, dt=0.02)
 
     _, by_name = run(advection="semi-lagrangian", pressure="cg")
     sim, by_object = run(advection=flowjax.SemiLagrangian(), pressure=flowjax.CGPressure())
@@ -345,32 +377,34 @@ def test_advection_and_pressure_schemes_are_objects():
 
 def test_n_frames_is_the_deprecated_name_of_n_steps():
     # One vocabulary with advect, simulate_particles and simulate_turbulence: `n_steps`
-    # recorded steps after the initial state.
-    grid = flowjax.MACGrid([0.0, 0.0], [1.0, 1.0], (8, 8))
-    sim = flowjax.Simulation(grid, flowjax.Boundary.periodic(2))
-    new = flowjax.simulate(sim, sim.init(), n_steps=2, dt=0.1)
+    # recorded steps after the initial state. (The shared cavity run: no new program.)
+    sim = _lid_simulation()
+    n = _LID_STEPS
+    new = flowjax.simulate(sim, sim.init(), n_steps=n, dt=0.02)
     with pytest.warns(DeprecationWarning, match="simulate's `n_frames` is now `n_steps`"):
-        old = flowjax.simulate(sim, sim.init(), n_frames=2, dt=0.1)
+        old = flowjax.simulate(sim, sim.init(), n_frames=n, dt=0.02)
     np.testing.assert_array_equal(old.times, new.times)
-    assert old.times.shape == (3,)
+    assert old.times.shape == (n + 1,)
     with pytest.warns(DeprecationWarning, match="Simulation.run's `n_frames` is now `n_steps`"):
-        ran = sim.run(sim.init(), n_frames=2, dt=0.1)
+        ran = sim.run(sim.init(), n_frames=n, dt=0.02)
     np.testing.assert_array_equal(ran.times, new.times)
     with pytest.raises(TypeError, match="not both `n_steps` and `n_frames`"):
-        flowjax.simulate(sim, sim.init(), n_steps=2, n_frames=2)
+        flowjax.simulate(sim, sim.init(), n_steps=n, n_frames=n)
 
 
 def test_bad_input_errors():
     grid = flowjax.MACGrid([0.0, 0.0], [1.0, 1.0], (8, 8))
     sim = flowjax.Simulation(grid, flowjax.Boundary.periodic(2))
+    # (Arrays made in NumPy: an eager `jnp.zeros` compiles a program per shape.)
+    zeros = lambda shape: jax.device_put(np.zeros(shape))  # noqa: E731
     with pytest.raises(ValueError, match=r"`velocity\[1\]` must have shape \(8, 9\)"):
-        sim.init((jnp.zeros((9, 8)), jnp.zeros((8, 8))))
+        sim.init((zeros((9, 8)), zeros((8, 8))))
     with pytest.raises(ValueError, match="`density` must have the grid's cell shape"):
-        sim.init(density=jnp.zeros((8, 7)))
+        sim.init(density=zeros((8, 7)))
     with pytest.raises(ValueError, match=r"initial `velocity\[0\]` holds NaN"):
-        sim.init((jnp.full((9, 8), jnp.nan), jnp.zeros((8, 9))))
+        sim.init((jax.device_put(np.full((9, 8), np.nan)), zeros((8, 9))))
     state = sim.init()
-    bad = eqx.tree_at(lambda s: s.velocity, state, (jnp.zeros((8, 8)), jnp.zeros((8, 9))))
+    bad = eqx.tree_at(lambda s: s.velocity, state, (zeros((8, 8)), zeros((8, 9))))
     with pytest.raises(ValueError, match=r"`state.velocity\[0\]` must have shape \(9, 8\)"):
         flowjax.simulate(sim, bad, n_steps=1)
     with pytest.raises(ValueError, match="MACGrid: `lower` must have shape"):
@@ -385,7 +419,9 @@ def test_bad_input_errors():
         flowjax.simulate(sim, state, n_steps=0)
     with pytest.raises(ValueError, match="pressure='spectral'` needs a box without obstacles"):
         flowjax.Simulation(
-            grid, pressure="spectral", obstacles=flowjax.Obstacle(jnp.zeros((8, 8), bool))
+            grid,
+            pressure="spectral",
+            obstacles=flowjax.Obstacle(jax.device_put(np.zeros((8, 8), bool))),
         )
 
 
@@ -429,17 +465,14 @@ def test_nonfinite_state_is_reported():
 
 
 def test_values_do_not_retrace():
-    grid = flowjax.MACGrid([0.0, 0.0], [1.0, 1.0], (8, 8))
-
-    def make(nu, speed):
-        return flowjax.Simulation(grid, flowjax.Boundary.lid_driven(2, speed), viscosity=nu)
-
-    sim = make(0.01, 1.0)
-    flowjax.simulate(sim, sim.init(), n_steps=2, dt=0.05)
+    # The shared cavity run (compiled once, whichever test runs first), then the same
+    # structure with another viscosity, lid speed and time step.
+    sim = _lid_simulation(0.01, 1.0)
+    flowjax.simulate(sim, sim.init(), n_steps=_LID_STEPS, dt=0.02)
     traced = flowjax._simulate._sim._simulate._cached._cache_size()
     for nu, speed, dt in ((0.02, 0.5, 0.04), (0.005, 2.0, 0.01)):
-        sim = make(nu, speed)
-        flowjax.simulate(sim, sim.init(), n_steps=2, dt=dt)
+        sim = _lid_simulation(nu, speed)
+        flowjax.simulate(sim, sim.init(), n_steps=_LID_STEPS, dt=dt)
     assert flowjax._simulate._sim._simulate._cached._cache_size() == traced
 
 
@@ -527,11 +560,12 @@ def _step(sim, state, dt=0.05):
 
 def test_nonfinite_wall_speed_is_refused():
     good = flowjax.Boundary.lid_driven(2, 1.0)
+    lid = eqx.filter_jit(lambda s: flowjax.Boundary.lid_driven(2, s).velocity)
     sim = _walled(good)
     state = sim.init()
     new = _step(sim, state)
     assert int(new.status) == 0
-    assert float(jnp.max(jnp.abs(sim.divergence(new.velocity)))) < 1e-4
+    assert _max_abs(sim.divergence(new.velocity)) < 1e-4
     for speed in (np.nan, np.inf):
         with pytest.raises(ValueError, match=r"Boundary.lid_driven: `speed` must be finite"):
             flowjax.Boundary.lid_driven(2, speed)
@@ -541,10 +575,11 @@ def test_nonfinite_wall_speed_is_refused():
             flowjax.Boundary("no-slip", velocity, dim=2)
         # Traced inside jit: a runtime error naming the parameter.
         with pytest.raises(Exception, match=r"`speed` holds NaN or inf"):
-            lid = eqx.filter_jit(lambda s: flowjax.Boundary.lid_driven(2, s).velocity)
             jax.block_until_ready(lid(jnp.asarray(speed)))
         # Values replaced after construction are refused by `Simulation` and `simulate`...
-        bad = eqx.tree_at(lambda b: b.velocity, good, good.velocity.at[1, 1, 0].set(speed))
+        wall = np.array(good.velocity)
+        wall[1, 1, 0] = speed
+        bad = eqx.tree_at(lambda b: b.velocity, good, jax.device_put(wall))
         with pytest.raises(ValueError, match=r"Simulation: `boundary.velocity` must be finite"):
             flowjax.Simulation(sim.grid, bad, viscosity=0.01)
         sim_bad = eqx.tree_at(lambda s: s.boundary, sim, bad)
@@ -567,8 +602,8 @@ def test_nan_force_with_viscosity_between_walls_is_reported():
         state = _step(sim, state)
         assert int(state.status) == 0
         assert all(np.all(np.isfinite(np.asarray(u))) for u in state.velocity)
-        assert float(jnp.max(jnp.abs(sim.divergence(state.velocity)))) < 1e-4
-    assert float(jnp.max(jnp.abs(state.velocity[0]))) > 1e-2  # the force moved the fluid
+        assert _max_abs(sim.divergence(state.velocity)) < 1e-4
+    assert _max_abs(state.velocity[0]) > 1e-2  # the force moved the fluid
     state = _step(sim, state)  # t = 0.1: a NaN force
     assert int(state.status) == flowjax.SimulationStatus.NONFINITE_VELOCITY
     assert not np.all(np.isfinite(np.asarray(state.velocity[0])))
@@ -586,13 +621,14 @@ def test_cg_reports_a_nonfinite_right_hand_side():
     def matvec(x):
         return jnp.asarray(lap, x.dtype) @ x
 
-    diag = jnp.full((n,), 3.0)
-    rhs = jnp.linspace(1.0, 2.0, n)
-    x, failed = _cg(matvec, rhs, diag, flowjax.CGSettings())
+    # Compiled, as in the step that calls it: one program for the three right-hand sides.
+    solve = jax.jit(lambda rhs: _cg(matvec, rhs, jnp.full((n,), 3.0), flowjax.CGSettings()))
+    rhs = np.linspace(1.0, 2.0, n, dtype=np.float32)
+    x, failed = solve(jax.device_put(rhs))
     assert not bool(failed)
-    np.testing.assert_allclose(lap @ np.asarray(x), np.asarray(rhs), rtol=1e-4)
-    for bad in (jnp.nan, jnp.inf):
-        x, failed = _cg(matvec, rhs.at[2].set(bad), diag, flowjax.CGSettings())
+    np.testing.assert_allclose(lap @ np.asarray(x), rhs, rtol=1e-4)
+    for bad in (np.nan, np.inf):
+        x, failed = solve(jax.device_put(np.where(np.arange(n) == 2, bad, rhs).astype(np.float32)))
         assert bool(failed)
         assert np.all(np.isnan(np.asarray(x)))
 
@@ -617,7 +653,7 @@ def test_hostile_simulation_values_are_refused():
     through = inflow.copy()
     through[0, 1, 0] = 1.0
     sim = flowjax.Simulation(grid, flowjax.Boundary("free-slip", through, dim=2))
-    u, v = sim.project(tuple(jnp.zeros(grid.face_shape(d)) for d in range(2)))
+    u, v = sim.project(tuple(jax.device_put(np.zeros(grid.face_shape(d))) for d in range(2)))
     np.testing.assert_allclose(u, 1.0, atol=1e-5)
     np.testing.assert_allclose(v, 0.0, atol=1e-5)
     flowjax.Simulation(grid, flowjax.Boundary([("free-slip", "open"), "free-slip"], inflow))

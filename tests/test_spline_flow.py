@@ -11,7 +11,7 @@ import scipy.interpolate
 
 import flowjax
 
-from .helpers import DIV_RTOL, central_difference_gradient, default_float
+from .helpers import DIV_RTOL, central_difference_gradient, default_float, product
 
 
 def _random_spline(rng, n=6, closed=False):
@@ -36,6 +36,23 @@ def _sample(field, points):
     return jax.vmap(field)(points)
 
 
+# A compiled program per flow structure and number of points: point sets are padded (with
+# their first point) to a multiple of this, so that the checks of one flow share one.
+_BLOCK = 32
+
+
+def _velocities(flow, points) -> np.ndarray:
+    """The velocities of `flow` at `points` (shape `(n, 3)`), as NumPy."""
+    points = np.asarray(points, dtype=np.float64)
+    padded = np.concatenate([points, np.repeat(points[:1], -len(points) % _BLOCK, axis=0)])
+    return np.asarray(_sample(flow, jax.device_put(padded)))[: len(points)]
+
+
+@eqx.filter_jit
+def _sample_each(flows, points):
+    return [jax.vmap(flow)(points) for flow in flows]
+
+
 @eqx.filter_jit
 def _relative_divergence(field, points):
     # |tr J| / |J|_F: round-off in the trace is measured against the size of the entries.
@@ -46,18 +63,17 @@ def _relative_divergence(field, points):
     return jax.vmap(one)(points)
 
 
-@eqx.filter_jit
-def _curve(spline, u):
-    return spline.evaluate(u), spline.derivative(u)
-
-
-def _distance_to_curve(spline, points, samples=4000):
-    # Dense samples of the curve from scipy (no compilation, and an independent evaluation).
+def _scipy_curve(spline) -> scipy.interpolate.BSpline:
+    # The curve from scipy: no compilation, and an independent evaluation.
     cp = np.asarray(spline.control_points)
     if spline.closed:
         cp = np.concatenate([cp, cp[:3]])
-    lo, hi = (float(d) for d in spline.domain)
-    curve = scipy.interpolate.BSpline(np.asarray(spline.knots), cp, 3)(np.linspace(lo, hi, samples))
+    return scipy.interpolate.BSpline(np.asarray(spline.knots), cp, 3)
+
+
+def _distance_to_curve(spline, points, samples=4000):
+    lo, hi = (float(d) for d in np.asarray(spline.knots)[[3, -4]])
+    curve = _scipy_curve(spline)(np.linspace(lo, hi, samples))
     diff = np.asarray(points)[:, None, :] - curve[None, :, :]
     return np.min(np.linalg.norm(diff, axis=-1), axis=1)
 
@@ -66,19 +82,7 @@ def _distance_to_curve(spline, points, samples=4000):
 # Divergence.
 
 
-@pytest.mark.parametrize(
-    "profile, order, dtype",
-    [
-        ("smooth", 1, "float32"),
-        ("smooth", 5, "float64"),
-        ("gates", 1, "float64"),
-        ("gates", 5, "float32"),
-        pytest.param("smooth", 5, "float32", marks=pytest.mark.slow),
-        pytest.param("smooth", 1, "float64", marks=pytest.mark.slow),
-        pytest.param("gates", 5, "float64", marks=pytest.mark.slow),
-        pytest.param("gates", 1, "float32", marks=pytest.mark.slow),
-    ],
-)
+@product(profile=["smooth", "gates"], order=[1, 5], dtype=["float32", "float64"])
 def test_divergence_free_at_any_order(request, profile, order, dtype):
     # The discrete field is a finite sum of divergence-free directed flows, so it is exactly
     # divergence-free at every order, however poorly the quadrature resolves the curve.
@@ -97,8 +101,8 @@ def test_divergence_free_at_any_order(request, profile, order, dtype):
         profile=profile,
     )
     assert flow.spline.control_points.dtype == precision == default_float()
-    points = jnp.asarray(spline.control_points[1:-1].mean(0) + rng.normal(size=(32, 3)))
-    rel = np.asarray(_relative_divergence(flow, points.astype(precision)))
+    points = np.asarray(spline.control_points)[1:-1].mean(0) + rng.normal(size=(32, 3))
+    rel = np.asarray(_relative_divergence(flow, jax.device_put(points.astype(precision))))
     assert np.all(np.isfinite(rel))
     assert rel.max() <= DIV_RTOL[precision], rel.max()
 
@@ -122,11 +126,13 @@ def test_straight_spline_flows_at_strength_along_the_curve(x64):
     n, strength = 12, 1.7
     origin = np.array([0.5, -1.0, 2.0])
     spline = flowjax.BSpline(origin + np.arange(n)[:, None] * d)
-    flow = flowjax.SplineFlow(spline, strength=strength, radius=0.4, order=4)
+    # Given per control point (all equal), as in the next test, so that the two share a
+    # compiled program; scalar strengths are taken by the tests further down.
+    flow = flowjax.SplineFlow(spline, strength=np.full(n, strength), radius=0.4, order=4)
     # The curve runs from P1 to P_{n-2}; stay a few radii away from its ends.
     s = np.linspace(3.0, n - 4.0, 25)
-    on_curve = jnp.asarray(origin + s[:, None] * d)
-    v = np.asarray(_sample(flow, on_curve))
+    on_curve = origin + s[:, None] * d
+    v = _velocities(flow, on_curve)
     speed = np.linalg.norm(v, axis=1)
     np.testing.assert_allclose(speed, strength, rtol=2e-3)
     # Tangent to the curve (exactly, by symmetry, up to round-off).
@@ -136,27 +142,28 @@ def test_straight_spline_flows_at_strength_along_the_curve(x64):
     side = np.cross(d, [0.0, 0.0, 1.0])
     side /= np.linalg.norm(side)
     for offset, lo, hi in [(0.1, 0.8, 0.99), (0.25, 0.3, 0.8)]:
-        vo = np.asarray(_sample(flow, on_curve + offset * side))
+        vo = _velocities(flow, on_curve + offset * side)
         np.testing.assert_array_less(lo * strength, vo @ d)
         np.testing.assert_array_less(vo @ d, hi * strength)
-    far = np.asarray(_sample(flow, on_curve + 5.0 * side))
+    far = _velocities(flow, on_curve + 5.0 * side)
     assert np.abs(far).max() < 1e-8
 
 
 def test_per_point_strength_sets_the_speed_locally(x64):
-    n = 14
+    n = 12  # the curve runs from x = 1 to x = 10
     d = np.array([1.0, 0.0, 0.0])
     spline = flowjax.BSpline(np.arange(n)[:, None] * d)
     base = flowjax.SplineFlow(spline, strength=np.ones(n), radius=0.4, order=4)
-    # Double the strength on the second half of the curve's control points.
+    # Double the strength on the second half of the curve's control points (x >= 6). The
+    # points are 2.5 and 3.5 away from the change, several axial extents (0.4).
     doubled = flowjax.SplineFlow(
         spline, strength=np.where(np.arange(n) < n // 2, 1.0, 2.0), radius=0.4, order=4
     )
-    first = jnp.array([[3.0, 0, 0], [3.0, 0.1, 0]])
-    second = jnp.array([[10.0, 0, 0], [10.0, 0.1, 0]])
+    first = np.array([[2.5, 0, 0], [2.5, 0.1, 0]])
+    second = np.array([[8.5, 0, 0], [8.5, 0.1, 0]])
     for pts, ratio in [(first, 1.0), (second, 2.0)]:
-        vb = np.linalg.norm(np.asarray(_sample(base, pts)), axis=1)
-        vd = np.linalg.norm(np.asarray(_sample(doubled, pts)), axis=1)
+        vb = np.linalg.norm(_velocities(base, pts), axis=1)
+        vd = np.linalg.norm(_velocities(doubled, pts), axis=1)
         np.testing.assert_allclose(vd / vb, ratio, rtol=1e-2)
 
 
@@ -170,18 +177,15 @@ def test_field_converges_with_order(x64, profile):
     rng = np.random.default_rng(5)
     # Points around the curve, a little off it (the gates profile is singular on it).
     u = rng.uniform(0.5, 5.5, 40)
-    pos, tangent = (np.asarray(a) for a in _curve(spline, jnp.asarray(u)))
+    pos, tangent = _scipy_curve(spline)(u), _scipy_curve(spline).derivative()(u)
     off = rng.normal(size=(40, 3))
     off -= np.sum(off * tangent, 1, keepdims=True) * tangent / np.sum(tangent**2, 1)[:, None]
     off *= rng.uniform(0.15, 0.6, (40, 1)) / np.linalg.norm(off, axis=1, keepdims=True)
     points = jnp.asarray(pos + off)
     orders = (2, 4, 8) if profile == "smooth" else (2, 4, 8, 16)
-    fields = {
-        k: np.asarray(
-            _sample(flowjax.SplineFlow(spline, 1.0, radius=0.5, order=k, profile=profile), points)
-        )
-        for k in orders
-    }
+    flows = [flowjax.SplineFlow(spline, 1.0, radius=0.5, order=k, profile=profile) for k in orders]
+    # The orders in one compiled program.
+    fields = dict(zip(orders, (np.asarray(v) for v in _sample_each(flows, points))))
     errors = [np.abs(fields[k] - fields[2 * k]).max() for k in orders[:-1]]
     assert all(b < a for a, b in zip(errors, errors[1:])), errors
     if profile == "smooth":
@@ -214,7 +218,7 @@ def test_streamline_follows_a_circular_arc(x64):
     radius = 0.5
     spline = flowjax.BSpline(_arc_points())
     flow = flowjax.SplineFlow(spline, strength=1.0, radius=radius, order=4)
-    x0 = _curve(spline, jnp.asarray(0.3))[0]
+    x0 = jnp.asarray(_scipy_curve(spline)(0.3))
     path = _trace(flow, x0, 0.02, 300)  # about 6 units of arc, stopping short of the end
     travelled = np.sum(np.linalg.norm(np.diff(path, axis=0), axis=1))
     assert travelled > 4.0
@@ -226,15 +230,16 @@ def test_closed_spline_flow_circulates(x64):
     spline = flowjax.BSpline(_loop_points(), closed=True)
     flow = flowjax.SplineFlow(spline, strength=1.0, radius=radius, order=4)
 
-    @eqx.filter_jit
-    def length_and_circulation(flow):
-        u, w = flow.spline.quadrature(8)
-        pos, tangent = flow.spline.evaluate(u), flow.spline.derivative(u)
-        v = jax.vmap(flow)(pos)
-        length = jnp.sum(w * jnp.linalg.norm(tangent, axis=1))
-        return length, jnp.sum(w * jnp.sum(v * tangent, axis=1)), pos[0]
-
-    length, circulation, start = (np.asarray(a) for a in length_and_circulation(flow))
+    # The loop and its tangent from scipy, at Gauss-Legendre nodes (8 per unit segment):
+    # only the flow is evaluated by the program.
+    nodes, weights = np.polynomial.legendre.leggauss(8)
+    segments = len(_loop_points())
+    u = (np.arange(segments)[:, None] + (nodes + 1) / 2).ravel()
+    w = np.tile(weights / 2, segments)
+    pos, tangent = _scipy_curve(spline)(u), _scipy_curve(spline).derivative()(u)
+    v = _velocities(flow, pos)
+    length = np.sum(w * np.linalg.norm(tangent, axis=1))
+    circulation, start = np.sum(w * np.sum(v * tangent, axis=1)), pos[0]
     # The circulation round the loop is about strength times its length.
     np.testing.assert_allclose(circulation, length, rtol=0.05)
     # A particle on the loop goes once round it, and stays on it.
@@ -261,15 +266,18 @@ def test_gradients_match_finite_differences(x64, profile):
     cotangent = jnp.asarray(rng.normal(size=points.shape))
     sizes = np.cumsum([0, 3 * n, n, n])
 
-    @eqx.filter_jit
     def loss(flat):
         p, c, r = (flat[a:b] for a, b in zip(sizes[:-1], sizes[1:]))
         flow = flowjax.SplineFlow(flowjax.BSpline(p.reshape(n, 3)), c, r, order=3, profile=profile)
         return jnp.sum(jax.vmap(flow)(points) * cotangent)
 
+    # One program for the gradient and the loss the differences are taken of.
+    value_and_grad = jax.jit(jax.value_and_grad(loss))
     flat = np.concatenate([cp.ravel(), strength, radius])
-    grad = np.asarray(jax.jit(jax.grad(loss))(jnp.asarray(flat)))
-    fd = central_difference_gradient(lambda f: float(loss(jnp.asarray(f))), flat, step=1e-6)
+    grad = np.asarray(value_and_grad(jax.device_put(flat))[1])
+    fd = central_difference_gradient(
+        lambda f: float(value_and_grad(jax.device_put(f))[0]), flat, step=1e-6
+    )
     scale = max(np.abs(fd).max(), 1.0)
     np.testing.assert_allclose(grad, fd, rtol=1e-6, atol=1e-6 * scale)
 
@@ -314,7 +322,8 @@ def test_no_retrace_when_values_change():
         )
         assert np.isfinite(float(speed(flow, x)))
 
-    # Python scalars become arrays too, so scalar parameters don't retrace either.
+    # Python scalars become arrays too, so scalar parameters don't retrace either. (Traced
+    # and lowered, not compiled: a second trace is what would fail.)
     @eqx.filter_jit
     @eqx.debug.assert_max_traces(max_traces=1)
     def speed_scalar(flow, x):
@@ -322,7 +331,7 @@ def test_no_retrace_when_values_change():
 
     spline = flowjax.BSpline(rng.normal(size=(6, 3)))
     for s, r in [(1.0, 0.5), (2.0, 0.7), (3, 1)]:
-        speed_scalar(flowjax.SplineFlow(spline, strength=s, radius=r), x)
+        speed_scalar.lower(flowjax.SplineFlow(spline, strength=s, radius=r), x)
 
 
 # ---------------------------------------------------------------------------------------
