@@ -150,11 +150,17 @@ def test_output_dtype(precision, request):
     for name, field in fields.items():
         for leaf in jax.tree_util.tree_leaves(eqx.filter(field, eqx.is_inexact_array)):
             assert leaf.dtype == precision, name
-    # One evaluation of everything at once: any stray dtype would promote the sum.
+    # One evaluation of everything at once: any stray dtype would promote the sum. The
+    # dtype is decided when `sample` is traced, so it is read from the trace
+    # (`jax.eval_shape`), without compiling a program that would not change it.
     everything = flowjax.Superposition(list(fields.values()))
-    assert flowjax.sample(everything, POINTS[:2]).dtype == precision
+
+    def dtype_of_sample(points):
+        return jax.eval_shape(lambda: flowjax.sample(everything, points)).dtype
+
+    assert dtype_of_sample(POINTS[:2]) == precision
     # Integer points are converted to the default float.
-    assert flowjax.sample(everything, np.array([[1, 2, 3], [0, 1, 2]])).dtype == precision
+    assert dtype_of_sample(np.array([[1, 2, 3], [0, 1, 2]])) == precision
 
 
 # ---------------------------------------------------------------------------------------

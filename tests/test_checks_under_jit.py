@@ -4,6 +4,11 @@
 points (`advect`, `sample`, ...); time-varying parameters are still checked at every
 evaluation. These cases pass bad values *through* a jitted `advect`, so nothing is caught
 at construction time.
+
+The checks are runtime branches of the compiled program, not part of its structure, so
+most cases put their bad value into one and the same scene (a superposition holding one
+of every kind of parameter, constant and time-varying): its `advect` is compiled once and
+each case runs it with other values, which is also what a user's fit does.
 """
 
 import equinox as eqx
@@ -11,6 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from jaxtyping import Array
 
 import flowjax
 
@@ -20,23 +26,56 @@ GOOD = flowjax.LineVortex([0.0, 0, 0], [0.0, 0, 1], 0.3, 0.2)
 
 @eqx.filter_jit
 def _advect(field):
-    return flowjax.advect(field, X, 0.0, 0.03, 3)
+    # One Euler step per frame: the checks are in the field's evaluation (and in the one
+    # `prepare` branch at the entry), not in the integrator, and the third step evaluates
+    # the field at t = 0.06, after the time-varying values below turn NaN.
+    return flowjax.advect(field, X, 0.0, 0.03, 3, "euler", checkpoint=False)
 
 
-def _nan_after(t0):
-    return lambda t: jnp.where(t > t0, jnp.nan, 1.0)
+class NanAfter(eqx.Module):
+    """A time-varying value, 1 until `t0` and NaN after: `t0` is a leaf, so moving it does
+    not recompile (a lambda per case would)."""
+
+    t0: Array = eqx.field(converter=lambda v: jnp.asarray(v, jnp.float32))
+
+    def __call__(self, t):
+        return jnp.where(t > self.t0, jnp.nan, 1.0)
 
 
-def _spline():
-    points = np.random.default_rng(1).uniform(-1, 1, (5, 3))
+def _spline(seed=1):
+    points = np.random.default_rng(seed).uniform(-1, 1, (5, 3))
     return flowjax.BSpline(jnp.asarray(points, jnp.float32))
+
+
+# Every parameter below is valid; each case makes one of them bad.
+SCENE = flowjax.Superposition(
+    [
+        flowjax.Source([1.0, 0, 0], 0.1),
+        flowjax.Source([0.0, 1.0, 0], NanAfter(np.inf)),
+        GOOD,
+        flowjax.DirectedFlow([0.0, 0, 0], [0.0, 1, 0], a=1.0),
+        flowjax.RigidMotion(flowjax.Sink([1.0, 0, 0], 0.2), axis=[0.0, 0, 1], angle=0.1),
+        # Two splines, as the original case had: a superposition evaluating many points
+        # merges them into one sum over all their nodes, whose checks must still name
+        # the spline.
+        flowjax.SplineFlow(_spline(1)),
+        flowjax.SplineFlow(_spline(2)),
+    ],
+    [NanAfter(np.inf), 1.0, 1.0, 1.0, 1.0, 1.0, 1.0],
+)
+
+
+def _bad_scene(where, value):
+    """`advect` of SCENE with the leaf at `where` set to `value`."""
+    return lambda: _advect(eqx.tree_at(where, SCENE, jnp.asarray(value, jnp.float32)))
 
 
 CASES = {
     "source strength": (
-        lambda: _advect(flowjax.Source([1.0, 0, 0], float("nan")) + GOOD),
+        _bad_scene(lambda s: s.fields[0].strength, np.nan),
         ["Source", "`strength`"],
     ),
+    # A bare primitive is prepared at the entry point as a superposition's terms are.
     "vortex core radius": (
         lambda: _advect(eqx.tree_at(lambda f: f.core_radius, GOOD, jnp.asarray(-1.0))),
         ["LineVortex", "`core_radius`"],
@@ -45,22 +84,17 @@ CASES = {
         lambda: _advect(flowjax.LineVortex([0.0, 0, 0], [0.0, 0, 0], 0.3)),
         ["LineVortex", "`axis` must be nonzero"],
     ),
-    "weight": (
-        lambda: _advect(flowjax.Superposition([GOOD, GOOD], [1.0, float("nan")])),
-        ["`weights[1]`"],
+    "vortex axis in a sum": (
+        _bad_scene(lambda s: s.fields[2].axis, [0.0, 0.0, 0.0]),
+        ["LineVortex", "`axis` must be nonzero"],
     ),
-    "directed a": (
-        lambda: _advect(flowjax.DirectedFlow([0.0, 0, 0], [0.0, 1, 0], a=-1.0)),
-        ["DirectedFlow", "`a`"],
-    ),
+    "weight": (_bad_scene(lambda s: s.weights[2], np.nan), ["`weights[2]`"]),
+    "directed a": (_bad_scene(lambda s: s.fields[3].a, -1.0), ["DirectedFlow", "`a`"]),
     "time-varying strength": (
-        lambda: _advect(flowjax.Source([1.0, 0, 0], _nan_after(0.05))),
+        _bad_scene(lambda s: s.fields[1].strength.t0, 0.05),
         ["Source", "`strength`"],
     ),
-    "time-varying weight": (
-        lambda: _advect(flowjax.Superposition([GOOD], [_nan_after(0.05)])),
-        ["`weights[0]`"],
-    ),
+    "time-varying weight": (_bad_scene(lambda s: s.weights[0].t0, 0.05), ["`weights[0]`"]),
     "sample dipole": (
         lambda: flowjax.sample(flowjax.Dipole([0.0, 0, 0], [0.0, float("inf"), 0]), X),
         ["Dipole", "`moment`"],
@@ -72,11 +106,7 @@ CASES = {
         ["Uniform", "`velocity`"],
     ),
     "inside rigid motion": (
-        lambda: _advect(
-            flowjax.RigidMotion(
-                flowjax.Sink([1.0, 0, 0], float("nan")), axis=[0.0, 0, 1], angle=0.1
-            )
-        ),
+        _bad_scene(lambda s: s.fields[4].field.strength, np.nan),
         ["Sink", "`strength`"],
     ),
     "direct call": (
@@ -84,16 +114,19 @@ CASES = {
         ["Source", "`strength`"],
     ),
     "spline radius": (
-        lambda: _advect(flowjax.SplineFlow(_spline()) + flowjax.SplineFlow(_spline(), radius=-1.0)),
+        _bad_scene(lambda s: s.fields[6].radius, -1.0),
         ["SplineFlow", "`radius` must be positive"],
     ),
     "spline strength": (
-        lambda: _advect(
-            flowjax.SplineFlow(_spline()) + flowjax.SplineFlow(_spline(), strength=float("nan"))
-        ),
+        _bad_scene(lambda s: s.fields[6].strength, np.nan),
         ["SplineFlow", "`strength`"],
     ),
 }
+
+
+def test_the_scene_is_valid():
+    # Otherwise every case below would pass for the wrong reason.
+    assert np.all(np.isfinite(np.asarray(_advect(SCENE))))
 
 
 @pytest.mark.parametrize("case", list(CASES))

@@ -194,15 +194,41 @@ def test_stored_jit_keeps_results_and_poisons_a_failed_check(cache):
     assert fresh.cache_size() == 2
 
 
+# A small scene with a target (whose seeds the preview advects): the preview's programs
+# for it compile in a fraction of the time the built-in example's spline flow takes.
+PREVIEW_SCENE = """\
+schema_version = 1
+[time]
+dt = 0.1
+n_steps = 4
+[[primitives]]
+name = "wind"
+kind = "uniform"
+velocity = [0.5, 0.0, 0.2]
+[[targets]]
+kind = "path"
+name = "line"
+path = [[0.0, 0.0, 0.0], [1.0, 0.0, 0.2]]
+times = [0.0, 0.4]
+seeds = [[0.0, 0.0, 0.0], [0.0, 0.4, 0.0]]
+"""
+
+
 def test_a_preview_whose_flow_goes_non_finite_still_names_the_check(tmp_path):
     from flowjax._edit import _preview
 
-    scene = flowjax.load_scene(flowjax.example_scene("hose"))
+    (tmp_path / "wind.toml").write_text(PREVIEW_SCENE)
+    scene = flowjax.load_scene(tmp_path / "wind.toml")
     preview = _preview.Preview(scene, capacity=16, n_traces=2, trace_steps=4)
     traces, arrows, paths = preview.inspect()
     assert np.all(np.isfinite(paths))
-    # A velocity of inf everywhere: every trajectory leaves the finite numbers.
-    preview.field = flowjax.Uniform(velocity=jnp.array([jnp.inf, 0.0, 0.0]))
+    # A velocity of inf everywhere: every trajectory leaves the finite numbers. Only the
+    # value changes (as the editor's sliders change it), so the program that computed the
+    # finite preview, with its checks as NaN, runs again and gives NaN: the preview must
+    # then find the check that failed.
+    preview.field = eqx.tree_at(
+        lambda f: f.fields[0].velocity, scene.field, jnp.array([jnp.inf, 0.0, 0.0])
+    )
     with pytest.raises(eqx.EquinoxRuntimeError, match="NaN or inf"):
         preview.inspect()
 

@@ -7,9 +7,18 @@ are executed in order, in one namespace, in a temporary working folder, by the s
 functions that `experiments/docs_figures.py` uses to draw the tutorials' pictures. The
 mkdocs build (`mkdocs build --strict`, in CI) checks links and the nav too; these tests
 catch the same mistakes in a second, without building the site.
+
+A page whose code is all exercised by other tests of the default suite may be run with
+the slow ones instead (`ELSEWHERE` below, with the tests that do): its code is mostly
+eager calls, each of which compiles every operation it makes on its own. Every page's
+code is still checked in the default suite without running it: the blocks parse, and
+every `flowjax` name they use exists and takes the arguments they pass
+(`test_page_code_uses_the_api_as_it_is`).
 """
 
+import ast
 import importlib.util
+import inspect
 import re
 from pathlib import Path
 
@@ -34,17 +43,32 @@ docs_figures = _load_docs_figures()
 PAGES = sorted(p for p in DOCS.rglob("*.md") if "_griffe" not in p.parts)
 TUTORIALS = sorted((DOCS / "tutorials").glob("*.md"))
 
+# Pages marked `<!-- test: run -->` that run with the slow tests all the same, and the
+# default-suite tests that exercise what their code does.
+ELSEWHERE = {
+    # A superposition evaluated and its divergence (test_algebra_and_errors,
+    # test_field_properties, test_point_primitives), `sample` on a grid
+    # (test_algebra_and_errors::test_sample_shapes_and_chunks), a spline flow
+    # (test_spline_flow), keyframed weights and motions (test_keyframes,
+    # test_advect), and gradients of a scene's parameters (test_keyframes,
+    # test_field_properties).
+    "getting-started.md",
+}
 
-def _page_params():
-    params = []
+
+def _code_pages():
     # Every tutorial with code (an index without code is not a program), and any other
     # page that opts in (getting-started does).
     opted_in = [p for p in PAGES if docs_figures.page_mode(p)[0] != "none"]
-    for page in sorted({*TUTORIALS, *opted_in}):
-        if not docs_figures.python_blocks(page):
-            continue
+    return [p for p in sorted({*TUTORIALS, *opted_in}) if docs_figures.python_blocks(p)]
+
+
+def _page_params():
+    params = []
+    for page in _code_pages():
         mode, _ = docs_figures.page_mode(page)
-        marks = [pytest.mark.slow] if mode == "run slow" else []
+        slow = mode == "run slow" or str(page.relative_to(DOCS)) in ELSEWHERE
+        marks = [pytest.mark.slow] if slow else []
         params.append(pytest.param(page, id=str(page.relative_to(DOCS)), marks=marks))
     return params
 
@@ -73,6 +97,51 @@ def test_page_runs(page, tmp_path):
     for name in _images(page):
         if name in _drawn_by_code(page):
             assert name in drawn, f"{page.name}: its code did not write {name}"
+
+
+def _flowjax_uses(code: str):
+    """Each `flowjax.a.b` a block refers to, with the call made of it if it is called:
+    `(dotted name, ast.Call or None)`."""
+    tree = ast.parse(code)
+    calls = {id(n.func): n for n in ast.walk(tree) if isinstance(n, ast.Call)}
+    for node in ast.walk(tree):
+        if not isinstance(node, ast.Attribute):
+            continue
+        parts, inner = [node.attr], node.value
+        while isinstance(inner, ast.Attribute):
+            parts.append(inner.attr)
+            inner = inner.value
+        if isinstance(inner, ast.Name) and inner.id == "flowjax":
+            yield ".".join(reversed(parts)), calls.get(id(node))
+
+
+@pytest.mark.parametrize("page", _code_pages(), ids=lambda p: str(p.relative_to(DOCS)))
+def test_page_code_uses_the_api_as_it_is(page):
+    # What breaks a page when the library changes, found without running it (running is
+    # test_page_runs): a name that is gone, or arguments its callable no longer takes.
+    import flowjax
+
+    for i, code in enumerate(docs_figures.python_blocks(page), start=1):
+        where = f"{page.name} (python block {i})"
+        for name, call in _flowjax_uses(code):
+            obj = flowjax
+            for part in name.split("."):
+                assert hasattr(obj, part), f"{where}: flowjax.{name} does not exist"
+                obj = getattr(obj, part)
+            if call is None or not callable(obj):
+                continue
+            if any(isinstance(a, ast.Starred) for a in call.args) or any(
+                k.arg is None for k in call.keywords
+            ):
+                continue  # *args or **kwargs: not known without running
+            try:
+                signature = inspect.signature(obj)
+            except (TypeError, ValueError):
+                continue
+            try:
+                signature.bind(*call.args, **{k.arg: k.value for k in call.keywords})
+            except TypeError as e:
+                raise AssertionError(f"{where}: flowjax.{name}{signature}: {e}") from None
 
 
 def test_marker_parsing(tmp_path):

@@ -1,5 +1,6 @@
 """OpenEXR output, read back with the OpenEXR bindings themselves."""
 
+import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 import OpenEXR
@@ -67,7 +68,9 @@ def test_render_exr_and_png(tmp_path):
 def test_motion_vector_channels(tmp_path):
     cam = flowjax.render.Camera([0, -5, 0], [0, 0, 0], [0, 0, 1], fov=40, width=40, height=40)
     cur = jnp.asarray([[0.0, 0.0, 0.0]])
-    mv = flowjax.render.motion_vectors(cam, cur, next=jnp.asarray([[0.1, 0.0, 0.0]]))
+    # Compiled: eagerly, every operation of the projections is compiled on its own.
+    motion_vectors = eqx.filter_jit(flowjax.render.motion_vectors)
+    mv = motion_vectors(cam, cur, next=jnp.asarray([[0.1, 0.0, 0.0]]))
     img = flowjax.render.splat_particles(
         cam, cur, composite="depth", kernel="disc", opacity=1.0, radius=0.05, attributes=mv
     )
@@ -77,8 +80,8 @@ def test_motion_vector_channels(tmp_path):
     )
     px, types, _, _ = read(path)
     assert set(names) <= set(px) and all(types[n] == OpenEXR.FLOAT for n in names)
-    covered = np.asarray(img.alpha) > 0
-    np.testing.assert_allclose(px["forward.u"][covered], float(mv[0, 0]), rtol=1e-6)
+    covered = np.asarray(img.rgba)[..., 3] > 0  # read in NumPy (eager indexing compiles)
+    np.testing.assert_allclose(px["forward.u"][covered], np.asarray(mv)[0, 0], rtol=1e-6)
     assert np.all(px["forward.u"][~covered] == 0) and np.all(px["backward.u"] == 0)
 
 

@@ -14,13 +14,33 @@ VALUES = np.array([1.0, -2.0, 0.5, 3.0, 0.0])
 
 
 @eqx.filter_jit
-def _at(keys, t):
-    return jax.vmap(keys)(jnp.asarray(t))
+def _values(keys, t):
+    return jax.vmap(keys)(t)
 
 
 @eqx.filter_jit
+def _slopes(keys, t):
+    return jax.vmap(jax.jacfwd(keys))(t)
+
+
+def _padded(fn, keys, t):
+    # Every call is padded to a power of two of at least 32 times, so that one compiled
+    # program per keyframe structure serves every test that evaluates it, whatever the
+    # number of times it asks for.
+    t = np.atleast_1d(np.asarray(t, dtype=float))
+    size = max(32, 1 << int(np.ceil(np.log2(max(len(t), 1)))))
+    out = fn(keys, jnp.asarray(np.pad(t, (0, size - len(t)), mode="edge")))
+    return np.asarray(out)[: len(t)]
+
+
+def _at(keys, t):
+    """`keys` at each of the times `t`, as NumPy."""
+    return _padded(_values, keys, t)
+
+
 def _slope(keys, t):
-    return jax.vmap(jax.jacfwd(keys))(jnp.asarray(t))
+    """The derivative of `keys` (by `jax.jacfwd`) at each of the times `t`, as NumPy."""
+    return _padded(_slopes, keys, t)
 
 
 @pytest.mark.parametrize("mode", ["cubic", "linear", "step"])
@@ -107,16 +127,21 @@ def test_as_source_strength_and_superposition_weight(x64):
     weighted = flowjax.Superposition([base], [keys])
 
     @eqx.filter_jit
-    def at(field, t):
-        return field(x, t)
+    def along(field, ts):
+        return jax.vmap(lambda t: field(x, t))(ts)
 
-    for t in (0.0, 0.3, 1.0, 1.6, 2.5):
-        k = float(keys(t))
-        fixed = flowjax.Source(position=[0.0, 0.0, 0.0], strength=k)
-        np.testing.assert_allclose(np.asarray(at(moving, t)), np.asarray(at(fixed, t)), rtol=1e-13)
-        np.testing.assert_allclose(np.asarray(at(weighted, t)), [0.0, k, 0.0], rtol=1e-13)
+    # Every time in one compiled call per field (the times are arrays: `filter_jit` would
+    # compile a program for every distinct Python float).
+    ts = jnp.asarray([0.0, 0.3, 1.0, 1.6, 2.5])
+    ks = _at(keys, ts)
+    v_moving, v_weighted = np.asarray(along(moving, ts)), np.asarray(along(weighted, ts))
+    for i, k in enumerate(ks):
+        fixed = flowjax.Source(position=[0.0, 0.0, 0.0], strength=float(k))
+        v_fixed = np.asarray(along(fixed, ts[i : i + 1]))[0]  # one program for every k
+        np.testing.assert_allclose(v_moving[i], v_fixed, rtol=1e-13)
+        np.testing.assert_allclose(v_weighted[i], [0.0, k, 0.0], rtol=1e-13)
     # The keys are trainable leaves of the field, and gradients reach them.
-    grad = eqx.filter_grad(lambda f: at(f, 0.6)[1])(weighted)
+    grad = eqx.filter_grad(lambda f: along(f, jnp.asarray([0.6]))[0, 1])(weighted)
     g_values = np.asarray(grad.weights[0].values)
     assert g_values.shape == (3,) and np.all(np.isfinite(g_values)) and g_values[1] > 0
     # Changing key values does not retrace.
@@ -150,8 +175,8 @@ def test_monotone_keys_never_overshoot():
     # the plateau's ends are nonzero); Fritsch-Carlson stays within every pair of keys.
     times, values = [0.0, 1.0, 2.0, 3.0, 4.0], [0.0, 0.0, 1.0, 1.0, 0.0]
     ts = np.linspace(0.0, 4.0, 801)
-    cubic = np.asarray(jax.vmap(flowjax.Keyframes(times, values))(ts))
-    mono = np.asarray(jax.vmap(flowjax.Keyframes(times, values, "monotone"))(ts))
+    cubic = _at(flowjax.Keyframes(times, values), ts)
+    mono = _at(flowjax.Keyframes(times, values, "monotone"), ts)
     assert cubic.min() < -0.01 or cubic.max() > 1.01
     assert mono.min() >= 0.0 and mono.max() <= 1.0
     np.testing.assert_allclose(mono[::200], values, atol=1e-6)

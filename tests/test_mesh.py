@@ -77,10 +77,12 @@ def test_volume_conserved_by_divergence_free_flow(x64):
     spatial = np.abs(ve - v0) / v0
     temporal, total = [], []
     for dt in (0.1, 0.05):
-        frames = flowjax.advect_mesh(field, mesh, 0.0, dt, 20)  # same shapes: one compile
+        # A plain scan: nothing here is differentiated, so no checkpoints are needed.
+        frames = flowjax.advect_mesh(field, mesh, 0.0, dt, 20, checkpoint=False)  # one compile
         assert frames.vertices.shape == (21, mesh.num_vertices, 3)
         np.testing.assert_array_equal(frames.faces, mesh.faces)
-        vn = np.asarray([flowjax.mesh_volume(p) for p in parts(frames.vertices[round(T / dt)])])
+        at_t = np.asarray(frames.vertices)[round(T / dt)]  # sliced in NumPy, not eagerly
+        vn = np.asarray([flowjax.mesh_volume(p) for p in parts(at_t)])
         temporal.append(np.abs(vn - ve) / v0)
         total.append(np.abs(vn - v0) / v0)
     temporal = np.array(temporal)
@@ -98,7 +100,7 @@ def test_source_inside_mesh_adds_its_discharge(x64):
     source = flowjax.Source([0.1, 0.05, -0.05], m, core_radius=0.15)
     balls = [trimesh.creation.icosphere(s, 0.5) for s in (3, 4)]
     mesh, parts = _combined(balls)
-    frames = flowjax.advect_mesh(source, mesh, 0.0, T / 20, 20)
+    frames = flowjax.advect_mesh(source, mesh, 0.0, T / 20, 20, checkpoint=False)
     gained = np.asarray(
         [flowjax.mesh_volume(p)[-1] - flowjax.mesh_volume(p)[0] for p in parts(frames.vertices)]
     )

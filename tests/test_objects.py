@@ -42,19 +42,23 @@ def test_sphere_is_textbook_potential_flow(x64):
     rng = np.random.default_rng(0)
     d = rng.normal(size=(200, 3))
     x = c + d / np.linalg.norm(d, axis=-1, keepdims=True) * rng.uniform(a, 4 * a, (200, 1))
-    v = np.asarray(flowjax.sample(flow, x))
-    np.testing.assert_allclose(v, sphere_velocity(x, c, a, u), rtol=1e-10, atol=1e-12)
     # On the surface: no flow through it, slip speed (3/2) U sin(theta), stagnation at
-    # the poles; far away, the free stream; divergence-free outside.
+    # the poles; far away, the free stream; divergence-free outside. Every point is
+    # sampled at once (one compiled program).
     n = d / np.linalg.norm(d, axis=-1, keepdims=True)
-    vs = np.asarray(flowjax.sample(flow, c + a * n))
     speed = np.linalg.norm(u)
+    poles = np.stack([c + a * u / speed, c - a * u / speed])
+    far = c + 1e3 * n[:1]
+    v, vs, v_poles, v_far = np.split(
+        np.asarray(flowjax.sample(flow, np.concatenate([x, c + a * n, poles, far]))),
+        [200, 400, 402],
+    )
+    np.testing.assert_allclose(v, sphere_velocity(x, c, a, u), rtol=1e-10, atol=1e-12)
     np.testing.assert_allclose(np.sum(vs * n, -1), 0.0, atol=1e-12 * speed)
     sin = np.sqrt(1 - (n @ (u / speed)) ** 2)
     np.testing.assert_allclose(np.linalg.norm(vs, axis=-1), 1.5 * speed * sin, atol=1e-12)
-    for pole in (c + a * u / speed, c - a * u / speed):
-        np.testing.assert_allclose(flow(jnp.asarray(pole)), 0.0, atol=1e-12)
-    np.testing.assert_allclose(flow(jnp.asarray(c + 1e3 * n[0])), u, rtol=1e-8)
+    np.testing.assert_allclose(v_poles, 0.0, atol=1e-12)
+    np.testing.assert_allclose(v_far[0], u, rtol=1e-8)
     div = jax.jit(jax.vmap(lambda xi: flowjax.divergence(flow, xi)))(jnp.asarray(x[:20]))
     assert np.max(np.abs(div)) < 1e-12
 
@@ -65,10 +69,12 @@ def test_sphere_follows_a_time_varying_stream():
     rng = np.random.default_rng(1)
     n = rng.normal(size=(50, 3))
     n /= np.linalg.norm(n, axis=-1, keepdims=True)
+    # The surface and a point far away, together (one compiled program for every time).
+    points = np.concatenate([0.5 * n, [[0.0, 0.0, 400.0]]])
     for t in (0.0, 0.3, 1.0):
-        vs = np.asarray(flowjax.sample(flow, 0.5 * n, t))
-        np.testing.assert_allclose(np.sum(vs * n, -1), 0.0, atol=1e-5)
-    np.testing.assert_allclose(flow(jnp.array([0.0, 0.0, 400.0]), 1.0), [0.0, 2.0, 0.0], atol=1e-5)
+        vs = np.asarray(flowjax.sample(flow, points, t))
+        np.testing.assert_allclose(np.sum(vs[:-1] * n, -1), 0.0, atol=1e-5)
+    np.testing.assert_allclose(vs[-1], [0.0, 2.0, 0.0], atol=1e-5)  # at t = 1
 
 
 def _reference_size(speed, m, sep):
@@ -98,8 +104,8 @@ def test_rankine_size_matches_independent_solution(speed, m, sep, x64):
     np.testing.assert_allclose([half, radius], [ref_half, ref_radius], rtol=1e-10)
     # The field stagnates at the body's ends.
     flow = flowjax.rankine_body([0.0, 0.0, 0.0], [speed, 0.0, 0.0], m, sep)
-    for end in (half, -half):
-        np.testing.assert_allclose(flow(jnp.array([end, 0.0, 0.0])), 0.0, atol=1e-9 * speed)
+    ends = np.array([[1.0, 0.0, 0.0], [-1.0, 0.0, 0.0]]) * float(half)
+    np.testing.assert_allclose(flowjax.sample(flow, ends), 0.0, atol=1e-9 * speed)
     # The inverse gives the parameters back.
     m_back, sep_back = flowjax.rankine_body_parameters(speed, half, radius)
     np.testing.assert_allclose([m_back, sep_back], [m, sep], rtol=1e-8)

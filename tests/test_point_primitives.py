@@ -8,7 +8,22 @@ import pytest
 
 import flowjax
 
-from .helpers import FAST_COMPILE, jacobians, values
+from . import helpers
+from .helpers import FAST_COMPILE, jacobians, product
+
+# Every evaluation is padded to the size of the sphere quadrature below (repeating its last
+# point), so that one compiled program per field structure and dtype serves every test that
+# evaluates that structure, whatever number of points it asks for.
+N_POINTS = 48 * 96
+
+
+def values(field, points, t=0.0) -> np.ndarray:
+    """`field(x, t)` at each of `points` (shape `(..., 3)`), as NumPy."""
+    points = np.asarray(points, dtype=float)
+    flat = points.reshape(-1, 3)
+    n = len(flat)
+    padded = np.concatenate([flat, np.repeat(flat[-1:], max(N_POINTS - n, 0), axis=0)])
+    return helpers.values(field, padded, t)[:n].reshape(points.shape)
 
 
 def _unit(v) -> np.ndarray:
@@ -157,13 +172,11 @@ def test_lamb_oseen_circulation_at_any_radius(x64):
 
 def test_vortex_is_right_handed():
     field = flowjax.LineVortex([0.0, 0.0, 0.0], [0.0, 0.0, 1.0], 1.0)
-    np.testing.assert_allclose(
-        values(field, [[1.0, 0.0, 0.0], [0.0, 2.0, 5.0]]),
-        [[0.0, 1.0, 0.0], [-0.5, 0.0, 0.0]],
-        atol=1e-7,
-    )
+    xs = [[1.0, 0.0, 0.0], [0.0, 2.0, 5.0]]
+    np.testing.assert_allclose(values(field, xs), [[0.0, 1.0, 0.0], [-0.5, 0.0, 0.0]], atol=1e-7)
+    # The same structure at the same points: one compiled program for both.
     flipped = flowjax.LineVortex([0.0, 0.0, 0.0], [0.0, 0.0, -3.0], 1.0)
-    np.testing.assert_allclose(values(flipped, [1.0, 0.0, 0.0]), [0.0, -1.0, 0.0], atol=1e-7)
+    np.testing.assert_allclose(values(flipped, xs), [[0.0, -1.0, 0.0], [0.5, 0.0, 0.0]], atol=1e-7)
 
 
 def test_vortex_matches_formula(x64):
@@ -186,14 +199,16 @@ def test_vortex_cores_are_solid_rotation_on_the_axis(core, x64):
     p = np.array([0.5, -0.5, 0.2])
     field = flowjax.LineVortex(p.tolist(), e.tolist(), k, core_radius=a, core=core)
     on_axis = p + 0.8 * e  # on the axis up to round-off
-    np.testing.assert_allclose(values(field, on_axis), 0.0, atol=1e-14)
+    # Either side of the core boundary, evaluated with the point on the axis (one program).
+    boundary = [p + a * (1 - 1e-9) * e1, p + a * (1 + 1e-9) * e1]
+    v_axis, inside, outside = values(field, [on_axis, *boundary])
+    np.testing.assert_allclose(v_axis, 0.0, atol=1e-14)
     # Near the axis both cores turn like a solid body at angular speed k / a^2:
     # v = (k / a^2) e x r, so J = (k / a^2) [e]_x.
     skew = np.array([[0, -e[2], e[1]], [e[2], 0, -e[0]], [-e[1], e[0], 0]])
     np.testing.assert_allclose(jacobians(field, on_axis), k / a**2 * skew, atol=1e-12)
     if core == "rankine":
         # Continuous at the core boundary.
-        inside, outside = values(field, [p + a * (1 - 1e-9) * e1, p + a * (1 + 1e-9) * e1])
         np.testing.assert_allclose(inside, outside, rtol=1e-8)
         np.testing.assert_allclose(outside, k / a * e2, rtol=1e-8)
 
@@ -220,7 +235,9 @@ def test_dipole_is_gradient_of_its_potential(x64):
     p, m = jnp.array([0.1, -0.2, 0.3]), jnp.array([0.5, 1.0, -0.7])
     field = flowjax.Dipole(p, m)
     xs = jnp.asarray(np.random.default_rng(3).uniform(-2, 2, (16, 3)))
-    expected = jax.vmap(jax.grad(_dipole_phi), in_axes=(0, None, None))(xs, p, m)
+    # The reference is autodiff of the potential, compiled (eagerly, each of its
+    # operations would be compiled on its own).
+    expected = jax.jit(jax.vmap(jax.grad(_dipole_phi), in_axes=(0, None, None)))(xs, p, m)
     np.testing.assert_allclose(values(field, xs), expected, rtol=1e-12)
 
 
@@ -266,22 +283,27 @@ def test_flow_past_sphere_surface_velocity(x64):
     center, velocity, a = np.array([0.3, -0.2, 0.5]), np.array([1.2, -0.4, 0.7]), 0.8
     field = _sphere_flow(center, velocity, a)
     normals = np.stack([_unit(v) for v in np.random.default_rng(6).normal(size=(32, 3))])
-    v = values(field, center + a * normals)
-    # The classical solution: on the sphere, v = (3/2) (U - (U . n) n).
-    tangential = velocity - np.sum(velocity * normals, -1, keepdims=True) * normals
-    np.testing.assert_allclose(v, 1.5 * tangential, rtol=1e-12, atol=1e-12)
-    # The equator (perpendicular to U): speed 3/2 |U|.
+    surface = center + a * normals
+    # The equator (perpendicular to U), the poles and a point far away.
     e1, e2, _ = _perpendicular_basis(velocity)
     theta = np.linspace(0, 2 * np.pi, 12, endpoint=False)[:, None]
     equator = center + a * (np.cos(theta) * e1 + np.sin(theta) * e2)
-    speed = np.linalg.norm(values(field, equator), axis=-1)
+    poles = center + a * np.stack([_unit(velocity), -_unit(velocity)])
+    far = center + 1e3 * normals[:1]
+    # All of them in one evaluation (one compiled program, not one per set of points).
+    v, v_equator, v_poles, v_far = np.split(
+        values(field, np.concatenate([surface, equator, poles, far])), [32, 44, 46]
+    )
+    # The classical solution: on the sphere, v = (3/2) (U - (U . n) n).
+    tangential = velocity - np.sum(velocity * normals, -1, keepdims=True) * normals
+    np.testing.assert_allclose(v, 1.5 * tangential, rtol=1e-12, atol=1e-12)
+    # The equator: speed 3/2 |U|.
+    speed = np.linalg.norm(v_equator, axis=-1)
     np.testing.assert_allclose(speed, 1.5 * np.linalg.norm(velocity), rtol=1e-12)
     # The poles are stagnation points.
-    poles = center + a * np.stack([_unit(velocity), -_unit(velocity)])
-    np.testing.assert_allclose(values(field, poles), 0.0, atol=1e-12)
+    np.testing.assert_allclose(v_poles, 0.0, atol=1e-12)
     # Far away the free stream is recovered.
-    far = values(field, center + 1e3 * normals[:1])
-    np.testing.assert_allclose(far[0], velocity, rtol=1e-8)
+    np.testing.assert_allclose(v_far[0], velocity, rtol=1e-8)
 
 
 # ---------------------------------------------------------------------------------------
@@ -331,17 +353,21 @@ SINGULAR = {
 }
 
 
-@pytest.mark.parametrize("precision", ["float32", "float64"])
-def test_singular_points_are_finite_zero(precision, request):
+# One compiled program per primitive and precision: a program holding every primitive
+# costs what they cost apart (each one's forward and reverse derivatives are most of it),
+# so nothing is lost by splitting, and the default suite runs every primitive and both
+# precisions (a covering subset), the slow suite every combination.
+@product(name=list(SINGULAR), precision=["float32", "float64"])
+def test_singular_points_are_finite_zero(name, precision, request):
     if precision == "float64":
         request.getfixturevalue("x64")
-    fields = {name: make() for name, (make, _) in SINGULAR.items()}
-    points = {name: jnp.asarray(x, dtype=precision) for name, (_, x) in SINGULAR.items()}
-    results = _derivatives_at(fields, points, jnp.asarray(0.0))
-    for name, (v, derivatives) in results.items():
-        assert np.all(np.asarray(v) == 0), (name, v)
-        for leaf in jax.tree_util.tree_leaves(derivatives):
-            assert np.all(np.isfinite(np.asarray(leaf))), (name, derivatives)
+    make, x = SINGULAR[name]
+    points = {name: jnp.asarray(x, dtype=precision)}
+    results = _derivatives_at({name: make()}, points, jnp.asarray(0.0))
+    v, derivatives = results[name]
+    assert np.all(np.asarray(v) == 0), (name, v)
+    for leaf in jax.tree_util.tree_leaves(derivatives):
+        assert np.all(np.isfinite(np.asarray(leaf))), (name, derivatives)
 
 
 @pytest.mark.parametrize("precision", ["float32", "float64"])

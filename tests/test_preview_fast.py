@@ -3,10 +3,16 @@
 `flowjax.TurbulentField` lists each vortex in every cell its support sphere overlaps and
 sums, at a point, only the entries of the point's own cell. Every blob is exactly zero
 beyond its radius (Gates 1994, section 4.5), so the culled sum must equal the sum over
-all vortices to round-off: checked in float64 against `jax.vmap` of the per-point
-`__call__` (which sums every slot) and against the public `VortexBlob`, at points on
-cell faces, just inside and just outside support spheres, with vortices straddling many
-cells, far from the origin, after overflow, through `advect` and through `jax.grad`.
+all vortices to round-off: checked in float64 against the blob formula in NumPy (itself
+checked against the public `VortexBlob`) and against `jax.vmap` of the per-point
+`__call__` (which sums every slot), at points on cell faces, just inside and just outside
+support spheres, with vortices straddling many cells, far from the origin, after
+overflow, through `advect` and through `jax.grad`.
+
+Nearly all of this file's cost is compiling the table's programs, so the population
+checks share one shape (`C` slots, `N` points, `CELLS` entries per cell): every check
+that keeps the default table settings runs the same two compiled programs (the table's
+build and its sum), with other values.
 """
 
 import functools
@@ -14,7 +20,6 @@ import functools
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import jax.random as jr
 import numpy as np
 import pytest
 
@@ -22,14 +27,14 @@ import flowjax
 from flowjax._kernels._cull import (
     CELL_MARGIN,
     SPILL,
-    build_table,
     culled_velocities,
-    dense_velocities,
-    table_velocities,
+    default_cells_per_radius,
 )
-from flowjax._turbulence._blob import blob_velocities
 
-from .helpers import moving_turbulence
+from .helpers import parametrize
+
+# The shared shape of the population checks: slots, points and entries per cell.
+C, N, CELLS = 64, 1536, 32
 
 
 @eqx.filter_jit
@@ -45,134 +50,198 @@ def evaluate_many(field, x, t=0.0):
     return field.evaluate_many(x, t)
 
 
-def vortices(key, c, lo=0.0, hi=1.0, radius=(0.05, 0.2)):
-    k1, k2, k3, k4 = jr.split(key, 4)
-    position = jr.uniform(k1, (c, 3), minval=lo, maxval=hi)
-    axis = jr.normal(k2, (c, 3))
-    axis = axis / jnp.linalg.norm(axis, axis=1, keepdims=True)
-    r = jr.uniform(k3, (c,), minval=radius[0], maxval=radius[1])
-    w = jr.normal(k4, (c,))
-    return position, axis, r, w
+@eqx.filter_jit
+def batched_per_point_and_sample(field, x, t):
+    # The batched path, the per-point path and `flowjax.sample` (which prepares the field
+    # and then takes the batched path) as ONE compiled program per field structure; `t`
+    # is an array, so that every time shares it.
+    return (
+        field.evaluate_many(x, t),
+        jax.vmap(lambda p: field(p, t))(x),
+        flowjax.sample(field, x, t),
+    )
 
 
-def hard_points(key, position, radius, h):
+def vortices(rng, c=C, lo=0.0, hi=1.0, radius=(0.05, 0.2)):
+    """`c` random vortices in `[lo, hi]^3` (NumPy float64): centres, unit axes, radii and
+    weights."""
+    position = rng.uniform(lo, hi, (c, 3))
+    axis = rng.normal(size=(c, 3))
+    axis /= np.linalg.norm(axis, axis=1, keepdims=True)
+    return position, axis, rng.uniform(*radius, c), rng.normal(size=c)
+
+
+def hard_points(rng, position, radius, h, n=N):
     # Points just inside and just outside each support sphere along every axis, points
     # on the faces, edges and corners of cells (multiples of the cell size), and random
-    # points around the vortices.
-    e = jnp.concatenate([jnp.eye(3), -jnp.eye(3)])
+    # points around the vortices, `n` in all.
+    e = np.concatenate([np.eye(3), -np.eye(3)])
     rim = position[:, None, :] + radius[:, None, None] * e
     inside = (position[:, None, :] + (1 - 1e-9) * radius[:, None, None] * e).reshape(-1, 3)
     outside = (position[:, None, :] + (1 + 1e-9) * radius[:, None, None] * e).reshape(-1, 3)
-    faces = (jnp.round(rim / h) * h).reshape(-1, 3)
-    lo, hi = jnp.min(position) - 0.3, jnp.max(position) + 0.3
-    rand = jr.uniform(key, (400, 3), minval=lo, maxval=hi)
-    return jnp.concatenate([inside, outside, faces, rand])
+    faces = (np.round(rim / h) * h).reshape(-1, 3)
+    hard = np.concatenate([inside, outside, faces])
+    lo, hi = position.min() - 0.3, position.max() + 0.3
+    return np.concatenate([hard, rng.uniform(lo, hi, (n - hard.shape[0], 3))])
 
 
-def blob_sum(position, axis, r, w, x):
-    # Every vortex at every point through `blob_velocities`, the formula of the public
-    # `VortexBlob` (independent of the culled code's component-wise sum).
-    return jax.vmap(lambda p: jnp.sum(blob_velocities(p - position, axis, r, w), axis=0))(x)
+def blob_sum(position, axis, radius, weight, x):
+    """Every vortex at every point by the blob formula `w (a x r) (1 - |r|^2/R^2)^3` (zero
+    outside), in float64 NumPy: independent of the table and of the library's sums."""
+    x, position = np.asarray(x, np.float64), np.asarray(position, np.float64)
+    axis, radius = np.asarray(axis, np.float64), np.asarray(radius, np.float64)
+    r = x[:, None, :] - position[None]
+    q2 = np.sum(r * r, axis=-1) / radius**2
+    phi = np.maximum(1.0 - q2, 0.0) ** 3 * np.asarray(weight, np.float64)
+    return np.einsum("nc,nck->nk", phi, np.cross(axis[None], r))
 
 
-def test_blob_sum_is_the_public_blob(x64, getkey):
-    pos, axis, r, w = vortices(getkey(), 3)
-    x = hard_points(getkey(), pos, r, 0.1)
+@functools.partial(jax.jit, static_argnames=("cells_per_radius", "table_size"))
+def _culled(x, position, axis, radius, weight, active, *, cells_per_radius, table_size):
+    return culled_velocities(
+        x,
+        position,
+        axis,
+        radius,
+        weight,
+        cell_capacity=CELLS,
+        table_size=table_size,
+        cells_per_radius=cells_per_radius,
+        active=active,
+    )
+
+
+def culled(x, position, axis, radius, weight, active, cells_per_radius=None, table_size=None):
+    """The culled sum and the overflow: the table's build and its sum as one compiled
+    program per table setting. `active` is always given (the default is `weight != 0`)
+    and the settings always passed, so that every check with the default ones shares it."""
+    args = (x, position, axis, radius, weight, active)
+    return _culled(*args, cells_per_radius=cells_per_radius, table_size=table_size)
+
+
+def test_reference_is_the_public_blob(x64):
+    # The NumPy reference that the culled sums are checked against is the public
+    # `VortexBlob` (a superposition of three), at the hard points of the checks below.
+    rng = np.random.default_rng(0)
+    pos, axis, r, w = vortices(rng, 3, radius=(0.3, 0.6))
+    x = hard_points(rng, pos, r, 0.1, n=256)
     blobs = flowjax.Superposition(
         [flowjax.VortexBlob(p, a, ri, wi) for p, a, ri, wi in zip(pos, axis, r, w)]
     )
-    np.testing.assert_allclose(blob_sum(pos, axis, r, w, x), per_point(blobs, x), atol=1e-14)
+    ref = blob_sum(pos, axis, r, w, x)
+    assert np.abs(ref).max() > 1e-2 and np.mean(np.all(ref == 0.0, axis=-1)) > 0.1
+    np.testing.assert_allclose(ref, per_point(blobs, jnp.asarray(x)), rtol=0, atol=1e-14)
 
 
-# (cells per radius, table size): the default table (one packed sort key) and one too
-# large for the packed key (a key and a payload sorted).
-@pytest.mark.parametrize("s, size", [(1, None), (2, None), (2, 1 << 19)])
-def test_table_equals_every_vortex(x64, getkey, s, size):
-    pos, axis, r, w = vortices(getkey(), 60)
+# (cells per radius, table size): the default table (one packed sort key, with the
+# default cells per radius: the program the other checks share), one cell per radius,
+# and a table too large for the packed key (a key and a payload sorted).
+@pytest.mark.parametrize("s, size", [(None, None), (1, None), (2, 1 << 19)])
+def test_table_equals_every_vortex(x64, s, size):
+    rng = np.random.default_rng(1)
+    pos, axis, r, w = vortices(rng)
     # Vortices centred on cell corners and faces, straddling the most cells.
-    h = float(jnp.max(r)) * CELL_MARGIN / s
-    pos = pos.at[:10].set(jnp.round(pos[:10] / h) * h)
-    pos = pos.at[10:15, 0].set(jnp.round(pos[10:15, 0] / h) * h)
-    x = hard_points(getkey(), pos, r, h)
-    got, overflow = culled_velocities(
-        x, pos, axis, r, w, cell_capacity=48, cells_per_radius=s, table_size=size
-    )
+    h = r.max() * CELL_MARGIN / (default_cells_per_radius(C) if s is None else s)
+    pos[:10] = np.round(pos[:10] / h) * h
+    pos[10:15, 0] = np.round(pos[10:15, 0] / h) * h
+    x = hard_points(rng, pos, r, h)
+    got, overflow = culled(x, pos, axis, r, w, w != 0, cells_per_radius=s, table_size=size)
     assert int(overflow) == 0
     ref = blob_sum(pos, axis, r, w, x)
-    assert float(jnp.max(jnp.abs(ref))) > 1e-2
+    assert np.abs(ref).max() > 1e-2
     np.testing.assert_allclose(got, ref, rtol=0, atol=1e-13)
 
 
-def test_far_vortices_and_negative_cells(x64, getkey):
+def test_far_vortices_and_negative_cells(x64):
     # The turbulence benchmark's layout: near vortices plus many far away in every
-    # direction (negative cell coordinates, far from the origin), points near only.
-    near = vortices(getkey(), 40)
-    far = vortices(getkey(), 200, lo=-30.0, hi=30.0)
-    pos, axis, r, w = (jnp.concatenate([a, b]) for a, b in zip(near, far))
-    x = jnp.concatenate(
+    # direction (negative cell coordinates, far from the origin), points near both.
+    rng = np.random.default_rng(2)
+    near = vortices(rng, 24)
+    far = vortices(rng, C - 24, lo=-30.0, hi=30.0)
+    pos, axis, r, w = (np.concatenate([a, b]) for a, b in zip(near, far))
+    x = np.concatenate(
         [
-            hard_points(getkey(), near[0], near[2], 0.1),
-            hard_points(getkey(), far[0][:20], far[2][:20], 0.1),
+            hard_points(rng, near[0], near[2], 0.1, n=N // 2),
+            hard_points(rng, far[0][:20], far[2][:20], 0.1, n=N // 2),
         ]
     )
-    got, overflow = culled_velocities(x, pos, axis, r, w, cell_capacity=32)
-    assert int(overflow) == 0
-    np.testing.assert_allclose(got, dense_velocities(x, pos, axis, r, w), rtol=0, atol=1e-13)
-
-
-@pytest.mark.parametrize("c", [12, SPILL + 8])
-def test_overflow_counted_and_exact(x64, getkey, c):
-    # All vortices overlap the same cells and only 4 fit per cell: the rest are counted,
-    # and summed besides the table (c = 12) or the batch is dense (more than SPILL).
-    pos, axis, r, w = vortices(getkey(), c, hi=0.05, radius=(0.2, 0.3))
-    x = jr.uniform(getkey(), (300, 3), minval=-0.3, maxval=0.4)
-    table = build_table(pos, axis, r, w, cell_capacity=4)
-    assert c - 4 <= int(table.overflow) <= c
-    ref = blob_sum(pos, axis, r, w, x)
-    np.testing.assert_allclose(table_velocities(table, x), ref, rtol=0, atol=1e-13)
-
-
-def test_dead_slots_and_empty_population(x64, getkey):
-    pos, axis, r, w = vortices(getkey(), 30)
-    active = jnp.arange(30) % 3 != 0
-    w = jnp.where(active, w, 0.0)
-    x = hard_points(getkey(), pos, r, 0.1)
-    got, overflow = culled_velocities(x, pos, axis, r, w, cell_capacity=32, active=active)
+    got, overflow = culled(x, pos, axis, r, w, w != 0)
     assert int(overflow) == 0
     np.testing.assert_allclose(got, blob_sum(pos, axis, r, w, x), rtol=0, atol=1e-13)
-    none = jnp.zeros(30, bool)
-    got, _ = culled_velocities(x, pos, axis, r, 0.0 * w, cell_capacity=32, active=none)
+
+
+# Active vortices, all overlapping the same cells: more than fit in them.
+@pytest.mark.parametrize("c", [12, C])
+def test_overflow_counted_and_exact(x64, c):
+    # All active vortices overlap the same cells, more than `CELLS` of them share one
+    # bucket: the rest are counted, and summed besides the table (up to SPILL of them,
+    # c = 12) or the batch is dense (more than SPILL, c = C).
+    rng = np.random.default_rng(3)
+    pos, axis, r, w = vortices(rng, hi=0.05, radius=(0.2, 0.3))
+    active = np.arange(C) < c
+    w = np.where(active, w, 0.0)
+    x = rng.uniform(-0.3, 0.4, (N, 3))
+    got, overflow = culled(x, pos, axis, r, w, active)
+    assert c - CELLS <= int(overflow) <= c
+    if c == 12:
+        assert 0 < int(overflow) <= SPILL  # the spilled vortices summed besides the table
+    else:
+        assert int(overflow) > SPILL  # the dense sum
+    np.testing.assert_allclose(got, blob_sum(pos, axis, r, w, x), rtol=0, atol=1e-13)
+
+
+def test_dead_slots_and_empty_population(x64):
+    rng = np.random.default_rng(4)
+    pos, axis, r, w = vortices(rng)
+    active = np.arange(C) % 3 != 0
+    w = np.where(active, w, 0.0)
+    x = hard_points(rng, pos, r, 0.1)
+    got, overflow = culled(x, pos, axis, r, w, active)
+    assert int(overflow) == 0
+    np.testing.assert_allclose(got, blob_sum(pos, axis, r, w, x), rtol=0, atol=1e-13)
+    got, _ = culled(x, pos, axis, r, 0.0 * w, np.zeros(C, bool))
     np.testing.assert_array_equal(got, 0.0)
 
 
-def bench_like_state(key, c, radius=(0.1, 0.25)):
-    k1, k2, k3, k4, k5 = jr.split(key, 5)
-    axis = jr.normal(k2, (c, 3))
-    return flowjax.TurbulenceState(
-        time=jnp.asarray(0.0),
-        position=jr.uniform(k1, (c, 3)),
-        axis=axis / jnp.linalg.norm(axis, axis=1, keepdims=True),
-        radius=jr.uniform(k3, (c,), minval=radius[0], maxval=radius[1]),
-        strength=jr.uniform(k4, (c,), minval=-4.0, maxval=4.0),
-        lifetime=jnp.full(c, 2.0),
-        growth=jnp.full(c, 1.5),
-        fade_in=jnp.full(c, 0.5),
-        fade_out=jnp.full(c, 0.5),
-        age=jr.uniform(k5, (c,), minval=0.2, maxval=1.8),
-        alive=jnp.arange(c) % 7 != 3,
-        source=jnp.zeros(c, jnp.int32),
-        spawned=jnp.asarray(c, jnp.int32),
-        overflow=jnp.asarray(0, jnp.int32),
+def _bench_arrays(rng, c, radius=(0.1, 0.25)):
+    # The turbulence benchmark's layout of `c` slots, as NumPy arrays.
+    axis = rng.normal(size=(c, 3))
+    return dict(
+        time=np.asarray(0.0),
+        position=rng.uniform(size=(c, 3)),
+        axis=axis / np.linalg.norm(axis, axis=1, keepdims=True),
+        radius=rng.uniform(*radius, c),
+        strength=rng.uniform(-4.0, 4.0, c),
+        lifetime=np.full(c, 2.0),
+        growth=np.full(c, 1.5),
+        fade_in=np.full(c, 0.5),
+        fade_out=np.full(c, 0.5),
+        age=rng.uniform(0.2, 1.8, c),
+        alive=np.arange(c) % 7 != 3,
+        source=np.zeros(c, np.int32),
+        spawned=np.asarray(c, np.int32),
+        overflow=np.asarray(0, np.int32),
     )
 
 
+def _state(arrays):
+    # On the device, of the default precision (float64 under the `x64` fixture), by
+    # `jax.device_put`: `jnp.asarray` of host data compiles a program per shape.
+    return flowjax.TurbulenceState(**{k: jax.device_put(v) for k, v in arrays.items()})
+
+
+def bench_like_state(rng, c):
+    return _state(_bench_arrays(rng, c))
+
+
 @pytest.mark.slow
-def test_field_advect_and_grad_match_dense(x64, getkey):
+def test_field_advect_and_grad_match_dense(x64):
     # The default policy culls 128 slots; `prepare` builds the table once per advect.
-    state = bench_like_state(getkey(), 128)
+    rng = np.random.default_rng(5)
+    state = bench_like_state(rng, 128)
     culled, dense = flowjax.TurbulentField(state), flowjax.TurbulentField(state, cull=False)
     assert int(culled.grid_overflow()) == 0
-    x = jr.uniform(getkey(), (300, 3), minval=-0.2, maxval=1.2)
+    x = jnp.asarray(rng.uniform(-0.2, 1.2, (300, 3)))
     ref = per_point(dense, x)
     assert float(jnp.max(jnp.abs(ref))) > 1e-2
     np.testing.assert_allclose(evaluate_many(culled, x), ref, rtol=0, atol=1e-12)
@@ -183,16 +252,17 @@ def test_field_advect_and_grad_match_dense(x64, getkey):
 
 
 @pytest.mark.slow
-def test_grad_through_culled_advect_matches_dense(x64, getkey):
+def test_grad_through_culled_advect_matches_dense(x64):
     # The table's structure is built with gradients stopped; its columns carry the vortex
     # attributes, so gradients with respect to strengths and positions are those of the
     # dense sum.
-    state = bench_like_state(getkey(), 128)
-    x = jr.uniform(getkey(), (50, 3), minval=-0.2, maxval=1.2)
+    rng = np.random.default_rng(6)
+    state = bench_like_state(rng, 128)
+    x = jnp.asarray(rng.uniform(-0.2, 1.2, (50, 3)))
     mean = flowjax.Uniform([0.3, 0.1, 0.0])
 
     def loss(strength, position, cull):
-        s = eqx_replace(state, strength=strength, position=position)
+        s = eqx.tree_at(lambda s: (s.strength, s.position), state, (strength, position))
         f = mean + flowjax.TurbulentField(s, cull=cull)
         return jnp.sum(flowjax.advect(f, x, 0.0, 1 / 30, 3)[-1] ** 2)
 
@@ -203,47 +273,57 @@ def test_grad_through_culled_advect_matches_dense(x64, getkey):
         np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-12)
 
 
-def eqx_replace(state, **changes):
-    import equinox as eqx
+def moving_states(rng, c, dt=0.1, velocity=(0.5, 0.2, 0.0)):
+    """Two frames of moving, growing vortices: the benchmark's layout carried by a uniform
+    flow for `dt` (the states of a `flowjax.TurbulentFlow`, without simulating them)."""
+    first = _bench_arrays(rng, c)
+    second = dict(first, time=first["time"] + dt, age=first["age"] + dt)
+    second["position"] = first["position"] + np.asarray(velocity) * dt
+    return _state({k: np.stack([first[k], second[k]]) for k in first})
 
-    names = tuple(changes)
-    return eqx.tree_at(
-        lambda s: tuple(getattr(s, n) for n in names), state, tuple(changes.values())
-    )
 
+def test_turbulent_flow_table_per_time(x64):
+    # Moving, growing vortices between frames: the table is built for each time (one
+    # compiled program for both times, `t` an array).
+    rng = np.random.default_rng(7)
+    flow = flowjax.TurbulentFlow(moving_states(rng, 128))
+    x = jnp.asarray(rng.uniform(-0.2, 1.2, (300, 3)))
 
-def test_turbulent_flow_table_per_time(x64, getkey):
-    # Moving, growing vortices between frames: the table is built for each time.
-    states = moving_turbulence(getkey(), capacity=128, sphere_radius=0.5, rate=300.0)
-    flow = flowjax.TurbulentFlow(states)
-    x = jr.uniform(getkey(), (300, 3), minval=-0.7, maxval=0.9)
-    for t in (0.13, 0.171):
-        assert int(flow.grid_overflow(t)) == 0
-        ref = per_point(flow, x, t)
+    @eqx.filter_jit
+    def at(flow, t):
+        return (flow.grid_overflow(t), *batched_per_point_and_sample(flow, x, t))
+
+    for t in (0.03, 0.071):
+        overflow, got, ref, sampled = at(flow, jnp.asarray(t))
+        assert int(overflow) == 0
         assert float(jnp.max(jnp.abs(ref))) > 1e-3
-        np.testing.assert_allclose(evaluate_many(flow, x, t), ref, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(got, ref, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(sampled, ref, rtol=0, atol=1e-12)
 
 
 def test_table_size_is_checked():
-    state = flowjax.Turbulence(
-        flowjax.TurbulentSource(jnp.zeros(3), rate=1.0, radius=0.1, strength=1.0), capacity=4
-    ).init()
+    state = bench_like_state(np.random.default_rng(8), 4)
     with pytest.raises(ValueError, match="table_size"):
         flowjax.TurbulentField(state, table_size=1 << 31)
 
 
-def test_float32_far_from_origin(getkey):
+def test_float32_far_from_origin():
     # In float32 at coordinates ~500 (about 10^4 cells of 0.05 from the origin) the
     # rounding of `x / h` moves points across cell faces; no vortex may be missed
-    # (a miss is an error of the size of the velocity, not of round-off).
-    pos, axis, r, w = vortices(getkey(), 80, radius=(0.05, 0.1))
-    pos = pos + jnp.asarray([500.0, -300.0, 200.0], jnp.float32)
-    h = float(jnp.max(r)) * CELL_MARGIN / 2
-    x = hard_points(getkey(), pos, r, h)
-    got, overflow = culled_velocities(x, pos, axis, r, w, cell_capacity=32)
+    # (a miss is an error of the size of the velocity, not of round-off). The float64
+    # reference sums the same float32 vortices at the same float32 points; their
+    # differences `x - p` are exact in float32 (within a factor of 2 of each other), so
+    # the two differ by float32 round-off of the sum only.
+    rng = np.random.default_rng(9)
+    pos, axis, r, w = (a.astype(np.float32) for a in vortices(rng, radius=(0.05, 0.1)))
+    pos = pos + np.asarray([500.0, -300.0, 200.0], np.float32)
+    h = float(r.max()) * CELL_MARGIN / 2
+    x = hard_points(rng, pos, r, h).astype(np.float32)
+    got, overflow = culled(x, pos, axis, r, w, w != 0)
+    assert got.dtype == jnp.float32
     assert int(overflow) == 0
-    ref = dense_velocities(x, pos, axis, r, w)
-    assert float(jnp.max(jnp.abs(ref))) > 1e-2
+    ref = blob_sum(pos, axis, r, w, x)
+    assert np.abs(ref).max() > 1e-2
     np.testing.assert_allclose(got, ref, rtol=0, atol=1e-5)
 
 
@@ -251,84 +331,100 @@ def test_float32_far_from_origin(getkey):
 # (8 gathers of node rows and a weighted sum), and must equal the per-point `__call__`
 # and an independent interpolation.
 
+LOWER, UPPER, SHAPE = np.array([-1.0, -0.5, 0.2]), np.array([1.0, 0.7, 2.0]), (9, 7, 11)
 
-def lattice_points(key, grid):
+
+def node_axes(lower, upper, shape):
+    # `Grid.axes` in NumPy: the same two-sided blend, so the same float64 nodes.
+    return [
+        (1.0 - np.arange(n) / (n - 1)) * lo + np.arange(n) / (n - 1) * hi
+        for lo, hi, n in zip(lower, upper, shape)
+    ]
+
+
+def lattice_points(rng, lower=LOWER, upper=UPPER, shape=SHAPE):
     # Random points inside and beyond the box, the nodes themselves, points on cell
     # faces, and the box's corners (where `frac = 1` in the last cell).
-    lo, hi = grid.lower, grid.upper
-    span = hi - lo
-    k1, k2 = jr.split(key)
-    rand = jr.uniform(k1, (400, 3), minval=lo - 0.3 * span, maxval=hi + 0.3 * span)
-    nodes = grid.points()[::3, ::2, ::4].reshape(-1, 3)
-    faces = jnp.stack(
+    span = upper - lower
+    rand = rng.uniform(lower - 0.3 * span, upper + 0.3 * span, (400, 3))
+    axes = node_axes(lower, upper, shape)
+    nodes = np.stack(np.meshgrid(*axes, indexing="ij"), -1)[::3, ::2, ::4].reshape(-1, 3)
+    faces = np.stack(
         [
-            jr.choice(k2, grid.axes()[0], (100,)),
-            jr.uniform(k2, (100,), minval=lo[1], maxval=hi[1]),
-            jr.uniform(k1, (100,), minval=lo[2], maxval=hi[2]),
+            rng.choice(axes[0], 100),
+            rng.uniform(lower[1], upper[1], 100),
+            rng.uniform(lower[2], upper[2], 100),
         ],
         axis=-1,
     )
-    ends = [jnp.stack([lo[d], hi[d]]) for d in range(3)]
-    corners = jnp.stack(jnp.meshgrid(*ends, indexing="ij"), axis=-1).reshape(-1, 3)
-    return jnp.concatenate([rand, nodes, faces, corners])
+    corners = np.stack(np.meshgrid(*zip(lower, upper), indexing="ij"), -1).reshape(-1, 3)
+    return np.concatenate([rand, nodes, faces, corners])
 
 
-@pytest.mark.parametrize("outside", ["clamp", "zero", "periodic", "fallback"])
-def test_grid_field_batched_equals_per_point(x64, getkey, outside):
-    grid = flowjax.Grid(lower=[-1.0, -0.5, 0.2], upper=[1.0, 0.7, 2.0], shape=(9, 7, 11))
-    values = jr.normal(getkey(), (*grid.shape, 3))
+@eqx.filter_jit
+def _batched_divergence(field, points):
+    # Forward-mode Jacobian of the batch, point by point: the trace and the scale.
+    jac = jax.vmap(jax.jacfwd(lambda p: field.evaluate_many(p[None])[0]))(points)
+    return jnp.trace(jac, axis1=-2, axis2=-1), jnp.max(jnp.abs(jac))
+
+
+# Both lattices in every outside mode: each lattice and each mode by default, the other
+# four in the slow suite.
+@parametrize(
+    "kind, outside",
+    [(k, o) for k in ("trilinear", "curl") for o in ("clamp", "zero", "periodic", "fallback")],
+    default=[
+        ("trilinear", "clamp"),
+        ("trilinear", "periodic"),
+        ("curl", "zero"),
+        ("curl", "fallback"),
+    ],
+)
+def test_lattice_batched_equals_per_point(x64, kind, outside):
+    # The batched lookup (8 gathers of node rows and a weighted sum) and the batched curl
+    # (stencils contracted slice by slice) against the per-point paths (the curl's by
+    # `tensordot`), on random values and coefficients, at nodes, faces, corners and outside.
+    rng = np.random.default_rng(10)
+    grid = flowjax.Grid(LOWER, UPPER, SHAPE)
     fallback = flowjax.Uniform([0.3, -0.1, 0.2]) if outside == "fallback" else None
-    field = flowjax.GridField(grid, values, outside=outside, fallback=fallback)
-    x = lattice_points(getkey(), grid)
-    got = evaluate_many(field, x)
+    if kind == "trilinear":
+        values = rng.normal(size=(*SHAPE, 3))
+        field = flowjax.GridField(grid, values, outside=outside, fallback=fallback)
+    else:
+        potential = rng.normal(size=(*(n + 2 for n in SHAPE), 2))
+        field = flowjax.CurlGridField(grid, potential, outside=outside, fallback=fallback)
+    x = lattice_points(rng)
+    got, ref, sampled = batched_per_point_and_sample(field, jnp.asarray(x), jnp.asarray(0.0))
     assert got.dtype == jnp.float64
-    np.testing.assert_allclose(got, per_point(field, x), rtol=0, atol=1e-12)
-    np.testing.assert_allclose(flowjax.sample(field, x), got, rtol=0, atol=1e-12)
-    if outside == "clamp":
+    scale = 1.0 if kind == "trilinear" else np.abs(got).max()
+    np.testing.assert_allclose(got, ref, rtol=0, atol=1e-12 * scale)
+    np.testing.assert_allclose(sampled, got, rtol=0, atol=1e-12 * scale)
+    if kind == "trilinear" and outside == "clamp":
         # SciPy's linear `map_coordinates` at the clamped index coordinates.
         scipy_ndimage = pytest.importorskip("scipy.ndimage")
-        u = np.asarray(grid.to_index(jnp.clip(x, grid.lower, grid.upper)))
+        u = (np.clip(x, LOWER, UPPER) - LOWER) / ((UPPER - LOWER) / (np.asarray(SHAPE) - 1))
         ref = np.stack(
-            [
-                scipy_ndimage.map_coordinates(np.asarray(values[..., c]), u.T, order=1)
-                for c in range(3)
-            ],
+            [scipy_ndimage.map_coordinates(values[..., c], u.T, order=1) for c in range(3)],
             axis=-1,
         )
         np.testing.assert_allclose(got, ref, rtol=0, atol=1e-12)
-
-
-@pytest.mark.parametrize("outside", ["clamp", "zero", "periodic", "fallback"])
-def test_curl_grid_field_batched_equals_per_point(x64, getkey, outside):
-    # The batched curl (stencils contracted slice by slice) against the per-point
-    # `tensordot` path, on random coefficients, at nodes, faces, corners and outside.
-    grid = flowjax.Grid(lower=[-1.0, -0.5, 0.2], upper=[1.0, 0.7, 2.0], shape=(9, 7, 11))
-    potential = jr.normal(getkey(), (*(n + 2 for n in grid.shape), 2))
-    fallback = flowjax.Uniform([0.3, -0.1, 0.2]) if outside == "fallback" else None
-    field = flowjax.CurlGridField(grid, potential, outside=outside, fallback=fallback)
-    x = lattice_points(getkey(), grid)
-    got = evaluate_many(field, x)
-    assert got.dtype == jnp.float64
-    scale = float(jnp.max(jnp.abs(got)))
-    np.testing.assert_allclose(got, per_point(field, x), rtol=0, atol=1e-12 * scale)
-    np.testing.assert_allclose(flowjax.sample(field, x), got, rtol=0, atol=1e-12 * scale)
-    if outside == "clamp":
-        # Still exactly divergence-free through the batched path (forward-mode Jacobian
-        # of the batch, point by point), inside the box.
-        inside = x[np.asarray(grid.contains(x))][:16]
-        jac = jax.jit(jax.vmap(jax.jacfwd(lambda p: field.evaluate_many(p[None])[0])))(inside)
-        div = jnp.trace(jac, axis1=-2, axis2=-1)
-        assert float(jnp.max(jnp.abs(div))) < 1e-10 * float(jnp.max(jnp.abs(jac)))
+    if kind == "curl" and outside == "zero":
+        # Still exactly divergence-free through the batched path, inside the box (where
+        # every mode is the same lattice).
+        inside = x[np.all((x >= LOWER) & (x <= UPPER), axis=-1)][:16]
+        div, jac_scale = _batched_divergence(field, jnp.asarray(inside))
+        assert float(jnp.max(jnp.abs(div))) < 1e-10 * float(jac_scale)
 
 
 @pytest.mark.slow
-def test_curl_grid_field_batched_gradients(x64, getkey):
+def test_curl_grid_field_batched_gradients(x64):
     # With respect to the coefficients and the points, the batched curl has the
     # per-point path's derivatives.
-    grid = flowjax.Grid(lower=[-1.0, -0.5, 0.2], upper=[1.0, 0.7, 2.0], shape=(6, 5, 7))
-    potential = jr.normal(getkey(), (*(n + 2 for n in grid.shape), 2))
-    x = jr.uniform(getkey(), (48, 3), minval=grid.lower - 0.2, maxval=grid.upper + 0.2)
-    weights = jr.normal(getkey(), (48, 3))
+    rng = np.random.default_rng(12)
+    grid = flowjax.Grid(LOWER, UPPER, (6, 5, 7))
+    potential = jnp.asarray(rng.normal(size=(*(n + 2 for n in grid.shape), 2)))
+    x = jnp.asarray(rng.uniform(LOWER - 0.2, UPPER + 0.2, (48, 3)))
+    weights = jnp.asarray(rng.normal(size=(48, 3)))
 
     def loss(potential, x, many):
         f = flowjax.CurlGridField(grid, potential)
@@ -342,13 +438,14 @@ def test_curl_grid_field_batched_gradients(x64, getkey):
 
 
 @pytest.mark.slow
-def test_grid_field_batched_gradients(x64, getkey):
+def test_grid_field_batched_gradients(x64):
     # With respect to the node values, the box and the points (piecewise: away from
     # cell faces), the batched lookup has the per-point path's derivatives.
-    grid = flowjax.Grid(lower=[-1.0, -0.5, 0.2], upper=[1.0, 0.7, 2.0], shape=(6, 5, 7))
-    values = jr.normal(getkey(), (*grid.shape, 3))
-    x = jr.uniform(getkey(), (64, 3), minval=grid.lower - 0.2, maxval=grid.upper + 0.2)
-    weights = jr.normal(getkey(), (64, 3))
+    rng = np.random.default_rng(13)
+    grid = flowjax.Grid(LOWER, UPPER, (6, 5, 7))
+    values = jnp.asarray(rng.normal(size=(*grid.shape, 3)))
+    x = jnp.asarray(rng.uniform(LOWER - 0.2, UPPER + 0.2, (64, 3)))
+    weights = jnp.asarray(rng.normal(size=(64, 3)))
 
     def loss(values, lower, x, many):
         f = flowjax.GridField(flowjax.Grid(lower, grid.upper, grid.shape), values)
@@ -363,18 +460,19 @@ def test_grid_field_batched_gradients(x64, getkey):
         np.testing.assert_allclose(a, b, rtol=0, atol=1e-12)
 
 
-def test_grid_field_batched_inside_rk4(getkey):
+def test_grid_field_batched_inside_rk4():
     # A Runge-Kutta step written out stage by stage (no scan between the stages, so XLA
     # could fuse one stage's lookup into the next one's gathers) gives the per-point
     # values, in float32 too.
-    grid = flowjax.Grid(lower=[-1.0, -1.0, -1.0], upper=[1.0, 1.0, 1.0], shape=(16, 16, 16))
-    field = flowjax.GridField(grid, jr.normal(getkey(), (*grid.shape, 3)))
-    x = jr.uniform(getkey(), (2000, 3), minval=-1.2, maxval=1.2)
+    rng = np.random.default_rng(14)
+    grid = flowjax.Grid([-1.0, -1.0, -1.0], [1.0, 1.0, 1.0], (16, 16, 16))
+    field = flowjax.GridField(grid, rng.normal(size=(*grid.shape, 3)).astype(np.float32))
+    x = jnp.asarray(rng.uniform(-1.2, 1.2, (2000, 3)), jnp.float32)
 
     @functools.partial(jax.jit, static_argnums=1)
     def rk4(x, many):
         def v(p):
-            return field.evaluate_many(p) if many else per_point(field, p)
+            return field.evaluate_many(p) if many else jax.vmap(field)(p)
 
         dt = 0.05
         k1 = v(x)

@@ -2,11 +2,46 @@
 projection matrix for where points land, analytic areas, Lambert's cosine law and the
 algebra of alpha compositing."""
 
+import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 import flowjax
+
+from .helpers import parametrize, product
+
+
+@eqx.filter_jit
+def _project(camera, points):
+    # Compiled once per camera kind and number of points (eagerly, every operation of the
+    # projection is compiled on its own).
+    return camera.project(points)
+
+
+def _alpha(img) -> np.ndarray:
+    # The checks read the images as NumPy: indexing a JAX array outside `jit` compiles a
+    # small program per operation and image shape.
+    return np.asarray(img.rgba)[..., 3]
+
+
+# The small scenes below share one image size (not square, so that the aspect ratio is
+# exercised), and the splat tests one number of particles (padding with dead ones): one
+# compiled program per compositing mode, and per kind of mesh, draws all of them.
+W, H = 160, 100
+N_SPLAT = 4
+
+
+def _padded(values, fill) -> np.ndarray:
+    """Per-particle `values` padded to N_SPLAT rows with `fill`."""
+    values = np.asarray(values, float)
+    pad = np.full((N_SPLAT - len(values), *values.shape[1:]), fill)
+    return np.concatenate([values, pad])
+
+
+def _alive(n: int) -> jnp.ndarray:
+    """The first `n` of N_SPLAT particles alive, the padding dead."""
+    return jnp.asarray(np.arange(N_SPLAT) < n)
 
 
 def gl_project(eye, target, up, fov, width, height, points):
@@ -61,7 +96,7 @@ def test_project_matches_opengl_matrices(spec, getkey):
     cam = flowjax.render.Camera(**spec, width=320, height=200, near=0.1, far=100.0)
     rng = np.random.default_rng(0)
     pts = np.asarray(spec["target"]) + rng.normal(size=(50, 3))
-    xy, depth = cam.project(jnp.asarray(pts))
+    xy, depth = _project(cam, jnp.asarray(pts))
     want_xy, want_depth = gl_project(
         np.asarray(spec["position"], float), spec["target"], spec["up"], spec["fov"], 320, 200, pts
     )
@@ -72,7 +107,7 @@ def test_project_matches_opengl_matrices(spec, getkey):
 @pytest.mark.parametrize("spec", CAMERAS)
 @pytest.mark.parametrize("composite", ["weighted", "depth"])
 def test_point_lands_at_the_analytic_pixel_with_its_depth(spec, composite):
-    w, h = 160, 100
+    w, h = W, H
     cam = flowjax.render.Camera(**spec, width=w, height=h, near=0.1, far=100.0)
     eye = np.asarray(spec["position"], float)
     for row, col, d in [(37, 101, 4.0), (5, 3, 7.5), (80, 150, 2.25)]:
@@ -81,26 +116,27 @@ def test_point_lands_at_the_analytic_pixel_with_its_depth(spec, composite):
         )
         img = flowjax.render.splat_particles(
             cam,
-            jnp.asarray([p]),
+            jnp.asarray(_padded([p], 0.0)),
             (1.0, 0.5, 0.25),
+            alive=_alive(1),
             radius=1e-6,
             opacity=0.5,
             composite=composite,
         )
-        alpha = np.asarray(img.alpha)
+        alpha, depth = _alpha(img), np.asarray(img.depth)
         assert np.unravel_index(np.argmax(alpha), alpha.shape) == (row, col)
         # At the pixel centre the gaussian weight is 1: alpha is the opacity.
         np.testing.assert_allclose(alpha[row, col], 0.5, rtol=1e-5)
         np.testing.assert_allclose(
             np.asarray(img.rgba)[row, col, :3], [0.5, 0.25, 0.125], rtol=1e-5
         )
-        np.testing.assert_allclose(float(img.depth[row, col]), d, rtol=1e-5)
+        np.testing.assert_allclose(depth[row, col], d, rtol=1e-5)
         # The coverage is symmetric about the point.
         ys, xs = np.mgrid[:h, :w]
         centroid = (np.sum(alpha * (xs + 0.5)), np.sum(alpha * (ys + 0.5))) / alpha.sum()
         np.testing.assert_allclose(centroid, (col + 0.5, row + 0.5), atol=1e-4)
         # Empty pixels hold the far distance.
-        assert float(img.depth[0 if row else h - 1, 0 if col > 10 else w - 1]) == 100.0
+        assert depth[0 if row else h - 1, 0 if col > 10 else w - 1] == 100.0
 
 
 def test_orthographic_projection_is_parallel():
@@ -115,7 +151,7 @@ def test_orthographic_projection_is_parallel():
     )
     # Scale: 100 pixels / 4 units; depth does not change where a point lands.
     pts = jnp.asarray([[1.0, 0.0, 0.5], [1.0, 3.0, 0.5], [-2.0, -5.0, -1.0]])
-    xy, depth = cam.project(pts)
+    xy, depth = _project(cam, pts)
     np.testing.assert_allclose(np.asarray(xy), [[125, 37.5], [125, 37.5], [50, 75]], rtol=1e-6)
     np.testing.assert_allclose(np.asarray(depth), [10, 13, 5], rtol=1e-6)
 
@@ -125,6 +161,14 @@ def shoelace(xy):
     return 0.5 * abs(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)))
 
 
+# Four random triangles, one in each quadrant of the view so that no two overlap on the
+# image, drawn as one mesh (one compiled program, not one per triangle's window) in
+# colours that tell them apart. The image is large enough that each covers hundreds to
+# thousands of pixels, so the boundary allowance below is a small fraction of its area.
+QUADRANTS = np.array([[-1.0, 0, -0.8], [1.0, 0, -0.8], [-1.0, 0, 0.8], [1.0, 0, 0.8]])
+FACE_COLOURS = np.array([[1.0, 0, 0], [0, 1.0, 0], [0, 0, 1.0], [1.0, 1.0, 0]])
+
+
 @pytest.mark.parametrize("projection", ["perspective", "orthographic"])
 def test_triangle_coverage_matches_the_analytic_area(projection):
     cam = flowjax.render.Camera(
@@ -132,22 +176,27 @@ def test_triangle_coverage_matches_the_analytic_area(projection):
         [0, 0, 0],
         [0, 0, 1],
         fov=45,
-        width=400,
-        height=300,
+        width=800,
+        height=600,
         projection=projection,
         ortho_height=3.0,
     )
     rng = np.random.default_rng(1)
-    for _ in range(4):
-        tri = rng.uniform(-1.2, 1.2, size=(3, 3))
-        mesh = flowjax.Mesh(jnp.asarray(tri, jnp.float32), jnp.asarray([[0, 1, 2]]))
-        img = flowjax.render.rasterize_mesh(cam, mesh)
-        xy, _ = cam.project(jnp.asarray(tri))
-        area = shoelace(np.asarray(xy, float))
-        perimeter = np.sum(np.linalg.norm(np.asarray(xy) - np.roll(np.asarray(xy), 1, 0), axis=1))
-        count = float(np.sum(np.asarray(img.alpha)))
+    tris = rng.uniform(-0.65, 0.65, size=(4, 3, 3)) + QUADRANTS[:, None]
+    mesh = flowjax.Mesh(jnp.asarray(tris.reshape(12, 3), jnp.float32), jnp.arange(12).reshape(4, 3))
+    img = flowjax.render.rasterize_mesh(cam, mesh, FACE_COLOURS, ambient=1.0)
+    rgba = np.asarray(img.rgba)
+    xy_all, _ = _project(cam, jnp.asarray(tris))
+    counts = []
+    for tri_xy, colour in zip(np.asarray(xy_all, float), FACE_COLOURS):
+        area = shoelace(tri_xy)
+        perimeter = np.sum(np.linalg.norm(tri_xy - np.roll(tri_xy, 1, 0), axis=1))
+        count = float(np.sum(np.all(rgba[..., :3] == colour, axis=-1) & (rgba[..., 3] == 1)))
         # Pixel-centre sampling errs by a fraction of the boundary length, not the area.
         assert abs(count - area) <= 0.25 * perimeter + 2, (count, area, perimeter)
+        counts.append(count)
+    # Every drawn pixel belongs to one of the triangles.
+    assert np.sum(rgba[..., 3]) == sum(counts)
 
 
 def test_quad_of_two_triangles_has_no_holes():
@@ -163,36 +212,44 @@ def test_quad_of_two_triangles_has_no_holes():
     # The square [-1, 1]^2 in x, z: 100 x 100 pixels exactly, pixel edges on its sides.
     v = jnp.asarray([[-1, 0, -1], [1, 0, -1], [1, 0, 1], [-1, 0, 1.0]])
     img = flowjax.render.rasterize_mesh(cam, flowjax.Mesh(v, jnp.asarray([[0, 1, 2], [0, 2, 3]])))
-    alpha = np.asarray(img.alpha)
+    alpha = _alpha(img)
     assert alpha.sum() == 100 * 100
     assert np.all(alpha[50:150, 50:150] == 1)
 
 
-def test_lambert_shading_is_n_dot_l():
-    cam = flowjax.render.Camera([0, -5, 0], [0, 0, 0], [0, 0, 1], fov=40, width=64, height=64)
-    tri = np.array([[-1, 0.3, -1], [1, -0.2, -1], [0, 0.1, 1.0]])
+# `ambient` is a compile-time constant of the rasterizer. The default suite checks the
+# mix of an ambient floor and n . l (a wrong n . l or a lost floor both show there); the
+# slow suite checks pure Lambert shading, with no floor, too.
+@parametrize("ambient", [0.0, 0.25], default=[0.25])
+def test_lambert_shading_is_n_dot_l(ambient):
+    cam = flowjax.render.Camera([0, -5, 0], [0, 0, 0], [0, 0, 1], fov=40, width=W, height=H)
+    # Large enough that the rasterizer's window (a power of two of pixels around the
+    # largest face) is the tilted-face test's: one compiled program for both.
+    tri = np.array([[-2, 0.6, -2], [2, -0.4, -2], [0, 0.2, 2.0]])
     n = np.cross(tri[1] - tri[0], tri[2] - tri[0])
     n /= np.linalg.norm(n)
     if n @ (np.array([0, -5, 0]) - tri.mean(0)) < 0:
         n = -n  # faces the camera
     mesh = flowjax.Mesh(jnp.asarray(tri, jnp.float32), jnp.asarray([[0, 1, 2]]))
     albedo = np.array([0.9, 0.6, 0.3])
+    # Lit from the front, and from two directions behind the face (where only the floor
+    # is left).
     for light in ([0.3, -1.0, 0.5], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]):
         l_unit = np.asarray(light) / np.linalg.norm(light)
-        img = flowjax.render.rasterize_mesh(cam, mesh, albedo, light=light, ambient=0.0)
-        rgb = np.asarray(img.rgba)[32, 32, :3]
-        np.testing.assert_allclose(rgb, albedo * max(n @ l_unit, 0.0), rtol=1e-5, atol=1e-7)
-        img = flowjax.render.rasterize_mesh(cam, mesh, albedo, light=light, ambient=0.25)
-        rgb = np.asarray(img.rgba)[32, 32, :3]
+        img = flowjax.render.rasterize_mesh(cam, mesh, albedo, light=light, ambient=ambient)
+        rgb = np.asarray(img.rgba)[H // 2, W // 2, :3]
         np.testing.assert_allclose(
-            rgb, albedo * (0.25 + 0.75 * max(n @ l_unit, 0.0)), rtol=1e-5, atol=1e-7
+            rgb, albedo * (ambient + (1 - ambient) * max(n @ l_unit, 0.0)), rtol=1e-5, atol=1e-7
         )
 
 
 def test_z_buffer_keeps_the_nearest_face_in_any_order():
-    cam = flowjax.render.Camera([0, -5, 0], [0, 0, 0], [0, 0, 1], fov=40, width=80, height=60)
-    near = [[-1, -1, -1], [1, -1, -1], [0, -1, 1]]  # depth 4
-    far_ = [[-1.5, 1, -1.5], [1.5, 1, -1.5], [0, 1, 1.5]]  # depth 6, larger
+    cam = flowjax.render.Camera([0, -5, 0], [0, 0, 0], [0, 0, 1], fov=40, width=W, height=H)
+    # Faces wider than the image: the rasterizer's window is the whole image, as for the
+    # wall in test_particles_behind_a_mesh_are_hidden_and_composited_over_it (one compiled
+    # program draws both).
+    near = [[-2.5, -1, -2.5], [2.5, -1, -2.5], [0, -1, 2.5]]  # depth 4
+    far_ = [[-6, 1, -6], [6, 1, -6], [0, 1, 6]]  # depth 6, larger
     v = jnp.asarray(near + far_, jnp.float32)
     colors = jnp.asarray([[1.0, 0, 0], [0, 0, 1.0]])
     a = flowjax.render.rasterize_mesh(
@@ -202,33 +259,38 @@ def test_z_buffer_keeps_the_nearest_face_in_any_order():
         cam, flowjax.Mesh(v, jnp.asarray([[3, 4, 5], [0, 1, 2]])), colors[::-1], ambient=1.0
     )
     np.testing.assert_array_equal(np.asarray(a.rgba), np.asarray(b.rgba))
-    np.testing.assert_allclose(np.asarray(a.rgba)[30, 40], [1, 0, 0, 1])
-    np.testing.assert_allclose(float(a.depth[30, 40]), 4.0, rtol=1e-5)
+    np.testing.assert_allclose(np.asarray(a.rgba)[H // 2, W // 2], [1, 0, 0, 1])
+    depth = np.asarray(a.depth)
+    np.testing.assert_allclose(depth[H // 2, W // 2], 4.0, rtol=1e-5)
     # Perspective-correct depth across the far face: a plane at y = 1 has depth 6.
     covered = np.asarray(a.rgba)[..., 2] == 1
-    np.testing.assert_allclose(np.asarray(a.depth)[covered], 6.0, rtol=1e-5)
+    np.testing.assert_allclose(depth[covered], 6.0, rtol=1e-5)
 
 
 def test_tilted_face_depth_is_perspective_correct():
-    cam = flowjax.render.Camera([0, -5, 0], [0, 0, 0], [0, 0, 1], fov=50, width=120, height=120)
+    cam = flowjax.render.Camera([0, -5, 0], [0, 0, 0], [0, 0, 1], fov=50, width=W, height=H)
     tri = np.array([[-2, -1, -2], [2, 3, -2], [0, 1, 2.0]])  # a plane tilted in depth
+    # Shaded as in the Lambert test (shading does not change the depth): the same program.
     img = flowjax.render.rasterize_mesh(
-        cam, flowjax.Mesh(jnp.asarray(tri), jnp.asarray([[0, 1, 2]]))
+        cam,
+        flowjax.Mesh(jnp.asarray(tri, jnp.float32), jnp.asarray([[0, 1, 2]])),
+        light=[0.3, -1.0, 0.5],
+        ambient=0.25,
     )
-    rows, cols = np.nonzero(np.asarray(img.alpha))
+    rows, cols = np.nonzero(_alpha(img))
+    depth = np.asarray(img.depth)
     n = np.cross(tri[1] - tri[0], tri[2] - tri[0])
     for i, j in list(zip(rows, cols))[::97]:
         # The ray through the pixel centre meets the plane at the analytic depth.
         p1 = gl_unproject(
-            np.array([0, -5.0, 0]), [0, 0, 0], [0, 0, 1], 50, 120, 120, (j + 0.5, i + 0.5), 1.0
+            np.array([0, -5.0, 0]), [0, 0, 0], [0, 0, 1], 50, W, H, (j + 0.5, i + 0.5), 1.0
         )
         ray = p1 - np.array([0, -5.0, 0])
         s = n @ (tri[0] - np.array([0, -5.0, 0])) / (n @ ray)
-        np.testing.assert_allclose(float(img.depth[i, j]), s, rtol=1e-4)
+        np.testing.assert_allclose(depth[i, j], s, rtol=1e-4)
 
 
-@pytest.mark.parametrize("composite", ["weighted", "depth"])
-@pytest.mark.parametrize("kernel", ["gaussian", "disc"])
+@product(composite=["weighted", "depth"], kernel=["gaussian", "disc"])
 def test_compositing_is_independent_of_particle_order(composite, kernel):
     cam = flowjax.render.Camera([0, -4, 0.5], [0, 0, 0], [0, 0, 1], fov=50, width=96, height=64)
     rng = np.random.default_rng(2)
@@ -252,19 +314,20 @@ def test_compositing_is_independent_of_particle_order(composite, kernel):
 
 
 def test_weighted_alpha_is_one_minus_product_of_transmittances():
-    cam = flowjax.render.Camera([0, -5, 0], [0, 0, 0], [0, 0, 1], fov=40, width=64, height=64)
+    cam = flowjax.render.Camera([0, -5, 0], [0, 0, 0], [0, 0, 1], fov=40, width=W, height=H)
     # Two particles on the ray through pixel (20, 40), at depths 3 and 6.
     eye = np.array([0, -5.0, 0])
-    p = [gl_unproject(eye, [0, 0, 0], [0, 0, 1], 40, 64, 64, (40.5, 20.5), d) for d in (3, 6)]
-    img = flowjax.render.splat_particles(
-        cam,
-        jnp.asarray(p),
-        jnp.asarray([[1.0, 0, 0], [0, 1.0, 0]]),
+    p = [gl_unproject(eye, [0, 0, 0], [0, 0, 1], 40, W, H, (40.5, 20.5), d) for d in (3, 6)]
+    two = dict(
+        positions=jnp.asarray(_padded(p, 0.0)),
+        colors=jnp.asarray(_padded([[1.0, 0, 0], [0, 1.0, 0]], 0.0)),
+        alive=_alive(2),
         radius=1e-6,
-        opacity=jnp.asarray([0.3, 0.6]),
+        opacity=jnp.asarray(_padded([0.3, 0.6], 1.0)),
     )
-    np.testing.assert_allclose(float(img.alpha[20, 40]), 1 - 0.7 * 0.4, rtol=1e-5)
-    np.testing.assert_allclose(float(img.depth[20, 40]), 3.0, rtol=1e-5)
+    img = flowjax.render.splat_particles(cam, **two)
+    np.testing.assert_allclose(_alpha(img)[20, 40], 1 - 0.7 * 0.4, rtol=1e-5)
+    np.testing.assert_allclose(np.asarray(img.depth)[20, 40], 3.0, rtol=1e-5)
     # Colour: the average weighted by alpha * (near / depth)^4, times the alpha.
     w = np.array([0.3 * 3.0**-4, 0.6 * 6.0**-4])
     np.testing.assert_allclose(
@@ -272,44 +335,43 @@ def test_weighted_alpha_is_one_minus_product_of_transmittances():
         (1 - 0.7 * 0.4) * np.array([w[0], w[1], 0]) / w.sum(),
         rtol=1e-4,
     )
-    hard = flowjax.render.splat_particles(
-        cam,
-        jnp.asarray(p),
-        jnp.asarray([[1.0, 0, 0], [0, 1.0, 0]]),
-        radius=1e-6,
-        opacity=jnp.asarray([0.3, 0.6]),
-        composite="depth",
-    )
+    hard = flowjax.render.splat_particles(cam, **two, composite="depth")
     np.testing.assert_allclose(np.asarray(hard.rgba)[20, 40], [0.3, 0, 0, 0.3], rtol=1e-5)
 
 
 def test_particles_behind_a_mesh_are_hidden_and_composited_over_it():
-    cam = flowjax.render.Camera([0, -5, 0], [0, 0, 0], [0, 0, 1], fov=40, width=64, height=64)
-    quad = jnp.asarray([[-3, 0, -3], [3, 0, -3], [3, 0, 3], [-3, 0, 3.0]])
+    cam = flowjax.render.Camera([0, -5, 0], [0, 0, 0], [0, 0, 1], fov=40, width=W, height=H)
+    # Two spare vertices, used by no face: the z-buffer test's mesh has six, and one
+    # compiled program draws both.
+    quad = jnp.asarray([[-3, 0, -3], [3, 0, -3], [3, 0, 3], [-3, 0, 3.0], [0, 0, 0], [0, 0, 0]])
     wall = flowjax.render.rasterize_mesh(
         cam, flowjax.Mesh(quad, jnp.asarray([[0, 1, 2], [0, 2, 3]])), (0.0, 0.0, 1.0), ambient=1.0
     )
+    # Under two pixels across, as the particle in front below: the same splat window, so
+    # one compiled program draws both.
     behind = flowjax.render.splat_particles(
-        cam, jnp.asarray([[0.0, 1.0, 0.0]]), (1.0, 0, 0), radius=0.05, background=wall
+        cam, jnp.asarray([[0.0, 1.0, 0.0]]), (1.0, 0, 0), radius=0.03, background=wall
     )
     np.testing.assert_array_equal(np.asarray(behind.rgba), np.asarray(wall.rgba))
-    p = gl_unproject(np.array([0, -5.0, 0]), [0, 0, 0], [0, 0, 1], 40, 64, 64, (32.5, 32.5), 4)
+    i, j = H // 2, W // 2
+    p = gl_unproject(np.array([0, -5.0, 0]), [0, 0, 0], [0, 0, 1], 40, W, H, (j + 0.5, i + 0.5), 4)
     front = flowjax.render.splat_particles(
         cam, jnp.asarray([p]), (1.0, 0, 0), radius=1e-6, opacity=0.5, background=wall
     )
     # Premultiplied "over": 0.5 red + (1 - 0.5) blue, alpha 1, depth of the particle.
-    np.testing.assert_allclose(np.asarray(front.rgba)[32, 32], [0.5, 0, 0.5, 1], atol=1e-6)
-    np.testing.assert_allclose(float(front.depth[32, 32]), 4.0, rtol=1e-5)
-    assert float(front.depth[2, 2]) == pytest.approx(5.0, rel=1e-4)
+    np.testing.assert_allclose(np.asarray(front.rgba)[i, j], [0.5, 0, 0.5, 1], atol=1e-6)
+    depth = np.asarray(front.depth)
+    np.testing.assert_allclose(depth[i, j], 4.0, rtol=1e-5)
+    assert float(depth[2, 2]) == pytest.approx(5.0, rel=1e-4)
 
 
 def test_dead_and_clipped_particles_are_not_drawn():
     cam = flowjax.render.Camera(
-        [0, -5, 0], [0, 0, 0], [0, 0, 1], fov=40, width=32, height=32, near=1.0, far=8.0
+        [0, -5, 0], [0, 0, 0], [0, 0, 1], fov=40, width=W, height=H, near=1.0, far=8.0
     )
     pts = jnp.asarray([[0.0, 0, 0], [0, -4.5, 0], [0, 4, 0], [0, -10, 0]])
     img = flowjax.render.splat_particles(cam, pts, alive=jnp.asarray([False, True, True, True]))
-    assert float(img.alpha.sum()) == 0.0  # dead, nearer than near, beyond far, behind
+    assert float(_alpha(img).sum()) == 0.0  # dead, nearer than near, beyond far, behind
 
 
 def test_motion_vectors_follow_nukes_convention():
@@ -318,23 +380,29 @@ def test_motion_vectors_follow_nukes_convention():
     cur = jnp.asarray([[0.0, 0.0, 0.0]])
     nxt = jnp.asarray([[0.1, 0.0, 0.2]])  # right and up
     prv = jnp.asarray([[-0.1, 0.0, 0.0]])
-    mv = np.asarray(flowjax.render.motion_vectors(cam, cur, prv, nxt))[0]
+    # Compiled: eagerly every operation of the projections would be compiled on its own.
+    motion_vectors = eqx.filter_jit(flowjax.render.motion_vectors)
+    mv = np.asarray(motion_vectors(cam, cur, prv, nxt))[0]
     np.testing.assert_allclose(mv, [f * 0.1 / 5, f * 0.2 / 5, -f * 0.1 / 5, 0.0], rtol=1e-5)
-    np.testing.assert_array_equal(
-        np.asarray(flowjax.render.motion_vectors(cam, cur)), np.zeros((1, 4))
-    )
+    np.testing.assert_array_equal(np.asarray(motion_vectors(cam, cur)), np.zeros((1, 4)))
 
 
 def test_colours():
     import matplotlib
 
-    c = np.asarray(flowjax.render.particle_colors(jnp.asarray([0.0, 1.0, 2.0]), vmin=0.0, vmax=2.0))
+    # Compiled (one program each, rather than one per eager operation).
+    particle_colors = eqx.filter_jit(flowjax.render.particle_colors)
+    id_colors = eqx.filter_jit(flowjax.render.id_colors)
+    c = np.asarray(particle_colors(jnp.asarray([0.0, 1.0, 2.0]), vmin=0.0, vmax=2.0))
     srgb = np.asarray(matplotlib.colormaps["viridis"]([0.0, 1.0])[:, :3])
     lin = np.where(srgb <= 0.04045, srgb / 12.92, ((srgb + 0.055) / 1.055) ** 2.4)
     np.testing.assert_allclose(c[[0, 2]], lin, rtol=1e-5, atol=1e-6)
     ids = jnp.arange(50)
-    a = np.asarray(flowjax.render.id_colors(ids))
-    np.testing.assert_array_equal(a[7], np.asarray(flowjax.render.id_colors(jnp.asarray([7])))[0])
+    a = np.asarray(id_colors(ids))
+    # An id's colour does not depend on where it sits: the ids in another order (in the
+    # same number of slots, so the same program) give the same colours, reordered.
+    np.testing.assert_array_equal(np.asarray(id_colors(ids[::-1])), a[::-1])
+    np.testing.assert_array_equal(a[7], np.asarray(id_colors(jnp.full(50, 7)))[0])
     assert len(np.unique(np.round(a, 3), axis=0)) == 50
     # A PNG shows the colormap's own colours: linear -> sRGB undoes the conversion.
     img = flowjax.render.RenderedImage(

@@ -50,7 +50,9 @@ times = [0.0, 0.3]
 seeds = [[0.0, 0.0, 0.0], [0.0, 0.4, 0.0], [0.3, 0.2, 0.1]]
 """
 
-TET_V = np.array([[1.0, 0, 0], [1.2, 0, 0], [1.0, 0.2, 0], [1.0, 0, 0.2]])
+# Large enough that the rasterizer's window (a power of two of pixels holding the largest
+# face) is the same in every frame: one compiled program draws all four.
+TET_V = np.array([[1.0, 0, 0], [1.3, 0, 0], [1.0, 0.3, 0], [1.0, 0, 0.3]])
 TET_F = np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]])
 
 

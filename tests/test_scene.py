@@ -35,6 +35,19 @@ def leaves(tree):
     return jax.tree.leaves(eqx.filter(tree, eqx.is_array))
 
 
+@eqx.filter_jit
+def velocities(field, points, times):
+    """`field(x, t)` at each pair of `points` (shape `(n, 3)`) and `times` (shape `(n,)`):
+    one compiled program per field, where eager calls would compile every operation."""
+    return jax.vmap(field)(points, times)
+
+
+def field_at(field, points, times) -> np.ndarray:
+    points = np.atleast_2d(np.asarray(points, float))
+    times = np.broadcast_to(np.asarray(times, float), points.shape[:1])
+    return np.asarray(velocities(field, jnp.asarray(points), jnp.asarray(times)))
+
+
 def assert_identical(a, b):
     """Same pytree structure, and every array the same dtype, shape and bits."""
     da, sa = eqx.partition(a, eqx.is_array)
@@ -400,11 +413,13 @@ def test_built_fields_match_analytic_velocities(tmp_path):
     scene = flowjax.load_scene(write(tmp_path, "s.toml", text))
     x = np.array([2.0, 1.0, 0.5])
     r = x - np.array([1.0, 0.0, 0.0])
-    for t in (0.0, 0.25, 0.5, 0.9):
-        c = flowjax.Keyframes([0.0, 0.5, 1.0], [0.5, 2.0, 1.0])(t)
+    ts = np.array([0.0, 0.25, 0.5, 0.9])
+    keys = flowjax.Keyframes([0.0, 0.5, 1.0], [0.5, 2.0, 1.0])
+    weights = np.asarray(eqx.filter_jit(lambda k, t: jax.vmap(k)(t))(keys, jnp.asarray(ts)))
+    got = field_at(scene.field, np.broadcast_to(x, (4, 3)), ts)
+    for c, v in zip(weights, got):
         want = 0.5 * 2.0 * r / np.linalg.norm(r) ** 3 + float(c) * np.array([0.0, 0.0, 1.0])
-        got = np.asarray(scene.field(jnp.asarray(x), t))
-        np.testing.assert_allclose(got, want, rtol=1e-5)
+        np.testing.assert_allclose(v, want, rtol=1e-5)
 
 
 def test_fit_selects_exactly_the_listed_parameters(tmp_path):
@@ -719,10 +734,10 @@ def test_imported_lattice_relative_to_the_scene(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)  # not the scene's folder
     scene = flowjax.load_scene(path.relative_to(tmp_path))
     # At nodes the trilinear lattice gives the stored rotation (-y, x) back... (y, -x).
-    for x in ([0.5, 0.0, 0.0], [0.5, -0.5, 1.0]):
-        np.testing.assert_allclose(
-            np.asarray(scene.field(jnp.asarray(x))), [x[1], -x[0], 0.0], atol=1e-6
-        )
+    xs = np.array([[0.5, 0.0, 0.0], [0.5, -0.5, 1.0]])
+    np.testing.assert_allclose(
+        field_at(scene.field, xs, 0.0), np.stack([xs[:, 1], -xs[:, 0], 0 * xs[:, 0]], -1), atol=1e-6
+    )
     # Saved elsewhere, the path is rewritten relative to the new folder and still loads.
     out = tmp_path / "elsewhere" / "deep" / "copy.toml"
     flowjax.save_scene(scene, out)
@@ -744,9 +759,9 @@ def test_imported_lattice_with_times(tmp_path):
         write(tmp_path, "s.toml", scene_with('kind = "imported"\nfile = "timed.npz"'))
     )
     round_trip(tmp_path / "s.toml", tmp_path)
-    x = jnp.asarray([0.5, 0.0, 0.0])
-    for t, scale in ((0.0, 1.0), (0.5, 2.0), (1.0, 3.0), (2.0, 3.0)):  # linear in time
-        np.testing.assert_allclose(np.asarray(scene.field(x, t)), [0, -0.5 * scale, 0], atol=1e-6)
+    ts, scales = np.array([0.0, 0.5, 1.0, 2.0]), np.array([1.0, 2.0, 3.0, 3.0])  # linear in t
+    got = field_at(scene.field, np.broadcast_to([0.5, 0.0, 0.0], (4, 3)), ts)
+    np.testing.assert_allclose(got, np.outer(scales, [0, -0.5, 0]), atol=1e-6)
 
 
 def test_pickled_npz_is_refused(tmp_path):

@@ -151,6 +151,9 @@ def test_constraints_are_enforced_by_the_reader_and_the_field(kind, name, which,
     assert any(f"primitives[0].{name}" in problem for problem in info.value.problems)
     # The field names the parameter: when it is prepared, and when it is evaluated.
     prim = _primitive(kind, tmp_path)
+    # The bad value in the good one's dtype (`jnp.full(shape, nan)` is weakly typed, which
+    # would make a program of its own for every parameter).
+    bad = jnp.asarray(bad, jnp.asarray(getattr(prim, name)).dtype)
     broken = eqx.tree_at(lambda f: getattr(f, name), prim, bad)
     words = f"{type(prim).__name__}: `{name}`"
     with pytest.raises(Exception, match=words):
@@ -169,7 +172,10 @@ def test_new_primitives_are_valid_and_round_trip(kind, tmp_path):
         elif isinstance(p, flowjax.Parameter) and p.required:
             assert table[p.name] is not None
     scene = _load(_document(table), tmp_path)
-    v = np.asarray(scene.field(jnp.array([0.6, -0.2, 1.02]), 0.0))  # near the new primitive
+    # The new primitive, evaluated near where it was put (with the program compiled for
+    # the constraint checks above: the same structure).
+    (prim,) = [f for f in jax.tree.leaves(scene.field, is_leaf=_is_kind(kind)) if _is_kind(kind)(f)]
+    v = np.asarray(_evaluate(prim, jnp.array([0.6, -0.2, 1.02])))
     assert np.all(np.isfinite(v)) and not math.isclose(float(np.abs(v).sum()), 0.0)
     path = tmp_path / "saved.toml"
     flowjax.save_scene(scene, path)

@@ -4,6 +4,10 @@ References are independent of the interpolation code: analytic fields sampled on
 lattice (affine fields, Taylor-Green, ABC flow), discrete divergences computed with NumPy
 from the stored faces, the exact paths of uniform and rigid rotation, and the weights of
 `flowjax.Keyframes` evaluated on their own.
+
+Nearly all of the cost is compiling, so each field is evaluated by one compiled program
+(every time and point at once; values and divergences together where both are checked),
+and data is made in NumPy.
 """
 
 import functools
@@ -17,7 +21,26 @@ import pytest
 
 import flowjax
 
-from .helpers import FAST_COMPILE
+from .helpers import FAST_COMPILE, parametrize
+
+# -- host data on the device -----------------------------------------------------------------
+
+
+def device(a, dtype=None):
+    """A host array (or list, or number) as a device array of its float dtype (or `dtype`),
+    by `jax.device_put`: `jnp.asarray` of host data compiles a small program per shape and
+    dtype, which the records and points below would pay dozens of times."""
+    a = np.asarray(a)
+    if dtype is None and not np.issubdtype(a.dtype, np.floating):
+        dtype = float
+    return jax.device_put(a if dtype is None else a.astype(dtype))
+
+
+def staggered(lower, upper, times, faces, **options):
+    """`SimulatedField.from_staggered` of host arrays, moved to the device first."""
+    args = (device(lower), device(upper), device(times), tuple(device(f) for f in faces))
+    return flowjax.SimulatedField.from_staggered(*args, **options)
+
 
 # -- building records from analytic fields (NumPy only) ---------------------------------------
 
@@ -66,8 +89,8 @@ def _divergences(field, points, t):
 
 def divergences(field, points, t):
     """`div v` at `points` by autodiff (`t` passed as an array: one compile for all times)."""
-    pts = jnp.asarray(points, jnp.result_type(float))
-    return _divergences(field, pts, jnp.asarray(t, pts.dtype))
+    pts = device(points, jnp.result_type(float))
+    return _divergences(field, pts, device(t, pts.dtype))
 
 
 @eqx.filter_jit(compiler_options=FAST_COMPILE)
@@ -77,8 +100,31 @@ def _values(field, points, ts):
 
 def values(field, points, ts):
     """The field at `points` (shape `(n, 3)`) for each time of `ts`: shape `(len(ts), n, 3)`."""
-    pts = jnp.asarray(points, jnp.result_type(float))
-    return np.asarray(_values(field, pts, jnp.asarray(ts, pts.dtype)))
+    pts = device(points, jnp.result_type(float))
+    return np.asarray(_values(field, pts, device(ts, pts.dtype)))
+
+
+@eqx.filter_jit(compiler_options=FAST_COMPILE)
+def _values_and_divergences(field, points, ts):
+    def one(x, t):
+        # The Jacobian by forward mode, the value from the same pass (and one trace of
+        # the field).
+        def f(y):
+            v = field(y, t)
+            return v, v
+
+        jac, v = jax.jacfwd(f, has_aux=True)(x)
+        return v, jnp.trace(jac)
+
+    return jax.vmap(lambda t: jax.vmap(lambda x: one(x, t))(points))(ts)
+
+
+def values_and_divergences(field, points, ts):
+    """The field and `div v` (by autodiff) at `points` for each time of `ts`, as one
+    compiled program: shapes `(len(ts), n, 3)` and `(len(ts), n)`."""
+    pts = device(points, jnp.result_type(float))
+    v, div = _values_and_divergences(field, pts, device(ts, pts.dtype))
+    return np.asarray(v), np.asarray(div)
 
 
 def curl_record(potential, lower, upper, cells, times):
@@ -128,7 +174,8 @@ A3 = np.array([[0.4, -1.0, 0.2], [0.5, 0.1, -0.7], [0.3, 0.9, -0.5]])  # trace 0
 # -- interpolation in space ------------------------------------------------------------------
 
 
-@pytest.mark.parametrize(
+# A covering subset by default: every dimension, method and time interpolation.
+@parametrize(
     "dim, method, time_interpolation",
     [(2, "linear", "cubic"), (2, "curl", "linear"), (3, "linear", "linear"), (3, "curl", "cubic")],
 )
@@ -142,7 +189,7 @@ def test_affine_fields_are_exact(x64, dim, method, time_interpolation):
     cells = (5, 4, 3)[:dim]
     times = np.array([0.0, 0.4, 1.0, 1.7])
     fn = affine(A, b, c)
-    field = flowjax.SimulatedField.from_staggered(
+    field = staggered(
         lower,
         upper,
         times,
@@ -162,7 +209,10 @@ def test_affine_fields_are_exact(x64, dim, method, time_interpolation):
 def test_node_records_are_trilinear(x64):
     # A node record is trilinear: exact for products of per-axis affine functions.
     grid = flowjax.Grid([-1.0, 0.0, 0.5], [1.0, 2.0, 1.5], (4, 5, 3))
-    g = np.asarray(grid.points())
+    axes = [
+        np.linspace(lo, hi, n) for lo, hi, n in zip([-1.0, 0.0, 0.5], [1.0, 2.0, 1.5], (4, 5, 3))
+    ]
+    g = np.stack(np.meshgrid(*axes, indexing="ij"), -1)
     times = np.array([0.0, 1.0])
 
     def fn(p, t):
@@ -195,7 +245,8 @@ def abc_flow(p, t):
     )
 
 
-@pytest.mark.parametrize(
+# Every dimension, method and mode by default (the 2D curl case in the slow suite).
+@parametrize(
     "dim, method, outside",
     [
         (2, "linear", "periodic"),
@@ -203,6 +254,7 @@ def abc_flow(p, t):
         (3, "linear", "clamp"),
         (3, "curl", "zero"),
     ],
+    default=[(2, "linear", "periodic"), (3, "linear", "clamp"), (3, "curl", "zero")],
 )
 def test_second_order_under_refinement(x64, dim, method, outside):
     # Steady analytic fields sampled at the face centres: the error at random points of
@@ -216,7 +268,7 @@ def test_second_order_under_refinement(x64, dim, method, outside):
     sizes = (16, 32) if dim == 2 else (6, 12)
     for n in sizes:
         cells = (n,) * dim
-        field = flowjax.SimulatedField.from_staggered(
+        field = staggered(
             lower,
             upper,
             [0.0],
@@ -250,17 +302,17 @@ def test_divergence_at_cell_centres_is_the_discrete_divergence(x64, dim):
         rng.normal(size=(2, *(n + 1 if a == d else n for a, n in enumerate(cells))))
         for d in range(dim)
     )
-    field = flowjax.SimulatedField.from_staggered(lower, upper, [0.0, 1.0], faces)
+    field = staggered(lower, upper, [0.0, 1.0], faces)
     axes = [lower[a] + h[a] * (np.arange(n) + 0.5) for a, n in enumerate(cells)]
     centres = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, dim)
     if dim == 2:
         centres = np.concatenate([centres, np.full((centres.shape[0], 1), 0.3)], axis=1)
     want = discrete_divergence(faces, h)
     for k, t in enumerate((0.0, 1.0)):
-        got = np.asarray(divergences(field, jnp.asarray(centres), t))
+        got = np.asarray(divergences(field, centres, t))
         np.testing.assert_allclose(got, want[k].reshape(-1), atol=1e-10)
     # Half way between the two frames the divergence is the average of theirs.
-    got = np.asarray(divergences(field, jnp.asarray(centres), 0.5))
+    got = np.asarray(divergences(field, centres, 0.5))
     np.testing.assert_allclose(got, want.mean(axis=0).reshape(-1), atol=1e-10)
 
 
@@ -285,12 +337,14 @@ def test_divergence_free_record_is_order_h_between_centres(x64):
     for n in (16, 32):
         faces, h = stream_record(n)
         assert np.max(np.abs(discrete_divergence(faces, (h, h)))) < 1e-12
-        linear = flowjax.SimulatedField.from_staggered([0, 0], [L, L], [0.0], faces)
-        worst.append(np.max(np.abs(np.asarray(divergences(linear, jnp.asarray(pts), 0.0)))))
-        centre = jnp.asarray([(3 + 0.5) * h, (7 + 0.5) * h, 0.0])
-        assert abs(float(flowjax.divergence(linear, centre, 0.0))) < 1e-12
-    curl = flowjax.SimulatedField.from_staggered([0, 0], [L, L], [0.0], faces, method="curl")
-    assert np.max(np.abs(np.asarray(divergences(curl, jnp.asarray(pts), 0.0)))) < 1e-11
+        linear = staggered([0, 0], [L, L], [0.0], faces)
+        # The random points and, last, a cell centre, in one evaluation.
+        centre = np.asarray([[(3 + 0.5) * h, (7 + 0.5) * h, 0.0]])
+        div = np.asarray(divergences(linear, np.concatenate([pts, centre]), 0.0))
+        worst.append(np.max(np.abs(div[:-1])))
+        assert abs(div[-1]) < 1e-12
+    curl = staggered([0, 0], [L, L], [0.0], faces, method="curl")
+    assert np.max(np.abs(np.asarray(divergences(curl, pts, 0.0)))) < 1e-11
     ratio = worst[0] / worst[1]
     assert 0.1 < worst[0] < 1.0 and 1.6 < ratio < 2.5, worst
 
@@ -311,14 +365,35 @@ def test_curl_is_divergence_free_in_3d(x64):
     faces = (u[None], v[None], w[None])
     assert np.max(np.abs(discrete_divergence(faces, h))) < 1e-10
     upper = h * np.asarray(n)
-    field = flowjax.SimulatedField.from_staggered(np.zeros(3), upper, [0.0], faces, method="curl")
+    field = staggered(np.zeros(3), upper, [0.0], faces, method="curl")
     pts = random_points(rng, np.zeros(3), upper, 300)
-    div = np.asarray(divergences(field, jnp.asarray(pts), 0.0))
-    scale = np.max(np.abs(np.asarray(flowjax.sample(field, jnp.asarray(pts))))) / h.min()
+    v, div = values_and_divergences(field, pts, [0.0])
+    scale = np.max(np.abs(v)) / h.min()
     assert np.max(np.abs(div)) < 1e-11 * scale
 
 
 # -- interpolation in time -------------------------------------------------------------------
+
+
+def mac_bilinear(faces, lower, upper, cells, x):
+    """The linear MAC interpolant of the first frame of a 2D record at an interior point
+    `x` (at least half a cell from the walls), in NumPy: each component bilinear between
+    its four nearest faces."""
+    h = (np.asarray(upper, float) - np.asarray(lower, float)) / np.asarray(cells)
+    out = []
+    for d, f in enumerate(faces):
+        # Faces normal to `d` sit at nodes along `d` and at cell centres along the other.
+        u = (np.asarray(x) - lower) / h - np.where(np.arange(2) == d, 0.0, 0.5)
+        i = np.floor(u).astype(int)
+        s = u - i
+        g = np.asarray(f[0], np.float64)
+        out.append(
+            (1 - s[0]) * (1 - s[1]) * g[i[0], i[1]]
+            + s[0] * (1 - s[1]) * g[i[0] + 1, i[1]]
+            + (1 - s[0]) * s[1] * g[i[0], i[1] + 1]
+            + s[0] * s[1] * g[i[0] + 1, i[1] + 1]
+        )
+    return np.asarray(out)
 
 
 def test_time_interpolation():
@@ -336,12 +411,9 @@ def test_time_interpolation():
     q = (times - 1.5) ** 2  # quadratic in time
     faces = tuple(b * q[:, None, None] for b in base)
     x = np.asarray([[0.37, 0.61, 0.0]])
-    steady = values(flowjax.SimulatedField.from_staggered(lower, upper, [0.0], base), x, [0.0])
-    steady = steady[0, 0]
-    lin = flowjax.SimulatedField.from_staggered(lower, upper, times, faces)
-    cub = flowjax.SimulatedField.from_staggered(
-        lower, upper, times, faces, time_interpolation="cubic"
-    )
+    steady = np.append(mac_bilinear(base, lower, upper, cells, x[0, :2]), 0.0)
+    lin = staggered(lower, upper, times, faces)
+    cub = staggered(lower, upper, times, faces, time_interpolation="cubic")
     interior = np.array([1.25, 1.5, 2.8])
     outside = np.array([-5.0, 10.0])
     ts = np.concatenate([times, interior, outside])
@@ -361,9 +433,10 @@ def test_time_interpolation():
     # Clamped outside the recorded interval: the first and last frames are held.
     for got in (got_lin, got_cub):
         np.testing.assert_allclose(got[n + 3 :], q[[0, -1]][:, None] * steady, **tol)
-    # Uneven frames: the cubic still reproduces a field linear in time.
-    uneven = np.array([0.0, 0.3, 1.5, 1.6], np.float32)
-    f2 = flowjax.SimulatedField.from_staggered(
+    # Uneven frames: the cubic still reproduces a field linear in time (as many frames as
+    # above: the same compiled program).
+    uneven = np.array([0.0, 0.3, 1.5, 1.6, 2.4], np.float32)
+    f2 = staggered(
         lower,
         upper,
         uneven,
@@ -376,18 +449,18 @@ def test_time_interpolation():
 
 def test_cubic_time_is_third_order(x64):
     # q(t) = sin(t) on equally spaced frames: interior error falls as dt^2 (linear) and
-    # dt^3 (Catmull-Rom).
+    # dt^3 (Catmull-Rom). Both resolutions have 13 frames (one compiled program per
+    # interpolation), the finer over a shorter span that still holds `ts` well inside
+    # (two frames on either side).
     base = (np.ones((1, 3, 2)), np.zeros((1, 2, 3)))
     x = np.asarray([[0.5, 0.5, 0.0]])
     ts = np.linspace(1.0, 2.0, 37)
     err = {"linear": [], "cubic": []}
-    for n in (12, 24):
-        times = np.linspace(0.0, 3.0, n + 1)
+    for start, stop in ((0.0, 3.0), (0.75, 2.25)):
+        times = np.linspace(start, stop, 13)
         faces = (base[0] * np.sin(times)[:, None, None], base[1] * times[:, None, None])
         for kind in err:
-            f = flowjax.SimulatedField.from_staggered(
-                [0, 0], [1, 1], times, faces, time_interpolation=kind
-            )
+            f = staggered([0, 0], [1, 1], times, faces, time_interpolation=kind)
             got = values(f, x, ts)[:, 0, 0]
             err[kind].append(np.max(np.abs(got - np.sin(ts))))
     assert 3.5 < err["linear"][0] / err["linear"][1] < 4.5
@@ -400,56 +473,78 @@ def test_cubic_time_is_third_order(x64):
 
 @eqx.filter_jit(compiler_options=FAST_COMPILE)
 def _value_jacobian_grad(field, points, t):
+    # The values and Jacobians at the points, and whether the gradient with respect to
+    # every parameter of the field is finite: a NaN or inf at any point makes the
+    # gradient of the sum over the points non-finite too.
+    def with_value(y):
+        v = field(y, t)
+        return v, v
+
     def one(p):
-        v = field(p, t)
-        jac = jax.jacfwd(lambda y: field(y, t))(p)
-        grads = jax.grad(lambda g: jnp.sum(g(p, t)))(field)
-        leaves = jax.tree.leaves(eqx.filter(grads, eqx.is_inexact_array))
-        finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(a)) for a in leaves]))
-        return v, jac, finite
+        jac, v = jax.jacfwd(with_value, has_aux=True)(p)
+        return v, jac
 
-    return jax.vmap(one)(points)
+    v, jac = jax.vmap(one)(points)
+    grads = jax.grad(lambda g: jnp.sum(jax.vmap(lambda p: g(p, t))(points)))(field)
+    leaves = jax.tree.leaves(eqx.filter(grads, eqx.is_inexact_array))
+    return v, jac, jnp.all(jnp.stack([jnp.all(jnp.isfinite(a)) for a in leaves]))
 
 
-def test_outside_modes_and_finite_gradients():
+AFFINE_2D = affine(A2, np.array([0.2, -0.1]))
+
+
+def _affine_2d(outside, method="linear"):
     lower, upper, cells = np.array([-1.0, 0.0]), np.array([1.0, 1.0]), (4, 3)
-    faces = mac_record(affine(A2, np.array([0.2, -0.1])), lower, upper, cells, [0.0, 1.0])
-    fields = {
-        o: flowjax.SimulatedField.from_staggered(lower, upper, [0.0, 1.0], faces, outside=o)
-        for o in ("clamp", "zero")
-    }
-    far, wall = np.array([[3.0, 0.5, 0.0]]), np.array([[1.0, 0.5, 0.0]])
-    np.testing.assert_allclose(
-        values(fields["clamp"], far, [0.0]), values(fields["clamp"], wall, [0.0])
-    )
-    np.testing.assert_array_equal(values(fields["zero"], far, [0.0]), 0.0)
-    np.testing.assert_allclose(
-        values(fields["zero"], wall, [0.0]), values(fields["clamp"], far, [0.0])
-    )
-    # Periodic: a Taylor-Green record of period 2 pi.
+    faces = mac_record(AFFINE_2D, lower, upper, cells, [0.0, 1.0])
+    return staggered(lower, upper, [0.0, 1.0], faces, outside=outside, method=method)
+
+
+def _taylor_green_periodic():
+    # A Taylor-Green record of period 2 pi.
     L = 2 * np.pi
-    tg = flowjax.SimulatedField.from_staggered(
+    return staggered(
         [0, 0],
         [L, L],
         [0.0],
         mac_record(taylor_green_2d, [0, 0], [L, L], (8, 8), [0.0]),
         outside="periodic",
     )
-    x = np.array([[0.3, 1.1, 0.0], [0.3 + L, 1.1 - 2 * L, 5.0]])
-    got = values(tg, x, [0.0])[0]
-    np.testing.assert_allclose(got[1], got[0], atol=1e-5)
-    # NaN-free values and gradients on faces, edges and corners, inside and out.
-    special = jnp.asarray(
-        [[-1.0, 0.0, 0.0], [1.0, 1.0, 0.0], [0.0, 0.5, 0.0], [-1.0, 0.5, 2.0], [5, -5, 0]],
-        jnp.float32,
-    )
-    curl = flowjax.SimulatedField.from_staggered(
-        lower, upper, [0.0, 1.0], faces, outside="zero", method="curl"
-    )
-    for f in (*fields.values(), tg, curl):
-        v, jac, finite = _value_jacobian_grad(f, special, jnp.float32(0.3))
-        assert np.all(np.isfinite(np.asarray(v))) and np.all(np.isfinite(np.asarray(jac)))
-        assert np.all(np.asarray(finite))
+
+
+# Each method and each mode by default (the linear zero record in the slow suite).
+@parametrize(
+    "method, outside",
+    [("linear", "clamp"), ("linear", "zero"), ("linear", "periodic"), ("curl", "zero")],
+    default=[("linear", "clamp"), ("linear", "periodic"), ("curl", "zero")],
+)
+def test_outside_modes_and_finite_gradients(method, outside):
+    # The affine record (reproduced exactly inside, both methods: test_affine_fields_are_
+    # exact) beyond its +x wall, and a Taylor-Green record of period 2 pi across periods;
+    # values and gradients NaN-free on faces, edges and corners, inside and out. One
+    # compiled program per record.
+    L = 2 * np.pi
+    special = [[-1.0, 0.0, 0.0], [1.0, 1.0, 0.0], [0.0, 0.5, 0.0], [-1.0, 0.5, 2.0], [5, -5, 0]]
+    if outside == "periodic":
+        field = _taylor_green_periodic()
+        pair = [[0.3, 1.1, 0.0], [0.3 + L, 1.1 - 2 * L, 5.0]]  # one period apart
+    else:
+        field = _affine_2d(outside, method)
+        pair = [[3.0, 0.5, 0.0], [1.0, 0.5, 0.0]]  # far beyond the wall, and on it
+    pts = device(special + pair, np.float32)
+    v, jac, finite = (np.asarray(a) for a in _value_jacobian_grad(field, pts, jnp.float32(0.3)))
+    if outside == "periodic":  # continuous across the period
+        np.testing.assert_allclose(v[-2], v[-1], atol=1e-5)
+    else:
+        far, wall = v[-2], v[-1]
+        # On the wall, the record's value, which clamping holds beyond it.
+        want = AFFINE_2D(np.asarray([1.0, 0.5]), 0.3)
+        np.testing.assert_allclose(wall[:2], want, rtol=1e-5, atol=1e-5)
+        if outside == "clamp":
+            np.testing.assert_allclose(far, wall)
+        else:
+            np.testing.assert_array_equal(far, 0.0)
+    assert np.all(np.isfinite(v)) and np.all(np.isfinite(jac))
+    assert finite
 
 
 def test_new_values_never_retrace():
@@ -460,14 +555,14 @@ def test_new_values_never_retrace():
         fn = affine(A3 * seed_scale, rng.normal(size=3))
         times = np.array([0.0, 1.0], np.float32)
         faces = tuple(a.astype(np.float32) for a in mac_record(fn, lower, upper, cells, times))
-        return flowjax.SimulatedField.from_staggered(lower, upper, times, faces)
+        return staggered(lower, upper, times, faces)
 
     @eqx.filter_jit(compiler_options=FAST_COMPILE)
     @eqx.debug.assert_max_traces(max_traces=1)
     def run(f, x, t):
         return jax.vmap(lambda p: f(p, t))(x)
 
-    x = jnp.asarray(rng.uniform(size=(5, 3)), jnp.float32)
+    x = device(rng.uniform(size=(5, 3)), np.float32)
     for s in (1.0, 2.0, -0.5):
         run(make(s), x, 0.5)
 
@@ -507,11 +602,9 @@ def test_advection_matches_the_exact_path(kind, dim):
     lower, upper = -np.ones(dim), np.ones(dim)
     times = np.array([0.0, 1.0, 2.0])
     cells = (6, 5, 4)[:dim]
-    field = flowjax.SimulatedField.from_staggered(
-        lower, upper, times, mac_record(fn, lower, upper, cells, times)
-    )
+    field = staggered(lower, upper, times, mac_record(fn, lower, upper, cells, times))
     x0 = np.array([[0.5, 0.0, 0.2], [-0.2, 0.3, -0.4]])
-    traj = np.asarray(flowjax.advect(field, jnp.asarray(x0, jnp.float32), 0.0, 0.05, 40))
+    traj = np.asarray(flowjax.advect(field, device(x0, np.float32), 0.0, 0.05, 40))
     for k in (10, 40):
         for j in range(2):
             np.testing.assert_allclose(traj[k, j], exact(x0[j], 0.05 * k), atol=2e-5)
@@ -520,23 +613,30 @@ def test_advection_matches_the_exact_path(kind, dim):
 def test_sample_bake_and_superposition_with_keyframes():
     lower, upper, cells = np.zeros(3), np.ones(3), (4, 4, 4)
     fn = affine(A3, np.array([0.1, 0.2, -0.3]))
-    field = flowjax.SimulatedField.from_staggered(
-        lower, upper, [0.0], mac_record(fn, lower, upper, cells, [0.0])
-    )
+    field = staggered(lower, upper, [0.0], mac_record(fn, lower, upper, cells, [0.0]))
     grid = flowjax.Grid(lower, upper, (5, 5, 5))
     baked = flowjax.bake(field, grid)
     pts = random_points(np.random.default_rng(8), lower, upper, 32)
     np.testing.assert_allclose(
-        np.asarray(flowjax.sample(baked, jnp.asarray(pts))), fn(pts, 0.0), atol=1e-5
+        np.asarray(flowjax.sample(baked, device(pts))), fn(pts, 0.0), atol=1e-5
     )
     weight = flowjax.Keyframes([0.0, 1.0, 2.0], [0.0, 1.0, 0.25], "linear")
     blend = flowjax.Superposition([field, flowjax.Uniform([1.0, 0.0, 0.0])], [weight, 0.5])
     for t, c in ((0.0, 0.0), (0.5, 0.5), (1.0, 1.0), (1.5, 0.625), (3.0, 0.25)):
-        got = np.asarray(flowjax.sample(blend, jnp.asarray(pts), t))
+        got = np.asarray(flowjax.sample(blend, device(pts), t))
         np.testing.assert_allclose(got, c * fn(pts, 0.0) + [0.5, 0, 0], atol=1e-5)
 
 
-@pytest.mark.parametrize("method", ["linear", "curl"])
+@eqx.filter_jit(compiler_options=FAST_COMPILE)
+def _weights(keyframes, ts):
+    # Each keyframed weight at every time of `ts`, compiled once.
+    return [jax.vmap(k)(ts) for k in keyframes]
+
+
+# The curl record's blend is in the slow suite: the blend's weights and divergence are
+# checked with the linear record, and the curl interpolant's divergence in 3D (to
+# round-off for any discretely divergence-free record) by test_curl_is_divergence_free_in_3d.
+@parametrize("method", ["linear", "curl"], default=["linear"])
 def test_blend_with_designed_flow_and_turbulence(x64, method):
     # Gates (1994), eq. 4.19-4.20: c_d(t) v_d + sum_i c_i(t) v_i + c_t v_t. The designed
     # primitives and the turbulence are divergence-free to round-off, so the blend's
@@ -548,7 +648,7 @@ def test_blend_with_designed_flow_and_turbulence(x64, method):
     faces = curl_record(smooth_potential, lower, upper, cells, times)
     h = L / 8
     assert np.max(np.abs(discrete_divergence(faces, (h, h, h)))) < 1e-12
-    sim = flowjax.SimulatedField.from_staggered(lower, upper, times, faces, method=method)
+    sim = staggered(lower, upper, times, faces, method=method)
     designed = [
         flowjax.LineVortex([1.0, 1.0, 0.0], [0.0, 0.3, 1.0], 0.4, 0.3, core="lamb-oseen"),
         flowjax.Uniform([0.2, 0.0, 0.1]),
@@ -557,16 +657,29 @@ def test_blend_with_designed_flow_and_turbulence(x64, method):
     c_d = flowjax.Keyframes([0.0, 1.0, 2.0], [1.0, 0.2, 0.6], "cubic")
     c_1 = flowjax.Keyframes([0.0, 2.0], [0.0, 1.0], "linear")
     blend = flowjax.Superposition([sim, *designed, turbulence], [c_d, c_1, 0.5, 0.8])
-    pts = jnp.asarray(random_points(np.random.default_rng(9), lower + 0.1, upper - 0.1, 100))
-    ts = (0.0, 0.7, 1.6)
+    # The simulated part alone, for its divergence: the same superposition (so the same
+    # compiled program) with weights 1, 0, 0, 0.
+    alone = flowjax.Superposition(
+        [sim, *designed, turbulence],
+        [
+            flowjax.Keyframes([0.0, 1.0, 2.0], [1.0, 1.0, 1.0], "cubic"),
+            flowjax.Keyframes([0.0, 2.0], [0.0, 0.0], "linear"),
+            0.0,
+            0.0,
+        ],
+    )
+    pts = random_points(np.random.default_rng(9), lower + 0.1, upper - 0.1, 100)
+    ts = (0.0, 0.7, 1.6, 1.0)
+    # Each field at every time in one compiled program; the keyframed weights likewise.
+    blended, blend_div = values_and_divergences(blend, pts, ts)
+    _, sim_div = values_and_divergences(alone, pts, ts)
     parts = [values(f, pts, ts) for f in (sim, *designed, turbulence)]
-    blended = values(blend, pts, ts)
+    c_d_at, c_1_at = (np.asarray(w) for w in _weights((c_d, c_1), device(ts)))
     for k, t in enumerate(ts):
-        div_blend = np.asarray(divergences(blend, pts, t))
-        div_sim = np.asarray(divergences(sim, pts, t))
-        np.testing.assert_allclose(div_blend, float(c_d(t)) * div_sim, atol=1e-10)
+        div_blend, div_sim = blend_div[k], sim_div[k]
+        np.testing.assert_allclose(div_blend, c_d_at[k] * div_sim, atol=1e-10)
         # The weights follow the keyframes: the blend is the weighted sum of its parts.
-        ws = [float(c_d(t)), float(c_1(t)), 0.5, 0.8]
+        ws = [c_d_at[k], c_1_at[k], 0.5, 0.8]
         want = sum(w * p[k] for w, p in zip(ws, parts))
         np.testing.assert_allclose(blended[k], want, atol=1e-12)
         if method == "curl":
@@ -575,7 +688,7 @@ def test_blend_with_designed_flow_and_turbulence(x64, method):
             # O(h) at h = 0.25 for a record whose velocity gradient is of order 1.
             assert 1e-3 < np.max(np.abs(div_sim)) < 0.5
     # The record's weight is keyed: at t = 1 the simulated part enters with weight 0.2.
-    assert float(c_d(1.0)) == pytest.approx(0.2)
+    assert c_d_at[3] == pytest.approx(0.2)
 
 
 # -- files -----------------------------------------------------------------------------------
@@ -586,7 +699,7 @@ def _records():
     lower, upper = np.array([-1.0, 0.0, 0.5]), np.array([1.0, 1.5, 1.0])
     times = np.array([0.0, 0.5, 1.25])
     rng = np.random.default_rng(10)
-    f2 = flowjax.SimulatedField.from_staggered(
+    f2 = staggered(
         lower[:2],
         upper[:2],
         times.astype(np.float32),
@@ -596,7 +709,7 @@ def _records():
         length_unit="cm",
     )
     fn = affine(A3, np.array([0.1, 0.2, 0.3]))
-    f3 = flowjax.SimulatedField.from_staggered(
+    f3 = staggered(
         lower, upper, times, mac_record(fn, lower, upper, (3, 4, 3), times), method="curl"
     )
     grid = flowjax.Grid(lower, upper, (3, 4, 3))
@@ -800,9 +913,12 @@ def test_scene_kind_round_trip(tmp_path):
     assert isinstance(sim, flowjax.SimulatedField)
     # The scene's option overrides the file's; the rest comes from the file.
     assert (sim.time_interpolation, sim.outside, sim.length_unit) == ("linear", "zero", "cm")
-    x = jnp.asarray([0.1, 0.7, 0.0])
+    x = np.asarray([[0.1, 0.7, 0.0]])
     direct = flowjax.load_simulation(tmp_path / "runs" / "smoke.npz", time_interpolation="linear")
-    np.testing.assert_allclose(scene.field(x, 0.5), 1.0 * direct(x, 0.5), rtol=1e-6)
+    # Compiled (op by op, each field's call compiles dozens of small programs).
+    np.testing.assert_allclose(
+        values(scene.field, x, [0.5]), 1.0 * values(direct, x, [0.5]), rtol=1e-6
+    )
     out = tmp_path / "elsewhere" / "copy.toml"
     flowjax.save_scene(scene, out)
     text = out.read_text()

@@ -12,6 +12,8 @@ import pytest
 
 import flowjax
 
+from .helpers import parametrize
+
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
 
@@ -24,12 +26,17 @@ def _unit(v):
 # Streamlines.
 
 
+# The uniform-flow checks all trace N_LINES lines of STEPS steps: one compiled program
+# (per dtype) serves them all, whatever the flow's velocity, the disc or the length.
+N_LINES, STEPS = 25, 100
+
+
 def test_seeds_lie_on_the_disc_normal_to_the_flow(x64):
     d = _unit([0.3, -1.0, 0.5])
     center = np.array([0.2, 0.4, -0.1])
-    radius, n = 0.7, 25
+    radius, n = 0.7, N_LINES
     lines = np.asarray(flowjax.viz.streamlines(flowjax.Uniform(2.5 * d), center, radius, n, 1.0))
-    assert lines.shape == (n, 101, 3)
+    assert lines.shape == (n, STEPS + 1, 3)  # 100 steps by default
     offsets = lines[:, 0] - center
     np.testing.assert_allclose(offsets @ d, 0.0, atol=1e-13)  # in the plane normal to v
     dist = np.linalg.norm(offsets, axis=1)
@@ -44,18 +51,22 @@ def test_seeds_lie_on_the_disc_normal_to_the_flow(x64):
 def test_uniform_flow_gives_straight_lines_of_the_given_length(x64):
     d = _unit([1.0, 2.0, -2.0])
     center = np.array([1.0, 0.0, 0.0])
-    length, steps = 2.75, 40
+    length, steps = 2.75, STEPS
     for speed in (0.01, 1.0, 30.0):  # arc length, not time: the speed doesn't matter
         lines = np.asarray(
-            flowjax.viz.streamlines(flowjax.Uniform(speed * d), center, 0.3, 6, length, steps=steps)
+            flowjax.viz.streamlines(
+                flowjax.Uniform(speed * d), center, 0.3, N_LINES, length, steps=steps
+            )
         )
         s = np.linspace(0.0, length, steps + 1)
         np.testing.assert_allclose(lines, lines[:, :1] + s[None, :, None] * d, atol=1e-12)
         arc = np.sum(np.linalg.norm(np.diff(lines, axis=1), axis=-1), axis=1)
         np.testing.assert_allclose(arc, length, rtol=1e-13)
     # A negative length traces upstream.
-    back = np.asarray(flowjax.viz.streamlines(flowjax.Uniform(d), center, 0.0, 1, -1.0, steps=4))
-    np.testing.assert_allclose(back[0, -1], center - d, atol=1e-13)
+    back = np.asarray(
+        flowjax.viz.streamlines(flowjax.Uniform(d), center, 0.0, N_LINES, -1.0, steps=STEPS)
+    )
+    np.testing.assert_allclose(back[:, -1], np.broadcast_to(center - d, (N_LINES, 3)), atol=1e-13)
 
 
 def test_line_vortex_streamlines_are_circles(x64):
@@ -173,56 +184,86 @@ def _is_png(path, min_size=2000):
     return data[:8] == PNG_SIGNATURE and len(data) > min_size
 
 
+# The smoke tests write their pictures at a low resolution: drawing (the layout, the
+# artists) is the same at any, and the Agg rasterizer's time grows with the pixels. The
+# figures' own resolution is written by the file tests below.
+SMOKE_DPI = 50
+
+
 @pytest.fixture(scope="module")
 def spline_flow():
     points = jnp.array([[-2.0, -1, 0], [-1.0, -1, 0], [0.0, 0, 0], [1.0, 1, 0], [2.0, 1, 0]])
     return flowjax.SplineFlow(flowjax.BSpline(points), strength=1.0, radius=0.5)
 
 
-def test_plots_write_pngs(tmp_path, spline_flow):
-    plane = flowjax.viz.Plane([0.0, 0.0, 0.0], "xy", (-2, 2, -1.5, 1.5), 16)
-    source = flowjax.Source([0.0, 0.0, 0.0], 1.0, core_radius=0.1)
-    figures = {
-        "arrows": flowjax.viz.plot_arrows(spline_flow, plane),
-        "arrows_unit": flowjax.viz.plot_arrows(source, plane, normalize=True, color="k"),
-        "speed": flowjax.viz.plot_slice(spline_flow, plane),
-        "speed_log": flowjax.viz.plot_slice(source, plane, log=True),
-        "divergence": flowjax.viz.plot_slice(spline_flow, plane, "divergence"),
-        "vorticity": flowjax.viz.plot_slice(spline_flow, plane, "vorticity", colorbar=False),
-        "normal": flowjax.viz.plot_slice(spline_flow, plane, "normal"),
-        "streamlines": flowjax.viz.plot_streamlines(
-            spline_flow, plane, color=None, vary_width=True
-        ),
-        "still": flowjax.viz.plot_streamlines(flowjax.Uniform([0.0, 0.0, 0.0]), plane),
-    }
-    for name, fig in figures.items():
-        path = flowjax.viz.write_figure(fig, tmp_path / f"{name}.png")
-        assert _is_png(path), name
+PLOT_PLANE = flowjax.viz.Plane([0.0, 0.0, 0.0], "xy", (-2, 2, -1.5, 1.5), 16)
+SOURCE = flowjax.Source([0.0, 0.0, 0.0], 1.0, core_radius=0.1)
+FIGURES = {
+    "arrows": lambda flow: flowjax.viz.plot_arrows(flow, PLOT_PLANE),
+    "arrows_unit": lambda flow: flowjax.viz.plot_arrows(
+        SOURCE, PLOT_PLANE, normalize=True, color="k"
+    ),
+    "speed": lambda flow: flowjax.viz.plot_slice(flow, PLOT_PLANE),
+    "speed_log": lambda flow: flowjax.viz.plot_slice(SOURCE, PLOT_PLANE, log=True),
+    "divergence": lambda flow: flowjax.viz.plot_slice(flow, PLOT_PLANE, "divergence"),
+    "vorticity": lambda flow: flowjax.viz.plot_slice(flow, PLOT_PLANE, "vorticity", colorbar=False),
+    "normal": lambda flow: flowjax.viz.plot_slice(flow, PLOT_PLANE, "normal"),
+    # Half matplotlib's default line density: its streamplot integrates in Python.
+    "streamlines": lambda flow: flowjax.viz.plot_streamlines(
+        flow, PLOT_PLANE, color=None, vary_width=True, density=0.5
+    ),
+    "still": lambda flow: flowjax.viz.plot_streamlines(
+        flowjax.Uniform([0.0, 0.0, 0.0]), PLOT_PLANE
+    ),
+}
+
+
+# The default suite draws each way the plot functions draw: arrows normalized in one
+# colour, and coloured by speed (the overlay below); a linear speed (the overlay) and a
+# logarithmic one; a signed quantity with a colour bar and without (`plot_slice` draws
+# divergence, vorticity and the normal velocity alike, and their values, `plane_quantity`'s,
+# are checked against analytic ones by test_plane_quantities_against_analytic_values);
+# coloured streamlines of varying width, and a flow at rest. The slow suite draws the
+# three other figures too.
+@parametrize(
+    "name",
+    list(FIGURES),
+    default=["arrows_unit", "speed_log", "vorticity", "normal", "streamlines", "still"],
+)
+def test_plot_writes_a_png(name, tmp_path, spline_flow):
+    fig = FIGURES[name](spline_flow)
+    assert _is_png(flowjax.viz.write_figure(fig, tmp_path / f"{name}.png", dpi=SMOKE_DPI))
+
+
+def test_plots_overlay_and_name_bad_arguments(tmp_path, spline_flow):
     # Overlays: one figure, several layers.
-    fig = flowjax.viz.plot_slice(spline_flow, plane, title="overlay")
+    fig = flowjax.viz.plot_slice(spline_flow, PLOT_PLANE, title="overlay")
     ax = fig.axes[0]
-    flowjax.viz.plot_streamlines(spline_flow, plane, ax=ax)
-    flowjax.viz.plot_arrows(spline_flow, plane, ax=ax)
-    assert _is_png(flowjax.viz.write_figure(fig, tmp_path / "overlay.png", palette=True))
+    flowjax.viz.plot_streamlines(spline_flow, PLOT_PLANE, ax=ax, density=0.5)
+    flowjax.viz.plot_arrows(spline_flow, PLOT_PLANE, ax=ax)
+    overlay = flowjax.viz.write_figure(fig, tmp_path / "overlay.png", dpi=SMOKE_DPI, palette=True)
+    assert _is_png(overlay)
     with pytest.raises(ValueError, match="plane"):
         flowjax.viz.plot_arrows(spline_flow, plane="xy")
     with pytest.raises(ValueError, match="log"):
-        flowjax.viz.plot_slice(spline_flow, plane, "vorticity", log=True)
+        flowjax.viz.plot_slice(spline_flow, PLOT_PLANE, "vorticity", log=True)
 
 
-def test_plot_trajectories(tmp_path, spline_flow):
-    lines = np.asarray(
-        flowjax.viz.streamlines(spline_flow, [-1.5, -1.0, 0.0], 0.2, 5, 2.0, steps=20)
-    )
-    traj = np.swapaxes(lines, 0, 1)  # (frames, n, 3)
+def test_plot_trajectories(tmp_path):
+    # Five helical paths, made in NumPy (tracing is the streamline tests' business; the
+    # plot only needs trajectories of shape (frames, n, 3)).
+    s = np.linspace(0.0, 2.0, 21)[:, None]
+    phase = np.linspace(0.0, 2 * np.pi, 5, endpoint=False)[None]
+    angle = 3 * s + phase
+    traj = np.stack([s - 1.5 + 0 * phase, 0.2 * np.cos(angle), 0.2 * np.sin(angle)], -1)
     target = np.stack([np.linspace(-2, 2, 10), np.zeros(10), np.zeros(10)], 1)
     for i, (targets, view) in enumerate(
         [(None, "xy"), (target, "xz"), ([target, target + 1], "3d"), (target[None], "yz")]
     ):
         fig = flowjax.viz.plot_trajectories(traj, targets, view=view, title=view)
-        assert _is_png(flowjax.viz.write_figure(fig, tmp_path / f"traj{i}.png"))
+        assert _is_png(flowjax.viz.write_figure(fig, tmp_path / f"traj{i}.png", dpi=SMOKE_DPI))
     fig = flowjax.viz.plot_trajectories(traj[:, 0])  # one particle, (frames, 3)
-    assert _is_png(flowjax.viz.write_figure(fig, tmp_path / "one.png"))
+    assert _is_png(flowjax.viz.write_figure(fig, tmp_path / "one.png", dpi=SMOKE_DPI))
     with pytest.raises(ValueError, match="trajectories"):
         flowjax.viz.plot_trajectories(np.zeros((4, 2)))
     with pytest.raises(ValueError, match="targets"):
