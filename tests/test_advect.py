@@ -18,7 +18,7 @@ from jaxtyping import Array
 
 import flowjax
 
-from .helpers import central_difference_gradient
+from .helpers import central_difference_gradient, parametrize
 
 
 class Swirl(flowjax.AbstractField):
@@ -69,7 +69,7 @@ def _device(x, dtype=np.float32):
     return jax.device_put(np.asarray(x, dtype))
 
 
-def test_shapes_and_first_frame():
+def test_shapes_first_frame_and_backward_in_time():
     field = Swirl(jnp.array(1.0), jnp.array(1.0))
     x0 = _device(_points(4))
     xs = flowjax.advect(field, x0, 0.0, 0.1, 5)
@@ -79,11 +79,17 @@ def test_shapes_and_first_frame():
     one = flowjax.advect(field, _device(_points(4)[0]), 0.0, 0.1, 5)
     assert one.shape == (6, 3)
     np.testing.assert_allclose(one, xs[:, 0], rtol=1e-6, atol=1e-7)
-    assert flowjax.advect(field, x0, 0.0, 0.1, 0).shape == (1, 4, 3)
+    # (Traced only: the shape is all there is to see, and nothing need be compiled for it.)
+    assert jax.eval_shape(lambda x: flowjax.advect(field, x, 0.0, 0.1, 0), x0).shape == (1, 4, 3)
     out = flowjax.advect_particles(field, x0, 0.0, 0.1, 5)
     assert out.positions.shape == (6, 4, 3) and out.alive.shape == (6, 4)
     assert out.status.shape == (4,) and out.times.shape == (6,)
     np.testing.assert_allclose(out.times, 0.1 * np.arange(6), rtol=1e-6)
+
+    # Backward in time, particles return to where they started. (The same compiled
+    # advection as above: `t0` and `dt` are traced.)
+    back = np.asarray(flowjax.advect(field, _device(xs[-1]), 0.5, -0.1, 5))
+    np.testing.assert_allclose(back[-1], x0, atol=1e-5)
 
 
 @pytest.mark.parametrize("method, order", [("euler", 1), ("midpoint", 2), ("heun", 2), ("rk4", 4)])
@@ -111,15 +117,6 @@ def test_adaptive_matches_exact(x64):
     xs = np.asarray(flowjax.advect(field, x0, t0, dt, n, "tsit5", rtol=1e-10, atol=1e-10))
     exact = swirl_exact(x0[None], t0, t0 + dt * np.arange(n + 1)[:, None], w, c)
     np.testing.assert_allclose(xs, exact, rtol=0, atol=1e-8)
-
-
-def test_backward_in_time_returns():
-    # (The compiled advection of `test_shapes_and_first_frame`: `t0` and `dt` are traced.)
-    field = Swirl(jnp.array(1.0), jnp.array(1.0))
-    x0 = _device(_points(4))
-    fwd = np.asarray(flowjax.advect(field, x0, 0.0, 0.1, 5))
-    back = np.asarray(flowjax.advect(field, _device(fwd[-1]), 0.5, -0.1, 5))
-    np.testing.assert_allclose(back[-1], x0, atol=1e-5)
 
 
 def _flat_loss(field, x0, t0, dt, n, method, checkpoint):
@@ -193,6 +190,30 @@ def test_gradients_through_primitives(method, checkpoint, rtol, x64):
     np.testing.assert_allclose(grad, fd, rtol=rtol, atol=rtol * np.max(np.abs(fd)))
 
 
+def test_checkpointing_bounds_gradient_residuals():
+    # What the backward pass keeps: the residuals of `jax.vjp` of a 400-step advection
+    # (found by tracing alone, `jax.eval_shape`, so nothing is compiled). A plain scan keeps
+    # every stage of every step; the checkpointed scan keeps the trajectory and a few
+    # states. (`test_checkpointing_bounds_gradient_memory`, with the slow checks, measures
+    # the same in the compiled gradient's scratch memory.)
+    field = Swirl(jnp.array(1.0), jnp.array(1.0))
+    x0 = _device(_points(128))
+    sizes = {}
+    for checkpoint in (False, True):
+
+        def residuals(f, checkpoint=checkpoint):
+            _, vjp = jax.vjp(
+                lambda g: flowjax.advect(g, x0, 0.0, 0.01, 400, checkpoint=checkpoint), f
+            )
+            return vjp
+
+        leaves = jax.tree.leaves(jax.eval_shape(residuals, field))
+        sizes[checkpoint] = sum(leaf.size * leaf.dtype.itemsize for leaf in leaves)
+    trajectory = 401 * 128 * 3 * 4
+    assert sizes[True] < 3 * trajectory < sizes[False], sizes
+
+
+@pytest.mark.slow
 def test_checkpointing_bounds_gradient_memory():
     # The compiled gradient's scratch memory: a plain scan keeps every stage of every
     # step for the backward pass; the checkpointed scan keeps the trajectory and a few
@@ -224,14 +245,14 @@ def test_no_retrace_when_values_change():
             traces.append(None)  # runs only while tracing
             return self.u * jnp.ones_like(x)
 
-    x0 = jnp.zeros((5, 3))
-    flowjax.advect(Counting(jnp.array(1.0)), x0, 0.0, 0.1, 7)
+    x0 = np.zeros((5, 3), np.float32)
+    flowjax.advect(Counting(_device(1.0)), x0, 0.0, 0.1, 7)
     first = len(traces)
     assert first > 0
-    out = flowjax.advect(Counting(jnp.array(2.0)), x0 + 1.0, 0.5, 0.2, 7)
+    out = flowjax.advect(Counting(_device(2.0)), x0 + 1.0, 0.5, 0.2, 7)
     assert len(traces) == first
     np.testing.assert_allclose(out[-1], 1.0 + 2.0 * 0.2 * 7, rtol=1e-6)
-    flowjax.advect(Counting(jnp.array(2.0)), x0, 0.0, 0.1, 8)  # n_steps is static
+    flowjax.advect(Counting(_device(2.0)), x0, 0.0, 0.1, 8)  # n_steps is static
     assert len(traces) > first
 
 
@@ -405,22 +426,25 @@ def test_sink_swallows_particles_at_the_analytic_time():
     assert all(np.all(np.isfinite(leaf)) for leaf in jax.tree.leaves(g))
 
 
-@pytest.mark.parametrize(
-    "field",
-    [
-        flowjax.Source([0.0, 0.0, 0.0], 1.0) + flowjax.Uniform([0.5, 0.0, 0.0]),
-        # Next to the axis, stage 3 lands on it (where the vortex is zero) and sees only
-        # the axial stream; stage 4 and the new position disagree instead.
-        flowjax.LineVortex([0.0, 0.0, 0.0], [0.0, 0.0, 1.0], 0.5)
-        + flowjax.Uniform([0.0, 0.0, 0.5]),
-        pytest.param(
-            flowjax.Dipole([0.0, 0.0, 0.0], [0.0, 0.0, 0.2]) + flowjax.Uniform([0.5, 0.0, 0.0]),
-            marks=pytest.mark.slow,
-        ),
-    ],
-    ids=["source+wind", "vortex+axial wind", "dipole+wind"],
-)
-def test_particles_next_to_singular_points_are_stopped_not_thrown(field):
+# Built when a case runs (not when this file is collected).
+_SINGULAR = {
+    "source+wind": lambda: flowjax.Source([0.0, 0.0, 0.0], 1.0) + flowjax.Uniform([0.5, 0.0, 0.0]),
+    # Next to the axis, stage 3 lands on it (where the vortex is zero) and sees only the
+    # axial stream; stage 4 and the new position disagree instead.
+    "vortex+axial wind": lambda: (
+        flowjax.LineVortex([0.0, 0.0, 0.0], [0.0, 0.0, 1.0], 0.5) + flowjax.Uniform([0.0, 0.0, 0.5])
+    ),
+    "dipole+wind": lambda: (
+        flowjax.Dipole([0.0, 0.0, 0.0], [0.0, 0.0, 0.2]) + flowjax.Uniform([0.5, 0.0, 0.0])
+    ),
+}
+
+
+# One representative by default (the other singular points, each a program of its own,
+# with the slow checks): the step bound is one check of the RK4 stages, whatever the field.
+@parametrize("kind", list(_SINGULAR), default=["source+wind"])
+def test_particles_next_to_singular_points_are_stopped_not_thrown(kind):
+    field = _SINGULAR[kind]()
     # 1e-4 from a singular point the first RK4 stage is ~1e8: the step used to throw the
     # particle 1.67e6 away, "alive". Far particles must be untouched (to round-off).
     near = np.array([[1e-4, 0.0, 0.0], [0.0, 3e-4, 2e-4], [2e-3, 1e-3, 1e-3]])
@@ -531,7 +555,40 @@ def _entry_points(field, x):
     }
 
 
-_ENTRIES = list(_entry_points(BatchOnly(""), jnp.zeros((1, 3))))
+# The keys of `_entry_points`, written out so that collecting this file builds no field
+# (`_batches_asked_for` checks that they are all the keys).
+_ENTRIES = [
+    "advect",
+    "advect unchecked",
+    "advect euler",
+    "advect midpoint",
+    "advect heun",
+    "advect translated",
+    "advect rotated",
+    "advect_particles",
+    "advect_particles euler",
+    "step_particles",
+    "simulate_particles",
+    "sample",
+    "simulate_turbulence",
+    "streamlines",
+    "advect_mesh",
+    "advect tsit5",
+]
+# One loop per public entry point runs in the default suite; the other variants of
+# `advect` and `advect_particles` (other methods, the unchecked step, a moved field: the
+# same loops with other steps) and the adaptive solve (tracing diffrax's adaptive solve
+# takes seconds) are traced with the slow checks (CI runs both).
+_DEFAULT_ENTRIES = [
+    "advect",
+    "advect_particles",
+    "step_particles",
+    "simulate_particles",
+    "sample",
+    "simulate_turbulence",
+    "streamlines",
+    "advect_mesh",
+]
 
 
 def _batches_asked_for(entry, tag, run):
@@ -540,7 +597,9 @@ def _batches_asked_for(entry, tag, run):
     _BATCHES.clear()
     n = 24
     x = jax.random.uniform(jax.random.key(1), (n, 3), minval=-1.0, maxval=1.0)
-    call = _entry_points(BatchOnly(tag), x)[entry]
+    entries = _entry_points(BatchOnly(tag), x)
+    assert list(entries) == _ENTRIES
+    call = entries[entry]
     out = call() if run else eqx.filter_make_jaxpr(call)()
     calls = list(_BATCHES)
     assert calls, entry
@@ -552,11 +611,7 @@ def _batches_asked_for(entry, tag, run):
     return out
 
 
-@pytest.mark.parametrize(
-    "entry",
-    # Tracing diffrax's adaptive solve takes seconds: with the slow checks (CI runs both).
-    [pytest.param(e, marks=pytest.mark.slow) if e == "advect tsit5" else e for e in _ENTRIES],
-)
+@parametrize("entry", _ENTRIES, default=_DEFAULT_ENTRIES)
 def test_every_integration_loop_reaches_the_batched_evaluation(entry):
     # The fast path is a property of the field, not of the entry point: every loop asks
     # `evaluate_many` for all its particles at once (a field's batched kernel), never the

@@ -8,7 +8,7 @@ import pytest
 
 import flowjax
 
-from .helpers import FAST_COMPILE, Ramp, values
+from .helpers import FAST_COMPILE, Ramp, parametrize, values
 
 X = [0.9, -0.4, 0.3]
 POINTS = np.random.default_rng(0).uniform(-2, 2, (6, 3)) + np.array([0.0, 0.0, 2.5])
@@ -26,16 +26,29 @@ def _three():
 # Superposition (Gates 1994, eq. 4.18-4.19) and the algebra.
 
 
+@eqx.filter_jit(compiler_options=FAST_COMPILE)
+def _values_of(fields, points, t):
+    return [jax.vmap(lambda x: f(x, t))(points) for f in fields]
+
+
+def values_of(fields, points=POINTS, t=0.0) -> list[np.ndarray]:
+    """The velocities of each of `fields` at `points`: one compiled program for a test's
+    fields (a program apiece would pay XLA's fixed cost per program for each)."""
+    points = jnp.asarray(np.asarray(points, dtype=np.float32))
+    return [np.asarray(v) for v in _values_of(list(fields), points, jnp.asarray(t, points.dtype))]
+
+
 def test_superposition_is_the_weighted_sum():
     f, g, h = _three()
     t = 0.7
     field = flowjax.Superposition([f, g, h], [2.0, lambda t: t**2, Ramp(0.5, -1.0)])
-    expected = 2.0 * values(f, POINTS, t) + t**2 * values(g, POINTS, t)
-    expected = expected + (0.5 - t) * values(h, POINTS, t)
-    np.testing.assert_allclose(values(field, POINTS, t), expected, rtol=1e-5, atol=1e-6)
     default = flowjax.Superposition([f, g, h])
-    by_hand = values(f, POINTS) + values(g, POINTS) + values(h, POINTS)
-    np.testing.assert_allclose(values(default, POINTS), by_hand, rtol=1e-5, atol=1e-6)
+    vf, vg, vh, v_field, _ = values_of([f, g, h, field, default], POINTS, t)
+    expected = 2.0 * vf + t**2 * vg + (0.5 - t) * vh
+    np.testing.assert_allclose(v_field, expected, rtol=1e-5, atol=1e-6)
+    # The same program at t = 0, for the default weights.
+    vf, vg, vh, _, v_default = values_of([f, g, h, field, default], POINTS, 0.0)
+    np.testing.assert_allclose(v_default, vf + vg + vh, rtol=1e-5, atol=1e-6)
 
 
 def test_sum_flattens():
@@ -49,26 +62,23 @@ def test_sum_flattens():
     weighted = 2.0 * f + 3.0 * g
     assert weighted.fields == (f, g)
     assert [float(w) for w in weighted.weights] == [2.0, 3.0]
-    np.testing.assert_allclose(
-        values(weighted, POINTS), 2 * values(f, POINTS) + 3 * values(g, POINTS), rtol=1e-5
-    )
+    v_weighted, vf, vg = values_of([weighted, f, g])
+    np.testing.assert_allclose(v_weighted, 2 * vf + 3 * vg, rtol=1e-5)
 
 
 def test_negation_and_difference():
     f, g, _ = _three()
-    np.testing.assert_allclose(values(-f, POINTS), -values(f, POINTS))
-    np.testing.assert_allclose(
-        values(f - g, POINTS), values(f, POINTS) - values(g, POINTS), rtol=1e-5, atol=1e-6
-    )
-    np.testing.assert_array_equal(values(f - f, POINTS), 0.0)
+    v_neg, v_diff, v_zero, vf, vg = values_of([-f, f - g, f - f, f, g])
+    np.testing.assert_allclose(v_neg, -vf)
+    np.testing.assert_allclose(v_diff, vf - vg, rtol=1e-5, atol=1e-6)
+    np.testing.assert_array_equal(v_zero, 0.0)
 
 
 def test_python_sum():
     f, g, h = _three()
     assert sum([f]) is f
-    np.testing.assert_allclose(
-        values(sum([f, g, h]), POINTS), values(f + g + h, POINTS), rtol=1e-6, atol=1e-6
-    )
+    v_sum, v_plus = values_of([sum([f, g, h]), f + g + h])
+    np.testing.assert_allclose(v_sum, v_plus, rtol=1e-6, atol=1e-6)
 
 
 @pytest.mark.parametrize(
@@ -78,10 +88,12 @@ def test_python_sum():
 )
 def test_scaling_by_a_scalar(weight):
     f, _, _ = _three()
-    expected = float(weight(0.0) if callable(weight) else weight) * values(f, POINTS)
-    for scaled in (weight * f, f * weight):
-        assert isinstance(scaled, flowjax.Superposition)
-        np.testing.assert_allclose(values(scaled, POINTS), expected, rtol=1e-6)
+    left, right = weight * f, f * weight
+    assert isinstance(left, flowjax.Superposition) and isinstance(right, flowjax.Superposition)
+    v_left, v_right, vf = values_of([left, right, f])
+    expected = float(weight(0.0) if callable(weight) else weight) * vf
+    np.testing.assert_allclose(v_left, expected, rtol=1e-6)
+    np.testing.assert_allclose(v_right, expected, rtol=1e-6)
 
 
 def test_algebra_errors():
@@ -142,7 +154,9 @@ def test_trainable_leaves_are_arrays():
         assert not any(isinstance(leaf, int | float | np.ndarray) for leaf in rest), name
 
 
-@pytest.mark.parametrize("precision", ["float32", "float64"])
+# float64 by default: there a leaf or constant left in float32 would show (in float32, the
+# default precision, every other test's fields are float32 too); float32 in the slow suite.
+@parametrize("precision", ["float32", "float64"], default=["float64"])
 def test_output_dtype(precision, request):
     if precision == "float64":
         request.getfixturevalue("x64")
@@ -155,12 +169,13 @@ def test_output_dtype(precision, request):
     # (`jax.eval_shape`), without compiling a program that would not change it.
     everything = flowjax.Superposition(list(fields.values()))
 
-    def dtype_of_sample(points):
-        return jax.eval_shape(lambda: flowjax.sample(everything, points)).dtype
+    def dtype_of_sample(field, points):
+        return jax.eval_shape(lambda: flowjax.sample(field, points)).dtype
 
-    assert dtype_of_sample(POINTS[:2]) == precision
-    # Integer points are converted to the default float.
-    assert dtype_of_sample(np.array([[1, 2, 3], [0, 1, 2]])) == precision
+    assert dtype_of_sample(everything, POINTS[:2]) == precision
+    # Integer points are converted to the default float (`sample` converts them, whatever
+    # the field: one whose velocity depends on the point shows it, and traces quickly).
+    assert dtype_of_sample(fields["source"], np.array([[1, 2, 3], [0, 1, 2]])) == precision
 
 
 # ---------------------------------------------------------------------------------------
@@ -170,7 +185,8 @@ def test_output_dtype(precision, request):
 def test_sample_shapes_and_chunks():
     field = 0.5 * flowjax.Source([0.1, 0.2, 0.3], 1.5)
     rng = np.random.default_rng(1)
-    flat = rng.uniform(-2, 2, (8, 3)) + 2.5
+    # float32, as the field: a float64 array would be converted by an eager program per shape.
+    flat = (rng.uniform(-2, 2, (8, 3)) + 2.5).astype(np.float32)
     by_vmap = values(field, flat, 0.3)  # a plain jitted `jax.vmap`
     assert flowjax.sample(field, flat[0], 0.3).shape == (3,)
     np.testing.assert_allclose(

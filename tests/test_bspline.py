@@ -256,12 +256,13 @@ def test_extrapolation_continues_end_segments(x64):
 def test_batched_shapes_and_default_dtype():
     spline = flowjax.BSpline(np.random.default_rng(6).normal(size=(5, 3)))
 
-    @eqx.filter_jit
     def shapes(spline):
         scalar = spline.evaluate(0.5)
         return scalar, spline.evaluate(jnp.zeros((2, 4))), spline.derivative(jnp.zeros((7,)), 2)
 
-    scalar, grid, second = shapes(spline)
+    # Shapes and dtypes are decided when the program is traced: read them off the trace,
+    # without compiling a program that would not change them.
+    scalar, grid, second = eqx.filter_eval_shape(shapes, spline)
     assert scalar.shape == (3,)
     assert grid.shape == (2, 4, 3)
     assert second.shape == (7, 3)

@@ -11,6 +11,8 @@ of every kind of parameter, constant and time-varying): its `advect` is compiled
 each case runs it with other values, which is also what a user's fit does.
 """
 
+import functools
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -20,8 +22,13 @@ from jaxtyping import Array
 
 import flowjax
 
-X = jnp.zeros((4, 3)) + jnp.array([0.5, 0.3, 0.1])
-GOOD = flowjax.LineVortex([0.0, 0, 0], [0.0, 0, 1], 0.3, 0.2)
+# The particles every case advects, as NumPy: `jnp` arithmetic here would compile its
+# programs when this file is collected, in every test worker.
+X = np.zeros((4, 3), np.float32) + np.array([0.5, 0.3, 0.1], np.float32)
+
+
+def _good():
+    return flowjax.LineVortex([0.0, 0, 0], [0.0, 0, 1], 0.3, 0.2)
 
 
 @eqx.filter_jit
@@ -47,27 +54,30 @@ def _spline(seed=1):
     return flowjax.BSpline(jnp.asarray(points, jnp.float32))
 
 
-# Every parameter below is valid; each case makes one of them bad.
-SCENE = flowjax.Superposition(
-    [
-        flowjax.Source([1.0, 0, 0], 0.1),
-        flowjax.Source([0.0, 1.0, 0], NanAfter(np.inf)),
-        GOOD,
-        flowjax.DirectedFlow([0.0, 0, 0], [0.0, 1, 0], a=1.0),
-        flowjax.RigidMotion(flowjax.Sink([1.0, 0, 0], 0.2), axis=[0.0, 0, 1], angle=0.1),
-        # Two splines, as the original case had: a superposition evaluating many points
-        # merges them into one sum over all their nodes, whose checks must still name
-        # the spline.
-        flowjax.SplineFlow(_spline(1)),
-        flowjax.SplineFlow(_spline(2)),
-    ],
-    [NanAfter(np.inf), 1.0, 1.0, 1.0, 1.0, 1.0, 1.0],
-)
+@functools.cache
+def _scene():
+    # Every parameter below is valid; each case makes one of them bad. Built once, when
+    # the first case runs (not when this file is collected).
+    return flowjax.Superposition(
+        [
+            flowjax.Source([1.0, 0, 0], 0.1),
+            flowjax.Source([0.0, 1.0, 0], NanAfter(np.inf)),
+            _good(),
+            flowjax.DirectedFlow([0.0, 0, 0], [0.0, 1, 0], a=1.0),
+            flowjax.RigidMotion(flowjax.Sink([1.0, 0, 0], 0.2), axis=[0.0, 0, 1], angle=0.1),
+            # Two splines, as the original case had: a superposition evaluating many
+            # points merges them into one sum over all their nodes, whose checks must
+            # still name the spline.
+            flowjax.SplineFlow(_spline(1)),
+            flowjax.SplineFlow(_spline(2)),
+        ],
+        [NanAfter(np.inf), 1.0, 1.0, 1.0, 1.0, 1.0, 1.0],
+    )
 
 
 def _bad_scene(where, value):
-    """`advect` of SCENE with the leaf at `where` set to `value`."""
-    return lambda: _advect(eqx.tree_at(where, SCENE, jnp.asarray(value, jnp.float32)))
+    """`advect` of the scene with the leaf at `where` set to `value`."""
+    return lambda: _advect(eqx.tree_at(where, _scene(), jax.device_put(np.float32(value))))
 
 
 CASES = {
@@ -77,7 +87,9 @@ CASES = {
     ),
     # A bare primitive is prepared at the entry point as a superposition's terms are.
     "vortex core radius": (
-        lambda: _advect(eqx.tree_at(lambda f: f.core_radius, GOOD, jnp.asarray(-1.0))),
+        lambda: _advect(
+            eqx.tree_at(lambda f: f.core_radius, _good(), jax.device_put(np.float32(-1.0)))
+        ),
         ["LineVortex", "`core_radius`"],
     ),
     "vortex axis": (
@@ -110,7 +122,7 @@ CASES = {
         ["Sink", "`strength`"],
     ),
     "direct call": (
-        lambda: flowjax.Source([1.0, 0, 0], float("nan"))(jnp.zeros(3)),
+        lambda: flowjax.Source([1.0, 0, 0], float("nan"))(np.zeros(3, np.float32)),
         ["Source", "`strength`"],
     ),
     "spline radius": (
@@ -126,7 +138,7 @@ CASES = {
 
 def test_the_scene_is_valid():
     # Otherwise every case below would pass for the wrong reason.
-    assert np.all(np.isfinite(np.asarray(_advect(SCENE))))
+    assert np.all(np.isfinite(np.asarray(_advect(_scene()))))
 
 
 @pytest.mark.parametrize("case", list(CASES))
@@ -146,7 +158,7 @@ def test_prepared_evaluation_equals_plain_calls():
     field = flowjax.Superposition(
         [
             flowjax.Source([1.0, 0, 0], 0.1, core_radius=0.2),
-            GOOD,
+            _good(),
             flowjax.DirectedFlow([0.0, 0, 0], [0.0, 1, 0]),
         ]
     )

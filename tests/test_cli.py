@@ -274,13 +274,22 @@ def test_fit_refuses_a_scene_with_nothing_to_fit(tmp_path, capsys):
 
 
 def test_render_writes_plots_and_frames(tmp_path, capsys):
+    # The sink scene below (two seeds, an emitter, six frames), asked for every output:
+    # `test_render_reports_particles_stopped_at_a_singular_core` renders the same
+    # simulation, with the programs compiled here.
+    scene = tmp_path / "sink.toml"
+    scene.write_text(
+        SINK.replace(
+            'render = ["trajectories"]', 'render = ["trajectories", "frames", "animation"]'
+        )
+    )
     out = tmp_path / "render"
-    assert cli.main(["render", str(tiny(tmp_path)), "--out", str(out)]) == 0
+    assert cli.main(["render", str(scene), "--out", str(out)]) == 0
     frames = sorted((out / "frames").glob("frame_*.png"))
-    assert len(frames) == 5  # frames 0..4
+    assert len(frames) == 7  # frames 0..6
     assert (out / "trajectories.png").exists() and (out / "animation.gif").exists()
     summary = json.loads((out / "render.json").read_text())
-    assert summary["frames"] == 4 and summary["seeds"] == 2
+    assert summary["frames"] == 6 and summary["seeds"] == 2
 
 
 @pytest.mark.slow
@@ -411,11 +420,13 @@ def test_render_reports_particles_stopped_at_a_singular_core(tmp_path, capsys):
 
 def test_a_fit_that_cannot_start_names_the_primitive(tmp_path, capsys):
     # A wind of 1e30 (finite in float32) throws the seeds past any path in one frame.
+    # Bounded, far out of its way, it is the tiny scene's problem (the same shapes and
+    # bounds, other values): the fit reuses the programs the other tests compiled.
     p = tmp_path / "gale.toml"
     p.write_text(
         TINY.format(max_steps=2, path="[[0.0, 0.0, 0.0], [1.0, 0.0, 0.2]]")
         .replace("velocity = [0.5, 0.0, 0.0]", "velocity = [1e30, 0.0, 0.0]")
-        .replace("bounds = { velocity = [-2.0, 2.0] }\n", "")
+        .replace("velocity = [-2.0, 2.0]", "velocity = [-1e31, 1e31]")
     )
     assert cli.main(["fit", str(p), "--out", str(tmp_path / "o"), "--no-plots"]) == 1
     err = capsys.readouterr().err

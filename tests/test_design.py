@@ -200,11 +200,17 @@ def test_unreachable_target_is_reported_honestly():
 
 
 class _BlowsUp(flowjax.AbstractField):
-    """A uniform flow that returns NaN once its x-velocity passes 0.3 (a broken field)."""
+    """A uniform flow that returns NaN once its x-velocity passes 0.3 (a broken field).
+
+    It counts its traces too (`counter` grows only while JAX traces it, never per compiled
+    call), so that the trust-region fit below also checks that its steps never retrace.
+    """
 
     velocity: jax.Array
+    counter: list = eqx.field(static=True, default_factory=list)
 
     def __call__(self, x, t=0.0):
+        self.counter.append(1)
         bad = self.velocity[0] > 0.3
         return jnp.where(bad, jnp.nan, 1.0) * self.velocity + 0.0 * x
 
@@ -230,15 +236,28 @@ def test_nan_stops_the_fit_with_last_good_parameters(tmp_path):
 # the default suite checks the rejection of non-finite trial steps with Levenberg-Marquardt's
 # trust region, and fits with BFGS in `test_fit_recovers_uniform_velocity[bfgs]`.
 @parametrize("solver", ["levenberg-marquardt", "bfgs"], default=["levenberg-marquardt"])
-def test_a_trial_step_into_nan_is_rejected_by_a_trust_region_or_line_search(solver):
+def test_a_trial_step_into_nan_is_rejected_and_steps_never_retrace(solver):
     # The same broken field: these solvers reject the non-finite trial steps and move to
     # the edge of where the field is finite, never accepting a NaN.
-    sol = flowjax.fit(_BlowsUp(jnp.zeros(3)), [_timed_target()], dt=DT, max_steps=20, solver=solver)
+    # The solver step is compiled once per fit: twenty steps trace the field exactly as
+    # often as two, so changing the parameter values between steps (and rejecting some)
+    # never retraces. (Counted after the second step and at the end; this fit never
+    # reaches its target, so it runs all its steps.)
+    field = _BlowsUp(jnp.zeros(3))
+    after_two = []
+
+    def count(s):
+        if s.step == 2:
+            after_two.append(len(field.counter))
+
+    sol = flowjax.fit(field, [_timed_target()], dt=DT, max_steps=20, solver=solver, callback=count)
     assert sol.result == "max_steps" and not sol.success
     v = np.asarray(sol.field.velocity)
     assert np.all(np.isfinite(v)) and 0.25 <= v[0] <= 0.3
     assert np.all(np.isfinite(sol.loss_history))
     assert np.all(np.diff(sol.loss_history) <= 1e-7)  # only steps that lowered the loss
+    assert sol.iterations > 4  # the solver went on well past two steps
+    assert after_two == [len(field.counter)] and len(field.counter) > 0
 
 
 @pytest.mark.slow
@@ -389,37 +408,20 @@ def test_bad_input_errors():
         flowjax.fit(field, [target], dt=DT, params=lambda f: ())
 
 
-class _CountsTraces(flowjax.AbstractField):
-    velocity: jax.Array
-    counter: list = eqx.field(static=True)
+class _CompiledSpline(flowjax.BSpline):
+    """A `flowjax.BSpline` whose `evaluate` (the library's own) runs as one compiled
+    program: eagerly, each of its operations compiles a program of its own (some 35)."""
 
-    def __call__(self, x, t=0.0):
-        self.counter.append(1)  # runs only while JAX traces, never per compiled call
-        return self.velocity + 0.0 * x
+    def evaluate(self, u):
+        return _evaluate_spline(self, u)
 
 
-def test_steps_never_retrace():
-    # The solver step is compiled once per fit: ten steps trace the field exactly as
-    # often as two, so changing the parameter values between steps never retraces. (One
-    # fit, counted after its second step and at its end.)
-    counter = []
-    after_two = []
-
-    def count(s):
-        if s.step == 2:
-            after_two.append(len(counter))
-
-    field = _CountsTraces(jnp.zeros(3), counter)
-    sol = flowjax.fit(
-        field, [_timed_target()], dt=DT, max_steps=10, stop_when_reached=False, callback=count
-    )
-    assert sol.iterations > 4  # the solver went on well past two steps
-    assert after_two == [len(counter)] and len(counter) > 0
+_evaluate_spline = eqx.filter_jit(flowjax.BSpline.evaluate)
 
 
 def test_path_target_accepts_a_spline():
     # A clamped spline through collinear control points is the segment between its ends.
-    spline = flowjax.BSpline(
+    spline = _CompiledSpline(
         jnp.array([[0, 0, 0], [1, 0, 0], [2, 0, 0], [3, 0, 0.0]]), clamped=True
     )
     target = flowjax.PathTarget(spline, np.zeros((1, 3)), path_samples=16)
@@ -589,8 +591,10 @@ def test_targets_sharing_seeds_are_advected_once():
     field = flowjax.Uniform([0.4, 0.1, 0.0])
     dyn, static = eqx.partition(field, flowjax.parameter_spec(field))
     args = (static, tuple(targets), (), None, None, 0.0, DT, N_STEPS, False, False)
-    batched = _Problem(*args, seeds, blocks).residuals(dyn)
-    separate = _Problem(*args).residuals(dyn)
+    # Both problems' residuals from one compiled program (eagerly, each operation around
+    # the advections compiles a program of its own).
+    both = eqx.filter_jit(lambda problems, dyn: [p.residuals(dyn) for p in problems])
+    batched, separate = both((_Problem(*args, seeds, blocks), _Problem(*args)), dyn)
     np.testing.assert_allclose(np.asarray(batched), np.asarray(separate), rtol=1e-6, atol=1e-7)
 
 
@@ -609,7 +613,9 @@ class _Nonlinear(eqx.Module):
         return self.residuals_and_summary(z)[0]
 
 
-@pytest.mark.parametrize("mode", ["fwd", "bwd"])
+# Reverse mode's Jacobian program is also checked in the default suite by
+# `test_jacobian_strategies_agree[bwd]`, a fit that must recover the known velocity.
+@parametrize("mode", ["fwd", "bwd"], default=["fwd"])
 def test_the_jacobian_program_and_what_the_solver_step_sees(x64, mode):
     # The Jacobian program's Jacobian (forward mode: one pass carrying every tangent)
     # against central differences, and the solver step's residual function: the values

@@ -13,6 +13,7 @@ from .helpers import (
     FAST_COMPILE,
     Ramp,
     assert_divergence_free,
+    parametrize,
     product,
     values,
 )
@@ -138,7 +139,8 @@ def _value_and_derivatives(field, x):
     return v, (jac_fwd, jac_rev, grad_params)
 
 
-@pytest.mark.parametrize("precision", ["float32", "float64"])
+# float32 by default, where round-off in `x - p` is largest; float64 in the slow suite.
+@parametrize("precision", ["float32", "float64"], default=["float32"])
 def test_gates_is_finite_zero_on_axis(precision, request):
     if precision == "float64":
         request.getfixturevalue("x64")
@@ -151,7 +153,7 @@ def test_gates_is_finite_zero_on_axis(precision, request):
             assert np.all(np.isfinite(np.asarray(leaf)))
 
 
-@pytest.mark.parametrize("precision", ["float32", "float64"])
+@parametrize("precision", ["float32", "float64"], default=["float32"])
 def test_gates_is_zero_all_along_its_axis(precision, request):
     if precision == "float64":
         request.getfixturevalue("x64")
@@ -278,7 +280,13 @@ def test_rotation_matrix_matches_scipy(x64):
         np.testing.assert_allclose(matrix, expected, rtol=1e-12, atol=1e-14)
 
 
-@pytest.mark.parametrize("profile, precision", [("smooth", "float32"), ("gates", "float64")])
+# The moving rigid motion of either profile runs the same code; the default suite moves the
+# smooth one, in float32 (the gates profile's divergence is `test_divergence_free_off_axis`'s).
+@parametrize(
+    "profile, precision",
+    [("smooth", "float32"), ("gates", "float64")],
+    default=[("smooth", "float32")],
+)
 def test_rigid_motion_keeps_divergence_zero(profile, precision, request):
     if precision == "float64":
         request.getfixturevalue("x64")

@@ -118,17 +118,19 @@ def unit(fn):
 fast_unit, reference_sum_unit = unit(fast), unit(reference_sum)
 
 
-@functools.partial(jax.jit, static_argnums=0)
-def jvp_and_vjp(fn, args, tangents, cotangent):
-    _, jvp = jax.jvp(fn, args, tangents)
-    vjp = jax.vjp(fn, *args)[1](cotangent)
-    return jvp, vjp
+@functools.partial(jax.jit, static_argnums=(0, 1))
+def jvp_and_vjp(fn, ref, args, tangents, cotangent):
+    # The JVP and the VJP of `fn` and of its reference `ref`, as one compiled program.
+    out = []
+    for f in (fn, ref):
+        _, jvp = jax.jvp(f, args, tangents)
+        out.append((jvp, jax.vjp(f, *args)[1](cotangent)))
+    return out
 
 
 def test_jvp_and_vjp(problem):
     args, tangents, cotangent = problem
-    t_fast, v_fast = jvp_and_vjp(fast, args, tangents, cotangent)
-    t_ref, v_ref = jvp_and_vjp(reference_pairs, args, tangents, cotangent)
+    (t_fast, v_fast), (t_ref, v_ref) = jvp_and_vjp(fast, reference_pairs, args, tangents, cotangent)
     assert relative(t_fast, t_ref) < 1e-10
     for name, got, ref in zip(("x", "positions", "directions", "w", "a", "b"), v_fast, v_ref):
         assert relative(got, ref) < 1e-10, name
@@ -138,8 +140,9 @@ def test_derivatives_match_per_point_for_unit_directions(problem):
     # With unit directions the per-point `directed_velocity` has the same derivatives as
     # the batched sum.
     args, tangents, cotangent = problem
-    t_fast, v_fast = jvp_and_vjp(fast_unit, args, tangents, cotangent)
-    t_ref, v_ref = jvp_and_vjp(reference_sum_unit, args, tangents, cotangent)
+    (t_fast, v_fast), (t_ref, v_ref) = jvp_and_vjp(
+        fast_unit, reference_sum_unit, args, tangents, cotangent
+    )
     assert relative(t_fast, t_ref) < 1e-10
     for got, ref in zip(v_fast, v_ref):
         assert relative(got, ref) < 1e-10
@@ -221,8 +224,9 @@ def test_sample_gives_the_same_values_at_top_level_and_inside_a_trace():
     np.testing.assert_allclose(inside, top, rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(np.asarray(batched).reshape(-1, 3), top, rtol=1e-5, atol=1e-6)
     spline = field.fields[0]
+    # (The gradient jitted, as one program: it is inside a trace either way.)
     g = jax.grad(lambda s: jnp.sum(flowjax.sample(eqx.tree_at(lambda f: f.strength, spline, s), x)))
-    assert np.all(np.isfinite(np.asarray(g(spline.strength))))
+    assert np.all(np.isfinite(np.asarray(jax.jit(g)(spline.strength))))
     # Which fields get the option: closed-form parts only, and only outside a trace. (A
     # lattice of velocities is not closed-form; its values do not matter here, so it is
     # built directly rather than baked.)

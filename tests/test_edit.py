@@ -456,10 +456,13 @@ def test_cancel_keeps_the_best_so_far(tmp_path):
 
 
 def test_a_fit_runs_to_the_end(tmp_path):
+    # The drift's own Adam, uncancelled: it overshoots, comes back and reaches the target
+    # (in 30 of its 40 steps), with the programs `test_cancel_keeps_the_best_so_far`
+    # compiled.
     path = tmp_path / "drift.toml"
-    path.write_text(DRIFT.replace('name = "adam"', 'name = "levenberg-marquardt"'))
+    path.write_text(DRIFT)
     m = SceneModel.from_file(path)
-    out = FitWorker(m.scene, max_steps=10).run()
+    out = FitWorker(m.scene).run()
     assert out.result == "success"
     # Reaching the sphere around (1, 0.5, 0) in 1 s: the wind must be about (1, 0.5, 0).
     np.testing.assert_allclose(np.asarray(out.field.fields[0].velocity), [1.0, 0.5, 0.0], atol=0.02)
@@ -798,11 +801,19 @@ def test_the_edit_benchmark_runs():
 
 
 def test_preview_counts_particles_stopped_at_a_singular_core(tmp_path):
-    from tests.test_cli import SINK
-
+    # The breeze with its wind stilled and its spring turned into a sink with no core
+    # (strength -0.5, core radius 0), with the emitter's disc (radius 0.1) around it:
+    # every emitted particle reaches the centre within a frame (from r0 = 0.1 in
+    # r0**3 / (3 * 0.5) < 1 ms) and is stopped there. The same structure as the breeze, so
+    # the preview reuses the programs compiled for the breeze's previews above.
+    scene = (
+        BREEZE.replace("velocity = [1.0, 0.0, 0.0]", "velocity = [0.0, 0.0, 0.0]")
+        .replace("strength = 0.5\ncore_radius = 0.1", "strength = -0.5\ncore_radius = 0.0")
+        .replace("center = [0.0, 0.0, 0.0]\nnormal", "center = [1.0, 0.0, 0.0]\nnormal")
+    )
     path = tmp_path / "sink.toml"
-    path.write_text(SINK)
-    p = Preview(flowjax.load_scene(path), capacity=64, n_traces=2, trace_steps=4)
+    path.write_text(scene)
+    p = Preview(flowjax.load_scene(path), capacity=128)
     p.seek(4)
     frame = p.snapshot()
     assert frame.unresolved > 0 and frame.particles.shape[0] == 0

@@ -11,8 +11,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-import scipy.stats
-import trimesh
 from jaxtyping import Array
 
 import flowjax
@@ -31,6 +29,14 @@ class NanBeyond(flowjax.AbstractField):
 
 def _numpy(tree):
     return jax.tree.map(np.asarray, tree)
+
+
+def _uniform(u):
+    # Kolmogorov-Smirnov against U(0, 1). (SciPy's statistics are imported here, not at the
+    # top: importing them takes most of a second, which every test worker would pay.)
+    import scipy.stats
+
+    return scipy.stats.kstest(u, "uniform").pvalue > 1e-3
 
 
 def test_stream_counts_ages_and_positions_are_exact():
@@ -68,13 +74,16 @@ def test_stream_counts_ages_and_positions_are_exact():
             assert np.all(np.diff(age[sel][order]) < 0)
 
 
-def test_overflow_is_counted_never_silent():
+def test_overflow_and_leaving_bounds_are_counted_never_silent():
+    # Both loops step and emit with one compiled program each (the same field and emitter
+    # structure, the bounds a value): here the box is far beyond where the particles go.
     field = flowjax.Uniform([0.0, 0.0, 1.0])
     em = flowjax.PointEmitter([0.0, 0.0, 0.0], rate=10.0)
     buf = flowjax.ParticleBuffer.empty(8)
     key = jax.random.key(1)
+    far = ([-1e3, -1e3, -1e3], [1e3, 1e3, 1e3])
     for k in range(20):
-        buf = flowjax.step_particles(buf, field, 0.1 * k, 0.1)
+        buf = flowjax.step_particles(buf, field, 0.1 * k, 0.1, bounds=far)
         buf = flowjax.emit(buf, em, jax.random.fold_in(key, k), 0.1 * k, 0.1, field)
     assert int(buf.n_alive) == 8
     assert int(buf.next_id) == 8 and int(buf.dropped) == 12 and bool(buf.overflowed)
@@ -85,9 +94,23 @@ def test_overflow_is_counted_never_silent():
     one = flowjax.emit(flowjax.ParticleBuffer.empty(8), burst, key, 0.0, 0.1, field, max_per_step=3)
     assert int(one.n_alive) == 3 and int(one.dropped) == 2
 
+    box = ([-1.0, -1.0, -1.0], [0.5, 1.0, 1.0])
+    buf = flowjax.ParticleBuffer.empty(8)
+    stream = flowjax.Uniform([1.0, 0.0, 0.0])
+    for k in range(12):
+        buf = flowjax.step_particles(buf, stream, 0.1 * k, 0.1, bounds=box)
+        buf = flowjax.emit(buf, em, jax.random.fold_in(key, k), 0.1 * k, 0.1, stream)
+    # Released at 0.05, 0.15, ...: at t = 1.2 a particle is at x = its age, and those
+    # beyond x = 0.5 have been found outside the box and removed.
+    ages = 1.2 - (np.arange(12) + 0.5) / 10.0
+    assert int(buf.escaped) == np.sum(ages > 0.5) == 7
+    assert int(buf.n_alive) == np.sum(ages <= 0.5)
+
 
 def test_emitter_shapes_are_sampled_uniformly():
     # One emit call for all four emitters (one compilation); each releases n particles.
+    import trimesh
+
     n = 4000
     center = np.array([0.3, -0.2, 1.0])
     normal = np.array([1.0, 2.0, 2.0]) / 3.0
@@ -104,8 +127,7 @@ def test_emitter_shapes_are_sampled_uniformly():
     pos = np.asarray(buf.positions, dtype=np.float64)
     which = np.asarray(buf.emitter)
 
-    def uniform(u):
-        return scipy.stats.kstest(u, "uniform").pvalue > 1e-3
+    uniform = _uniform
 
     # Disc: in the plane, inside the radius, (r / R)^2 and the angle uniform (by area).
     p = pos[which == 0] - center
@@ -160,6 +182,7 @@ def test_an_emitter_written_for_the_last_release_still_works():
                 return jnp.array([1.0, 2.0, 3.0])
 
     buf = flowjax.emit(flowjax.ParticleBuffer.empty(4), Fixed(), jax.random.key(0), 0.0, 0.25)
+    buf = _numpy(buf)
     np.testing.assert_array_equal(buf.positions[buf.alive], [[1.0, 2.0, 3.0]] * 2)
 
 
@@ -191,10 +214,10 @@ def test_lifetimes_spread_and_determinism():
     life = a.lifetimes[-1][a.alive[-1]]
     assert life.size == 100
     assert np.all((life >= 1.5) & (life <= 2.5))
-    assert scipy.stats.kstest((life - 1.5), "uniform").pvalue > 1e-3
+    assert _uniform(life - 1.5)
 
 
-def test_nan_velocity_and_leaving_bounds_are_counted():
+def test_nan_velocity_is_counted():
     field = NanBeyond(jnp.array(1.0), edge=1.02)
     em = flowjax.PointEmitter([0.0, 0.0, 0.0], rate=10.0)
     frames = flowjax.simulate_particles(field, em, jax.random.key(6), 0.0, 0.1, 30, 64)
@@ -218,18 +241,8 @@ def test_nan_velocity_and_leaving_bounds_are_counted():
     assert died.sum() == 1 and int(after.nonfinite) == int(last.nonfinite) + 1
     assert after.status[died][0] == flowjax.ParticleStatus.NONFINITE
     np.testing.assert_array_equal(after.positions[died], last.positions[died])
-
-    box = ([-1.0, -1.0, -1.0], [0.5, 1.0, 1.0])
-    buf = flowjax.ParticleBuffer.empty(8)
-    stream = flowjax.Uniform([1.0, 0.0, 0.0])
-    for k in range(12):
-        buf = flowjax.step_particles(buf, stream, 0.1 * k, 0.1, bounds=box)
-        buf = flowjax.emit(buf, em, jax.random.key(k), 0.1 * k, 0.1, stream)
-    # Released at 0.05, 0.15, ...: at t = 1.2 a particle is at x = its age, and those
-    # beyond x = 0.5 have been found outside the box and removed.
-    ages = 1.2 - (np.arange(12) + 0.5) / 10.0
-    assert int(buf.escaped) == np.sum(ages > 0.5) == 7
-    assert int(buf.n_alive) == np.sum(ages <= 0.5)
+    # (Leaving the bounds is counted in
+    # `test_overflow_and_leaving_bounds_are_counted_never_silent`.)
 
 
 def test_emit_and_step_inside_jit():

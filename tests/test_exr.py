@@ -85,8 +85,15 @@ def test_motion_vector_channels(tmp_path):
     assert np.all(px["forward.u"][~covered] == 0) and np.all(px["backward.u"] == 0)
 
 
+@eqx.filter_jit
+def _nodes(grid):
+    # One program per grid (eagerly, each axis's arange, scale and shift, the mesh grid
+    # and the stack are a program each).
+    return grid.points()
+
+
 def linear_field(grid, fn):
-    pts = np.asarray(grid.points())
+    pts = np.asarray(_nodes(grid))
     return flowjax.GridField(grid, jnp.asarray(fn(pts), jnp.float32))
 
 
@@ -127,7 +134,7 @@ def test_velocity_volume_multipart_and_slices(tmp_path):
     (path,) = flowjax.io.write_velocity_exr(tmp_path / "vol.exr", field, grid)
     with OpenEXR.File(str(path), separate_channels=True) as f:
         assert [p.name() for p in f.parts] == [f"z{k:04d}" for k in range(5)]
-    pts = np.asarray(grid.points())
+    pts = np.asarray(_nodes(grid))
     for k in range(5):
         px, types, head, parts = read(path, k)
         assert parts == 5 and px["vel.X"].shape == (4, 3)  # rows along y, columns along x

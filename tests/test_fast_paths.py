@@ -44,16 +44,17 @@ def prepare(field):
     return field.prepare()
 
 
-def uniform(rng, shape, lo, hi):
+def uniform(rng, shape, lo, hi, offset=0.0):
     # Float64 NumPy draws on the device (`jax.device_put`: `jnp.asarray` would compile a
-    # staging program per shape).
-    return jax.device_put(rng.uniform(lo, hi, shape))
+    # staging program per shape), shifted by `offset` in NumPy (an addition on the device
+    # would compile one too).
+    return jax.device_put(rng.uniform(lo, hi, shape) + offset)
 
 
 def splines(rng, n=2, offset=0.0, profile="smooth", order=6):
     return [
         flowjax.SplineFlow(
-            flowjax.BSpline(uniform(rng, (5, 3), -1.0, 1.0) + offset),
+            flowjax.BSpline(uniform(rng, (5, 3), -1.0, 1.0, offset)),
             strength=1.3,
             radius=0.4,
             order=order,
@@ -77,7 +78,7 @@ def test_spline_superposition_matches_per_point(x64, profile, through_sample):
         rng = np.random.default_rng(int(offset) + len(profile))
         fs = splines(rng, offset=offset, profile=profile)
         field = flowjax.Superposition(fs + [flowjax.Uniform([0.1, 0.0, 0.0])], [1.0, -0.5, 1.0])
-        x = uniform(rng, (300, 3), -1.2, 1.2) + offset
+        x = uniform(rng, (300, 3), -1.2, 1.2, offset)
         ref = np.asarray(per_point(field, x))
         got = evaluate_many(field, x, 0.0)
         scale = np.max(np.abs(ref))
@@ -247,6 +248,10 @@ def test_culled_equals_dense_at_cell_boundaries(x64):
     np.testing.assert_allclose(got4, per_point(blobs, jax.device_put(x)), atol=1e-13)
 
 
+# With the slow checks: in the default suite `test_preview_fast.py`'s
+# `test_overflow_counted_and_exact` checks the same two overflow branches (spilled
+# vortices summed besides the table, and the whole batch dense) of the same culled sum.
+@pytest.mark.slow
 @pytest.mark.parametrize("c", [20, 40])
 def test_overflow_is_still_exact(x64, c):
     # Every vortex overlaps the same cells: with 2 slots per cell at most 2 vortices

@@ -155,7 +155,10 @@ def test_grid_nodes_and_index_conversions():
             grid.contains(outside),
         )
 
-    pts, spacing, node_index, back, inside, outside = conversions(grid, jax.device_put(x))
+    # As NumPy: indexing the results eagerly would compile a small program per index.
+    pts, spacing, node_index, back, inside, outside = (
+        np.asarray(a) for a in conversions(grid, jax.device_put(x))
+    )
     assert pts.shape == (5, 4, 3, 3)
     np.testing.assert_allclose(pts[0, 0, 0], LOWER)
     np.testing.assert_allclose(pts[-1, -1, -1], UPPER)
@@ -531,16 +534,17 @@ def test_bake_inside_jit_is_differentiable():
     # d/du of the baked uniform flow is the identity, through sampling and quadrature.
     grid = _grid(5)
     x = jax.device_put(_inside(4, seed=14))
-    c = jnp.array([0.3, -1.0, 0.5])
+    # (Host data by `jax.device_put`: `jnp.array` compiles a small program per shape.)
+    c = jax.device_put(np.array([0.3, -1.0, 0.5], np.float32))
 
-    for method in ("trilinear", "curl"):
+    def loss(u, method):
+        baked = flowjax.bake(flowjax.Uniform(u), grid, method=method)
+        return jnp.sum(jax.vmap(baked)(x) @ c)
 
-        def loss(u):
-            baked = flowjax.bake(flowjax.Uniform(u), grid, method=method)
-            return jnp.sum(jax.vmap(baked)(x) @ c)
-
-        g = jax.jit(jax.grad(loss))(jnp.array([0.1, 0.2, 0.3]))
-        np.testing.assert_allclose(g, 4 * c, rtol=1e-5)
+    # Both methods' gradients in one compiled program.
+    grads = jax.jit(lambda u: [jax.grad(loss)(u, m) for m in ("trilinear", "curl")])
+    for g in grads(jax.device_put(np.array([0.1, 0.2, 0.3], np.float32))):
+        np.testing.assert_allclose(g, 4 * np.asarray(c), rtol=1e-5)
 
 
 # ---------------------------------------------------------------------------------------

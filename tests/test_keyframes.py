@@ -132,16 +132,19 @@ def test_as_source_strength_and_superposition_weight(x64):
 
     # Every time in one compiled call per field (the times are arrays: `filter_jit` would
     # compile a program for every distinct Python float).
-    ts = jnp.asarray([0.0, 0.3, 1.0, 1.6, 2.5])
+    # (The times are sliced in NumPy: slicing a JAX array eagerly compiles a program per slice.)
+    ts = np.array([0.0, 0.3, 1.0, 1.6, 2.5])
     ks = _at(keys, ts)
-    v_moving, v_weighted = np.asarray(along(moving, ts)), np.asarray(along(weighted, ts))
+    v_moving = np.asarray(along(moving, jnp.asarray(ts)))
+    v_weighted = np.asarray(along(weighted, jnp.asarray(ts)))
     for i, k in enumerate(ks):
         fixed = flowjax.Source(position=[0.0, 0.0, 0.0], strength=float(k))
-        v_fixed = np.asarray(along(fixed, ts[i : i + 1]))[0]  # one program for every k
+        v_fixed = np.asarray(along(fixed, jnp.asarray(ts[i : i + 1])))[0]  # one program for every k
         np.testing.assert_allclose(v_moving[i], v_fixed, rtol=1e-13)
         np.testing.assert_allclose(v_weighted[i], [0.0, k, 0.0], rtol=1e-13)
     # The keys are trainable leaves of the field, and gradients reach them.
-    grad = eqx.filter_grad(lambda f: along(f, jnp.asarray([0.6]))[0, 1])(weighted)
+    # (Jitted: an eager backward pass would compile a small program per operation.)
+    grad = eqx.filter_jit(eqx.filter_grad(lambda f: along(f, jnp.asarray([0.6]))[0, 1]))(weighted)
     g_values = np.asarray(grad.weights[0].values)
     assert g_values.shape == (3,) and np.all(np.isfinite(g_values)) and g_values[1] > 0
     # Changing key values does not retrace.

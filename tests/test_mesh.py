@@ -37,19 +37,34 @@ def test_volume_and_area_of_known_solids():
     np.testing.assert_allclose(flowjax.mesh_volume(frames.frame(1)), 48.0, rtol=1e-6)
 
 
+def _volume(vertices, faces):
+    """The enclosed volume by the divergence theorem, in NumPy float64 (the tests below
+    measure many meshes of different sizes and frames: `flowjax.mesh_volume`, checked
+    against known solids above, would compile a program for each shape)."""
+    v = np.asarray(vertices, np.float64)
+    v = v - v.mean(axis=-2, keepdims=True)
+    tri = v[..., faces, :]
+    return np.sum(tri[..., 0, :] * np.cross(tri[..., 1, :], tri[..., 2, :]), axis=(-2, -1)) / 6.0
+
+
 def _combined(meshes):
-    """Several meshes as one (disjoint components), and a function splitting it again."""
+    """Several meshes as one (disjoint components), and a function giving each one's
+    volume (per frame) from vertices of the combined mesh."""
     offsets = np.cumsum([0] + [len(m.vertices) for m in meshes])
     vertices = np.concatenate([m.vertices for m in meshes])
     faces = np.concatenate([m.faces + o for m, o in zip(meshes, offsets)])
 
-    def parts(v):
-        return [
-            flowjax.Mesh(v[..., lo:hi, :], m.faces)
-            for m, lo, hi in zip(meshes, offsets[:-1], offsets[1:])
-        ]
+    def volumes(v):
+        v = np.asarray(v)
+        return np.stack(
+            [
+                _volume(v[..., lo:hi, :], m.faces)
+                for m, lo, hi in zip(meshes, offsets[:-1], offsets[1:])
+            ],
+            axis=-1,
+        )
 
-    return flowjax.Mesh(vertices, faces), parts
+    return flowjax.Mesh(vertices, faces), vertices, volumes
 
 
 def test_volume_conserved_by_divergence_free_flow(x64):
@@ -64,7 +79,7 @@ def test_volume_conserved_by_divergence_free_flow(x64):
     balls = [trimesh.creation.icosphere(s, 0.4) for s in (2, 3, 4)]
     for b in balls:
         b.vertices += [0.6, 0.0, 0.0]
-    mesh, parts = _combined(balls)
+    mesh, start, volumes = _combined(balls)
 
     def exact(x, t):
         r2 = x[:, 0] ** 2 + x[:, 1] ** 2
@@ -72,8 +87,8 @@ def test_volume_conserved_by_divergence_free_flow(x64):
         c, s = np.cos(ang), np.sin(ang)
         return np.stack([c * x[:, 0] - s * x[:, 1], s * x[:, 0] + c * x[:, 1], x[:, 2] + w * t], -1)
 
-    v0 = np.asarray([flowjax.mesh_volume(p) for p in parts(mesh.vertices)])
-    ve = np.asarray([flowjax.mesh_volume(p) for p in parts(exact(mesh.vertices, T))])
+    v0 = volumes(start)
+    ve = volumes(exact(start, T))
     spatial = np.abs(ve - v0) / v0
     temporal, total = [], []
     for dt in (0.1, 0.05):
@@ -82,7 +97,7 @@ def test_volume_conserved_by_divergence_free_flow(x64):
         assert frames.vertices.shape == (21, mesh.num_vertices, 3)
         np.testing.assert_array_equal(frames.faces, mesh.faces)
         at_t = np.asarray(frames.vertices)[round(T / dt)]  # sliced in NumPy, not eagerly
-        vn = np.asarray([flowjax.mesh_volume(p) for p in parts(at_t)])
+        vn = volumes(at_t)
         temporal.append(np.abs(vn - ve) / v0)
         total.append(np.abs(vn - v0) / v0)
     temporal = np.array(temporal)
@@ -99,11 +114,10 @@ def test_source_inside_mesh_adds_its_discharge(x64):
     m, T = 0.01, 1.0
     source = flowjax.Source([0.1, 0.05, -0.05], m, core_radius=0.15)
     balls = [trimesh.creation.icosphere(s, 0.5) for s in (3, 4)]
-    mesh, parts = _combined(balls)
+    mesh, _, volumes = _combined(balls)
     frames = flowjax.advect_mesh(source, mesh, 0.0, T / 20, 20, checkpoint=False)
-    gained = np.asarray(
-        [flowjax.mesh_volume(p)[-1] - flowjax.mesh_volume(p)[0] for p in parts(frames.vertices)]
-    )
+    v = volumes(np.asarray(frames.vertices)[[0, -1]])
+    gained = v[1] - v[0]
     err = np.abs(gained / (4 * np.pi * m * T) - 1)
     assert err[1] < 3e-3 and err[0] / err[1] > 3.5, err
 

@@ -97,9 +97,18 @@ def _psi(z, rho, speed, m, d):
     )
 
 
+# Compiled: eagerly, every operation of the argument checks and the scaling around the
+# solvers is a program of its own. The parameters are arguments, so every case below
+# shares one program per function (their checks run compiled, as `error_if`; the eager
+# checks are test_bad_arguments_are_named's).
+_size = jax.jit(flowjax.rankine_body_size)
+_parameters = jax.jit(flowjax.rankine_body_parameters)
+_radius = jax.jit(flowjax.rankine_body_radius)
+
+
 @pytest.mark.parametrize("speed, m, sep", [(1.0, 0.5, 1.0), (2.0, 0.01, 1.5), (0.5, 3.0, 0.2)])
 def test_rankine_size_matches_independent_solution(speed, m, sep, x64):
-    half, radius = flowjax.rankine_body_size(speed, m, sep)
+    half, radius = _size(speed, m, sep)
     ref_half, ref_radius = _reference_size(speed, m, sep)
     np.testing.assert_allclose([half, radius], [ref_half, ref_radius], rtol=1e-10)
     # The field stagnates at the body's ends.
@@ -107,7 +116,7 @@ def test_rankine_size_matches_independent_solution(speed, m, sep, x64):
     ends = np.array([[1.0, 0.0, 0.0], [-1.0, 0.0, 0.0]]) * float(half)
     np.testing.assert_allclose(flowjax.sample(flow, ends), 0.0, atol=1e-9 * speed)
     # The inverse gives the parameters back.
-    m_back, sep_back = flowjax.rankine_body_parameters(speed, half, radius)
+    m_back, sep_back = _parameters(speed, half, radius)
     np.testing.assert_allclose([m_back, sep_back], [m, sep], rtol=1e-8)
 
 
@@ -122,13 +131,13 @@ def test_rankine_surface_is_a_stream_surface(x64):
     )
     speed, d = 1.5, sep / 2
     flow = flowjax.rankine_body(center, velocity, m, sep)
-    half, radius = flowjax.rankine_body_size(speed, m, sep)
+    half, radius = _size(speed, m, sep)
     z = np.linspace(-0.98, 0.98, 41) * float(half)
-    rho = np.asarray(flowjax.rankine_body_radius(speed, m, sep, z))
+    rho = np.asarray(_radius(speed, m, sep, z))
     assert np.all(rho > 0) and rho.max() <= float(radius) * (1 + 1e-12)
     np.testing.assert_allclose(rho[20], radius, rtol=1e-12)
     np.testing.assert_allclose(_psi(z, rho, speed, m, d), 0.0, atol=1e-12)
-    assert float(flowjax.rankine_body_radius(speed, m, sep, 1.01 * half)) == 0.0
+    assert float(_radius(speed, m, sep, 1.01 * half)) == 0.0
     # Normal to the surface psi(z, rho) = 0 in the meridian plane: grad psi.
     h = 1e-6
     dz = (_psi(z + h, rho, speed, m, d) - _psi(z - h, rho, speed, m, d)) / (2 * h)

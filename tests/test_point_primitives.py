@@ -9,7 +9,7 @@ import pytest
 import flowjax
 
 from . import helpers
-from .helpers import FAST_COMPILE, jacobians, product
+from .helpers import FAST_COMPILE, jacobians, parametrize
 
 # Every evaluation is padded to the size of the sphere quadrature below (repeating its last
 # point), so that one compiled program per field structure and dtype serves every test that
@@ -353,24 +353,25 @@ SINGULAR = {
 }
 
 
-# One compiled program per primitive and precision: a program holding every primitive
-# costs what they cost apart (each one's forward and reverse derivatives are most of it),
-# so nothing is lost by splitting, and the default suite runs every primitive and both
-# precisions (a covering subset), the slow suite every combination.
-@product(name=list(SINGULAR), precision=["float32", "float64"])
-def test_singular_points_are_finite_zero(name, precision, request):
+# One compiled program holding every primitive, per precision: a program of them all costs
+# about what they cost apart (each one's forward and reverse derivatives are most of it),
+# but pays XLA's fixed cost per program once. The default suite runs float32, where
+# round-off in `x - p` is largest; the slow suite float64.
+@parametrize("precision", ["float32", "float64"], default=["float32"])
+def test_singular_points_are_finite_zero(precision, request):
     if precision == "float64":
         request.getfixturevalue("x64")
-    make, x = SINGULAR[name]
-    points = {name: jnp.asarray(x, dtype=precision)}
-    results = _derivatives_at({name: make()}, points, jnp.asarray(0.0))
-    v, derivatives = results[name]
-    assert np.all(np.asarray(v) == 0), (name, v)
-    for leaf in jax.tree_util.tree_leaves(derivatives):
-        assert np.all(np.isfinite(np.asarray(leaf))), (name, derivatives)
+    fields = {name: make() for name, (make, _) in SINGULAR.items()}
+    points = {name: jnp.asarray(x, dtype=precision) for name, (_, x) in SINGULAR.items()}
+    results = _derivatives_at(fields, points, jnp.asarray(0.0))
+    for name, (v, derivatives) in results.items():
+        assert np.all(np.asarray(v) == 0), (name, v)
+        for leaf in jax.tree_util.tree_leaves(derivatives):
+            assert np.all(np.isfinite(np.asarray(leaf))), (name, derivatives)
 
 
-@pytest.mark.parametrize("precision", ["float32", "float64"])
+# float32 by default, where round-off in `x - p` is largest; float64 in the slow suite.
+@parametrize("precision", ["float32", "float64"], default=["float32"])
 def test_singular_vortex_is_zero_all_along_its_line(precision, request):
     if precision == "float64":
         request.getfixturevalue("x64")

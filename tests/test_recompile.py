@@ -21,7 +21,7 @@ from flowjax._bench._compile import twenty_primitives
 def test_twenty_primitive_scene_traces_once():
     field = twenty_primitives()
     assert len(field.fields) == 20
-    x0 = jax.device_put(np.random.default_rng(0).uniform(-1, 1, (64, 3)).astype(np.float32))
+    x0 = np.random.default_rng(0).uniform(-1, 1, (64, 3)).astype(np.float32)
 
     @eqx.debug.assert_max_traces(max_traces=1)
     def counted(f, x):
@@ -31,10 +31,13 @@ def test_twenty_primitive_scene_traces_once():
     run = eqx.filter_jit(counted)
 
     params, static = eqx.partition(field, eqx.is_inexact_array)
+    # New values made in NumPy (eagerly in JAX, each operation on each shape of leaf would
+    # compile a program of its own), of the leaves' own dtypes and shapes.
+    params = jax.tree.map(np.asarray, params)
     outs = []
     for k in range(4):
-        scaled = jax.tree.map(lambda a, k=k: a * (1.0 + 0.05 * k), params)
-        outs.append(run(eqx.combine(scaled, static), x0 + 0.01 * k))
+        scaled = jax.tree.map(lambda a, k=k: a * np.asarray(1.0 + 0.05 * k, a.dtype), params)
+        outs.append(run(eqx.combine(scaled, static), x0 + np.float32(0.01 * k)))
     # The values did change the result (the function really ran on the new values).
     assert not np.allclose(outs[0], outs[3])
     assert eqx.debug.get_num_traces(counted) == 1

@@ -39,6 +39,22 @@ def _padded(values, fill) -> np.ndarray:
     return np.concatenate([values, pad])
 
 
+# Every mesh below has the four random triangles' shape, 12 vertices and 4 faces (the
+# smaller ones padded with spare vertices and with degenerate faces, of zero area, which
+# the rasterizer skips): its set-up outside the compiled kernel runs eagerly, one small
+# program per operation and shape, so one mesh shape compiles it once for all of them.
+N_VERTICES, N_FACES = 12, 4
+
+
+def _mesh(vertices, faces) -> flowjax.Mesh:
+    """A mesh of `vertices` and `faces` padded to N_VERTICES and N_FACES."""
+    v = np.zeros((N_VERTICES, 3), np.float32)
+    v[: len(vertices)] = vertices
+    f = np.full((N_FACES, 3), N_VERTICES - 1)
+    f[: len(faces)] = faces
+    return flowjax.Mesh(jnp.asarray(v), jnp.asarray(f))
+
+
 def _alive(n: int) -> jnp.ndarray:
     """The first `n` of N_SPLAT particles alive, the padding dead."""
     return jnp.asarray(np.arange(N_SPLAT) < n)
@@ -183,7 +199,7 @@ def test_triangle_coverage_matches_the_analytic_area(projection):
     )
     rng = np.random.default_rng(1)
     tris = rng.uniform(-0.65, 0.65, size=(4, 3, 3)) + QUADRANTS[:, None]
-    mesh = flowjax.Mesh(jnp.asarray(tris.reshape(12, 3), jnp.float32), jnp.arange(12).reshape(4, 3))
+    mesh = _mesh(tris.reshape(12, 3), np.arange(12).reshape(4, 3))
     img = flowjax.render.rasterize_mesh(cam, mesh, FACE_COLOURS, ambient=1.0)
     rgba = np.asarray(img.rgba)
     xy_all, _ = _project(cam, jnp.asarray(tris))
@@ -204,17 +220,18 @@ def test_quad_of_two_triangles_has_no_holes():
         [0, -5, 0],
         [0, 0, 0],
         [0, 0, 1],
-        width=200,
-        height=200,
+        width=W,
+        height=H,
         projection="orthographic",
         ortho_height=4.0,
     )
-    # The square [-1, 1]^2 in x, z: 100 x 100 pixels exactly, pixel edges on its sides.
-    v = jnp.asarray([[-1, 0, -1], [1, 0, -1], [1, 0, 1], [-1, 0, 1.0]])
-    img = flowjax.render.rasterize_mesh(cam, flowjax.Mesh(v, jnp.asarray([[0, 1, 2], [0, 2, 3]])))
+    # The square [-1, 1]^2 in x, z: 50 x 50 pixels exactly (25 to a unit), pixel edges on
+    # its sides, in the shared image size.
+    v = [[-1, 0, -1], [1, 0, -1], [1, 0, 1], [-1, 0, 1.0]]
+    img = flowjax.render.rasterize_mesh(cam, _mesh(v, [[0, 1, 2], [0, 2, 3]]))
     alpha = _alpha(img)
-    assert alpha.sum() == 100 * 100
-    assert np.all(alpha[50:150, 50:150] == 1)
+    assert alpha.sum() == 50 * 50
+    assert np.all(alpha[H // 2 - 25 : H // 2 + 25, W // 2 - 25 : W // 2 + 25] == 1)
 
 
 # `ambient` is a compile-time constant of the rasterizer. The default suite checks the
@@ -230,7 +247,7 @@ def test_lambert_shading_is_n_dot_l(ambient):
     n /= np.linalg.norm(n)
     if n @ (np.array([0, -5, 0]) - tri.mean(0)) < 0:
         n = -n  # faces the camera
-    mesh = flowjax.Mesh(jnp.asarray(tri, jnp.float32), jnp.asarray([[0, 1, 2]]))
+    mesh = _mesh(tri, [[0, 1, 2]])
     albedo = np.array([0.9, 0.6, 0.3])
     # Lit from the front, and from two directions behind the face (where only the floor
     # is left).
@@ -250,13 +267,11 @@ def test_z_buffer_keeps_the_nearest_face_in_any_order():
     # program draws both).
     near = [[-2.5, -1, -2.5], [2.5, -1, -2.5], [0, -1, 2.5]]  # depth 4
     far_ = [[-6, 1, -6], [6, 1, -6], [0, 1, 6]]  # depth 6, larger
-    v = jnp.asarray(near + far_, jnp.float32)
-    colors = jnp.asarray([[1.0, 0, 0], [0, 0, 1.0]])
-    a = flowjax.render.rasterize_mesh(
-        cam, flowjax.Mesh(v, jnp.asarray([[0, 1, 2], [3, 4, 5]])), colors, ambient=1.0
-    )
+    v = near + far_
+    colors = np.array([[1.0, 0, 0], [0, 0, 1.0], [0, 1.0, 0], [0, 1.0, 0]])  # 2 padding
+    a = flowjax.render.rasterize_mesh(cam, _mesh(v, [[0, 1, 2], [3, 4, 5]]), colors, ambient=1.0)
     b = flowjax.render.rasterize_mesh(
-        cam, flowjax.Mesh(v, jnp.asarray([[3, 4, 5], [0, 1, 2]])), colors[::-1], ambient=1.0
+        cam, _mesh(v, [[3, 4, 5], [0, 1, 2]]), colors[[1, 0, 2, 3]], ambient=1.0
     )
     np.testing.assert_array_equal(np.asarray(a.rgba), np.asarray(b.rgba))
     np.testing.assert_allclose(np.asarray(a.rgba)[H // 2, W // 2], [1, 0, 0, 1])
@@ -273,7 +288,7 @@ def test_tilted_face_depth_is_perspective_correct():
     # Shaded as in the Lambert test (shading does not change the depth): the same program.
     img = flowjax.render.rasterize_mesh(
         cam,
-        flowjax.Mesh(jnp.asarray(tri, jnp.float32), jnp.asarray([[0, 1, 2]])),
+        _mesh(tri, [[0, 1, 2]]),
         light=[0.3, -1.0, 0.5],
         ambient=0.25,
     )
@@ -341,11 +356,10 @@ def test_weighted_alpha_is_one_minus_product_of_transmittances():
 
 def test_particles_behind_a_mesh_are_hidden_and_composited_over_it():
     cam = flowjax.render.Camera([0, -5, 0], [0, 0, 0], [0, 0, 1], fov=40, width=W, height=H)
-    # Two spare vertices, used by no face: the z-buffer test's mesh has six, and one
-    # compiled program draws both.
-    quad = jnp.asarray([[-3, 0, -3], [3, 0, -3], [3, 0, 3], [-3, 0, 3.0], [0, 0, 0], [0, 0, 0]])
+    # Padded as every mesh here: one compiled program draws this and the z-buffer test's.
+    quad = [[-3, 0, -3], [3, 0, -3], [3, 0, 3], [-3, 0, 3.0]]
     wall = flowjax.render.rasterize_mesh(
-        cam, flowjax.Mesh(quad, jnp.asarray([[0, 1, 2], [0, 2, 3]])), (0.0, 0.0, 1.0), ambient=1.0
+        cam, _mesh(quad, [[0, 1, 2], [0, 2, 3]]), (0.0, 0.0, 1.0), ambient=1.0
     )
     # Under two pixels across, as the particle in front below: the same splat window, so
     # one compiled program draws both.

@@ -37,7 +37,7 @@ def test_interpolate_matches_scipy(x64, dim):
     # Points over the whole array, its last cells and its faces included.
     idx = [rng.uniform(0.0, n - 1, 300) for n in shape]
     idx[0][:3] = [0.0, shape[0] - 1, 2.0]
-    total, lo, hi = _interpolate(jnp.asarray(values), [jnp.asarray(i) for i in idx], True)
+    total, lo, hi = _interpolate(jax.device_put(values), [jax.device_put(i) for i in idx], True)
     want = scipy.ndimage.map_coordinates(values, np.stack(idx), order=1, mode="nearest")
     np.testing.assert_allclose(np.asarray(total), want, rtol=0, atol=1e-13)
     # The range is the extremes of the 2^dim values the interpolant reads.
@@ -89,7 +89,7 @@ def test_spectral_solve_matches_dense(x64, shape, periodic):
         rhs = rng.standard_normal(shape)
         if shift == 0.0:
             rhs -= rhs.mean()  # the Poisson problem needs a zero-mean right-hand side
-        got = _spectral_solve(jnp.asarray(rhs), jnp.asarray(h), periodic, shift, scale)
+        got = _spectral_solve(jax.device_put(rhs), jax.device_put(h), periodic, shift, scale)
         # The solver returns the solution with no constant mode when the operator is singular.
         want = np.linalg.lstsq(op, rhs.ravel(), rcond=None)[0].reshape(shape)
         np.testing.assert_allclose(np.asarray(got), want, rtol=0, atol=1e-11)
@@ -126,9 +126,10 @@ def test_materialize_is_an_identity():
         return materialize(tree), materialize([with_nan])[0], grad, batched
 
     tree = (np.arange(5.0), [np.arange(3), np.full((2, 2), np.nan)])
-    tree = jax.tree.map(jnp.asarray, tree)
+    # (`jax.device_put`: `jnp.asarray` of host data compiles a small program per shape.)
+    tree = jax.tree.map(jax.device_put, tree)
     out, with_nan, grad, batched = everything(
-        tree, jnp.asarray([np.nan, 1.0]), jnp.asarray(np.arange(4.0))
+        tree, jax.device_put(np.array([np.nan, 1.0])), jax.device_put(np.arange(4.0))
     )
     for a, b in zip(jax.tree.leaves(tree), jax.tree.leaves(out)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))

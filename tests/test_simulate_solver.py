@@ -2,6 +2,8 @@
 the discrete continuity equation, exact advection, finite differences, and published
 benchmark data (Gates 1994, sections 1.2.3 and 4.6)."""
 
+import itertools
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -11,7 +13,7 @@ import pytest
 import flowjax
 from flowjax._simulate._solve import _cg
 
-from .helpers import product
+from .helpers import parametrize
 
 NU = 0.05
 TWO_PI = 2 * np.pi
@@ -111,7 +113,21 @@ def _max_abs(a) -> float:
 _solid = eqx.filter_jit(lambda obstacles, grid, t: obstacles.solid(grid, t))
 
 
-@product(obstacle=[False, True], kind=list(BOUNDARIES), dim=[2, 3])
+# Every boundary kind, with and without an obstacle, in 2D and 3D: by default a covering
+# subset chosen for cost (each kind once, one obstacle, whose CG solve is a program of
+# several seconds, and one 3D box); the rest of the product in the slow suite.
+@parametrize(
+    "obstacle, kind, dim",
+    list(itertools.product([False, True], BOUNDARIES, [2, 3])),
+    default=[
+        (False, "periodic", 3),
+        (False, "free-slip", 2),
+        (False, "no-slip", 2),
+        (False, "open", 2),
+        (True, "lid", 2),
+        (False, "mixed", 2),
+    ],
+)
 def test_projection_divergence(x64, dim, kind, obstacle):
     shape = (12, 10, 8)[:dim]
     grid = flowjax.MACGrid(np.zeros(dim), [1.0, 1.2, 0.9][:dim], shape)
@@ -155,15 +171,17 @@ def test_projection_divergence(x64, dim, kind, obstacle):
 
 def test_projection_of_divergence_free_field_is_identity(x64):
     # The projection removes gradients only: a discretely divergence-free field (the curl
-    # of a stream function on the nodes) is returned unchanged.
-    n = 16
-    grid = flowjax.MACGrid([0.0, 0.0], [1.0, 1.0], (n, n))
+    # of a stream function on the nodes) is returned unchanged. (The box and lattice of
+    # test_projection_divergence's free-slip case: the same compiled programs.)
+    nx, ny = 12, 10
+    grid = flowjax.MACGrid([0.0, 0.0], [1.0, 1.2], (nx, ny))
     sim = flowjax.Simulation(grid, flowjax.Boundary.closed(2))
-    h = 1.0 / n
-    xs = np.linspace(0, 1, n + 1)
-    psi = np.outer(np.sin(np.pi * xs) ** 2, np.sin(np.pi * xs) ** 2)  # zero on the walls
-    u = np.diff(psi, axis=1) / h  # u = d psi / dy on x-faces
-    v = -np.diff(psi, axis=0) / h
+    hx, hy = 1.0 / nx, 1.2 / ny
+    xs, ys = np.linspace(0, 1.0, nx + 1), np.linspace(0, 1.2, ny + 1)
+    # Zero on the walls.
+    psi = np.outer(np.sin(np.pi * xs) ** 2, np.sin(np.pi * ys / 1.2) ** 2)
+    u = np.diff(psi, axis=1) / hy  # u = d psi / dy on x-faces
+    v = -np.diff(psi, axis=0) / hx
     faces = (jax.device_put(u), jax.device_put(v))
     assert _max_abs(sim.divergence(faces)) < 1e-12
     for a, b in zip(sim.project(faces), faces):

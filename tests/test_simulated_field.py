@@ -99,9 +99,14 @@ def _values(field, points, ts):
 
 
 def values(field, points, ts):
-    """The field at `points` (shape `(n, 3)`) for each time of `ts`: shape `(len(ts), n, 3)`."""
+    """The field at `points` (shape `(n, 3)`) for each time of `ts`: shape `(len(ts), n, 3)`.
+
+    The times are padded (with copies of the last) to a multiple of 32, so that one field
+    evaluated at a few different numbers of times shares one compiled program."""
     pts = device(points, jnp.result_type(float))
-    return np.asarray(_values(field, pts, device(ts, pts.dtype)))
+    ts = np.atleast_1d(np.asarray(ts, float))
+    padded = np.concatenate([ts, np.full(-len(ts) % 32, ts[-1])])
+    return np.asarray(_values(field, pts, device(padded, pts.dtype)))[: len(ts)]
 
 
 @eqx.filter_jit(compiler_options=FAST_COMPILE)
@@ -245,7 +250,10 @@ def abc_flow(p, t):
     )
 
 
-# Every dimension, method and mode by default (the 2D curl case in the slow suite).
+# Every dimension and method by default: the 2D linear and the 3D curl interpolant (the
+# 3D linear and the 2D curl cases in the slow suite). The outside modes are incidental
+# here (the points are inside the box); clamping is checked by
+# test_outside_modes_and_finite_gradients.
 @parametrize(
     "dim, method, outside",
     [
@@ -254,7 +262,7 @@ def abc_flow(p, t):
         (3, "linear", "clamp"),
         (3, "curl", "zero"),
     ],
-    default=[(2, "linear", "periodic"), (3, "linear", "clamp"), (3, "curl", "zero")],
+    default=[(2, "linear", "periodic"), (3, "curl", "zero")],
 )
 def test_second_order_under_refinement(x64, dim, method, outside):
     # Steady analytic fields sampled at the face centres: the error at random points of
@@ -290,7 +298,10 @@ def test_second_order_under_refinement(x64, dim, method, outside):
 # -- divergence ------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("dim", [2, 3])
+# 3D by default (every axis); the 2D record in the slow suite (its divergence at a cell
+# centre is checked against the discrete one, zero there, by
+# test_divergence_free_record_is_order_h_between_centres).
+@parametrize("dim", [2, 3], default=[3])
 def test_divergence_at_cell_centres_is_the_discrete_divergence(x64, dim):
     # Any record (random faces, not divergence-free): the autodiff divergence of the MAC
     # interpolant at each cell centre equals the cell's discrete divergence.
@@ -396,18 +407,18 @@ def mac_bilinear(faces, lower, upper, cells, x):
     return np.asarray(out)
 
 
-def test_time_interpolation():
+def test_time_interpolation(x64):
     # One cell pattern scaled by a function of time q(t): the field at any point is
-    # q(t) times the steady field, with q interpolated between the frames.
-    lower, upper, cells = np.zeros(2), np.ones(2), (3, 3)
+    # q(t) times the steady field, with q interpolated between the frames. (The lattice,
+    # frame count and point of test_cubic_time_is_third_order: the same two compiled
+    # programs, one per interpolation.)
+    lower, upper, cells = np.zeros(2), np.ones(2), (2, 2)
     rng = np.random.default_rng(6)
     base = tuple(
-        rng.normal(size=(1, *(n + 1 if a == d else n for a, n in enumerate(cells)))).astype(
-            np.float32
-        )
+        rng.normal(size=(1, *(n + 1 if a == d else n for a, n in enumerate(cells))))
         for d in range(2)
     )
-    times = np.array([0.0, 1.0, 2.0, 3.0, 4.0], np.float32)
+    times = np.arange(13.0)
     q = (times - 1.5) ** 2  # quadratic in time
     faces = tuple(b * q[:, None, None] for b in base)
     x = np.asarray([[0.37, 0.61, 0.0]])
@@ -415,10 +426,10 @@ def test_time_interpolation():
     lin = staggered(lower, upper, times, faces)
     cub = staggered(lower, upper, times, faces, time_interpolation="cubic")
     interior = np.array([1.25, 1.5, 2.8])
-    outside = np.array([-5.0, 10.0])
+    outside = np.array([-5.0, 20.0])
     ts = np.concatenate([times, interior, outside])
     got_lin, got_cub = values(lin, x, ts)[:, 0], values(cub, x, ts)[:, 0]
-    tol = dict(rtol=1e-5, atol=1e-5)
+    tol = dict(rtol=1e-12, atol=1e-12)
     n = len(times)
     # Exact at the frames.
     np.testing.assert_allclose(got_lin[:n], q[:, None] * steady, **tol)
@@ -435,7 +446,7 @@ def test_time_interpolation():
         np.testing.assert_allclose(got[n + 3 :], q[[0, -1]][:, None] * steady, **tol)
     # Uneven frames: the cubic still reproduces a field linear in time (as many frames as
     # above: the same compiled program).
-    uneven = np.array([0.0, 0.3, 1.5, 1.6, 2.4], np.float32)
+    uneven = np.cumsum(np.r_[0.0, rng.uniform(0.1, 1.2, n - 1)])
     f2 = staggered(
         lower,
         upper,
@@ -443,7 +454,7 @@ def test_time_interpolation():
         tuple(b * (1 + 2 * uneven[:, None, None]) for b in base),
         time_interpolation="cubic",
     )
-    ts = np.array([0.1, 0.9, 1.55])
+    ts = np.array([0.5 * (uneven[1] + uneven[2]), uneven[4] + 0.01, uneven[-2] - 0.05])
     np.testing.assert_allclose(values(f2, x, ts)[:, 0], (1 + 2 * ts)[:, None] * steady, **tol)
 
 
@@ -453,8 +464,8 @@ def test_cubic_time_is_third_order(x64):
     # interpolation), the finer over a shorter span that still holds `ts` well inside
     # (two frames on either side).
     base = (np.ones((1, 3, 2)), np.zeros((1, 2, 3)))
-    x = np.asarray([[0.5, 0.5, 0.0]])
-    ts = np.linspace(1.0, 2.0, 37)
+    x = np.asarray([[0.37, 0.61, 0.0]])
+    ts = np.linspace(1.0, 2.0, 32)
     err = {"linear": [], "cubic": []}
     for start, stop in ((0.0, 3.0), (0.75, 2.25)):
         times = np.linspace(start, stop, 13)
@@ -570,7 +581,15 @@ def test_new_values_never_retrace():
 # -- the field algebra and advection ---------------------------------------------------------
 
 
-@pytest.mark.parametrize("kind, dim", [("uniform", 3), ("rotation", 2), ("spun_up", 3)])
+# The 3D records by default (one compiled path for both: the same structure); the 2D
+# record's rigid rotation in the slow suite (a rotation, with a rate that varies in time,
+# is followed by the spun-up case, and 2D records are reproduced exactly by
+# test_affine_fields_are_exact).
+@parametrize(
+    "kind, dim",
+    [("uniform", 3), ("rotation", 2), ("spun_up", 3)],
+    default=[("uniform", 3), ("spun_up", 3)],
+)
 def test_advection_matches_the_exact_path(kind, dim):
     # Uniform flow, rigid rotation about z, and a rotation whose rate grows linearly in
     # time (recorded at three frames): the interpolant is exact for all of them, so RK4
@@ -657,23 +676,33 @@ def test_blend_with_designed_flow_and_turbulence(x64, method):
     c_d = flowjax.Keyframes([0.0, 1.0, 2.0], [1.0, 0.2, 0.6], "cubic")
     c_1 = flowjax.Keyframes([0.0, 2.0], [0.0, 1.0], "linear")
     blend = flowjax.Superposition([sim, *designed, turbulence], [c_d, c_1, 0.5, 0.8])
-    # The simulated part alone, for its divergence: the same superposition (so the same
-    # compiled program) with weights 1, 0, 0, 0.
-    alone = flowjax.Superposition(
-        [sim, *designed, turbulence],
-        [
-            flowjax.Keyframes([0.0, 1.0, 2.0], [1.0, 1.0, 1.0], "cubic"),
-            flowjax.Keyframes([0.0, 2.0], [0.0, 0.0], "linear"),
-            0.0,
-            0.0,
-        ],
-    )
+    # The simulated part alone (for its divergence) and each part on its own (for the
+    # weighted sum): the same superposition, so the same compiled program, with weights
+    # that pick one part. Every part's weight is a distinct kind (cubic and linear
+    # keyframes, plain floats), so a weight applied wrongly shows in the sum below.
+    fields = [sim, *designed, turbulence]
+
+    def picking(k):
+        w = [float(i == k) for i in range(4)]
+        return flowjax.Superposition(
+            fields,
+            [
+                flowjax.Keyframes([0.0, 1.0, 2.0], [w[0]] * 3, "cubic"),
+                flowjax.Keyframes([0.0, 2.0], [w[1]] * 2, "linear"),
+                w[2],
+                w[3],
+            ],
+        )
+
     pts = random_points(np.random.default_rng(9), lower + 0.1, upper - 0.1, 100)
     ts = (0.0, 0.7, 1.6, 1.0)
     # Each field at every time in one compiled program; the keyframed weights likewise.
     blended, blend_div = values_and_divergences(blend, pts, ts)
-    _, sim_div = values_and_divergences(alone, pts, ts)
-    parts = [values(f, pts, ts) for f in (sim, *designed, turbulence)]
+    parts, divs = zip(*(values_and_divergences(picking(k), pts, ts) for k in range(4)))
+    sim_div = divs[0]
+    # Picking reads out each part (the uniform one is known exactly) and drops none.
+    np.testing.assert_allclose(parts[2], np.broadcast_to([0.2, 0.0, 0.1], parts[2].shape))
+    assert all(np.max(np.abs(p - q)) > 1e-3 for i, p in enumerate(parts) for q in parts[:i])
     c_d_at, c_1_at = (np.asarray(w) for w in _weights((c_d, c_1), device(ts)))
     for k, t in enumerate(ts):
         div_blend, div_sim = blend_div[k], sim_div[k]
@@ -898,6 +927,11 @@ def _scene(folder, body):
     return path
 
 
+@eqx.filter_jit(compiler_options=FAST_COMPILE)
+def _values_of_both(a, b, points, t):
+    return [jax.vmap(lambda x: f(x, t))(points) for f in (a, b)]
+
+
 def test_scene_kind_round_trip(tmp_path):
     from .test_scene import assert_same_scene
 
@@ -916,9 +950,9 @@ def test_scene_kind_round_trip(tmp_path):
     x = np.asarray([[0.1, 0.7, 0.0]])
     direct = flowjax.load_simulation(tmp_path / "runs" / "smoke.npz", time_interpolation="linear")
     # Compiled (op by op, each field's call compiles dozens of small programs).
-    np.testing.assert_allclose(
-        values(scene.field, x, [0.5]), 1.0 * values(direct, x, [0.5]), rtol=1e-6
-    )
+    # Both fields in one compiled program.
+    got, want = (np.asarray(v) for v in _values_of_both(scene.field, direct, device(x), 0.5))
+    np.testing.assert_allclose(got, 1.0 * want, rtol=1e-6)
     out = tmp_path / "elsewhere" / "copy.toml"
     flowjax.save_scene(scene, out)
     text = out.read_text()

@@ -107,6 +107,11 @@ def test_divergence_free_at_any_order(request, profile, order, dtype):
     assert rel.max() <= DIV_RTOL[precision], rel.max()
 
 
+# A closed loop runs the same quadrature as an open curve, of its wrapped control points:
+# the default suite checks the divergence on open curves (above) and the closed loop's flow
+# in `test_closed_spline_flow_circulates`; this closed loop of strengths of either sign runs
+# in the slow suite.
+@pytest.mark.slow
 def test_divergence_free_closed_loop_per_point_strength(x64):
     rng = np.random.default_rng(3)
     spline = flowjax.BSpline(_loop_points(8) + 0.3 * rng.normal(size=(8, 3)), closed=True)
@@ -284,8 +289,9 @@ def test_gradients_match_finite_differences(x64, profile):
 
 def test_coincident_control_points_give_no_nan(x64):
     # The first four control points coincide: along the first segment the tangent vanishes.
-    cp = jnp.array([[0.0, 0, 0]] * 4 + [[1.0, 0, 0], [2.0, 1, 0], [3.0, 1, 0]])
-    points = jnp.array([[0.0, 0, 0], [0.05, 0.02, 0], [1.5, 0.5, 0.1], [2.5, 1.0, 0]])
+    # (Inputs built in NumPy: each eager `jnp` constructor compiles a program.)
+    cp = jax.device_put(np.array([[0.0, 0, 0]] * 4 + [[1.0, 0, 0], [2.0, 1, 0], [3.0, 1, 0]]))
+    points = np.array([[0.0, 0, 0], [0.05, 0.02, 0], [1.5, 0.5, 0.1], [2.5, 1.0, 0]])
 
     @eqx.filter_jit
     def values_and_grads(cp, strength, radius):
@@ -296,12 +302,12 @@ def test_coincident_control_points_give_no_nan(x64):
         flow = flowjax.SplineFlow(flowjax.BSpline(cp), strength, radius, order=3)
         return jax.vmap(flow)(points), jax.grad(loss, (0, 1, 2))(cp, strength, radius)
 
-    strength, radius = jnp.linspace(0.5, 1.5, 7), jnp.full(7, 0.5)
+    strength, radius = jax.device_put((np.linspace(0.5, 1.5, 7), np.full(7, 0.5)))
     out = values_and_grads(cp, strength, radius)
     for leaf in jax.tree_util.tree_leaves(out):
         assert np.all(np.isfinite(np.asarray(leaf)))
     # Every point coinciding: the curve is a point, and the field is zero.
-    v, grads = values_and_grads(jnp.ones((7, 3)), strength, radius)
+    v, grads = values_and_grads(jax.device_put(np.ones((7, 3))), strength, radius)
     np.testing.assert_allclose(np.asarray(v), 0.0, atol=1e-12)
     assert all(np.all(np.isfinite(np.asarray(g))) for g in grads)
 

@@ -99,6 +99,17 @@ def draw(sampler, key, shape):
     return sampler.draw(key, shape)
 
 
+@eqx.filter_jit
+def init(turb):
+    """`turb.init(0.0)`, as one compiled program (eagerly, a small program per leaf)."""
+    return turb.init(0.0)
+
+
+@eqx.filter_jit
+def wavenumbers(spectrum, key, shape):
+    return spectrum.wavenumbers(key, shape)
+
+
 def frame(states, i):
     # In NumPy: indexing the arrays eagerly compiles a program per leaf.
     return jax.tree.map(lambda a: np.asarray(a)[i], states)
@@ -260,7 +271,7 @@ def test_blob_bad_input():
 def test_kolmogorov_wavenumbers_match_cdf():
     k_min, k_max, n = 2.0, 50.0, 20000
     spectrum = flowjax.KolmogorovSpectrum(k_min, k_max, velocity=0.7)
-    k = np.asarray(eqx.filter_jit(spectrum.wavenumbers)(jr.key(0), (n,)), np.float64)
+    k = np.asarray(wavenumbers(spectrum, jr.key(0), (n,)), np.float64)
     assert k.min() >= k_min * (1 - 1e-6) and k.max() <= k_max * (1 + 1e-6)
 
     # The density is proportional to k^(-5/3), so the CDF is
@@ -287,8 +298,9 @@ def _power_cdf(x, p, k_min, k_max):
 
 
 def test_log_uniform_spectrum_limit():
+    # As many draws as above: the same compiled program (the exponent is a value).
     spectrum = flowjax.KolmogorovSpectrum(1.0, 100.0, exponent=-1.0)
-    k = np.asarray(eqx.filter_jit(spectrum.wavenumbers)(jr.key(1), (5000,)), np.float64)
+    k = np.asarray(wavenumbers(spectrum, jr.key(1), (20000,)), np.float64)
     result = scipy.stats.kstest(k, lambda x: _power_cdf(x, -1.0, 1.0, 100.0))
     assert result.statistic < 1.63 / np.sqrt(k.size)
 
@@ -326,25 +338,30 @@ def test_axis_distribution():
     assert abs(frac - 0.5) < 5 * 0.5 / np.sqrt(n)
 
 
-@pytest.mark.parametrize(
-    "sampler, arg",
-    [
+def test_sample_is_the_deprecated_name_of_draw():
+    # `.sample` was a random draw while `flowjax.sample` evaluates a field.
+    # Both names of every sampler in one compiled program, traced afresh here (so each
+    # warning is raised).
+    samplers = [
         (flowjax.UniformRange(-1.0, 3.0), (5,)),
         (flowjax.LogNormal(0.3, 0.5), (5,)),
         (flowjax.AxisDistribution(), 5),
         (flowjax.KolmogorovSpectrum(4.0, 16.0), (5,)),
-    ],
-    ids=lambda x: type(x).__name__,
-)
-def test_sample_is_the_deprecated_name_of_draw(sampler, arg):
-    # `.sample` was a random draw while `flowjax.sample` evaluates a field.
-    # Both names in one compiled program, traced afresh here (so the warning is raised).
-    name = type(sampler).__name__
-    both = eqx.filter_jit(lambda s, key: (s.sample(key, arg), s.draw(key, arg)))
-    with pytest.warns(DeprecationWarning, match=f"{name}.sample is now {name}.draw"):
-        old, new = both(sampler, jr.key(8))
-    for a, b in zip(jax.tree.leaves(old), jax.tree.leaves(new)):
-        np.testing.assert_array_equal(a, b)
+    ]
+
+    @eqx.filter_jit
+    def both(samplers, key):
+        return [(s.sample(key, arg), s.draw(key, arg)) for s, arg in samplers]
+
+    with pytest.warns(DeprecationWarning) as warned:
+        draws = both(samplers, jr.key(8))
+    messages = [str(w.message) for w in warned]
+    for sampler, _ in samplers:
+        name = type(sampler).__name__
+        assert any(f"{name}.sample is now {name}.draw" in m for m in messages), messages
+    for old, new in draws:
+        for a, b in zip(jax.tree.leaves(old), jax.tree.leaves(new), strict=True):
+            np.testing.assert_array_equal(a, b)
 
 
 def test_scalar_distributions():
@@ -550,15 +567,17 @@ def test_a_rate_far_beyond_the_capacity_fills_it_and_counts_the_rest():
     # Expected births per step far past what is counted exactly (2 capacity + 16): every
     # term of the Poisson CDF underflows unless scaled, which once gave no births at all.
     turb = flowjax.Turbulence(make_source(rate=5000.0 * CAPACITY / DT), capacity=CAPACITY)
-    state = step(turb, turb.init(0.0), None, jr.key(0))  # no mean flow
-    assert int(jnp.sum(state.alive)) == CAPACITY
+    # A fluid at rest (the structure of test_step_api_matches_simulation: one compiled
+    # step for both).
+    state = step(turb, init(turb), flowjax.Uniform([0.0, 0.0, 0.0]), jr.key(0))
+    assert int(np.sum(np.asarray(state.alive))) == CAPACITY
     assert int(state.spawned) == CAPACITY
     assert int(state.overflow) > CAPACITY
 
 
 def test_step_api_matches_simulation(history):
     turb = flowjax.Turbulence(make_source(), capacity=CAPACITY)
-    state = turb.init(0.0)
+    state = init(turb)
     # One compiled program for every step (the population is an argument of `step`).
     for k in jr.split(jr.key(0), N_STEPS)[:5]:
         state = step(turb, state, flowjax.Uniform(U), k)

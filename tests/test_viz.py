@@ -5,6 +5,7 @@ plotting and file helpers (smoke tests on a headless canvas, atomic writes)."""
 import importlib.util
 import os
 
+import equinox as eqx
 import imageio.v3 as iio
 import jax.numpy as jnp
 import numpy as np
@@ -89,13 +90,15 @@ def test_line_vortex_streamlines_are_circles(x64):
     np.testing.assert_allclose(lines[0, -1], center, atol=1e-7)
 
 
-def test_stagnation_points_give_no_nan():
+def test_stagnation_points_give_no_nan(x64):
     # Zero flow everywhere: the disc falls back to the plane normal to z and nothing moves.
+    # (A uniform flow of N_LINES lines of STEPS steps, in float64: the program of the
+    # uniform-flow checks above.)
     still = flowjax.Uniform([0.0, 0.0, 0.0])
-    lines = np.asarray(flowjax.viz.streamlines(still, [1.0, 2.0, 3.0], 0.5, 5, 1.0, steps=8))
+    lines = np.asarray(flowjax.viz.streamlines(still, [1.0, 2.0, 3.0], 0.5, N_LINES, 1.0))
     assert np.all(np.isfinite(lines))
     np.testing.assert_allclose(lines[:, 0, 2], 3.0)
-    np.testing.assert_allclose(lines, np.repeat(lines[:, :1], 9, axis=1))
+    np.testing.assert_allclose(lines, np.repeat(lines[:, :1], STEPS + 1, axis=1))
     # A sink: lines run into it and stop there, without NaN.
     sink = flowjax.Sink([0.0, 0.0, 0.0], 1.0)
     lines = np.asarray(flowjax.viz.streamlines(sink, [0.5, 0.0, 0.0], 0.1, 4, 3.0, steps=60))
@@ -127,16 +130,22 @@ def test_streamlines_bad_input():
 # Planes and the quantities drawn on them.
 
 
+@eqx.filter_jit
+def _geometry(plane, x):
+    # One program: eagerly, every operation of the grid and the projection is its own.
+    return plane.points(), plane.normal, plane.project(x)
+
+
 def test_plane_geometry():
     plane = flowjax.viz.Plane(
         [1.0, 2.0, 3.0], [[0.0, 2.0, 0.0], [0.0, 0.0, -3.0]], (-1, 1, 0, 2), (5, 3)
     )
-    pts = np.asarray(plane.points())
+    pts, normal, projected = (np.asarray(a) for a in _geometry(plane, jnp.array([1.0, 2.0, 3.0])))
     assert pts.shape == (3, 5, 3)
     np.testing.assert_allclose(pts[0, 0], [1.0, 1.0, 3.0])  # s = -1, r = 0
     np.testing.assert_allclose(pts[2, 4], [1.0, 3.0, 1.0])  # s = 1, r = 2
-    np.testing.assert_allclose(np.asarray(plane.normal), [-1.0, 0.0, 0.0])
-    np.testing.assert_allclose(np.asarray(plane.project(jnp.array([1.0, 2.0, 3.0]))), [2, -3, -1])
+    np.testing.assert_allclose(normal, [-1.0, 0.0, 0.0])
+    np.testing.assert_allclose(projected, [2, -3, -1])
     with pytest.raises(ValueError, match="axes"):
         flowjax.viz.Plane(axes=[[1.0, 0, 0], [1.0, 1, 0]])
     with pytest.raises(ValueError, match="axes"):
@@ -149,27 +158,37 @@ def test_plane_geometry():
         flowjax.viz.Plane(origin=[0.0, 0.0])
 
 
+@eqx.filter_jit
+def _plane_quantities(vortex, stream, plane):
+    # Every quantity on the plane in one program (eagerly, the grid, the norm and the
+    # projections on the normal are each compiled on their own, per quantity).
+    return (
+        plane.points(),
+        *(
+            flowjax.viz.plane_quantity(vortex, plane, q)
+            for q in ("vorticity", "speed", "divergence")
+        ),
+        flowjax.viz.plane_quantity(stream, plane, "normal"),
+    )
+
+
 def test_plane_quantities_against_analytic_values(x64):
     a, k = 0.3, 0.7
     vortex = flowjax.LineVortex(
         [0.0, 0.0, 0.0], [0.0, 0.0, 1.0], k, core_radius=a, core="lamb-oseen"
     )
     plane = flowjax.viz.Plane([0.0, 0.0, 0.2], "xy", (-1, 1, -1, 1), 9)
-    pts = np.asarray(plane.points())
+    pts, vort, speed, div, through = (
+        np.asarray(q) for q in _plane_quantities(vortex, flowjax.Uniform([1.0, 2.0, 3.0]), plane)
+    )
     r2 = pts[..., 0] ** 2 + pts[..., 1] ** 2
     # Lamb-Oseen: v = k / r (1 - exp(-r^2 / a^2)), vorticity 2 k / a^2 exp(-r^2 / a^2).
-    vort = np.asarray(flowjax.viz.plane_quantity(vortex, plane, "vorticity"))
     np.testing.assert_allclose(vort, 2 * k / a**2 * np.exp(-r2 / a**2), atol=1e-10)
-    speed = np.asarray(flowjax.viz.plane_quantity(vortex, plane, "speed"))
     r = np.sqrt(np.where(r2 > 0, r2, 1.0))
     np.testing.assert_allclose(
         speed, np.where(r2 > 0, k / r * -np.expm1(-r2 / a**2), 0.0), atol=1e-12
     )
-    div = np.asarray(flowjax.viz.plane_quantity(vortex, plane, "divergence"))
     np.testing.assert_allclose(div, 0.0, atol=1e-12)
-    through = np.asarray(
-        flowjax.viz.plane_quantity(flowjax.Uniform([1.0, 2.0, 3.0]), plane, "normal")
-    )
     np.testing.assert_allclose(through, 3.0)
     with pytest.raises(ValueError, match="quantity"):
         flowjax.viz.plane_quantity(vortex, plane, "pressure")
@@ -191,9 +210,12 @@ SMOKE_DPI = 50
 
 
 @pytest.fixture(scope="module")
-def spline_flow():
-    points = jnp.array([[-2.0, -1, 0], [-1.0, -1, 0], [0.0, 0, 0], [1.0, 1, 0], [2.0, 1, 0]])
-    return flowjax.SplineFlow(flowjax.BSpline(points), strength=1.0, radius=0.5)
+def smoke_flow():
+    # The plots draw any field alike; a cored vortex in an oblique stream (swirl, shear,
+    # flow through the plane) has every quantity they show and compiles in a fraction of
+    # the time of a spline flow (whose plots the slow suite's test_thesis_figures draws).
+    vortex = flowjax.LineVortex([0.0, 0.0, 0.0], [0.0, 0.0, 1.0], 1.0, core_radius=0.3)
+    return vortex + flowjax.Uniform([0.5, 0.0, 0.2])
 
 
 PLOT_PLANE = flowjax.viz.Plane([0.0, 0.0, 0.0], "xy", (-2, 2, -1.5, 1.5), 16)
@@ -230,23 +252,23 @@ FIGURES = {
     list(FIGURES),
     default=["arrows_unit", "speed_log", "vorticity", "normal", "streamlines", "still"],
 )
-def test_plot_writes_a_png(name, tmp_path, spline_flow):
-    fig = FIGURES[name](spline_flow)
+def test_plot_writes_a_png(name, tmp_path, smoke_flow):
+    fig = FIGURES[name](smoke_flow)
     assert _is_png(flowjax.viz.write_figure(fig, tmp_path / f"{name}.png", dpi=SMOKE_DPI))
 
 
-def test_plots_overlay_and_name_bad_arguments(tmp_path, spline_flow):
+def test_plots_overlay_and_name_bad_arguments(tmp_path, smoke_flow):
     # Overlays: one figure, several layers.
-    fig = flowjax.viz.plot_slice(spline_flow, PLOT_PLANE, title="overlay")
+    fig = flowjax.viz.plot_slice(smoke_flow, PLOT_PLANE, title="overlay")
     ax = fig.axes[0]
-    flowjax.viz.plot_streamlines(spline_flow, PLOT_PLANE, ax=ax, density=0.5)
-    flowjax.viz.plot_arrows(spline_flow, PLOT_PLANE, ax=ax)
+    flowjax.viz.plot_streamlines(smoke_flow, PLOT_PLANE, ax=ax, density=0.5)
+    flowjax.viz.plot_arrows(smoke_flow, PLOT_PLANE, ax=ax)
     overlay = flowjax.viz.write_figure(fig, tmp_path / "overlay.png", dpi=SMOKE_DPI, palette=True)
     assert _is_png(overlay)
     with pytest.raises(ValueError, match="plane"):
-        flowjax.viz.plot_arrows(spline_flow, plane="xy")
+        flowjax.viz.plot_arrows(smoke_flow, plane="xy")
     with pytest.raises(ValueError, match="log"):
-        flowjax.viz.plot_slice(spline_flow, PLOT_PLANE, "vorticity", log=True)
+        flowjax.viz.plot_slice(smoke_flow, PLOT_PLANE, "vorticity", log=True)
 
 
 def test_plot_trajectories(tmp_path):
@@ -312,17 +334,27 @@ def test_write_figure_into_a_folder_that_cannot_exist(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["file"]
 
 
-@pytest.mark.skipif(os.name != "posix" or os.geteuid() == 0, reason="root can write anywhere")
-def test_write_figure_into_a_read_only_folder(tmp_path):
+def test_write_figure_into_a_folder_that_cannot_be_written(tmp_path):
+    # A folder no user can write into, root included (for whom permission bits are no
+    # obstacle): a path whose folder is a regular file. The write fails with the path
+    # named, and leaves the "folder" as it was, with no temporary file beside it.
     folder = tmp_path / "ro"
-    folder.mkdir()
-    folder.chmod(0o500)
-    try:
-        with pytest.raises(ValueError, match="cannot write"):
-            flowjax.viz.write_figure(_small_figure(), folder / "fig.png")
-        assert list(folder.iterdir()) == []
-    finally:
-        folder.chmod(0o700)
+    folder.write_text("a file, not a folder")
+    with pytest.raises(ValueError, match="cannot write .*fig.png"):
+        flowjax.viz.write_figure(_small_figure(), folder / "fig.png")
+    assert folder.read_text() == "a file, not a folder"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ro"]
+    if os.name == "posix" and os.geteuid() != 0:
+        # And, where permissions bind, a real folder without write permission.
+        ro = tmp_path / "ro_dir"
+        ro.mkdir()
+        ro.chmod(0o500)
+        try:
+            with pytest.raises(ValueError, match="cannot write"):
+                flowjax.viz.write_figure(_small_figure(), ro / "fig.png")
+            assert list(ro.iterdir()) == []
+        finally:
+            ro.chmod(0o700)
 
 
 def test_write_animation_gif(tmp_path):
