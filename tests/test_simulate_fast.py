@@ -17,7 +17,7 @@ import pytest
 import scipy.ndimage
 
 import flowjax
-from flowjax._misc import materialize
+from flowjax._kernels._fusion import materialize
 from flowjax._simulate._mac import interpolate, point_axes
 from flowjax._simulate._solve import spectral_solve
 

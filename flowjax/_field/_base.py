@@ -10,6 +10,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
 from .._custom_types import Param, Point, Points, Scalar, TimeLike, Vector
+from .._kernels._backend import WIDE_VECTORS, wide_vectors_pay
 from .._misc import (
     as_param,
     at_time,
@@ -427,35 +428,13 @@ def _sample_impl(field, points, t, chunk_size):
     return _flat_call(prepare(field), points, t, chunk_size)
 
 
-# XLA's CPU backend vectorizes float32 8 lanes wide unless asked for more. On an AVX-512
-# CPU the spline sum (closed-form arithmetic on `(points, nodes)` pairs) ran 1.1-1.2x
-# faster 16 lanes wide (`flowjax bench --suite spline`), while gather-bound work
-# (lattices, vortex tables) and the reverse pass of `advect` ran slower. So only `sample`
-# asks for it, at top level, and only for fields whose every part is arithmetic-bound
-# (`AbstractField._arithmetic_bound`). A CPU without 512-bit vectors uses its widest;
-# other backends never see the option.
-_CPU_WIDE = {"xla_cpu_prefer_vector_width": 512}
+# Wide CPU vectors only for arithmetic-bound fields (see `flowjax/_kernels/_backend.py`).
 _sample_default = filter_jit(_sample_impl)
-_sample_wide = filter_jit(_sample_impl, compiler_options=_CPU_WIDE)
-
-
-def _top_level() -> bool:
-    # Compiler options apply only to a top-level `jit`; inside a trace (a user's `jit`,
-    # `vmap` or `grad`) the call is inlined and must not carry them. JAX has no public
-    # test for this; without the private one, the default (always valid) path is taken.
-    try:
-        from jax._src.core import trace_state_clean
-    except ImportError:  # pragma: no cover - depends on the JAX version
-        return False
-    return bool(trace_state_clean())
+_sample_wide = filter_jit(_sample_impl, compiler_options=WIDE_VECTORS)
 
 
 def _wide_vectors(field: AbstractField) -> bool:
-    return (
-        jax.default_backend() == "cpu"
-        and all(type(node)._arithmetic_bound for node in _fields_in(field))
-        and _top_level()
-    )
+    return wide_vectors_pay(all(type(node)._arithmetic_bound for node in _fields_in(field)))
 
 
 def _sample(field, points, t, chunk_size):

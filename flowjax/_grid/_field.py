@@ -4,15 +4,14 @@ import abc
 from typing import Literal
 
 import equinox as eqx
-import jax
 import jax.numpy as jnp
 import numpy as np
-from jax import lax
-from jaxtyping import Array, Float, Int
+from jaxtyping import Array, Float
 
 from .._custom_types import Point, TimeLike, Vector
 from .._field._base import AbstractField, as_point
-from .._misc import check_finite, is_concrete, materialize
+from .._kernels._lattice import curl_bspline, trilinear
+from .._misc import check_finite, is_concrete
 from ._lattice import Grid
 
 Outside = Literal["clamp", "zero", "periodic", "fallback"]
@@ -67,29 +66,6 @@ def _finite_when_built(value, name: str, owner: str):
     return check_finite(value, name, owner)
 
 
-def _flat_offsets(width: int, shape: tuple[int, int, int]) -> np.ndarray:
-    # Offsets, in a C-ordered flattening of an array of `shape`, of the `width^3` nodes
-    # of a stencil relative to its first node. One gather of these rows is markedly
-    # faster under `vmap` on CPU than `dynamic_slice` or `map_coordinates` (measured:
-    # see `GridField`).
-    r = np.arange(width)
-    ny, nz = shape[1], shape[2]
-    return ((r[:, None, None] * ny + r[None, :, None]) * nz + r[None, None, :]).reshape(-1)
-
-
-def _cell(grid: Grid, x: Point) -> tuple[Int[Array, "3"], Float[Array, "3"]]:
-    # The cell holding `x` (already inside the closed box) and the fractional position
-    # in it. The last cell is closed at the top, so `x = upper` gives `frac = 1`.
-    # A product with the reciprocal spacing (one per lattice, not per point) is
-    # measurably cheaper than a division per point.
-    scale = (jnp.asarray(grid.shape, x.dtype) - 1) / (grid.upper - grid.lower)
-    u = (x - grid.lower) * scale
-    top = jnp.asarray(grid.shape, u.dtype) - 2
-    cell = jnp.clip(jnp.floor(u), 0, top)
-    frac = jnp.clip(u - cell, 0.0, 1.0)
-    return cell.astype(jnp.int32), frac
-
-
 class _AbstractGridField(AbstractField):
     """Shared outside-the-box logic of [`flowjax.GridField`][] and [`flowjax.CurlGridField`][]."""
 
@@ -98,13 +74,10 @@ class _AbstractGridField(AbstractField):
     fallback: eqx.AbstractVar[AbstractField | None]
 
     @abc.abstractmethod
-    def _interior(self, x: Point) -> Vector:
-        """The velocity at a point `x` of the closed box."""
-        raise NotImplementedError
-
     def _interior_many(self, x: Float[Array, "n 3"]) -> Float[Array, "n 3"]:
-        """The velocities at many points `x` of the closed box."""
-        return jax.vmap(self._interior)(x)
+        """The velocities at many points `x` of the closed box (a kernel of
+        `flowjax/_kernels/_lattice.py`); one point is the case `n = 1`."""
+        raise NotImplementedError
 
     def _inner(self, x):
         # The point of the closed box at which `x` is evaluated (one point or many).
@@ -130,11 +103,11 @@ class _AbstractGridField(AbstractField):
 
     def __call__(self, x: Point, t: TimeLike = 0.0) -> Vector:
         x = as_point(x, type(self).__name__)
-        return self._outside(x, self._interior(self._inner(x)), t, many=False)
+        return self._outside(x, self._interior_many(self._inner(x)[None])[0], t, many=False)
 
     def evaluate_many(self, points: Float[Array, "n 3"], t: TimeLike = 0.0) -> Float[Array, "n 3"]:
-        """The velocities at many points, shape `(n, 3)`: `__call__` at each point, to
-        round-off, with the lattice read for all points at once."""
+        """The velocities at many points, shape `(n, 3)`: `__call__` at each point, with
+        the lattice read for all points at once."""
         return self._outside(points, self._interior_many(self._inner(points)), t, many=True)
 
 
@@ -163,13 +136,10 @@ class GridField(_AbstractGridField):
       on opposite faces agree, as they do when baking a field of period `upper - lower`.
     - `"fallback"`: `fallback(x, t)`, typically the analytic field that was baked.
 
-    The interpolation is written by hand (one gather of the cell's 8 nodes): on CPU under
-    `jax.vmap`, an RK4 step of 10^5 particles on a 128^3 lattice took 34 ms this way
-    against 106 ms with `jax.scipy.ndimage.map_coordinates(order=1)` (one call per
-    component) and 76 ms with a `dynamic_slice` of the cell. Many points at once
-    (`evaluate_many`, which [`flowjax.advect`][] and [`flowjax.sample`][] call) are read
-    as 8 gathers of node rows and a weighted sum, about 4 times faster again on CPU; the
-    values are those of `__call__` at each point, to round-off.
+    The interpolation is one kernel for any number of points (`flowjax/_kernels/_lattice.py`,
+    which says why it is arranged as it is): 8 gathers of node rows and a weighted sum.
+    `__call__` reads one point with it, and [`flowjax.advect`][] and [`flowjax.sample`][]
+    all of theirs at once (`evaluate_many`), so both give the same values.
 
     Differentiable with respect to `values`, to the box and to `x` (piecewise: the
     gradient jumps across cell faces). NaN or inf in `values` is an error when the field
@@ -211,50 +181,8 @@ class GridField(_AbstractGridField):
         check_outside("GridField", self.outside, self.fallback)
         _check_array("GridField", "values", self.values, (*self.grid.shape, 3), "grid.shape + (3,)")
 
-    def _interior(self, x: Point) -> Vector:
-        shape = self.grid.shape
-        cell, f = _cell(self.grid, x)
-        base = (cell[0] * shape[1] + cell[1]) * shape[2] + cell[2]
-        rows = self.values.reshape(-1, 3)[base + _flat_offsets(2, shape)]
-        wx, wy, wz = (jnp.stack([1.0 - f[d], f[d]]) for d in range(3))
-        w = (wx[:, None, None] * wy[None, :, None] * wz[None, None, :]).reshape(-1)
-        # A contraction (a dot) rather than a broadcast-and-sum: 4x faster on CPU.
-        return jnp.einsum("kc,k->c", rows, w).astype(jnp.result_type(x, rows))
-
     def _interior_many(self, x: Float[Array, "n 3"]) -> Float[Array, "n 3"]:
-        # The same interpolant for all points at once, as 8 gathers of one node row per
-        # point and a weighted sum of them. Under `vmap`, `_interior`'s per-point dot
-        # becomes a batched (8, 3) x (8,) product, which XLA's CPU backend runs one tiny
-        # product at a time: for 10^5 points on a 128^3 lattice an RK4 step took 3.5-7x
-        # longer that way (measured, same process; the gathers themselves are cheap).
-        # The points and the result are materialized: otherwise XLA fuses the work that
-        # computes the points (the previous Runge-Kutta stage: 8 gathers more) into each
-        # gather that reads at them, and the result into every consumer; an RK4 step
-        # written out stage by stage took 10x longer so (measured).
-        shape = self.grid.shape
-        x = materialize(x)
-        cell, f = _cell(self.grid, x)
-        base = (cell[:, 0] * shape[1] + cell[:, 1]) * shape[2] + cell[:, 2]
-        rows = self.values.reshape(-1, 3)
-        g = 1.0 - f
-        wx, wy, wz = ((g[:, d : d + 1], f[:, d : d + 1]) for d in range(3))
-        out = jnp.zeros(x.shape, jnp.result_type(x, rows))
-        for k, offset in enumerate(_flat_offsets(2, shape)):
-            dx, dy, dz = (k >> 2) & 1, (k >> 1) & 1, k & 1
-            # `base + offset` is a node of the lattice: the cell is clipped into it.
-            node = rows.at[base + int(offset)].get(mode="promise_in_bounds")
-            out = out + (wx[dx] * wy[dy] * wz[dz]) * node
-        return materialize(out)
-
-
-def _bspline_weights(f: Float[Array, ""]) -> tuple[Float[Array, "4"], Float[Array, "4"]]:
-    # The four uniform cubic B-splines that are nonzero on a cell, at fraction `f` of it,
-    # and their derivatives with respect to `f`.
-    g = 1.0 - f
-    f2, f3 = f * f, f * f * f
-    b = jnp.stack([g * g * g, 3.0 * f3 - 6.0 * f2 + 4.0, -3.0 * f3 + 3.0 * f2 + 3.0 * f + 1.0, f3])
-    db = jnp.stack([-3.0 * g * g, 9.0 * f2 - 12.0 * f, -9.0 * f2 + 6.0 * f + 3.0, 3.0 * f2])
-    return b / 6.0, db / 6.0
+        return trilinear(self.values, self.grid.lower, self.grid.upper, x)
 
 
 class CurlGridField(_AbstractGridField):
@@ -290,11 +218,10 @@ class CurlGridField(_AbstractGridField):
     about `h^3.7` on a Lamb-Oseen vortex from 9 to 65 nodes per axis), against `O(h^2)`
     for trilinear samples; uniform and linear flows have polynomial potentials of degree
     at most 2 and are reproduced exactly. Each evaluation reads `4^3` coefficient pairs,
-    against 8 velocity triples for trilinear interpolation. Many points at once
-    (`evaluate_many`, which [`flowjax.advect`][] and [`flowjax.sample`][] call) are
-    contracted slice by slice for all points together: on CPU, an RK4 frame of 10^5
-    particles on a 64^3 lattice took 47 ms so, against 220 ms point by point under
-    `jax.vmap` (trilinear: 5 ms); the values are those of `__call__`, to round-off.
+    against 8 velocity triples for trilinear interpolation. The curl is one kernel for
+    any number of points (`flowjax/_kernels/_lattice.py`), contracted slice by slice: on
+    CPU, an RK4 frame of 10^5 particles on a 64^3 lattice took 47 ms so, against 220 ms
+    with per-point contractions under `jax.vmap` (trilinear: 5 ms).
 
     Why this design: a potential makes incompressibility a property of the
     representation rather than of the data, which a projection of sampled velocities
@@ -345,87 +272,5 @@ class CurlGridField(_AbstractGridField):
             "CurlGridField", "potential", self.potential, shape, "(nx + 2, ny + 2, nz + 2, 2)"
         )
 
-    def _interior(self, x: Point) -> Vector:
-        px, py, pz = (n + 2 for n in self.grid.shape)
-        cell, f = _cell(self.grid, x)
-        # Cell i is spanned by the B-splines centred on nodes i - 1 .. i + 2, stored at
-        # i .. i + 3. Seen as (px, py, 2 pz), the stencil is 4 slabs of 4 x 8 contiguous
-        # numbers: one gather of those is 2x faster on CPU than gathering 64 pairs.
-        # The cell is clipped to the lattice, so the slabs are always in bounds.
-        flat = self.potential.reshape(px, py, 2 * pz)
-        starts = jnp.stack(
-            [cell[0] + jnp.arange(4), jnp.broadcast_to(cell[1], (4,)), jnp.full((4,), 2 * cell[2])],
-            axis=-1,
-        )
-        dims = lax.GatherDimensionNumbers(
-            offset_dims=(1, 2), collapsed_slice_dims=(0,), start_index_map=(0, 1, 2)
-        )
-        c = lax.gather(flat, starts, dims, (1, 4, 8), mode="promise_in_bounds")
-        # The derivative weights sum to zero, so subtracting one coefficient of the
-        # stencil changes nothing in exact arithmetic; in floating point it shrinks the
-        # terms of each contraction from |A| to about h |v| (the subtraction itself is
-        # exact for nearby values), which cuts the round-off in `v`, and in `div v`, by
-        # a factor of the lattice size.
-        c = c.reshape(4, 4, 4, 2)
-        c = c - c[1, 1, 1]
-        # Contract x, y, z against (value, derivative) weight pairs; `g[comp, dz, dy, dx]`
-        # is then the derivative of A_comp of orders (dx, dy, dz) in index units.
-        wx, wy, wz = (jnp.stack(_bspline_weights(f[d])) for d in range(3))
-        g = jnp.tensordot(c, wz, axes=[[2], [1]])
-        g = jnp.tensordot(g, wy, axes=[[1], [1]])
-        g = jnp.tensordot(g, wx, axes=[[0], [1]])
-        h = self.grid.spacing
-        grad_x, grad_y, grad_z = g[:, 0, 0, 1] / h[0], g[:, 0, 1, 0] / h[1], g[:, 1, 0, 0] / h[2]
-        # Components: index 0 is A_y, index 1 is A_z.
-        v = jnp.stack([grad_y[1] - grad_z[0], -grad_x[1], grad_x[0]])
-        return v.astype(jnp.result_type(x, c))
-
     def _interior_many(self, x: Float[Array, "n 3"]) -> Float[Array, "n 3"]:
-        # The same curl for all points at once. The stencils are gathered as in
-        # `_interior`, and the three contractions are written out as sums of four
-        # weighted slices each, which XLA fuses into elementwise passes over the points
-        # (laying the coefficients out one per row first cost more than it saved: XLA's
-        # CPU transpose of the `(n, 128)` stencils took 4x the gather). Under `vmap`, `_interior`'s
-        # `tensordot`s become batched products of a few numbers each, which XLA's CPU
-        # backend runs one at a time (about 36x the cost of a trilinear lookup, measured).
-        px, py, pz = (n + 2 for n in self.grid.shape)
-        x = materialize(x)
-        cell, f = _cell(self.grid, x)
-        flat = self.potential.reshape(px, py, 2 * pz)
-        steps = jnp.arange(4)
-        starts = jnp.stack(
-            [
-                cell[:, :1] + steps,
-                jnp.broadcast_to(cell[:, 1:2], (x.shape[0], 4)),
-                jnp.broadcast_to(2 * cell[:, 2:3], (x.shape[0], 4)),
-            ],
-            axis=-1,
-        )
-        dims = lax.GatherDimensionNumbers(
-            offset_dims=(2, 3), collapsed_slice_dims=(0,), start_index_map=(0, 1, 2)
-        )
-        c = lax.gather(flat, starts, dims, (1, 4, 8), mode="promise_in_bounds")
-        c = c.reshape(-1, 4, 4, 4, 2)
-        # As in `_interior`: subtract one coefficient of the stencil (exact in exact
-        # arithmetic, since the derivative weights sum to zero) to cut the round-off.
-        c = c - c[:, 1:2, 1:2, 1:2]
-        (bx, dbx), (by, dby), (bz, dbz) = (_bspline_weights(f[:, d]) for d in range(3))
-
-        def dot4(rows, w, axes):
-            w = [wk.reshape(-1, *(1,) * axes) for wk in w]
-            return rows[0] * w[0] + rows[1] * w[1] + rows[2] * w[2] + rows[3] * w[3]
-
-        # z first: values and z-derivatives, `(n, 4, 4, 2)` each.
-        tb = dot4([c[:, :, :, k] for k in range(4)], bz, 3)
-        td = dot4([c[:, :, :, k] for k in range(4)], dbz, 3)
-        # Then y, then x: the three first derivatives of each component, `(n, 2)`.
-        ubb = dot4([tb[:, :, k] for k in range(4)], by, 2)
-        udb = dot4([tb[:, :, k] for k in range(4)], dby, 2)
-        ubd = dot4([td[:, :, k] for k in range(4)], by, 2)
-        h = self.grid.spacing
-        grad_x = dot4([ubb[:, k] for k in range(4)], dbx, 1) / h[0]
-        grad_y = dot4([udb[:, k] for k in range(4)], bx, 1) / h[1]
-        grad_z = dot4([ubd[:, k] for k in range(4)], bx, 1) / h[2]
-        # Components: index 0 is A_y, index 1 is A_z.
-        v = jnp.stack([grad_y[:, 1] - grad_z[:, 0], -grad_x[:, 1], grad_x[:, 0]], axis=-1)
-        return materialize(v.astype(jnp.result_type(x, c)))
+        return curl_bspline(self.potential, self.grid.lower, self.grid.upper, x)

@@ -26,7 +26,7 @@ import jax.numpy as jnp
 from equinox import AbstractClassVar
 from jaxtyping import Array
 
-from .._misc import materialize
+from .._kernels._fusion import materialize
 from ._mac import Boundary, Faces, MACGrid, _take, index_coordinates, interpolate, pad_cells
 
 METHODS = ("semi-lagrangian", "maccormack", "bfecc")  # the names `Simulation` takes

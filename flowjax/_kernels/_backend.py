@@ -1,0 +1,32 @@
+"""Compiler options chosen per backend, and when a program may carry them.
+
+XLA's CPU backend vectorizes float32 8 lanes wide unless asked for more. On an AVX-512
+CPU the spline sum (closed-form arithmetic on `(points, nodes)` pairs) ran 1.1-1.2x
+faster 16 lanes wide (`flowjax bench --suite spline`), while gather-bound work (lattices,
+vortex tables) and the reverse pass of `advect` ran slower. So only `flowjax.sample` asks
+for it, at top level, and only for fields whose every part is arithmetic-bound
+(`AbstractField._arithmetic_bound`). A CPU without 512-bit vectors uses its widest;
+other backends never see the option.
+"""
+
+import jax
+
+WIDE_VECTORS = {"xla_cpu_prefer_vector_width": 512}
+
+
+def top_level() -> bool:
+    """Whether a call now is outside every trace: compiler options apply only to a
+    top-level `jit`; inside a trace (a user's `jit`, `vmap` or `grad`) the call is inlined
+    and must not carry them. JAX has no public test for this; without the private one,
+    the default (always valid) path is taken."""
+    try:
+        from jax._src.core import trace_state_clean
+    except ImportError:  # pragma: no cover - depends on the JAX version
+        return False
+    return bool(trace_state_clean())
+
+
+def wide_vectors_pay(arithmetic_bound: bool) -> bool:
+    """Whether a top-level program of arithmetic-bound work should be compiled with
+    `WIDE_VECTORS` (on the CPU, outside every trace)."""
+    return arithmetic_bound and jax.default_backend() == "cpu" and top_level()
