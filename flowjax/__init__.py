@@ -16,7 +16,6 @@ from typing import TYPE_CHECKING as _TYPE_CHECKING
 from ._advect import (
     AbstractEmitter as AbstractEmitter,
     DiscEmitter as DiscEmitter,
-    Mesh as Mesh,
     MeshEmitter as MeshEmitter,
     ParticleBuffer as ParticleBuffer,
     ParticleStatus as ParticleStatus,
@@ -27,8 +26,6 @@ from ._advect import (
     advect_mesh as advect_mesh,
     advect_particles as advect_particles,
     emit as emit,
-    mesh_area as mesh_area,
-    mesh_volume as mesh_volume,
     simulate_particles as simulate_particles,
     step_particles as step_particles,
 )
@@ -92,6 +89,7 @@ from ._grid import (
     bake as bake,
     lattice_divergence as lattice_divergence,
 )
+from ._mesh import Mesh as Mesh, mesh_area as mesh_area, mesh_volume as mesh_volume
 from ._scene import (
     FitSettings as FitSettings,
     OutputSettings as OutputSettings,

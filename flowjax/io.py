@@ -8,11 +8,6 @@ exports back. (A scene or a simulation run, which flowjax saves in its own forma
 loads exactly, is written with `flowjax.save_scene` or `flowjax.save_simulation`.)
 """
 
-from ._advect import (
-    load_mesh as load_mesh,
-    write_mesh as write_mesh,
-    write_mesh_sequence as write_mesh_sequence,
-)
 from ._io._cache import (
     ParticleCache as ParticleCache,
     load_particle_cache as load_particle_cache,
@@ -27,3 +22,8 @@ from ._io._exr import (
     write_velocity_exr as write_velocity_exr,
 )
 from ._io._usd import write_usd as write_usd
+from ._mesh import (
+    load_mesh as load_mesh,
+    write_mesh as write_mesh,
+    write_mesh_sequence as write_mesh_sequence,
+)

@@ -17,7 +17,9 @@ ROOT = pathlib.Path(flowjax.__file__).parent
 
 # Bottom to top. Within a layer, packages may use each other.
 LAYERS = (
-    ("core", ("_custom_types", "_misc", "_time", "_compilation", "_interrupt", "_files")),
+    ("core", ("_custom_types", "_misc", "_time", "_loop", "_compilation", "_interrupt", "_files")),
+    # Geometry: triangle meshes, which motion carries and output renders and writes.
+    ("geometry", ("_mesh",)),
     ("kernels", ("_kernels",)),
     ("fields", ("_field", "_spline", "_grid")),
     ("motion", ("_advect", "_turbulence", "_simulate")),

@@ -15,17 +15,7 @@ from ._emitters import (
     simulate_particles as simulate_particles,
     step_particles as step_particles,
 )
-from ._mesh import (
-    Mesh as Mesh,
-    advect_mesh as advect_mesh,
-    mesh_area as mesh_area,
-    mesh_volume as mesh_volume,
-)
-from ._mesh_io import (
-    load_mesh as load_mesh,
-    write_mesh as write_mesh,
-    write_mesh_sequence as write_mesh_sequence,
-)
+from ._mesh import advect_mesh as advect_mesh
 from ._step import (
     euler_step as euler_step,
     heun_step as heun_step,

@@ -13,6 +13,7 @@ from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 from .._custom_types import TimeLike
 from .._field._base import AbstractField, prepare
+from .._loop import Checkpoint, scan_steps
 from .._misc import error_if, filter_jit, is_concrete
 from ._step import (
     euler_step,
@@ -44,7 +45,6 @@ Method = (
     Literal["rk4", "euler", "midpoint", "heun", "adaptive", "tsit5", "dopri5", "dopri8", "bosh3"]
     | Any  # a diffrax solver object
 )
-Checkpoint = bool | int
 Bounds = tuple[Float[ArrayLike, "3"], Float[ArrayLike, "3"]] | Float[ArrayLike, "2 3"]
 # The default bound on a step's disagreement, about `|dt| |grad v|` (`pair_disagreement`):
 # at 1 the step is as long as the flow's local time scale. Measured at dt = 1/30 on the
@@ -218,22 +218,6 @@ def inside(x: Float[Array, "*n 3"], bounds: Float[Array, "2 3"] | None) -> Bool[
 
 
 # -- the time loop -------------------------------------------------------------------------
-
-
-def scan_steps(body, carry, n_steps: int, checkpoint: Checkpoint):
-    """`lax.scan` over step indices `0..n_steps-1`, optionally with checkpointing.
-
-    With checkpointing (`equinox.internal.scan(kind="checkpointed")`, the online
-    treeverse algorithm that diffrax uses), reverse-mode differentiation stores only a
-    few carries and recomputes the rest, and the per-frame outputs are written into
-    buffers that are not themselves checkpointed: memory is the output plus
-    `O(checkpoints)` carries, instead of every intermediate of every field evaluation.
-    """
-    ks = jnp.arange(n_steps)
-    if checkpoint is False:
-        return jax.lax.scan(body, carry, ks)
-    checkpoints = None if checkpoint is True else min(int(checkpoint), n_steps)
-    return eqx.internal.scan(body, carry, ks, kind="checkpointed", checkpoints=checkpoints)
 
 
 def _frame_times(t0, dt, n_steps):

@@ -17,6 +17,8 @@ from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
 
 from .._custom_types import Param, Point, TimeLike
 from .._field._base import AbstractField, prepare
+from .._loop import scan_steps
+from .._mesh._mesh import Mesh, sample_surface
 from .._misc import (
     as_param,
     at_time,
@@ -43,9 +45,7 @@ from ._advect import (
     guarded_step,
     inside,
     is_fixed,
-    scan_steps,
 )
-from ._mesh import Mesh, sample_surface
 from ._step import velocities
 
 

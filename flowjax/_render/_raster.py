@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import ArrayLike, Float
 
-from .._advect._mesh import Mesh
+from .._mesh import Mesh
 from .._misc import is_concrete
 from ._camera import Camera
 from ._image import RenderedImage

@@ -405,7 +405,7 @@ def read_emitter(r: Reader, v: Any, path: str, folder) -> Any:
     if len(r.problems) > n0:
         return BAD
     if kind == "mesh":
-        from .._advect._mesh_io import load_mesh
+        from .._mesh import load_mesh
 
         file = resolve(folder, kw.pop("file"))
         try:

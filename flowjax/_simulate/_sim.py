@@ -25,9 +25,9 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
-from .._advect._advect import scan_steps
 from .._field._base import AbstractField, prepare, sample
 from .._field._regions import AbstractRegion
+from .._loop import scan_steps
 from .._misc import as_param, at_time, error_if, filter_jit, is_concrete, renamed_keywords
 from ._advection import (
     METHODS as ADVECTION_METHODS,

@@ -1,4 +1,4 @@
-"""Reading and writing triangle meshes (OBJ, PLY) with trimesh. The only I/O of `_advect`."""
+"""Reading and writing triangle meshes (OBJ, PLY) with trimesh."""
 
 import os
 import tempfile
