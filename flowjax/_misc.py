@@ -97,6 +97,32 @@ def branched_error_if(x: Any, pred: Any, index: Any, msgs: Sequence[str]) -> Any
     return eqx.branched_error_if(x, pred, index, msgs)
 
 
+def as_inexact(x: Any, dtype: Any = None) -> Array:
+    """`x` as an inexact JAX array, of `dtype` if given: integers and booleans become the
+    default float dtype (float32 unless x64 is enabled), and the result is strongly typed.
+
+    Host values (Python numbers, lists, NumPy arrays) are converted on the host and put
+    on the device as they are: eagerly, `jnp.asarray` and `astype` compile a small
+    program per shape and dtype, which every constructor of flowjax would pay. JAX arrays
+    and tracers go through `jnp`.
+    """
+    if isinstance(x, np.ndarray | float | int | list | tuple) or np.isscalar(x):
+        host = np.asarray(x)
+        if not (np.issubdtype(host.dtype, np.number) or host.dtype == bool):
+            return jnp.asarray(x)  # JAX's own error for what is not numeric
+        if dtype is None:
+            dtype = host.dtype if np.issubdtype(host.dtype, np.inexact) else jnp.result_type(float)
+        # `device_put` gives a strong type and, from the canonical dtype, float32 for
+        # float64 unless x64 is enabled.
+        return jax.device_put(host.astype(jax.dtypes.canonicalize_dtype(dtype)))
+    arr = jnp.asarray(x)
+    if dtype is None:
+        dtype = arr.dtype if jnp.issubdtype(arr.dtype, jnp.inexact) else jnp.result_type(float)
+    # Drop JAX's weak type: `jnp.asarray(1.0)` is weakly typed and `jit` traces it apart
+    # from a strong float32, so `rate=5` then `rate=5.5` would compile twice.
+    return jnp.asarray(arr, dtype=dtype)
+
+
 def as_param(x: Any) -> Any:
     """Store a numeric parameter as an inexact JAX array, whatever the user passed.
 
@@ -108,12 +134,7 @@ def as_param(x: Any) -> Any:
     if callable(x) or isinstance(x, eqx.Module):
         return x
     if isinstance(x, jax.Array | np.ndarray | float | int | list | tuple) or np.isscalar(x):
-        arr = jnp.asarray(x)
-        if not jnp.issubdtype(arr.dtype, jnp.inexact):
-            arr = arr.astype(jnp.result_type(float))
-        # Drop JAX's weak type: `jnp.asarray(1.0)` is weakly typed and `jit` traces it
-        # apart from a strong float32, so `rate=5` then `rate=5.5` would compile twice.
-        return jnp.asarray(arr, dtype=arr.dtype)
+        return as_inexact(x)
     return x
 
 

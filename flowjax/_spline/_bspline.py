@@ -6,20 +6,20 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float, Int
 
-from .._misc import error_if, gauss_legendre, is_concrete, safe_norm
+from .._misc import as_inexact, error_if, gauss_legendre, is_concrete, safe_norm
 
 DEGREE = 3
 
 
 def _uniform_knots(n: int, dtype) -> Float[Array, " n+4"]:
     # Unit spacing with the domain starting at 0: segments are [j, j + 1] for j < n - 3.
-    return jnp.arange(-DEGREE, n + 1, dtype=dtype)
+    return as_inexact(np.arange(-DEGREE, n + 1), dtype)
 
 
 def _clamped_knots(n: int, dtype) -> Float[Array, " n+4"]:
     inner = np.arange(1, n - DEGREE)
     k = np.concatenate([np.zeros(DEGREE + 1), inner, np.full(DEGREE + 1, n - DEGREE)])
-    return jnp.asarray(k, dtype=dtype)
+    return as_inexact(k, dtype)
 
 
 def basis_functions(
@@ -106,9 +106,7 @@ class BSpline(eqx.Module):
             shape, dtype = struct.shape, struct.dtype
             cp = control_points
         else:
-            cp = jnp.asarray(control_points)
-            if not jnp.issubdtype(cp.dtype, jnp.inexact):
-                cp = cp.astype(jnp.result_type(float))
+            cp = as_inexact(control_points)
             shape, dtype = cp.shape, cp.dtype
         if len(shape) != 2 or shape[1] != 3:
             raise ValueError(f"BSpline: `control_points` must have shape (n, 3), got {shape}.")
@@ -131,7 +129,7 @@ class BSpline(eqx.Module):
         elif knots is None:
             k = _uniform_knots(n, dtype)
         else:
-            k = jnp.asarray(knots, dtype=dtype)
+            k = as_inexact(knots, dtype)
             if k.shape != (n + 4,):
                 raise ValueError(
                     f"BSpline: `knots` must have shape (n + 4,) = ({n + 4},) for {n} control "
