@@ -12,7 +12,7 @@ bench command is available). Not a test; takes about a minute (compilation inclu
 
 import argparse
 
-from flowjax._bench import _edit
+from flowjax._app._bench import _edit
 
 
 def main(argv=None) -> list[dict]:

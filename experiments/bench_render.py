@@ -4,14 +4,14 @@ Splatting 100k particles into a 640x360 image with depth and alpha, weighted
 (order-independent) and depth-tested compositing, against a NumPy implementation of the
 same algorithm run in the same process (the two are checked to agree); and a
 5120-face sphere rasterized with a z-buffer. Prints one line per row of the `render`
-bench suite (`flowjax/_bench/_render.py`).
+bench suite (`flowjax/_app/_bench/_render.py`).
 
 Run: `python experiments/bench_render.py [--quick]`. Not a test; about a minute on a laptop.
 """
 
 import argparse
 
-from flowjax._bench._render import run
+from flowjax._app._bench._render import run
 
 
 def main() -> None:

@@ -6,7 +6,7 @@ the wall time to t = 1 at matched error (jax-cfd at its stable step, flowjax at 
 fewest steps whose error is at most jax-cfd's). Then one step of the 3D buoyant smoke
 plume at 64^3 against the goal of 100 ms (MacCormack, and semi-Lagrangian for
 comparison). jax-cfd is installed on first run into a cache folder (`pip install
---no-deps --target ...`), never into the environment. See `flowjax/_bench/_simulate.py`.
+--no-deps --target ...`), never into the environment. See `flowjax/_app/_bench/_simulate.py`.
 
     python experiments/bench_simulate.py            # full sizes
     python experiments/bench_simulate.py --quick    # 64^2, 128^2 and 32^3
@@ -14,7 +14,7 @@ comparison). jax-cfd is installed on first run into a cache folder (`pip install
 
 import argparse
 
-from flowjax._bench import _simulate
+from flowjax._app._bench import _simulate
 
 
 def main(argv=None):

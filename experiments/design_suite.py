@@ -5,7 +5,7 @@ naive start (a spline drawn `from_target`, or a straight spline), never a hand-t
 `flowjax demo --list` lists them, `flowjax demo NAME` fits one, and
 `flowjax bench --suite design` fits them all and prints the table.
 
-    python experiments/design_suite.py          # rewrite flowjax/_scene/examples/*.toml
+    python experiments/design_suite.py          # rewrite flowjax/_app/_scene/examples/*.toml
     python experiments/design_suite.py --check  # exit 1 if a shipped file differs
 
 The paths are computed here (NumPy) and stored in the files as polylines, rounded to
@@ -397,7 +397,7 @@ SCENES = {
 
 
 def render(name: str) -> str:
-    from flowjax._scene._toml import dumps
+    from flowjax._app._scene._toml import dumps
 
     header, doc = SCENES[name]()
     for p in doc.get("primitives", []):

@@ -31,7 +31,7 @@ def main(argv=None) -> list[Path]:
     from playwright.sync_api import sync_playwright
 
     import flowjax
-    from flowjax._edit import SceneModel, new_emitter
+    from flowjax._app._edit import SceneModel, new_emitter
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", default="docs/images")

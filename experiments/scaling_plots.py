@@ -21,9 +21,9 @@ import jax.numpy as jnp
 import numpy as np
 
 import flowjax
-from flowjax._bench._common import best_time, block
-from flowjax._bench._spline import scene
-from flowjax._bench._turbulence import vortex_state
+from flowjax._app._bench._common import best_time, block
+from flowjax._app._bench._spline import scene
+from flowjax._app._bench._turbulence import vortex_state
 from flowjax._files._atomic import atomic_write_bytes
 
 

@@ -29,6 +29,18 @@ from ._advect import (
     simulate_particles as simulate_particles,
     step_particles as step_particles,
 )
+from ._app._scene import (
+    FitSettings as FitSettings,
+    OutputSettings as OutputSettings,
+    Scene as Scene,
+    SceneError as SceneError,
+    SolverSettings as SolverSettings,
+    example_description as example_description,
+    example_names as example_names,
+    example_scene as example_scene,
+    load_scene as load_scene,
+    save_scene as save_scene,
+)
 from ._compilation import (
     default_cache_dir as default_cache_dir,
     enable_compilation_cache as enable_compilation_cache,
@@ -90,18 +102,6 @@ from ._grid import (
     lattice_divergence as lattice_divergence,
 )
 from ._mesh import Mesh as Mesh, mesh_area as mesh_area, mesh_volume as mesh_volume
-from ._scene import (
-    FitSettings as FitSettings,
-    OutputSettings as OutputSettings,
-    Scene as Scene,
-    SceneError as SceneError,
-    SolverSettings as SolverSettings,
-    example_description as example_description,
-    example_names as example_names,
-    example_scene as example_scene,
-    load_scene as load_scene,
-    save_scene as save_scene,
-)
 from ._simulate import (
     BFECC as BFECC,
     AbstractAdvection as AbstractAdvection,
@@ -158,7 +158,7 @@ except _metadata.PackageNotFoundError:  # running from a source tree
     __version__ = "0.0.0"
 
 if _TYPE_CHECKING:  # for type checkers and the API docs; at run time `__getattr__` below
-    from ._edit import Editor as Editor
+    from ._app._edit import Editor as Editor
 
 
 # Names that moved to a sub-namespace in this release: sub-namespace -> names. They keep
@@ -222,7 +222,7 @@ def __getattr__(name: str):
     # The editor (the application's browser interface) is imported when first used, not
     # by every `import flowjax`: the command line's `check` and `fit` start sooner.
     if name == "Editor":
-        from ._edit import Editor
+        from ._app._edit import Editor
 
         return Editor
     if name in _RENAMED:

@@ -1,5 +1,5 @@
 """`python -m flowjax`: the same as the `flowjax` command."""
 
-from ._cli import run
+from ._app._cli import run
 
 run()

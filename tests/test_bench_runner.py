@@ -3,7 +3,7 @@
 import pytest
 
 from flowjax import _cli
-from flowjax._bench import _runner
+from flowjax._app._bench import _runner
 
 
 def _rows():

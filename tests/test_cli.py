@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 import flowjax
-import flowjax._cli as cli
+import flowjax._app._cli as cli
 
 # A uniform wind whose velocity is fitted so two particles follow a timed path: tiny and
 # fast (3 parameters, 10 frames), but a real fit.

@@ -215,7 +215,7 @@ seeds = [[0.0, 0.0, 0.0], [0.0, 0.4, 0.0]]
 
 
 def test_a_preview_whose_flow_goes_non_finite_still_names_the_check(tmp_path):
-    from flowjax._edit import _preview
+    from flowjax._app._edit import _preview
 
     (tmp_path / "wind.toml").write_text(PREVIEW_SCENE)
     scene = flowjax.load_scene(tmp_path / "wind.toml")
@@ -258,7 +258,7 @@ def test_a_second_fit_process_loads_the_first_ones_programs(tmp_path):
 
 @pytest.mark.slow
 def test_the_startup_benchmark_measures_every_command_cold_and_warm():
-    from flowjax._bench import _startup
+    from flowjax._app._bench import _startup
 
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", ResourceWarning)

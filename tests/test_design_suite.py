@@ -53,7 +53,7 @@ def test_every_suite_scene_meets_its_target(name):
 
 @pytest.mark.slow
 def test_the_design_bench_reports_every_scene_and_the_step_bound():
-    from flowjax._bench import _design
+    from flowjax._app._bench import _design
 
     rows = _design.run(quick=True, names=("s-curve", "keyframed"))
     names = [r["name"] for r in rows]

@@ -19,7 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from flowjax._bench._spline import numpy_reference
+from flowjax._app._bench._spline import numpy_reference
 from flowjax._field._directed import directed_sum_many, directed_velocity
 from flowjax._kernels._directed import _gaussian_exp2
 

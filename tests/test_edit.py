@@ -22,8 +22,8 @@ import numpy as np
 import pytest
 
 import flowjax
-import flowjax._cli as cli
-from flowjax._edit import (
+import flowjax._app._cli as cli
+from flowjax._app._edit import (
     EditError,
     FitWorker,
     Preview,
@@ -219,7 +219,7 @@ def test_add_turbulence(breeze):
 
 
 def test_numbers_must_be_numbers_the_scene_holds(breeze):
-    from flowjax._edit._model import check_number
+    from flowjax._app._edit._model import check_number
 
     m = SceneModel.from_file(breeze)
     before, version = m.doc, m.version
@@ -282,8 +282,8 @@ def test_a_scene_keeps_one_primitive(tmp_path):
 
 
 def test_controls_cover_the_kinds_values(breeze):
-    from flowjax._edit._model import NEW_KINDS
-    from flowjax._scene._kinds import KINDS
+    from flowjax._app._edit._model import NEW_KINDS
+    from flowjax._app._scene._kinds import KINDS
 
     # Every kind's controls are its schema's: one per key a new primitive gives or the
     # format fills in, in the order of the scene format's keys.
@@ -482,7 +482,7 @@ def test_fit_worker_says_when_there_is_nothing_to_fit(breeze):
 
 def test_editor_serves_edits_and_saves(breeze, tmp_path):
     pytest.importorskip("viser")
-    from flowjax._edit import Editor
+    from flowjax._app._edit import Editor
 
     out = tmp_path / "saved.toml"
     with Editor(breeze, save_to=out, capacity=128) as editor:
@@ -532,7 +532,7 @@ GUSTY = BREEZE.replace(
 @pytest.fixture(scope="module")
 def served(tmp_path_factory):
     pytest.importorskip("viser")
-    from flowjax._edit import Editor
+    from flowjax._app._edit import Editor
 
     path = tmp_path_factory.mktemp("served") / "gusty.toml"
     path.write_text(GUSTY)
@@ -608,7 +608,7 @@ def test_the_gates_hosts():
     from websockets.datastructures import Headers
     from websockets.http11 import Request
 
-    from flowjax._edit._guard import Gate
+    from flowjax._app._edit._guard import Gate
 
     def refused(gate, host, origin=None, path="/", local=None):
         headers = Headers([("Host", host)] + ([("Origin", origin)] if origin else []))
@@ -633,7 +633,7 @@ def test_the_address_carries_the_token():
     pytest.importorskip("viser")
     from types import SimpleNamespace
 
-    from flowjax._edit import Editor
+    from flowjax._app._edit import Editor
 
     # The address alone, without starting a server (`token=False` leaves `token` None).
     editor = object.__new__(Editor)
@@ -786,8 +786,8 @@ def test_flowjax_edit_serves_until_interrupted(breeze):
 @pytest.mark.slow
 def test_the_edit_benchmark_runs():
     pytest.importorskip("viser")
-    from flowjax._bench import _edit
-    from flowjax._bench._common import ROW_KEYS
+    from flowjax._app._bench import _edit
+    from flowjax._app._bench._common import ROW_KEYS
 
     rows = _edit.run(quick=True)
     assert [r["suite"] for r in rows] == ["edit", "edit"]

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 import flowjax
-import flowjax._cli as cli
+import flowjax._app._cli as cli
 
 # Not in the default suite (a browser takes its own half minute to start): CI runs these
 # with `-m browser`, and there a missing browser fails.
@@ -100,7 +100,7 @@ def browser_page(tmp_path):
 @pytest.fixture
 def editor(tmp_path):
     pytest.importorskip("viser")
-    from flowjax._edit import Editor
+    from flowjax._app._edit import Editor
 
     path = tmp_path / "breeze.toml"
     path.write_text(SCENE)

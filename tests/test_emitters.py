@@ -295,7 +295,7 @@ def test_particles_swallowed_by_a_sink_are_counted_never_thrown_out():
     # counted, and none comes out of the far side.
     import types
 
-    from flowjax._scene._render import simulate_scene
+    from flowjax._app._scene._render import simulate_scene
 
     sink = flowjax.Sink([0.0, 0.0, 0.0], 0.3)
     em = flowjax.PointEmitter([1.0, 0.0, 0.0], rate=10.0)

@@ -297,15 +297,15 @@ def test_bench_runner_turns_missing_and_failing_suites_into_rows(monkeypatch, tm
     import sys
     import types
 
-    from flowjax._bench import _runner
+    from flowjax._app._bench import _runner
 
-    broken = types.ModuleType("flowjax._bench._broken")
+    broken = types.ModuleType("flowjax._app._bench._broken")
 
     def fail(*, quick=False):
         raise RuntimeError("boom")
 
     broken.run = fail
-    monkeypatch.setitem(sys.modules, "flowjax._bench._broken", broken)
+    monkeypatch.setitem(sys.modules, "flowjax._app._bench._broken", broken)
     monkeypatch.setattr(_runner, "SUITES", {"missing": "_no_such_suite", "broken": "_broken"})
     monkeypatch.setattr(_runner, "peak_flops", lambda: 1.0)
     report = _runner.run_suites(["missing", "broken"])

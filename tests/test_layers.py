@@ -25,8 +25,11 @@ LAYERS = (
     ("motion", ("_advect", "_turbulence", "_simulate")),
     ("design", ("_design",)),
     ("output", ("_io", "_viz", "_render", "_parallel")),
-    ("application", ("_scene", "_edit", "_bench", "_cli", "__main__")),
+    # The application is one package, `_app`; its parts are told apart so that only the
+    # entry points may use the public namespace.
+    ("application", ("_app", "_scene", "_edit", "_bench", "_cli", "__main__")),
 )
+APP = "_app"
 LEVEL = {name: i for i, (_, names) in enumerate(LAYERS) for name in names}
 # The public modules: `flowjax` itself and the sub-namespaces it imports (`flowjax.io`, ...).
 FACADE = ("__init__", "io", "parallel", "render", "viz")
@@ -34,9 +37,16 @@ FACADE = ("__init__", "io", "parallel", "render", "viz")
 MAY_USE_FACADE = ("_bench", "_cli", "__main__")
 
 
-def _package(path: pathlib.Path) -> str:
-    parts = path.relative_to(ROOT).with_suffix("").parts
+def _unit(parts) -> str:
+    # The package a module path names: its first component, or inside the application
+    # its part (`_app/_cli/_main` -> `_cli`).
+    if parts[0] == APP and len(parts) > 1 and parts[1] != "__init__":
+        return parts[1]
     return parts[0]
+
+
+def _package(path: pathlib.Path) -> str:
+    return _unit(path.relative_to(ROOT).with_suffix("").parts)
 
 
 def _imports(path: pathlib.Path):
@@ -46,19 +56,22 @@ def _imports(path: pathlib.Path):
         if isinstance(node, ast.ImportFrom) and node.level > 0:
             base = here[: len(here) - (node.level - 1)]
             full = base + [p for p in (node.module or "").split(".") if p]
-            if full:
-                yield node.lineno, _facade_or(full[0])
+            if full == [APP]:  # `from .. import _cli` inside the application
+                for alias in node.names:
+                    yield node.lineno, alias.name if alias.name in LEVEL else APP
+            elif full:
+                yield node.lineno, _facade_or(_unit(full))
             else:  # `from .. import name`: the facade, or one of its packages
                 for alias in node.names:
                     yield node.lineno, alias.name if alias.name in LEVEL else ""
         elif isinstance(node, ast.ImportFrom) and (node.module or "").split(".")[0] == "flowjax":
             parts = node.module.split(".")
-            yield node.lineno, _facade_or(parts[1]) if len(parts) > 1 else ""
+            yield node.lineno, _facade_or(_unit(parts[1:])) if len(parts) > 1 else ""
         elif isinstance(node, ast.Import):
             for alias in node.names:
                 parts = alias.name.split(".")
                 if parts[0] == "flowjax":
-                    yield node.lineno, _facade_or(parts[1]) if len(parts) > 1 else ""
+                    yield node.lineno, _facade_or(_unit(parts[1:])) if len(parts) > 1 else ""
 
 
 def _facade_or(name: str) -> str:
@@ -68,6 +81,9 @@ def _facade_or(name: str) -> str:
 def test_every_package_has_a_layer():
     packages = {_package(p) for p in ROOT.rglob("*.py")} - set(FACADE)
     assert packages <= set(LEVEL), sorted(packages - set(LEVEL))
+    # The application lives in `_app` alone: none of its parts sits beside the library.
+    beside = {p.name for p in ROOT.iterdir() if p.is_dir() and (p / "__init__.py").exists()}
+    assert not beside & {"_scene", "_edit", "_bench", "_cli"}, sorted(beside)
 
 
 def test_the_public_modules_import_only_private_packages():

@@ -15,7 +15,7 @@ import jax
 import numpy as np
 
 import flowjax
-from flowjax._bench._compile import twenty_primitives
+from flowjax._app._bench._compile import twenty_primitives
 
 
 def test_twenty_primitive_scene_traces_once():

@@ -9,7 +9,7 @@ import OpenEXR
 import pytest
 
 import flowjax
-import flowjax._cli as cli
+import flowjax._app._cli as cli
 
 WIND = np.array([0.5, 0.0, 0.2])
 SEEDS = np.array([[0.0, 0.0, 0.0], [0.0, 0.4, 0.0], [0.3, 0.2, 0.1]])
@@ -223,7 +223,7 @@ def test_new_output_keys_round_trip(tmp_path):
     s3 = flowjax.load_scene(c)
     assert s3.output.camera == s1.output.camera
     assert s3.output.velocity.grid == ((0, 0, 0), (1, 1, 1), (3, 3, 3))
-    assert s3.output.usd == flowjax._scene._output.UsdSettings("anim.usdc", "Y", 0.01, 0)
+    assert s3.output.usd == flowjax._app._scene._output.UsdSettings("anim.usdc", "Y", 0.01, 0)
     d = tmp_path / "d" / "s.toml"
     flowjax.save_scene(s3, d)
     assert flowjax.load_scene(d).output == s3.output
@@ -291,7 +291,7 @@ def test_both_camera_tables_is_an_error(tmp_path):
 
 
 def test_cli_outputs_match_the_scene_format():
-    from flowjax._scene._scene import RENDER
+    from flowjax._app._scene._scene import RENDER
 
     parser = cli.build_parser()
     (sub,) = [a for a in parser._actions if a.dest == "command"]

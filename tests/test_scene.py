@@ -20,7 +20,7 @@ import pytest
 from hypothesis import given
 
 import flowjax
-from flowjax._scene._toml import Inline, dumps, format_float
+from flowjax._app._scene._toml import Inline, dumps, format_float
 
 # -- helpers ---------------------------------------------------------------------------------
 
@@ -1135,7 +1135,7 @@ def _fuzz_check(tmp_path, base, mutations, counts):
     import copy as copy_
     import io
 
-    import flowjax._cli as cli
+    import flowjax._app._cli as cli
 
     doc = copy_.deepcopy(tomllib.loads(base))
     for path, op in mutations:

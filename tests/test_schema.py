@@ -13,10 +13,10 @@ import numpy as np
 import pytest
 
 import flowjax
-from flowjax._edit._model import new_primitive
-from flowjax._scene._kinds import KINDS
-from flowjax._scene._read import SceneError
-from flowjax._scene._scene import _load_document
+from flowjax._app._edit._model import new_primitive
+from flowjax._app._scene._kinds import KINDS
+from flowjax._app._scene._read import SceneError
+from flowjax._app._scene._scene import _load_document
 
 DECLARED = sorted(k for k, kind in KINDS.items() if kind.schema)
 X = jnp.array([0.3, -0.2, 0.1])

@@ -59,7 +59,7 @@ def test_continuum_of_control(tmp_path, capsys):
 @pytest.mark.slow
 def test_simulate_bench_suite_rows():
     # The quick suite: its equal-accuracy rows compare runs whose errors are matched.
-    from flowjax._bench import _simulate
+    from flowjax._app._bench import _simulate
 
     rows = {r["name"]: r for r in _simulate.run(quick=True)}
     assert rows["smoke_32"]["value"] > 0 and rows["smoke_32_semi_lagrangian"]["value"] > 0

@@ -8,8 +8,8 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-from .._design._fit import FitStep, fit
-from .._field._base import AbstractField
+from ..._design._fit import FitStep, fit
+from ..._field._base import AbstractField
 from .._scene._scene import Scene
 
 

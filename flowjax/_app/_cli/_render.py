@@ -23,8 +23,8 @@ def _cmd_render(args: argparse.Namespace) -> int:
 
     import numpy as np
 
-    from .._files._write import write_json
-    from .._io._plot import plot_trajectories, render_frames, write_gif
+    from ..._files._write import write_json
+    from ..._io._plot import plot_trajectories, render_frames, write_gif
     from .._scene._render import simulate_scene, write_scene_outputs
 
     scene, code = _scene_or_exit(args.scene)

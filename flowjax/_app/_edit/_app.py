@@ -7,7 +7,7 @@ flow is inspected with particle traces from a movable disc and an arrow grid on 
 plane (sections 5.1.1, 5.1.2) and with the emitters' particles, played, paused and
 scrubbed; and a button fits the flow to the scene's targets with [`flowjax.fit`][].
 
-All edits go through a [`SceneModel`][flowjax._edit._model.SceneModel], so each one is
+All edits go through a [`SceneModel`][flowjax._app._edit._model.SceneModel], so each one is
 checked as `flowjax check` checks a file, and can be undone. Only the editor's own page
 may use the server (see [`Editor`][flowjax.Editor] and `_guard.py`).
 """

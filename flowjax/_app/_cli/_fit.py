@@ -6,7 +6,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from .._interrupt import EXIT_INTERRUPTED
+from ..._interrupt import EXIT_INTERRUPTED
 from ._check import _fit_problems
 from ._common import (
     EXIT_INVALID,
@@ -32,7 +32,7 @@ DEMO_TIME_GOAL = 30.0
 
 
 def _advect_targets(field, scene, frames: int | None = None, dt: float | None = None):
-    from .._advect import advect_particles
+    from ..._advect import advect_particles
 
     frames = scene.n_steps if frames is None else frames
     dt = scene.dt if dt is None else dt
@@ -47,7 +47,7 @@ def _runaway_primitives(scene, limit: float = 1e15) -> list[str]:
     past `limit` (a speed no scene means, which overflows float32 within a few frames)."""
     import numpy as np
 
-    from .._field import sample
+    from ..._field import sample
 
     lines = []
     seeds = np.asarray(scene.seeds)
@@ -82,9 +82,9 @@ def run_fit(
     demo: bool | str = False,
     force: bool = False,
 ) -> int:
-    from .. import __version__
-    from .._design import fit
-    from .._files._write import write_json
+    from ... import __version__
+    from ..._design import fit
+    from ..._files._write import write_json
     from .._scene import save_scene
 
     checkpoint = out / "checkpoint.npz"
@@ -213,7 +213,7 @@ def run_fit(
     save_scene(fitted, out / "scene.toml")
     files = [out / "report.json", out / "scene.toml"]
     if plots:
-        from .._io._plot import plot_design, plot_trajectories
+        from ..._io._plot import plot_design, plot_trajectories
 
         after = _advect_targets(sol.field, scene)
         view = scene.output.view
@@ -245,7 +245,7 @@ def run_fit(
             import jax.random as jr
             import numpy as np
 
-            from .._advect import simulate_particles
+            from ..._advect import simulate_particles
 
             o = scene.output
             for k, field in enumerate((scene.field, sol.field)):
@@ -323,7 +323,7 @@ def _strategy_hints(scene) -> list[str]:
     """What to try when a fit stops short: start each hand-placed spline flow on a drawn
     path of the scene (the strategy docs/tutorials/inverse-design.md measures), and let
     stalled solves restart."""
-    from .._design import PathTarget
+    from ..._design import PathTarget
 
     paths = [t.name for t in scene.targets if isinstance(t, PathTarget)]
     lines = []
@@ -340,7 +340,7 @@ def _strategy_hints(scene) -> list[str]:
 
 
 def _cmd_fit(args: argparse.Namespace) -> int:
-    from .._design._fit import SOLVERS
+    from ..._design._fit import SOLVERS
 
     if args.solver is not None and args.solver not in SOLVERS:
         _error(f"unknown --solver {args.solver!r}; choose one of {', '.join(SOLVERS)}")

@@ -4,7 +4,7 @@ import argparse
 import sys
 from collections.abc import Sequence
 
-from .._interrupt import EXIT_INTERRUPTED, Interrupts, exit_now
+from ..._interrupt import EXIT_INTERRUPTED, Interrupts, exit_now
 from .._scene._scene import RENDER
 from . import _common
 from ._bench import _cmd_bench
@@ -282,7 +282,7 @@ def run() -> None:
     It keeps compiled programs in the per-user cache ([`flowjax.enable_compilation_cache`][]),
     set up before anything is compiled; `main` called from Python leaves JAX's settings
     as they are."""
-    from .._compilation import enable_compilation_cache
+    from ..._compilation import enable_compilation_cache
 
     enable_compilation_cache()
     code = main()
@@ -300,7 +300,7 @@ def _main(argv: Sequence[str] | None) -> int:
     except SystemExit as e:  # argparse exits on --help and on bad usage
         return int(e.code or 0)
     if args.version:
-        from .. import __version__
+        from ... import __version__
 
         print(__version__)
         return EXIT_OK

@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from .._field._schema import Option, Parameter
+from ..._field._schema import Option, Parameter
 from .._scene._kinds import KINDS, float_dtype
 from .._scene._read import SceneError, describe, is_number
 from .._scene._scene import Scene, _load_document, load_scene, save_scene, scene_document

@@ -18,16 +18,16 @@ from typing import Any
 import jax.numpy as jnp
 import numpy as np
 
-from .._field._base import AbstractField, Superposition
-from .._field._directed import DirectedFlow
-from .._field._point import Dipole, LineVortex, Sink, Source, Uniform
-from .._field._schema import Declaration, Option, Parameter, parameters
-from .._simulate._field import SimulatedField
-from .._spline._bspline import BSpline
-from .._spline._flow import SplineFlow
-from .._spline._from_path import MAX_CONTROL_POINTS, MIN_CONTROL_POINTS, design_from_path
-from .._time import Keyframes
-from .._turbulence._blob import VortexBlob
+from ..._time import Keyframes
+from ..._field._base import AbstractField, Superposition
+from ..._field._directed import DirectedFlow
+from ..._field._point import Dipole, LineVortex, Sink, Source, Uniform
+from ..._field._schema import Declaration, Option, Parameter, parameters
+from ..._simulate._field import SimulatedField
+from ..._spline._bspline import BSpline
+from ..._spline._flow import SplineFlow
+from ..._spline._from_path import MAX_CONTROL_POINTS, MIN_CONTROL_POINTS, design_from_path
+from ..._turbulence._blob import VortexBlob
 from ._limits import LIMITS
 from ._read import BAD, KeyframeSpec, Reader, is_bad, join
 from ._toml import Inline
@@ -330,7 +330,7 @@ def _read_spline_flow(r: Reader, t: dict, path: str, ctx: BuildContext):
 def _from_target(spec: dict, ctx: "BuildContext") -> None:
     """Fill in a drawn spline flow's control points (and strength and radius, unless
     given) from its target path; the reasons go to `spec["chosen"]`."""
-    from .._design._targets import PathTarget
+    from ..._design._targets import PathTarget
 
     sp = spec["spline"]
     tgt = ctx.targets[sp["from_target"]]
@@ -421,7 +421,7 @@ def relative_to(folder: Path, target: Path, original: str) -> str:
 
 
 def _read_imported(r: Reader, t: dict, path: str, ctx: BuildContext):
-    from .._io._npz import read_velocity_npz
+    from ..._io._npz import read_velocity_npz
 
     n0 = len(r.problems)
     file = None
@@ -442,8 +442,8 @@ def _read_imported(r: Reader, t: dict, path: str, ctx: BuildContext):
 
 
 def _build_imported(spec, ctx):
-    from .._grid._field import GridField
-    from .._grid._lattice import Grid
+    from ..._grid._field import GridField
+    from ..._grid._lattice import Grid
 
     lat = spec["lattice"]
     dtype = float_dtype()
@@ -476,8 +476,8 @@ _SIMULATED_KEYS = ("file", "outside", "time_interpolation", "method")
 
 
 def _read_simulated(r: Reader, t: dict, path: str, ctx: BuildContext):
-    from .._simulate._field import METHODS, OUTSIDE_MODES, TIME_INTERPOLATIONS
-    from .._simulate._import import read_simulation_npz, record_to_field
+    from ..._simulate._field import METHODS, OUTSIDE_MODES, TIME_INTERPOLATIONS
+    from ..._simulate._import import read_simulation_npz, record_to_field
 
     n0 = len(r.problems)
     file = None
@@ -507,7 +507,7 @@ def _read_simulated(r: Reader, t: dict, path: str, ctx: BuildContext):
 
 
 def _build_simulated(spec, ctx):
-    from .._simulate._import import record_to_field
+    from ..._simulate._import import record_to_field
 
     options = {k: spec[k] for k in ("outside", "time_interpolation", "method")}
     return record_to_field(spec["record"], **options)
@@ -665,7 +665,7 @@ def _read_source(r: Reader, v: Any, path: str):
 
 
 def _make_distribution(v):
-    from .._turbulence import LogNormal, UniformRange
+    from ..._turbulence import LogNormal, UniformRange
 
     if isinstance(v, tuple):
         kind, a, b = v
@@ -674,8 +674,8 @@ def _make_distribution(v):
 
 
 def _make_source(t: dict):
-    from .._field._regions import Box, Sphere
-    from .._turbulence import AxisDistribution, KolmogorovSpectrum, TurbulentSource
+    from ..._turbulence import AxisDistribution, KolmogorovSpectrum, TurbulentSource
+    from ..._field._regions import Box, Sphere
 
     dtype = float_dtype()
     r = Reader("")
@@ -733,7 +733,7 @@ def _read_turbulence(r: Reader, t: dict, path: str, ctx: BuildContext):
 def _build_turbulence(spec, ctx: BuildContext):
     import jax.random as jr
 
-    from .._turbulence import TurbulentFlow, simulate_turbulence
+    from ..._turbulence import TurbulentFlow, simulate_turbulence
 
     sources = [_make_source(s) for s in spec["sources"]]
     mean = ctx.mean_field if spec.get("carried", True) else None

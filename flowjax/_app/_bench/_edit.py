@@ -32,7 +32,7 @@ GOAL_SECONDS = 0.100
 
 def _scene_file(folder: Path, rate: float) -> Path:
     import flowjax
-    from flowjax._edit import SceneModel, new_emitter
+    from flowjax._app._edit import SceneModel, new_emitter
 
     model = SceneModel.from_file(flowjax.example_scene("hose"))
     model.add_emitter(new_emitter("disc", rate=rate) | {"lifetime": 4.0, "radius": 0.05})
@@ -43,7 +43,7 @@ def _scene_file(folder: Path, rate: float) -> Path:
 
 def run(*, quick: bool = False) -> list[dict]:
     import flowjax
-    from flowjax._edit import Editor, _preview
+    from flowjax._app._edit import Editor, _preview
 
     capacity = 2_000 if quick else 10_000
     rate = capacity / 2.0  # particles a second: the buffer is full after 2 s

@@ -439,7 +439,7 @@ def _all_numbers(value: Any) -> bool:
 
 def _zero_vectors(arr: np.ndarray) -> np.ndarray:
     # As the primitives judge a direction: zero in the scene's float dtype.
-    from .._misc import tiny
+    from ..._misc import tiny
 
     dtype = np.dtype(_scene_float())
     a = np.asarray(arr, dtype)

@@ -50,7 +50,7 @@ class CameraSettings:
     ortho_height: float = 2.0
 
     def to_camera(self):
-        from .._render._camera import Camera
+        from ..._render._camera import Camera
 
         return Camera(**dataclasses.asdict(self))
 
@@ -75,11 +75,11 @@ class VelocitySettings:
     def where(self):
         """The [`flowjax.viz.Plane`][] or [`flowjax.Grid`][] to sample on."""
         if self.plane is not None:
-            from .._viz._sampling import Plane
+            from ..._viz._sampling import Plane
 
             origin, axes, extent, resolution = self.plane
             return Plane(origin, axes, extent, resolution)
-        from .._grid._lattice import Grid
+        from ..._grid._lattice import Grid
 
         lower, upper, shape = self.grid
         return Grid(lower, upper, shape)
@@ -187,7 +187,7 @@ def _read_plane(r: Reader, v: Any, path: str):
             f"expected [s_min, s_max, r_min, r_max] with min < max, got {list(extent)}",
         )
     try:
-        from .._viz._sampling import Plane
+        from ..._viz._sampling import Plane
 
         Plane(origin, axes, extent, res)
     except ValueError as e:

@@ -43,10 +43,10 @@ def simulate_scene(scene, frames: int, dt: float) -> SceneFrames:
     import jax.numpy as jnp
     import jax.random as jr
 
-    from .._advect import ParticleStatus, advect_particles, simulate_particles
-    from .._advect._mesh import advect_mesh
-    from .._field._base import sample
-    from .._mesh import Mesh, load_mesh
+    from ..._advect import ParticleStatus, advect_particles, simulate_particles
+    from ..._mesh import Mesh, load_mesh
+    from ..._advect._mesh import advect_mesh
+    from ..._field._base import sample
 
     o = scene.output
     seeds = scene.seeds
@@ -120,7 +120,7 @@ def simulate_scene(scene, frames: int, dt: float) -> SceneFrames:
 def auto_camera(frames: SceneFrames, width: int = 640, height: int = 360):
     """A perspective camera that frames every live particle and mesh vertex of every frame,
     seen from the front-right and above (z up)."""
-    from .._render._camera import Camera
+    from ..._render._camera import Camera
 
     pts = [frames.positions[frames.alive]]
     pts += [np.asarray(m.vertices).reshape(-1, 3) for m in frames.meshes.values()]
@@ -148,13 +148,13 @@ def particle_rgb(o, frames: SceneFrames):
     """The colours of every particle in every frame, shape `(T, N, 3)`, scene-linear."""
     import jax.numpy as jnp
 
-    from .._render._color import id_colors, particle_colors
+    from ..._render._color import id_colors, particle_colors
 
     T, N = frames.alive.shape
     if N == 0:
         return np.zeros((T, 0, 3))
     if isinstance(o.color, tuple):
-        from .._render._image import srgb_to_linear
+        from ..._render._image import srgb_to_linear
 
         return np.broadcast_to(srgb_to_linear(np.asarray(o.color, float)), (T, N, 3))
     if o.color == "id":
@@ -170,7 +170,7 @@ def particle_rgb(o, frames: SceneFrames):
 
 
 def _motion(camera, frames: SceneFrames, k: int) -> np.ndarray:
-    from .._render._color import motion_vectors
+    from ..._render._color import motion_vectors
 
     T = frames.positions.shape[0]
     cur = frames.positions[k]
@@ -200,12 +200,12 @@ def write_scene_outputs(
     """Write the interchange outputs in `what` (every kind but the matplotlib plots)."""
     import jax.numpy as jnp
 
-    from .._io._cache import write_particle_cache, write_point_cloud_sequence
-    from .._io._exr import write_png, write_render_exr, write_velocity_exr
-    from .._mesh import Mesh, write_mesh_sequence
-    from .._render._image import RenderedImage, srgb_to_linear
-    from .._render._raster import rasterize_mesh
-    from .._render._splat import splat_particles
+    from ..._mesh import Mesh, write_mesh_sequence
+    from ..._io._cache import write_particle_cache, write_point_cloud_sequence
+    from ..._io._exr import write_png, write_render_exr, write_velocity_exr
+    from ..._render._image import RenderedImage, srgb_to_linear
+    from ..._render._raster import rasterize_mesh
+    from ..._render._splat import splat_particles
 
     o = scene.output
     files: list[Path] = []
@@ -291,7 +291,7 @@ def write_scene_outputs(
                 layout=v.layout,
             )
     if "usd" in what:
-        from .._io._usd import write_usd
+        from ..._io._usd import write_usd
 
         widths = np.full(frames.positions.shape[1], 2 * o.radius)
         files.append(
@@ -344,7 +344,7 @@ def _nearest(a, b):
     # The nearer of two opaque renders at every pixel (a scene with several meshes).
     import jax.numpy as jnp
 
-    from .._render._image import RenderedImage
+    from ..._render._image import RenderedImage
 
     front = (b.depth < a.depth)[..., None]
     return RenderedImage(jnp.where(front, b.rgba, a.rgba), jnp.minimum(a.depth, b.depth), None)

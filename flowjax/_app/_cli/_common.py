@@ -8,7 +8,7 @@ import time
 from pathlib import Path
 from typing import TextIO
 
-from .._interrupt import Interrupts
+from ..._interrupt import Interrupts
 from .._scene._limits import LIMITS
 
 EXIT_OK, EXIT_INVALID, EXIT_USAGE, EXIT_NOT_REACHED = 0, 1, 2, 3
@@ -127,7 +127,7 @@ def _unfinished_checkpoint(checkpoint: Path, max_steps: int) -> int | None:
     """The step of an unfinished fit's checkpoint (interrupted, or stopped by a failure);
     `None` when there is none or when its fit finished (converged, reached its targets or
     took its `max_steps`), so that starting over loses nothing."""
-    from .._files._checkpoint import load_checkpoint
+    from ..._files._checkpoint import load_checkpoint
 
     if not checkpoint.exists():
         return None
@@ -142,7 +142,7 @@ def _unfinished_checkpoint(checkpoint: Path, max_steps: int) -> int | None:
 
 def _saved_progress(checkpoint: Path, resume_command: str) -> str:
     """What a fit interrupted now leaves behind, as printed on exit."""
-    from .._files._checkpoint import load_checkpoint
+    from ..._files._checkpoint import load_checkpoint
 
     try:
         step = int(load_checkpoint(checkpoint)["step"])
@@ -172,7 +172,7 @@ def _failure_message(e: BaseException) -> str:
 
 
 def _prepare_out(out: str) -> Path | None:
-    from .._files._write import ensure_writable_dir
+    from ..._files._write import ensure_writable_dir
 
     try:
         return ensure_writable_dir(out)

@@ -18,11 +18,11 @@ from typing import Any
 import jax
 import numpy as np
 
-from .._design._fit import SOLVERS
-from .._design._targets import AbstractRegularizer, AbstractTarget, KineticEnergy, PathTarget
-from .._field._base import AbstractField, Superposition
-from .._field._motion import RigidMotion
-from .._spline._from_path import MAX_CONTROL_POINTS
+from ..._design._fit import SOLVERS
+from ..._design._targets import AbstractRegularizer, AbstractTarget, KineticEnergy, PathTarget
+from ..._field._base import AbstractField, Superposition
+from ..._field._motion import RigidMotion
+from ..._spline._from_path import MAX_CONTROL_POINTS
 from ._goals import read_emitter, read_regularizer, read_target
 from ._kinds import KINDS, BuildContext, SaveContext, leaf, relative_to, resolve, to_param, to_toml
 from ._limits import LIMITS, MAX_DEPTH, Demand, check_memory, scene_demands, too_deep
@@ -329,7 +329,7 @@ class Scene:
 def example_names() -> tuple[str, ...]:
     """The names of the scenes that ship with flowjax: `"hose"` (the demo) first, then
     the design suite in alphabetical order (`flowjax demo --list`)."""
-    folder = importlib.resources.files("flowjax._scene") / "examples"
+    folder = importlib.resources.files("flowjax._app._scene") / "examples"
     names = sorted(
         p.name.removesuffix(".toml") for p in folder.iterdir() if p.name.endswith(".toml")
     )
@@ -357,7 +357,7 @@ def example_scene(name: str = "hose") -> Path:
 
     **Returns:** the path of the `.toml` file, to pass to [`flowjax.load_scene`][].
     """
-    folder = importlib.resources.files("flowjax._scene") / "examples"
+    folder = importlib.resources.files("flowjax._app._scene") / "examples"
     path = folder / f"{name}.toml"
     if not isinstance(name, str) or "/" in name or not path.is_file():
         raise ValueError(
@@ -1033,7 +1033,7 @@ def save_scene(scene: Scene, path: str | Path) -> None:
     - `scene`: a [`flowjax.Scene`][].
     - `path`: the `.toml` file to write.
     """
-    from .._files._write import write_text
+    from ..._files._write import write_text
 
     path = Path(path)
     text = dumps(scene_document(scene, path.parent))

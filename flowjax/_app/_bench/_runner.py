@@ -7,7 +7,7 @@ import traceback
 from collections.abc import Sequence
 from typing import Any
 
-from .._files._atomic import atomic_write_bytes
+from ..._files._atomic import atomic_write_bytes
 from ._common import ROW_KEYS, machine, peak_flops, row
 
 # Suite name -> module in this package (each has `run(*, quick=False) -> list[dict]`).
@@ -28,9 +28,9 @@ SUITES: dict[str, str] = {
 
 def _run_one(name: str, quick: bool) -> list[dict[str, Any]]:
     try:
-        module = importlib.import_module(f"flowjax._bench.{SUITES[name]}")
+        module = importlib.import_module(f"flowjax._app._bench.{SUITES[name]}")
     except ModuleNotFoundError as e:
-        if e.name == f"flowjax._bench.{SUITES[name]}":
+        if e.name == f"flowjax._app._bench.{SUITES[name]}":
             return [row(name, "(suite)", float("nan"), "", notes="suite not available")]
         return [row(name, "(suite)", float("nan"), "", notes=f"cannot import: {e}")]
     try:

@@ -8,7 +8,7 @@ from ._common import EXIT_INVALID, EXIT_OK, _error, _prepare_out
 
 def _cmd_figures(args: argparse.Namespace) -> int:
     try:
-        from .._viz._figures import make_thesis_figures
+        from ..._viz._figures import make_thesis_figures
     except ImportError as e:
         _error(f"the thesis figures are not available in this installation: {e}")
         return EXIT_INVALID

@@ -11,7 +11,7 @@ from typing import Any
 import jax.numpy as jnp
 import numpy as np
 
-from .._design._targets import (
+from ..._design._targets import (
     AvoidTarget,
     KineticEnergy,
     Magnitude,
@@ -19,7 +19,7 @@ from .._design._targets import (
     ReachTarget,
     Smoothness,
 )
-from .._field._regions import Box, Sphere
+from ..._field._regions import Box, Sphere
 from ._kinds import build_spline, float_dtype, read_spline
 from ._limits import LIMITS
 from ._read import BAD, Reader, is_bad, join
@@ -351,7 +351,7 @@ _EMITTER_KEYS = {
 
 def read_emitter(r: Reader, v: Any, path: str, folder) -> Any:
     """An emitter table: `{kind = "point" | "disc" | "sphere" | "mesh", rate, ...}`."""
-    from .._advect._emitters import DiscEmitter, MeshEmitter, PointEmitter, SphereEmitter
+    from ..._advect._emitters import DiscEmitter, MeshEmitter, PointEmitter, SphereEmitter
     from ._kinds import resolve, to_param
 
     if not isinstance(v, dict):
@@ -405,7 +405,7 @@ def read_emitter(r: Reader, v: Any, path: str, folder) -> Any:
     if len(r.problems) > n0:
         return BAD
     if kind == "mesh":
-        from .._mesh import load_mesh
+        from ..._mesh import load_mesh
 
         file = resolve(folder, kw.pop("file"))
         try:

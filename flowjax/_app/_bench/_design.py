@@ -85,7 +85,7 @@ def step_time_and_bound(name: str = "hose", steps: int = 5) -> dict:
     spec = flowjax.parameter_spec(scene.field, kw["params"])
     n_par = sum(int(x.size) for x in jax.tree.leaves(eqx.partition(scene.field, spec)[0]))
     # The fit advects each distinct set of seeds once (targets sharing seeds share it).
-    from .._design._fit import _seed_plan
+    from ..._design._fit import _seed_plan
 
     seeds, _ = _seed_plan(scene.targets)
     particles = int(seeds.shape[0])
