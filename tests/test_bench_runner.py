@@ -2,7 +2,7 @@
 
 import pytest
 
-from flowjax import _cli
+from flowjax._app import _cli
 from flowjax._app._bench import _runner
 
 

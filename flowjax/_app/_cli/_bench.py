@@ -4,8 +4,8 @@ import argparse
 
 
 def _cmd_bench(args: argparse.Namespace) -> int:
-    from .._bench import SUITES, format_markdown, format_table, run_suites, write_json
     from ..._files._atomic import atomic_write_bytes, check_writable
+    from .._bench import SUITES, format_markdown, format_table, run_suites, write_json
 
     for name in args.suite or []:
         if name not in SUITES:

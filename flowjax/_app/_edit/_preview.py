@@ -16,13 +16,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..._compilation import StoredJit
-from ..._misc import safe_normalize
 from ..._advect._advect import advect
 from ..._advect._emitters import ParticleBuffer, emit, step_particles
+from ..._compilation import StoredJit
 from ..._field._base import prepare
-from .._scene._scene import Scene
+from ..._misc import safe_normalize
 from ..._viz._sampling import _disc_frame, streamlines
+from .._scene._scene import Scene
 
 
 @dataclasses.dataclass(frozen=True)

@@ -18,7 +18,6 @@ from typing import Any
 import jax.numpy as jnp
 import numpy as np
 
-from ..._time import Keyframes
 from ..._field._base import AbstractField, Superposition
 from ..._field._directed import DirectedFlow
 from ..._field._point import Dipole, LineVortex, Sink, Source, Uniform
@@ -27,6 +26,7 @@ from ..._simulate._field import SimulatedField
 from ..._spline._bspline import BSpline
 from ..._spline._flow import SplineFlow
 from ..._spline._from_path import MAX_CONTROL_POINTS, MIN_CONTROL_POINTS, design_from_path
+from ..._time import Keyframes
 from ..._turbulence._blob import VortexBlob
 from ._limits import LIMITS
 from ._read import BAD, KeyframeSpec, Reader, is_bad, join
@@ -674,8 +674,8 @@ def _make_distribution(v):
 
 
 def _make_source(t: dict):
-    from ..._turbulence import AxisDistribution, KolmogorovSpectrum, TurbulentSource
     from ..._field._regions import Box, Sphere
+    from ..._turbulence import AxisDistribution, KolmogorovSpectrum, TurbulentSource
 
     dtype = float_dtype()
     r = Reader("")

@@ -44,9 +44,9 @@ def simulate_scene(scene, frames: int, dt: float) -> SceneFrames:
     import jax.random as jr
 
     from ..._advect import ParticleStatus, advect_particles, simulate_particles
-    from ..._mesh import Mesh, load_mesh
     from ..._advect._mesh import advect_mesh
     from ..._field._base import sample
+    from ..._mesh import Mesh, load_mesh
 
     o = scene.output
     seeds = scene.seeds
@@ -200,9 +200,9 @@ def write_scene_outputs(
     """Write the interchange outputs in `what` (every kind but the matplotlib plots)."""
     import jax.numpy as jnp
 
-    from ..._mesh import Mesh, write_mesh_sequence
     from ..._io._cache import write_particle_cache, write_point_cloud_sequence
     from ..._io._exr import write_png, write_render_exr, write_velocity_exr
+    from ..._mesh import Mesh, write_mesh_sequence
     from ..._render._image import RenderedImage, srgb_to_linear
     from ..._render._raster import rasterize_mesh
     from ..._render._splat import splat_particles
