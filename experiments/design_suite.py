@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-EXAMPLES = Path(__file__).resolve().parent.parent / "flowjax" / "_scene" / "examples"
+EXAMPLES = Path(__file__).resolve().parent.parent / "flowjax" / "_app" / "_scene" / "examples"
 FPS = 30.0
 FRAMES = 100
 DURATION = FRAMES / FPS
