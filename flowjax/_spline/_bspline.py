@@ -289,13 +289,22 @@ class BSpline(eqx.Module):
             raise ValueError(f"BSpline.derivative: `order` must be an integer >= 0, got {order!r}.")
         points, knots = self._checked()
 
-        def fn(v):
-            return self._point(points, knots, v)
+        def at(v):
+            # The curve is linear in its control points, so only the four basis
+            # functions are differentiated (nested forward mode in `u`, on the span
+            # found once), not the span search and the blend around them.
+            i = self.span(jax.lax.stop_gradient(v))
 
-        for _ in range(order):
-            fn = jax.jacfwd(fn)
+            def d(f):
+                return lambda w: jax.jvp(f, (w,), (jnp.ones_like(w),))[1]
+
+            fn = lambda w: basis_functions(knots, i, w)  # noqa: E731
+            for _ in range(order):
+                fn = d(fn)
+            return self.blend(i, fn(v), points)
+
         u = jnp.asarray(u, dtype=self.knots.dtype)
-        return jax.vmap(fn)(u.reshape(-1)).reshape(*u.shape, 3)
+        return jax.vmap(at)(u.reshape(-1)).reshape(*u.shape, 3)
 
     def quadrature(self, order: int) -> tuple[Float[Array, " q"], Float[Array, " q"]]:
         """Gauss-Legendre nodes `u_q` and weights `w_q` with `order` nodes per segment.
