@@ -489,7 +489,7 @@ def sample(
     """
     if not isinstance(field, AbstractField):
         raise ValueError(f"sample: `field` must be a flowjax field, got {type(field).__name__}.")
-    points = jnp.asarray(points)
+    points = as_inexact(points) if not isinstance(points, jax.Array) else points
     if points.ndim == 0 or points.shape[-1] != 3:
         raise ValueError(f"sample: `points` must have shape (..., 3), got {points.shape}.")
     if not jnp.issubdtype(points.dtype, jnp.floating):
@@ -500,7 +500,7 @@ def sample(
     flat = points.reshape(-1, 3)
     if flat.shape[0] == 0:
         return jnp.zeros(points.shape, points.dtype)
-    out = _sample(field, flat, jnp.asarray(t, dtype=points.dtype), chunk_size)
+    out = _sample(field, flat, as_inexact(t, points.dtype), chunk_size)
     return out.reshape(*batch, 3)
 
 
