@@ -2,6 +2,7 @@
 
 import contextlib
 import functools
+import inspect
 import threading
 import warnings
 from collections.abc import Callable, Iterator, Sequence
@@ -95,6 +96,46 @@ def branched_error_if(x: Any, pred: Any, index: Any, msgs: Sequence[str]) -> Any
     if _as_nan():
         return _poison(x, pred)
     return eqx.branched_error_if(x, pred, index, msgs)
+
+
+def top_level() -> bool:
+    """Whether a call now is outside every trace (no `jit`, `vmap` or `grad` around it).
+    JAX has no public test for this; without the private one, `False` (the always valid
+    answer: a caller then takes its inside-a-trace path)."""
+    try:
+        from jax._src.core import trace_state_clean
+    except ImportError:  # pragma: no cover - depends on the JAX version
+        return False
+    return bool(trace_state_clean())
+
+
+def compiled_at_top_level(method: Callable | None = None, *, static: tuple[str, ...] = ()) -> Any:
+    """`method(self, ...)` compiled (once per structure and shape) when called outside
+    every trace, and inlined as it is inside one. Numeric arguments, positional or by
+    keyword, are staged as arrays (`as_inexact`), so that new values never compile
+    again; the keywords named in `static` (an `order`) are static. For the evaluation
+    methods of flowjax's objects, which a notebook calls eagerly, where each operation
+    would otherwise compile on its own."""
+    if method is None:
+        return functools.partial(compiled_at_top_level, static=static)
+    compiled = filter_jit(method)
+
+    def stage(a):
+        if isinstance(a, bool) or not isinstance(a, np.ndarray | float | int | list | tuple):
+            return a
+        return as_inexact(a)
+
+    names = list(inspect.signature(method).parameters)[1:]
+
+    @functools.wraps(method)
+    def wrapper(self, *args, **kwargs):
+        if not top_level():
+            return method(self, *args, **kwargs)
+        args = tuple(a if n in static else stage(a) for n, a in zip(names, args))
+        kwargs = {k: v if k in static else stage(v) for k, v in kwargs.items()}
+        return compiled(self, *args, **kwargs)
+
+    return wrapper
 
 
 def as_inexact(x: Any, dtype: Any = None) -> Array:

@@ -1,7 +1,6 @@
 """The field base class, superposition (Gates 1994, eq. 4.18-4.20) and differential operators."""
 
 import abc
-import functools
 from collections.abc import Callable, Sequence
 from typing import Any, ClassVar
 
@@ -11,12 +10,13 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
 from .._custom_types import Param, Point, Points, Scalar, TimeLike, Vector
-from .._kernels._backend import WIDE_VECTORS, top_level, wide_vectors_pay
+from .._kernels._backend import WIDE_VECTORS, wide_vectors_pay
 from .._misc import (
     as_inexact,
     as_param,
     at_time,
     branched_error_if,
+    compiled_at_top_level,
     constants_are_checked,
     constants_checked,
     filter_jit,
@@ -35,21 +35,6 @@ def as_point(x: ArrayLike, owner: str = "field") -> Point:
     if not jnp.issubdtype(x.dtype, jnp.floating):
         x = x.astype(jnp.result_type(float))
     return x
-
-
-def _compiled_at_top_level(call: Callable) -> Callable:
-    # `call(field, x, t)` compiled (once per field structure and shape) when called
-    # outside every trace, and inlined as it is inside one. `x` and `t` are staged as
-    # arrays first, so that a new time or point never compiles again.
-    compiled = filter_jit(call)
-
-    @functools.wraps(call)
-    def __call__(self, x, t=0.0):
-        if not top_level():
-            return call(self, x, t)
-        return compiled(self, as_inexact(x), as_inexact(t))
-
-    return __call__
 
 
 class AbstractField(eqx.Module):
@@ -116,7 +101,7 @@ class AbstractField(eqx.Module):
         # program per field structure, not as one small program per operation.
         call = vars(cls).get("__call__")
         if call is not None and not getattr(call, "__isabstractmethod__", False):
-            cls.__call__ = _compiled_at_top_level(call)
+            cls.__call__ = compiled_at_top_level(call)
 
     def __check_init__(self):
         check_declared(self)

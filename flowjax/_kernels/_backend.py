@@ -11,19 +11,9 @@ other backends never see the option.
 
 import jax
 
+from .._misc import top_level
+
 WIDE_VECTORS = {"xla_cpu_prefer_vector_width": 512}
-
-
-def top_level() -> bool:
-    """Whether a call now is outside every trace: compiler options apply only to a
-    top-level `jit`; inside a trace (a user's `jit`, `vmap` or `grad`) the call is inlined
-    and must not carry them. JAX has no public test for this; without the private one,
-    the default (always valid) path is taken."""
-    try:
-        from jax._src.core import trace_state_clean
-    except ImportError:  # pragma: no cover - depends on the JAX version
-        return False
-    return bool(trace_state_clean())
 
 
 def wide_vectors_pay(arithmetic_bound: bool) -> bool:

@@ -6,7 +6,14 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float, Int
 
-from .._misc import as_inexact, error_if, gauss_legendre, is_concrete, safe_norm
+from .._misc import (
+    as_inexact,
+    compiled_at_top_level,
+    error_if,
+    gauss_legendre,
+    is_concrete,
+    safe_norm,
+)
 
 DEGREE = 3
 
@@ -276,6 +283,7 @@ class BSpline(eqx.Module):
         i, b = self._basis(knots, u)
         return self.blend(i, b, points)
 
+    @compiled_at_top_level
     def evaluate(self, u: Float[ArrayLike, "*batch"]) -> Float[Array, "*batch 3"]:
         """The point on the curve at parameter(s) `u`; returns shape `u.shape + (3,)`."""
         points, knots = self._checked()
@@ -283,6 +291,7 @@ class BSpline(eqx.Module):
         out = jax.vmap(lambda v: self._point(points, knots, v))(u.reshape(-1))
         return out.reshape(*u.shape, 3)
 
+    @compiled_at_top_level(static=("order",))
     def derivative(self, u: Float[ArrayLike, "*batch"], order: int = 1) -> Float[Array, "*batch 3"]:
         """The `order`-th derivative with respect to the parameter at `u` (autodiff, exact)."""
         if not isinstance(order, int) or order < 0:
