@@ -16,7 +16,6 @@ from typing import TYPE_CHECKING as _TYPE_CHECKING
 from ._advect import (
     AbstractEmitter as AbstractEmitter,
     DiscEmitter as DiscEmitter,
-    Mesh as Mesh,
     MeshEmitter as MeshEmitter,
     ParticleBuffer as ParticleBuffer,
     ParticleStatus as ParticleStatus,
@@ -27,10 +26,20 @@ from ._advect import (
     advect_mesh as advect_mesh,
     advect_particles as advect_particles,
     emit as emit,
-    mesh_area as mesh_area,
-    mesh_volume as mesh_volume,
     simulate_particles as simulate_particles,
     step_particles as step_particles,
+)
+from ._app._scene import (
+    FitSettings as FitSettings,
+    OutputSettings as OutputSettings,
+    Scene as Scene,
+    SceneError as SceneError,
+    SolverSettings as SolverSettings,
+    example_description as example_description,
+    example_names as example_names,
+    example_scene as example_scene,
+    load_scene as load_scene,
+    save_scene as save_scene,
 )
 from ._compilation import (
     default_cache_dir as default_cache_dir,
@@ -92,18 +101,7 @@ from ._grid import (
     bake as bake,
     lattice_divergence as lattice_divergence,
 )
-from ._scene import (
-    FitSettings as FitSettings,
-    OutputSettings as OutputSettings,
-    Scene as Scene,
-    SceneError as SceneError,
-    SolverSettings as SolverSettings,
-    example_description as example_description,
-    example_names as example_names,
-    example_scene as example_scene,
-    load_scene as load_scene,
-    save_scene as save_scene,
-)
+from ._mesh import Mesh as Mesh, mesh_area as mesh_area, mesh_volume as mesh_volume
 from ._simulate import (
     BFECC as BFECC,
     AbstractAdvection as AbstractAdvection,
@@ -160,7 +158,7 @@ except _metadata.PackageNotFoundError:  # running from a source tree
     __version__ = "0.0.0"
 
 if _TYPE_CHECKING:  # for type checkers and the API docs; at run time `__getattr__` below
-    from ._edit import Editor as Editor
+    from ._app._edit import Editor as Editor
 
 
 # Names that moved to a sub-namespace in this release: sub-namespace -> names. They keep
@@ -224,7 +222,7 @@ def __getattr__(name: str):
     # The editor (the application's browser interface) is imported when first used, not
     # by every `import flowjax`: the command line's `check` and `fit` start sooner.
     if name == "Editor":
-        from ._edit import Editor
+        from ._app._edit import Editor
 
         return Editor
     if name in _RENAMED:

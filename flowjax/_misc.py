@@ -2,6 +2,7 @@
 
 import contextlib
 import functools
+import inspect
 import threading
 import warnings
 from collections.abc import Callable, Iterator, Sequence
@@ -97,6 +98,72 @@ def branched_error_if(x: Any, pred: Any, index: Any, msgs: Sequence[str]) -> Any
     return eqx.branched_error_if(x, pred, index, msgs)
 
 
+def top_level() -> bool:
+    """Whether a call now is outside every trace (no `jit`, `vmap` or `grad` around it).
+    JAX has no public test for this; without the private one, `False` (the always valid
+    answer: a caller then takes its inside-a-trace path)."""
+    try:
+        from jax._src.core import trace_state_clean
+    except ImportError:  # pragma: no cover - depends on the JAX version
+        return False
+    return bool(trace_state_clean())
+
+
+def compiled_at_top_level(method: Callable | None = None, *, static: tuple[str, ...] = ()) -> Any:
+    """`method(self, ...)` compiled (once per structure and shape) when called outside
+    every trace, and inlined as it is inside one. Numeric arguments, positional or by
+    keyword, are staged as arrays (`as_inexact`), so that new values never compile
+    again; the keywords named in `static` (an `order`) are static. For the evaluation
+    methods of flowjax's objects, which a notebook calls eagerly, where each operation
+    would otherwise compile on its own."""
+    if method is None:
+        return functools.partial(compiled_at_top_level, static=static)
+    compiled = filter_jit(method)
+
+    def stage(a):
+        if isinstance(a, bool) or not isinstance(a, np.ndarray | float | int | list | tuple):
+            return a
+        return as_inexact(a)
+
+    names = list(inspect.signature(method).parameters)[1:]
+
+    @functools.wraps(method)
+    def wrapper(self, *args, **kwargs):
+        if not top_level():
+            return method(self, *args, **kwargs)
+        args = tuple(a if n in static else stage(a) for n, a in zip(names, args))
+        kwargs = {k: v if k in static else stage(v) for k, v in kwargs.items()}
+        return compiled(self, *args, **kwargs)
+
+    return wrapper
+
+
+def as_inexact(x: Any, dtype: Any = None) -> Array:
+    """`x` as an inexact JAX array, of `dtype` if given: integers and booleans become the
+    default float dtype (float32 unless x64 is enabled), and the result is strongly typed.
+
+    Host values (Python numbers, lists, NumPy arrays) are converted on the host and put
+    on the device as they are: eagerly, `jnp.asarray` and `astype` compile a small
+    program per shape and dtype, which every constructor of flowjax would pay. JAX arrays
+    and tracers go through `jnp`.
+    """
+    if isinstance(x, np.ndarray | float | int | list | tuple) or np.isscalar(x):
+        host = np.asarray(x)
+        if not (np.issubdtype(host.dtype, np.number) or host.dtype == bool):
+            return jnp.asarray(x)  # JAX's own error for what is not numeric
+        if dtype is None:
+            dtype = host.dtype if np.issubdtype(host.dtype, np.inexact) else jnp.result_type(float)
+        # `device_put` gives a strong type and, from the canonical dtype, float32 for
+        # float64 unless x64 is enabled.
+        return jax.device_put(host.astype(jax.dtypes.canonicalize_dtype(dtype)))
+    arr = jnp.asarray(x)
+    if dtype is None:
+        dtype = arr.dtype if jnp.issubdtype(arr.dtype, jnp.inexact) else jnp.result_type(float)
+    # Drop JAX's weak type: `jnp.asarray(1.0)` is weakly typed and `jit` traces it apart
+    # from a strong float32, so `rate=5` then `rate=5.5` would compile twice.
+    return jnp.asarray(arr, dtype=dtype)
+
+
 def as_param(x: Any) -> Any:
     """Store a numeric parameter as an inexact JAX array, whatever the user passed.
 
@@ -108,12 +175,7 @@ def as_param(x: Any) -> Any:
     if callable(x) or isinstance(x, eqx.Module):
         return x
     if isinstance(x, jax.Array | np.ndarray | float | int | list | tuple) or np.isscalar(x):
-        arr = jnp.asarray(x)
-        if not jnp.issubdtype(arr.dtype, jnp.inexact):
-            arr = arr.astype(jnp.result_type(float))
-        # Drop JAX's weak type: `jnp.asarray(1.0)` is weakly typed and `jit` traces it
-        # apart from a strong float32, so `rate=5` then `rate=5.5` would compile twice.
-        return jnp.asarray(arr, dtype=arr.dtype)
+        return as_inexact(x)
     return x
 
 
@@ -275,31 +337,6 @@ def gauss_legendre(order: int) -> tuple[np.ndarray, np.ndarray]:
         raise ValueError(f"quadrature `order` must be a positive integer, got {order!r}.")
     x, w = np.polynomial.legendre.leggauss(order)
     return (x + 1.0) / 2.0, w / 2.0
-
-
-def materialize(tree):
-    """`tree`, computed into memory here: an identity that XLA cannot fuse across.
-
-    XLA on CPU drops `jax.lax.optimization_barrier` before fusion, and then copies
-    elementwise producers into every consumer that reads them: the back-traced points
-    of the grid solver would be recomputed inside each of the `2^dim` corner gathers
-    that read at them, and one Runge-Kutta stage's lattice lookup inside every gather of
-    the next. A conditional is a boundary that fusion does not cross; its predicate
-    (false only for a NaN, where the other branch returns the same values) is only
-    known at run time. On other platforms (a GPU, where a conditional may cost a round
-    trip to the host) this is the identity.
-    """
-    leaves = jax.tree.leaves(tree)
-    if not leaves or leaves[0].size == 0:
-        return tree
-
-    def on_cpu(t):
-        first = jax.tree.leaves(t)[0].reshape(-1)[0]
-        return jax.lax.cond(
-            first == first, lambda u: u, lambda u: jax.tree.map(lambda a: a + 0, u), t
-        )
-
-    return jax.lax.platform_dependent(tree, cpu=on_cpu, default=lambda t: t)
 
 
 def warn_renamed(old: str, new: str, stacklevel: int = 3) -> None:

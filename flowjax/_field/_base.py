@@ -10,10 +10,13 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
 from .._custom_types import Param, Point, Points, Scalar, TimeLike, Vector
+from .._kernels._backend import WIDE_VECTORS, wide_vectors_pay
 from .._misc import (
+    as_inexact,
     as_param,
     at_time,
     branched_error_if,
+    compiled_at_top_level,
     constants_are_checked,
     constants_checked,
     filter_jit,
@@ -94,6 +97,11 @@ class AbstractField(eqx.Module):
                 "`_has_preparation: ClassVar[bool] = True`, and only such a class sets "
                 "`_prepare_vmappable`."
             )
+        # A point evaluation at top level (a notebook's `field(x)`) runs as one compiled
+        # program per field structure, not as one small program per operation.
+        call = vars(cls).get("__call__")
+        if call is not None and not getattr(call, "__isabstractmethod__", False):
+            cls.__call__ = compiled_at_top_level(call)
 
     def __check_init__(self):
         check_declared(self)
@@ -427,35 +435,13 @@ def _sample_impl(field, points, t, chunk_size):
     return _flat_call(prepare(field), points, t, chunk_size)
 
 
-# XLA's CPU backend vectorizes float32 8 lanes wide unless asked for more. On an AVX-512
-# CPU the spline sum (closed-form arithmetic on `(points, nodes)` pairs) ran 1.1-1.2x
-# faster 16 lanes wide (`flowjax bench --suite spline`), while gather-bound work
-# (lattices, vortex tables) and the reverse pass of `advect` ran slower. So only `sample`
-# asks for it, at top level, and only for fields whose every part is arithmetic-bound
-# (`AbstractField._arithmetic_bound`). A CPU without 512-bit vectors uses its widest;
-# other backends never see the option.
-_CPU_WIDE = {"xla_cpu_prefer_vector_width": 512}
+# Wide CPU vectors only for arithmetic-bound fields (see `flowjax/_kernels/_backend.py`).
 _sample_default = filter_jit(_sample_impl)
-_sample_wide = filter_jit(_sample_impl, compiler_options=_CPU_WIDE)
-
-
-def _top_level() -> bool:
-    # Compiler options apply only to a top-level `jit`; inside a trace (a user's `jit`,
-    # `vmap` or `grad`) the call is inlined and must not carry them. JAX has no public
-    # test for this; without the private one, the default (always valid) path is taken.
-    try:
-        from jax._src.core import trace_state_clean
-    except ImportError:  # pragma: no cover - depends on the JAX version
-        return False
-    return bool(trace_state_clean())
+_sample_wide = filter_jit(_sample_impl, compiler_options=WIDE_VECTORS)
 
 
 def _wide_vectors(field: AbstractField) -> bool:
-    return (
-        jax.default_backend() == "cpu"
-        and all(type(node)._arithmetic_bound for node in _fields_in(field))
-        and _top_level()
-    )
+    return wide_vectors_pay(all(type(node)._arithmetic_bound for node in _fields_in(field)))
 
 
 def _sample(field, points, t, chunk_size):
@@ -488,7 +474,7 @@ def sample(
     """
     if not isinstance(field, AbstractField):
         raise ValueError(f"sample: `field` must be a flowjax field, got {type(field).__name__}.")
-    points = jnp.asarray(points)
+    points = as_inexact(points) if not isinstance(points, jax.Array) else points
     if points.ndim == 0 or points.shape[-1] != 3:
         raise ValueError(f"sample: `points` must have shape (..., 3), got {points.shape}.")
     if not jnp.issubdtype(points.dtype, jnp.floating):
@@ -499,7 +485,7 @@ def sample(
     flat = points.reshape(-1, 3)
     if flat.shape[0] == 0:
         return jnp.zeros(points.shape, points.dtype)
-    out = _sample(field, flat, jnp.asarray(t, dtype=points.dtype), chunk_size)
+    out = _sample(field, flat, as_inexact(t, points.dtype), chunk_size)
     return out.reshape(*batch, 3)
 
 

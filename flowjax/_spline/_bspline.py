@@ -6,20 +6,27 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float, Int
 
-from .._misc import error_if, gauss_legendre, is_concrete, safe_norm
+from .._misc import (
+    as_inexact,
+    compiled_at_top_level,
+    error_if,
+    gauss_legendre,
+    is_concrete,
+    safe_norm,
+)
 
 DEGREE = 3
 
 
 def _uniform_knots(n: int, dtype) -> Float[Array, " n+4"]:
     # Unit spacing with the domain starting at 0: segments are [j, j + 1] for j < n - 3.
-    return jnp.arange(-DEGREE, n + 1, dtype=dtype)
+    return as_inexact(np.arange(-DEGREE, n + 1), dtype)
 
 
 def _clamped_knots(n: int, dtype) -> Float[Array, " n+4"]:
     inner = np.arange(1, n - DEGREE)
     k = np.concatenate([np.zeros(DEGREE + 1), inner, np.full(DEGREE + 1, n - DEGREE)])
-    return jnp.asarray(k, dtype=dtype)
+    return as_inexact(k, dtype)
 
 
 def basis_functions(
@@ -106,9 +113,7 @@ class BSpline(eqx.Module):
             shape, dtype = struct.shape, struct.dtype
             cp = control_points
         else:
-            cp = jnp.asarray(control_points)
-            if not jnp.issubdtype(cp.dtype, jnp.inexact):
-                cp = cp.astype(jnp.result_type(float))
+            cp = as_inexact(control_points)
             shape, dtype = cp.shape, cp.dtype
         if len(shape) != 2 or shape[1] != 3:
             raise ValueError(f"BSpline: `control_points` must have shape (n, 3), got {shape}.")
@@ -131,7 +136,7 @@ class BSpline(eqx.Module):
         elif knots is None:
             k = _uniform_knots(n, dtype)
         else:
-            k = jnp.asarray(knots, dtype=dtype)
+            k = as_inexact(knots, dtype)
             if k.shape != (n + 4,):
                 raise ValueError(
                     f"BSpline: `knots` must have shape (n + 4,) = ({n + 4},) for {n} control "
@@ -278,6 +283,7 @@ class BSpline(eqx.Module):
         i, b = self._basis(knots, u)
         return self.blend(i, b, points)
 
+    @compiled_at_top_level
     def evaluate(self, u: Float[ArrayLike, "*batch"]) -> Float[Array, "*batch 3"]:
         """The point on the curve at parameter(s) `u`; returns shape `u.shape + (3,)`."""
         points, knots = self._checked()
@@ -285,19 +291,29 @@ class BSpline(eqx.Module):
         out = jax.vmap(lambda v: self._point(points, knots, v))(u.reshape(-1))
         return out.reshape(*u.shape, 3)
 
+    @compiled_at_top_level(static=("order",))
     def derivative(self, u: Float[ArrayLike, "*batch"], order: int = 1) -> Float[Array, "*batch 3"]:
         """The `order`-th derivative with respect to the parameter at `u` (autodiff, exact)."""
         if not isinstance(order, int) or order < 0:
             raise ValueError(f"BSpline.derivative: `order` must be an integer >= 0, got {order!r}.")
         points, knots = self._checked()
 
-        def fn(v):
-            return self._point(points, knots, v)
+        def at(v):
+            # The curve is linear in its control points, so only the four basis
+            # functions are differentiated (nested forward mode in `u`, on the span
+            # found once), not the span search and the blend around them.
+            i = self.span(jax.lax.stop_gradient(v))
 
-        for _ in range(order):
-            fn = jax.jacfwd(fn)
+            def d(f):
+                return lambda w: jax.jvp(f, (w,), (jnp.ones_like(w),))[1]
+
+            fn = lambda w: basis_functions(knots, i, w)  # noqa: E731
+            for _ in range(order):
+                fn = d(fn)
+            return self.blend(i, fn(v), points)
+
         u = jnp.asarray(u, dtype=self.knots.dtype)
-        return jax.vmap(fn)(u.reshape(-1)).reshape(*u.shape, 3)
+        return jax.vmap(at)(u.reshape(-1)).reshape(*u.shape, 3)
 
     def quadrature(self, order: int) -> tuple[Float[Array, " q"], Float[Array, " q"]]:
         """Gauss-Legendre nodes `u_q` and weights `w_q` with `order` nodes per segment.
