@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float
 
-from .._misc import check_shape, is_concrete
+from .._misc import check_shape, compiled_at_top_level, is_concrete
 
 
 def _as_corner(value: ArrayLike, name: str) -> Float[Array, "3"]:
@@ -123,6 +123,7 @@ class Grid(eqx.Module):
         """The number of nodes, `nx * ny * nz`."""
         return self.shape[0] * self.shape[1] * self.shape[2]
 
+    @compiled_at_top_level
     def axes(self) -> tuple[Float[Array, " nx"], Float[Array, " ny"], Float[Array, " nz"]]:
         """The node coordinates along each axis: three 1-D arrays of lengths `shape`.
 
@@ -136,6 +137,7 @@ class Grid(eqx.Module):
             out.append((1.0 - s) * self.lower[d] + s * self.upper[d])
         return out[0], out[1], out[2]
 
+    @compiled_at_top_level
     def points(self) -> Float[Array, "nx ny nz 3"]:
         """The node positions, shape `(nx, ny, nz, 3)`; `points()[i, j, k]` is node `(i, j, k)`."""
         return jnp.stack(jnp.meshgrid(*self.axes(), indexing="ij"), axis=-1)

@@ -7,6 +7,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
+from .._misc import compiled_at_top_level
+
 Projection = Literal["perspective", "orthographic"]
 _PROJECTIONS = ("perspective", "orthographic")
 
@@ -142,6 +144,7 @@ class Camera(eqx.Module):
         """The perspective focal length in pixels, `(height / 2) / tan(fov / 2)`."""
         return (self.height / 2) / jnp.tan(jnp.deg2rad(self.fov) / 2)
 
+    @compiled_at_top_level
     def camera_coordinates(self, points: Float[ArrayLike, "... 3"]) -> Float[Array, "... 3"]:
         """Points in the camera frame: components along `right`, `true_up`, `forward`."""
         return (jnp.asarray(points) - self.position) @ self.basis().T
@@ -153,6 +156,7 @@ class Camera(eqx.Module):
             return self.focal_pixels / depth
         return jnp.broadcast_to(self.height / self.ortho_height, depth.shape)
 
+    @compiled_at_top_level
     def project(
         self, points: Float[ArrayLike, "... 3"]
     ) -> tuple[Float[Array, "... 2"], Float[Array, "..."]]:

@@ -15,7 +15,7 @@ from jaxtyping import Array, ArrayLike, Float
 from .._advect._step import rk4_step, velocities
 from .._custom_types import TimeLike
 from .._field._base import AbstractField, curl, divergence, sample
-from .._misc import filter_jit, is_concrete, safe_normalize
+from .._misc import compiled_at_top_level, filter_jit, is_concrete, safe_normalize
 
 Quantity = Literal["speed", "divergence", "vorticity", "normal"]
 
@@ -121,11 +121,13 @@ class Plane(eqx.Module):
         r = np.linspace(self.extent[2], self.extent[3], self.resolution[1])
         return s, r
 
+    @compiled_at_top_level
     def points(self) -> Float[Array, "n_r n_s 3"]:
         """The grid points in space, shape `(n_r, n_s, 3)` (rows along `r`, as images)."""
         s, r = (jnp.asarray(c, self.origin.dtype) for c in self.coordinates())
         return self.origin + s[None, :, None] * self.axes[0] + r[:, None, None] * self.axes[1]
 
+    @compiled_at_top_level
     def project(self, vectors: Float[ArrayLike, "... 3"]) -> Float[Array, "... 3"]:
         """Components of `vectors` along `axes[0]`, `axes[1]` and the normal."""
         frame = jnp.concatenate([self.axes, self.normal[None]], axis=0)
