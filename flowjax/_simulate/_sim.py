@@ -1069,17 +1069,22 @@ def _check_boundary_values(grid: MACGrid, boundary: Boundary) -> Boundary:
     v = check_wall_velocity(v, "Simulation: `boundary.velocity`")
     walls = [a for a in range(grid.dim) if not boundary.is_periodic(a)]
     if not boundary.has_open and walls:
-        length = grid.upper - grid.lower
-        area = [jnp.prod(jnp.delete(length, a)) for a in range(grid.dim)]
-        net = sum((v[a, 1, a] - v[a, 0, a]) * area[a] for a in walls)
-        scale = sum((jnp.abs(v[a, 1, a]) + jnp.abs(v[a, 0, a])) * area[a] for a in walls)
-        eps = 64 * jnp.finfo(jnp.result_type(v)).eps
-
-        def leaks(v):
-            return jnp.abs(net) > eps * scale
-
-        if is_concrete(v) and is_concrete(length):
-            if bool(leaks(v)):
+        # Concrete values are checked in NumPy (eagerly, each `jnp` operation would
+        # compile on its own), traced ones in the program.
+        concrete = is_concrete(v) and is_concrete(grid.lower) and is_concrete(grid.upper)
+        xp = np if concrete else jnp
+        w = np.asarray(v) if concrete else v
+        length = (
+            (np.asarray(grid.upper) - np.asarray(grid.lower))
+            if concrete
+            else (grid.upper - grid.lower)
+        )
+        area = [xp.prod(xp.delete(length, a)) for a in range(grid.dim)]
+        net = sum((w[a, 1, a] - w[a, 0, a]) * area[a] for a in walls)
+        scale = sum((xp.abs(w[a, 1, a]) + xp.abs(w[a, 0, a])) * area[a] for a in walls)
+        eps = 64 * np.finfo(w.dtype).eps
+        if concrete:
+            if bool(abs(net) > eps * scale):
                 raise ValueError(
                     "Simulation: the walls' normal velocities (`boundary.velocity[a, s, a]`) "
                     f"move a net volume of {float(net):.6g} per unit time out of the closed "
@@ -1089,7 +1094,7 @@ def _check_boundary_values(grid: MACGrid, boundary: Boundary) -> Boundary:
         else:
             v = error_if(
                 v,
-                leaks(v),
+                jnp.abs(net) > eps * scale,
                 "Simulation: the walls' normal velocities move a net volume out of the closed box.",
             )
     if v is boundary.velocity:
