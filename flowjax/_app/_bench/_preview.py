@@ -105,7 +105,8 @@ def run(*, quick: bool = False) -> list[dict]:
             baseline_value=1.0 / t_np,
             ratio=fps * t_np,
             goal=">= 30 frame/s",
-            met=fps >= 30 and not quick,
+            # A quick run's smaller problem does not measure the goal: no verdict.
+            met=None if quick else fps >= 30,
             notes=f"{t / frames * 1e3:.0f} ms per frame",
         ),
         *[
