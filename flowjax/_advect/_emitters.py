@@ -28,6 +28,7 @@ from .._misc import (
     is_concrete,
     safe_normalize,
     tiny,
+    top_level,
     warn_renamed,
 )
 from ._advect import (
@@ -337,15 +338,19 @@ class ParticleBuffer(eqx.Module):
         if capacity < 1:
             raise ValueError(f"ParticleBuffer: `capacity` must be positive, got {capacity}.")
         dtype = jnp.result_type(float) if dtype is None else jnp.dtype(dtype)
-        zero = jnp.zeros((), jnp.int32)
+        # At top level the slots are filled on the host and put on the device (eagerly,
+        # each `jnp` fill compiles a program per capacity); inside a trace they are
+        # operations of the program (not constants of the capacity's size).
+        xp, put = (np, jax.device_put) if top_level() else (jnp, lambda a: a)
+        zero = put(xp.zeros((), np.int32))
         return ParticleBuffer(
-            positions=jnp.zeros((capacity, 3), dtype),
-            ages=jnp.zeros((capacity,), dtype),
-            lifetimes=jnp.zeros((capacity,), dtype),
-            alive=jnp.zeros((capacity,), bool),
-            status=jnp.full((capacity,), int(ParticleStatus.EXPIRED), jnp.int32),
-            ids=jnp.full((capacity,), -1, jnp.int32),
-            emitter=jnp.full((capacity,), -1, jnp.int32),
+            positions=put(xp.zeros((capacity, 3), dtype)),
+            ages=put(xp.zeros((capacity,), dtype)),
+            lifetimes=put(xp.zeros((capacity,), dtype)),
+            alive=put(xp.zeros((capacity,), bool)),
+            status=put(xp.full((capacity,), int(ParticleStatus.EXPIRED), np.int32)),
+            ids=put(xp.full((capacity,), -1, np.int32)),
+            emitter=put(xp.full((capacity,), -1, np.int32)),
             next_id=zero,
             dropped=zero,
             nonfinite=zero,
