@@ -866,6 +866,37 @@ def test_round_trip_turbulence(tmp_path):
     assert int(states.spawned[-1]) > 0  # vortices were born
 
 
+def test_turbulence_is_simulated_when_the_field_is_first_used(tmp_path, capsys):
+    # Reading a scene checks it and simulates nothing (so `flowjax check` is quick); the
+    # vortex population is simulated, once, when the field is first read.
+    import flowjax._app._cli as cli
+
+    path = write(
+        tmp_path,
+        "t.toml",
+        scene_with('kind = "uniform"\nvelocity = [0.1, 0, 0]')
+        + '[[primitives]]\nname = "turb"\nkind = "turbulence"\ncapacity = 64\n'
+        '[[primitives.sources]]\nregion = { kind = "point", position = [0, 0, 0] }\n'
+        "rate = 30.0\nradius = 0.1\nstrength = 0.5\nlifetime = 0.5\n",
+    )
+    traced = []
+    listen = lambda event, seconds, **kw: traced.append(kw.get("fun_name"))  # noqa: E731
+    jax.monitoring.register_event_duration_secs_listener(listen)
+    try:
+        assert cli.main(["check", str(path)]) == 0
+        assert "turb (turbulence)" in capsys.readouterr().out
+        scene = flowjax.load_scene(path)
+        assert not [n for n in traced if "simulate" in str(n)], traced
+        field = scene.field
+        simulated = [n for n in traced if "simulate" in str(n)]
+        assert simulated, traced
+        assert scene.field is field and [n for n in traced if "simulate" in str(n)] == simulated
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listen)
+    assert isinstance(field.fields[1], flowjax.TurbulentFlow)
+    assert int(field.fields[1].states.spawned[-1]) > 0
+
+
 # -- hostile input: sizes, missing keys, odd TOML --------------------------------------------
 
 UNIFORM = 'kind = "uniform"\nvelocity = [0, 0, 0]'
@@ -1072,8 +1103,9 @@ def _key_paths(doc, prefix=()):
     return out
 
 
-# The default suite fuzzes the scene without turbulence (whose build compiles a simulation of
-# the vortex population for every new size); the slow suite adds it.
+# The default suite fuzzes the scene without turbulence; the slow suite adds it, and builds
+# each accepted scene's field (which simulates the vortex population, compiling a program
+# for every new size): `flowjax check` itself simulates nothing.
 FUZZ_BASES = {"core": FUZZ_BASE, "turbulence": FUZZ_BASE + FUZZ_TURBULENCE}
 
 
@@ -1131,7 +1163,7 @@ def _address_space_cap(extra_bytes):
         resource.setrlimit(resource.RLIMIT_AS, (soft, hard))
 
 
-def _fuzz_check(tmp_path, base, mutations, counts):
+def _fuzz_check(tmp_path, base, mutations, counts, build=False):
     import copy as copy_
     import io
 
@@ -1150,6 +1182,13 @@ def _fuzz_check(tmp_path, base, mutations, counts):
         code = cli.main(["check", str(path)])
     text = out.getvalue()
     assert "Traceback" not in text, text
+    if code == 0 and build:
+        # `check` reads and checks the file; turbulence is simulated when the field is
+        # first used, and what that finds is a SceneError too, naming the file's keys.
+        try:
+            flowjax.load_scene(path).field  # noqa: B018
+        except flowjax.SceneError as err:
+            code, text = 1, "\n".join([f"{path}: invalid", *err.problems])
     if code == 0:
         counts["ok"] += 1
         return
@@ -1163,7 +1202,7 @@ def _fuzz_check(tmp_path, base, mutations, counts):
     counts["refused"] += 1
 
 
-def _run_fuzz(tmp_path, n, base):
+def _run_fuzz(tmp_path, n, base, build=False):
     import collections
 
     import hypothesis
@@ -1183,7 +1222,7 @@ def _run_fuzz(tmp_path, n, base):
         suppress_health_check=list(hypothesis.HealthCheck),
     )(
         given(st.lists(_mutations(base), min_size=1, max_size=3))(
-            lambda m: _fuzz_check(tmp_path, base, m, counts)
+            lambda m: _fuzz_check(tmp_path, base, m, counts, build)
         )
     )
     flowjax.load_scene(write(tmp_path, "base.toml", base))  # valid; compiled before the cap
@@ -1205,4 +1244,4 @@ def test_check_survives_mutated_scenes(tmp_path):
 @pytest.mark.slow
 @pytest.mark.parametrize("base", sorted(FUZZ_BASES))
 def test_check_survives_many_mutated_scenes(tmp_path, base):
-    _run_fuzz(tmp_path, 400, FUZZ_BASES[base])
+    _run_fuzz(tmp_path, 400, FUZZ_BASES[base], build=base == "turbulence")

@@ -22,7 +22,7 @@ def _cmd_check(args: argparse.Namespace) -> int:
     from .._scene import SceneError
 
     try:
-        scene = _load(args.scene)
+        scene = _load(args.scene, build=False)  # reads and checks; simulates nothing
     except SceneError as e:
         print(str(e))
         return EXIT_INVALID

@@ -107,10 +107,13 @@ def _error(message: str) -> None:
     print(f"flowjax: error: {message}", file=sys.stderr)
 
 
-def _load(path: str):
+def _load(path: str, *, build: bool = True):
     from .._scene import load_scene
 
-    return load_scene(path)
+    scene = load_scene(path)
+    if build:
+        scene.field  # noqa: B018  # turbulence is simulated here: its problems are the file's
+    return scene
 
 
 def _scene_or_exit(path: str):

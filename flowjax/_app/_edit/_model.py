@@ -577,8 +577,11 @@ class SceneModel:
 
     def _build(self, doc: dict) -> Scene:
         try:
-            # The reader copies what it keeps and changes nothing it is given.
-            return _load_document(doc, self.path, str(self.path))
+            # The reader copies what it keeps and changes nothing it is given. The field is
+            # built here (turbulence simulated), so an edit it refuses is never applied.
+            scene = _load_document(doc, self.path, str(self.path))
+            scene.field  # noqa: B018
+            return scene
         except SceneError as e:
             problems = [p.removeprefix(f"{self.path}:") for p in e.problems]
             raise EditError(problems) from None

@@ -10,6 +10,7 @@ import copy
 import dataclasses
 import importlib.resources
 import math
+import threading
 import tomllib
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -198,6 +199,30 @@ class _Entry:
     motion: bool
 
 
+class _Deferred:
+    """A scene's field whose turbulence is simulated on first use, once (several threads
+    may ask: the editor's fit runs in one)."""
+
+    def __init__(self, build: Callable[[], Superposition]):
+        self._build: Callable[[], Superposition] | None = build
+        self._lock = threading.Lock()
+        self._value: Superposition | None = None
+        self._error: SceneError | None = None
+
+    def get(self) -> Superposition:
+        with self._lock:
+            if self._build is not None:
+                build, self._build = self._build, None
+                try:
+                    self._value = build()
+                except SceneError as err:
+                    self._error = err
+            if self._error is not None:
+                raise self._error
+            assert self._value is not None
+            return self._value
+
+
 # Frozen dataclass rather than an `eqx.Module`: a Scene is a document that holds pytrees
 # (its field, targets and regularizers), not a pytree to transform itself.
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -227,7 +252,7 @@ class Scene:
     [`flowjax.save_scene`][].
     """
 
-    field: Superposition
+    _built: "Superposition | _Deferred" = dataclasses.field(repr=False)
     primitives: tuple[str, ...]
     kinds: tuple[str, ...]
     targets: tuple[AbstractTarget, ...]
@@ -245,6 +270,15 @@ class Scene:
     _entries: tuple[_Entry, ...] = dataclasses.field(default=(), repr=False)
     _sections: dict = dataclasses.field(default_factory=dict, repr=False)
     _folder: Path = dataclasses.field(default=Path("."), repr=False)
+
+    @property
+    def field(self) -> Superposition:
+        """The scene's flow (see the class's attributes). A turbulence primitive's vortex
+        population is simulated over the scene's interval the first time this is read
+        (not by [`flowjax.load_scene`][], so that checking a file simulates nothing); a
+        problem found then raises [`flowjax.SceneError`][] as `load_scene` would."""
+        built = self._built
+        return built.get() if isinstance(built, _Deferred) else built
 
     def with_field(self, field: AbstractField) -> "Scene":
         """The same scene with its field replaced by `field` (for example a fitted one,
@@ -265,7 +299,7 @@ class Scene:
                     f"Scene.with_field: a parameter of shape {np.shape(a)} has shape "
                     f"{np.shape(b)} in `field`."
                 )
-        return dataclasses.replace(self, field=field)
+        return dataclasses.replace(self, _built=field)
 
     @property
     def choices(self) -> tuple[str, ...]:
@@ -654,6 +688,16 @@ def scene_memory(
     )
 
 
+def _still(motion: dict | None) -> AbstractField:
+    # The stand-in for a primitive not built yet: no flow, under the primitive's motion.
+    from ..._field._point import Uniform
+
+    still: AbstractField = Uniform(np.zeros(3, jax.dtypes.canonicalize_dtype(float)))
+    if motion is not None:
+        still = RigidMotion(still, **{k: to_param(x) for k, x in motion.items()})
+    return still
+
+
 def _check_bounds(r: Reader, field, index: int, entry: _Entry, path: str) -> None:
     for key, (lo, hi) in entry.bounds.items():
         value = np.asarray(_getter(index, entry, key)(field))
@@ -687,7 +731,8 @@ def load_scene(path: str | Path) -> Scene:
     reported at once in one [`flowjax.SceneError`][], each as
     `file:key.path: what was expected, what was found`. Relative paths inside the file
     (imported lattices) are relative to the file's folder. Nothing in a scene file is
-    ever evaluated as code or unpickled.
+    ever evaluated as code or unpickled. Turbulence is not simulated here but when the
+    scene's `field` is first read (see [`flowjax.Scene`][]).
 
     **Arguments:**
 
@@ -881,15 +926,23 @@ def _load_document(doc: dict, path: Path, label: str) -> Scene:
     if r.problems:
         raise SceneError(r.problems, path)
     rest = [i for i in range(len(entries)) if i not in order]
+    blend = [to_param(w) for w in weights]
     if rest:
-        ctx.mean_field = Superposition(
-            [fields[i] for i in order], [to_param(weights[i]) for i in order]
-        )
+        ctx.mean_field = Superposition([fields[i] for i in order], [blend[i] for i in order])
+    # Turbulence (built on the mean flow) is simulated when the field is first used. The
+    # checks below read parameters only (bounds, regularizers: weights and motions, never
+    # the turbulence itself), so they run on the field with a still stand-in in its place.
+    field = Superposition(
+        [f if f is not None else _still(motions[i]) for i, f in enumerate(fields)],
+        blend,
+    )
+
+    def finish() -> Superposition:
         for i in rest:
             build(i)
-    if r.problems:
-        raise SceneError(r.problems, path)
-    field = Superposition(fields, [to_param(w) for w in weights])
+        if r.problems:
+            raise SceneError(r.problems, path)
+        return Superposition(fields, blend)
 
     parameters, wheres, bounds = [], [], []
     for i, e in enumerate(entries):
@@ -925,7 +978,7 @@ def _load_document(doc: dict, path: Path, label: str) -> Scene:
         if k in doc
     }
     return Scene(
-        field=field,
+        _Deferred(finish) if rest else field,
         primitives=tuple(e.name for e in entries),
         kinds=tuple(e.kind for e in entries),
         targets=tuple(targets),
