@@ -35,13 +35,15 @@ def _timed_target():
 
 
 # Every solver fits here; each jaxopt solver compiles a program of its own for every fit
-# (5-10 s), so lbfgsb's unbounded fit is slow: `test_bounds_are_respected[lbfgsb]` fits
-# with lbfgsb in the default suite and checks that it converges to the optimum (at the
-# bounds, and in the unbounded component).
+# (5-10 s: its line search holds several copies of the objective), so the jaxopt fits are
+# slow: `test_bounds_are_respected[lbfgsb]` and `[projected-gradient]` fit through the
+# same jaxopt adapter in the default suite and check that it converges to the optimum
+# (at the bounds, and in the unbounded component); a quasi-Newton minimiser's unbounded
+# fit is checked by default with `bfgs`.
 @parametrize(
     "solver",
     ["levenberg-marquardt", "gauss-newton", "dogleg", "bfgs", "lbfgs", "lbfgsb"],
-    default=["levenberg-marquardt", "gauss-newton", "dogleg", "bfgs", "lbfgs"],
+    default=["levenberg-marquardt", "gauss-newton", "dogleg", "bfgs"],
 )
 def test_fit_recovers_uniform_velocity(solver):
     field = flowjax.Uniform([0.0, 0.0, 0.0])
@@ -574,6 +576,20 @@ def test_restarts_resume_bit_for_bit(tmp_path):
     np.testing.assert_array_equal(
         np.asarray(resumed.field.velocity), np.asarray(full.field.velocity)
     )
+
+
+def test_reverse_mode_checkpoints_only_what_would_store_much():
+    # Reverse mode through a plain scan stores every step's intermediates: a fit uses it
+    # for a few particles over a few steps (a program far cheaper to compile) and the
+    # checkpointed scan, whose memory does not grow with the steps, beyond.
+    from flowjax._design._fit import PLAIN_SCAN_PARTICLE_STEPS, _checkpoint_pays
+
+    few = [_timed_target()]  # one particle
+    assert not _checkpoint_pays(few, N_STEPS)
+    assert not _checkpoint_pays(few, PLAIN_SCAN_PARTICLE_STEPS)
+    assert _checkpoint_pays(few, PLAIN_SCAN_PARTICLE_STEPS + 1)
+    wide = flowjax.ReachTarget(flowjax.Box([0.5, -1, -1], [2, 1, 1]), np.zeros((300, 3)))
+    assert _checkpoint_pays([*few, wide], N_STEPS)
 
 
 def test_targets_sharing_seeds_are_advected_once():

@@ -352,7 +352,8 @@ class _Problem(eqx.Module):
     dt: float = eqx.field(static=True)
     n_steps: int = eqx.field(static=True)
     reparameterize: bool = eqx.field(static=True)
-    # Forward-mode Jacobians cannot pass a checkpointed scan; reverse mode wants one.
+    # Forward-mode Jacobians cannot pass a checkpointed scan; reverse mode wants one when
+    # the stored intermediates would be large (`_checkpoint_pays`).
     checkpoint: bool = eqx.field(static=True)
     # Every target's seeds, each distinct set once (targets often share their seeds: a
     # path and a bucket for the same water), advected as one batch; `blocks[i]` is the
@@ -1002,6 +1003,19 @@ class _Stepper:
         return self._step(z, state)
 
 
+# Reverse mode through a plain scan stores every step's intermediates; a checkpointed scan
+# stores a few states and recomputes the rest, at the price of a program ~1.5-2x as large to
+# compile (an L-BFGS-B fit of 2 particles over 10 steps: 13.3 s against 8.5 s). Below this
+# many particle-steps the stored intermediates are small (a spline flow's are some 64 KiB
+# per particle and step: 128 MiB at the limit), so the plain scan is used.
+PLAIN_SCAN_PARTICLE_STEPS = 2048
+
+
+def _checkpoint_pays(targets: Sequence[AbstractTarget], n_steps: int) -> bool:
+    particles = sum(int(np.prod(t.seeds.shape[:-1])) for t in targets)
+    return particles * int(n_steps) > PLAIN_SCAN_PARTICLE_STEPS
+
+
 def _seed_plan(targets: Sequence[AbstractTarget]) -> tuple[Array | None, tuple | None]:
     """The distinct seed sets of `targets`, concatenated, and each target's slice of them
     (`(None, None)` when the seeds are not concrete or their dtypes differ)."""
@@ -1375,7 +1389,7 @@ def fit(
             jacobian = choose_jacobian(n_par, n_res, itemsize)
             choice = _as_solver(solver, rtol, atol, learning_rate, jacobian)
     forward = least_squares and jacobian in ("fwd", "matrix-free")
-    problem = make_problem(checkpoint=not forward)
+    problem = make_problem(checkpoint=not forward and _checkpoint_pays(targets, n_steps))
     stepper = _Stepper(
         choice,
         problem,
