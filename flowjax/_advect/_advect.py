@@ -463,7 +463,8 @@ def advect_with_status(
     controller = check_controller(stepsize_controller, method, owner)
     single = x.ndim == 1
     x = x.reshape(-1, 3)
-    status = jnp.full(x.shape[:1], int(ParticleStatus.ALIVE), jnp.int32)
+    # A host constant: eagerly, `jnp.full` would compile a program per particle count.
+    status = jax.device_put(np.full(x.shape[:1], int(ParticleStatus.ALIVE), np.int32))
     if n_steps == 0 or x.shape[0] == 0:
         out = jnp.broadcast_to(x[None], (n_steps + 1, *x.shape))
     elif is_fixed(method):
@@ -483,6 +484,12 @@ def advect_with_status(
             max_steps,
             checkpoint,
         )
+    return _finished(out, status, single, owner)
+
+
+# One program (called outside a trace, each operation would compile on its own, per shape).
+@filter_jit
+def _finished(out, status, single: bool, owner: str):
     out = error_if(
         out,
         ~jnp.all(jnp.isfinite(out)),

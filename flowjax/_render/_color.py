@@ -6,6 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float, Int
 
+from .._misc import filter_jit
 from ._camera import Camera
 from ._image import srgb_to_linear
 
@@ -65,6 +66,9 @@ def particle_colors(
     return lut[i] * (1 - f) + lut[i + 1] * f
 
 
+# One compiled program per shape (eagerly, each of the operations below would be a program
+# of its own, ~20 ms each, on every render's first frame).
+@filter_jit
 def id_colors(ids: Int[ArrayLike, " N"]) -> Float[Array, "N 3"]:
     """A distinct, stable colour per particle id (a golden-ratio walk around the hue
     circle), scene-linear RGB of shape `(N, 3)`: the same particle keeps its colour in
@@ -84,6 +88,7 @@ def id_colors(ids: Int[ArrayLike, " N"]) -> Float[Array, "N 3"]:
     return srgb_to_linear(rgb)
 
 
+@filter_jit
 def motion_vectors(
     camera: Camera,
     current: Float[ArrayLike, "N 3"],
