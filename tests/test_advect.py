@@ -148,15 +148,23 @@ def _grads_and_central_differences(loss, z, others=(), step=1e-6):
     return grads, (up - down) / (2 * h)
 
 
+# The checkpointed scan (the default) by default; the plain scan and another method and
+# checkpoint count in the slow suite. (By default the plain scan's reverse mode is checked
+# against the exact gradient through `advect_particles` in
+# test_advect_particles_freezes_at_nan_and_keeps_gradients.)
 @pytest.mark.parametrize(
     "method, checkpoints",
-    [("rk4", (False, True)), pytest.param("midpoint", (3,), marks=pytest.mark.slow)],
+    [
+        ("rk4", (True,)),
+        pytest.param("rk4", (False,), marks=pytest.mark.slow),
+        pytest.param("midpoint", (3,), marks=pytest.mark.slow),
+    ],
 )
 def test_gradients_match_finite_differences(method, checkpoints, x64):
     # With respect to the field's parameters and the initial positions at once, through
-    # every frame of the trajectory, by a plain and a checkpointed scan. Checkpointing
+    # every frame of the trajectory, by a plain or a checkpointed scan. Checkpointing
     # changes how the gradient is formed, not the trajectory: one set of finite
-    # differences serves both.
+    # differences serves any number of them.
     field = Swirl(jnp.array(1.5), jnp.array(0.7))
     x0 = _points(3, seed=4)
     (loss, z), *others = (_flat_loss(field, x0, 0.0, 0.1, 12, method, c) for c in checkpoints)
@@ -245,21 +253,30 @@ def test_no_retrace_when_values_change():
             traces.append(None)  # runs only while tracing
             return self.u * jnp.ones_like(x)
 
-    x0 = np.zeros((5, 3), np.float32)
-    flowjax.advect(Counting(_device(1.0)), x0, 0.0, 0.1, 7)
+    # (The particle count and step counts of the tests above and below: the eager
+    # checks on the trajectories are compiled per shape.)
+    x0 = np.zeros((4, 3), np.float32)
+    flowjax.advect(Counting(_device(1.0)), x0, 0.0, 0.1, 5)
     first = len(traces)
     assert first > 0
-    out = flowjax.advect(Counting(_device(2.0)), x0 + 1.0, 0.5, 0.2, 7)
+    out = flowjax.advect(Counting(_device(2.0)), x0 + 1.0, 0.5, 0.2, 5)
     assert len(traces) == first
-    np.testing.assert_allclose(out[-1], 1.0 + 2.0 * 0.2 * 7, rtol=1e-6)
-    flowjax.advect(Counting(_device(2.0)), x0, 0.0, 0.1, 8)  # n_steps is static
+    np.testing.assert_allclose(out[-1], 1.0 + 2.0 * 0.2 * 5, rtol=1e-6)
+    flowjax.advect(Counting(_device(2.0)), x0, 0.0, 0.1, 6)  # n_steps is static
     assert len(traces) > first
 
 
 def test_advect_particles_freezes_at_nan_and_keeps_gradients():
     field = NanBeyond(jnp.array(1.0), edge=1.02)
     x0 = _device([[0.0, 0.0, 0.0], [-1.0, 1.0, 0.0], [-3.0, 2.0, 0.0]])
-    out = flowjax.advect_particles(field, x0, 0.0, 0.1, 30)
+
+    # The trajectories and d(sum of final x) / d speed, in one program: the gradient's
+    # primal (without checkpoints, the same path) is the trajectory checked first.
+    def loss(f):
+        out = flowjax.advect_particles(f, x0, 0.0, 0.1, 30, checkpoint=False)
+        return jnp.sum(out.positions[-1, :, 0]), out
+
+    g, out = eqx.filter_jit(eqx.filter_grad(loss, has_aux=True))(field)
     positions, alive = np.asarray(out.positions), np.asarray(out.alive)
     assert np.all(np.isfinite(positions))
     # Particle 0 reaches x = 1 after 10 steps; the next step samples x = 1.05: frozen.
@@ -272,13 +289,8 @@ def test_advect_particles_freezes_at_nan_and_keeps_gradients():
     np.testing.assert_array_equal(out.last_frame, [10, 20, 30])
     assert int(out.count(flowjax.ParticleStatus.NONFINITE)) == 2
 
-    # d(sum of final x) / d speed: the frozen particles moved for 1 and 2 seconds (their
-    # rejected steps contribute nothing, not NaN), the third for 3.
-    def loss(f):
-        out = flowjax.advect_particles(f, x0, 0.0, 0.1, 30, checkpoint=False)
-        return jnp.sum(out.positions[-1, :, 0])
-
-    g = eqx.filter_jit(jax.grad(loss))(field)
+    # The gradient: the frozen particles moved for 1 and 2 seconds (their rejected steps
+    # contribute nothing, not NaN), the third for 3.
     np.testing.assert_allclose(g.speed, 1.0 + 2.0 + 3.0, rtol=1e-5)
 
     with pytest.raises(Exception, match="advect_particles"):
@@ -306,7 +318,9 @@ def test_advect_particles_bounds(method):
     field = flowjax.Uniform([1.0, 0.0, 0.0])
     x0 = np.array([[0.0, 0.0, 0.0], [-0.5, 0.5, 0.0], [2.0, 0.0, 0.0]], np.float32)
     bounds = ([-1.0, -1.0, -1.0], [0.55, 1.0, 1.0])
-    out = flowjax.advect_particles(field, _device(x0), 0.0, 0.1, 20, method, bounds=bounds)
+    # (30 frames, 3 particles: the shapes of the test above, whose eager checks of the
+    # trajectory are compiled per shape.)
+    out = flowjax.advect_particles(field, _device(x0), 0.0, 0.1, 30, method, bounds=bounds)
     s = flowjax.ParticleStatus
     np.testing.assert_array_equal(out.status, [s.OUT_OF_BOUNDS] * 3)
     # x = 0.6 at frame 6 is the first position outside; frozen there.
@@ -314,7 +328,7 @@ def test_advect_particles_bounds(method):
     positions = np.asarray(out.positions)
     np.testing.assert_allclose(positions[6:, 0, 0], 0.6, atol=1e-5)
     np.testing.assert_allclose(positions[11:, 1, 0], 0.6, atol=1e-5)
-    np.testing.assert_allclose(positions[:, 2], np.broadcast_to(x0[2], (21, 3)))
+    np.testing.assert_allclose(positions[:, 2], np.broadcast_to(x0[2], (31, 3)))
     assert int(out.n_alive) == 0
 
 
@@ -385,7 +399,27 @@ def test_sink_swallows_particles_at_the_analytic_time():
     d /= np.linalg.norm(d, axis=1, keepdims=True)
     r0 = np.array([0.06, 0.15, 0.17, 0.3, 0.5, 0.8, 0.95, 1.3])  # t* up to 1.05 s
     x0 = _device(np.asarray(sink.position) + r0[:, None] * d)
-    out = flowjax.advect_particles(sink, x0, 0.0, dt, n)
+
+    # `advect` (what fits use) stops them the same way. Their derivatives stay finite, in
+    # forward mode (the fits' Jacobians: one JVP gives the trajectories and their
+    # derivative with respect to the strength, in every frame) and in reverse mode
+    # through `advect_particles`, whose trajectory (the gradient's primal, without
+    # checkpoints: the same path) is checked against r(t) below. All in one program.
+    def final(strength):
+        f = flowjax.Sink(sink.position, strength)
+        return flowjax.advect(f, x0, 0.0, dt, n, checkpoint=False)
+
+    def loss(f):
+        out = flowjax.advect_particles(f, x0, 0.0, dt, n, checkpoint=False)
+        return jnp.sum(out.positions[-1] ** 2), out
+
+    @eqx.filter_jit
+    def run(sink):
+        m_ = sink.strength
+        forward = jax.jvp(final, (m_,), (jnp.ones_like(m_),))
+        return forward, eqx.filter_grad(loss, has_aux=True)(sink)
+
+    (xs, j), (g, out) = run(sink)
     s = flowjax.ParticleStatus
     t_star = r0**3 / (3 * m)
     reaches = t_star < n * dt
@@ -404,24 +438,7 @@ def test_sink_swallows_particles_at_the_analytic_time():
         exact = np.cbrt(r0[i] ** 3 - 3 * m * k * dt)
         np.testing.assert_allclose(r[k, i], exact, atol=1e-3 * r0[i])
 
-    # `advect` (what fits use) stops them the same way. Their derivatives stay finite, in
-    # forward mode (the fits' Jacobians: one JVP gives the trajectories and their
-    # derivative with respect to the strength, in every frame) and in reverse mode
-    # through `advect_particles`.
-    def final(strength):
-        f = flowjax.Sink(sink.position, strength)
-        return flowjax.advect(f, x0, 0.0, dt, n, checkpoint=False)
-
-    m_ = jnp.asarray(m, jnp.float32)
-    xs, j = jax.jit(lambda s_: jax.jvp(final, (s_,), (jnp.ones_like(s_),)))(m_)
     np.testing.assert_allclose(xs, out.positions, atol=1e-6)
-    g = eqx.filter_jit(
-        jax.grad(
-            lambda f: jnp.sum(
-                flowjax.advect_particles(f, x0, 0.0, dt, n, checkpoint=False).positions[-1] ** 2
-            )
-        )
-    )(sink)
     assert np.all(np.isfinite(np.asarray(j))) and np.isfinite(g.strength)
     assert all(np.all(np.isfinite(leaf)) for leaf in jax.tree.leaves(g))
 
@@ -468,13 +485,22 @@ def test_steep_or_switched_fields_that_are_resolved_are_not_flagged():
     # The check compares velocities of one instant only, so a wind switched on and off
     # within a frame is no reason to stop anything; neither is a Lamb-Oseen core turning
     # particles by up to 0.5 rad per frame, nor a particle on a stagnation point.
-    wind = flowjax.Keyframes([0.0, 0.31, 0.52], [0.0, 1.0, 0.0], interpolation="step")
-    gust = flowjax.Superposition([flowjax.Uniform([2.0, 0.0, 1.0])], [wind])
-    core = flowjax.LineVortex([0.0, 0.0, 0.0], [0.0, 0.0, 1.0], 1.0, 0.2, core="lamb-oseen")
-    # Between two equal sources at +-1, the origin is a stagnation point.
-    pair = flowjax.Source([1.0, 0.0, 0.0], 1.0) + flowjax.Source([-1.0, 0.0, 0.0], 1.0)
+    # Between two equal sources at +-1, the origin is a stagnation point. Both flows are
+    # one sum, of one structure (so one compiled program), whose other terms are zero:
+    # the gust and the core with the sources' strength zero, then the sources alone.
+    def flow(wind_on, circulation, source_strength):
+        wind = flowjax.Keyframes([0.0, 0.31, 0.52], [0.0, wind_on, 0.0], interpolation="step")
+        gust = flowjax.Superposition([flowjax.Uniform([2.0, 0.0, 1.0])], [wind])
+        core = flowjax.LineVortex(
+            [0.0, 0.0, 0.0], [0.0, 0.0, 1.0], circulation, 0.2, core="lamb-oseen"
+        )
+        pair = flowjax.Source([1.0, 0.0, 0.0], source_strength) + flowjax.Source(
+            [-1.0, 0.0, 0.0], source_strength
+        )
+        return gust + core + pair
+
     x0 = _device(np.concatenate([_points(12, seed=7) * 0.3, np.zeros((1, 3))]))
-    for field in (gust + core, pair):
+    for field in (flow(1.0, 1.0, 0.0), flow(0.0, 0.0, 1.0)):
         out = flowjax.advect_particles(field, x0, 0.0, 1 / 30, 30)
         np.testing.assert_array_equal(out.status, flowjax.ParticleStatus.ALIVE)
 
@@ -643,11 +669,11 @@ def test_diffrax_solver_and_controller_objects():
     import diffrax
 
     field = Swirl(jnp.asarray(1.3), jnp.asarray(0.8))
-    x0 = _device(_points(5))
+    x0 = _device(_points(4))  # the shapes of the first test's (4 particles, 6 frames)
     heun = flowjax.advect(
-        field, x0, 0.0, 0.1, 6, diffrax.Heun(), stepsize_controller=diffrax.ConstantStepSize()
+        field, x0, 0.0, 0.1, 5, diffrax.Heun(), stepsize_controller=diffrax.ConstantStepSize()
     )
-    ours = flowjax.advect(field, x0, 0.0, 0.1, 6, method="heun")
+    ours = flowjax.advect(field, x0, 0.0, 0.1, 5, method="heun")
     np.testing.assert_allclose(heun, ours, atol=1e-5)
     controller = diffrax.PIDController(rtol=1e-5, atol=1e-5)
     with pytest.raises(ValueError, match="`method` must be one of .* or a diffrax solver"):

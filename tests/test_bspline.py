@@ -31,15 +31,18 @@ N_PARAMETERS = 64
 class Curve(NamedTuple):
     """What the checks read off a curve: at each parameter, the point and its first three
     derivatives (`values`), the span and the four basis functions; for an open curve, the
-    arc length with 16 (the default) and 64 Gauss-Legendre nodes per segment; and for the
-    4-node rule, its nodes, weights, known spans, searched spans, basis and its derivative
-    at the known spans, and basis at the searched spans (`quadrature`)."""
+    arc length with 16 (the default) and 64 Gauss-Legendre nodes per segment, and the
+    gradients of the arc length (in the control points) and of `|Q(u_0)|^2` (in the
+    control points and the first parameter `u_0`) (`gradients`); and for the 4-node rule,
+    its nodes, weights, known spans, searched spans, basis and its derivative at the known
+    spans, and basis at the searched spans (`quadrature`)."""
 
     values: list
     span: Array
     basis: Array
     length: Array | None
     length_64: Array | None
+    gradients: tuple | None
     quadrature: tuple
 
 
@@ -60,8 +63,20 @@ def _curve(spline, u):
         jax.vmap(spline.basis_with_derivative)(nodes)[1],
     )
     # (No test here reads the length of a closed curve of this size: not compiled for one.)
-    lengths = (None, None) if spline.closed else (spline.arc_length(), spline.arc_length(64))
-    return Curve(values, span, basis, *lengths, quadrature)
+    if spline.closed:
+        return Curve(values, span, basis, None, None, None, quadrature)
+
+    def rebuilt(p):  # the curve of control points `p`, built as a user's would be
+        return flowjax.BSpline(p, spline.knots)
+
+    p = spline.control_points
+    gradients = (
+        jax.grad(lambda p: rebuilt(p).arc_length())(p),
+        jax.grad(lambda p, s: jnp.sum(rebuilt(p).evaluate(s) ** 2), (0, 1))(p, u[0]),
+    )
+    return Curve(
+        values, span, basis, spline.arc_length(), spline.arc_length(64), gradients, quadrature
+    )
 
 
 def curve(spline, u) -> Curve:
@@ -76,8 +91,8 @@ def curve(spline, u) -> Curve:
     )
 
 
-# Curves of other sizes (a Bezier segment, a loop of many points) need only their points
-# and length: one program each.
+# A curve of another size (a loop of many points) needs only its points and length: one
+# program.
 @eqx.filter_jit
 def _points_and_length(spline, u, order=16):
     return spline.evaluate(u), spline.arc_length(order)
@@ -381,15 +396,20 @@ def test_arc_length_of_a_straight_line(x64):
 
 
 def test_arc_length_of_a_parabola(x64):
-    # Clamped with four control points is a cubic Bezier curve. These are the parabola
-    # (t, t^2, 0), 0 <= t <= 1, degree-elevated from the quadratic Bezier (0,0), (1/2,0), (1,1).
-    points = np.array([[0, 0, 0], [1 / 3, 0, 0], [2 / 3, 1 / 3, 0], [1, 1, 0.0]])
-    spline = flowjax.BSpline(points, clamped=True)
+    # The parabola (t, t^2, 0), 0 <= t <= 1, is a cubic spline on any knots: on the clamped
+    # knots 0, 0, 0, 0, 1/6, ..., 5/6, 1, 1, 1, 1 its control points are the values of its
+    # blossom (polar form) at three consecutive interior knots a, b, c: ((a + b + c) / 3,
+    # (ab + bc + ca) / 3, 0). (With four control points, the cubic Bezier curve degree-
+    # elevated from the quadratic (0,0), (1/2,0), (1,1); nine, as the other curves here,
+    # share their compiled program.)
+    knots = np.concatenate([[0.0] * 3, np.linspace(0, 1, 7), [1.0] * 3])
+    a, b, c = (knots[k : k + 9] for k in (1, 2, 3))
+    points = np.stack([(a + b + c) / 3, (a * b + b * c + c * a) / 3, 0 * a], 1)
     t = np.linspace(0, 1, 9)
-    on_curve, length = _points_and_length(spline, jax.device_put(t))
-    np.testing.assert_allclose(np.asarray(on_curve), np.stack([t, t**2, 0 * t], 1), atol=1e-14)
+    at = curve(flowjax.BSpline(points, knots), t)
+    np.testing.assert_allclose(at.values[0], np.stack([t, t**2, 0 * t], 1), atol=1e-14)
     exact = (2 * np.sqrt(5) + np.arcsinh(2)) / 4
-    np.testing.assert_allclose(float(length), exact, rtol=1e-12)
+    np.testing.assert_allclose(float(at.length), exact, rtol=1e-12)
 
 
 def test_arc_length_of_a_closed_loop_near_circle(x64):
@@ -454,50 +474,38 @@ def test_bad_values_inside_jit_raise():
         at_one_and_a_half(*jax.device_put((good, bad_knots)))
 
 
-# Parameters on and off a first segment whose control points coincide (see below).
-_DEGENERATE_U = [0.0, 0.5, 0.999, 1.5, 2.5]
-
-
-@eqx.filter_jit
-def _length_and_gradients(p, s):
-    """For the uniform curve of control points `p`: its points and first two derivatives
-    at `_DEGENERATE_U`, the gradients of its length and of `|Q(s)|^2` with respect to `p`
-    and `s`, and its length. One program for the two tests below."""
-    spline = flowjax.BSpline(p)
-    u = jnp.asarray(_DEGENERATE_U, p.dtype)
-    values = (spline.evaluate(u), spline.derivative(u), spline.derivative(u, 2))
-    grads = jax.grad(lambda p, s: flowjax.BSpline(p).arc_length(), (0, 1))(p, s)
-    grads_eval = jax.grad(lambda p, s: jnp.sum(flowjax.BSpline(p).evaluate(s) ** 2), (0, 1))(p, s)
-    return values, grads, grads_eval, spline.arc_length()
+# The degenerate curves are open uniform curves of nine points, as most curves here: their
+# values, lengths and gradients are read off the program the other tests compile.
 
 
 def test_coincident_control_points_give_no_nan(x64):
-    # All four points of the first segment coincide: the tangent vanishes along it.
-    points = np.array([[0.0, 0, 0]] * 4 + [[1.0, 0, 0], [1.0, 1, 0]])
-    s = jax.device_put(np.float64(0.5))
-    out = _length_and_gradients(jax.device_put(points), s)
-    for leaf in jax.tree_util.tree_leaves(out):
-        assert np.all(np.isfinite(np.asarray(leaf)))
-    tangent = np.asarray(out[0][1])
-    assert _DEGENERATE_U[1] == 0.5
-    np.testing.assert_allclose(tangent[1], 0.0, atol=1e-15)
+    # All four points of the first segment coincide: the tangent vanishes along it. The
+    # first parameter (0.5, where `|Q|^2` is differentiated) lies on that segment.
+    points = np.array(
+        [[0.0, 0, 0]] * 4 + [[1.0, 0, 0], [1.0, 1, 0], [2.0, 1, 0.5]] + [[2.0, 2, 1]] * 2
+    )
+    u = [0.5, 0.0, 0.999, 1.5, 2.5, 5.9]
+    at = curve(flowjax.BSpline(points), u)
+    checked = (at.values[:3], at.length, at.length_64, at.gradients)
+    for leaf in jax.tree_util.tree_leaves(checked):
+        assert np.all(np.isfinite(leaf))
+    np.testing.assert_allclose(at.values[1][0], 0.0, atol=1e-15)
     # All points equal: a point, of length zero (to round-off), with a finite gradient.
-    out = _length_and_gradients(jax.device_put(np.ones((6, 3))), s)
-    for leaf in jax.tree_util.tree_leaves(out):
-        assert np.all(np.isfinite(np.asarray(leaf)))
-    assert abs(float(out[-1])) < 1e-12
+    at = curve(flowjax.BSpline(np.ones((9, 3))), u)
+    for leaf in jax.tree_util.tree_leaves((at.values[:3], at.gradients)):
+        assert np.all(np.isfinite(leaf))
+    assert abs(float(at.length)) < 1e-12
 
 
 def test_arc_length_gradient_matches_finite_differences(x64):
     rng = np.random.default_rng(10)
-    points = rng.normal(size=(6, 3))
-    s = jax.device_put(np.float64(0.5))
+    points = rng.normal(size=(9, 3))
 
     def length(p):
-        return float(_length_and_gradients(jax.device_put(p), s)[-1])
+        return float(curve(flowjax.BSpline(p), 0.5).length)
 
-    g = np.asarray(_length_and_gradients(jax.device_put(points), s)[1][0]).ravel()
+    g = curve(flowjax.BSpline(points), 0.5).gradients[0].ravel()
     h = 1e-6
-    steps = h * np.eye(18).reshape(18, 6, 3)
+    steps = h * np.eye(27).reshape(27, 9, 3)
     fd = np.array([(length(points + e) - length(points - e)) / (2 * h) for e in steps])
     np.testing.assert_allclose(g, fd, atol=1e-7)

@@ -22,6 +22,8 @@ from jaxtyping import Array
 
 import flowjax
 
+from .helpers import parametrize
+
 # The particles every case advects, as NumPy: `jnp` arithmetic here would compile its
 # programs when this file is collected, in every test worker.
 X = np.zeros((4, 3), np.float32) + np.array([0.5, 0.3, 0.1], np.float32)
@@ -141,7 +143,11 @@ def test_the_scene_is_valid():
     assert np.all(np.isfinite(np.asarray(_advect(_scene()))))
 
 
-@pytest.mark.parametrize("case", list(CASES))
+# The adaptive solve is the one case in the slow suite: tracing diffrax's adaptive solve
+# takes seconds, and it validates the field with the same `prepare` branch as the fixed
+# steps of every other case (test_advect.py's test_adaptive_matches_exact runs that solve
+# in the default suite).
+@parametrize("case", list(CASES), default=[c for c in CASES if c != "adaptive uniform"])
 def test_bad_value_is_named(case):
     run, words = CASES[case]
     with pytest.raises(Exception) as info:
@@ -162,8 +168,10 @@ def test_prepared_evaluation_equals_plain_calls():
             flowjax.DirectedFlow([0.0, 0, 0], [0.0, 1, 0]),
         ]
     )
-    plain = jax.vmap(lambda p: field(p, 0.0))(X)
-    np.testing.assert_array_equal(np.asarray(flowjax.sample(field, X)), np.asarray(plain))
+    # Each side compiled as one program: run eagerly, every operation of the fields'
+    # evaluation compiled a program of its own (some 270 of them).
+    plain = eqx.filter_jit(lambda f: jax.vmap(lambda p: f(p, 0.0))(X))
+    np.testing.assert_array_equal(np.asarray(flowjax.sample(field, X)), np.asarray(plain(field)))
     two = flowjax.SplineFlow(_spline()) + 0.5 * flowjax.SplineFlow(_spline(), radius=0.3)
-    batched = prepare(two).evaluate_many(X)
-    np.testing.assert_allclose(batched, jax.vmap(lambda p: two(p, 0.0))(X), rtol=1e-5, atol=1e-6)
+    batched = eqx.filter_jit(lambda f: prepare(f).evaluate_many(X))(two)
+    np.testing.assert_allclose(batched, plain(two), rtol=1e-5, atol=1e-6)

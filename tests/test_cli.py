@@ -274,7 +274,8 @@ def test_fit_refuses_a_scene_with_nothing_to_fit(tmp_path, capsys):
 
 
 def test_render_writes_plots_and_frames(tmp_path, capsys):
-    # The sink scene below (two seeds, an emitter, six frames), asked for every output:
+    # The sink scene below (two seeds, an emitter, three frames: each drawn frame costs
+    # its plot), asked for every output:
     # `test_render_reports_particles_stopped_at_a_singular_core` renders the same
     # simulation, with the programs compiled here.
     scene = tmp_path / "sink.toml"
@@ -286,10 +287,10 @@ def test_render_writes_plots_and_frames(tmp_path, capsys):
     out = tmp_path / "render"
     assert cli.main(["render", str(scene), "--out", str(out)]) == 0
     frames = sorted((out / "frames").glob("frame_*.png"))
-    assert len(frames) == 7  # frames 0..6
+    assert len(frames) == 4  # frames 0..3
     assert (out / "trajectories.png").exists() and (out / "animation.gif").exists()
     summary = json.loads((out / "render.json").read_text())
-    assert summary["frames"] == 6 and summary["seeds"] == 2
+    assert summary["frames"] == 3 and summary["seeds"] == 2
 
 
 @pytest.mark.slow
@@ -383,9 +384,9 @@ SINK = """\
 schema_version = 1
 [time]
 dt = 0.1
-n_steps = 6
+n_steps = 3
 [output]
-frames = 6
+frames = 3
 render = ["trajectories"]
 view = "xz"
 dpi = 40

@@ -39,26 +39,57 @@ def _uniform(u):
     return scipy.stats.kstest(u, "uniform").pvalue > 1e-3
 
 
+# One run for two tests (one compiled program): two point emitters in a uniform stream,
+# whose counts, ages and positions are exact, and a disc whose lifetimes are drawn. The
+# disc's own particles are told apart by their emitter index (2) and checked separately.
+STREAM_U = np.array([1.0, 0.5, 0.0])
+STREAM_EMITTERS = (
+    flowjax.PointEmitter([0.0, 0.0, 0.0], rate=10.0, lifetime=1.0),
+    flowjax.PointEmitter([0.0, 2.0, 0.0], rate=7.3, start=0.4),
+    flowjax.DiscEmitter(
+        [0.0, 0.0, 0.0],
+        [0.0, 0.0, 1.0],
+        0.2,
+        rate=200.0,
+        lifetime=2.0,
+        lifetime_spread=0.25,
+        stop=0.5,
+    ),
+)
+STREAM_DT, STREAM_N = 0.1, 30
+
+
+def _stream(seed):
+    # Capacity for the disc's 100 particles (released in its first 0.5 s) and the
+    # points' ~30: a small buffer keeps each of the thirty frames cheap to run.
+    frames = flowjax.simulate_particles(
+        flowjax.Uniform(STREAM_U),
+        list(STREAM_EMITTERS),
+        jax.random.key(seed),
+        0.0,
+        STREAM_DT,
+        STREAM_N,
+        160,
+    )
+    return _numpy(frames)
+
+
 def test_stream_counts_ages_and_positions_are_exact():
     # In a uniform stream U, a particle released at time tau sits at p + U (t - tau):
     # the partial first step puts new particles where they belong inside the frame.
     # Releases happen at (j + 1/2) / rate, so the number released by time t is
     # ceil(rate t - 1/2), and with lifetime L the live count settles at rate * L.
-    u = np.array([1.0, 0.5, 0.0])
-    field = flowjax.Uniform(u)
-    short = flowjax.PointEmitter([0.0, 0.0, 0.0], rate=10.0, lifetime=1.0)
-    steady = flowjax.PointEmitter([0.0, 2.0, 0.0], rate=7.3, start=0.4)
-    dt, n = 0.1, 30
-    frames = flowjax.simulate_particles(field, [short, steady], jax.random.key(0), 0.0, dt, n, 64)
-    frames = _numpy(frames)
+    u, dt, n = STREAM_U, STREAM_DT, STREAM_N
+    frames = _stream(4)
     t = dt * np.arange(n + 1)
     released = np.ceil(10.0 * t - 0.5).clip(0) + np.ceil(7.3 * (t - 0.4) - 0.5).clip(0)
+    released += np.ceil(200.0 * np.minimum(t, 0.5) - 0.5).clip(0)  # the disc's
     np.testing.assert_array_equal(frames.next_id, released)
     assert int(frames.dropped[-1]) == 0 and not bool(frames.overflowed[-1])
     alive_short = np.sum(frames.alive & (frames.emitter == 0), axis=1)
     np.testing.assert_array_equal(alive_short[10:], 10)
     for k in (5, 17, 30):
-        alive = frames.alive[k]
+        alive = frames.alive[k] & (frames.emitter[k] < 2)  # the two point emitters'
         pos = frames.positions[k][alive]
         age = frames.ages[k][alive]
         src = np.where(frames.emitter[k][alive] == 0, 0.0, 2.0)
@@ -201,17 +232,14 @@ def test_a_huge_disc_normal_is_normalized_without_overflow():
 
 
 def test_lifetimes_spread_and_determinism():
-    field = flowjax.Uniform([0.0, 0.0, 1.0])
-    disc = flowjax.DiscEmitter(
-        [0.0, 0.0, 0.0], [0.0, 0.0, 1.0], 0.2, rate=200.0, lifetime=2.0, lifetime_spread=0.25
-    )
-    a = _numpy(flowjax.simulate_particles(field, disc, jax.random.key(4), 0.0, 0.1, 5, 128))
-    b = _numpy(flowjax.simulate_particles(field, disc, jax.random.key(4), 0.0, 0.1, 5, 128))
-    c = _numpy(flowjax.simulate_particles(field, disc, jax.random.key(5), 0.0, 0.1, 5, 128))
+    # The disc of the stream's run (rate 200/s, lifetime 2 +- 0.25 s), with the program
+    # `test_stream_counts_ages_and_positions_are_exact` compiled.
+    a, b, c = _stream(4), _stream(4), _stream(5)
     for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
         np.testing.assert_array_equal(x, y)
-    assert not np.allclose(a.positions[-1], c.positions[-1])
-    life = a.lifetimes[-1][a.alive[-1]]
+    assert not np.allclose(a.positions[5], c.positions[5])
+    # At t = 0.5 s, before any can expire, the disc has released all its 100.
+    life = a.lifetimes[5][a.alive[5] & (a.emitter[5] == 2)]
     assert life.size == 100
     assert np.all((life >= 1.5) & (life <= 2.5))
     assert _uniform(life - 1.5)
@@ -221,8 +249,9 @@ def test_nan_velocity_is_counted():
     field = NanBeyond(jnp.array(1.0), edge=1.02)
     em = flowjax.PointEmitter([0.0, 0.0, 0.0], rate=10.0)
     frames = flowjax.simulate_particles(field, em, jax.random.key(6), 0.0, 0.1, 30, 64)
-    n_alive = np.asarray(frames.n_alive)
     frames = _numpy(frames)
+    # `frames.n_alive`, counted in NumPy (the property's eager sum compiles a program).
+    n_alive = np.sum(frames.alive, axis=-1)
     assert np.all(np.isfinite(frames.positions))
     # A particle released at tau is at x = t - tau. An RK4 step from x samples x + dt,
     # so the first position beyond 0.92 is the last: the step from it would meet NaN.
@@ -245,6 +274,12 @@ def test_nan_velocity_is_counted():
     # `test_overflow_and_leaving_bounds_are_counted_never_silent`.)
 
 
+# Stepping and emitting inside a jitted function of one's own, frame by frame: the
+# editor's preview does exactly that (`step_particles` and `emit` with `max_per_step`, in
+# its compiled frame loop), and the default suite checks it against
+# `simulate_particles` in test_edit.py::test_seek_is_the_librarys_particle_animation. This
+# program of its own runs in the slow suite.
+@pytest.mark.slow
 def test_emit_and_step_inside_jit():
     field = flowjax.Uniform([0.0, 0.0, 1.0])
     em = flowjax.SphereEmitter([0.0, 0.0, 0.0], 0.1, rate=30.0, lifetime=1.0)
@@ -259,13 +294,18 @@ def test_emit_and_step_inside_jit():
         buf = frame(buf, jax.random.key(k), k / 30)
     assert 29 <= int(buf.n_alive) <= 31 and int(buf.dropped) == 0
 
+
+def test_emit_inside_jit_needs_max_per_step():
+    em = flowjax.SphereEmitter([0.0, 0.0, 0.0], 0.1, rate=30.0, lifetime=1.0)
+
     @jax.jit
     def missing(buf, key, em):
         # The rate is traced here, so the number of new slots cannot be worked out.
         return flowjax.emit(buf, em, key, 0.0, 1 / 30)
 
+    # (Refused while tracing: nothing is compiled.)
     with pytest.raises(ValueError, match="max_per_step"):
-        missing(buf, jax.random.key(0), em)
+        missing(flowjax.ParticleBuffer.empty(64), jax.random.key(0), em)
 
 
 def test_bad_arguments_are_named():
@@ -315,8 +355,9 @@ def test_particles_swallowed_by_a_sink_are_counted_never_thrown_out():
     dt, n = 1 / 30, 60
     # (The key as `simulate_scene` makes it, so that it reuses this compiled run.)
     frames = flowjax.simulate_particles(sink, [em], jax.random.PRNGKey(0), 0.0, dt, n, 32)
-    n_alive = np.asarray(frames.n_alive)
     frames = _numpy(frames)
+    # `frames.n_alive`, counted in NumPy (the property's eager sum compiles a program).
+    n_alive = np.sum(frames.alive, axis=-1)
     pos = frames.positions[frames.ids >= 0]
     assert np.all((pos[:, 0] > 0) & (pos[:, 0] <= 1.0)) and np.all(pos[:, 1:] == 0)
     unresolved = frames.unresolved

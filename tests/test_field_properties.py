@@ -18,7 +18,6 @@ from .helpers import (
     as_points,
     default_float,
     parametrize,
-    product,
     safe_points,
     scenes,
 )
@@ -120,7 +119,13 @@ def _divergence_and_grads(field, points, t, cotangent):
 
 
 def _assert_divergence_free(rel, points, label) -> None:
-    """As `helpers.assert_divergence_free`, on relative divergences already computed."""
+    """As `helpers.assert_divergence_free`, on relative divergences already computed.
+
+    Also checks the field's dtype: `rel` has that of its Jacobian, which is the field's
+    (a field of another precision than its points would give another), read off the
+    program already run instead of tracing each field once more.
+    """
+    assert rel.dtype == points.dtype == default_float(), (label, rel.dtype)
     rtol = helpers.DIV_RTOL[jnp.dtype(points.dtype)]
     rel = np.asarray(rel)
     assert np.all(np.isfinite(rel)), (label, rel)
@@ -142,26 +147,22 @@ def _assert_grads_match_fd(field, out, label, rtol=1e-6) -> None:
     np.testing.assert_allclose(grad, fd, rtol=rtol, atol=rtol * scale, err_msg=label)
 
 
-def _divergence_inputs(scene: Scene, dtype, check_dtype: bool = True):
+def _divergence_inputs(scene: Scene, dtype):
     assert default_float() == dtype
     field, clearance = scene.build()
     points = as_points(safe_points(clearance, T, 8, seed=scene.seed))
-    if check_dtype:
-        assert eqx.filter_eval_shape(field, points[0], T).dtype == dtype
     return field, points
 
 
 @parametrize("group", list(DIVERGENCE_GROUPS), default=["primitives"])
 def test_divergence_free_each_primitive(group):
     # float32, where round-off is largest; the random scenes below run in both precisions.
-    # (The seeds change values only, so the dtype is that of the first, and the three
-    # seeds run one compiled program.)
+    # (The seeds change values only: the three seeds run one compiled program.)
     names = DIVERGENCE_GROUPS[group]
     t = jnp.asarray(T, jnp.float32)
     for seed in range(3):
         built = [
-            _divergence_inputs(Scene(ALL_SCENES[n], seed), jnp.dtype("float32"), seed == 0)
-            for n in names
+            _divergence_inputs(Scene(ALL_SCENES[n], seed), jnp.dtype("float32")) for n in names
         ]
         fields, points = zip(*built)
         for name, rel, pts in zip(names, _divergences(list(fields), list(points), t), points):
@@ -176,7 +177,7 @@ def _check_divergence_and_no_retrace(scene: Scene, other_seed: int, dtype) -> No
     t = jnp.asarray(T, dtype)
     _assert_divergence_free(_divergences([field], [points], t)[0], points, "scene")
     programs = _divergences._cached._cache_size()
-    field, points = _divergence_inputs(Scene(scene.structure, other_seed), dtype, False)
+    field, points = _divergence_inputs(Scene(scene.structure, other_seed), dtype)
     _assert_divergence_free(_divergences([field], [points], t)[0], points, "other values")
     assert _divergences._cached._cache_size() == programs, "retraced"
 
@@ -251,7 +252,15 @@ class _Counted(flowjax.AbstractField):
         return self.field(x, t)
 
 
-@product(name=["sum", "rigid-sum"], chunk_size=[3, 65536])
+# The scene's values are what must not retrace, whichever path `sample` takes: the default
+# suite checks the moving rigid motion of a sum through the chunked path (three points a
+# chunk), the slow suite the other scene and the single-chunk path (both paths are also
+# sampled by default in `test_algebra_and_errors.py`).
+@parametrize(
+    "name, chunk_size",
+    [("sum", 3), ("sum", 65536), ("rigid-sum", 3), ("rigid-sum", 65536)],
+    default=[("rigid-sum", 3)],
+)
 def test_sample_does_not_retrace_on_new_values(name, chunk_size):
     counter = _TraceCounter()
     rng = np.random.default_rng(0)

@@ -230,12 +230,15 @@ def _orders(errors: list[float]) -> np.ndarray:
 
 
 def test_trilinear_error_is_second_order_and_divergence_first_order():
-    # One vortex baked on three lattices (the finest error ~2e-3, far above float32
+    # One vortex baked on three lattices (the finest error ~8e-3, far above float32
     # round-off): the interpolation error falls as h^2, and the divergence (not zero: a
     # trilinear interpolant of a divergence-free field is not divergence-free) as h.
+    # The 9- and 17-node lattices are those of the tests below (their bakes and lookups
+    # are compiled once); the orders here are 1.87 and 1.98, and 0.91 and 1.02 for the
+    # divergence (a first-order interpolant would show ~1 and ~0).
     field = _vortex()
     x = _inside(500, seed=2)
-    baked = [flowjax.bake(field, _grid(n)) for n in (9, 17, 33)]
+    baked = [flowjax.bake(field, _grid(n)) for n in (5, 9, 17)]
     errors = [_rms_error(b, field, x) for b in baked]
     orders = _orders(errors)
     assert np.all((orders > 1.8) & (orders < 2.3)), (errors, orders)
@@ -250,12 +253,14 @@ def test_trilinear_error_is_second_order_and_divergence_first_order():
 # CurlGridField.
 
 
-# The baked vortex in float32 and random coefficients in float64 by default; the baked
-# vortex in float64 in the slow suite.
+# Random coefficients in float64 by default: any coefficients, so a baked vortex's too, and
+# the tighter tolerance. The baked vortex (float32 and float64) in the slow suite: its
+# float32 bake and sample (the dtype kept) are also checked by
+# test_curl_error_converges_and_beats_trilinear.
 @parametrize(
     "coefficients, precision",
     [("baked", "float32"), ("baked", "float64"), ("random", "float64")],
-    default=[("baked", "float32"), ("random", "float64")],
+    default=[("random", "float64")],
 )
 def test_curl_is_divergence_free_to_round_off(request, coefficients, precision):
     if precision == "float64":
@@ -282,9 +287,12 @@ def test_curl_is_divergence_free_to_round_off(request, coefficients, precision):
 def test_curl_error_converges_and_beats_trilinear():
     field = _vortex()
     x = _inside(64, seed=4)
-    coarse, fine = (
-        _rms_error(flowjax.bake(field, _grid(n), method="curl"), field, x) for n in (9, 17)
-    )
+    curl = [flowjax.bake(field, _grid(n), method="curl") for n in (9, 17)]
+    assert all(isinstance(c, flowjax.CurlGridField) for c in curl)
+    # In float32 (the default), the coefficients and samples keep the dtype.
+    assert all(c.potential.dtype == jnp.float32 for c in curl)
+    assert sample(curl[0], x).dtype == jnp.float32
+    coarse, fine = (_rms_error(c, field, x) for c in curl)
     tri = _rms_error(flowjax.bake(field, _grid(17)), field, x)
     # Third order or better: at least 2^3 per halving of the spacing.
     assert coarse / fine > 8, (coarse, fine)

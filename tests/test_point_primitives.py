@@ -232,9 +232,9 @@ def _dipole_phi(x, p, m):
 
 
 def test_dipole_is_gradient_of_its_potential(x64):
-    p, m = jnp.array([0.1, -0.2, 0.3]), jnp.array([0.5, 1.0, -0.7])
+    p, m = np.array([0.1, -0.2, 0.3]), np.array([0.5, 1.0, -0.7])
     field = flowjax.Dipole(p, m)
-    xs = jnp.asarray(np.random.default_rng(3).uniform(-2, 2, (16, 3)))
+    xs = np.random.default_rng(3).uniform(-2, 2, (16, 3))
     # The reference is autodiff of the potential, compiled (eagerly, each of its
     # operations would be compiled on its own).
     expected = jax.jit(jax.vmap(jax.grad(_dipole_phi), in_axes=(0, None, None)))(xs, p, m)
@@ -314,12 +314,12 @@ def test_flow_past_sphere_surface_velocity(x64):
 def _derivatives_at(fields, points, t):
     def one(field, x):
         v = field(x, t)
-        # Forward mode w.r.t. x; reverse mode w.r.t. x and w.r.t. every parameter.
+        # Forward mode w.r.t. x; reverse mode w.r.t. x and every parameter at once (one
+        # backward pass through the field, not one per argument: the same derivatives).
         jac_fwd = jax.jacfwd(lambda y: field(y, t))(x)
-        grad_x = jax.grad(lambda y: jnp.sum(field(y, t) * jnp.array([0.3, -1.0, 0.7])))(x)
-        grad_params = eqx.filter_grad(lambda f: jnp.sum(f(x, t) * jnp.array([1.0, 0.5, -2.0])))(
-            field
-        )
+        grad_params, grad_x = eqx.filter_grad(
+            lambda fy: jnp.sum(fy[0](fy[1], t) * jnp.array([0.3, -1.0, 0.7]))
+        )((field, x))
         return v, (jac_fwd, grad_x, grad_params)
 
     return {name: one(fields[name], points[name]) for name in fields}

@@ -17,16 +17,31 @@ import numpy as np
 import flowjax
 from flowjax._app._bench._compile import twenty_primitives
 
+from .helpers import parametrize
 
-def test_twenty_primitive_scene_traces_once():
+
+def _advect(f, x):
+    return flowjax.advect(f, x, 0.0, 1.0 / 30.0, 3, method="euler", checkpoint=False)[-1]
+
+
+def _sample(f, x):
+    return flowjax.sample(f, x)
+
+
+# Each is one program holding all twenty primitives (a few seconds to compile), and the
+# scene is what decides whether its values are traced: the default suite checks the
+# advection; sampling, whose no-retrace on new values the default suite also checks for
+# compound scenes (`test_field_properties.py::test_sample_does_not_retrace_on_new_values`),
+# is checked on this scene in the slow suite.
+@parametrize("use", [_advect, _sample], default=[_advect], ids=["advect", "sample"])
+def test_twenty_primitive_scene_traces_once(use):
     field = twenty_primitives()
     assert len(field.fields) == 20
     x0 = np.random.default_rng(0).uniform(-1, 1, (64, 3)).astype(np.float32)
 
     @eqx.debug.assert_max_traces(max_traces=1)
     def counted(f, x):
-        xs = flowjax.advect(f, x, 0.0, 1.0 / 30.0, 3, method="euler", checkpoint=False)
-        return xs[-1] + flowjax.sample(f, x)
+        return use(f, x)
 
     run = eqx.filter_jit(counted)
 

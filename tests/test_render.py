@@ -108,7 +108,7 @@ CAMERAS = [
 
 
 @pytest.mark.parametrize("spec", CAMERAS)
-def test_project_matches_opengl_matrices(spec, getkey):
+def test_project_matches_opengl_matrices(spec):
     cam = flowjax.render.Camera(**spec, width=320, height=200, near=0.1, far=100.0)
     rng = np.random.default_rng(0)
     pts = np.asarray(spec["target"]) + rng.normal(size=(50, 3))
@@ -120,8 +120,9 @@ def test_project_matches_opengl_matrices(spec, getkey):
     np.testing.assert_allclose(np.asarray(depth), want_depth, rtol=1e-5)
 
 
-@pytest.mark.parametrize("spec", CAMERAS)
-@pytest.mark.parametrize("composite", ["weighted", "depth"])
+# Covering: each camera and each compositing mode at least once by default (the
+# projection is the camera's, the pixel's value the mode's), every pair in the slow suite.
+@product(composite=["weighted", "depth"], spec=CAMERAS)
 def test_point_lands_at_the_analytic_pixel_with_its_depth(spec, composite):
     w, h = W, H
     cam = flowjax.render.Camera(**spec, width=w, height=h, near=0.1, far=100.0)
@@ -185,7 +186,11 @@ QUADRANTS = np.array([[-1.0, 0, -0.8], [1.0, 0, -0.8], [-1.0, 0, 0.8], [1.0, 0, 
 FACE_COLOURS = np.array([[1.0, 0, 0], [0, 1.0, 0], [0, 0, 1.0], [1.0, 1.0, 0]])
 
 
-@pytest.mark.parametrize("projection", ["perspective", "orthographic"])
+# The default suite checks the coverage of random triangles in perspective; the exact
+# coverage of an orthographic view is checked there by test_quad_of_two_triangles_has_no_holes
+# (and where its points land by test_orthographic_projection_is_parallel), the slow suite
+# checks random triangles in it too.
+@parametrize("projection", ["perspective", "orthographic"], default=["perspective"])
 def test_triangle_coverage_matches_the_analytic_area(projection):
     cam = flowjax.render.Camera(
         [0.3, -6, 0.2],
@@ -363,14 +368,27 @@ def test_particles_behind_a_mesh_are_hidden_and_composited_over_it():
     )
     # Under two pixels across, as the particle in front below: the same splat window, so
     # one compiled program draws both.
+    # (Padded to N_SPLAT particles, as the other splats here: their set-up outside the
+    # compiled kernel is compiled once per number of particles.)
     behind = flowjax.render.splat_particles(
-        cam, jnp.asarray([[0.0, 1.0, 0.0]]), (1.0, 0, 0), radius=0.03, background=wall
+        cam,
+        jnp.asarray(_padded([[0.0, 1.0, 0.0]], 0.0)),
+        (1.0, 0, 0),
+        alive=_alive(1),
+        radius=0.03,
+        background=wall,
     )
     np.testing.assert_array_equal(np.asarray(behind.rgba), np.asarray(wall.rgba))
     i, j = H // 2, W // 2
     p = gl_unproject(np.array([0, -5.0, 0]), [0, 0, 0], [0, 0, 1], 40, W, H, (j + 0.5, i + 0.5), 4)
     front = flowjax.render.splat_particles(
-        cam, jnp.asarray([p]), (1.0, 0, 0), radius=1e-6, opacity=0.5, background=wall
+        cam,
+        jnp.asarray(_padded([p], 0.0)),
+        (1.0, 0, 0),
+        alive=_alive(1),
+        radius=1e-6,
+        opacity=0.5,
+        background=wall,
     )
     # Premultiplied "over": 0.5 red + (1 - 0.5) blue, alpha 1, depth of the particle.
     np.testing.assert_allclose(np.asarray(front.rgba)[i, j], [0.5, 0, 0.5, 1], atol=1e-6)
@@ -411,16 +429,17 @@ def test_colours():
     srgb = np.asarray(matplotlib.colormaps["viridis"]([0.0, 1.0])[:, :3])
     lin = np.where(srgb <= 0.04045, srgb / 12.92, ((srgb + 0.055) / 1.055) ** 2.4)
     np.testing.assert_allclose(c[[0, 2]], lin, rtol=1e-5, atol=1e-6)
-    ids = jnp.arange(50)
-    a = np.asarray(id_colors(ids))
+    # (The ids made in NumPy: each eager operation on them would compile a program.)
+    ids = np.arange(50)
+    a = np.asarray(id_colors(jnp.asarray(ids)))
     # An id's colour does not depend on where it sits: the ids in another order (in the
     # same number of slots, so the same program) give the same colours, reordered.
-    np.testing.assert_array_equal(np.asarray(id_colors(ids[::-1])), a[::-1])
-    np.testing.assert_array_equal(a[7], np.asarray(id_colors(jnp.full(50, 7)))[0])
+    np.testing.assert_array_equal(np.asarray(id_colors(jnp.asarray(ids[::-1]))), a[::-1])
+    np.testing.assert_array_equal(a[7], np.asarray(id_colors(jnp.asarray(np.full(50, 7))))[0])
     assert len(np.unique(np.round(a, 3), axis=0)) == 50
     # A PNG shows the colormap's own colours: linear -> sRGB undoes the conversion.
     img = flowjax.render.RenderedImage(
-        jnp.asarray(np.concatenate([lin[:1], [[1.0]]], 1)[None]), jnp.zeros((1, 1))
+        jnp.asarray(np.concatenate([lin[:1], [[1.0]]], 1)[None]), jnp.asarray(np.zeros((1, 1)))
     )
     np.testing.assert_allclose(img.to_srgb8()[0, 0, :3], np.round(srgb[0] * 255), atol=1)
 

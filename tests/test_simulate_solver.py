@@ -378,11 +378,16 @@ def test_advection_and_pressure_schemes_are_objects():
 
     _, by_name = run(advection="semi-lagrangian", pressure="cg")
     sim, by_object = run(advection=flowjax.SemiLagrangian(), pressure=flowjax.CGPressure())
-    own_sim, own = run(advection=_Upwind(), pressure=_Jacobi())
     for a, b in zip(by_name.state.velocity, by_object.state.velocity):
         np.testing.assert_array_equal(a, b)
-    for a, b in zip(by_name.state.velocity, own.state.velocity):
-        np.testing.assert_allclose(a, b, atol=1e-5)
+    # The schemes of one's own are a new structure, hence a new program: its step (a
+    # program of less than half the size of a whole run's, and the code that `simulate`
+    # loops over), twice, against the run's second frame. (From rest the first step
+    # advects nothing; the second advects the lid's flow.)
+    own_sim = _lid_simulation(advection=_Upwind(), pressure=_Jacobi())
+    own = _step(own_sim, _step(own_sim, start, 0.02), 0.02)
+    for a, b in zip(by_name.velocity, own.velocity):
+        np.testing.assert_allclose(a[2], b, atol=1e-5)
     assert int(own.status) == 0 and isinstance(own_sim.pressure, _Jacobi)
     with pytest.raises(ValueError, match="`advection` must be one of .*AbstractAdvection"):
         flowjax.Simulation(grid, lid, advection="upwind")

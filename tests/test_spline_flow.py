@@ -11,7 +11,7 @@ import scipy.interpolate
 
 import flowjax
 
-from .helpers import DIV_RTOL, central_difference_gradient, default_float, product
+from .helpers import DIV_RTOL, central_difference_gradient, default_float, parametrize
 
 
 def _random_spline(rng, n=6, closed=False):
@@ -54,13 +54,15 @@ def _sample_each(flows, points):
 
 
 @eqx.filter_jit
-def _relative_divergence(field, points):
-    # |tr J| / |J|_F: round-off in the trace is measured against the size of the entries.
-    def one(x):
+def _relative_divergences(fields, points):
+    """`|tr J| / |J|_F` of each of `fields` at `points`, in one program: round-off in the
+    trace is measured against the size of the entries."""
+
+    def one(field, x):
         jac = jax.jacfwd(field)(x)
         return jnp.abs(jnp.trace(jac)) / (jnp.linalg.norm(jac) + 1e-30)
 
-    return jax.vmap(one)(points)
+    return [jax.vmap(lambda x, f=f: one(f, x))(points) for f in fields]
 
 
 def _scipy_curve(spline) -> scipy.interpolate.BSpline:
@@ -82,29 +84,44 @@ def _distance_to_curve(spline, points, samples=4000):
 # Divergence.
 
 
-@product(profile=["smooth", "gates"], order=[1, 5], dtype=["float32", "float64"])
-def test_divergence_free_at_any_order(request, profile, order, dtype):
+# Both profiles are checked in one program (each profile is a public feature, and the
+# gates profile's only default-tier check is this one); the order and the precision are
+# values of the same quadrature, so the default suite runs one of them (the lowest order,
+# in float32, where round-off is largest) and the slow suite the rest.
+@parametrize(
+    "order, dtype",
+    [(1, "float32"), (5, "float32"), (1, "float64"), (5, "float64")],
+    default=[(1, "float32")],
+)
+def test_divergence_free_at_any_order(request, order, dtype):
     # The discrete field is a finite sum of divergence-free directed flows, so it is exactly
     # divergence-free at every order, however poorly the quadrature resolves the curve.
     if dtype == "float64":
         request.getfixturevalue("x64")
     precision = jnp.dtype(dtype)
-    rng = np.random.default_rng(order + 10 * (profile == "gates"))
+    rng = np.random.default_rng(order)
     n = 6
     spline = _random_spline(rng, n)
-    flow = flowjax.SplineFlow(
-        spline,
-        strength=rng.uniform(0.5, 2.0, n),
-        radius=rng.uniform(0.3, 1.0, n),
-        axial_extent=rng.uniform(0.3, 1.0, n),
-        order=order,
-        profile=profile,
-    )
-    assert flow.spline.control_points.dtype == precision == default_float()
+    flows = [
+        flowjax.SplineFlow(
+            spline,
+            strength=rng.uniform(0.5, 2.0, n),
+            radius=rng.uniform(0.3, 1.0, n),
+            axial_extent=rng.uniform(0.3, 1.0, n),
+            order=order,
+            profile=profile,
+        )
+        for profile in ("smooth", "gates")
+    ]
+    assert all(f.spline.control_points.dtype == precision == default_float() for f in flows)
     points = np.asarray(spline.control_points)[1:-1].mean(0) + rng.normal(size=(32, 3))
-    rel = np.asarray(_relative_divergence(flow, jax.device_put(points.astype(precision))))
-    assert np.all(np.isfinite(rel))
-    assert rel.max() <= DIV_RTOL[precision], rel.max()
+    for profile, rel in zip(
+        ("smooth", "gates"),
+        _relative_divergences(flows, jax.device_put(points.astype(precision))),
+    ):
+        rel = np.asarray(rel)
+        assert np.all(np.isfinite(rel)), profile
+        assert rel.max() <= DIV_RTOL[precision], (profile, rel.max())
 
 
 # A closed loop runs the same quadrature as an open curve, of its wrapped control points:
@@ -116,7 +133,8 @@ def test_divergence_free_closed_loop_per_point_strength(x64):
     rng = np.random.default_rng(3)
     spline = flowjax.BSpline(_loop_points(8) + 0.3 * rng.normal(size=(8, 3)), closed=True)
     flow = flowjax.SplineFlow(spline, strength=rng.uniform(-1, 2, 8), radius=0.6, order=2)
-    rel = np.asarray(_relative_divergence(flow, jnp.asarray(2.5 * rng.normal(size=(32, 3)))))
+    (rel,) = _relative_divergences([flow], jnp.asarray(2.5 * rng.normal(size=(32, 3))))
+    rel = np.asarray(rel)
     assert rel.max() <= DIV_RTOL[jnp.dtype("float64")], rel.max()
 
 
@@ -207,16 +225,21 @@ def test_field_converges_with_order(x64, profile):
 # Streamlines follow the curve.
 
 
-def _trace(field, x0, dt, steps):
+def _trace(field, x0, dt, steps, at=None):
+    """The RK4 path from `x0`; with `at`, also the velocities there, from the same program
+    (one compilation for a test that needs both)."""
+
     @eqx.filter_jit
-    def run(field, x0):
+    def run(field, x0, at):
         def step(x, _):
             x = flowjax._advect.rk4_step(field, x, 0.0, dt)
             return x, x
 
-        return jax.lax.scan(step, x0, None, length=steps)[1]
+        path = jax.lax.scan(step, x0, None, length=steps)[1]
+        return path, None if at is None else jax.vmap(field)(at)
 
-    return np.asarray(run(field, x0))
+    path, v = jax.tree.map(np.asarray, run(field, x0, at))
+    return path if at is None else (path, v)
 
 
 def test_streamline_follows_a_circular_arc(x64):
@@ -242,13 +265,13 @@ def test_closed_spline_flow_circulates(x64):
     u = (np.arange(segments)[:, None] + (nodes + 1) / 2).ravel()
     w = np.tile(weights / 2, segments)
     pos, tangent = _scipy_curve(spline)(u), _scipy_curve(spline).derivative()(u)
-    v = _velocities(flow, pos)
-    length = np.sum(w * np.linalg.norm(tangent, axis=1))
-    circulation, start = np.sum(w * np.sum(v * tangent, axis=1)), pos[0]
+    length, start = np.sum(w * np.linalg.norm(tangent, axis=1)), pos[0]
+    # The path of a particle from a point of the loop, and the velocities on the loop.
+    path, v = _trace(flow, jax.device_put(start), 0.05, int(1.1 * length / 0.05), pos)
+    circulation = np.sum(w * np.sum(v * tangent, axis=1))
     # The circulation round the loop is about strength times its length.
     np.testing.assert_allclose(circulation, length, rtol=0.05)
     # A particle on the loop goes once round it, and stays on it.
-    path = _trace(flow, jnp.asarray(start), 0.05, int(1.1 * length / 0.05))
     assert _distance_to_curve(spline, path).max() < 0.1 * radius
     angle = np.unwrap(np.arctan2(path[:, 1], path[:, 0]))
     assert np.all(np.diff(angle) > 0)  # counter-clockwise, as the control points run

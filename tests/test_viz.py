@@ -279,13 +279,18 @@ def test_plot_trajectories(tmp_path):
     angle = 3 * s + phase
     traj = np.stack([s - 1.5 + 0 * phase, 0.2 * np.cos(angle), 0.2 * np.sin(angle)], -1)
     target = np.stack([np.linspace(-2, 2, 10), np.zeros(10), np.zeros(10)], 1)
-    for i, (targets, view) in enumerate(
-        [(None, "xy"), (target, "xz"), ([target, target + 1], "3d"), (target[None], "yz")]
+    # Each figure costs its drawing: one particle (shape (frames, 3)) with no targets in
+    # the first, every other kind of targets and view in the others.
+    for i, (paths, targets, view) in enumerate(
+        [
+            (traj[:, 0], None, "xy"),
+            (traj, target, "xz"),
+            (traj, [target, target + 1], "3d"),
+            (traj, target[None], "yz"),
+        ]
     ):
-        fig = flowjax.viz.plot_trajectories(traj, targets, view=view, title=view)
+        fig = flowjax.viz.plot_trajectories(paths, targets, view=view, title=view)
         assert _is_png(flowjax.viz.write_figure(fig, tmp_path / f"traj{i}.png", dpi=SMOKE_DPI))
-    fig = flowjax.viz.plot_trajectories(traj[:, 0])  # one particle, (frames, 3)
-    assert _is_png(flowjax.viz.write_figure(fig, tmp_path / "one.png", dpi=SMOKE_DPI))
     with pytest.raises(ValueError, match="trajectories"):
         flowjax.viz.plot_trajectories(np.zeros((4, 2)))
     with pytest.raises(ValueError, match="targets"):
@@ -358,13 +363,14 @@ def test_write_figure_into_a_folder_that_cannot_be_written(tmp_path):
 
 
 def test_write_animation_gif(tmp_path):
+    # Two figures (each costs its drawing) make an animation of two frames.
     frames = [
         flowjax.viz.plot_trajectories(np.array([[0.0, 0, 0], [np.cos(a), np.sin(a), 0]]))
-        for a in np.linspace(0, np.pi, 3)
+        for a in (0.0, np.pi)
     ]
     path = flowjax.viz.write_animation(frames, tmp_path / "anim.gif", fps=5)
     movie = iio.imread(path, index=None)
-    assert movie.shape[0] == 3
+    assert movie.shape[0] == 2
     # Arrays work too: float images in [0, 1] and uint8 greyscale.
     ramp = np.linspace(0, 1, 32 * 32).reshape(32, 32)
     path = flowjax.viz.write_animation(
