@@ -336,7 +336,8 @@ def _from_bounded(y, lo, hi):
         logit,
         np.where(np.isfinite(lo), sp_inv_lo, np.where(np.isfinite(hi), sp_inv_hi, y)),
     )
-    return jnp.asarray(out)
+    # Put on the device as it is (an eager `jnp.asarray` converts in a program per shape).
+    return jax.device_put(out.astype(jax.dtypes.canonicalize_dtype(out.dtype)))
 
 
 # -- the problem -----------------------------------------------------------------------------
@@ -1039,9 +1040,12 @@ def _seed_plan(targets: Sequence[AbstractTarget]) -> tuple[Array | None, tuple |
             starts.append(total)
             blocks.append((total, total + xn.shape[0]))
             total += xn.shape[0]
-    return jnp.asarray(np.concatenate(distinct), seeds[0].dtype), tuple(blocks)
+    stacked = np.concatenate(distinct).astype(jax.dtypes.canonicalize_dtype(seeds[0].dtype))
+    return jax.device_put(stacked), tuple(blocks)
 
 
+# One program (eagerly, each leaf's operations would compile one each, per shape).
+@filter_jit
 def _perturb(z: PyTree, key, scale: float) -> PyTree:
     """`z` plus Gaussian noise of `scale` times each array's rms value (a restart)."""
     leaves, treedef = jax.tree.flatten(z)

@@ -15,7 +15,7 @@ from jaxtyping import Array, ArrayLike, Float
 
 from .._field._base import AbstractField, sample
 from .._field._regions import AbstractRegion, as_region
-from .._misc import is_concrete
+from .._misc import as_inexact, is_concrete
 from .._spline._bspline import BSpline
 
 _EPS = 1e-12
@@ -59,7 +59,10 @@ def resample_polyline(path: np.ndarray, n: int) -> np.ndarray:
 
 
 def _check_seeds(seeds, owner: str) -> Array:
-    seeds = jnp.asarray(seeds)
+    # Host values are put on the device as they are (`as_inexact`: no conversion program).
+    seeds = (
+        as_inexact(seeds) if isinstance(seeds, np.ndarray | list | tuple) else jnp.asarray(seeds)
+    )
     if seeds.ndim != 2 or seeds.shape[1] != 3 or seeds.shape[0] < 1:
         raise ValueError(f"{owner}: `seeds` must have shape (n, 3), n >= 1, got {seeds.shape}.")
     if not jnp.issubdtype(seeds.dtype, jnp.floating):
@@ -187,18 +190,18 @@ class PathTarget(AbstractTarget):
                 )
             if np.any(np.diff(tn) <= 0) or not np.all(np.isfinite(tn)):
                 raise ValueError("PathTarget: `times` must be finite and strictly increasing.")
-            self.times = jnp.asarray(tn, dtype)
+            self.times = as_inexact(tn, dtype)
         else:
             self.times = None
         if window is not None and not (len(window) == 2 and window[0] < window[1]):
             raise ValueError(f"PathTarget: `window` must be (t_start, t_end), got {window}.")
         if weight < 0 or coverage < 0:
             raise ValueError("PathTarget: `weight` and `coverage` must be non-negative.")
-        self.path = jnp.asarray(path, dtype)
+        self.path = as_inexact(np.asarray(path), dtype)
         self.window = None if window is None else (float(window[0]), float(window[1]))
         self.weight = float(weight)
         self.coverage = float(coverage)
-        self.samples = jnp.asarray(resample_polyline(path, int(coverage_samples)), dtype)
+        self.samples = as_inexact(resample_polyline(path, int(coverage_samples)), dtype)
         if size is not None and not size > 0:
             raise ValueError(f"PathTarget: `size` must be positive, got {size}.")
         self.size_override = None if size is None else float(size)
@@ -213,7 +216,7 @@ class PathTarget(AbstractTarget):
 
     def last_time(self) -> float | None:
         if self.times is not None:
-            return float(self.times[-1])
+            return float(np.asarray(self.times)[-1])
         return None if self.window is None else self.window[1]
 
     def offsets(self, traj, frame_times):

@@ -3,6 +3,7 @@
 from typing import Literal
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
@@ -19,10 +20,20 @@ _MIN_PIXEL_RADIUS = 0.9  # below 1: a point at a pixel centre covers just that p
 _COVER = 1.0 / 256.0
 
 
+def _device(value, dtype=None) -> Array:
+    # Host values go to the device as they are: eagerly, `jnp.asarray(value, dtype)`
+    # compiles a conversion program per shape (every frame of a render has its own).
+    if isinstance(value, np.ndarray | np.generic | float | int | list | tuple):
+        host = np.asarray(value) if dtype is None else np.asarray(value, dtype)
+        return jax.device_put(host.astype(jax.dtypes.canonicalize_dtype(host.dtype)))
+    return jnp.asarray(value) if dtype is None else jnp.asarray(value, dtype)
+
+
 def _check_points(owner: str, name: str, value, last: int | None = 3) -> Array:
-    arr = jnp.asarray(value)
+    arr = _device(value)
     if not jnp.issubdtype(arr.dtype, jnp.floating):
-        arr = arr.astype(jnp.result_type(float))
+        floating = jnp.result_type(float)
+        arr = _device(np.asarray(arr), floating) if is_concrete(arr) else arr.astype(floating)
     if arr.ndim != 2 or (last is not None and arr.shape[1] != last):
         want = f"(N, {last})" if last is not None else "(N, C)"
         raise ValueError(f"{owner}: `{name}` must have shape {want}, got {arr.shape}.")
@@ -30,9 +41,10 @@ def _check_points(owner: str, name: str, value, last: int | None = 3) -> Array:
 
 
 def _per_particle(owner: str, name: str, value, n: int, dtype) -> Array:
-    arr = jnp.asarray(value, dtype)
+    # A number stays one: `_splat` broadcasts it, inside its program.
+    arr = _device(value, dtype)
     if arr.ndim == 0:
-        return jnp.broadcast_to(arr, (n,))
+        return arr
     if arr.shape != (n,):
         raise ValueError(f"{owner}: `{name}` must be a number or shape ({n},), got {arr.shape}.")
     return arr
@@ -127,13 +139,11 @@ def splat_particles(
         )
     x = _check_points(owner, "positions", positions)
     n = x.shape[0]
-    c = jnp.asarray(colors, x.dtype)
-    if c.shape == (3,):
-        c = jnp.broadcast_to(c, (n, 3))
-    if c.shape != (n, 3):
+    c = _device(colors, x.dtype)
+    if c.shape not in ((n, 3), (3,)):
         raise ValueError(f"{owner}: `colors` must have shape ({n}, 3) or (3,), got {c.shape}.")
-    live = jnp.ones((n,), bool) if alive is None else jnp.asarray(alive)
-    if live.shape != (n,) or live.dtype != jnp.bool_:
+    live = None if alive is None else _device(alive)
+    if live is not None and (live.shape != (n,) or live.dtype != jnp.bool_):
         raise ValueError(
             f"{owner}: `alive` must be a bool array of shape ({n},), got {live.shape} {live.dtype}."
         )
@@ -152,7 +162,7 @@ def splat_particles(
             f"{owner}: `max_pixel_radius` must be an int >= 1, got {max_pixel_radius!r}."
         )
     if attributes is None:
-        attrs = jnp.zeros((n, 0), x.dtype)
+        attrs = jax.device_put(np.zeros((n, 0), x.dtype))
     else:
         attrs = _check_points(owner, "attributes", attributes, last=None)
         if attrs.shape[0] != n:
@@ -174,7 +184,8 @@ def _visible_radius(camera, x, live, r):
 
 @eqx.filter_jit
 def _largest_radius(camera, x, live, r):
-    ok, rpx = _visible_radius(camera, x, live, r)
+    live = jnp.ones(x.shape[:1], bool) if live is None else live
+    ok, rpx = _visible_radius(camera, x, live, jnp.broadcast_to(r, x.shape[:1]))
     return jnp.max(jnp.where(ok, rpx, 0.0), initial=0.0)
 
 
@@ -191,6 +202,9 @@ def _coverage(kernel, dtype, xy, rpx, px, py):
 
 @eqx.filter_jit
 def _splat(camera, x, c, live, r, o, attrs, bg, kernel, composite, R, S):
+    n = x.shape[0]
+    c, r, o = jnp.broadcast_to(c, (n, 3)), jnp.broadcast_to(r, (n,)), jnp.broadcast_to(o, (n,))
+    live = jnp.ones((n,), bool) if live is None else live
     H, W = camera.height, camera.width
     P = H * W  # pixels; index P is off the image and dropped by the scatters
     dtype = x.dtype
