@@ -22,7 +22,6 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from jaxtyping import Array
-from scipy.spatial.transform import Rotation
 
 import flowjax
 
@@ -496,6 +495,8 @@ class RigidNode:
 
         def clearance(x, t):
             # The moved field at `x` is the original at `R^T (x - c - T) + c`.
+            from scipy.spatial.transform import Rotation
+
             rot = Rotation.from_rotvec(e * angle_at(t)).as_matrix()
             local = rot.T @ (np.asarray(x) - c - translation_at(t)) + c
             return inner_clearance(local, t)

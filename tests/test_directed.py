@@ -5,7 +5,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from scipy.spatial.transform import Rotation
 
 import flowjax
 
@@ -270,6 +269,8 @@ def test_smooth_net_flux_through_perpendicular_plane_is_zero(z0, x64):
 
 
 def test_rotation_matrix_matches_scipy(x64):
+    from scipy.spatial.transform import Rotation
+
     rng = np.random.default_rng(4)
     axes = rng.normal(size=(5, 3)) * rng.uniform(0.3, 3, (5, 1))
     angles = rng.uniform(-4, 4, 5)
@@ -288,6 +289,8 @@ def test_rotation_matrix_matches_scipy(x64):
     default=[("smooth", "float32")],
 )
 def test_rigid_motion_keeps_divergence_zero(profile, precision, request):
+    from scipy.spatial.transform import Rotation
+
     if precision == "float64":
         request.getfixturevalue("x64")
     p, d = np.array([0.2, 0.0, 0.1]), np.array([0.0, 0.0, 1.0])
@@ -320,6 +323,8 @@ def test_rigid_motion_keeps_divergence_zero(profile, precision, request):
 
 @pytest.mark.parametrize("profile", ["smooth", "gates"])
 def test_rotating_z_directed_flow_about_y_points_it_along_x(profile, x64):
+    from scipy.spatial.transform import Rotation
+
     a, b, c = 0.6, 0.9, 1.4
     p = np.array([0.3, -0.4, 0.5])
     along_z = flowjax.DirectedFlow(p.tolist(), [0.0, 0.0, 1.0], a, b, c, profile=profile)

@@ -18,7 +18,6 @@ import jax.numpy as jnp
 import jax.random as jr
 import numpy as np
 import pytest
-import scipy.stats
 
 import flowjax
 
@@ -269,6 +268,8 @@ def test_blob_bad_input():
 
 
 def test_kolmogorov_wavenumbers_match_cdf():
+    import scipy.stats
+
     k_min, k_max, n = 2.0, 50.0, 20000
     spectrum = flowjax.KolmogorovSpectrum(k_min, k_max, velocity=0.7)
     k = np.asarray(wavenumbers(spectrum, jr.key(0), (n,)), np.float64)
@@ -298,6 +299,8 @@ def _power_cdf(x, p, k_min, k_max):
 
 
 def test_log_uniform_spectrum_limit():
+    import scipy.stats
+
     # As many draws as above: the same compiled program (the exponent is a value).
     spectrum = flowjax.KolmogorovSpectrum(1.0, 100.0, exponent=-1.0)
     k = np.asarray(wavenumbers(spectrum, jr.key(1), (20000,)), np.float64)
@@ -365,6 +368,8 @@ def test_sample_is_the_deprecated_name_of_draw():
 
 
 def test_scalar_distributions():
+    import scipy.stats
+
     u = np.asarray(draw(flowjax.UniformRange(-1.0, 3.0), jr.key(6), (20000,)), np.float64)
     assert scipy.stats.kstest(u, scipy.stats.uniform(-1.0, 4.0).cdf).statistic < 0.0115
     ln = np.asarray(draw(flowjax.LogNormal(0.3, 0.5), jr.key(7), (20000,)), np.float64)
@@ -465,6 +470,8 @@ def test_deterministic_for_a_key(history):
 
 
 def test_poisson_counts():
+    import scipy.stats
+
     rate, runs = 40.0, 10
     source = make_source(rate=rate, lifetime=(0.1, 0.1))
     births = []
