@@ -60,6 +60,14 @@ def _alive(n: int) -> jnp.ndarray:
     return jnp.asarray(np.arange(N_SPLAT) < n)
 
 
+def _one_point(cam, p, color, **kw):
+    """A tiny half-opaque splat of one point `p` (padded to N_SPLAT particles)."""
+    padded = jnp.asarray(_padded([p], 0.0))
+    return flowjax.render.splat_particles(
+        cam, padded, color, alive=_alive(1), radius=1e-6, opacity=0.5, **kw
+    )
+
+
 def gl_project(eye, target, up, fov, width, height, points):
     """Pixel coordinates and eye-space depth through gluLookAt and gluPerspective."""
     f = np.asarray(target, float) - eye
@@ -131,15 +139,7 @@ def test_point_lands_at_the_analytic_pixel_with_its_depth(spec, composite):
         p = gl_unproject(
             eye, spec["target"], spec["up"], spec["fov"], w, h, (col + 0.5, row + 0.5), d
         )
-        img = flowjax.render.splat_particles(
-            cam,
-            jnp.asarray(_padded([p], 0.0)),
-            (1.0, 0.5, 0.25),
-            alive=_alive(1),
-            radius=1e-6,
-            opacity=0.5,
-            composite=composite,
-        )
+        img = _one_point(cam, p, (1.0, 0.5, 0.25), composite=composite)
         alpha, depth = _alpha(img), np.asarray(img.depth)
         assert np.unravel_index(np.argmax(alpha), alpha.shape) == (row, col)
         # At the pixel centre the gaussian weight is 1: alpha is the opacity.
@@ -381,15 +381,7 @@ def test_particles_behind_a_mesh_are_hidden_and_composited_over_it():
     np.testing.assert_array_equal(np.asarray(behind.rgba), np.asarray(wall.rgba))
     i, j = H // 2, W // 2
     p = gl_unproject(np.array([0, -5.0, 0]), [0, 0, 0], [0, 0, 1], 40, W, H, (j + 0.5, i + 0.5), 4)
-    front = flowjax.render.splat_particles(
-        cam,
-        jnp.asarray(_padded([p], 0.0)),
-        (1.0, 0, 0),
-        alive=_alive(1),
-        radius=1e-6,
-        opacity=0.5,
-        background=wall,
-    )
+    front = _one_point(cam, p, (1.0, 0, 0), background=wall)
     # Premultiplied "over": 0.5 red + (1 - 0.5) blue, alpha 1, depth of the particle.
     np.testing.assert_allclose(np.asarray(front.rgba)[i, j], [0.5, 0, 0.5, 1], atol=1e-6)
     depth = np.asarray(front.depth)
