@@ -261,8 +261,10 @@ def test_no_retrace_when_values_change():
     assert first > 0
     out = flowjax.advect(Counting(_device(2.0)), x0 + 1.0, 0.5, 0.2, 5)
     assert len(traces) == first
-    np.testing.assert_allclose(out[-1], 1.0 + 2.0 * 0.2 * 5, rtol=1e-6)
-    flowjax.advect(Counting(_device(2.0)), x0, 0.0, 0.1, 6)  # n_steps is static
+    np.testing.assert_allclose(np.asarray(out)[-1], 1.0 + 2.0 * 0.2 * 5, rtol=1e-6)
+    # n_steps is static: another number of steps is traced anew. (Traced only, by
+    # `jax.eval_shape`: the trace is what is counted, and nothing need be compiled.)
+    jax.eval_shape(lambda: flowjax.advect(Counting(_device(2.0)), x0, 0.0, 0.1, 6))
     assert len(traces) > first
 
 
@@ -345,7 +347,9 @@ def test_ten_thousand_frames_stay_bounded():
     x0 = np.stack([r0 * np.cos(a), r0 * np.sin(a), rng.uniform(-1, 1, 16)], -1).astype(np.float32)
     bounds = ([-2.0, -2.0, -2.0], [2.0, 2.0, 2.0])
     out = flowjax.advect_particles(vortex, _device(x0), 0.0, 1 / 30, 10_000, bounds=bounds)
-    assert int(out.n_alive) == 16
+    # (Counted in NumPy: `n_alive`, which test_advect_particles_bounds checks, would
+    # compile its eager slice and sum for this shape.)
+    assert np.sum(np.asarray(out.alive)[-1]) == 16
     positions = np.asarray(out.positions)
     assert np.all(np.isfinite(positions))
     r = np.linalg.norm(positions[-1, :, :2], axis=-1)
@@ -424,7 +428,8 @@ def test_sink_swallows_particles_at_the_analytic_time():
     t_star = r0**3 / (3 * m)
     reaches = t_star < n * dt
     np.testing.assert_array_equal(out.status, np.where(reaches, s.UNRESOLVED, s.ALIVE))
-    t_stop = np.asarray(out.last_frame) * dt
+    last_frame = np.asarray(out.last_frame)
+    t_stop = last_frame * dt
     assert np.all(
         (t_stop[reaches] <= t_star[reaches]) & (t_stop[reaches] > t_star[reaches] - 2 * dt)
     )
@@ -434,7 +439,7 @@ def test_sink_swallows_particles_at_the_analytic_time():
     r = np.linalg.norm(rel, axis=-1)
     assert np.all(np.diff(r, axis=0) <= 1e-6)
     for i in range(8):
-        k = np.arange(int(out.last_frame[i]) + 1)
+        k = np.arange(last_frame[i] + 1)
         exact = np.cbrt(r0[i] ** 3 - 3 * m * k * dt)
         np.testing.assert_allclose(r[k, i], exact, atol=1e-3 * r0[i])
 
@@ -538,13 +543,24 @@ def _entry_points(field, x):
     # Every public loop that integrates a field, with `x` (N, 3) as its particles. The
     # emitter releases at most 7 particles a frame (60/s for 0.1 s, and one more): given,
     # so that the loops can also be traced without being run.
+    # The emitter, buffer, source, box, key and mesh are built inside each call, so that
+    # when a loop is only traced they are built in the trace (eagerly, their construction
+    # compiles small programs of its own).
     n = x.shape[0]
-    box = jnp.array([[-9.0, -9.0, -9.0], [9.0, 9.0, 9.0]])
-    emitter = flowjax.PointEmitter([0.0, 0.0, 0.0], rate=60.0, lifetime=1.0)
-    buffer = flowjax.ParticleBuffer.empty(n)
-    sphere = flowjax.Sphere(center=[0.0, 0.0, 0.0], radius=1.0)
-    source = flowjax.TurbulentSource(sphere, rate=20.0, radius=0.2, strength=1.0)
-    key = jax.random.key(0)
+
+    def box():
+        return jnp.array([[-9.0, -9.0, -9.0], [9.0, 9.0, 9.0]])
+
+    def emitter():
+        return flowjax.PointEmitter([0.0, 0.0, 0.0], rate=60.0, lifetime=1.0)
+
+    def source():
+        sphere = flowjax.Sphere(center=[0.0, 0.0, 0.0], radius=1.0)
+        return flowjax.TurbulentSource(sphere, rate=20.0, radius=0.2, strength=1.0)
+
+    def key():
+        return jax.random.key(0)
+
     return {
         "advect": lambda: flowjax.advect(field, x, 0.0, 0.1, 2),
         "advect unchecked": lambda: flowjax.advect(field, x, 0.0, 0.1, 2, step_bound=None),
@@ -557,19 +573,24 @@ def _entry_points(field, x):
         "advect rotated": lambda: flowjax.advect(
             flowjax.rotate(field, [1.0, 0, 0], 0.3) + flowjax.Uniform([0.1, 0, 0]), x, 0.0, 0.1, 2
         ),
-        "advect_particles": lambda: flowjax.advect_particles(field, x, 0.0, 0.1, 2, bounds=box),
+        "advect_particles": lambda: flowjax.advect_particles(field, x, 0.0, 0.1, 2, bounds=box()),
         "advect_particles euler": lambda: flowjax.advect_particles(
             field, x, 0.0, 0.1, 2, method="euler"
         ),
         "step_particles": lambda: flowjax.step_particles(
-            flowjax.emit(buffer, emitter, key, 0.0, 0.1, max_per_step=7), field, 0.1, 0.1
+            flowjax.emit(
+                flowjax.ParticleBuffer.empty(n), emitter(), key(), 0.0, 0.1, max_per_step=7
+            ),
+            field,
+            0.1,
+            0.1,
         ),
         "simulate_particles": lambda: flowjax.simulate_particles(
-            field, emitter, key, 0.0, 0.1, 2, capacity=n, max_per_step=7
+            field, emitter(), key(), 0.0, 0.1, 2, capacity=n, max_per_step=7
         ),
         "sample": lambda: flowjax.sample(field, x),
         "simulate_turbulence": lambda: flowjax.simulate_turbulence(
-            source, field, key, 0.0, 0.1, 2, capacity=n
+            source(), field, key(), 0.0, 0.1, 2, capacity=n
         ),
         "streamlines": lambda: flowjax.viz.streamlines(
             field, [0.5, 0.0, 0.0], 0.2, n, 1.0, steps=3
@@ -622,7 +643,8 @@ def _batches_asked_for(entry, tag, run):
     # traced, which is when the field's code runs, so nothing is compiled) or run.
     _BATCHES.clear()
     n = 24
-    x = jax.random.uniform(jax.random.key(1), (n, 3), minval=-1.0, maxval=1.0)
+    # Drawn with NumPy: `jax.random` outside a jit compiles its programs eagerly.
+    x = _device(np.random.default_rng(1).uniform(-1.0, 1.0, (n, 3)))
     entries = _entry_points(BatchOnly(tag), x)
     assert list(entries) == _ENTRIES
     call = entries[entry]

@@ -30,8 +30,8 @@ N_PARAMETERS = 64
 
 class Curve(NamedTuple):
     """What the checks read off a curve: at each parameter, the point and its first three
-    derivatives (`values`), the span and the four basis functions; for an open curve, the
-    arc length with 16 (the default) and 64 Gauss-Legendre nodes per segment, and the
+    derivatives (`values`), the span and the four basis functions; the arc length with 16
+    (the default) Gauss-Legendre nodes per segment; for an open curve, with 64 too, and the
     gradients of the arc length (in the control points) and of `|Q(u_0)|^2` (in the
     control points and the first parameter `u_0`) (`gradients`); and for the 4-node rule,
     its nodes, weights, known spans, searched spans, basis and its derivative at the known
@@ -62,9 +62,10 @@ def _curve(spline, u):
         db,
         jax.vmap(spline.basis_with_derivative)(nodes)[1],
     )
-    # (No test here reads the length of a closed curve of this size: not compiled for one.)
+    # A closed curve's length, with the default rule, is the loop's check; nothing reads
+    # the other lengths or the gradients of one: not compiled for it.
     if spline.closed:
-        return Curve(values, span, basis, None, None, None, quadrature)
+        return Curve(values, span, basis, spline.arc_length(), None, None, quadrature)
 
     def rebuilt(p):  # the curve of control points `p`, built as a user's would be
         return flowjax.BSpline(p, spline.knots)
@@ -89,13 +90,6 @@ def curve(spline, u) -> Curve:
     return out._replace(
         values=[at_u(v) for v in out.values], span=at_u(out.span), basis=at_u(out.basis)
     )
-
-
-# A curve of another size (a loop of many points) needs only its points and length: one
-# program.
-@eqx.filter_jit
-def _points_and_length(spline, u, order=16):
-    return spline.evaluate(u), spline.arc_length(order)
 
 
 # ---------------------------------------------------------------------------------------
@@ -413,17 +407,26 @@ def test_arc_length_of_a_parabola(x64):
 
 
 def test_arc_length_of_a_closed_loop_near_circle(x64):
-    # A closed uniform spline of many points on a circle is close to that circle: at the
-    # knots it has radius R (4 + 2 cos(2 pi / n)) / 6 (the blend (P_{j-1} + 4 P_j + P_{j+1}) / 6).
-    n, radius = 64, 2.0
+    # A closed uniform spline of points on a circle is close to that circle: at the knots
+    # it has radius R (4 + 2 cos(2 pi / n)) / 6 (the blend (P_{j-1} + 4 P_j + P_{j+1}) / 6).
+    # Nine points, as the other closed curves here, so that it shares their program.
+    n, radius = 9, 2.0
     angle = 2 * np.pi * np.arange(n) / n
     points = radius * np.stack([np.cos(angle), np.sin(angle), 0 * angle], 1)
-    spline = flowjax.BSpline(points, closed=True)
     shrink = (4 + 2 * np.cos(2 * np.pi / n)) / 6
-    at_knots, length = _points_and_length(spline, jax.device_put(np.arange(n, dtype=float)), 4)
-    np.testing.assert_allclose(float(length), 2 * np.pi * radius * shrink, rtol=1e-4)
-    r = np.linalg.norm(np.asarray(at_knots), axis=1)
+    at = curve(flowjax.BSpline(points, closed=True), np.arange(n, dtype=float))
+    r = np.linalg.norm(at.values[0], axis=1)
     np.testing.assert_allclose(r, radius * shrink, rtol=1e-12)
+    # Its length is that of the wrapped uniform spline over one period (scipy's quad)...
+    wrapped = np.concatenate([points, points[:3]])
+    ref = scipy.interpolate.BSpline(np.arange(-3.0, n + 4), wrapped, 3).derivative()
+    want, _ = scipy.integrate.quad(
+        lambda u: np.linalg.norm(ref(u)), 0, n, points=np.arange(1, n), epsabs=1e-13, epsrel=1e-13
+    )
+    np.testing.assert_allclose(float(at.length), want, rtol=1e-10)
+    # ...and close to the shrunk circle's: between its knots a loop of few points bulges
+    # out further, 4e-4 of the length for nine points (for 64, 1e-4 sufficed).
+    np.testing.assert_allclose(float(at.length), 2 * np.pi * radius * shrink, rtol=1e-3)
 
 
 # ---------------------------------------------------------------------------------------

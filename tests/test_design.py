@@ -89,11 +89,23 @@ def test_solver_objects():
     import optimistix as optx
 
     field = flowjax.Uniform([0.0, 0.0, 0.0])
+    # The problem's dense Jacobian is a program of the problem, not of the solver: after
+    # a default (Levenberg-Marquardt) fit of it, another least-squares solver's fit
+    # traces no Jacobian again. (`test_auto_jacobian_is_chosen_by_cost_and_reported`
+    # makes the same default fit: its programs are compiled once for both.)
+    flowjax.fit(field, [_timed_target()], dt=DT, max_steps=1)
+    traced = []
+    listen = lambda event, seconds, **kw: traced.append(kw.get("fun_name"))  # noqa: E731
     for solver, name in (
         (optx.LevenbergMarquardt(1e-6, 1e-8, linear_solver=lx.QR()), "LevenbergMarquardt"),
         (optax.adam(0.05), "OptaxMinimiser"),  # an optimistix minimiser, through optax
     ):
-        sol = flowjax.fit(field, [_timed_target()], dt=DT, solver=solver, max_steps=200)
+        jax.monitoring.register_event_duration_secs_listener(listen)
+        try:
+            sol = flowjax.fit(field, [_timed_target()], dt=DT, solver=solver, max_steps=200)
+        finally:
+            jax.monitoring.unregister_event_duration_listener(listen)
+        assert not [n for n in traced if n and "_jac_flat" in n], name
         assert sol.solver == name
         assert sol.result == "success" and sol.relative_rms_error < 0.02, name
         # A fit stops once the targets are within 2%; the least-squares one goes further.
@@ -179,6 +191,26 @@ def test_bounds_are_respected(solver):
     assert sol.loss_history[-1] == pytest.approx(np.mean(times**2) * 2.0, rel=1e-2)
     assert sol.loss_history[-1] < sol.loss_history[0]
     assert sol.result != "success"  # the target is out of reach within the bounds
+    # A second fit of the same problem from another start (a restart, the next shot of a
+    # scene) reuses the solver's programs: nothing is compiled, and it ends where the
+    # first did.
+    compiled = []
+    listen = lambda event, seconds, **kw: compiled.append(event)  # noqa: E731
+    jax.monitoring.register_event_duration_secs_listener(listen)
+    try:
+        again = flowjax.fit(
+            flowjax.Uniform([-0.5, 0.0, 0.5]),
+            [target],
+            dt=DT,
+            solver=solver,
+            bounds=[(lambda f: f.velocity, -1.0, 1.0)],
+            max_steps=100,
+            **kw,
+        )
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listen)
+    assert not [e for e in compiled if e.endswith("backend_compile_duration")]
+    np.testing.assert_allclose(np.asarray(again.field.velocity), v, atol=2e-2)
 
 
 def test_bound_transform_round_trips():

@@ -321,7 +321,9 @@ def test_rigid_motion_keeps_divergence_zero(profile, precision, request):
     )
 
 
-@pytest.mark.parametrize("profile", ["smooth", "gates"])
+# The rotation is the same code for either profile (the field is moved, not changed): the
+# default suite turns the smooth one, the slow suite the gates one too.
+@parametrize("profile", ["smooth", "gates"], default=["smooth"])
 def test_rotating_z_directed_flow_about_y_points_it_along_x(profile, x64):
     from scipy.spatial.transform import Rotation
 

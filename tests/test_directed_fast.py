@@ -118,9 +118,8 @@ def unit(fn):
 fast_unit, reference_sum_unit = unit(fast), unit(reference_sum)
 
 
-@functools.partial(jax.jit, static_argnums=(0, 1))
-def jvp_and_vjp(fn, ref, args, tangents, cotangent):
-    # The JVP and the VJP of `fn` and of its reference `ref`, as one compiled program.
+def _jvp_and_vjp(fn, ref, args, tangents, cotangent):
+    # The JVP and the VJP of `fn` and of its reference `ref`.
     out = []
     for f in (fn, ref):
         _, jvp = jax.jvp(f, args, tangents)
@@ -128,21 +127,27 @@ def jvp_and_vjp(fn, ref, args, tangents, cotangent):
     return out
 
 
+@jax.jit
+def derivatives(args, tangents, cotangent):
+    # Against the pair-by-pair reference, and (with unit directions) against the per-point
+    # `directed_velocity`: one compiled program for both checks.
+    return (
+        _jvp_and_vjp(fast, reference_pairs, args, tangents, cotangent),
+        _jvp_and_vjp(fast_unit, reference_sum_unit, args, tangents, cotangent),
+    )
+
+
 def test_jvp_and_vjp(problem):
     args, tangents, cotangent = problem
-    (t_fast, v_fast), (t_ref, v_ref) = jvp_and_vjp(fast, reference_pairs, args, tangents, cotangent)
+    pairs, unit_directions = derivatives(args, tangents, cotangent)
+    (t_fast, v_fast), (t_ref, v_ref) = pairs
     assert relative(t_fast, t_ref) < 1e-10
     for name, got, ref in zip(("x", "positions", "directions", "w", "a", "b"), v_fast, v_ref):
         assert relative(got, ref) < 1e-10, name
 
-
-def test_derivatives_match_per_point_for_unit_directions(problem):
     # With unit directions the per-point `directed_velocity` has the same derivatives as
     # the batched sum.
-    args, tangents, cotangent = problem
-    (t_fast, v_fast), (t_ref, v_ref) = jvp_and_vjp(
-        fast_unit, reference_sum_unit, args, tangents, cotangent
-    )
+    (t_fast, v_fast), (t_ref, v_ref) = unit_directions
     assert relative(t_fast, t_ref) < 1e-10
     for got, ref in zip(v_fast, v_ref):
         assert relative(got, ref) < 1e-10
@@ -219,18 +224,25 @@ def test_sample_gives_the_same_values_at_top_level_and_inside_a_trace():
     )
     x = rng.uniform(-1.2, 1.2, (300, 3)).astype(np.float32)
     top = flowjax.sample(field, x)
-    inside = jax.jit(lambda: flowjax.sample(field, x))()
-    batched = jax.vmap(lambda p: flowjax.sample(field, p))(jax.device_put(x.reshape(3, 100, 3)))
+    spline = field.fields[0]
+    g = jax.grad(lambda s: jnp.sum(flowjax.sample(eqx.tree_at(lambda f: f.strength, spline, s), x)))
+
+    # Inside a jit, a vmap (within the same jit: a trace either way) and a gradient, and
+    # the option's test inside a trace (it must say no there): one compiled program.
+    @jax.jit
+    def traced(x3):
+        batched = jax.vmap(lambda p: flowjax.sample(field, p))(x3)
+        wide = jnp.asarray(_wide_vectors(field))
+        return flowjax.sample(field, x), batched, g(spline.strength), wide
+
+    inside, batched, grad, wide_inside = traced(jax.device_put(x.reshape(3, 100, 3)))
     np.testing.assert_allclose(inside, top, rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(np.asarray(batched).reshape(-1, 3), top, rtol=1e-5, atol=1e-6)
-    spline = field.fields[0]
-    # (The gradient jitted, as one program: it is inside a trace either way.)
-    g = jax.grad(lambda s: jnp.sum(flowjax.sample(eqx.tree_at(lambda f: f.strength, spline, s), x)))
-    assert np.all(np.isfinite(np.asarray(jax.jit(g)(spline.strength))))
+    assert np.all(np.isfinite(np.asarray(grad)))
     # Which fields get the option: closed-form parts only, and only outside a trace. (A
     # lattice of velocities is not closed-form; its values do not matter here, so it is
     # built directly rather than baked.)
     assert _wide_vectors(field) == (jax.default_backend() == "cpu")
     grid = flowjax.Grid(lower=[-1.0] * 3, upper=[1.0] * 3, shape=(2, 2, 2))
     assert not _wide_vectors(flowjax.GridField(grid, np.zeros((2, 2, 2, 3), np.float32)) + field)
-    assert not jax.jit(lambda: jnp.asarray(_wide_vectors(field)))()
+    assert not wide_inside

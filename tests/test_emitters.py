@@ -6,6 +6,8 @@ and checked there (each slice of a device array would compile a small program), 
 direct draws from an emitter are jitted.
 """
 
+import warnings
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -115,7 +117,7 @@ def test_overflow_and_leaving_bounds_are_counted_never_silent():
     far = ([-1e3, -1e3, -1e3], [1e3, 1e3, 1e3])
     for k in range(20):
         buf = flowjax.step_particles(buf, field, 0.1 * k, 0.1, bounds=far)
-        buf = flowjax.emit(buf, em, jax.random.fold_in(key, k), 0.1 * k, 0.1, field)
+        buf = flowjax.emit(buf, em, jax.random.key(k), 0.1 * k, 0.1, field)
     assert int(buf.n_alive) == 8
     assert int(buf.next_id) == 8 and int(buf.dropped) == 12 and bool(buf.overflowed)
     # Releasing more in one frame than `max_per_step` allows also counts as dropped: 5
@@ -130,7 +132,7 @@ def test_overflow_and_leaving_bounds_are_counted_never_silent():
     stream = flowjax.Uniform([1.0, 0.0, 0.0])
     for k in range(12):
         buf = flowjax.step_particles(buf, stream, 0.1 * k, 0.1, bounds=box)
-        buf = flowjax.emit(buf, em, jax.random.fold_in(key, k), 0.1 * k, 0.1, stream)
+        buf = flowjax.emit(buf, em, jax.random.key(k), 0.1 * k, 0.1, stream)
     # Released at 0.05, 0.15, ...: at t = 1.2 a particle is at x = its age, and those
     # beyond x = 0.5 have been found outside the box and removed.
     ages = 1.2 - (np.arange(12) + 0.5) / 10.0
@@ -189,14 +191,35 @@ def test_emitter_shapes_are_sampled_uniformly():
     assert uniform((p[on_x, 1] + 1.0) / 2.0) and uniform((p[on_x, 2] + 2.0) / 4.0)
 
 
-def test_sample_is_the_deprecated_name_of_draw():
+@jax.jit
+def _disc_draws(disc, key):
+    # One program for both disc checks below, with the disc an argument, as `emit` passes
+    # it: its deprecated `.sample` and `.draw` with one key, and 64 draws.
+    draws = jax.vmap(lambda k: disc.draw(k, 0.0))(jax.random.split(key, 64))
+    return disc.sample(key, 0.0), disc.draw(key, 0.0), draws
+
+
+def test_disc_sample_is_draw_and_a_huge_normal_does_not_overflow():
     # `.sample` was a random draw while `flowjax.sample` evaluates a field.
     disc = flowjax.DiscEmitter([0.0, 0.0, 0.0], [0.0, 0.0, 1.0], 1.0, rate=1.0)
-    key = jax.random.key(1)
+    # (The warning is given when the program is traced: the first call, with this disc,
+    # whose structure the huge disc below shares.)
     with pytest.warns(DeprecationWarning, match="DiscEmitter.sample is now DiscEmitter.draw"):
-        # One program (the warning is given when it is traced).
-        old, new = jax.jit(lambda k: (disc.sample(k, 0.0), disc.draw(k, 0.0)))(key)
+        old, new, _ = _disc_draws(disc, jax.random.key(1))
     np.testing.assert_array_equal(old, new)
+
+    # A huge normal: 1.8e19 squared is past float32's range; the direction is still +x.
+    # (Closed over, the normal would be a constant of the program, and XLA's constant
+    # folding of the scaled square overflows: `sum(n * n)` comes out 0 and the draw
+    # reports a zero normal.) The same program: the disc's structure is the same.
+    disc = flowjax.DiscEmitter([0.0, 0.0, 0.0], [1.8e19, 0.0, 0.0], 1.0, rate=1.0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no retrace (it would warn again)
+        _, _, p = _disc_draws(disc, jax.random.key(0))
+    p = np.asarray(p)
+    assert np.all(np.isfinite(p))
+    np.testing.assert_allclose(p[:, 0], 0.0, atol=1e-6)
+    assert np.max(np.hypot(p[:, 1], p[:, 2])) > 0.5
 
 
 def test_an_emitter_written_for_the_last_release_still_works():
@@ -215,20 +238,6 @@ def test_an_emitter_written_for_the_last_release_still_works():
     buf = flowjax.emit(flowjax.ParticleBuffer.empty(4), Fixed(), jax.random.key(0), 0.0, 0.25)
     buf = _numpy(buf)
     np.testing.assert_array_equal(buf.positions[buf.alive], [[1.0, 2.0, 3.0]] * 2)
-
-
-def test_a_huge_disc_normal_is_normalized_without_overflow():
-    # 1.8e19 squared is past float32's range; the direction is still +x.
-    disc = flowjax.DiscEmitter([0.0, 0.0, 0.0], [1.8e19, 0.0, 0.0], 1.0, rate=1.0)
-    # One program, with the emitter an argument, as `emit` passes it. (Closed over, the
-    # normal would be a constant of the program, and XLA's constant folding of the
-    # scaled square overflows: `sum(n * n)` comes out 0 and the draw reports a zero
-    # normal.)
-    draws = jax.jit(lambda d, key: jax.vmap(lambda k: d.draw(k, 0.0))(jax.random.split(key, 64)))
-    p = np.asarray(draws(disc, jax.random.key(0)))
-    assert np.all(np.isfinite(p))
-    np.testing.assert_allclose(p[:, 0], 0.0, atol=1e-6)
-    assert np.max(np.hypot(p[:, 1], p[:, 2])) > 0.5
 
 
 def test_lifetimes_spread_and_determinism():

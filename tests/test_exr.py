@@ -98,22 +98,24 @@ def linear_field(grid, fn):
 
 
 def test_velocity_on_a_plane(tmp_path):
-    grid = flowjax.Grid([-1, -1, -1], [1, 1, 1], (5, 5, 5))
+    # The lattice shape and the number of pixels (60) are the volume test's below, so
+    # that both share their compiled programs (the box is a leaf: moving it never retraces).
+    grid = flowjax.Grid([-1, -1, -1], [1, 1, 1], (3, 4, 5))
     # Trilinear interpolation reproduces a linear field exactly: v = (x, 2 y, z).
     field = linear_field(grid, lambda p: p * np.array([1.0, 2.0, 1.0]))
     plane = flowjax.viz.Plane(
-        origin=[0, 0.25, 0], axes="xz", extent=(-0.45, 0.45, -0.7, 0.8), resolution=(6, 9)
+        origin=[0, 0.25, 0], axes="xz", extent=(-0.45, 0.45, -0.7, 0.8), resolution=(6, 10)
     )
     (path,) = flowjax.io.write_velocity_exr(tmp_path / "v.exr", field, plane, t=0.5)
     px, types, head, _ = read(path)
     assert set(px) == {"vel.X", "vel.Y", "vel.Z", "speed", "div"}
     assert all(t == OpenEXR.FLOAT for t in types.values())
-    assert px["vel.X"].shape == (9, 6)  # rows along r (z here), columns along s (x)
+    assert px["vel.X"].shape == (10, 6)  # rows along r (z here), columns along s (x)
     s = np.linspace(-0.45, 0.45, 6)
-    r = np.linspace(-0.7, 0.8, 9)[::-1]  # row 0 at the top: r = r_max
-    np.testing.assert_allclose(px["vel.X"], np.broadcast_to(s, (9, 6)), atol=1e-6)
+    r = np.linspace(-0.7, 0.8, 10)[::-1]  # row 0 at the top: r = r_max
+    np.testing.assert_allclose(px["vel.X"], np.broadcast_to(s, (10, 6)), atol=1e-6)
     np.testing.assert_allclose(px["vel.Y"], 0.5, atol=1e-6)
-    np.testing.assert_allclose(px["vel.Z"], np.broadcast_to(r[:, None], (9, 6)), atol=1e-6)
+    np.testing.assert_allclose(px["vel.Z"], np.broadcast_to(r[:, None], (10, 6)), atol=1e-6)
     # 1 + 2 + 1. (The plane avoids the grid's nodes, where the autodiff derivative of
     # the trilinear interpolant is one-sided.)
     np.testing.assert_allclose(px["div"], 4.0, atol=1e-5)

@@ -22,7 +22,7 @@ import pytest
 import flowjax
 from flowjax._kernels._cull import CELL_MARGIN, culled_velocities, dense_velocities
 
-from .helpers import moving_turbulence, parametrize
+from .helpers import moving_turbulence
 
 
 @eqx.filter_jit
@@ -36,6 +36,12 @@ def per_point(field, x, t=0.0):
 def evaluate_many(field, x, t=0.0):
     # `field.evaluate_many` compiled as one program (as `sample` and `advect` run it).
     return field.evaluate_many(x, t)
+
+
+@eqx.filter_jit
+def both(field, x, t=0.0):
+    # `field.evaluate_many` and the per-point reference, as one compiled program.
+    return field.evaluate_many(x, t), jax.vmap(lambda p: field(p, t))(x)
 
 
 @eqx.filter_jit
@@ -64,41 +70,44 @@ def splines(rng, n=2, offset=0.0, profile="smooth", order=6):
     ]
 
 
-@parametrize(
-    "profile, through_sample",
-    [("smooth", True), ("gates", False), ("gates", True)],
-    # How `sample` cuts the points into chunks does not depend on the profile.
-    default=[("smooth", True), ("gates", False)],
-)
-def test_spline_superposition_matches_per_point(x64, profile, through_sample):
-    # Two spline flows (their nodes merged into one batched sum) of different weights,
-    # and a stream. Near the origin, and far from it, where the offsets are formed
-    # exactly, so nothing cancels: the same compiled programs (only values differ).
+def test_spline_superposition_matches_per_point(x64):
+    # Spline flows of both profiles, two of each (each profile's nodes merged into one
+    # batched sum) of comparable weights, and a stream: one field, so one program per side
+    # for both profiles (each weighs as much in the sum, so a wrong term of either shows).
+    # Near the origin, and far from it, where the offsets are formed exactly, so nothing
+    # cancels: the same compiled programs (only values differ).
     for offset in (0.0, 100.0):
-        rng = np.random.default_rng(int(offset) + len(profile))
-        fs = splines(rng, offset=offset, profile=profile)
-        field = flowjax.Superposition(fs + [flowjax.Uniform([0.1, 0.0, 0.0])], [1.0, -0.5, 1.0])
+        rng = np.random.default_rng(int(offset) + 5)
+        fs = splines(rng, offset=offset) + splines(rng, offset=offset, profile="gates")
+        weights = [1.0, -0.5, 0.8, -1.2, 1.0]
+        field = flowjax.Superposition(fs + [flowjax.Uniform([0.1, 0.0, 0.0])], weights)
         x = uniform(rng, (300, 3), -1.2, 1.2, offset)
-        ref = np.asarray(per_point(field, x))
-        got = evaluate_many(field, x, 0.0)
+        got, ref = both(field, x, 0.0)
+        ref = np.asarray(ref)
         scale = np.max(np.abs(ref))
         assert scale > 1e-2, offset  # the points see the flow
         np.testing.assert_allclose(got, ref, rtol=0, atol=1e-12 * scale)
-        if through_sample:
-            # The same through `sample` with chunks that do not divide the points.
-            sampled = flowjax.sample(field, x, chunk_size=128)
-            np.testing.assert_allclose(sampled, ref, atol=1e-12)
+        # The same through `sample` with chunks that do not divide the points.
+        sampled = flowjax.sample(field, x, chunk_size=128)
+        np.testing.assert_allclose(sampled, ref, atol=1e-12)
 
 
 def test_directed_flow_sum_and_prepare(x64):
     rng = np.random.default_rng(1)
     (flow,) = splines(rng, n=1)
-    prepared = prepare(flow)
-    assert isinstance(prepared, flowjax.DirectedFlowSum)
     x = jax.device_put(rng.normal(size=(700, 3)))
-    ref = per_point(flow, x)
-    np.testing.assert_allclose(evaluate_many(prepared, x), ref, atol=1e-13)
-    np.testing.assert_allclose(evaluate_many(flow, x), ref, atol=1e-13)
+
+    # The preparation, the prepared sum's and the flow's batched evaluation and the
+    # per-point reference: one compiled program.
+    @eqx.filter_jit
+    def run(flow, x):
+        prepared = flow.prepare()
+        return prepared, prepared.evaluate_many(x, 0.0), both(flow, x)
+
+    prepared, got_prepared, (got, ref) = run(flow, x)
+    assert isinstance(prepared, flowjax.DirectedFlowSum)
+    np.testing.assert_allclose(got_prepared, ref, atol=1e-13)
+    np.testing.assert_allclose(got, ref, atol=1e-13)
 
 
 @pytest.mark.slow
@@ -133,9 +142,10 @@ def test_rigid_motion_passes_the_batch_on(x64):
     x = uniform(rng, (64, 3), -1.2, 1.2)
     for t in (0.0, 0.9):  # arrays, so both times share one program
         t = jax.device_put(np.float64(t))
-        ref = np.asarray(per_point(moved, x, t))
+        got, ref = both(moved, x, t)
+        ref = np.asarray(ref)
         assert np.max(np.abs(ref)) > 1e-2
-        np.testing.assert_allclose(evaluate_many(moved, x, t), ref, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(got, ref, rtol=0, atol=1e-12)
 
 
 @pytest.mark.slow
@@ -159,7 +169,6 @@ def test_advect_matches_per_point_rk4(x64):
     field = flowjax.Superposition(splines(rng, n=1, order=4))
     x0 = uniform(rng, (200, 3), -1.0, 1.0)
     dt = 1.0 / 30.0
-    got = flowjax.advect(field, x0, 0.0, dt, 3, checkpoint=False)
 
     def rk4(x, t):
         k1 = field(x, t)
@@ -168,11 +177,21 @@ def test_advect_matches_per_point_rk4(x64):
         k4 = field(x + dt * k3, t + dt)
         return x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
 
-    step = jax.jit(jax.vmap(rk4, in_axes=(0, None)))
-    got, x = np.asarray(got), x0
+    @jax.jit
+    def both(x0):
+        # `advect` and the per-point steps (a scan: one copy of the reference step), as
+        # one compiled program.
+        got = flowjax.advect(field, x0, 0.0, dt, 3, checkpoint=False)
+
+        def step(x, k):
+            x = jax.vmap(rk4, in_axes=(0, None))(x, k * dt)
+            return x, x
+
+        return got, jax.lax.scan(step, x0, jnp.arange(3.0))[1]
+
+    got, ref = (np.asarray(a) for a in both(x0))
     for k in range(3):
-        x = step(x, k * dt)
-        np.testing.assert_allclose(got[k + 1], x, atol=1e-12)
+        np.testing.assert_allclose(got[k + 1], ref[k], atol=1e-12)
 
 
 @pytest.mark.slow
@@ -233,19 +252,28 @@ def test_culled_equals_dense_at_cell_boundaries(x64):
     h = float(np.max(r)) * CELL_MARGIN
     pos[:20] = np.round(pos[:20] / h) * h
     x = np.concatenate([rng.uniform(-0.2, 1.2, (500, 3)), boundary_points(pos, r, h)])
+    # Per-point reference through the public blob too: four of the vortices, the others
+    # given weight zero in the culled sum.
+    blobs = flowjax.Superposition(
+        [flowjax.VortexBlob(p, a, ri, wi) for p, a, ri, wi in zip(pos[:4], axis[:4], r[:4], w[:4])]
+    )
+    four = (pos, axis, r, np.where(np.arange(w.size) < 4, w, 0.0))
+
+    @eqx.filter_jit
+    def run(x, vortices, four, blobs):
+        # Both culled sums (with the dense reference) and the blobs', as one program.
+        got4 = culled_velocities(x, *four, cell_capacity=32, table_size=2048)[0]
+        return culled_and_dense(x, vortices, 32, 2048), got4, jax.vmap(blobs)(x)
+
     # 120 vortices of radius up to 0.2 in a unit box: at most about 25 overlap one cell.
-    got, overflow, ref = culled_and_dense(x, (pos, axis, r, w), cell_capacity=32, table_size=2048)
+    (got, overflow, ref), got4, blob_ref = run(x, (pos, axis, r, w), four, blobs)
     assert int(overflow) == 0
     ref = np.asarray(ref)
     assert np.max(np.abs(ref)) > 1e-3
     np.testing.assert_allclose(got, ref, rtol=0, atol=1e-13)
-    # Per-point reference through the public blob too.
-    blobs = flowjax.Superposition(
-        [flowjax.VortexBlob(p, a, ri, wi) for p, a, ri, wi in zip(pos[:4], axis[:4], r[:4], w[:4])]
-    )
-    four = (pos[:4], axis[:4], r[:4], w[:4])
-    got4, _, _ = culled_and_dense(x, four, cell_capacity=8, table_size=256, dense=False)
-    np.testing.assert_allclose(got4, per_point(blobs, jax.device_put(x)), atol=1e-13)
+    blob_ref = np.asarray(blob_ref)
+    assert np.max(np.abs(blob_ref)) > 1e-3
+    np.testing.assert_allclose(got4, blob_ref, atol=1e-13)
 
 
 # With the slow checks: in the default suite `test_preview_fast.py`'s
@@ -283,9 +311,12 @@ def test_turbulent_flow_culled_with_moving_vortices(x64, getkey):
 
 
 def test_culling_arguments_are_checked():
-    state = flowjax.Turbulence(
-        flowjax.TurbulentSource(jnp.zeros(3), rate=1.0, radius=0.1, strength=1.0), capacity=4
-    ).init()
+    # The state built in one program (eagerly, its every operation compiles on its own).
+    state = jax.jit(
+        lambda: flowjax.Turbulence(
+            flowjax.TurbulentSource(jnp.zeros(3), rate=1.0, radius=0.1, strength=1.0), capacity=4
+        ).init()
+    )()
     with pytest.raises(ValueError, match="cell_capacity"):
         flowjax.TurbulentField(state, cell_capacity=0)
     with pytest.raises(ValueError, match="table_size"):

@@ -186,7 +186,7 @@ def _grad_inputs(scene: Scene):
     field, clearance = scene.build()
     points = as_points(safe_points(clearance, T, 4, seed=scene.seed))
     # The loss is a fixed random projection of the velocities at the points.
-    cotangent = jnp.asarray(np.random.default_rng(scene.seed).normal(size=points.shape))
+    cotangent = jax.device_put(np.random.default_rng(scene.seed).normal(size=points.shape))
     return field, points, cotangent
 
 
@@ -200,7 +200,7 @@ def test_divergence_free_and_grads_random_scenes(scene, other_seed, x64):
     for seed in (scene.seed, other_seed):
         field, points = _divergence_inputs(Scene(scene.structure, seed), jnp.dtype("float64"))
         # The loss of the gradients is a fixed random projection of the velocities.
-        cotangent = jnp.asarray(np.random.default_rng(seed).normal(size=points.shape))
+        cotangent = jax.device_put(np.random.default_rng(seed).normal(size=points.shape))
         rel, grads = _divergence_and_grads(field, points, jnp.asarray(T, points.dtype), cotangent)
         _assert_divergence_free(rel, points, f"seed {seed}")
         _assert_grads_match_fd(field, grads, f"seed {seed}")

@@ -253,35 +253,26 @@ def test_trilinear_error_is_second_order_and_divergence_first_order():
 # CurlGridField.
 
 
-# Random coefficients in float64 by default: any coefficients, so a baked vortex's too, and
-# the tighter tolerance. The baked vortex (float32 and float64) in the slow suite: its
-# float32 bake and sample (the dtype kept) are also checked by
-# test_curl_error_converges_and_beats_trilinear.
-@parametrize(
-    "coefficients, precision",
-    [("baked", "float32"), ("baked", "float64"), ("random", "float64")],
-    default=[("random", "float64")],
-)
-def test_curl_is_divergence_free_to_round_off(request, coefficients, precision):
+# Random coefficients (any coefficients, so a baked vortex's too) are checked by default in
+# test_curl_of_random_coefficients_is_divergence_free_and_differentiable, in float64 for the
+# tighter tolerance (in the program of its gradient check). The baked vortex (float32 and
+# float64) in the slow suite: its float32 bake and sample (the dtype kept) are also checked
+# by test_curl_error_converges_and_beats_trilinear.
+@pytest.mark.slow
+@pytest.mark.parametrize("precision", ["float32", "float64"])
+def test_curl_is_divergence_free_to_round_off(request, precision):
     if precision == "float64":
         request.getfixturevalue("x64")
     precision = jnp.dtype(precision)
     x = _inside(64, seed=3)
-    if coefficients == "baked":
-        field = flowjax.bake(_vortex(), _grid(9), method="curl")
-        assert isinstance(field, flowjax.CurlGridField)
-        # A few ulps times the lattice size, since each contraction sums differences of
-        # neighbouring coefficients divided by h^2.
-        rtol = 10 * DIV_RTOL[precision]
-    else:
-        potential = np.random.default_rng(26).normal(size=(6, 7, 8, 2))
-        field = flowjax.CurlGridField(_grid((4, 5, 6)), jax.device_put(potential.astype(precision)))
-        rtol = DIV_RTOL[precision]
+    field = flowjax.bake(_vortex(), _grid(9), method="curl")
+    assert isinstance(field, flowjax.CurlGridField)
     assert field.potential.dtype == precision
-    if coefficients == "baked":
-        assert sample(field, x).dtype == precision
-    # Pointwise |div v| / |grad v| by jax.jacfwd (tests/helpers.py).
-    _assert_divergence_free(field, x, rtol=rtol)
+    assert sample(field, x).dtype == precision
+    # Pointwise |div v| / |grad v| by jax.jacfwd (tests/helpers.py): a few ulps times the
+    # lattice size, since each contraction sums differences of neighbouring coefficients
+    # divided by h^2.
+    _assert_divergence_free(field, x, rtol=10 * DIV_RTOL[precision])
 
 
 def test_curl_error_converges_and_beats_trilinear():
@@ -446,25 +437,35 @@ def test_outside_rejects_bad_modes(kwargs, name):
 # Gradients and tracing.
 
 
-def _assert_grads_match_fd(field, points, num=12, seed=0):
-    # `jax.grad` of a random projection of the velocities, with respect to `num` random
-    # entries of the flattened array leaves (the stored values and the box corners) and
-    # to the points, against central differences; differencing every entry would be as
-    # many evaluations, so a few are picked, and all differences run as one batch.
+@eqx.filter_jit
+def _grads_and_differences(field, x, cot, ps, xs, div_points):
+    # The gradient, the losses the differences are taken of and, at `div_points` (or
+    # None), the relative divergence: one program per field structure.
     params, static = eqx.partition(field, eqx.is_inexact_array)
-    flat, unravel = jax.flatten_util.ravel_pytree(params)
-    assert flat.dtype == jnp.float64
-    rng = np.random.default_rng(seed)
-    cot = jax.device_put(rng.normal(size=points.shape))
+    _, unravel = jax.flatten_util.ravel_pytree(params)
 
     def loss(p, x):
         return jnp.sum(jax.vmap(eqx.combine(unravel(p), static))(x) * cot)
 
-    value_and_grad = jax.jit(jax.value_and_grad(loss, argnums=(0, 1)))
-    losses = jax.jit(jax.vmap(loss))
-    flat, x = np.asarray(flat), np.asarray(points, np.float64)
-    _, (grad, grad_x) = value_and_grad(jax.device_put(flat), jax.device_put(x))
-    grad, grad_x = np.asarray(grad), np.asarray(grad_x)
+    flat = jax.flatten_util.ravel_pytree(params)[0]
+    grads = jax.grad(loss, argnums=(0, 1))(flat, x)
+    div = None if div_points is None else _relative_divergence.__wrapped__(field, div_points)
+    return grads, jax.vmap(loss)(ps, xs), div
+
+
+def _assert_grads_match_fd(field, points, num=12, seed=0, div_points=None):
+    # `jax.grad` of a random projection of the velocities, with respect to `num` random
+    # entries of the flattened array leaves (the stored values and the box corners) and
+    # to the points, against central differences; differencing every entry would be as
+    # many evaluations, so a few are picked, and all differences run as one batch, in the
+    # gradient's program. Returns the relative divergence at `div_points`, if given.
+    leaves = jax.tree_util.tree_leaves(eqx.filter(field, eqx.is_inexact_array))
+    assert all(leaf.dtype == jnp.float64 for leaf in leaves)
+    # The flattening of `ravel_pytree`, in NumPy (eagerly it compiles a program per leaf).
+    flat = np.concatenate([np.ravel(np.asarray(leaf)) for leaf in leaves])
+    rng = np.random.default_rng(seed)
+    cot = rng.normal(size=points.shape)
+    x = np.asarray(points, np.float64)
     # The 6 box-corner entries come first in the flattening order of a grid field.
     picks = np.concatenate([np.arange(6), rng.choice(np.arange(6, flat.size), num, False)])
     step = 1e-6
@@ -478,14 +479,18 @@ def _assert_grads_match_fd(field, points, num=12, seed=0):
     dx = dx.reshape(-1, *x.shape)
     ps = np.concatenate([flat + dp, flat - dp, np.broadcast_to(flat, (2 * x.size, flat.size))])
     xs = np.concatenate([np.broadcast_to(x, (2 * len(picks), *x.shape)), x + dx, x - dx])
+    (grad, grad_x), losses, div = _grads_and_differences(
+        field, *jax.device_put((x, cot, ps, xs)), div_points
+    )
+    grad, grad_x = np.asarray(grad), np.asarray(grad_x)
     up, down, up_x, down_x = np.split(
-        np.asarray(losses(jax.device_put(ps), jax.device_put(xs))),
-        np.cumsum([len(picks), len(picks), x.size]),
+        np.asarray(losses), np.cumsum([len(picks), len(picks), x.size])
     )
     np.testing.assert_allclose(grad[picks], (up - down) / (2 * step), rtol=1e-6, atol=1e-7)
     np.testing.assert_allclose(grad_x.reshape(-1), (up_x - down_x) / (2 * hx), rtol=1e-6, atol=1e-8)
     # Only the stencils of the points carry gradient: most entries are exactly zero.
     assert 0 < np.count_nonzero(grad) < flat.size
+    return div
 
 
 def test_gridfield_gradients_match_finite_differences(x64):
@@ -505,12 +510,19 @@ def test_gridfield_gradient_wrt_values_are_the_trilinear_weights():
     assert bool(np.all(g >= 0))
 
 
-def test_curlgridfield_gradients_match_finite_differences(x64):
-    # (Random coefficients are divergence-free: test_curl_is_divergence_free_to_round_off.)
+def test_curl_of_random_coefficients_is_divergence_free_and_differentiable(x64):
+    # Any coefficients (so a baked vortex's too), in float64 for the tighter tolerance:
+    # divergence-free to round-off, |div v| / |grad v| by jax.jacfwd (tests/helpers.py),
+    # and gradients against finite differences, from one program. (The baked vortex's
+    # divergence, in both precisions, is test_curl_is_divergence_free_to_round_off.)
     grid = _grid((4, 5, 6))
     potential = np.random.default_rng(26).normal(size=(6, 7, 8, 2))
     field = flowjax.CurlGridField(grid, jax.device_put(potential))
-    _assert_grads_match_fd(field, _inside(6, seed=12))
+    assert field.potential.dtype == jnp.float64
+    x = _inside(64, seed=3)
+    r = np.asarray(_assert_grads_match_fd(field, _inside(6, seed=12), div_points=x))
+    assert np.all(np.isfinite(r)), r
+    assert r.max() <= DIV_RTOL[jnp.dtype("float64")], (r.max(), x[np.argmax(r)])
 
 
 def test_new_values_do_not_retrace():
@@ -519,12 +531,15 @@ def test_new_values_do_not_retrace():
     def step(field, x):
         return jax.vmap(lambda p: rk4_step(field, p, 0.0, 0.05))(x)
 
+    # Traced and lowered, not compiled: a second trace is what would fail.
     x = jax.device_put(_inside(16, seed=13))
     for seed in range(3):
-        step(_random_gridfield(seed), x)
+        step.lower(_random_gridfield(seed), x)
     shifted = _random_gridfield(3)
-    shifted = eqx.tree_at(lambda f: f.grid.lower, shifted, shifted.grid.lower - 0.1)
-    step(shifted, x)
+    # (The shift in NumPy: an eager subtraction compiles a program.)
+    lower = jax.device_put(np.asarray(shifted.grid.lower) - np.float32(0.1))
+    shifted = eqx.tree_at(lambda f: f.grid.lower, shifted, lower)
+    step.lower(shifted, x)
 
     @eqx.filter_jit
     @eqx.debug.assert_max_traces(max_traces=1)
@@ -535,7 +550,7 @@ def test_new_values_do_not_retrace():
     rng = np.random.default_rng(27)
     for _ in range(3):
         potential = jax.device_put(rng.normal(size=(5, 6, 5, 2)).astype(np.float32))
-        evaluate(flowjax.CurlGridField(grid, potential), x)
+        evaluate.lower(flowjax.CurlGridField(grid, potential), x)
 
 
 def test_bake_inside_jit_is_differentiable():
@@ -575,6 +590,7 @@ def test_baked_mean_plus_analytic_turbulence():
         return [flowjax.sample(f, x) for f in (total, baked, eddy)], step
 
     (v_total, v_baked, v_eddy), step = run(total, baked, eddy, x)
+    v_total, v_baked, v_eddy = (np.asarray(v) for v in (v_total, v_baked, v_eddy))
     np.testing.assert_allclose(v_total, v_baked + v_eddy, rtol=1e-6, atol=1e-6)
     assert bool(np.all(np.isfinite(step)))
 

@@ -120,38 +120,49 @@ def test_a_single_key_is_constant():
 
 
 def test_as_source_strength_and_superposition_weight(x64):
-    keys = flowjax.Keyframes([0.0, 1.0, 2.0], [0.0, 2.0, 0.5])
+    key_values = np.array([0.0, 2.0, 0.5])  # scaled in NumPy below (eagerly, a program)
+    keys = flowjax.Keyframes([0.0, 1.0, 2.0], key_values)
     x = jnp.array([0.3, -0.4, 1.2])
     moving = flowjax.Source(position=[0.0, 0.0, 0.0], strength=keys)
     base = flowjax.Uniform([0.0, 1.0, 0.0])
     weighted = flowjax.Superposition([base], [keys])
 
-    @eqx.filter_jit
     def along(field, ts):
         return jax.vmap(lambda t: field(x, t))(ts)
 
-    # Every time in one compiled call per field (the times are arrays: `filter_jit` would
-    # compile a program for every distinct Python float).
-    # (The times are sliced in NumPy: slicing a JAX array eagerly compiles a program per slice.)
+    # Every evaluation in one compiled program (a program apiece would pay XLA's fixed
+    # cost three times more): the keyed source and weight at every time, the source of
+    # each fixed strength `k_i` at its time `t_i` (the fixed sources differ only in that
+    # leaf, so they are mapped over it), and the gradient of the weighted field (jitted:
+    # an eager backward pass would compile a small program per operation).
+    @eqx.filter_jit
+    def evaluate(moving, weighted, fixed, ts_and_ks):
+        ts, ks = ts_and_ks
+        grad = eqx.filter_grad(lambda f: along(f, ts[1:2] * 2.0)[0, 1])(weighted)
+        with_k = lambda k: eqx.tree_at(lambda s: s.strength, fixed, k)  # noqa: E731
+        by_time = jax.vmap(lambda k, t: with_k(k)(x, t))(ks, ts)
+        return along(moving, ts), along(weighted, ts), by_time, grad
+
+    # (The times are arrays: `filter_jit` would compile a program for every distinct
+    # Python float; the values are computed in NumPy, as slicing a JAX array eagerly
+    # compiles a program per slice.)
     ts = np.array([0.0, 0.3, 1.0, 1.6, 2.5])
     ks = _at(keys, ts)
-    v_moving = np.asarray(along(moving, jnp.asarray(ts)))
-    v_weighted = np.asarray(along(weighted, jnp.asarray(ts)))
+    fixed = flowjax.Source(position=[0.0, 0.0, 0.0], strength=1.0)
+    v_moving, v_weighted, v_fixed, grad = jax.tree.map(
+        np.asarray, evaluate(moving, weighted, fixed, jax.device_put(np.stack([ts, ks])))
+    )
     for i, k in enumerate(ks):
-        fixed = flowjax.Source(position=[0.0, 0.0, 0.0], strength=float(k))
-        v_fixed = np.asarray(along(fixed, jnp.asarray(ts[i : i + 1])))[0]  # one program for every k
-        np.testing.assert_allclose(v_moving[i], v_fixed, rtol=1e-13)
+        np.testing.assert_allclose(v_moving[i], v_fixed[i], rtol=1e-13)
         np.testing.assert_allclose(v_weighted[i], [0.0, k, 0.0], rtol=1e-13)
-    # The keys are trainable leaves of the field, and gradients reach them.
-    # (Jitted: an eager backward pass would compile a small program per operation.)
-    grad = eqx.filter_jit(eqx.filter_grad(lambda f: along(f, jnp.asarray([0.6]))[0, 1]))(weighted)
+    # The keys are trainable leaves of the field, and gradients reach them (at t = 0.6).
     g_values = np.asarray(grad.weights[0].values)
     assert g_values.shape == (3,) and np.all(np.isfinite(g_values)) and g_values[1] > 0
     # Changing key values does not retrace.
     counted = eqx.filter_jit(eqx.debug.assert_max_traces(lambda f, t: f(x, t), max_traces=1))
     for scale in (1.0, 2.0, 3.0):
         counted(
-            flowjax.Source([0.0, 0, 0], flowjax.Keyframes([0.0, 1, 2], scale * keys.values)), 0.5
+            flowjax.Source([0.0, 0, 0], flowjax.Keyframes([0.0, 1, 2], scale * key_values)), 0.5
         )
 
 

@@ -1,6 +1,7 @@
 """Flow around objects (Gates 1994, section 5.3): the sphere against the textbook potential
 flow, and the Rankine ovoid against an independent solution of its stream function."""
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -36,9 +37,17 @@ def sphere_velocity(x, c, a, u):
     return ur[:, None] * er + uth[:, None] * eth
 
 
+# The flow built and evaluated in one program per stream structure: eagerly, each
+# operation of its construction would be compiled on its own.
+@eqx.filter_jit
+def _sphere_flow(center, radius, velocity, points, t):
+    flow = flowjax.flow_around_sphere(center, radius, velocity)
+    divergence = jax.vmap(lambda x: flowjax.divergence(flow, x, t))(points)
+    return flowjax.sample(flow, points, t), divergence
+
+
 def test_sphere_is_textbook_potential_flow(x64):
     c, a, u = np.array([0.3, -0.2, 0.5]), 0.7, np.array([0.4, -1.0, 0.6])
-    flow = flowjax.flow_around_sphere(c, a, u)
     rng = np.random.default_rng(0)
     d = rng.normal(size=(200, 3))
     x = c + d / np.linalg.norm(d, axis=-1, keepdims=True) * rng.uniform(a, 4 * a, (200, 1))
@@ -49,30 +58,26 @@ def test_sphere_is_textbook_potential_flow(x64):
     speed = np.linalg.norm(u)
     poles = np.stack([c + a * u / speed, c - a * u / speed])
     far = c + 1e3 * n[:1]
-    v, vs, v_poles, v_far = np.split(
-        np.asarray(flowjax.sample(flow, np.concatenate([x, c + a * n, poles, far]))),
-        [200, 400, 402],
-    )
+    velocities, div = _sphere_flow(c, a, u, np.concatenate([x, c + a * n, poles, far]), 0.0)
+    v, vs, v_poles, v_far = np.split(np.asarray(velocities), [200, 400, 402])
     np.testing.assert_allclose(v, sphere_velocity(x, c, a, u), rtol=1e-10, atol=1e-12)
     np.testing.assert_allclose(np.sum(vs * n, -1), 0.0, atol=1e-12 * speed)
     sin = np.sqrt(1 - (n @ (u / speed)) ** 2)
     np.testing.assert_allclose(np.linalg.norm(vs, axis=-1), 1.5 * speed * sin, atol=1e-12)
     np.testing.assert_allclose(v_poles, 0.0, atol=1e-12)
     np.testing.assert_allclose(v_far[0], u, rtol=1e-8)
-    div = jax.jit(jax.vmap(lambda xi: flowjax.divergence(flow, xi)))(jnp.asarray(x[:20]))
-    assert np.max(np.abs(div)) < 1e-12
+    assert np.max(np.abs(np.asarray(div)[:200])) < 1e-12
 
 
 def test_sphere_follows_a_time_varying_stream():
     u = flowjax.Keyframes([0.0, 1.0], [[1.0, 0.0, 0.0], [0.0, 2.0, 0.0]], "linear")
-    flow = flowjax.flow_around_sphere([0.0, 0.0, 0.0], 0.5, u)
     rng = np.random.default_rng(1)
     n = rng.normal(size=(50, 3))
     n /= np.linalg.norm(n, axis=-1, keepdims=True)
     # The surface and a point far away, together (one compiled program for every time).
     points = np.concatenate([0.5 * n, [[0.0, 0.0, 400.0]]])
     for t in (0.0, 0.3, 1.0):
-        vs = np.asarray(flowjax.sample(flow, points, t))
+        vs = np.asarray(_sphere_flow(np.zeros(3), 0.5, u, points, jnp.asarray(t))[0])
         np.testing.assert_allclose(np.sum(vs[:-1] * n, -1), 0.0, atol=1e-5)
     np.testing.assert_allclose(vs[-1], [0.0, 2.0, 0.0], atol=1e-5)  # at t = 1
 
@@ -106,15 +111,22 @@ _parameters = jax.jit(flowjax.rankine_body_parameters)
 _radius = jax.jit(flowjax.rankine_body_radius)
 
 
+# The body built and sampled in one program, as a fit builds it from traced parameters:
+# eagerly, each operation of its construction and checks would be compiled on its own.
+@jax.jit
+def _rankine_velocity(center, velocity, m, sep, points):
+    return flowjax.sample(flowjax.rankine_body(center, velocity, m, sep), points)
+
+
 @pytest.mark.parametrize("speed, m, sep", [(1.0, 0.5, 1.0), (2.0, 0.01, 1.5), (0.5, 3.0, 0.2)])
 def test_rankine_size_matches_independent_solution(speed, m, sep, x64):
     half, radius = _size(speed, m, sep)
     ref_half, ref_radius = _reference_size(speed, m, sep)
     np.testing.assert_allclose([half, radius], [ref_half, ref_radius], rtol=1e-10)
     # The field stagnates at the body's ends.
-    flow = flowjax.rankine_body([0.0, 0.0, 0.0], [speed, 0.0, 0.0], m, sep)
     ends = np.array([[1.0, 0.0, 0.0], [-1.0, 0.0, 0.0]]) * float(half)
-    np.testing.assert_allclose(flowjax.sample(flow, ends), 0.0, atol=1e-9 * speed)
+    v_ends = _rankine_velocity(np.zeros(3), np.array([speed, 0.0, 0.0]), m, sep, ends)
+    np.testing.assert_allclose(v_ends, 0.0, atol=1e-9 * speed)
     # The inverse gives the parameters back.
     m_back, sep_back = _parameters(speed, half, radius)
     np.testing.assert_allclose([m_back, sep_back], [m, sep], rtol=1e-8)
@@ -130,14 +142,16 @@ def test_rankine_surface_is_a_stream_surface(x64):
         0.8,
     )
     speed, d = 1.5, sep / 2
-    flow = flowjax.rankine_body(center, velocity, m, sep)
     half, radius = _size(speed, m, sep)
     z = np.linspace(-0.98, 0.98, 41) * float(half)
-    rho = np.asarray(_radius(speed, m, sep, z))
+    # With a point just past the body's end, in the same call (one program, not two).
+    rho, beyond = np.split(
+        np.asarray(_radius(speed, m, sep, np.append(z, 1.01 * float(half)))), [41]
+    )
     assert np.all(rho > 0) and rho.max() <= float(radius) * (1 + 1e-12)
     np.testing.assert_allclose(rho[20], radius, rtol=1e-12)
     np.testing.assert_allclose(_psi(z, rho, speed, m, d), 0.0, atol=1e-12)
-    assert float(_radius(speed, m, sep, 1.01 * half)) == 0.0
+    assert float(beyond[0]) == 0.0
     # Normal to the surface psi(z, rho) = 0 in the meridian plane: grad psi.
     h = 1e-6
     dz = (_psi(z + h, rho, speed, m, d) - _psi(z - h, rho, speed, m, d)) / (2 * h)
@@ -149,7 +163,7 @@ def test_rankine_surface_is_a_stream_surface(x64):
     x = center + z[:, None] * e + rho[:, None] * radial
     normal = dz[:, None] * e + dr[:, None] * radial
     normal /= np.linalg.norm(normal, axis=-1, keepdims=True)
-    v = np.asarray(flowjax.sample(flow, x))
+    v = np.asarray(_rankine_velocity(center, velocity, m, sep, x))
     assert np.max(np.abs(np.sum(v * normal, -1))) / speed < 1e-7
     # It is not a trivially slow surface: fluid slides along it at about the stream speed.
     assert np.min(np.linalg.norm(v, axis=-1)[5:-5]) > 0.5 * speed

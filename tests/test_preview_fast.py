@@ -130,13 +130,18 @@ def test_reference_is_the_public_blob(x64):
     )
     ref = blob_sum(pos, axis, r, w, x)
     assert np.abs(ref).max() > 1e-2 and np.mean(np.all(ref == 0.0, axis=-1)) > 0.1
-    np.testing.assert_allclose(ref, per_point(blobs, jnp.asarray(x)), rtol=0, atol=1e-14)
+    np.testing.assert_allclose(ref, per_point(blobs, jax.device_put(x)), rtol=0, atol=1e-14)
 
 
 # (cells per radius, table size): the default table (one packed sort key, with the
 # default cells per radius: the program the other checks share), one cell per radius,
-# and a table too large for the packed key (a key and a payload sorted).
-@pytest.mark.parametrize("s, size", [(None, None), (1, None), (2, 1 << 19)])
+# and a table too large for the packed key (a key and a payload sorted). Each setting is
+# a program of its own: one cell per radius (the same sum over a coarser table) is with
+# the slow checks; the default suite keeps the default table and the key-and-payload one
+# (whose other cells per radius also checks a setting other than the default).
+@parametrize(
+    "s, size", [(None, None), (1, None), (2, 1 << 19)], default=[(None, None), (2, 1 << 19)]
+)
 def test_table_equals_every_vortex(x64, s, size):
     rng = np.random.default_rng(1)
     pos, axis, r, w = vortices(rng)
@@ -287,16 +292,16 @@ def test_turbulent_flow_table_per_time(x64):
     # compiled program for both times, `t` an array).
     rng = np.random.default_rng(7)
     flow = flowjax.TurbulentFlow(moving_states(rng, 128))
-    x = jnp.asarray(rng.uniform(-0.2, 1.2, (300, 3)))
+    x = jax.device_put(rng.uniform(-0.2, 1.2, (300, 3)))
 
     @eqx.filter_jit
     def at(flow, t):
         return (flow.grid_overflow(t), *batched_per_point_and_sample(flow, x, t))
 
     for t in (0.03, 0.071):
-        overflow, got, ref, sampled = at(flow, jnp.asarray(t))
+        overflow, got, ref, sampled = at(flow, jax.device_put(np.float64(t)))
         assert int(overflow) == 0
-        assert float(jnp.max(jnp.abs(ref))) > 1e-3
+        assert np.max(np.abs(np.asarray(ref))) > 1e-3
         np.testing.assert_allclose(got, ref, rtol=0, atol=1e-12)
         np.testing.assert_allclose(sampled, ref, rtol=0, atol=1e-12)
 
@@ -368,6 +373,14 @@ def _batched_divergence(field, points):
     return jnp.trace(jac, axis1=-2, axis2=-1), jnp.max(jnp.abs(jac))
 
 
+@eqx.filter_jit
+def _lattice_checks(field, x, t, inside):
+    # `batched_per_point_and_sample` and (where `inside` is given) the divergence at
+    # `inside`: one compiled program per lattice.
+    div = None if inside is None else _batched_divergence(field, inside)
+    return (*batched_per_point_and_sample(field, x, t), div)
+
+
 # Both lattices in every outside mode: each lattice and each mode by default, the other
 # four in the slow suite.
 @parametrize(
@@ -394,7 +407,16 @@ def test_lattice_batched_equals_per_point(x64, kind, outside):
         potential = rng.normal(size=(*(n + 2 for n in SHAPE), 2))
         field = flowjax.CurlGridField(grid, potential, outside=outside, fallback=fallback)
     x = lattice_points(rng)
-    got, ref, sampled = batched_per_point_and_sample(field, jnp.asarray(x), jnp.asarray(0.0))
+    # Still exactly divergence-free through the batched path, inside the box (where
+    # every mode is the same lattice): checked for the curl with zero outside.
+    inside = x[np.all((x >= LOWER) & (x <= UPPER), axis=-1)][:16]
+    check_div = kind == "curl" and outside == "zero"
+    got, ref, sampled, div = _lattice_checks(
+        field,
+        jax.device_put(x),
+        jax.device_put(np.float64(0.0)),
+        jax.device_put(inside) if check_div else None,
+    )
     assert got.dtype == jnp.float64
     scale = 1.0 if kind == "trilinear" else np.abs(got).max()
     np.testing.assert_allclose(got, ref, rtol=0, atol=1e-12 * scale)
@@ -408,12 +430,9 @@ def test_lattice_batched_equals_per_point(x64, kind, outside):
             axis=-1,
         )
         np.testing.assert_allclose(got, ref, rtol=0, atol=1e-12)
-    if kind == "curl" and outside == "zero":
-        # Still exactly divergence-free through the batched path, inside the box (where
-        # every mode is the same lattice).
-        inside = x[np.all((x >= LOWER) & (x <= UPPER), axis=-1)][:16]
-        div, jac_scale = _batched_divergence(field, jnp.asarray(inside))
-        assert float(jnp.max(jnp.abs(div))) < 1e-10 * float(jac_scale)
+    if check_div:
+        div, jac_scale = div
+        assert np.max(np.abs(np.asarray(div))) < 1e-10 * float(jac_scale)
 
 
 @pytest.mark.slow
@@ -467,13 +486,9 @@ def test_grid_field_batched_inside_rk4():
     rng = np.random.default_rng(14)
     grid = flowjax.Grid([-1.0, -1.0, -1.0], [1.0, 1.0, 1.0], (16, 16, 16))
     field = flowjax.GridField(grid, rng.normal(size=(*grid.shape, 3)).astype(np.float32))
-    x = jnp.asarray(rng.uniform(-1.2, 1.2, (2000, 3)), jnp.float32)
+    x = jax.device_put(rng.uniform(-1.2, 1.2, (2000, 3)).astype(np.float32))
 
-    @functools.partial(jax.jit, static_argnums=1)
-    def rk4(x, many):
-        def v(p):
-            return field.evaluate_many(p) if many else jax.vmap(field)(p)
-
+    def rk4(x, v):
         dt = 0.05
         k1 = v(x)
         k2 = v(x + 0.5 * dt * k1)
@@ -481,4 +496,6 @@ def test_grid_field_batched_inside_rk4():
         k4 = v(x + dt * k3)
         return x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
 
-    np.testing.assert_allclose(rk4(x, True), rk4(x, False), rtol=0, atol=1e-5)
+    # Both steps in one compiled program (each still written out stage by stage).
+    many, per_point = jax.jit(lambda x: (rk4(x, field.evaluate_many), rk4(x, jax.vmap(field))))(x)
+    np.testing.assert_allclose(many, per_point, rtol=0, atol=1e-5)

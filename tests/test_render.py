@@ -19,6 +19,11 @@ def _project(camera, points):
     return camera.project(points)
 
 
+def _f32(a) -> jnp.ndarray:
+    # Made float32 in NumPy: converting a float64 array on the device compiles a program.
+    return jnp.asarray(np.asarray(a, np.float32))
+
+
 def _alpha(img) -> np.ndarray:
     # The checks read the images as NumPy: indexing a JAX array outside `jit` compiles a
     # small program per operation and image shape.
@@ -34,8 +39,8 @@ N_SPLAT = 4
 
 def _padded(values, fill) -> np.ndarray:
     """Per-particle `values` padded to N_SPLAT rows with `fill`."""
-    values = np.asarray(values, float)
-    pad = np.full((N_SPLAT - len(values), *values.shape[1:]), fill)
+    values = np.asarray(values, np.float32)
+    pad = np.full((N_SPLAT - len(values), *values.shape[1:]), fill, np.float32)
     return np.concatenate([values, pad])
 
 
@@ -50,7 +55,7 @@ def _mesh(vertices, faces) -> flowjax.Mesh:
     """A mesh of `vertices` and `faces` padded to N_VERTICES and N_FACES."""
     v = np.zeros((N_VERTICES, 3), np.float32)
     v[: len(vertices)] = vertices
-    f = np.full((N_FACES, 3), N_VERTICES - 1)
+    f = np.full((N_FACES, 3), N_VERTICES - 1, np.int32)
     f[: len(faces)] = faces
     return flowjax.Mesh(jnp.asarray(v), jnp.asarray(f))
 
@@ -120,7 +125,7 @@ def test_project_matches_opengl_matrices(spec):
     cam = flowjax.render.Camera(**spec, width=320, height=200, near=0.1, far=100.0)
     rng = np.random.default_rng(0)
     pts = np.asarray(spec["target"]) + rng.normal(size=(50, 3))
-    xy, depth = _project(cam, jnp.asarray(pts))
+    xy, depth = _project(cam, _f32(pts))
     want_xy, want_depth = gl_project(
         np.asarray(spec["position"], float), spec["target"], spec["up"], spec["fov"], 320, 200, pts
     )
@@ -180,8 +185,10 @@ def shoelace(xy):
 
 # Four random triangles, one in each quadrant of the view so that no two overlap on the
 # image, drawn as one mesh (one compiled program, not one per triangle's window) in
-# colours that tell them apart. The image is large enough that each covers hundreds to
-# thousands of pixels, so the boundary allowance below is a small fraction of its area.
+# colours that tell them apart. The image is large enough that each covers a few hundred
+# to a thousand pixels, so the boundary allowance below (which grows as the side, not the
+# area) is a small fraction of its area; four times as many pixels only cost the
+# rasterizer more time.
 QUADRANTS = np.array([[-1.0, 0, -0.8], [1.0, 0, -0.8], [-1.0, 0, 0.8], [1.0, 0, 0.8]])
 FACE_COLOURS = np.array([[1.0, 0, 0], [0, 1.0, 0], [0, 0, 1.0], [1.0, 1.0, 0]])
 
@@ -197,8 +204,8 @@ def test_triangle_coverage_matches_the_analytic_area(projection):
         [0, 0, 0],
         [0, 0, 1],
         fov=45,
-        width=800,
-        height=600,
+        width=400,
+        height=300,
         projection=projection,
         ortho_height=3.0,
     )
@@ -207,7 +214,7 @@ def test_triangle_coverage_matches_the_analytic_area(projection):
     mesh = _mesh(tris.reshape(12, 3), np.arange(12).reshape(4, 3))
     img = flowjax.render.rasterize_mesh(cam, mesh, FACE_COLOURS, ambient=1.0)
     rgba = np.asarray(img.rgba)
-    xy_all, _ = _project(cam, jnp.asarray(tris))
+    xy_all, _ = _project(cam, _f32(tris))
     counts = []
     for tri_xy, colour in zip(np.asarray(xy_all, float), FACE_COLOURS):
         area = shoelace(tri_xy)
@@ -319,12 +326,12 @@ def test_compositing_is_independent_of_particle_order(composite, kernel):
     col = rng.uniform(size=(n, 3))
     perm = rng.permutation(n)
     a = flowjax.render.splat_particles(
-        cam, jnp.asarray(pts), jnp.asarray(col), radius=0.03, kernel=kernel, composite=composite
+        cam, _f32(pts), _f32(col), radius=0.03, kernel=kernel, composite=composite
     )
     b = flowjax.render.splat_particles(
         cam,
-        jnp.asarray(pts[perm]),
-        jnp.asarray(col[perm]),
+        _f32(pts[perm]),
+        _f32(col[perm]),
         radius=0.03,
         kernel=kernel,
         composite=composite,
@@ -393,17 +400,18 @@ def test_dead_and_clipped_particles_are_not_drawn():
     cam = flowjax.render.Camera(
         [0, -5, 0], [0, 0, 0], [0, 0, 1], fov=40, width=W, height=H, near=1.0, far=8.0
     )
-    pts = jnp.asarray([[0.0, 0, 0], [0, -4.5, 0], [0, 4, 0], [0, -10, 0]])
-    img = flowjax.render.splat_particles(cam, pts, alive=jnp.asarray([False, True, True, True]))
+    pts = _f32([[0.0, 0, 0], [0, -4.5, 0], [0, 4, 0], [0, -10, 0]])
+    alive = jnp.asarray(np.array([False, True, True, True]))
+    img = flowjax.render.splat_particles(cam, pts, alive=alive)
     assert float(_alpha(img).sum()) == 0.0  # dead, nearer than near, beyond far, behind
 
 
 def test_motion_vectors_follow_nukes_convention():
     cam = flowjax.render.Camera([0, -5, 0], [0, 0, 0], [0, 0, 1], fov=40, width=100, height=100)
     f = 50 / np.tan(np.deg2rad(20))
-    cur = jnp.asarray([[0.0, 0.0, 0.0]])
-    nxt = jnp.asarray([[0.1, 0.0, 0.2]])  # right and up
-    prv = jnp.asarray([[-0.1, 0.0, 0.0]])
+    cur = _f32([[0.0, 0.0, 0.0]])
+    nxt = _f32([[0.1, 0.0, 0.2]])  # right and up
+    prv = _f32([[-0.1, 0.0, 0.0]])
     # Compiled: eagerly every operation of the projections would be compiled on its own.
     motion_vectors = eqx.filter_jit(flowjax.render.motion_vectors)
     mv = np.asarray(motion_vectors(cam, cur, prv, nxt))[0]
@@ -417,21 +425,23 @@ def test_colours():
     # Compiled (one program each, rather than one per eager operation).
     particle_colors = eqx.filter_jit(flowjax.render.particle_colors)
     id_colors = eqx.filter_jit(flowjax.render.id_colors)
-    c = np.asarray(particle_colors(jnp.asarray([0.0, 1.0, 2.0]), vmin=0.0, vmax=2.0))
+    c = np.asarray(particle_colors(_f32([0.0, 1.0, 2.0]), vmin=0.0, vmax=2.0))
     srgb = np.asarray(matplotlib.colormaps["viridis"]([0.0, 1.0])[:, :3])
     lin = np.where(srgb <= 0.04045, srgb / 12.92, ((srgb + 0.055) / 1.055) ** 2.4)
     np.testing.assert_allclose(c[[0, 2]], lin, rtol=1e-5, atol=1e-6)
     # (The ids made in NumPy: each eager operation on them would compile a program.)
-    ids = np.arange(50)
+    ids = np.arange(50, dtype=np.int32)
     a = np.asarray(id_colors(jnp.asarray(ids)))
     # An id's colour does not depend on where it sits: the ids in another order (in the
     # same number of slots, so the same program) give the same colours, reordered.
     np.testing.assert_array_equal(np.asarray(id_colors(jnp.asarray(ids[::-1]))), a[::-1])
-    np.testing.assert_array_equal(a[7], np.asarray(id_colors(jnp.asarray(np.full(50, 7))))[0])
+    np.testing.assert_array_equal(
+        a[7], np.asarray(id_colors(jnp.asarray(np.full(50, 7, np.int32))))[0]
+    )
     assert len(np.unique(np.round(a, 3), axis=0)) == 50
     # A PNG shows the colormap's own colours: linear -> sRGB undoes the conversion.
     img = flowjax.render.RenderedImage(
-        jnp.asarray(np.concatenate([lin[:1], [[1.0]]], 1)[None]), jnp.asarray(np.zeros((1, 1)))
+        _f32(np.concatenate([lin[:1], [[1.0]]], 1)[None]), _f32(np.zeros((1, 1)))
     )
     np.testing.assert_allclose(img.to_srgb8()[0, 0, :3], np.round(srgb[0] * 255), atol=1)
 
@@ -447,8 +457,8 @@ def test_camera_and_renderer_errors_name_the_argument():
         flowjax.render.Camera(projection="fisheye")
     cam = flowjax.render.Camera(width=8, height=8)
     with pytest.raises(ValueError, match="`positions`"):
-        flowjax.render.splat_particles(cam, jnp.zeros((4, 2)))
+        flowjax.render.splat_particles(cam, np.zeros((4, 2), np.float32))
     with pytest.raises(ValueError, match="`composite`"):
-        flowjax.render.splat_particles(cam, jnp.zeros((4, 3)), composite="additive")
+        flowjax.render.splat_particles(cam, np.zeros((4, 3), np.float32), composite="additive")
     with pytest.raises(ValueError, match="`mesh`"):
-        flowjax.render.rasterize_mesh(cam, jnp.zeros((3, 3)))
+        flowjax.render.rasterize_mesh(cam, np.zeros((3, 3), np.float32))

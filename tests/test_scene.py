@@ -842,7 +842,13 @@ def test_nothing_is_evaluated(tmp_path):
 # -- turbulence ------------------------------------------------------------------------------
 
 
-def test_round_trip_turbulence(tmp_path):
+def test_turbulence_is_simulated_when_first_used_and_round_trips(tmp_path, capsys):
+    # Reading a scene checks it and simulates nothing (so `flowjax check` is quick); the
+    # vortex population is simulated, once, when the field is first read. Then the scene,
+    # with every kind of source distribution, round-trips: one scene for both checks, so
+    # that the simulation (a program per population structure) is compiled once.
+    import flowjax._app._cli as cli
+
     body = textwrap.dedent("""\
         kind = "turbulence"
         seed = 3
@@ -861,24 +867,7 @@ def test_round_trip_turbulence(tmp_path):
         scene_with('kind = "uniform"\nvelocity = [0.1, 0, 0]')
         + f'[[primitives]]\nname = "turb"\n{body}'
     )
-    s1, s2 = round_trip(write(tmp_path, "t.toml", text), tmp_path)
-    states = s1.field.fields[1].states
-    assert int(states.spawned[-1]) > 0  # vortices were born
-
-
-def test_turbulence_is_simulated_when_the_field_is_first_used(tmp_path, capsys):
-    # Reading a scene checks it and simulates nothing (so `flowjax check` is quick); the
-    # vortex population is simulated, once, when the field is first read.
-    import flowjax._app._cli as cli
-
-    path = write(
-        tmp_path,
-        "t.toml",
-        scene_with('kind = "uniform"\nvelocity = [0.1, 0, 0]')
-        + '[[primitives]]\nname = "turb"\nkind = "turbulence"\ncapacity = 64\n'
-        '[[primitives.sources]]\nregion = { kind = "point", position = [0, 0, 0] }\n'
-        "rate = 30.0\nradius = 0.1\nstrength = 0.5\nlifetime = 0.5\n",
-    )
+    path = write(tmp_path, "t.toml", text)
     traced = []
     listen = lambda event, seconds, **kw: traced.append(kw.get("fun_name"))  # noqa: E731
     jax.monitoring.register_event_duration_secs_listener(listen)
@@ -894,7 +883,9 @@ def test_turbulence_is_simulated_when_the_field_is_first_used(tmp_path, capsys):
     finally:
         jax.monitoring.unregister_event_duration_listener(listen)
     assert isinstance(field.fields[1], flowjax.TurbulentFlow)
-    assert int(field.fields[1].states.spawned[-1]) > 0
+    assert int(field.fields[1].states.spawned[-1]) > 0  # vortices were born
+    s1, s2 = round_trip(path, tmp_path)
+    assert int(s1.field.fields[1].states.spawned[-1]) > 0
 
 
 # -- hostile input: sizes, missing keys, odd TOML --------------------------------------------

@@ -105,22 +105,24 @@ def test_shapes_are_the_declared_ones(kind, tmp_path):
             continue
         good = [(), (n,)] if p.per_point else [p.shape]
         for shape in good:
-            value = jnp.broadcast_to(jnp.asarray(getattr(prim, p.name)).mean(), shape)
+            # (Values made in NumPy: each eager `jnp` operation compiles a program per shape.)
+            value = np.broadcast_to(np.asarray(getattr(prim, p.name)).mean(), shape)
             dataclasses.replace(prim, **{p.name: value})
         for shape in _wrong_shapes(p, n):
             with pytest.raises(ValueError, match=rf"{owner}: `{p.name}` must .*shape"):
-                dataclasses.replace(prim, **{p.name: jnp.ones(shape)})
+                dataclasses.replace(prim, **{p.name: np.ones(shape, np.float32)})
 
 
 def _bad_values(p: flowjax.Parameter) -> list:
     shape = p.shape
-    bad = [jnp.full(shape, jnp.nan)]
+    # In NumPy: eagerly, each `jnp.full` would compile a program per shape.
+    bad = [np.full(shape, np.nan)]
     if p.constraint == "nonnegative":
-        bad.append(jnp.full(shape, -1.0))
+        bad.append(np.full(shape, -1.0))
     elif p.constraint == "positive":
-        bad.append(jnp.zeros(shape))
+        bad.append(np.zeros(shape))
     elif p.constraint == "nonzero":
-        bad.append(jnp.zeros(shape))
+        bad.append(np.zeros(shape))
     return bad
 
 
@@ -139,6 +141,13 @@ def _evaluate(field, x):
     return field(x)
 
 
+# Prepared inside the program, as advection and sampling prepare a field: eagerly, the
+# preparation's checks and a spline flow's tables would compile a program per operation.
+@eqx.filter_jit
+def _evaluate_prepared(field, x):
+    return flowjax.prepare(field)(x)
+
+
 @pytest.mark.parametrize("kind, name, which", list(_cases()))
 def test_constraints_are_enforced_by_the_reader_and_the_field(kind, name, which, tmp_path):
     decl = {d.name: d for d in KINDS[kind].schema}[name]
@@ -151,15 +160,15 @@ def test_constraints_are_enforced_by_the_reader_and_the_field(kind, name, which,
     assert any(f"primitives[0].{name}" in problem for problem in info.value.problems)
     # The field names the parameter: when it is prepared, and when it is evaluated.
     prim = _primitive(kind, tmp_path)
-    # The bad value in the good one's dtype (`jnp.full(shape, nan)` is weakly typed, which
-    # would make a program of its own for every parameter).
-    bad = jnp.asarray(bad, jnp.asarray(getattr(prim, name)).dtype)
+    # The bad value in the good one's dtype (converted in NumPy; a float64 or weakly typed
+    # value would make a program of its own for every parameter).
+    bad = jnp.asarray(np.asarray(bad, jnp.asarray(getattr(prim, name)).dtype))
     broken = eqx.tree_at(lambda f: getattr(f, name), prim, bad)
     words = f"{type(prim).__name__}: `{name}`"
     with pytest.raises(Exception, match=words):
         jax.block_until_ready(_evaluate(broken, X))
     with pytest.raises(Exception, match=words):
-        jax.block_until_ready(_evaluate(flowjax.prepare(broken), X))
+        jax.block_until_ready(_evaluate_prepared(broken, X))
 
 
 @pytest.mark.parametrize("kind", DECLARED)

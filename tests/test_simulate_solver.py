@@ -115,14 +115,16 @@ _solid = eqx.filter_jit(lambda obstacles, grid, t: obstacles.solid(grid, t))
 
 # Every boundary kind, with and without an obstacle, in 2D and 3D: by default a covering
 # subset chosen for cost (each kind once, one obstacle, whose CG solve is a program of
-# several seconds, and one 3D box); the rest of the product in the slow suite.
+# several seconds, and one 3D box); the rest of the product in the slow suite. No-slip walls
+# are projected by default in the lid's case (the lid is a no-slip box with a moving wall)
+# and by the steps of the no-slip box below (test_nan_force_with_viscosity_between_walls_
+# is_reported checks their divergence); their closed box without an obstacle is slow.
 @parametrize(
     "obstacle, kind, dim",
     list(itertools.product([False, True], BOUNDARIES, [2, 3])),
     default=[
         (False, "periodic", 3),
         (False, "free-slip", 2),
-        (False, "no-slip", 2),
         (False, "open", 2),
         (True, "lid", 2),
         (False, "mixed", 2),
@@ -387,7 +389,7 @@ def test_advection_and_pressure_schemes_are_objects():
     own_sim = _lid_simulation(advection=_Upwind(), pressure=_Jacobi())
     own = _step(own_sim, _step(own_sim, start, 0.02), 0.02)
     for a, b in zip(by_name.velocity, own.velocity):
-        np.testing.assert_allclose(a[2], b, atol=1e-5)
+        np.testing.assert_allclose(np.asarray(a)[2], b, atol=1e-5)  # (indexed in NumPy)
     assert int(own.status) == 0 and isinstance(own_sim.pressure, _Jacobi)
     with pytest.raises(ValueError, match="`advection` must be one of .*AbstractAdvection"):
         flowjax.Simulation(grid, lid, advection="upwind")
@@ -656,8 +658,10 @@ def test_cg_reports_a_nonfinite_right_hand_side():
         assert np.all(np.isnan(np.asarray(x)))
 
 
-def test_hostile_simulation_values_are_refused():
-    grid = flowjax.MACGrid([0.0, 0.0], [1.0, 2.0], (8, 8))
+def test_hostile_simulation_values_are_refused(x64):
+    # (The box and lattice of test_projection_divergence's free-slip case, in float64: the
+    # projection below is its compiled program.)
+    grid = flowjax.MACGrid([0.0, 0.0], [1.0, 1.2], (12, 10))
     with pytest.raises(ValueError, match=r"`viscosity` must be finite and >= 0, got inf"):
         flowjax.Simulation(grid, viscosity=np.inf)
     with pytest.raises(ValueError, match=r"`forces\[0\]` must be finite, got \[nan, 0.0\]"):
@@ -669,7 +673,7 @@ def test_hostile_simulation_values_are_refused():
     # A closed box keeps its volume: walls pushing fluid in on one side only are refused.
     inflow = np.zeros((2, 2, 2))
     inflow[0, 0, 0] = 1.0
-    with pytest.raises(ValueError, match="net volume of -2 per unit time"):
+    with pytest.raises(ValueError, match=r"net volume of -1.2 per unit time"):
         flowjax.Simulation(grid, flowjax.Boundary("free-slip", inflow, dim=2))
     # Balanced walls (in on the left, out on the right) are a uniform through-flow, which
     # the projection reaches exactly; an open side may take any inflow.

@@ -179,10 +179,18 @@ A3 = np.array([[0.4, -1.0, 0.2], [0.5, 0.1, -0.7], [0.3, 0.9, -0.5]])  # trace 0
 # -- interpolation in space ------------------------------------------------------------------
 
 
-# A covering subset by default: every dimension, method and time interpolation.
+# A covering subset by default, of two records: every dimension, method and time
+# interpolation; the rest in the slow suite.
 @parametrize(
     "dim, method, time_interpolation",
-    [(2, "linear", "cubic"), (2, "curl", "linear"), (3, "linear", "linear"), (3, "curl", "cubic")],
+    [
+        (2, "linear", "cubic"),
+        (2, "curl", "linear"),
+        (3, "linear", "linear"),
+        (3, "curl", "cubic"),
+        (3, "curl", "linear"),
+    ],
+    default=[(2, "linear", "cubic"), (3, "curl", "linear")],
 )
 def test_affine_fields_are_exact(x64, dim, method, time_interpolation):
     # An affine, divergence-free field, changing linearly in time, is reproduced exactly
@@ -225,7 +233,7 @@ def test_node_records_are_trilinear(x64):
         return np.stack([x * y * z + t, 1.0 - x * z, y + 2 * t * x], -1)
 
     vel = np.stack([fn(g, t) for t in times])
-    field = flowjax.SimulatedField.from_nodes(grid, times, vel)
+    field = flowjax.SimulatedField.from_nodes(grid, device(times), device(vel))
     pts = random_points(np.random.default_rng(1), grid.lower, grid.upper, 64)
     ts = (0.0, 0.3, 1.0)
     for got, t in zip(values(field, pts, ts), ts):
@@ -573,9 +581,10 @@ def test_new_values_never_retrace():
     def run(f, x, t):
         return jax.vmap(lambda p: f(p, t))(x)
 
+    # Traced and lowered, not compiled: a second trace is what would fail.
     x = device(rng.uniform(size=(5, 3)), np.float32)
     for s in (1.0, 2.0, -0.5):
-        run(make(s), x, 0.5)
+        run.lower(make(s), x, 0.5)
 
 
 # -- the field algebra and advection ---------------------------------------------------------
@@ -636,14 +645,19 @@ def test_sample_bake_and_superposition_with_keyframes():
     grid = flowjax.Grid(lower, upper, (5, 5, 5))
     baked = flowjax.bake(field, grid)
     pts = random_points(np.random.default_rng(8), lower, upper, 32)
-    np.testing.assert_allclose(
-        np.asarray(flowjax.sample(baked, device(pts))), fn(pts, 0.0), atol=1e-5
-    )
     weight = flowjax.Keyframes([0.0, 1.0, 2.0], [0.0, 1.0, 0.25], "linear")
     blend = flowjax.Superposition([field, flowjax.Uniform([1.0, 0.0, 0.0])], [weight, 0.5])
-    for t, c in ((0.0, 0.0), (0.5, 0.5), (1.0, 1.0), (1.5, 0.625), (3.0, 0.25)):
-        got = np.asarray(flowjax.sample(blend, device(pts), t))
+    ts, cs = zip((0.0, 0.0), (0.5, 0.5), (1.0, 1.0), (1.5, 0.625), (3.0, 0.25))
+    got_baked, got_blend = _sample_baked_and_blend(baked, blend, device(pts), device(ts))
+    np.testing.assert_allclose(np.asarray(got_baked), fn(pts, 0.0), atol=1e-5)
+    for got, c in zip(np.asarray(got_blend), cs):
         np.testing.assert_allclose(got, c * fn(pts, 0.0) + [0.5, 0, 0], atol=1e-5)
+
+
+@eqx.filter_jit(compiler_options=FAST_COMPILE)
+def _sample_baked_and_blend(baked, blend, points, ts):
+    # `flowjax.sample` of the baked record, and of the blend at every time: one program.
+    return flowjax.sample(baked, points), jax.vmap(lambda t: flowjax.sample(blend, points, t))(ts)
 
 
 @eqx.filter_jit(compiler_options=FAST_COMPILE)
@@ -827,7 +841,9 @@ def test_bad_files_name_the_file_and_key(tmp_path, change, words):
 
 def test_curl_needs_a_mac_record(tmp_path):
     grid = flowjax.Grid(np.zeros(3), np.ones(3), (3, 3, 3))
-    field = flowjax.SimulatedField.from_nodes(grid, [0.0], np.zeros((1, 3, 3, 3, 3)))
+    field = flowjax.SimulatedField.from_nodes(
+        grid, device([0.0]), device(np.zeros((1, 3, 3, 3, 3)))
+    )
     flowjax.save_simulation(tmp_path / "nodes.npz", field)
     with pytest.raises(ValueError, match="nodes.npz.*method='curl'.* needs a MAC record"):
         flowjax.load_simulation(tmp_path / "nodes.npz", method="curl")

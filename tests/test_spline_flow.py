@@ -18,7 +18,9 @@ def _random_spline(rng, n=6, closed=False):
     # A wandering curve: steps of about unit length in random directions.
     steps = rng.normal(size=(n, 3))
     steps /= np.linalg.norm(steps, axis=1, keepdims=True)
-    return flowjax.BSpline(jnp.asarray(np.cumsum(steps, axis=0)), closed=closed)
+    # (On the device by `jax.device_put`: an eager `jnp.asarray` compiles a conversion.)
+    points = np.cumsum(steps, axis=0).astype(default_float())
+    return flowjax.BSpline(jax.device_put(points), closed=closed)
 
 
 def _arc_points(n=9, radius=2.0, sweep=1.5 * np.pi):
@@ -204,7 +206,7 @@ def test_field_converges_with_order(x64, profile):
     off = rng.normal(size=(40, 3))
     off -= np.sum(off * tangent, 1, keepdims=True) * tangent / np.sum(tangent**2, 1)[:, None]
     off *= rng.uniform(0.15, 0.6, (40, 1)) / np.linalg.norm(off, axis=1, keepdims=True)
-    points = jnp.asarray(pos + off)
+    points = jax.device_put(pos + off)
     orders = (2, 4, 8) if profile == "smooth" else (2, 4, 8, 16)
     flows = [flowjax.SplineFlow(spline, 1.0, radius=0.5, order=k, profile=profile) for k in orders]
     # The orders in one compiled program.
@@ -246,7 +248,7 @@ def test_streamline_follows_a_circular_arc(x64):
     radius = 0.5
     spline = flowjax.BSpline(_arc_points())
     flow = flowjax.SplineFlow(spline, strength=1.0, radius=radius, order=4)
-    x0 = jnp.asarray(_scipy_curve(spline)(0.3))
+    x0 = jax.device_put(_scipy_curve(spline)(0.3))
     path = _trace(flow, x0, 0.02, 300)  # about 6 units of arc, stopping short of the end
     travelled = np.sum(np.linalg.norm(np.diff(path, axis=0), axis=1))
     assert travelled > 4.0
@@ -282,30 +284,41 @@ def test_closed_spline_flow_circulates(x64):
 # Gradients and degenerate curves.
 
 
+# The gradient check and the degenerate curves share one program (a curve of 7 control
+# points, 4 points, order 3): the velocities, a fixed random projection of them as the loss,
+# and its gradient with respect to the control points, strengths and radii.
+@eqx.filter_jit
+def _values_loss_and_grads(cp, strength, radius, points, cotangent, profile):
+    def loss(cp, strength, radius):
+        spline = flowjax.BSpline(cp)
+        flow = flowjax.SplineFlow(spline, strength, radius, order=3, profile=profile)
+        v = jax.vmap(flow)(points)
+        return jnp.sum(v * cotangent), v
+
+    (value, v), grads = jax.value_and_grad(loss, (0, 1, 2), has_aux=True)(cp, strength, radius)
+    return v, value, grads
+
+
 @pytest.mark.parametrize("profile", ["smooth", pytest.param("gates", marks=pytest.mark.slow)])
 def test_gradients_match_finite_differences(x64, profile):
     rng = np.random.default_rng(6)
-    n = 5
+    n = 7
     spline = _random_spline(rng, n)
     cp = np.asarray(spline.control_points)
     strength = rng.uniform(0.5, 2.0, n)
     radius = rng.uniform(0.4, 1.0, n)
-    points = jnp.asarray(cp[1:-1] + 0.3 * rng.normal(size=(3, 3)))
-    cotangent = jnp.asarray(rng.normal(size=points.shape))
+    points = jax.device_put(cp[1:5] + 0.3 * rng.normal(size=(4, 3)))
+    cotangent = jax.device_put(rng.normal(size=(4, 3)))
     sizes = np.cumsum([0, 3 * n, n, n])
 
-    def loss(flat):
+    def run(flat):
         p, c, r = (flat[a:b] for a, b in zip(sizes[:-1], sizes[1:]))
-        flow = flowjax.SplineFlow(flowjax.BSpline(p.reshape(n, 3)), c, r, order=3, profile=profile)
-        return jnp.sum(jax.vmap(flow)(points) * cotangent)
+        args = jax.device_put((p.reshape(n, 3), c, r))
+        return _values_loss_and_grads(*args, points, cotangent, profile)
 
-    # One program for the gradient and the loss the differences are taken of.
-    value_and_grad = jax.jit(jax.value_and_grad(loss))
     flat = np.concatenate([cp.ravel(), strength, radius])
-    grad = np.asarray(value_and_grad(jax.device_put(flat))[1])
-    fd = central_difference_gradient(
-        lambda f: float(value_and_grad(jax.device_put(f))[0]), flat, step=1e-6
-    )
+    grad = np.concatenate([np.ravel(np.asarray(g)) for g in run(flat)[2]])
+    fd = central_difference_gradient(lambda f: float(run(f)[1]), flat, step=1e-6)
     scale = max(np.abs(fd).max(), 1.0)
     np.testing.assert_allclose(grad, fd, rtol=1e-6, atol=1e-6 * scale)
 
@@ -315,22 +328,19 @@ def test_coincident_control_points_give_no_nan(x64):
     # (Inputs built in NumPy: each eager `jnp` constructor compiles a program.)
     cp = jax.device_put(np.array([[0.0, 0, 0]] * 4 + [[1.0, 0, 0], [2.0, 1, 0], [3.0, 1, 0]]))
     points = np.array([[0.0, 0, 0], [0.05, 0.02, 0], [1.5, 0.5, 0.1], [2.5, 1.0, 0]])
-
-    @eqx.filter_jit
-    def values_and_grads(cp, strength, radius):
-        def loss(cp, strength, radius):
-            flow = flowjax.SplineFlow(flowjax.BSpline(cp), strength, radius, order=3)
-            return jnp.sum(jax.vmap(flow)(points) ** 2)
-
-        flow = flowjax.SplineFlow(flowjax.BSpline(cp), strength, radius, order=3)
-        return jax.vmap(flow)(points), jax.grad(loss, (0, 1, 2))(cp, strength, radius)
-
-    strength, radius = jax.device_put((np.linspace(0.5, 1.5, 7), np.full(7, 0.5)))
-    out = values_and_grads(cp, strength, radius)
+    # Any nonzero projection: a NaN in any derivative of the velocities reaches the grads.
+    cotangent = np.random.default_rng(9).normal(size=points.shape)
+    strength, radius, points, cotangent = jax.device_put(
+        (np.linspace(0.5, 1.5, 7), np.full(7, 0.5), points, cotangent)
+    )
+    # (The profile passed as the gradient test passes it: a default would be a new program.)
+    out = _values_loss_and_grads(cp, strength, radius, points, cotangent, "smooth")
     for leaf in jax.tree_util.tree_leaves(out):
         assert np.all(np.isfinite(np.asarray(leaf)))
     # Every point coinciding: the curve is a point, and the field is zero.
-    v, grads = values_and_grads(jax.device_put(np.ones((7, 3))), strength, radius)
+    v, _, grads = _values_loss_and_grads(
+        jax.device_put(np.ones((7, 3))), strength, radius, points, cotangent, "smooth"
+    )
     np.testing.assert_allclose(np.asarray(v), 0.0, atol=1e-12)
     assert all(np.all(np.isfinite(np.asarray(g))) for g in grads)
 
@@ -382,7 +392,7 @@ def test_bad_input_names_the_argument():
     with pytest.raises(ValueError, match="profile"):
         flowjax.SplineFlow(spline, profile="gaussian")
     # Values are checked when the field is evaluated (under jit, as everywhere).
-    x = jnp.zeros((1, 3))
+    x = jax.device_put(np.zeros((1, 3), np.float32))
     with pytest.raises(Exception, match="radius"):
         _sample(flowjax.SplineFlow(spline, radius=-1.0), x)
     with pytest.raises(Exception, match="axial_extent"):
@@ -390,7 +400,7 @@ def test_bad_input_names_the_argument():
     with pytest.raises(Exception, match="strength"):
         _sample(flowjax.SplineFlow(spline, strength=jnp.nan), x)
     with pytest.raises(ValueError, match="x"):
-        _sample(flowjax.SplineFlow(spline), jnp.zeros((1, 2)))
+        _sample(flowjax.SplineFlow(spline), jax.device_put(np.zeros((1, 2), np.float32)))
 
 
 @pytest.mark.slow

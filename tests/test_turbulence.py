@@ -245,9 +245,10 @@ def test_blob_compact_support():
     d = rng.normal(size=(200, 3))
     d /= np.linalg.norm(d, axis=-1, keepdims=True)
     dist = radius * rng.uniform(1.0, 3.0, (200, 1))
-    pts = jax.device_put(np.asarray(p + dist * d * (1 + 1e-6), jnp.float32))
+    pts = np.asarray(p + dist * d * (1 + 1e-6), jnp.float32)
     assert np.all(sample(blob, pts) == 0.0)
-    assert np.all(np.asarray(jacobians(blob, pts[:32])) == 0.0)
+    # (Sliced in NumPy: slicing a device array eagerly compiles a program.)
+    assert np.all(np.asarray(jacobians(blob, jax.device_put(pts[:32]))) == 0.0)
 
 
 def test_blob_bad_input():
@@ -257,10 +258,11 @@ def test_blob_bad_input():
         flowjax.VortexBlob([0.0, 0.0, 0.0], [0.0, 1.0], 1.0, 1.0)
     # The value checks, compiled (one program for both blobs).
     call = eqx.filter_jit(lambda blob, x: blob(x))
+    x0, x1 = np.zeros(3, np.float32), np.ones(3, np.float32)  # (not eager `jnp.zeros`)
     with pytest.raises(Exception, match="radius"):
-        call(flowjax.VortexBlob([0.0, 0.0, 0.0], [0.0, 0.0, 1.0], 0.0, 1.0), jnp.zeros(3))
+        call(flowjax.VortexBlob([0.0, 0.0, 0.0], [0.0, 0.0, 1.0], 0.0, 1.0), jax.device_put(x0))
     with pytest.raises(Exception, match="axis"):
-        call(flowjax.VortexBlob([0.0, 0.0, 0.0], [0.0, 0.0, 0.0], 1.0, 1.0), jnp.ones(3))
+        call(flowjax.VortexBlob([0.0, 0.0, 0.0], [0.0, 0.0, 0.0], 1.0, 1.0), jax.device_put(x1))
 
 
 # ---------------------------------------------------------------------------------------
@@ -674,4 +676,4 @@ def test_bad_input():
     with pytest.raises(ValueError, match="stacked"):
         flowjax.TurbulentFlow(state)
     with pytest.raises(ValueError, match="shape"):
-        turb.field(state)(jnp.zeros(2))
+        turb.field(state)(np.zeros(2, np.float32))

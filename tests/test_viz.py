@@ -323,8 +323,11 @@ def test_write_figure_is_atomic(tmp_path, monkeypatch):
     monkeypatch.undo()
     assert target.read_bytes() == before
     assert sorted(p.name for p in tmp_path.iterdir()) == ["fig.png"]
-    # Missing folders are created.
-    assert _is_png(flowjax.viz.write_figure(fig, tmp_path / "a" / "b" / "fig.png"))
+    # Missing folders are created (at the smoke tests' resolution: the figure's own was
+    # written above).
+    assert _is_png(
+        flowjax.viz.write_figure(fig, tmp_path / "a" / "b" / "fig.png", dpi=SMOKE_DPI), 1000
+    )
     with pytest.raises(ValueError, match="suffix"):
         flowjax.viz.write_figure(fig, tmp_path / "fig.unknown")
     with pytest.raises(ValueError, match="fig"):

@@ -181,11 +181,16 @@ def check_step_bound(step_bound: Any, owner: str) -> float | None:
 
 
 def check_time(value: Any, name: str, dtype, owner: str) -> Float[Array, ""]:
-    arr = jnp.asarray(value)
+    # Host values are checked and converted on the host (eagerly, `jnp.asarray` and
+    # `astype` would each compile a program).
+    host = isinstance(value, float | int | np.ndarray | np.generic)
+    arr = np.asarray(value) if host else jnp.asarray(value)
     if arr.shape != ():
         raise ValueError(f"{owner}: `{name}` must be a scalar, got shape {arr.shape}.")
     if is_concrete(arr) and not np.isfinite(np.asarray(arr)):
         raise ValueError(f"{owner}: `{name}` must be finite, got {value!r}.")
+    if host:
+        return jax.device_put(arr.astype(jax.dtypes.canonicalize_dtype(dtype)))
     return arr.astype(dtype)
 
 
@@ -212,6 +217,11 @@ def check_bounds(bounds: Any, dtype, owner: str) -> Float[Array, "2 3"] | None:
 
 def inside(x: Float[Array, "*n 3"], bounds: Float[Array, "2 3"] | None) -> Bool[Array, "*n"]:
     """Whether each point of `x` lies in the box `bounds` (every point does without one)."""
+    if is_concrete(x) and (bounds is None or is_concrete(bounds)):  # on the host
+        if bounds is None:
+            return jax.device_put(np.ones(x.shape[:-1], bool))
+        xn, bn = np.asarray(x), np.asarray(bounds)
+        return jax.device_put(np.all((xn >= bn[0]) & (xn <= bn[1]), axis=-1))
     if bounds is None:
         return jnp.ones(x.shape[:-1], bool)
     return jnp.all((x >= bounds[0]) & (x <= bounds[1]), axis=-1)
@@ -604,18 +614,26 @@ class Trajectories(eqx.Module):
     alive: Bool[Array, "frames N"]
     status: Int[Array, " N"]
 
+    # Counted on the host for a record that holds values (eagerly, each `jnp` reduction
+    # would compile a program per shape), in the program for a traced one.
     @property
     def last_frame(self) -> Int[Array, " N"]:
         """The last frame index at which each particle was alive."""
+        if is_concrete(self.alive):
+            return jax.device_put(np.sum(np.asarray(self.alive), axis=0, dtype=np.int32) - 1)
         return jnp.sum(self.alive, axis=0) - 1
 
     @property
     def n_alive(self) -> Int[Array, ""]:
         """The number of particles alive at the last frame."""
+        if is_concrete(self.alive):
+            return jax.device_put(np.sum(np.asarray(self.alive[-1]), dtype=np.int32))
         return jnp.sum(self.alive[-1])
 
     def count(self, status: ParticleStatus) -> Int[Array, ""]:
         """The number of particles with the given [`flowjax.ParticleStatus`][]."""
+        if is_concrete(self.status):
+            return jax.device_put(np.sum(np.asarray(self.status) == int(status), dtype=np.int32))
         return jnp.sum(self.status == int(status))
 
 

@@ -23,6 +23,7 @@ import numpy as np
 from jaxtyping import Array, PyTree
 
 from .._compilation import (
+    StoredJit,
     compile_for_storage,
     forget_program,
     load_program,
@@ -767,6 +768,11 @@ class _StoredGaussNewton(_StoredPrograms):
     def __init__(self, config, make_solver, problem, z0, mode: str):
         self.mode = mode
         super().__init__(make_solver, problem, z0, ("fit-gauss-newton", config, mode))
+        # The Jacobian program depends on the problem and the mode, not on the solver:
+        # Levenberg-Marquardt, Gauss-Newton and dogleg fits of one problem share it.
+        parts = ("fit-jacobian", mode, problem, self.z_def, jax.tree.leaves(z0))
+        self.jac_key = structure_key(*parts)
+        self.jac_programs = _PROGRAMS.setdefault(memory_key(*parts), {})
         # Where the trial parameters sit among a state's leaves, per state signature.
         self.y_index: dict[str, list[int]] = {}
 
@@ -804,44 +810,48 @@ class _StoredGaussNewton(_StoredPrograms):
 
     def _jac_out(self):
         """The shapes of the Jacobian program's outputs (stored with the program)."""
+        jac_out = self._store("jac-out")["jac-out"]
         return jax.tree.unflatten(
-            self.programs["jac-out"][0],
-            [
-                jax.ShapeDtypeStruct(shape, dtype, weak_type=weak)
-                for shape, dtype, weak in self.programs["jac-out"][1]
-            ],
+            jac_out[0],
+            [jax.ShapeDtypeStruct(s, d, weak_type=w) for s, d, w in jac_out[1]],
         )
 
+    def _store(self, which: str) -> dict:
+        return self.jac_programs if which in ("jac", "jac-out") else self.programs
+
+    def _key(self, which: str) -> str | None:
+        base = self.jac_key if which == "jac" else self.key
+        return None if base is None else f"{base}-{which}"
+
     def _load(self, which: str):
-        key = None if self.key is None else f"{self.key}-{which}"
-        found = load_program(key)
+        found = load_program(self._key(which))
         if found is None:
             return None
         if which == "jac":
-            self.programs["jac-out"] = found[1]
+            self.jac_programs["jac-out"] = found[1]
         return found[0]
 
     def _compile(self, which: str, lowered, meta=None):
         program = compile_for_storage(lowered)
-        save_program(None if self.key is None else f"{self.key}-{which}", program, meta)
-        self.programs[which] = program
+        save_program(self._key(which), program, meta)
+        self._store(which)[which] = program
         return program
 
     def _call(self, which: str, *args):
         # This process's program, else a stored one (compiled anew if it fails to run).
-        program = self.programs.get(which)
+        program = self._store(which).get(which)
         if program is None:
             program = self._load(which)
             if program is not None:
                 try:
                     out = program(*args)
                 except Exception:  # stored by another build of XLA, say
-                    forget_program(None if self.key is None else f"{self.key}-{which}")
+                    forget_program(self._key(which))
                 else:
-                    self.programs[which] = program
+                    self._store(which)[which] = program
                     return out
             self._prepare(which, args)
-            program = self.programs[which]
+            program = self._store(which)[which]
         return program(*args)
 
     def _prepare(self, which: str, args) -> None:
@@ -849,7 +859,7 @@ class _StoredGaussNewton(_StoredPrograms):
         # a second thread while this one traces and compiles the init and step).
         p_leaves, z_leaves = args[0], args[1]
         worker = None
-        if "jac-out" not in self.programs:
+        if "jac-out" not in self.jac_programs:
             traced = jax.jit(self._jac_flat).trace(p_leaves, z_leaves)
             out = traced.out_info
             leaves, treedef = jax.tree.flatten(out)
@@ -857,7 +867,7 @@ class _StoredGaussNewton(_StoredPrograms):
                 treedef,
                 [(tuple(x.shape), jnp.dtype(x.dtype).str, bool(x.weak_type)) for x in leaves],
             )
-            self.programs["jac-out"] = meta
+            self.jac_programs["jac-out"] = meta
             lowered = traced.lower()
             # A daemon: an interrupted fit does not wait for it (its program is kept).
             worker = threading.Thread(
@@ -887,14 +897,14 @@ class _StoredGaussNewton(_StoredPrograms):
             raise
         if worker is not None:
             worker.join()
-        if which == "jac" and "jac" not in self.programs:
+        if which == "jac" and "jac" not in self.jac_programs:
             if self._load_into("jac") is None:
                 self._compile("jac", jax.jit(self._jac_flat).lower(p_leaves, z_leaves))
 
     def _load_into(self, which: str):
         program = self._load(which)
         if program is not None:
-            self.programs[which] = program
+            self._store(which)[which] = program
         return program
 
     def _learn_state(self, p_leaves, z_leaves, signature: str) -> None:
@@ -948,6 +958,41 @@ class _StoredGaussNewton(_StoredPrograms):
         return jax.tree.unflatten(self.z_def, z_leaves), s_leaves, done, summary
 
 
+def _jaxopt_solver(config, problem):
+    """A jaxopt solver for `problem.loss` (built inside the trace) and its keywords."""
+    name, max_steps, atol, learning_rate = config
+    jaxopt = _import_jaxopt()
+    if name == "lbfgs":
+        return jaxopt.LBFGS(fun=problem.loss, maxiter=max_steps, tol=atol), {}
+    if name == "lbfgsb":
+        solver = jaxopt.LBFGSB(fun=problem.loss, maxiter=max_steps, tol=atol)
+        return solver, {"bounds": (problem.lower, problem.upper)}
+    solver = jaxopt.ProjectedGradient(
+        fun=problem.loss,
+        projection=jaxopt.projection.projection_box,
+        maxiter=max_steps,
+        tol=atol,
+        stepsize=-learning_rate if learning_rate > 0 else 0.0,
+    )
+    return solver, {"hyperparams_proj": (problem.lower, problem.upper)}
+
+
+def _jaxopt_init_impl(config, problem, z):
+    solver, kw = _jaxopt_solver(config, problem)
+    return solver.init_state(z, **kw), problem.summary(z)
+
+
+def _jaxopt_step_impl(config, problem, z, state):
+    solver, kw = _jaxopt_solver(config, problem)
+    z, state = solver.update(z, state, **kw)
+    return z, state, state.error <= config[2], problem.summary(z)
+
+
+# Traced with the checks as NaN (a failed step), as the optimistix programs are.
+_jaxopt_init = StoredJit(_jaxopt_init_impl, "fit-jaxopt-init")
+_jaxopt_step = StoredJit(_jaxopt_step_impl, "fit-jaxopt-step")
+
+
 class _Stepper:
     """One solver behind a uniform `init / step / done` interface (not a pytree)."""
 
@@ -967,35 +1012,12 @@ class _Stepper:
                 stored = _StoredOptx(choice.key, choice.make, fn, problem, z0, options)
             self._init, self._step, self.summary = stored.init, stored.step, stored.summary
         else:
-            jaxopt = _import_jaxopt()
-            kw: dict[str, Any] = {}
-            if name == "lbfgs":
-                solver = jaxopt.LBFGS(fun=problem.loss, maxiter=max_steps, tol=atol)
-            elif name == "lbfgsb":
-                solver = jaxopt.LBFGSB(fun=problem.loss, maxiter=max_steps, tol=atol)
-                kw = {"bounds": (problem.lower, problem.upper)}
-            else:
-                solver = jaxopt.ProjectedGradient(
-                    fun=problem.loss,
-                    projection=jaxopt.projection.projection_box,
-                    maxiter=max_steps,
-                    tol=atol,
-                    stepsize=-learning_rate if learning_rate > 0 else 0.0,
-                )
-                kw = {"hyperparams_proj": (problem.lower, problem.upper)}
-
-            @eqx.filter_jit
-            def init(z):
-                with checks_as_nan():
-                    return solver.init_state(z, **kw), problem.summary(z)
-
-            @eqx.filter_jit
-            def step(z, state):
-                with checks_as_nan():
-                    z, state = solver.update(z, state, **kw)
-                    return z, state, state.error <= atol, problem.summary(z)
-
-            self._init, self._step = init, step
+            # Module-level programs keyed by the problem's structure and the solver's
+            # settings: a second fit of a problem of the same structure (a restart, the
+            # next shot of a scene) reuses them, and another process finds them stored.
+            config = (name, int(max_steps), float(atol), float(learning_rate))
+            self._init = lambda z: _jaxopt_init(config, problem, z)
+            self._step = lambda z, state: _jaxopt_step(config, problem, z, state)
 
     def init(self, z):
         return self._init(z)

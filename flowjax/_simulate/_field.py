@@ -3,6 +3,7 @@
 from typing import Literal
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
@@ -42,13 +43,18 @@ def _choice(name: str, value, choices: tuple[str, ...]) -> None:
 
 
 def _as_float(value, name: str) -> Array:
-    arr = jnp.asarray(value)
+    host = isinstance(value, np.ndarray | list | tuple | float | int)
+    # Host data is converted on the host and put on the device as it is (eagerly,
+    # `jnp.asarray` and `astype` compile a program per shape and dtype).
+    arr = np.asarray(value) if host else jnp.asarray(value)
     if jnp.issubdtype(arr.dtype, jnp.integer) and not jnp.issubdtype(arr.dtype, jnp.bool_):
         arr = arr.astype(jnp.result_type(float))
     if not jnp.issubdtype(arr.dtype, jnp.floating):
         raise ValueError(
             f"{_OWNER}: `{name}` must be a real floating array, got dtype {arr.dtype}."
         )
+    if host:
+        return jax.device_put(arr.astype(jax.dtypes.canonicalize_dtype(arr.dtype)))
     return arr
 
 
@@ -436,14 +442,17 @@ class SimulatedField(AbstractField):
         if not isinstance(grid, Grid):
             raise ValueError(f"{_OWNER}: `grid` must be a flowjax.Grid, got {type(grid).__name__}.")
         velocity = _as_float(velocity, "velocity")
-        times_arr = jnp.asarray(times)
-        want = (*times_arr.shape[:1], *grid.shape, 3)
+        want = (*np.shape(times)[:1], *grid.shape, 3)
         if velocity.shape != want:
             raise ValueError(
                 f"{_OWNER}: `velocity` must have shape (frames, nx, ny, nz, 3) = {want}, got "
                 f"{velocity.shape}."
             )
-        comps = tuple(velocity[..., c] for c in range(3))
+        if is_concrete(velocity):  # sliced on the host (eagerly, a program per slice)
+            host = np.asarray(velocity)
+            comps = tuple(jax.device_put(np.ascontiguousarray(host[..., c])) for c in range(3))
+        else:
+            comps = tuple(velocity[..., c] for c in range(3))
         return cls(
             grid.lower,
             grid.upper,

@@ -17,6 +17,7 @@ from collections.abc import Sequence
 from typing import Any, Literal
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
@@ -190,7 +191,7 @@ class Boundary(eqx.Module):
         self.kinds = tuple(per_axis)
         n = len(per_axis)
         if velocity is None:
-            velocity = jnp.zeros((n, 2, n))
+            velocity = np.zeros((n, 2, n))
         velocity = as_param(velocity)
         if jnp.shape(velocity) != (n, 2, n):
             raise ValueError(
@@ -223,7 +224,12 @@ class Boundary(eqx.Module):
                 f"Boundary.lid_driven: `speed` must be a scalar, got shape {jnp.shape(speed)}."
             )
         speed = check_wall_velocity(speed, "Boundary.lid_driven: `speed`")
-        velocity = jnp.zeros((dim, 2, dim), speed.dtype).at[1, 1, 0].set(speed)
+        if is_concrete(speed):  # on the host: eagerly, the update compiles programs
+            host = np.zeros((dim, 2, dim), speed.dtype)
+            host[1, 1, 0] = np.asarray(speed)
+            velocity = jax.device_put(host)
+        else:
+            velocity = jnp.zeros((dim, 2, dim), speed.dtype).at[1, 1, 0].set(speed)
         return cls("no-slip", velocity, dim=dim)
 
     @property

@@ -751,7 +751,10 @@ class Simulation(eqx.Module):
         dtype = self.grid.lower.dtype
         t0 = jnp.asarray(t0, dtype)
         if velocity is None:
-            faces = tuple(jnp.zeros(self.grid.face_shape(d), dtype) for d in range(self.grid.dim))
+            faces = tuple(
+                jax.device_put(np.zeros(self.grid.face_shape(d), dtype))
+                for d in range(self.grid.dim)
+            )
         elif isinstance(velocity, list | tuple):
             faces = self.check_faces(velocity, "velocity")
         else:
@@ -841,7 +844,7 @@ class Simulation(eqx.Module):
             ("temperature", state.temperature),
         ):
             for i, leaf in enumerate(jax.tree.leaves(value)):
-                if is_concrete(leaf) and not bool(jnp.all(jnp.isfinite(leaf))):
+                if is_concrete(leaf) and not np.all(np.isfinite(np.asarray(leaf))):
                     where = f"{label}[{i}]" if label == "velocity" else label
                     raise ValueError(f"Simulation.init: the initial `{where}` holds NaN or inf.")
 

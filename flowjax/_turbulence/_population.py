@@ -22,7 +22,7 @@ from .._kernels._cull import (
     dense_velocities,
     table_velocities,
 )
-from .._misc import error_if, filter_jit, is_concrete
+from .._misc import as_inexact, error_if, filter_jit, is_concrete
 from ._blob import blob_velocities
 from ._source import NUM_UNIFORMS, TurbulentSource
 
@@ -499,22 +499,26 @@ class Turbulence(eqx.Module):
         """The empty population at time `t0`."""
         dtype = jnp.result_type(float)
         c = self.capacity
-        zeros = jnp.zeros((c,), dtype)
+        # Made on the host and put on the device as they are (eagerly, each `jnp.zeros`
+        # and update would compile a program per capacity).
+        axis = np.zeros((c, 3), dtype)
+        axis[:, 2] = 1.0
+        zeros, ones = np.zeros((c,), dtype), np.ones((c,), dtype)
         return TurbulenceState(
-            time=jnp.asarray(t0, dtype),
-            position=jnp.zeros((c, 3), dtype),
-            axis=jnp.zeros((c, 3), dtype).at[:, 2].set(1.0),
-            radius=jnp.ones((c,), dtype),
-            strength=zeros,
-            lifetime=jnp.ones((c,), dtype),
-            growth=jnp.ones((c,), dtype),
-            fade_in=zeros,
-            fade_out=zeros,
-            age=zeros,
-            alive=jnp.zeros((c,), bool),
-            source=jnp.zeros((c,), jnp.int32),
-            spawned=jnp.zeros((), jnp.int32),
-            overflow=jnp.zeros((), jnp.int32),
+            time=as_inexact(t0, dtype),
+            position=jax.device_put(np.zeros((c, 3), dtype)),
+            axis=jax.device_put(axis),
+            radius=jax.device_put(ones),
+            strength=jax.device_put(zeros),
+            lifetime=jax.device_put(ones),
+            growth=jax.device_put(ones),
+            fade_in=jax.device_put(zeros),
+            fade_out=jax.device_put(zeros),
+            age=jax.device_put(zeros),
+            alive=jax.device_put(np.zeros((c,), bool)),
+            source=jax.device_put(np.zeros((c,), np.int32)),
+            spawned=jax.device_put(np.zeros((), np.int32)),
+            overflow=jax.device_put(np.zeros((), np.int32)),
         )
 
     def step(

@@ -176,8 +176,10 @@ def _motion(camera, frames: SceneFrames, k: int) -> np.ndarray:
     cur = frames.positions[k]
 
     def neighbour(j):
+        # Past the first or last frame, the frame itself (masked out below): one
+        # compiled program for every frame, not one each for the first and the last.
         if not 0 <= j < T:
-            return None, np.zeros(cur.shape[0], bool)
+            return cur, np.zeros(cur.shape[0], bool)
         same = frames.alive[j] & (frames.ids[j] == frames.ids[k])
         return frames.positions[j], same
 
