@@ -9,7 +9,7 @@ import pytest
 import flowjax
 
 pxr = pytest.importorskip("pxr")
-from pxr import Usd, UsdGeom  # noqa: E402
+from pxr import Sdf, Usd, UsdGeom  # noqa: E402
 
 
 def particles(T=4, N=5):
@@ -54,6 +54,11 @@ def test_points_time_samples_fps_axes_and_ids(tmp_path, suffix):
             np.asarray(pts.GetVelocitiesAttr().Get(tc)), vel[k][sel], rtol=1e-6, atol=1e-6
         )
         assert list(pts.GetIdsAttr().Get(tc)) == list(ids[k][sel])
+        # ...and as the int primvar `id` (what Blender imports as the `id` attribute).
+        id_var = UsdGeom.PrimvarsAPI(pts).GetPrimvar("id")
+        assert id_var.GetTypeName() == Sdf.ValueTypeNames.IntArray
+        assert id_var.GetInterpolation() == UsdGeom.Tokens.vertex
+        assert list(id_var.Get(tc)) == list(ids[k][sel])
         np.testing.assert_allclose(np.asarray(pts.GetWidthsAttr().Get(tc)), 0.05)
         lo, hi = np.asarray(pts.GetExtentAttr().Get(tc))
         np.testing.assert_allclose(lo, pos[k][sel].min(0) - 0.025, atol=1e-5)
@@ -102,6 +107,19 @@ def test_mesh_and_camera(tmp_path):
     gf = ucam.GetCamera(Usd.TimeCode.Default())
     # The vertical field of view and the eye position come back.
     assert gf.GetFieldOfView(gf.FOVVertical) == pytest.approx(35.0, rel=1e-5)
+    # Lens values are in tenths of a scene unit (here metres): a 36 mm aperture is 0.36,
+    # and the focal length that gives 35 degrees over the 20.25 mm vertical aperture.
+    focal_mm = (36.0 * 360 / 640 / 2) / np.tan(np.deg2rad(35.0) / 2)
+    assert ucam.GetHorizontalApertureAttr().Get() == pytest.approx(0.36, rel=1e-6)
+    assert ucam.GetFocalLengthAttr().Get() == pytest.approx(focal_mm / 100, rel=1e-6)
+    # In centimetre units a tenth of a unit is a millimetre: the values are in mm.
+    cm = flowjax.io.write_usd(
+        tmp_path / "cm.usda", fps=12, meshes={"tet": mesh}, camera=cam, meters_per_unit=0.01
+    )
+    cm_stage = Usd.Stage.Open(str(cm))
+    ccam = UsdGeom.Camera(cm_stage.GetPrimAtPath("/World/camera"))
+    assert ccam.GetHorizontalApertureAttr().Get() == pytest.approx(36.0, rel=1e-6)
+    assert ccam.GetFocalLengthAttr().Get() == pytest.approx(focal_mm, rel=1e-6)
     xf = np.asarray(UsdGeom.Xformable(ucam).ComputeLocalToWorldTransform(Usd.TimeCode.Default()))
     np.testing.assert_allclose(xf[3, :3], [3, -4, 2], atol=1e-6)
     # The camera looks down its local -z: towards the target.
@@ -116,6 +134,10 @@ def test_errors(tmp_path, monkeypatch):
         flowjax.io.write_usd(tmp_path / "a.usda", fps=0, points=np.zeros((1, 2, 3)))
     with pytest.raises(ValueError, match="suffix|end in"):
         flowjax.io.write_usd(tmp_path / "a.abc", fps=24, points=np.zeros((1, 2, 3)))
+    with pytest.raises(ValueError, match="`ids` must fit in 32 bits"):
+        flowjax.io.write_usd(
+            tmp_path / "a.usda", fps=24, points=np.zeros((1, 2, 3)), ids=[0, 2**31]
+        )
     with pytest.raises(ValueError, match="`up_axis`"):
         flowjax.io.write_usd(tmp_path / "a.usda", fps=24, points=np.zeros((1, 2, 3)), up_axis="X")
     blocker = tmp_path / "f"

@@ -13,14 +13,17 @@ LOPs, or the USD Import SOP) read the animation as flowjax computed it:
 - Particles: one `UsdGeomPoints` prim, `/World/particles`, with per-frame `points`,
   `velocities` (scene units per second, so motion blur is right at any frame rate),
   `ids` (stable particle ids, for attribute transfer and motion blur across changing
-  point counts), `widths` (diameters) and `extent`. Only live particles are
+  point counts; also written as the int primvar `primvars:id`, which Blender imports
+  as the points' `id` attribute), `widths` (diameters) and `extent`. Only live particles are
   written, so the point count varies between time samples.
 - Meshes: one `UsdGeomMesh` per mesh, `/World/meshes/<name>`, triangles with
   `subdivisionScheme = "none"` (USD's default would subdivide them), right-handed
   (counter-clockwise) winding, and time-sampled `points` and `extent`.
 - The camera: `/World/camera`, a `UsdGeomCamera` with the same view as the preview
   renderer (36 mm horizontal aperture; the focal length gives the vertical field of
-  view).
+  view). USD writes lens values in tenths of a scene unit (millimetres only for
+  centimetre units, `metersPerUnit = 0.01`): with the default metre units a 36 mm
+  aperture is `horizontalAperture = 0.36`, which Blender reads as 36 mm.
 """
 
 import os
@@ -96,12 +99,14 @@ def write_usd(
     - `fps`: frames per second (`1 / dt`).
     - `points`: particle positions, shape `(T, N, 3)`, or `None`.
     - `velocities`: shape `(T, N, 3)`, scene units per second, or `None`.
-    - `ids`: stable particle ids, shape `(T, N)` or `(N,)` (default: the column).
+    - `ids`: stable particle ids, shape `(T, N)` or `(N,)` (default: the column),
+      fitting in 32 bits; written as the schema's `ids` and the int primvar `id`.
     - `alive`: shape `(T, N)`, bool; only live particles are written.
     - `widths`: particle diameters, a number or shape `(N,)`.
     - `meshes`: name to [`flowjax.Mesh`][] (vertices `(V, 3)`, or `(T, V, 3)` as
       [`flowjax.advect_mesh`][] returns).
-    - `camera`: a [`flowjax.render.Camera`][] to add as `/World/camera`, or `None`.
+    - `camera`: a [`flowjax.render.Camera`][] to add as `/World/camera`, or `None`;
+      its lens values are in tenths of a scene unit, as USD defines them.
     - `start_frame`: the time code of the first frame (1, as Blender and Houdini start).
     - `up_axis`: `"Z"` (flowjax's axes) or `"Y"` (rotated for Y-up applications).
     - `meters_per_unit`: the length of a scene unit in metres.
@@ -152,6 +157,11 @@ def write_usd(
             raise ValueError(
                 f"{owner}: `ids` must have shape ({T}, {N}) or ({N},), got {pid.shape}."
             )
+        if pid.size and not (pid.min() >= -(2**31) and pid.max() < 2**31):
+            raise ValueError(
+                f"{owner}: `ids` must fit in 32 bits (the `id` primvar), got values from "
+                f"{pid.min()} to {pid.max()}."
+            )
         w = np.broadcast_to(np.asarray(widths, np.float64), (N,))
         if not np.all(np.isfinite(w) & (w > 0)):
             raise ValueError(f"{owner}: `widths` must be positive.")
@@ -196,6 +206,11 @@ def write_usd(
             prim.CreateExtentAttr(),
         )
         prim.SetWidthsInterpolation(UsdGeom.Tokens.vertex)
+        # The ids again as an int primvar `id`: Blender's importer drops the schema's
+        # int64 `ids` and reads primvars as attributes (Houdini reads either).
+        id_var = UsdGeom.PrimvarsAPI(prim).CreatePrimvar(
+            "id", Sdf.ValueTypeNames.IntArray, UsdGeom.Tokens.vertex
+        )
         for k in range(T):
             tc = Usd.TimeCode(start_frame + k)
             sel = live[k]
@@ -203,6 +218,7 @@ def write_usd(
             wk = Vt.FloatArray.FromNumpy(np.ascontiguousarray(w[sel].astype(np.float32)))
             p_attr.Set(p, tc)
             i_attr.Set(Vt.Int64Array.FromNumpy(np.ascontiguousarray(pid[k][sel])), tc)
+            id_var.Set(Vt.IntArray.FromNumpy(np.ascontiguousarray(pid[k][sel], np.int32)), tc)
             w_attr.Set(wk, tc)
             if vel is not None:
                 v_attr.Set(vec3(vel[k][sel]), tc)
@@ -227,7 +243,7 @@ def write_usd(
             p_attr.Set(p, tc)
             e_attr.Set(UsdGeom.PointBased.ComputeExtent(p), tc)
     if camera is not None:
-        _define_camera(stage, camera, M, pxr)
+        _define_camera(stage, camera, M, pxr, float(meters_per_unit))
 
     def write(tmp: Path) -> None:
         if not stage.GetRootLayer().Export(str(tmp)):
@@ -236,7 +252,7 @@ def write_usd(
     return atomic_write_with(path, write, owner)
 
 
-def _define_camera(stage, camera, M: np.ndarray, pxr) -> None:
+def _define_camera(stage, camera, M: np.ndarray, pxr, meters_per_unit: float) -> None:
     Gf, UsdGeom = pxr.Gf, pxr.UsdGeom
     basis = np.asarray(camera.basis(), np.float64) @ M  # right, true_up, forward
     pos = np.asarray(camera.position, np.float64) @ M
@@ -246,12 +262,14 @@ def _define_camera(stage, camera, M: np.ndarray, pxr) -> None:
     cam.AddTransformOp().Set(mat)
     aspect = camera.width / camera.height
     if camera.projection == "perspective":
+        # Lens values are in tenths of a scene unit: one is `100 * metersPerUnit` mm.
+        tenth_mm = 100.0 * meters_per_unit
         vertical = _APERTURE_MM / aspect
         focal = (vertical / 2) / np.tan(np.deg2rad(float(camera.fov)) / 2)
         cam.CreateProjectionAttr(UsdGeom.Tokens.perspective)
-        cam.CreateHorizontalApertureAttr(_APERTURE_MM)
-        cam.CreateVerticalApertureAttr(float(vertical))
-        cam.CreateFocalLengthAttr(float(focal))
+        cam.CreateHorizontalApertureAttr(_APERTURE_MM / tenth_mm)
+        cam.CreateVerticalApertureAttr(float(vertical) / tenth_mm)
+        cam.CreateFocalLengthAttr(float(focal) / tenth_mm)
     else:
         # Orthographic apertures are in tenths of a scene unit.
         h = float(camera.ortho_height) * 10.0
