@@ -139,6 +139,15 @@ def test_usd_and_exr_outputs(rendered):
         assert np.all(ch["forward.u"].pixels[moving] > 0)
         assert np.all(ch["forward.v"].pixels[moving] > 0)
         assert np.all(ch["backward.u"].pixels[moving] < 0)
+        # Blender's vector pass, as Cycles writes it (a Cycles render of a cube moving
+        # right and up gave X, Y, Z, W all negative): X, Y = previous - current, Z, W =
+        # current - next, in pixels with y up.
+        assert np.all(ch["Vector.X"].pixels[moving] < 0)
+        assert np.all(ch["Vector.Y"].pixels[moving] < 0)
+        assert np.all(ch["Vector.Z"].pixels[moving] < 0)
+        assert np.all(ch["Vector.W"].pixels[moving] < 0)
+        np.testing.assert_array_equal(ch["Vector.X"].pixels, ch["backward.u"].pixels)
+        np.testing.assert_array_equal(ch["Vector.W"].pixels, -ch["forward.v"].pixels)
     with OpenEXR.File(
         str(rendered / "velocity" / "velocity_0000.exr"), separate_channels=True
     ) as f:

@@ -3,7 +3,8 @@
 Everything goes through the `OpenEXR` bindings (3.x, `OpenEXR.File` with channel
 dicts) and is written atomically. Channel names follow the usual compositing layers:
 `R, G, B, A` and `Z` for renders, `forward.u, forward.v, backward.u, backward.v` for
-motion vectors (Nuke), `vel.X, vel.Y, vel.Z`, `speed` and `div` for velocities.
+motion vectors (Nuke) with Blender's `Vector.X, Vector.Y, Vector.Z, Vector.W` beside
+them in a scene's motion files, `vel.X, vel.Y, vel.Z`, `speed` and `div` for velocities.
 """
 
 import os

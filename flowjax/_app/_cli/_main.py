@@ -159,7 +159,7 @@ def build_parser() -> argparse.ArgumentParser:
             "  frames          frames/frame_0000.png, ... (matplotlib views)\n"
             "  animation       animation.gif\n"
             "  exr             renders/frame_0000.exr (R,G,B,A,Z) and .png (preview renderer)\n"
-            "  motion_vectors  motion/frame_0000.exr (forward.u/v, backward.u/v in pixels)\n"
+            "  motion_vectors  motion/frame_0000.exr (forward.u/v, backward.u/v; Vector.XYZW)\n"
             "  velocity_exr    velocity/velocity_0000.exr (vel.X/Y/Z, speed, div)\n"
             "  usd             scene.usdc (time-sampled points, meshes, camera; needs usd-core)\n"
             "  obj, ply        meshes/<name>/<name>_0000.obj|ply (and particles/*.ply)\n"

@@ -11,7 +11,21 @@ from pathlib import Path
 
 import numpy as np
 
-MOTION_CHANNELS = ("forward.u", "forward.v", "backward.u", "backward.v")
+# Nuke's motion channels, then Blender's four-channel vector pass (the compositor's Vector
+# Blur input): `Vector.X, Vector.Y` = previous - current and `Vector.Z, Vector.W` =
+# current - next, in pixels with y up, as Cycles writes it (checked against a Cycles
+# render of a moving cube). A dotted channel also makes Blender read the file as
+# multilayer, so its `Z` arrives as the Depth pass.
+MOTION_CHANNELS = (
+    "forward.u",
+    "forward.v",
+    "backward.u",
+    "backward.v",
+    "Vector.X",
+    "Vector.Y",
+    "Vector.Z",
+    "Vector.W",
+)
 
 
 @dataclasses.dataclass
@@ -188,7 +202,8 @@ def _motion(camera, frames: SceneFrames, k: int) -> np.ndarray:
     mv = np.array(motion_vectors(camera, cur, prev, nxt))
     mv[:, 0:2] *= ok_n[:, None]
     mv[:, 2:4] *= ok_p[:, None]
-    return mv
+    # Blender's vector pass: (backward.u, backward.v, -forward.u, -forward.v).
+    return np.concatenate([mv, mv[:, 2:4], -mv[:, 0:2]], axis=1)
 
 
 def write_scene_outputs(
@@ -266,7 +281,9 @@ def write_scene_outputs(
                     background=None
                     if bg is None
                     else RenderedImage(
-                        bg.rgba, bg.depth, jnp.zeros((*bg.depth.shape, 4), bg.rgba.dtype)
+                        bg.rgba,
+                        bg.depth,
+                        jnp.zeros((*bg.depth.shape, len(MOTION_CHANNELS)), bg.rgba.dtype),
                     ),
                 )
                 files.append(
