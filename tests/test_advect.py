@@ -334,6 +334,9 @@ def test_advect_particles_bounds(method):
     assert int(out.n_alive) == 0
 
 
+# Slow: 10,000 frames; a step's accuracy and the bounds are checked by default
+# (test_order_of_convergence, test_advect_particles_bounds).
+@pytest.mark.slow
 def test_ten_thousand_frames_stay_bounded():
     # A Lamb-Oseen vortex moves every particle on a circle; 10,000 frames at 30 fps
     # (333 s, up to ~200 turns near the core) must keep every particle alive, inside the
@@ -486,6 +489,9 @@ def test_particles_next_to_singular_points_are_stopped_not_thrown(kind):
     np.testing.assert_allclose(positions[:, 3:], old[:, 3:], rtol=1e-6, atol=1e-6)
 
 
+# Slow: the flag's false positives; what it must flag is checked by default
+# (test_sink_swallows_particles_at_the_analytic_time, test_particles_next_to_singular_points_...).
+@pytest.mark.slow
 def test_steep_or_switched_fields_that_are_resolved_are_not_flagged():
     # The check compares velocities of one instant only, so a wind switched on and off
     # within a frame is no reason to stop anything; neither is a Lamb-Oseen core turning
@@ -682,6 +688,9 @@ def test_every_integration_loop_runs_on_the_batched_evaluation(entry):
     )
 
 
+# Slow: solver objects of one's own; the diffrax path is checked by default
+# against the exact flow map (test_adaptive_matches_exact).
+@pytest.mark.slow
 def test_diffrax_solver_and_controller_objects():
     # Any diffrax solver object is solved as the named adaptive methods are, with a
     # step-size controller of one's own: with a constant step of `dt` (one per frame)

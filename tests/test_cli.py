@@ -481,6 +481,9 @@ def test_check_prints_what_a_drawn_spline_chose(capsys):
     assert "control points" in out and "strength" in out and "radius" in out
 
 
+# Slow: a hint in the report; `flowjax fit` and its report are checked by default
+# (test_fit_writes_report_fitted_scene_and_design_plot).
+@pytest.mark.slow
 def test_a_fit_that_stops_short_suggests_the_drawn_start(tmp_path, capsys):
     # A straight hand-placed spline under an arc it cannot follow in one step.
     scene = tmp_path / "straight.toml"

@@ -214,6 +214,9 @@ seeds = [[0.0, 0.0, 0.0], [0.0, 0.4, 0.0]]
 """
 
 
+# Slow: the preview's stored program; checks named under jit are checked by
+# default in tests/test_checks_under_jit.py.
+@pytest.mark.slow
 def test_a_preview_whose_flow_goes_non_finite_still_names_the_check(tmp_path):
     from flowjax._app._edit import _preview
 

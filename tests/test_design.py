@@ -36,14 +36,14 @@ def _timed_target():
 
 # Every solver fits here; each jaxopt solver compiles a program of its own for every fit
 # (5-10 s: its line search holds several copies of the objective), so the jaxopt fits are
-# slow: `test_bounds_are_respected[lbfgsb]` and `[projected-gradient]` fit through the
-# same jaxopt adapter in the default suite and check that it converges to the optimum
-# (at the bounds, and in the unbounded component); a quasi-Newton minimiser's unbounded
-# fit is checked by default with `bfgs`.
+# slow: `test_bounds_are_respected[projected-gradient]` fits through the same jaxopt
+# adapter in the default suite and checks that it converges to the optimum (at the bounds,
+# and in the unbounded component); a minimiser's unbounded fit is checked by default with
+# optax's Adam through optimistix (`test_solver_objects`), `bfgs` with the slow checks.
 @parametrize(
     "solver",
     ["levenberg-marquardt", "gauss-newton", "dogleg", "bfgs", "lbfgs", "lbfgsb"],
-    default=["levenberg-marquardt", "gauss-newton", "dogleg", "bfgs"],
+    default=["levenberg-marquardt", "gauss-newton", "dogleg"],
 )
 def test_fit_recovers_uniform_velocity(solver):
     field = flowjax.Uniform([0.0, 0.0, 0.0])
@@ -159,7 +159,13 @@ def test_only_selected_parameters_move():
     assert spec.weights == (False, False)
 
 
-@pytest.mark.parametrize("solver", ["levenberg-marquardt", "lbfgsb", "projected-gradient"])
+# L-BFGS-B's case is slow: jaxopt's bounded solves are checked by default with projected
+# gradient, through the same adapter.
+@parametrize(
+    "solver",
+    ["levenberg-marquardt", "lbfgsb", "projected-gradient"],
+    default=["levenberg-marquardt", "projected-gradient"],
+)
 def test_bounds_are_respected(solver):
     # The unconstrained optimum is (2, 0.3, -2); bounded to [-1, 1] the fit must end at
     # (1, 0.3, -1): at the upper bound in x, the lower in z, and where it would be anyway

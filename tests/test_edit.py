@@ -431,6 +431,9 @@ def _loss(field, scene):
     )
 
 
+# Slow: cancelling; the editor's fit worker is checked by default
+# (test_a_fit_runs_to_the_end), and a fit's callback in test_design.py.
+@pytest.mark.slow
 def test_cancel_keeps_the_best_so_far(tmp_path):
     path = tmp_path / "drift.toml"
     path.write_text(DRIFT)

@@ -199,6 +199,9 @@ def _disc_draws(disc, key):
     return disc.sample(key, 0.0), disc.draw(key, 0.0), draws
 
 
+# Slow: a deprecated name and an extreme normal; the disc's draws are checked
+# by default (test_emitter_shapes_are_sampled_uniformly).
+@pytest.mark.slow
 def test_disc_sample_is_draw_and_a_huge_normal_does_not_overflow():
     # `.sample` was a random draw while `flowjax.sample` evaluates a field.
     disc = flowjax.DiscEmitter([0.0, 0.0, 0.0], [0.0, 0.0, 1.0], 1.0, rate=1.0)

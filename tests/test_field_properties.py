@@ -252,14 +252,15 @@ class _Counted(flowjax.AbstractField):
         return self.field(x, t)
 
 
-# The scene's values are what must not retrace, whichever path `sample` takes: the default
-# suite checks the moving rigid motion of a sum through the chunked path (three points a
-# chunk), the slow suite the other scene and the single-chunk path (both paths are also
-# sampled by default in `test_algebra_and_errors.py`).
+# The scene's values are what must not retrace, whichever path `sample` takes: the moving
+# rigid motion of a sum and the plain sum, through the chunked path (three points a chunk)
+# and the single-chunk one. Slow: that new values do not retrace is checked by default for a
+# twenty-primitive scene (test_recompile.py), spline flows and lattices, and both paths are
+# sampled by default in `test_algebra_and_errors.py`.
 @parametrize(
     "name, chunk_size",
     [("sum", 3), ("sum", 65536), ("rigid-sum", 3), ("rigid-sum", 65536)],
-    default=[("rigid-sum", 3)],
+    default=[],
 )
 def test_sample_does_not_retrace_on_new_values(name, chunk_size):
     counter = _TraceCounter()

@@ -574,6 +574,9 @@ def test_bake_inside_jit_is_differentiable():
 # Use with the rest of flowjax, and bad input.
 
 
+# Slow: a baked field in a sum; sums of any fields are checked by default
+# (test_algebra_and_errors.py), and the bake itself above.
+@pytest.mark.slow
 def test_baked_mean_plus_analytic_turbulence():
     # Gates (1994), section 4.6: the mean flow on the lattice, turbulence analytic on top
     # (the mean flow is the vortex of the checks above: its bake is compiled once).

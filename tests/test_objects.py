@@ -69,6 +69,9 @@ def test_sphere_is_textbook_potential_flow(x64):
     assert np.max(np.abs(np.asarray(div)[:200])) < 1e-12
 
 
+# Slow: a keyframed stream; the sphere's flow is checked by default in a steady
+# one (test_sphere_is_textbook_potential_flow).
+@pytest.mark.slow
 def test_sphere_follows_a_time_varying_stream():
     u = flowjax.Keyframes([0.0, 1.0], [[1.0, 0.0, 0.0], [0.0, 2.0, 0.0]], "linear")
     rng = np.random.default_rng(1)

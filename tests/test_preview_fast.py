@@ -312,6 +312,9 @@ def test_table_size_is_checked():
         flowjax.TurbulentField(state, table_size=1 << 31)
 
 
+# Slow: float32 far out; vortices on cell faces and corners are checked by
+# default (test_fast_paths.py::test_culled_equals_dense_at_cell_boundaries).
+@pytest.mark.slow
 def test_float32_far_from_origin():
     # In float32 at coordinates ~500 (about 10^4 cells of 0.05 from the origin) the
     # rounding of `x / h` moves points across cell faces; no vortex may be missed

@@ -343,6 +343,8 @@ def test_axis_distribution():
     assert abs(frac - 0.5) < 5 * 0.5 / np.sqrt(n)
 
 
+# Slow: deprecated names; the samplers' distributions are checked by default.
+@pytest.mark.slow
 def test_sample_is_the_deprecated_name_of_draw():
     # `.sample` was a random draw while `flowjax.sample` evaluates a field.
     # Both names of every sampler in one compiled program, traced afresh here (so each
