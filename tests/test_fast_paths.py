@@ -310,6 +310,66 @@ def test_turbulent_flow_culled_with_moving_vortices(x64, getkey):
     np.testing.assert_allclose(flowjax.sample(field, x), per_point(field, x), atol=1e-12)
 
 
+def _crowded_state(rng, c, box, radius):
+    # `c` alive vortices in a box, in NumPy (no program per field): a full population.
+    f = np.float32
+    axis = rng.normal(size=(c, 3))
+    return flowjax.TurbulenceState(
+        time=f(0.0),
+        position=rng.uniform(0.0, box, (c, 3)).astype(f),
+        axis=(axis / np.linalg.norm(axis, axis=1, keepdims=True)).astype(f),
+        radius=rng.uniform(*radius, c).astype(f),
+        strength=rng.uniform(-4.0, 4.0, c).astype(f),
+        lifetime=np.full(c, 2.0, f),
+        growth=np.ones(c, f),
+        fade_in=np.full(c, 0.5, f),
+        fade_out=np.full(c, 0.5, f),
+        age=rng.uniform(0.2, 1.8, c).astype(f),
+        alive=np.ones(c, bool),
+        source=np.zeros(c, np.int32),
+        spawned=np.int32(c),
+        overflow=np.int32(0),
+    )
+
+
+def test_the_table_is_sized_to_its_population():
+    # 1,500 vortices of radius 0.1-0.25 in a box of side 1.5: up to ~100 of them list one
+    # cell (the whole largest radius per cell beyond 1,024 slots), where a table of 32
+    # entries per cell, the fixed capacity of earlier releases, dropped most of them and
+    # summed the whole batch densely.
+    from flowjax._kernels._cull import table_occupancy
+
+    rng = np.random.default_rng(3)
+    state = _crowded_state(rng, 1500, 1.5, (0.1, 0.25))
+    x = rng.uniform(0.0, 1.5, (300, 3)).astype(np.float32)
+    field = flowjax.TurbulentField(state)
+    k = field.cell_capacity
+    assert k > 32 and k & (k - 1) == 0, k
+    assert int(field.grid_overflow()) == 0
+    # The host's count of the table (NumPy) is the kernel's, entry for entry.
+    from flowjax._turbulence._population import _vortices
+
+    position, _, radius, _ = (np.asarray(a) for a in _vortices(state, state.age, state.position))
+    most, _ = table_occupancy(position, radius, state.alive, cell_capacity=k)
+    assert k // 2 < most <= k
+    # A given capacity too small is said, by name, with the one that fits (its dense
+    # fallback is exact: test_preview_fast.py's test_overflow_counted_and_exact).
+    with pytest.warns(flowjax.PerformanceWarning, match=rf"cell_capacity={k}\b"):
+        small = flowjax.TurbulentField(state, cell_capacity=32)
+    spilled = table_occupancy(position, radius, state.alive, cell_capacity=32)[1]
+    assert int(small.grid_overflow()) == spilled > 32
+    ref = flowjax.sample(flowjax.TurbulentField(state, cull=False), x)
+    assert float(jnp.max(jnp.abs(ref))) > 1e-2
+    np.testing.assert_allclose(flowjax.sample(field, x), ref, rtol=0, atol=2e-5)
+    # Over the frames of a history: sized for the most crowded, between frames too.
+    later = eqx.tree_at(lambda s: (s.time, s.position), state, (np.float32(0.1), state.position))
+    later = eqx.tree_at(lambda s: s.position, later, state.position * np.float32(0.7))
+    states = jax.tree.map(lambda a, b: np.stack([a, b]), state, later)
+    flow = flowjax.TurbulentFlow(states)
+    assert flow.cell_capacity >= k
+    assert int(flow.grid_overflow(0.05)) == 0
+
+
 def test_culling_arguments_are_checked():
     # The state built in one program (eagerly, its every operation compiles on its own).
     state = jax.jit(

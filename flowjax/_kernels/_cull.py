@@ -117,6 +117,97 @@ def _stencil(s: int) -> np.ndarray:
     return np.stack(np.meshgrid(r, r, r, indexing="ij"), axis=-1).reshape(-1, 3)
 
 
+# `cell_capacity` chosen from a population (`fitting_cell_capacity`): a power of two, so
+# that populations of similar crowding share their compiled programs, from the 32 that
+# holds the usual populations up to this many entries per point.
+DEFAULT_CELL_CAPACITY = 32
+MAX_CELL_CAPACITY = 1 << 12
+
+
+def table_occupancy(
+    position,
+    radius,
+    active,
+    *,
+    cell_capacity: int,
+    table_size: int | None = None,
+    cells_per_radius: int | None = None,
+) -> tuple[int, int]:
+    """How crowded the table of these vortices is, computed on the host in NumPy as
+    `build_table` lists them: `(most, spilled)`, the most entries one bucket holds and
+    the number of vortices that would not fit in a table of `cell_capacity` entries per
+    bucket (more than `SPILL` of them: the dense sum is used).
+
+    `position` `(..., c, 3)`, `radius` and `active` `(..., c)`: leading axes (frames) are
+    reduced, the largest of each over them.
+    """
+    position = np.asarray(position)
+    radius = np.broadcast_to(np.asarray(radius), position.shape[:-1])
+    active = np.broadcast_to(np.asarray(active, bool), position.shape[:-1])
+    if position.ndim > 2:
+        counts = [
+            table_occupancy(
+                p,
+                r,
+                a,
+                cell_capacity=cell_capacity,
+                table_size=table_size,
+                cells_per_radius=cells_per_radius,
+            )
+            for p, r, a in zip(
+                position.reshape(-1, *position.shape[-2:]),
+                radius.reshape(-1, radius.shape[-1]),
+                active.reshape(-1, active.shape[-1]),
+            )
+        ]
+        return max(c[0] for c in counts), max(c[1] for c in counts)
+    c = position.shape[0]
+    dtype = position.dtype if np.issubdtype(position.dtype, np.floating) else np.float32
+    s = default_cells_per_radius(c) if cells_per_radius is None else cells_per_radius
+    size = default_table_size(c, s) if table_size is None else table_size
+    if not np.any(active):
+        return 0, 0
+    p, r = position.astype(dtype), radius.astype(dtype)
+    # As in `build_table` (its reach, cells and sphere-box test, in the same precision).
+    eps = np.finfo(dtype).eps
+    reach = r * dtype.type(1.0 + 1e-5) + 16 * eps * np.max(np.abs(p), axis=-1)
+    rmax = np.max(np.where(active, reach, 0.0))
+    h = dtype.type(max(rmax * dtype.type(CELL_MARGIN) / s, np.finfo(dtype).tiny))
+    lo = np.clip(np.floor((p - reach[:, None]) / h), -_MAX_CELL, _MAX_CELL).astype(np.int32)
+    cand = lo[:, None, :] + _stencil(s).astype(np.int32)
+    box = cand.astype(dtype) * h
+    gap = np.maximum(0.0, np.maximum(box - p[:, None, :], p[:, None, :] - (box + h)))
+    clipped = np.any(np.abs(cand) >= _MAX_CELL, axis=-1)
+    touch = (np.sum(gap * gap, axis=-1) < ((reach + 1e-3 * h) ** 2)[:, None]) | clipped
+    touch &= active[:, None]
+    vortex = np.broadcast_to(np.arange(c)[:, None], touch.shape)[touch]
+    bits = int(np.log2(size))
+    with np.errstate(over="ignore"):
+        k = cand[touch].astype(np.uint32) * _PRIMES
+        hashed = (k[:, 0] ^ k[:, 1] ^ k[:, 2]) * _GOLDEN
+    bucket = (hashed >> np.uint32(32 - bits)).astype(np.int64) if bits else hashed * 0
+    order = np.argsort(bucket, kind="stable")
+    bucket, vortex = bucket[order], vortex[order]
+    first = np.r_[True, bucket[1:] != bucket[:-1]]
+    i = np.arange(bucket.size)
+    rank = i - np.maximum.accumulate(np.where(first, i, 0))
+    most = int(rank.max()) + 1 if rank.size else 0
+    spilled = np.unique(vortex[rank >= cell_capacity]).size
+    return most, int(spilled)
+
+
+def fitting_cell_capacity(most: int, spare: bool = False) -> int:
+    """The `cell_capacity` for a population whose most crowded bucket holds `most`
+    entries: the smallest power of two from `DEFAULT_CELL_CAPACITY` on that holds them,
+    with an eighth to spare if `spare` (for vortices that move and grow between the
+    frames a population was sized at), at most `MAX_CELL_CAPACITY`."""
+    need = most + max(2, most // 8) if spare else most
+    k = DEFAULT_CELL_CAPACITY
+    while k < need and k < MAX_CELL_CAPACITY:
+        k *= 2
+    return k
+
+
 class VortexTable(eqx.Module):
     """The overlapped-cell table of one set of vortices (internal; built by `build_table`).
 

@@ -16,13 +16,17 @@ from .._advect import rk4_step
 from .._custom_types import Point, TimeLike, Vector
 from .._field._base import AbstractField, as_point
 from .._kernels._cull import (
+    DEFAULT_CELL_CAPACITY,
     MAX_TABLE_SIZE,
+    SPILL,
     VortexTable,
     build_table,
     dense_velocities,
+    fitting_cell_capacity,
+    table_occupancy,
     table_velocities,
 )
-from .._misc import as_inexact, error_if, filter_jit, is_concrete
+from .._misc import PerformanceWarning, as_inexact, error_if, filter_jit, is_concrete
 from ._blob import blob_velocities
 from ._source import NUM_UNIFORMS, TurbulentSource
 
@@ -189,6 +193,65 @@ def _check_culling(
         )
 
 
+def _host_radii(state: TurbulenceState, stacked: bool) -> np.ndarray:
+    # The current radius of every alive slot (a dead one's is 1, as `_vortices` makes
+    # it), in NumPy; over frames, the larger of a frame's and the radius it grows to by
+    # the next frame, for the vortices of a `TurbulentFlow` between its frames.
+    radius0, growth, lifetime = (
+        np.asarray(a) for a in (state.radius, state.growth, state.lifetime)
+    )
+
+    def radius(age, frames=slice(None)):
+        s = np.clip(age / lifetime[frames], 0.0, 1.0)
+        return radius0[frames] * (1.0 + (growth[frames] - 1.0) * s)
+
+    age = np.asarray(state.age)
+    r = radius(age)
+    if stacked and age.shape[0] > 1:
+        step = np.diff(np.asarray(state.time))[:, None]
+        r[:-1] = np.maximum(r[:-1], radius(age[:-1] + step, slice(None, -1)))
+    return np.where(np.asarray(state.alive), r, 1.0)
+
+
+def _cell_capacity(
+    owner: str, state: TurbulenceState, cull, cell_capacity, table_size, stacked: bool
+) -> int:
+    """The field's `cell_capacity`: `None` sized from the population when its values are
+    known (`fitting_cell_capacity`), else 32; a given one checked, and a warning when it
+    leaves so many vortices out of the table that the dense sum is used."""
+    _check_state(state, owner, stacked)
+    auto = cell_capacity is None
+    k = DEFAULT_CELL_CAPACITY if auto else cell_capacity
+    _check_culling(owner, cull, k, table_size, state.capacity)
+    known = is_concrete(state.position) and is_concrete(state.age) and is_concrete(state.alive)
+    # (Not culled, whatever the table: the dense sum of a few slots, or `cull=False`.)
+    small = auto and cull is None and state.capacity <= 3 * DEFAULT_CELL_CAPACITY
+    if cull is False or small or not known:
+        return k
+    try:
+        radii = _host_radii(state, stacked)
+    except jax.errors.ConcretizationTypeError:  # a leaf traced (inside `jit`): keep 32
+        return k
+    position, alive = np.asarray(state.position), np.asarray(state.alive)
+    most, spilled = table_occupancy(position, radii, alive, cell_capacity=k, table_size=table_size)
+    if auto:
+        k = fitting_cell_capacity(most, spare=stacked)
+        if k >= most:
+            return k
+        spilled = table_occupancy(position, radii, alive, cell_capacity=k, table_size=table_size)[1]
+    if spilled > SPILL and (cull or state.capacity > 3 * k):
+        warnings.warn(
+            f"{owner}: {spilled} vortices do not fit a table of `cell_capacity={k}` (the "
+            f"most crowded cell lists {most}), more than the {SPILL} summed besides it: "
+            "every batch of points is evaluated by the dense sum, exact but slower. Pass "
+            f"cell_capacity={fitting_cell_capacity(most, spare=stacked)} or None (sized from "
+            "the population).",
+            PerformanceWarning,
+            stacklevel=4,
+        )
+    return k
+
+
 def _culls(field, capacity: int) -> bool:
     # The table costs `cell_capacity` pairs per point, each about 3 times a pair of the
     # dense sum (its attributes are gathered rather than broadcast; measured on CPU), plus
@@ -256,7 +319,10 @@ class TurbulentField(AbstractField):
     (more than `cell_capacity` entries there) is taken out of the table; up to 32 such
     vortices are summed at every point besides, and beyond that the batch is evaluated
     by the exact dense sum instead (slower, never wrong);
-    [`flowjax.TurbulentField.grid_overflow`][] says how many did not fit. The table is
+    [`flowjax.TurbulentField.grid_overflow`][] says how many did not fit. So that none
+    spills, `cell_capacity` is sized from the population itself when the field is made
+    from known values; a capacity given too small for them is reported by a
+    [`flowjax.PerformanceWarning`][] that names the one that fits. The table is
     built once per [`flowjax.advect`][] or [`flowjax.sample`][] call (by
     [`flowjax.AbstractField.prepare`][]), not once per Runge-Kutta stage.
 
@@ -268,8 +334,13 @@ class TurbulentField(AbstractField):
       slots (below that the dense sum is as fast: an entry of the table costs about 3
       pairs of the dense sum).
     - `cell_capacity`: entries read per point, the most vortices one cell (one bucket)
-      can list (static). The default, 32, holds 256 vortices of radius 0.1 to 0.25 in a
-      unit box (at most 30 overlap one cell of side 0.125).
+      can list (static). `None` (the default): sized from the population, the smallest
+      power of two from 32 on that holds its most crowded cell (32 holds 256 vortices of
+      radius 0.1 to 0.25 in a unit box, at most 30 of which overlap one cell of side
+      0.125; 1,500 of them in a box of side 1.5 take 128, since beyond 1,024 slots a
+      cell is the whole largest radius), or 32 where the state is traced (made inside
+      `jit`). The field's attribute holds the value chosen. A given value that leaves
+      more than 32 vortices out of the table warns ([`flowjax.PerformanceWarning`][]).
     - `table_size`: buckets of the hash table, a power of two (static); default about
       twice the number of candidate (vortex, cell) pairs, or fewer where that keeps the
       build's sort to one 32-bit key.
@@ -284,14 +355,22 @@ class TurbulentField(AbstractField):
     _has_preparation: ClassVar[bool] = True  # the culling table
 
     state: TurbulenceState
-    cull: bool | None = eqx.field(default=None, static=True)
-    cell_capacity: int = eqx.field(default=32, static=True)
-    table_size: int | None = eqx.field(default=None, static=True)
+    cull: bool | None = eqx.field(static=True)
+    cell_capacity: int = eqx.field(static=True)
+    table_size: int | None = eqx.field(static=True)
 
-    def __check_init__(self):
-        _check_state(self.state, "TurbulentField", stacked=False)
-        _check_culling(
-            "TurbulentField", self.cull, self.cell_capacity, self.table_size, self.state.capacity
+    def __init__(
+        self,
+        state: TurbulenceState,
+        cull: bool | None = None,
+        cell_capacity: int | None = None,
+        table_size: int | None = None,
+    ):
+        self.state = state
+        self.cull = cull
+        self.table_size = table_size
+        self.cell_capacity = _cell_capacity(
+            "TurbulentField", state, cull, cell_capacity, table_size, stacked=False
         )
 
     def __call__(self, x: Point, t: TimeLike = 0.0) -> Vector:
@@ -370,20 +449,34 @@ class TurbulentFlow(AbstractField):
     - `interpolate`: see above.
     - `cull`, `cell_capacity`, `table_size`: how many points at once are evaluated, as
       for [`flowjax.TurbulentField`][] (a table of the vortices at time `t`, built at
-      each evaluation since the vortices move).
+      each evaluation since the vortices move); `cell_capacity=None` is sized for the
+      most crowded frame with an eighth to spare, each vortex at the larger of its radii
+      at that frame and the next.
     """
 
     states: TurbulenceState
-    interpolate: bool = eqx.field(default=True, static=True)
-    cull: bool | None = eqx.field(default=None, static=True)
-    cell_capacity: int = eqx.field(default=32, static=True)
-    table_size: int | None = eqx.field(default=None, static=True)
+    interpolate: bool = eqx.field(static=True)
+    cull: bool | None = eqx.field(static=True)
+    cell_capacity: int = eqx.field(static=True)
+    table_size: int | None = eqx.field(static=True)
+
+    def __init__(
+        self,
+        states: TurbulenceState,
+        interpolate: bool = True,
+        cull: bool | None = None,
+        cell_capacity: int | None = None,
+        table_size: int | None = None,
+    ):
+        self.states = states
+        self.interpolate = interpolate
+        self.cull = cull
+        self.table_size = table_size
+        self.cell_capacity = _cell_capacity(
+            "TurbulentFlow", states, cull, cell_capacity, table_size, stacked=True
+        )
 
     def __check_init__(self):
-        _check_state(self.states, "TurbulentFlow", stacked=True)
-        _check_culling(
-            "TurbulentFlow", self.cull, self.cell_capacity, self.table_size, self.states.capacity
-        )
         times = self.states.time
         if times.shape[0] < 1:
             raise ValueError("TurbulentFlow: `states` must hold at least one frame.")

@@ -4,6 +4,12 @@
 or the same 256 plus 3,840 more far away. Culling keeps the cost per particle set by the
 vortices near it; the dense sum (every vortex at every particle) grows with all of them.
 The reference is the dense sum in vectorized NumPy.
+
+And a population the other rows do not pick: 4,096 larger vortices (radius 0.1-0.25) at
+the density of 256 in the unit box, over a box of 16 times its volume that the particles
+fill. Beyond 1,024 slots a cell is the whole largest radius, so ~110 vortices list one
+cell; a table of 32 entries per cell (the fixed capacity of earlier releases) dropped
+half of them and summed every batch densely. The table is now sized to its population.
 """
 
 import numpy as np
@@ -16,16 +22,16 @@ SUITE = "turbulence"
 FLOP_PER_PAIR = 26
 
 
-def vortex_state(n_near: int, n_far: int = 0, seed: int = 0, radius=(0.05, 0.1)):
-    """A `TurbulenceState` of `n_near` alive vortices in the unit box and `n_far` more
-    in boxes at least 2 units away."""
+def vortex_state(n_near: int, n_far: int = 0, seed: int = 0, radius=(0.05, 0.1), box: float = 1.0):
+    """A `TurbulenceState` of `n_near` alive vortices in the box `[0, box]^3` and `n_far`
+    more in boxes at least 2 units away."""
     import jax.numpy as jnp
 
     import flowjax
 
     rng = np.random.default_rng(seed)
     c = n_near + n_far
-    pos = rng.uniform(0.0, 1.0, (c, 3))
+    pos = rng.uniform(0.0, box, (c, 3))
     pos[n_near:] += rng.choice([-1.0, 1.0], (n_far, 3)) * rng.uniform(2.0, 6.0, (n_far, 3))
     axis = rng.standard_normal((c, 3))
     axis /= np.linalg.norm(axis, axis=1, keepdims=True)
@@ -116,6 +122,7 @@ def run(*, quick: bool = False) -> list[dict]:
             ),
         )
     ]
+    rows.append(_equal_density(n, quick))
     for label in ("256", "4096"):
         for cull, what in ((True, "culled"), (False, "dense"), (None, "default")):
             t = times[label, cull]
@@ -136,3 +143,55 @@ def run(*, quick: bool = False) -> list[dict]:
                 )
             )
     return rows
+
+
+def _equal_density(n: int, quick: bool) -> dict:
+    """4,096 vortices at the density of 256 in the unit box (16 times its volume), against
+    those 256, each with the particles filling its box: the time per frame should grow
+    with the table's build only."""
+    import warnings
+
+    import jax.numpy as jnp
+
+    import flowjax
+
+    side = 16.0 ** (1.0 / 3.0)
+    big_radius = (0.1, 0.25)
+    unit = vortex_state(256, seed=3, radius=big_radius)
+    wide = vortex_state(4096, seed=4, radius=big_radius, box=side)
+    rng = np.random.default_rng(5)
+    x_unit = jnp.asarray(rng.uniform(0.0, 1.0, (n, 3)).astype(np.float32))
+    x_wide = jnp.asarray(rng.uniform(0.0, side, (n, 3)).astype(np.float32))
+    fields = {"256": flowjax.TurbulentField(unit), "4096": flowjax.TurbulentField(wide)}
+    with warnings.catch_warnings():  # the fixed capacity of earlier releases: it says so
+        warnings.simplefilter("ignore", flowjax.PerformanceWarning)
+        fixed = flowjax.TurbulentField(wide, cell_capacity=32)
+    points = {"256": x_unit, "4096": x_wide}
+    runs = {k: (lambda f=f, x=points[k]: block(flowjax.sample(f, x))) for k, f in fields.items()}
+    for go in runs.values():
+        go()
+    times = {k: float("inf") for k in runs}
+    for _ in range(3):
+        for k, go in runs.items():
+            times[k] = min(times[k], best_time(go, 1))
+    n_fixed = min(n, 20_000)
+    block(flowjax.sample(fixed, x_wide[:n_fixed]))
+    t_fixed = best_time(lambda: block(flowjax.sample(fixed, x_wide[:n_fixed])), 1) * n / n_fixed
+    growth = times["4096"] / times["256"]
+    overflow = {k: int(f.grid_overflow()) for k, f in fields.items()}
+    return row(
+        SUITE,
+        "4096 / 256 vortices at equal density, cost ratio (default)",
+        growth,
+        "x",
+        goal="<= 2",
+        met=growth <= 2.0,
+        notes=(
+            f"{n} particles filling each box; radius 0.1-0.25; cell_capacity "
+            f"{fields['256'].cell_capacity} / {fields['4096'].cell_capacity} (sized to the "
+            f"population), overflow {overflow['256']} / {overflow['4096']}; "
+            f"{times['256'] * 1e3:.1f} / {times['4096'] * 1e3:.1f} ms; with the fixed "
+            f"cell_capacity 32: overflow {int(fixed.grid_overflow())}, dense fallback, "
+            f"{t_fixed / times['256']:.0f}x"
+        ),
+    )
