@@ -373,3 +373,14 @@ def renamed_keywords(**renames: str) -> Callable:
         return wrapper
 
     return decorate
+
+
+def check_start_frame(owner: str, start_frame: Any) -> int:
+    """`start_frame`, the number of a sequence's first frame, checked: an integer >= 0."""
+    if (
+        isinstance(start_frame, bool)
+        or not isinstance(start_frame, int | np.integer)
+        or start_frame < 0
+    ):
+        raise ValueError(f"{owner}: `start_frame` must be an integer >= 0, got {start_frame!r}.")
+    return int(start_frame)

@@ -143,7 +143,8 @@ def test_write_sequence_and_reload(fmt, tmp_path):
     v = np.stack([ball.vertices + [0.0, 0.0, 0.1 * k] for k in range(3)]).astype(np.float32)
     frames = flowjax.Mesh(v, ball.faces)
     paths = flowjax.io.write_mesh_sequence(frames, None, tmp_path / "seq", f"f_{{:03d}}.{fmt}")
-    assert [p.name for p in paths] == [f"f_{k:03d}.{fmt}" for k in range(3)]
+    # Numbered from 1, as Blender, Houdini and Nuke count frames.
+    assert [p.name for p in paths] == [f"f_{k:03d}.{fmt}" for k in (1, 2, 3)]
     assert sorted(os.listdir(tmp_path / "seq")) == [p.name for p in paths]  # no temp files
     for k, p in enumerate(paths):
         back = flowjax.io.load_mesh(p)
@@ -153,10 +154,95 @@ def test_write_sequence_and_reload(fmt, tmp_path):
         ref = trimesh.load(p, process=False, force="mesh")
         np.testing.assert_allclose(ref.volume, flowjax.mesh_volume(back), rtol=1e-5)
     # Vertices and faces, an explicit format, a start number; overwriting is fine.
-    again = flowjax.io.write_mesh_sequence(v, ball.faces, tmp_path / "seq", "g{}.dat", fmt, start=7)
+    again = flowjax.io.write_mesh_sequence(
+        v, ball.faces, tmp_path / "seq", "g{}.dat", fmt, start_frame=7
+    )
     assert [p.name for p in again] == ["g7.dat", "g8.dat", "g9.dat"]
+    with pytest.warns(DeprecationWarning, match="`start_frame`"):
+        old = flowjax.io.write_mesh_sequence(
+            v, ball.faces, tmp_path / "seq", "g{}.dat", fmt, start=0
+        )
+    assert [p.name for p in old] == ["g0.dat", "g1.dat", "g2.dat"]
     flowjax.io.write_mesh_sequence([frames.frame(0)], None, tmp_path / "seq", f"f_{{:03d}}.{fmt}")
     np.testing.assert_allclose(flowjax.io.load_mesh(paths[0]).vertices, v[0], atol=1e-6)
+
+
+# A triangle with distinct coordinates on every axis, all exact in binary.
+TRI_V = np.array([[0.25, 1.5, 3.0], [2.0, -0.75, 0.5], [-1.25, 0.125, -2.5]])
+TRI_F = np.array([[0, 1, 2]])
+
+
+def _obj_vertices(path):
+    # The file as any OBJ reader sees it: `v x y z` lines, parsed with plain Python.
+    lines = path.read_text().splitlines()
+    return lines, [[float(x) for x in line.split()[1:4]] for line in lines if line.startswith("v ")]
+
+
+def _ply_vertices(path):
+    # A binary little-endian PLY of float vertices, parsed with plain Python and NumPy.
+    data = path.read_bytes()
+    head, body = data.split(b"end_header\n", 1)
+    lines = head.decode("ascii").splitlines()
+    assert lines[1] == "format binary_little_endian 1.0"
+    n = int(next(line.split()[2] for line in lines if line.startswith("element vertex")))
+    props = [line.split()[1:] for line in lines if line.startswith("property ")]
+    assert props[:3] == [["float", "x"], ["float", "y"], ["float", "z"]]
+    return lines, np.frombuffer(body, "<f4", count=3 * n).reshape(n, 3)
+
+
+def test_obj_is_written_y_up_and_ply_z_up(tmp_path):
+    mesh = flowjax.Mesh(TRI_V, TRI_F)
+    obj = flowjax.io.write_mesh(mesh, tmp_path / "tri.obj")
+    lines, v = _obj_vertices(obj)
+    # OBJ readers (Blender's importer: up Y, forward -Z) take the file as Y-up: flowjax's
+    # (x, y, z) is written (x, z, -y), which Blender turns back to (x, y, z).
+    x, y, z = TRI_V.T
+    np.testing.assert_array_equal(v, np.stack([x, z, -y], -1))
+    assert lines[0].startswith("#") and "Y up" in lines[0]
+    # Read back exactly, and with the same winding (a proper rotation).
+    back = flowjax.io.load_mesh(obj)
+    np.testing.assert_array_equal(np.asarray(back.vertices), TRI_V)
+    np.testing.assert_array_equal(np.asarray(back.faces), TRI_F)
+    # PLY readers (Blender's importer among them) take the axes as they are: unrotated.
+    ply = flowjax.io.write_mesh(mesh, tmp_path / "tri.ply")
+    lines, v = _ply_vertices(ply)
+    np.testing.assert_array_equal(v, TRI_V.astype(np.float32))
+    assert any(line.startswith("comment") and "Z up" in line for line in lines)
+    np.testing.assert_array_equal(np.asarray(flowjax.io.load_mesh(ply).vertices), TRI_V)
+
+
+def test_up_chooses_the_files_axes(tmp_path):
+    mesh = flowjax.Mesh(TRI_V, TRI_F)
+    x, y, z = TRI_V.T
+    obj = flowjax.io.write_mesh(mesh, tmp_path / "z.obj", up="z")
+    lines, v = _obj_vertices(obj)
+    np.testing.assert_array_equal(v, TRI_V)
+    assert "Z up" in lines[0]
+    np.testing.assert_array_equal(np.asarray(flowjax.io.load_mesh(obj, up="z").vertices), TRI_V)
+    ply = flowjax.io.write_mesh(mesh, tmp_path / "y.ply", up="y")
+    np.testing.assert_array_equal(_ply_vertices(ply)[1], np.stack([x, z, -y], -1))
+    np.testing.assert_array_equal(np.asarray(flowjax.io.load_mesh(ply, up="y").vertices), TRI_V)
+    paths = flowjax.io.write_mesh_sequence(
+        np.stack([TRI_V, TRI_V + 1]), TRI_F, tmp_path / "seq", "t_{:04d}.obj", up="z"
+    )
+    np.testing.assert_array_equal(_obj_vertices(paths[1])[1], TRI_V + 1)
+    for call in (
+        lambda: flowjax.io.load_mesh(obj, up="Y"),
+        lambda: flowjax.io.write_mesh(mesh, tmp_path / "a.obj", up="x"),
+        lambda: flowjax.io.write_mesh_sequence(mesh.vertices[None], TRI_F, tmp_path, up="up"),
+    ):
+        with pytest.raises(ValueError, match="`up` must be 'y' or 'z'"):
+            call()
+
+
+def test_an_obj_from_blender_lands_upright(tmp_path):
+    # Blender's OBJ export (forward -Z, up Y, its defaults) writes its (x, y, z) as
+    # (x, z, -y): a point 2 above the origin is `v 0 2 0`, one 3 ahead (+y) is `v 0 0 -3`.
+    (tmp_path / "blender.obj").write_text(
+        "# Blender 4.2.0\no Cube\nv 0 2 0\nv 1 0 0\nv 0 0 -3\nf 1 2 3\n"
+    )
+    mesh = flowjax.io.load_mesh(tmp_path / "blender.obj")
+    np.testing.assert_array_equal(np.asarray(mesh.vertices), [[0, 0, 2], [1, 0, 0], [0, 3, 0]])
 
 
 def test_writes_are_atomic(tmp_path, monkeypatch):

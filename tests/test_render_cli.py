@@ -75,20 +75,24 @@ def rendered(tmp_path_factory):
 
 def test_every_output_is_written(rendered):
     out = rendered
-    for k in range(4):
+    # Frames 1 to 4, as Blender, Houdini and Nuke number them and as the USD's time codes.
+    for n in range(1, 5):
         for name in (
-            f"renders/frame_{k:04d}.exr",
-            f"renders/frame_{k:04d}.png",
-            f"motion/frame_{k:04d}.exr",
-            f"velocity/velocity_{k:04d}.exr",
-            f"meshes/tet/tet_{k:04d}.obj",
-            f"meshes/tet/tet_{k:04d}.ply",
-            f"particles/particles_{k:04d}.ply",
+            f"renders/frame_{n:04d}.exr",
+            f"renders/frame_{n:04d}.png",
+            f"motion/frame_{n:04d}.exr",
+            f"velocity/velocity_{n:04d}.exr",
+            f"meshes/tet/tet_{n:04d}.obj",
+            f"meshes/tet/tet_{n:04d}.ply",
+            f"particles/particles_{n:04d}.ply",
         ):
             assert (out / name).is_file(), name
+    assert not list(out.rglob("*_0000.*")) and not list(out.rglob("*_0005.*"))
     assert (out / "anim.usda").is_file() and (out / "particles.npz").is_file()
     summary = json.loads((out / "render.json").read_text())
     assert summary["meshes"] == ["tet"] and "usd" in summary["outputs"]
+    assert summary["start_frame"] == 1 and summary["end_frame"] == 4
+    assert summary["nothing_to_write"] == {}
     assert not list(out.rglob(".*"))  # no temporary files left
 
 
@@ -96,7 +100,7 @@ def test_meshes_and_cache_follow_the_analytic_flow(rendered):
     times = 0.1 * np.arange(4)
     for k, t in enumerate(times):
         for fmt in ("obj", "ply"):
-            m = flowjax.io.load_mesh(rendered / "meshes" / "tet" / f"tet_{k:04d}.{fmt}")
+            m = flowjax.io.load_mesh(rendered / "meshes" / "tet" / f"tet_{k + 1:04d}.{fmt}")
             np.testing.assert_allclose(np.asarray(m.vertices), TET_V + WIND * t, atol=1e-6)
             np.testing.assert_array_equal(np.asarray(m.faces), TET_F)
     cache = flowjax.io.load_particle_cache(rendered / "particles.npz")
@@ -107,8 +111,52 @@ def test_meshes_and_cache_follow_the_analytic_flow(rendered):
     assert cache.ids.tolist() == [[0, 1, 2]] * 4 and cache.alive.all()
     import trimesh
 
-    cloud = trimesh.load(rendered / "particles" / "particles_0002.ply")
+    cloud = trimesh.load(rendered / "particles" / "particles_0003.ply")
     np.testing.assert_allclose(np.asarray(cloud.vertices), SEEDS + WIND * 0.2, atol=1e-6)
+
+
+def test_particle_ply_carries_ids_blender_keeps(rendered):
+    # Parsed with plain Python: Blender 4.2's PLY importer drops a property named `id`
+    # (a name its meshes reserve), whatever its type, and keeps every other numeric
+    # property as a float attribute; `particle_id` carries the ids there, `id` elsewhere.
+    data = (rendered / "particles" / "particles_0003.ply").read_bytes()
+    head, body = data.split(b"end_header\n", 1)
+    lines = head.decode("ascii").splitlines()
+    assert any(line.startswith("comment") and "Z up" in line for line in lines)
+    props = [tuple(line.split()[1:]) for line in lines if line.startswith("property")]
+    assert props == [
+        ("float", "x"),
+        ("float", "y"),
+        ("float", "z"),
+        ("float", "vx"),
+        ("float", "vy"),
+        ("float", "vz"),
+        ("int", "id"),
+        ("int", "particle_id"),
+    ]
+    rows = np.frombuffer(body, [(name, "<f4" if t == "float" else "<i4") for t, name in props])
+    assert rows["id"].tolist() == rows["particle_id"].tolist() == [0, 1, 2]
+    np.testing.assert_allclose(rows["vx"], WIND[0], atol=1e-6)
+
+
+def test_library_sequences_number_from_one(tmp_path):
+    # As flowjax render numbers its sequences (and the USD's time codes) by default.
+    names = [
+        p.name
+        for p in flowjax.io.write_point_cloud_sequence(tmp_path, np.stack([SEEDS, 2 * SEEDS]))
+    ]
+    assert names == ["particles_0001.ply", "particles_0002.ply"]
+    with pytest.warns(DeprecationWarning, match="`start_frame`"):
+        old = flowjax.io.write_point_cloud_sequence(tmp_path, SEEDS[None], start=0)
+    assert [p.name for p in old] == ["particles_0000.ply"]
+    tet = flowjax.Mesh(TET_V, TET_F)
+    for call in (
+        lambda: flowjax.io.write_point_cloud_sequence(tmp_path, SEEDS[None], start_frame=-1),
+        lambda: flowjax.io.write_mesh_sequence([tet], None, tmp_path, start_frame=-1),
+        lambda: flowjax.io.write_mesh_sequence([tet], None, tmp_path, start_frame=1.0),
+    ):
+        with pytest.raises(ValueError, match="`start_frame` must be an integer >= 0"):
+            call()
 
 
 def test_usd_and_exr_outputs(rendered):
@@ -123,13 +171,16 @@ def test_usd_and_exr_outputs(rendered):
     np.testing.assert_allclose(np.asarray(pts.GetWidthsAttr().Get(Usd.TimeCode(3))), 0.06)
     assert stage.GetPrimAtPath("/World/meshes/tet").IsValid()
     assert stage.GetPrimAtPath("/World/camera").IsValid()
-    with OpenEXR.File(str(rendered / "renders" / "frame_0001.exr"), separate_channels=True) as f:
+    assert stage.GetStartTimeCode() == 1 and stage.GetEndTimeCode() == 4
+    # Frame 2 of every sequence is time code 2 (t = 0.1).
+    with OpenEXR.File(str(rendered / "renders" / "frame_0002.exr"), separate_channels=True) as f:
         ch = f.channels()
         assert set(ch) == {"R", "G", "B", "A", "Z"}
         assert ch["R"].type() == OpenEXR.FLOAT  # pixel_type = "float"
         assert ch["A"].pixels.shape == (32, 48) and ch["A"].pixels.max() > 0
-        assert f.header()["flowjax.frame"] == 1
-    with OpenEXR.File(str(rendered / "motion" / "frame_0001.exr"), separate_channels=True) as f:
+        assert f.header()["flowjax.frame"] == 2
+        assert f.header()["flowjax.time"] == pytest.approx(0.1)
+    with OpenEXR.File(str(rendered / "motion" / "frame_0002.exr"), separate_channels=True) as f:
         ch = f.channels()
         assert {"forward.u", "forward.v", "backward.u", "backward.v"} <= set(ch)
         # The wind moves the particles right and up on screen (the mesh, which carries no
@@ -149,7 +200,7 @@ def test_usd_and_exr_outputs(rendered):
         np.testing.assert_array_equal(ch["Vector.X"].pixels, ch["backward.u"].pixels)
         np.testing.assert_array_equal(ch["Vector.W"].pixels, -ch["forward.v"].pixels)
     with OpenEXR.File(
-        str(rendered / "velocity" / "velocity_0000.exr"), separate_channels=True
+        str(rendered / "velocity" / "velocity_0001.exr"), separate_channels=True
     ) as f:
         np.testing.assert_allclose(f.channels()["vel.X"].pixels, 0.5)
 
@@ -160,6 +211,74 @@ def test_what_overrides_the_scene(tmp_path):
         cli.main(["render", str(write_scene(tmp_path)), "--out", str(out), "--what", "cache"]) == 0
     )
     assert sorted(p.name for p in out.iterdir()) == ["particles.npz", "render.json"]
+
+
+def test_start_frame_numbers_every_sequence_and_the_usd(tmp_path, capsys):
+    from pxr import Usd
+
+    text = SCENE.replace('pixel_type = "float"\n', 'pixel_type = "float"\nstart_frame = 7\n')
+    scene = write_scene(tmp_path, text)
+    out = tmp_path / "out"
+    what = ["--what", "obj", "ply", "usd"]
+    assert cli.main(["render", str(scene), "--out", str(out), *what]) == 0
+    names = sorted(p.name for p in (out / "meshes" / "tet").iterdir())
+    assert names == [f"tet_{n:04d}.{f}" for n in range(7, 11) for f in ("obj", "ply")]
+    assert sorted(p.name for p in (out / "particles").iterdir()) == [
+        f"particles_{n:04d}.ply" for n in range(7, 11)
+    ]
+    stage = Usd.Stage.Open(str(out / "anim.usda"))
+    assert stage.GetStartTimeCode() == 7 and stage.GetEndTimeCode() == 10
+    summary = json.loads((out / "render.json").read_text())
+    assert summary["start_frame"] == 7 and summary["end_frame"] == 10
+    # --start-frame overrides the scene's.
+    out0 = tmp_path / "out0"
+    assert (
+        cli.main(["render", str(scene), "--out", str(out0), "--what", "ply", "--start-frame", "0"])
+        == 0
+    )
+    assert sorted(p.name for p in (out0 / "particles").iterdir()) == [
+        f"particles_{n:04d}.ply" for n in range(4)
+    ]
+    assert json.loads((out0 / "render.json").read_text())["start_frame"] == 0
+    capsys.readouterr()
+    assert (
+        cli.main(["render", str(scene), "--out", str(tmp_path / "o"), "--start-frame", "-1"]) == 2
+    )
+    assert "--start-frame must be an integer >= 0, got -1" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()
+
+
+def test_usd_start_frame_is_read_as_the_output_start_frame(tmp_path):
+    def load(extra_output, extra_usd):
+        text = SCENE.replace('pixel_type = "float"\n', f'pixel_type = "float"\n{extra_output}')
+        text = text.replace('file = "anim.usda"\n', f'file = "anim.usda"\n{extra_usd}')
+        return flowjax.load_scene(write_scene(tmp_path, text))
+
+    assert load("", "").output.start_frame == 1
+    assert load("start_frame = 3\n", "").output.start_frame == 3
+    with pytest.warns(DeprecationWarning, match="output.usd.start_frame is now output.start_frame"):
+        assert load("", "start_frame = 0\n").output.start_frame == 0
+    with pytest.warns(DeprecationWarning):
+        assert load("start_frame = 4\n", "start_frame = 4\n").output.start_frame == 4
+    with pytest.raises(flowjax.SceneError) as e:
+        load("start_frame = 1\n", "start_frame = 0\n")
+    (problem,) = e.value.problems
+    assert "output.usd.start_frame: expected the value of output.start_frame (1), got 0" in problem
+
+
+def test_an_output_with_nothing_to_write_is_reported(tmp_path, capsys):
+    # No [[output.meshes]]: `obj` writes nothing, says so, and render.json says what was
+    # written and what was not, and why.
+    text = SCENE.replace('[[output.meshes]]\nname = "tet"\nfile = "tet.obj"\n', "")
+    scene = write_scene(tmp_path, text)
+    out = tmp_path / "out"
+    assert cli.main(["render", str(scene), "--out", str(out), "--what", "obj", "cache"]) == 0
+    err = capsys.readouterr().err
+    assert "render: obj: nothing written: the scene has no [[output.meshes]]" in err
+    assert sorted(p.name for p in out.iterdir()) == ["particles.npz", "render.json"]
+    summary = json.loads((out / "render.json").read_text())
+    assert summary["outputs"] == ["cache"]
+    assert summary["nothing_to_write"] == {"obj": "the scene has no [[output.meshes]]"}
 
 
 def test_unwritable_output_path_is_named_and_nothing_is_written(tmp_path, capsys):
@@ -220,9 +339,10 @@ def test_new_output_keys_round_trip(tmp_path):
         )
         .replace(
             '[output.usd]\nfile = "anim.usda"',
-            '[output.usd]\nfile = "anim.usdc"\nup_axis = "Y"\nmeters_per_unit = 0.01\n'
-            "start_frame = 0",
+            '[output.usd]\nfile = "anim.usdc"\nup_axis = "Y"\nmeters_per_unit = 0.01',
         )
+        .replace('pixel_type = "float"\n', 'pixel_type = "float"\nstart_frame = 0\n')
+        .replace('file = "tet.obj"\n', 'file = "tet.obj"\nup = "z"\n')
     )
     # [camera] must come after [output]'s own tables in TOML; move it to the end.
     head, cam_block = text.split("[camera]\n", 1)
@@ -232,7 +352,9 @@ def test_new_output_keys_round_trip(tmp_path):
     s3 = flowjax.load_scene(c)
     assert s3.output.camera == s1.output.camera
     assert s3.output.velocity.grid == ((0, 0, 0), (1, 1, 1), (3, 3, 3))
-    assert s3.output.usd == flowjax._app._scene._output.UsdSettings("anim.usdc", "Y", 0.01, 0)
+    assert s3.output.usd == flowjax._app._scene._output.UsdSettings("anim.usdc", "Y", 0.01)
+    assert s3.output.start_frame == 0 and s1.output.start_frame == 1
+    assert s3.output.meshes[0].up == "z" and s1.output.meshes[0].up is None
     d = tmp_path / "d" / "s.toml"
     flowjax.save_scene(s3, d)
     assert flowjax.load_scene(d).output == s3.output
@@ -277,6 +399,21 @@ def test_new_output_keys_round_trip(tmp_path):
             'output.usd.up_axis: expected one of "Z", "Y"',
         ),
         ('file = "tet.obj"', 'file = "missing.obj"', "output.meshes[0].file: no such file"),
+        (
+            'file = "tet.obj"',
+            'file = "tet.obj"\nup = "Y"',
+            'output.meshes[0].up: expected one of "y", "z", got "Y"',
+        ),
+        (
+            'pixel_type = "float"',
+            'pixel_type = "float"\nstart_frame = -1',
+            "output.start_frame: expected an integer >= 0, got -1",
+        ),
+        (
+            'pixel_type = "float"',
+            'pixel_type = "float"\nstart_frame = 1.5',
+            "output.start_frame: expected an integer >= 0, got 1.5",
+        ),
         ('name = "tet"', 'name = "t t"', "output.meshes[0].name: expected a name"),
     ],
 )

@@ -832,6 +832,25 @@ def test_mesh_emitter_path_is_relative(tmp_path):
     assert_same_scene(scene, flowjax.load_scene(out))
 
 
+def test_mesh_emitter_reads_the_files_up_axis(tmp_path):
+    tri = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 1.0], [0.0, 2.0, 1.5]])
+    mesh = flowjax.Mesh(tri, [[0, 1, 2]])
+    flowjax.io.write_mesh(mesh, tmp_path / "y.obj")  # Y up, as OBJ readers assume
+    flowjax.io.write_mesh(mesh, tmp_path / "z.obj", up="z")
+
+    def emitter(extra):
+        text = scene_with(
+            'kind = "uniform"\nvelocity = [0, 0, 1]',
+            f'[[emitters]]\nkind = "mesh"\nrate = 10.0\n{extra}\n',
+        )
+        return flowjax.load_scene(write(tmp_path, "s.toml", text)).emitters[0]
+
+    for extra in ('file = "y.obj"', 'file = "y.obj"\nup = "y"', 'file = "z.obj"\nup = "z"'):
+        np.testing.assert_allclose(np.asarray(emitter(extra).mesh.vertices), tri, atol=1e-7)
+    with pytest.raises(flowjax.SceneError, match=r'emitters\[0\]\.up: expected one of "y", "z"'):
+        emitter('file = "z.obj"\nup = "up"')
+
+
 def test_nothing_is_evaluated(tmp_path):
     # A kind or a parameter that names Python code is just an unknown string.
     text = scene_with("kind = \"__import__('os').system\"")

@@ -12,6 +12,7 @@ import numpy as np
 from jaxtyping import Bool, Float, Int
 
 from .._files._atomic import atomic_write_bytes
+from .._misc import check_start_frame, renamed_keywords
 
 CACHE_FORMAT = "flowjax-particle-cache"
 CACHE_VERSION = 1
@@ -192,14 +193,17 @@ def load_particle_cache(path: str | os.PathLike) -> ParticleCache:
 def encode_point_cloud_ply(
     positions: np.ndarray, velocities: np.ndarray | None = None, ids: np.ndarray | None = None
 ) -> bytes:
-    """A binary little-endian PLY with only vertices: `x y z` (float), optional
-    `vx vy vz` (float) and `id` (int)."""
+    """A binary little-endian PLY with only vertices, in flowjax's axes (Z up, said in a
+    `comment` line): `x y z` (float), optional `vx vy vz` (float), and the ids twice, as
+    `id` and `particle_id` (int): Blender 4.2's importer drops a property named `id` (a
+    name its meshes reserve) and keeps `particle_id`, as it keeps every other numeric
+    property, as a float attribute."""
     n = positions.shape[0]
     fields = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")]
     if velocities is not None:
         fields += [("vx", "<f4"), ("vy", "<f4"), ("vz", "<f4")]
     if ids is not None:
-        fields += [("id", "<i4")]
+        fields += [("id", "<i4"), ("particle_id", "<i4")]
     data = np.empty(n, dtype=fields)
     for i, c in enumerate("xyz"):
         data[c] = positions[:, i]
@@ -207,14 +211,17 @@ def encode_point_cloud_ply(
             data["v" + c] = velocities[:, i]
     if ids is not None:
         data["id"] = ids
+        data["particle_id"] = ids
     props = "".join(f"property {'int' if t == '<i4' else 'float'} {name}\n" for name, t in fields)
     head = (
         "ply\nformat binary_little_endian 1.0\ncomment written by flowjax\n"
+        "comment flowjax: Z up: flowjax's axes, unrotated\n"
         f"element vertex {n}\n{props}end_header\n"
     )
     return head.encode("ascii") + data.tobytes()
 
 
+@renamed_keywords(start="start_frame")
 def write_point_cloud_sequence(
     directory: str | os.PathLike,
     positions: Any,
@@ -223,12 +230,17 @@ def write_point_cloud_sequence(
     velocities: Any = None,
     ids: Any = None,
     pattern: str = "particles_{:04d}.ply",
-    start: int = 0,
+    start_frame: int = 1,
 ) -> list[Path]:
     """Write one PLY point cloud per frame (live particles only), each atomically.
 
-    Vertices only, binary little-endian, with `x y z`, and `vx vy vz` and `id` when
-    given: Blender (File > Import > Stanford PLY), Houdini (File SOP) and MeshLab read
+    Vertices only, binary little-endian, Z up (flowjax's axes, which PLY readers take as
+    they are), with `x y z`, `vx vy vz` (scene units per second) when `velocities` are
+    given, and the ids as the int properties `id` (as Houdini and most point tools name
+    a particle's id) and `particle_id` (for Blender, whose PLY importer drops `id`) when
+    `ids` are. Blender
+    (File > Import > Stanford PLY) reads a file as a mesh of loose vertices with float
+    attributes `vx`, `vy`, `vz` and `particle_id`; Houdini (File SOP) and MeshLab read
     them as point clouds.
 
     **Arguments:**
@@ -239,13 +251,16 @@ def write_point_cloud_sequence(
     - `velocities`: shape `(T, N, 3)`.
     - `ids`: shape `(T, N)` or `(N,)`.
     - `pattern`: the file name, formatted with the frame number.
-    - `start`: the number of the first frame.
+    - `start_frame`: the number of the first frame: 1, as Blender, Houdini and Nuke
+      number frames (and as `flowjax render` does). (`start`, its old name, works until
+      the next release.)
 
     **Returns:** the paths written, in frame order.
 
     ```python
     flowjax.io.write_point_cloud_sequence("out/points", frames.positions, alive=frames.alive,
                                        ids=frames.ids)
+    # out/points/particles_0001.ply, particles_0002.ply, ...
     ```
     """
     owner = "write_point_cloud_sequence"
@@ -267,8 +282,9 @@ def write_point_cloud_sequence(
             (T, N),
             np.int32,
         )
+    check_start_frame(owner, start_frame)
     try:
-        names = [pattern.format(start + k) for k in range(T)]
+        names = [pattern.format(start_frame + k) for k in range(T)]
     except (IndexError, KeyError, ValueError) as e:
         raise ValueError(f"{owner}: `pattern` {pattern!r} cannot format a frame number.") from e
     if len(set(names)) != len(names):

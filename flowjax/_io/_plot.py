@@ -14,6 +14,7 @@ from typing import Any
 import numpy as np
 
 from .._files._atomic import atomic_write_bytes
+from .._misc import check_start_frame
 
 
 def _figure(view: str, dpi: int, size=(7.0, 5.5)):
@@ -394,12 +395,14 @@ def render_frames(
     view: str = "3d",
     dpi: int = 100,
     progress: Callable[[int], None] | None = None,
+    start_frame: int = 1,
 ) -> list[Path]:
     """One PNG per frame of `positions` (shape `(frames, n, 3)`), in `folder`.
 
-    Returns the paths, `frame_0000.png`, `frame_0001.png`, ...; `progress(k)` is called
-    after each frame.
+    Returns the paths, `frame_0001.png`, `frame_0002.png`, ... (numbered from
+    `start_frame`); `progress(k)` is called after each frame.
     """
+    start_frame = check_start_frame("render_frames", start_frame)
     folder = Path(folder)
     positions = np.asarray(positions)
     fig, ax = _figure(view, dpi)
@@ -418,8 +421,8 @@ def render_frames(
         dots.set_data(coords[0], coords[1])
         if view == "3d":
             dots.set_3d_properties(coords[2])
-        title.set_text(f"t = {float(times[k]):.3f} s  (frame {k})")
-        p = folder / f"frame_{k:04d}.png"
+        title.set_text(f"t = {float(times[k]):.3f} s  (frame {start_frame + k})")
+        p = folder / f"frame_{start_frame + k:04d}.png"
         atomic_write_bytes(p, _png(fig))
         paths.append(p)
         if progress is not None:

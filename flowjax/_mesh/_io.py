@@ -1,4 +1,14 @@
-"""Reading and writing triangle meshes (OBJ, PLY) with trimesh."""
+"""Reading and writing triangle meshes (OBJ, PLY) with trimesh.
+
+Each format is written in the axes its readers assume. flowjax is Z-up (as Blender);
+OBJ readers (Blender's, Houdini's, Maya's) assume Y-up, and Blender's OBJ importer turns
+a Y-up file (forward -Z) to Z-up, so an OBJ is written Y-up: a flowjax point
+`(x, y, z)` is the file's `(x, z, -y)`, a rotation of -90 degrees about x. PLY readers
+(Blender's importer among them) take the file's axes as they are, so a PLY is written
+Z-up, unrotated. [`flowjax.io.load_mesh`][] undoes the same rotation, so a write and a
+read give back the same vertices, and an OBJ exported from Blender with its defaults
+(Y up, -Z forward) lands upright.
+"""
 
 import os
 import tempfile
@@ -10,29 +20,77 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import ArrayLike, Float, Int
 
+from .._misc import check_start_frame, renamed_keywords
 from ._mesh import Mesh
 
 MeshFormat = Literal["obj", "ply"]
+UpAxis = Literal["y", "z"]
 _FORMATS = ("obj", "ply")
+# The up axis each format's readers assume.
+_DEFAULT_UP = {"obj": "y", "ply": "z"}
+_COMMENT = {
+    "y": "flowjax: Y up, -Z forward: flowjax's Z-up point (x, y, z) is written (x, z, -y)",
+    "z": "flowjax: Z up: flowjax's axes, unrotated",
+}
 
 
-def load_mesh(path: str | os.PathLike) -> Mesh:
+def _up(owner: str, up: str | None, fmt: str) -> str:
+    if up is None:
+        return _DEFAULT_UP[fmt]
+    if up not in ("y", "z"):
+        raise ValueError(
+            f"{owner}: `up` must be 'y' or 'z' (or None: 'y' for .obj, 'z' for .ply), got {up!r}."
+        )
+    return up
+
+
+def _to_file(vertices: np.ndarray, up: str) -> np.ndarray:
+    # Y up: (x, y, z) -> (x, z, -y), a rotation of -90 degrees about x (proper, so
+    # windings and volumes are kept). A permutation and a sign change: exact in floating
+    # point, as is the inverse.
+    if up == "z":
+        return vertices
+    x, y, z = vertices[:, 0], vertices[:, 1], vertices[:, 2]
+    return np.stack([x, z, -y], axis=-1)
+
+
+def _from_file(vertices: np.ndarray, up: str) -> np.ndarray:
+    if up == "z":
+        return vertices
+    x, y, z = vertices[:, 0], vertices[:, 1], vertices[:, 2]
+    return np.stack([x, -z, y], axis=-1)
+
+
+def load_mesh(path: str | os.PathLike, *, up: UpAxis | None = None) -> Mesh:
     """Read a triangle mesh from an OBJ or PLY file.
 
     The file is read with trimesh without any processing, so the vertex order is the
     file's (vertices are not merged or reordered); polygons are triangulated and
     scenes with several objects are concatenated.
 
+    The file's axes are turned to flowjax's (Z up): a Y-up file's point `(x, y, z)` is
+    flowjax's `(x, -z, y)`, the inverse of what [`flowjax.io.write_mesh`][] writes, so a
+    write and a read give back the same vertices, and an OBJ exported from Blender with
+    its defaults (Y up, -Z forward) lands upright.
+
     **Arguments:**
 
     - `path`: a `.obj` or `.ply` file.
+    - `up`: the file's up axis, `"y"` or `"z"`; by default the one its format's readers
+      assume: `"y"` for OBJ, `"z"` for PLY.
 
     **Returns:** a [`flowjax.Mesh`][] (vertices in the default float dtype, faces int32).
+
+    ```python
+    mesh = flowjax.io.load_mesh("skull.obj")  # a Y-up OBJ, as Blender exports it
+    mesh = flowjax.io.load_mesh("scan.obj", up="z")  # an OBJ written Z-up
+    ```
     """
     path = Path(path)
     fmt = path.suffix.lower().lstrip(".")
     if fmt not in _FORMATS:
         raise ValueError(f"load_mesh: `path` must end in .obj or .ply, got {str(path)!r}.")
+    up = _up("load_mesh", up, fmt)
     if not path.is_file():
         raise FileNotFoundError(f"load_mesh: no such file {str(path)!r}.")
     try:
@@ -43,22 +101,28 @@ def load_mesh(path: str | os.PathLike) -> Mesh:
         raise ValueError(f"load_mesh: could not read {str(path)!r} as {fmt}: {e}") from e
     if not isinstance(loaded, trimesh.Trimesh) or len(loaded.faces) == 0:
         raise ValueError(f"load_mesh: {str(path)!r} holds no triangle faces.")
-    vertices = np.asarray(loaded.vertices)
+    vertices = np.asarray(loaded.vertices, dtype=np.float64)
     if not np.all(np.isfinite(vertices)):
         raise ValueError(f"load_mesh: {str(path)!r} has NaN or inf vertex coordinates.")
+    vertices = _from_file(vertices, up)
     return Mesh(jnp.asarray(vertices, dtype=jnp.result_type(float)), np.asarray(loaded.faces))
 
 
-def _encode(vertices: np.ndarray, faces: np.ndarray, fmt: str) -> bytes:
+def _encode(vertices: np.ndarray, faces: np.ndarray, fmt: str, up: str) -> bytes:
     import trimesh
 
-    tm = trimesh.Trimesh(vertices=vertices, faces=faces, process=False, validate=False)
+    tm = trimesh.Trimesh(
+        vertices=_to_file(vertices, up), faces=faces, process=False, validate=False
+    )
     if fmt == "obj":
         # Full float precision, so a written sequence reloads exactly.
         data = tm.export(file_type="obj", digits=9, include_normals=False, include_texture=False)
-    else:
-        data = tm.export(file_type="ply", encoding="binary")
-    return data.encode() if isinstance(data, str) else bytes(data)
+        return f"# {_COMMENT[up]}\n{data}".encode()
+    data = bytes(tm.export(file_type="ply", encoding="binary"))
+    # The comment goes after the `format` line, as the PLY header requires.
+    head, sep, rest = data.partition(b"\n")
+    fmt_line, sep2, rest = rest.partition(b"\n")
+    return head + sep + fmt_line + sep2 + f"comment {_COMMENT[up]}\n".encode() + rest
 
 
 def write_atomic(path: Path, data: bytes) -> None:
@@ -81,13 +145,20 @@ def write_atomic(path: Path, data: bytes) -> None:
         raise
 
 
-def write_mesh(mesh: Mesh, path: str | os.PathLike) -> Path:
+def write_mesh(mesh: Mesh, path: str | os.PathLike, *, up: UpAxis | None = None) -> Path:
     """Write one mesh to an OBJ or PLY file (by the suffix), atomically.
+
+    Each format is written in the axes its readers assume, and says so in a comment
+    line: an OBJ Y-up (flowjax's `(x, y, z)` is written `(x, z, -y)`, which Blender's
+    OBJ importer turns back to Z-up), a PLY Z-up, as flowjax's axes are (Blender's PLY
+    importer rotates nothing). [`flowjax.io.load_mesh`][] reads either back exactly.
 
     **Arguments:**
 
     - `mesh`: a [`flowjax.Mesh`][] with vertices of shape `(V, 3)`.
     - `path`: the file, ending in `.obj` or `.ply`.
+    - `up`: the file's up axis, `"y"` or `"z"`; by default `"y"` for OBJ and `"z"` for
+      PLY. Give it for a program that reads the other one.
 
     **Returns:** the path written.
     """
@@ -102,13 +173,15 @@ def write_mesh(mesh: Mesh, path: str | os.PathLike) -> Path:
     fmt = path.suffix.lower().lstrip(".")
     if fmt not in _FORMATS:
         raise ValueError(f"write_mesh: `path` must end in .obj or .ply, got {str(path)!r}.")
+    up = _up("write_mesh", up, fmt)
     vertices = np.asarray(mesh.vertices, dtype=np.float64)
     if not np.all(np.isfinite(vertices)):
         raise ValueError("write_mesh: `mesh` has NaN or inf vertices.")
-    write_atomic(path, _encode(vertices, np.asarray(mesh.faces), fmt))
+    write_atomic(path, _encode(vertices, np.asarray(mesh.faces), fmt, up))
     return path
 
 
+@renamed_keywords(start="start_frame")
 def write_mesh_sequence(
     frames: Mesh | Sequence[Mesh] | Float[ArrayLike, "T V 3"],
     faces: Int[ArrayLike, "F 3"] | None,
@@ -116,7 +189,8 @@ def write_mesh_sequence(
     pattern: str = "frame_{:04d}.obj",
     format: MeshFormat | None = None,
     *,
-    start: int = 0,
+    start_frame: int = 1,
+    up: UpAxis | None = None,
 ) -> list[Path]:
     """Write one mesh file per frame, each atomically, for a renderer to pick up.
 
@@ -135,13 +209,17 @@ def write_mesh_sequence(
     - `directory`: where to write; created if missing.
     - `pattern`: the file name, formatted with the frame number.
     - `format`: `"obj"` or `"ply"`; by default taken from the pattern's suffix.
-    - `start`: the number of the first frame.
+    - `start_frame`: the number of the first frame: 1, as Blender, Houdini and Nuke
+      number frames (and as `flowjax render` does). (`start`, its old name, works until
+      the next release.)
+    - `up`: the files' up axis, `"y"` or `"z"`; by default `"y"` for OBJ, `"z"` for PLY.
 
     **Returns:** the paths written, in frame order.
 
     ```python
     frames = flowjax.advect_mesh(field, mesh, 0.0, 1 / 24, 96)
     flowjax.io.write_mesh_sequence(frames, None, "out/skull", "skull_{:04d}.ply")
+    # out/skull/skull_0001.ply, skull_0002.ply, ...
     ```
     """
     owner = "write_mesh_sequence"
@@ -178,8 +256,9 @@ def write_mesh_sequence(
         face_list = [np.asarray(check.faces)] * len(verts)
     if not isinstance(pattern, str):
         raise ValueError(f"{owner}: `pattern` must be a format string, got {pattern!r}.")
+    check_start_frame(owner, start_frame)
     try:
-        names = [pattern.format(start + i) for i in range(len(verts))]
+        names = [pattern.format(start_frame + i) for i in range(len(verts))]
     except (IndexError, KeyError, ValueError) as e:
         raise ValueError(f"{owner}: `pattern` {pattern!r} cannot format a frame number.") from e
     if len(set(names)) != len(names):
@@ -190,6 +269,7 @@ def write_mesh_sequence(
             f"{owner}: `format` must be 'obj' or 'ply' (or implied by the pattern's suffix), "
             f"got {fmt!r}."
         )
+    up = _up(owner, up, fmt)
     for i, v in enumerate(verts):
         if not np.all(np.isfinite(v)):
             raise ValueError(f"{owner}: frame {i} has NaN or inf vertices; nothing was written.")
@@ -198,6 +278,6 @@ def write_mesh_sequence(
     paths = []
     for name, v, f in zip(names, verts, face_list):
         path = directory / name
-        write_atomic(path, _encode(np.asarray(v, dtype=np.float64), f, fmt))
+        write_atomic(path, _encode(np.asarray(v, dtype=np.float64), f, fmt, up))
         paths.append(path)
     return paths

@@ -129,7 +129,7 @@ def splat_particles(
     ```python
     camera = flowjax.render.Camera([0, -5, 1], [0, 0, 1], fov=40, width=640, height=360)
     image = flowjax.render.splat_particles(camera, buffer.positions, alive=buffer.alive)
-    flowjax.io.write_render_exr("frame_0000.exr", image)
+    flowjax.io.write_render_exr("frame_0001.exr", image)
     ```
     """
     owner = "splat_particles"

@@ -156,15 +156,19 @@ def build_parser() -> argparse.ArgumentParser:
             "[[output.meshes]], and write what its [output] render list asks for (--what\n"
             "overrides it), every file atomically:\n"
             "  trajectories    trajectories.png (paths against the targets)\n"
-            "  frames          frames/frame_0000.png, ... (matplotlib views)\n"
+            "  frames          frames/frame_0001.png, ... (matplotlib views)\n"
             "  animation       animation.gif\n"
-            "  exr             renders/frame_0000.exr (R,G,B,A,Z) and .png (preview renderer)\n"
-            "  motion_vectors  motion/frame_0000.exr (forward.u/v, backward.u/v; Vector.XYZW)\n"
-            "  velocity_exr    velocity/velocity_0000.exr (vel.X/Y/Z, speed, div)\n"
+            "  exr             renders/frame_0001.exr (R,G,B,A,Z) and .png (preview renderer)\n"
+            "  motion_vectors  motion/frame_0001.exr (forward.u/v, backward.u/v; Vector.XYZW)\n"
+            "  velocity_exr    velocity/velocity_0001.exr (vel.X/Y/Z, speed, div)\n"
             "  usd             scene.usdc (time-sampled points, meshes, camera; needs usd-core)\n"
-            "  obj, ply        meshes/<name>/<name>_0000.obj|ply (and particles/*.ply)\n"
+            "  obj, ply        meshes/<name>/<name>_0001.obj (Y up) | .ply (Z up), and\n"
+            '                  particles/particles_0001.ply with "ply"\n'
             "  cache           particles.npz (see docs/particle-cache.md)\n"
-            "plus render.json. See docs/scene-format.md, section [output].\n\n"
+            "plus render.json (what was written, and what had nothing to write). Sequences\n"
+            "are numbered from [output] start_frame (default 1, as Blender, Houdini and Nuke\n"
+            "count; --start-frame overrides it), the USD's first time code. See\n"
+            "docs/scene-format.md, section [output].\n\n"
             "examples:\n"
             "  flowjax render out/hose/scene.toml --out out/hose-render\n"
             "  flowjax render hose.toml --out out/usd --what usd cache"
@@ -178,6 +182,14 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         metavar="N",
         help="frames to render (default: the scene's)",
+    )
+    render.add_argument(
+        "--start-frame",
+        type=int,
+        default=None,
+        metavar="N",
+        help="the number of the first frame in every sequence and the USD's first time "
+        "code, >= 0 (default: the scene's [output] start_frame, 1)",
     )
     render.add_argument(
         "--what",

@@ -25,7 +25,7 @@ def _cmd_render(args: argparse.Namespace) -> int:
 
     from ..._files._write import write_json
     from ..._io._plot import plot_trajectories, render_frames, write_gif
-    from .._scene._render import simulate_scene, write_scene_outputs
+    from .._scene._render import nothing_to_write, simulate_scene, write_scene_outputs
 
     scene, code = _scene_or_exit(args.scene)
     if scene is None:
@@ -55,6 +55,10 @@ def _cmd_render(args: argparse.Namespace) -> int:
         if r.problems:
             print("\n".join(r.problems), file=sys.stderr)
             return EXIT_INVALID
+    start_frame = o.start_frame if args.start_frame is None else args.start_frame
+    if start_frame < 0:
+        _error(f"--start-frame must be an integer >= 0, got {start_frame}")
+        return EXIT_USAGE
     render = set(o.render) if args.what is None else set(args.what)
     # Everything that can be known before advecting is checked first.
     if "velocity_exr" in render and o.velocity is None:
@@ -94,6 +98,9 @@ def _cmd_render(args: argparse.Namespace) -> int:
         )
     positions, times, alive = data.positions, data.times, data.alive
     traced = positions[:, : data.n_traced]
+    empty = nothing_to_write(data, render)
+    for name, why in sorted(empty.items()):
+        print(f"render: {name}: nothing written: {why}", file=sys.stderr)
     files: list[Any] = []
     if "trajectories" in render and traced.shape[1]:
         files.append(
@@ -119,6 +126,7 @@ def _cmd_render(args: argparse.Namespace) -> int:
                 view=o.view,
                 dpi=o.dpi,
                 progress=bar.update,
+                start_frame=start_frame,
             )
         finally:
             bar.close()
@@ -128,11 +136,13 @@ def _cmd_render(args: argparse.Namespace) -> int:
     if render & {"exr", "motion_vectors"}:
         bar = Progress(positions.shape[0], "render exr")
         try:
-            extra = write_scene_outputs(scene, data, out, render, progress=bar.update)
+            extra = write_scene_outputs(
+                scene, data, out, render, start_frame=start_frame, progress=bar.update
+            )
         finally:
             bar.close()
     else:
-        extra = write_scene_outputs(scene, data, out, render)
+        extra = write_scene_outputs(scene, data, out, render, start_frame=start_frame)
     seen = set(files)
     for f in map(Path, extra):
         # One line per folder of frames.
@@ -148,7 +158,13 @@ def _cmd_render(args: argparse.Namespace) -> int:
         "seeds": int(traced.shape[1]),
         "emitters": len(scene.emitters),
         "meshes": [m.name for m in o.meshes],
-        "outputs": sorted(render),
+        # What was written, and what was asked for but had nothing to write (with why).
+        "outputs": sorted(render - set(empty)),
+        "nothing_to_write": dict(sorted(empty.items())),
+        # Frame k (time t0 + k dt) is numbered start_frame + k in every sequence and is
+        # the USD's time code start_frame + k.
+        "start_frame": int(start_frame),
+        "end_frame": int(start_frame + frames),
         "particles_alive_at_end": int(np.sum(alive[-1])),
         "particles_stopped": dict(data.stopped),
         "wall_seconds": time.perf_counter() - start,

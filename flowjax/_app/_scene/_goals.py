@@ -345,7 +345,7 @@ _EMITTER_KEYS = {
     "point": ("position",),
     "disc": ("center", "normal", "radius"),
     "sphere": ("center", "radius", "surface"),
-    "mesh": ("file",),
+    "mesh": ("file", "up"),
 }
 
 
@@ -353,6 +353,7 @@ def read_emitter(r: Reader, v: Any, path: str, folder) -> Any:
     """An emitter table: `{kind = "point" | "disc" | "sphere" | "mesh", rate, ...}`."""
     from ..._advect._emitters import DiscEmitter, MeshEmitter, PointEmitter, SphereEmitter
     from ._kinds import resolve, to_param
+    from ._output import MESH_UP
 
     if not isinstance(v, dict):
         return r.expected(path, "an emitter table", v)
@@ -360,7 +361,7 @@ def read_emitter(r: Reader, v: Any, path: str, folder) -> Any:
     if kind is BAD:
         return BAD
     own = _EMITTER_KEYS[kind]
-    required = tuple(k for k in own if k != "surface") + ("rate",)
+    required = tuple(k for k in own if k not in ("surface", "up")) + ("rate",)
     t = r.table(v, path, ("kind", "name", *own, *_EMITTER_COMMON), required)
     if t is BAD or any(k not in t for k in required):
         return BAD
@@ -398,6 +399,9 @@ def read_emitter(r: Reader, v: Any, path: str, folder) -> Any:
             kw[k] = r.param(t[k], p, (), nonnegative=True)
         elif k == "surface":
             kw[k] = r.boolean(t[k], p)
+        elif k == "up":
+            # The mesh file's up axis; by default its format's (OBJ Y-up, PLY Z-up).
+            kw[k] = r.choice(t[k], p, MESH_UP)
         else:
             kw[k] = r.string(t[k], p, "a mesh file name (.obj or .ply)")
     if kind == "disc" and isinstance(kw.get("normal"), np.ndarray) and not np.any(kw["normal"]):
@@ -409,7 +413,7 @@ def read_emitter(r: Reader, v: Any, path: str, folder) -> Any:
 
         file = resolve(folder, kw.pop("file"))
         try:
-            kw["mesh"] = load_mesh(file)
+            kw["mesh"] = load_mesh(file, up=kw.pop("up", None))
         except (ValueError, FileNotFoundError) as e:
             return r.problem(join(path, "file"), str(e))
     cls = {

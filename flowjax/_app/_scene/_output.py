@@ -1,8 +1,10 @@
 """The output keys of a scene file that choose the preview camera and the interchange
-files: `[output.camera]` (or `[camera]`), `[output.velocity]`, `[output.usd]` and
-`[[output.meshes]]`. Read with the same checked readers as the rest of the file."""
+files: `[output.camera]` (or `[camera]`), `[output.velocity]`, `[output.usd]`,
+`[[output.meshes]]` and `[output] start_frame`. Read with the same checked readers as the
+rest of the file."""
 
 import dataclasses
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -30,7 +32,8 @@ _VELOCITY_KEYS = ("plane", "grid", "every", "pixel_type", "divergence", "layout"
 _PLANE_KEYS = ("origin", "axes", "extent", "resolution")
 _GRID_KEYS = ("lower", "upper", "shape")
 _USD_KEYS = ("file", "up_axis", "meters_per_unit", "start_frame")
-_MESH_KEYS = ("name", "file", "advect", "color")
+_MESH_KEYS = ("name", "file", "up", "advect", "color")
+MESH_UP = ("y", "z")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -87,24 +90,28 @@ class VelocitySettings:
 
 @dataclasses.dataclass(frozen=True)
 class UsdSettings:
-    """The `[output.usd]` table: the file name and the arguments of [`flowjax.io.write_usd`][]."""
+    """The `[output.usd]` table: the file name and the arguments of [`flowjax.io.write_usd`][].
+    The first time code is `[output] start_frame` (`read_start_frame` reads the table's
+    own `start_frame`, that key's old place)."""
 
     file: str = "scene.usdc"
     up_axis: str = "Z"
     meters_per_unit: float = 1.0
-    start_frame: int = 1
 
 
 @dataclasses.dataclass(frozen=True)
 class MeshSettings:
     """One `[[output.meshes]]` table: a mesh file (OBJ or PLY) carried by the flow
     (`advect = true`, Gates 1994, section 5.3) or standing still, drawn in the preview
-    and written to the `obj`, `ply` and `usd` outputs."""
+    and written to the `obj`, `ply` and `usd` outputs. `up` is the file's up axis
+    (`"y"` or `"z"`), or `None` for its format's (OBJ Y-up, PLY Z-up), as
+    [`flowjax.io.load_mesh`][] reads it."""
 
     name: str
     file: Path
     advect: bool = True
     color: tuple[float, float, float] = (0.8, 0.8, 0.8)
+    up: str | None = None
 
 
 def _vec(r: Reader, v: Any, path: str):
@@ -254,10 +261,38 @@ def read_usd(r: Reader, v: Any, path: str) -> UsdSettings | Any:
     mpu = r.number(
         t.get("meters_per_unit", d.meters_per_unit), join(path, "meters_per_unit"), positive=True
     )
-    start = r.integer(t.get("start_frame", d.start_frame), join(path, "start_frame"))
     if len(r.problems) > n0:
         return BAD
-    return UsdSettings(file, up, mpu, start)
+    return UsdSettings(file, up, mpu)
+
+
+def read_start_frame(r: Reader, t: dict) -> int | Any:
+    """`[output] start_frame`, the number of the first frame of every sequence and the
+    USD's first time code; `[output.usd] start_frame`, its old place, is read as it
+    (with a `DeprecationWarning`) until the next release."""
+    new = None
+    if "start_frame" in t:
+        new = r.integer(t["start_frame"], "output.start_frame", minimum=0)
+    usd = t.get("usd")
+    if not (isinstance(usd, dict) and "start_frame" in usd):
+        return 1 if new is None else new
+    old = r.integer(usd["start_frame"], "output.usd.start_frame", minimum=0)
+    if is_bad(old, new):
+        return BAD
+    if new is not None and old != new:
+        return r.problem(
+            "output.usd.start_frame",
+            f"expected the value of output.start_frame ({new}), got {old}: output.start_frame "
+            "is the USD's first time code too; write only output.start_frame",
+        )
+    warnings.warn(
+        f"{r.file}: output.usd.start_frame is now output.start_frame, which numbers every "
+        "sequence flowjax render writes as well as the USD's first time code; the old key "
+        "goes in the next release.",
+        DeprecationWarning,
+        stacklevel=2,
+    )
+    return old
 
 
 def read_meshes(r: Reader, v: Any, path: str, folder: Path) -> tuple | Any:
@@ -285,10 +320,11 @@ def read_meshes(r: Reader, v: Any, path: str, folder: Path) -> tuple | Any:
                 file = r.expected(join(p, "file"), "an .obj or .ply file", file)
             elif not fp.is_file():
                 file = r.problem(join(p, "file"), f"no such file {fp}")
+        up = r.choice(t["up"], join(p, "up"), MESH_UP) if "up" in t else None
         advect = r.boolean(t.get("advect", True), join(p, "advect"))
         color = _vec(r, t.get("color", [0.8, 0.8, 0.8]), join(p, "color"))
-        if not is_bad(name, file, advect, color):
-            out.append(MeshSettings(name, resolve(folder, file).resolve(), advect, color))
+        if not is_bad(name, file, up, advect, color):
+            out.append(MeshSettings(name, resolve(folder, file).resolve(), advect, color, up))
     if len(r.problems) > n0:
         return BAD
     return tuple(out)

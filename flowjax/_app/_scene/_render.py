@@ -110,7 +110,7 @@ def simulate_scene(scene, frames: int, dt: float) -> SceneFrames:
         velocities[~alive] = 0.0
     meshes = {}
     for m in o.meshes:
-        mesh = load_mesh(m.file)
+        mesh = load_mesh(m.file, up=m.up)
         if m.advect:
             meshes[m.name] = advect_mesh(scene.field, mesh, scene.t0, dt, frames)
         else:
@@ -206,15 +206,37 @@ def _motion(camera, frames: SceneFrames, k: int) -> np.ndarray:
     return np.concatenate([mv, mv[:, 2:4], -mv[:, 0:2]], axis=1)
 
 
+def nothing_to_write(frames: SceneFrames, what: set) -> dict[str, str]:
+    """The outputs in `what` that have nothing to write for this scene, each with why
+    (the writers below, and the plots, write no file for them)."""
+    particles = frames.positions.shape[1] > 0
+    why = {}
+    if "trajectories" in what and not frames.n_traced:
+        why["trajectories"] = "the scene has no targets' seeds, whose paths it plots"
+    for name in ("frames", "animation"):
+        if name in what and not particles:
+            why[name] = "the scene has no particles (no targets' seeds or emitters)"
+    if "obj" in what and not frames.meshes:
+        why["obj"] = "the scene has no [[output.meshes]]"
+    if "ply" in what and not frames.meshes and not particles:
+        why["ply"] = "the scene has no [[output.meshes]] and no particles"
+    return why
+
+
 def write_scene_outputs(
     scene,
     frames: SceneFrames,
     out: Path,
     what: set,
     *,
+    start_frame: int | None = None,
     progress: Callable[[int, str], None] | None = None,
 ) -> list[Path]:
-    """Write the interchange outputs in `what` (every kind but the matplotlib plots)."""
+    """Write the interchange outputs in `what` (every kind but the matplotlib plots).
+
+    Frame `k` of `frames` is numbered `start_frame + k` (by default the scene's
+    `[output] start_frame`) in every file name, EXR header and USD time code.
+    """
     import jax.numpy as jnp
 
     from ..._io._cache import write_particle_cache, write_point_cloud_sequence
@@ -225,6 +247,7 @@ def write_scene_outputs(
     from ..._render._splat import splat_particles
 
     o = scene.output
+    first = o.start_frame if start_frame is None else start_frame
     files: list[Path] = []
     T = frames.positions.shape[0]
     step = (lambda k, label: progress(k, label)) if progress else (lambda k, label: None)
@@ -246,7 +269,8 @@ def write_scene_outputs(
                     light=np.asarray(camera.position - camera.target) + np.array([0, 0, 1.0]),
                 )
                 bg = img if bg is None else _nearest(bg, img)
-            head = {**meta, "flowjax.frame": k, "flowjax.time": float(frames.times[k])}
+            n = first + k
+            head = {**meta, "flowjax.frame": n, "flowjax.time": float(frames.times[k])}
             if "exr" in what:
                 image = splat_particles(
                     camera,
@@ -260,13 +284,13 @@ def write_scene_outputs(
                 )
                 files.append(
                     write_render_exr(
-                        out / "renders" / f"frame_{k:04d}.exr",
+                        out / "renders" / f"frame_{n:04d}.exr",
                         image,
                         pixel_type=o.pixel_type,
                         header=head,
                     )
                 )
-                files.append(write_png(out / "renders" / f"frame_{k:04d}.png", image))
+                files.append(write_png(out / "renders" / f"frame_{n:04d}.png", image))
             if "motion_vectors" in what:
                 mv = _motion(camera, frames, k)
                 mimage = splat_particles(
@@ -288,7 +312,7 @@ def write_scene_outputs(
                 )
                 files.append(
                     write_render_exr(
-                        out / "motion" / f"frame_{k:04d}.exr",
+                        out / "motion" / f"frame_{n:04d}.exr",
                         mimage,
                         pixel_type="float",
                         extra_channels=MOTION_CHANNELS,
@@ -301,7 +325,7 @@ def write_scene_outputs(
         where = v.where()
         for k in range(0, T, v.every):
             files += write_velocity_exr(
-                out / "velocity" / f"velocity_{k:04d}.exr",
+                out / "velocity" / f"velocity_{first + k:04d}.exr",
                 scene.field,
                 where,
                 float(frames.times[k]),
@@ -324,7 +348,7 @@ def write_scene_outputs(
                 widths=widths,
                 meshes=frames.meshes,
                 camera=camera,
-                start_frame=o.usd.start_frame,
+                start_frame=first,
                 up_axis=o.usd.up_axis,
                 meters_per_unit=o.usd.meters_per_unit,
             )
@@ -333,7 +357,9 @@ def write_scene_outputs(
         if fmt not in what:
             continue
         for name, m in frames.meshes.items():
-            paths = write_mesh_sequence(m, None, out / "meshes" / name, f"{name}_{{:04d}}.{fmt}")
+            paths = write_mesh_sequence(
+                m, None, out / "meshes" / name, f"{name}_{{:04d}}.{fmt}", start_frame=first
+            )
             files.append(paths[0].parent / f"{name}_*.{fmt}")
     if "ply" in what and frames.positions.shape[1]:
         write_point_cloud_sequence(
@@ -342,6 +368,7 @@ def write_scene_outputs(
             alive=frames.alive,
             velocities=frames.velocities,
             ids=frames.ids,
+            start_frame=first,
         )
         files.append(out / "particles" / "particles_*.ply")
     if "cache" in what:

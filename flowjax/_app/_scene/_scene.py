@@ -37,6 +37,7 @@ from ._output import (
     VelocitySettings,
     read_camera,
     read_meshes,
+    read_start_frame,
     read_usd,
     read_velocity,
 )
@@ -92,6 +93,7 @@ _OUTPUT_KEYS = (
     "velocity",
     "usd",
     "meshes",
+    "start_frame",
 )
 RENDER = (
     "trajectories",
@@ -168,6 +170,9 @@ class OutputSettings:
       `pixel_type`: `"half"` or `"float"` for the EXR colour channels.
     - `velocity`: where `velocity_exr` samples the flow (`[output.velocity]`), or `None`.
     - `usd`: the `[output.usd]` settings. `meshes`: the `[[output.meshes]]`.
+    - `start_frame`: the number of the first frame of every sequence `flowjax render`
+      writes (`frames/frame_0001.png`, ...), and the USD's first time code: 1, as
+      Blender, Houdini and Nuke count.
     """
 
     frames: int
@@ -186,6 +191,7 @@ class OutputSettings:
     velocity: VelocitySettings | None = None
     usd: UsdSettings = UsdSettings()
     meshes: tuple[MeshSettings, ...] = ()
+    start_frame: int = 1
 
 
 @dataclasses.dataclass(frozen=True)
@@ -541,6 +547,7 @@ def _read_output_extras(r: Reader, t: dict, folder: Path, top_camera: Any, rende
         out["usd"] = read_usd(r, t["usd"], "output.usd")
     if "meshes" in t:
         out["meshes"] = read_meshes(r, t["meshes"], "output.meshes", folder)
+    out["start_frame"] = read_start_frame(r, t)
     if len(r.problems) > n0 or is_bad(*out.values()):
         return BAD
     return out
