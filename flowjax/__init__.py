@@ -102,7 +102,6 @@ from ._grid import (
     lattice_divergence as lattice_divergence,
 )
 from ._mesh import Mesh as Mesh, mesh_area as mesh_area, mesh_volume as mesh_volume
-from ._misc import PerformanceWarning as PerformanceWarning
 from ._simulate import (
     BFECC as BFECC,
     AbstractAdvection as AbstractAdvection,

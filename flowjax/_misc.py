@@ -48,11 +48,6 @@ def checks_as_nan() -> contextlib.AbstractContextManager[None]:
     return _checks(True)
 
 
-class PerformanceWarning(UserWarning):
-    """A result is exact but computed the slow way, and a setting would make it fast
-    (the message names it): a culling table too small for its vortices, for one."""
-
-
 def filter_jit(fn: Callable | None = None, **jit_kwargs: Any) -> Any:
     """`eqx.filter_jit` whose trace depends on whether it is called inside
     `checks_as_nan`: a program traced one way is not reused the other.

@@ -354,7 +354,7 @@ def test_the_table_is_sized_to_its_population():
     assert k // 2 < most <= k
     # A given capacity too small is said, by name, with the one that fits (its dense
     # fallback is exact: test_preview_fast.py's test_overflow_counted_and_exact).
-    with pytest.warns(flowjax.PerformanceWarning, match=rf"cell_capacity={k}\b"):
+    with pytest.warns(UserWarning, match=rf"cell_capacity={k}\b"):
         small = flowjax.TurbulentField(state, cell_capacity=32)
     spilled = table_occupancy(position, radius, state.alive, cell_capacity=32)[1]
     assert int(small.grid_overflow()) == spilled > 32

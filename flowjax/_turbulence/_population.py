@@ -26,7 +26,7 @@ from .._kernels._cull import (
     table_occupancy,
     table_velocities,
 )
-from .._misc import PerformanceWarning, as_inexact, error_if, filter_jit, is_concrete
+from .._misc import as_inexact, error_if, filter_jit, is_concrete
 from ._blob import blob_velocities
 from ._source import NUM_UNIFORMS, TurbulentSource
 
@@ -246,7 +246,6 @@ def _cell_capacity(
             "every batch of points is evaluated by the dense sum, exact but slower. Pass "
             f"cell_capacity={fitting_cell_capacity(most, spare=stacked)} or None (sized from "
             "the population).",
-            PerformanceWarning,
             stacklevel=4,
         )
     return k
@@ -321,8 +320,8 @@ class TurbulentField(AbstractField):
     by the exact dense sum instead (slower, never wrong);
     [`flowjax.TurbulentField.grid_overflow`][] says how many did not fit. So that none
     spills, `cell_capacity` is sized from the population itself when the field is made
-    from known values; a capacity given too small for them is reported by a
-    [`flowjax.PerformanceWarning`][] that names the one that fits. The table is
+    from known values; a capacity given too small for them is reported by a warning
+    that names the one that fits. The table is
     built once per [`flowjax.advect`][] or [`flowjax.sample`][] call (by
     [`flowjax.AbstractField.prepare`][]), not once per Runge-Kutta stage.
 
@@ -340,7 +339,8 @@ class TurbulentField(AbstractField):
       0.125; 1,500 of them in a box of side 1.5 take 128, since beyond 1,024 slots a
       cell is the whole largest radius), or 32 where the state is traced (made inside
       `jit`). The field's attribute holds the value chosen. A given value that leaves
-      more than 32 vortices out of the table warns ([`flowjax.PerformanceWarning`][]).
+      more than 32 vortices out of the table warns (a `UserWarning` naming the value that
+      fits).
     - `table_size`: buckets of the hash table, a power of two (static); default about
       twice the number of candidate (vortex, cell) pairs, or fewer where that keeps the
       build's sort to one 32-bit key.

@@ -164,7 +164,7 @@ def _equal_density(n: int, quick: bool) -> dict:
     x_wide = jnp.asarray(rng.uniform(0.0, side, (n, 3)).astype(np.float32))
     fields = {"256": flowjax.TurbulentField(unit), "4096": flowjax.TurbulentField(wide)}
     with warnings.catch_warnings():  # the fixed capacity of earlier releases: it says so
-        warnings.simplefilter("ignore", flowjax.PerformanceWarning)
+        warnings.filterwarnings("ignore", message="TurbulentField: .* do not fit")
         fixed = flowjax.TurbulentField(wide, cell_capacity=32)
     points = {"256": x_unit, "4096": x_wide}
     runs = {k: (lambda f=f, x=points[k]: block(flowjax.sample(f, x))) for k, f in fields.items()}
