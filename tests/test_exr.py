@@ -27,7 +27,7 @@ def test_channels_pixel_types_and_values(tmp_path):
         tmp_path / "x.exr",
         {"vel.X": a, "speed": b},
         pixel_type={"vel.X": "half", "speed": "float"},
-        header={"flowjax.time": 1.5},
+        header={"flowjax.time": 1.5, "flowjax.names": ("a", "b")},
     )
     px, types, head, parts = read(path)
     assert set(px) == {"vel.X", "speed"} and parts == 1
@@ -35,7 +35,7 @@ def test_channels_pixel_types_and_values(tmp_path):
     assert px["vel.X"].shape == (7, 5)
     np.testing.assert_array_equal(px["vel.X"], a.astype(np.float16))
     np.testing.assert_array_equal(px["speed"], b.astype(np.float32))
-    assert head["flowjax.time"] == 1.5
+    assert head["flowjax.time"] == 1.5 and head["flowjax.names"] == ["a", "b"]
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no temporaries
 
 
@@ -57,6 +57,8 @@ def test_render_exr_and_png(tmp_path):
         )
         np.testing.assert_array_equal(px["Z"], np.asarray(img.depth))
         assert head["dataWindow"][1].tolist() == [47, 31]  # width x height
+        # One view, the default: Blender 4.2 then offers Z as Depth (tests/test_blender.py).
+        assert head["multiView"] == ["main"]
     png = flowjax.io.write_png(tmp_path / "r.png", img)
     from PIL import Image
 

@@ -26,8 +26,9 @@ LAYERS = (
     ("design", ("_design",)),
     ("output", ("_io", "_viz", "_render", "_parallel")),
     # The application is one package, `_app`; its parts are told apart so that only the
-    # entry points may use the public namespace.
-    ("application", ("_app", "_scene", "_edit", "_bench", "_cli", "__main__")),
+    # entry points may use the public namespace. `_blender` holds a script for Blender's
+    # Python, which imports nothing of flowjax.
+    ("application", ("_app", "_scene", "_edit", "_bench", "_cli", "_blender", "__main__")),
 )
 APP = "_app"
 LEVEL = {name: i for i, (_, names) in enumerate(LAYERS) for name in names}
@@ -83,7 +84,7 @@ def test_every_package_has_a_layer():
     assert packages <= set(LEVEL), sorted(packages - set(LEVEL))
     # The application lives in `_app` alone: none of its parts sits beside the library.
     beside = {p.name for p in ROOT.iterdir() if p.is_dir() and (p / "__init__.py").exists()}
-    assert not beside & {"_scene", "_edit", "_bench", "_cli"}, sorted(beside)
+    assert not beside & {"_scene", "_edit", "_bench", "_cli", "_blender"}, sorted(beside)
 
 
 def test_the_public_modules_import_only_private_packages():

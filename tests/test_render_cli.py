@@ -93,6 +93,12 @@ def test_every_output_is_written(rendered):
     assert summary["meshes"] == ["tet"] and "usd" in summary["outputs"]
     assert summary["start_frame"] == 1 and summary["end_frame"] == 4
     assert summary["nothing_to_write"] == {}
+    assert summary["fps"] == pytest.approx(10.0) and summary["resolution"] == [48, 32]
+    # The Blender import script, a copy of the packaged one (tests/test_blender.py runs it).
+    from flowjax._app._blender import HELPER
+
+    assert (out / "blender_import.py").read_bytes() == HELPER.read_bytes()
+    assert str(out / "blender_import.py") in summary["files"]
     assert not list(out.rglob(".*"))  # no temporary files left
 
 
@@ -443,3 +449,27 @@ def test_cli_outputs_match_the_scene_format():
     (sub,) = [a for a in parser._actions if a.dest == "command"]
     (what,) = [a for a in sub.choices["render"]._actions if a.dest == "what"]
     assert tuple(what.choices) == RENDER
+
+
+def test_the_blender_script_needs_only_bpy_and_the_standard_library():
+    # It runs in Blender's own Python, which has no JAX, NumPy or flowjax.
+    import ast
+    import sys
+
+    from flowjax._app._blender import HELPER
+
+    tree = ast.parse(HELPER.read_text())
+    modules = {
+        a.name.split(".")[0] for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names
+    }
+    modules |= {
+        n.module.split(".")[0] for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module
+    }
+    assert not any(isinstance(n, ast.ImportFrom) and n.level for n in ast.walk(tree))
+    assert modules - set(sys.stdlib_module_names) == {"bpy"}
+    (info,) = [
+        n.value
+        for n in tree.body
+        if isinstance(n, ast.Assign) and getattr(n.targets[0], "id", None) == "bl_info"
+    ]
+    assert ast.literal_eval(info)["blender"] == (4, 2, 0)

@@ -5,6 +5,17 @@ dicts) and is written atomically. Channel names follow the usual compositing lay
 `R, G, B, A` and `Z` for renders, `forward.u, forward.v, backward.u, backward.v` for
 motion vectors (Nuke) with Blender's `Vector.X, Vector.Y, Vector.Z, Vector.W` beside
 them in a scene's motion files, `vel.X, vel.Y, vel.Z`, `speed` and `div` for velocities.
+
+Renders also carry the header attribute `multiView = ["main"]`: one view, the default
+one, which the unprefixed channels belong to (OpenEXR's multi-view convention; `main`
+is Nuke's name for a single view). Nuke and OpenImageIO read the channels as before
+(`R G B A` as rgba, `Z` as depth). Blender 4.2 reads a single-layer file's `Z` into
+nothing it can reach (its Image node offers only Image and Alpha); a multi-view or
+multilayer file it reads as layers, with `Z` as the Depth pass. A dotted channel beside
+`R G B A Z` does that too, but one named for a pass Blender already has (`Depth.Z`,
+`Combined.A`) breaks that pass, and any other is a channel that carries nothing new; the
+attribute adds no data. (Measured with Blender 4.2.23 LTS, the `bpy` module, and
+OpenImageIO 3.2.)
 """
 
 import os
@@ -20,6 +31,8 @@ PixelType = Literal["half", "float"]
 _DTYPES = {"half": np.float16, "float": np.float32}
 MOTION_CHANNELS = ("forward.u", "forward.v", "backward.u", "backward.v")
 _HALF_MAX = float(np.finfo(np.float16).max)
+# One view, the default (see the module docstring): Blender then reads `Z` as Depth.
+_ONE_VIEW = {"multiView": ["main"]}
 
 
 def _dtype(pixel_type: Any, owner: str, name: str = "pixel_type"):
@@ -53,6 +66,8 @@ def _header(header: Mapping[str, Any] | None, owner: str) -> dict:
             raise ValueError(f"{owner}: header keys must be strings, got {k!r}.")
         if isinstance(v, bool):
             v = int(v)
+        elif isinstance(v, list | tuple) and v and all(isinstance(x, str) for x in v):
+            v = list(v)  # a string vector, as the `multiView` attribute
         elif isinstance(v, np.ndarray | list | tuple):
             a = np.asarray(v)
             v = a.astype(np.int32) if np.issubdtype(a.dtype, np.integer) else a.astype(np.float32)
@@ -92,7 +107,8 @@ def write_exr(
       all the same size.
     - `pixel_type`: `"half"` (16-bit float) or `"float"` (32-bit), for every channel or
       per channel name (missing names get `"half"`).
-    - `header`: extra header attributes (numbers, strings, or 2 or 3 numbers).
+    - `header`: extra header attributes (numbers, strings, 2 or 3 numbers, or a list of
+      strings).
 
     **Returns:** `path`, as a `Path`. ZIP compression, as most compositors expect.
 
@@ -165,6 +181,10 @@ def write_render_exr(
     premultiplied alpha, as EXR expects) in `pixel_type`, and `Z` (the depth along the
     view in scene units, the camera's `far` where empty) always as 32-bit float.
 
+    The header says `multiView = ["main"]` (one view, the default): Nuke and OpenImageIO
+    read `R G B A` and `Z` as rgba and depth as ever, and Blender 4.2, which hides a
+    single-layer file's `Z`, offers it as the Depth pass of its Image node.
+
     **Arguments:**
 
     - `path`: the `.exr` file.
@@ -198,7 +218,7 @@ def write_render_exr(
         for i, n in enumerate(extra_channels):
             channels[n] = np.asarray(image.extra[..., i])
             types[n] = "float"
-    return write_exr(path, channels, pixel_type=types, header=header)
+    return write_exr(path, channels, pixel_type=types, header={**_ONE_VIEW, **(header or {})})
 
 
 def write_png(path: str | os.PathLike, image) -> Path:

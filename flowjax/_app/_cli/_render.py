@@ -25,7 +25,13 @@ def _cmd_render(args: argparse.Namespace) -> int:
 
     from ..._files._write import write_json
     from ..._io._plot import plot_trajectories, render_frames, write_gif
-    from .._scene._render import nothing_to_write, simulate_scene, write_scene_outputs
+    from .._blender import write_blender_helper
+    from .._scene._render import (
+        nothing_to_write,
+        scene_camera,
+        simulate_scene,
+        write_scene_outputs,
+    )
 
     scene, code = _scene_or_exit(args.scene)
     if scene is None:
@@ -143,6 +149,9 @@ def _cmd_render(args: argparse.Namespace) -> int:
             bar.close()
     else:
         extra = write_scene_outputs(scene, data, out, render, start_frame=start_frame)
+    if render & BLENDER_OUTPUTS:
+        # The Blender side: a script for Blender's Python that imports this folder.
+        extra.append(write_blender_helper(out))
     seen = set(files)
     for f in map(Path, extra):
         # One line per folder of frames.
@@ -155,6 +164,7 @@ def _cmd_render(args: argparse.Namespace) -> int:
         "scene": str(scene.path),
         "frames": int(frames),
         "dt": o.dt,
+        "fps": 1.0 / o.dt,
         "seeds": int(traced.shape[1]),
         "emitters": len(scene.emitters),
         "meshes": [m.name for m in o.meshes],
@@ -170,6 +180,9 @@ def _cmd_render(args: argparse.Namespace) -> int:
         "wall_seconds": time.perf_counter() - start,
         "files": [str(f) for f in files],
     }
+    if render & BLENDER_OUTPUTS:  # the camera's image size, for Blender's render settings
+        camera = scene_camera(scene, data)
+        summary["resolution"] = [int(camera.width), int(camera.height)]
     write_json(out / "render.json", summary)
     print(
         f"render: {frames + 1} frames, {summary['particles_alive_at_end']} particles alive at "
@@ -179,6 +192,9 @@ def _cmd_render(args: argparse.Namespace) -> int:
         print(f"  {f}")
     return EXIT_OK
 
+
+# The outputs that Blender imports with the helper (blender_import.py).
+BLENDER_OUTPUTS = frozenset({"usd", "exr", "motion_vectors"})
 
 _STOPPED = {
     "nonfinite": "the flow was NaN or inf where they were (nonfinite)",

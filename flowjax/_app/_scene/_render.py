@@ -158,6 +158,13 @@ def auto_camera(frames: SceneFrames, width: int = 640, height: int = 360):
     )
 
 
+def scene_camera(scene, frames: SceneFrames):
+    """The camera of the renders and the USD file: `[output.camera]`, or else one that
+    frames the whole animation (`auto_camera`)."""
+    o = scene.output
+    return o.camera.to_camera() if o.camera is not None else auto_camera(frames)
+
+
 def particle_rgb(o, frames: SceneFrames):
     """The colours of every particle in every frame, shape `(T, N, 3)`, scene-linear."""
     import jax.numpy as jnp
@@ -254,7 +261,7 @@ def write_scene_outputs(
     fps = 1.0 / float(frames.times[1] - frames.times[0]) if T > 1 else 1.0 / scene.dt
     camera = None
     if what & {"exr", "motion_vectors", "usd"}:
-        camera = o.camera.to_camera() if o.camera is not None else auto_camera(frames)
+        camera = scene_camera(scene, frames)
     if "exr" in what or "motion_vectors" in what:
         colors = particle_rgb(o, frames)
         meta = {"flowjax.fps": float(fps)}
