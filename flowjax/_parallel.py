@@ -77,6 +77,33 @@ def _pad(x: Array, parts: int) -> tuple[Array, int]:
     return x, n
 
 
+def gather(tree: Any) -> Any:
+    """The arrays of `tree` as NumPy arrays whole on this host, wherever their shards are.
+
+    On one host this is `np.asarray` of each array. After `jax.distributed.initialize()`
+    a sharded result (of [`flowjax.parallel.sharded_advect`][], say) has shards on every
+    host's devices, which `np.asarray` cannot read; `gather` collects them from every
+    process (`jax.experimental.multihost_utils.process_allgather`), so each process holds
+    the whole result. Every process must call it (it is a collective), in the same order.
+
+    ```python
+    xs = flowjax.parallel.sharded_advect(field, x0, 0.0, 1 / 30, 120)
+    xs = flowjax.parallel.gather(xs)  # NumPy, (121, N, 3), on every process
+    if jax.process_index() == 0:      # write once, not once per process
+        np.save("trajectories.npy", xs)
+    ```
+    """
+
+    def one(x):
+        if isinstance(x, jax.Array) and not x.is_fully_addressable:
+            from jax.experimental import multihost_utils
+
+            return np.asarray(multihost_utils.process_allgather(x, tiled=True))
+        return np.asarray(x)
+
+    return jax.tree.map(one, tree)
+
+
 def _check_field(field: Any, owner: str) -> None:
     if not isinstance(field, AbstractField):
         raise ValueError(f"{owner}: `field` must be a flowjax field, got {type(field).__name__}.")
@@ -265,8 +292,7 @@ def sharded_bake(
     if not isinstance(grid, Grid):
         raise ValueError(f"{owner}: `grid` must be a flowjax.Grid, got {type(grid).__name__}.")
     points = grid.points().reshape(-1, 3)
-    values = sharded_sample(field, points, t, mesh=mesh)
-    values = np.asarray(values)
+    values = gather(sharded_sample(field, points, t, mesh=mesh))
     if not np.all(np.isfinite(values)):
         raise ValueError(f"{owner}: the field is NaN or inf at some lattice nodes.")
     return GridField(

@@ -7,6 +7,7 @@ device takes its own slice, and the results are those of one device.
 
 from ._parallel import (
     device_mesh as device_mesh,
+    gather as gather,
     sharded_advect as sharded_advect,
     sharded_advect_particles as sharded_advect_particles,
     sharded_bake as sharded_bake,

@@ -90,3 +90,16 @@ def test_bad_mesh_is_named():
         flowjax.parallel.sharded_sample(field, jnp.zeros((4, 3)), mesh=mesh)
     with pytest.raises(ValueError, match="positions"):
         flowjax.parallel.sharded_advect(field, jnp.zeros((4, 2)), 0.0, 0.1, 2)
+
+
+def test_gather_is_numpy_on_one_process():
+    # On one process every shard is here: `np.asarray` of each leaf (multi-process runs
+    # gather from every process: tests/test_distributed.py).
+    import jax.numpy as jnp
+    import numpy as np
+
+    tree = {"a": jnp.arange(6.0).reshape(2, 3), "b": (np.int32(3), jnp.ones(2, bool))}
+    got = flowjax.parallel.gather(tree)
+    assert isinstance(got["a"], np.ndarray) and isinstance(got["b"][1], np.ndarray)
+    np.testing.assert_array_equal(got["a"], np.arange(6.0).reshape(2, 3))
+    assert got["b"][0] == 3 and got["b"][1].dtype == bool
