@@ -473,3 +473,120 @@ def test_the_blender_script_needs_only_bpy_and_the_standard_library():
         if isinstance(n, ast.Assign) and getattr(n.targets[0], "id", None) == "bl_info"
     ]
     assert ast.literal_eval(info)["blender"] == (4, 2, 0)
+
+
+def _frame_files(folder):
+    from flowjax._app._cli._merge import FRAME_FOLDERS
+
+    return {
+        p.relative_to(folder): p.read_bytes()
+        for name in FRAME_FOLDERS
+        for p in sorted((folder / name).rglob("*"))
+        if p.is_file()
+    }
+
+
+def _usd_samples(path):
+    # Every attribute's default value and time samples, by path (values as NumPy arrays).
+    from pxr import Usd
+
+    stage = Usd.Stage.Open(str(path))
+    out = {}
+    for prim in stage.Traverse():
+        for attr in prim.GetAttributes():
+            times = attr.GetTimeSamples()
+            values = [np.asarray(attr.Get(t)) for t in times] if times else [attr.Get()]
+            out[str(attr.GetPath())] = (list(times), values)
+    return out, (stage.GetStartTimeCode(), stage.GetEndTimeCode())
+
+
+def _assert_same_render(whole, joined):
+    # A render farm's shares, joined, are the whole run: every frame's files byte for byte,
+    # the particle cache array for array and the USD stage sample for sample.
+    assert _frame_files(joined) == _frame_files(whole)
+    with np.load(whole / "particles.npz") as a, np.load(joined / "particles.npz") as b:
+        assert sorted(a.files) == sorted(b.files)
+        for k in a.files:
+            np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+    (want, want_range), (got, got_range) = (_usd_samples(f / "anim.usda") for f in (whole, joined))
+    assert got_range == want_range and sorted(got) == sorted(want)
+    for path, (times, values) in want.items():
+        assert got[path][0] == times, path
+        for u, v in zip(got[path][1], values):
+            np.testing.assert_array_equal(u, v, err_msg=path)
+    summary = json.loads((joined / "render.json").read_text())
+    assert summary["frame_range"] == json.loads((whole / "render.json").read_text())["frame_range"]
+
+
+def test_frame_ranges_join_into_the_whole_run(rendered, tmp_path, capsys):
+    # Frames 0-3 as two farm jobs, --frames 0:2 and --frames 2:4, then --merge.
+    scene = rendered.parent / "s.toml"
+    shares = []
+    for a, b in ((2, 4), (0, 2)):  # in any order
+        share = tmp_path / f"share_{a}"
+        assert cli.main(["render", str(scene), "--out", str(share), "--frames", f"{a}:{b}"]) == 0
+        got = {p.name for p in (share / "renders").glob("*.exr")}
+        assert got == {f"frame_{n:04d}.exr" for n in range(a + 1, b + 1)}
+        with np.load(share / "particles.npz") as cache:  # the share's frames only
+            assert cache["positions"].shape[0] == b - a
+        shares.append(str(share))
+    joined = tmp_path / "joined"
+    assert cli.main(["render", "--merge", *shares, "--out", str(joined)]) == 0
+    _assert_same_render(rendered, joined)
+    # Overlapping shares, a range backwards and one past the animation are refused.
+    bad = tmp_path / "bad"
+    assert cli.main(["render", "--merge", shares[0], shares[0], "--out", str(bad)]) == 1
+    assert "overlaps" in capsys.readouterr().err
+    for frames in ("3:2", "2:9", "a:b"):
+        assert cli.main(["render", str(scene), "--out", str(bad), "--frames", frames]) == 2
+        assert "--frames" in capsys.readouterr().err
+    assert not bad.exists()
+
+
+# With the slow checks: the default suite joins the shares of a scene with a fixed camera
+# and no emitter (test_frame_ranges_join_into_the_whole_run).
+@pytest.mark.slow
+def test_frame_ranges_of_an_emitter_and_turbulence_join_into_the_whole_run(tmp_path):
+    # Emitted particles and a vortex population are simulated from the start by every
+    # share (the same seeds, the same state at its first frame), and the camera frames
+    # the whole animation, so the shares' files are the whole run's.
+    camera = "[output.camera]\nposition = [0.5, -4.0, 0.5]\ntarget = [0.5, 0.0, 0.0]\n"
+    camera += "width = 48\nheight = 32\nfov = 40\n"
+    assert camera in SCENE
+    text = SCENE.replace(camera, "")  # the camera that frames the whole animation
+    text = text.replace("n_steps = 3", "n_steps = 5")
+    text += textwrap.dedent(
+        """
+        [[primitives]]
+        name = "eddies"
+        kind = "turbulence"
+        seed = 3
+        capacity = 64
+        weight = 0.5
+        [[primitives.sources]]
+        region = { kind = "sphere", center = [0.3, 0.1, 0.0], radius = 0.3 }
+        rate = 40.0
+        lifetime = 1.0
+        radius = 0.2
+        strength = 2.0
+        [[emitters]]
+        kind = "disc"
+        center = [0.0, 0.0, 0.0]
+        normal = [1.0, 0.0, 0.0]
+        radius = 0.1
+        rate = 30.0
+        lifetime = 2.0
+        """
+    )
+    text = text.replace("[output]\n", "[output]\ncapacity = 64\n", 1)
+    scene = write_scene(tmp_path / "scene", text)
+    whole = tmp_path / "whole"
+    assert cli.main(["render", str(scene), "--out", str(whole)]) == 0
+    shares = []
+    for a, b in ((0, 2), (2, 5), (5, 6)):
+        share = tmp_path / f"share_{a}"
+        assert cli.main(["render", str(scene), "--out", str(share), "--frames", f"{a}:{b}"]) == 0
+        shares.append(str(share))
+    joined = tmp_path / "joined"
+    assert cli.main(["render", "--merge", *shares, "--out", str(joined)]) == 0
+    _assert_same_render(whole, joined)

@@ -396,11 +396,14 @@ def render_frames(
     dpi: int = 100,
     progress: Callable[[int], None] | None = None,
     start_frame: int = 1,
+    frame_range: tuple[int, int] | None = None,
 ) -> list[Path]:
     """One PNG per frame of `positions` (shape `(frames, n, 3)`), in `folder`.
 
     Returns the paths, `frame_0001.png`, `frame_0002.png`, ... (numbered from
-    `start_frame`); `progress(k)` is called after each frame.
+    `start_frame`); `progress(k)` is called after each frame. With `frame_range = (a, b)`
+    only frames `a <= k < b` are drawn, each as the whole sequence draws it (the axes
+    span every frame).
     """
     start_frame = check_start_frame("render_frames", start_frame)
     folder = Path(folder)
@@ -413,7 +416,8 @@ def render_frames(
     (dots,) = ax.plot(*_xyz(positions[0], view), "o", ms=2.5, color="tab:blue")
     title = ax.set_title("")
     paths = []
-    for k in range(positions.shape[0]):
+    a, b = (0, positions.shape[0]) if frame_range is None else frame_range
+    for k in range(a, b):
         pts = positions[k]
         if alive is not None:
             pts = pts[np.asarray(alive[k])]
@@ -426,7 +430,7 @@ def render_frames(
         atomic_write_bytes(p, _png(fig))
         paths.append(p)
         if progress is not None:
-            progress(k + 1)
+            progress(k + 1 - a)
     return paths
 
 

@@ -181,7 +181,10 @@ def write_usd(
                 f"{owner}: mesh {name!r} has {verts.shape[0]} frames, the particles {n_frames}."
             )
         n_frames = max(n_frames, verts.shape[0])
-        mesh_items.append((name, verts, np.asarray(mesh.faces)))
+        # Time-sampled when the vertices have a frame axis (even of one frame: a render
+        # farm's share of one frame), a default value when they have none.
+        timed = np.ndim(mesh.vertices) == 3
+        mesh_items.append((name, verts, np.asarray(mesh.faces), timed))
 
     stage = Usd.Stage.CreateInMemory()
     stage.SetTimeCodesPerSecond(float(fps))
@@ -228,7 +231,7 @@ def write_usd(
                 e_attr.Set(Vt.Vec3fArray([Gf.Vec3f(0.0), Gf.Vec3f(0.0)]), tc)
     if mesh_items:
         UsdGeom.Scope.Define(stage, "/World/meshes")
-    for name, verts, faces in mesh_items:
+    for name, verts, faces, timed in mesh_items:
         m = UsdGeom.Mesh.Define(stage, f"/World/meshes/{name}")
         m.CreateSubdivisionSchemeAttr(UsdGeom.Tokens.none)
         m.CreateOrientationAttr(UsdGeom.Tokens.rightHanded)
@@ -239,7 +242,7 @@ def write_usd(
         p_attr, e_attr = m.CreatePointsAttr(), m.CreateExtentAttr()
         for k, v in enumerate(verts):
             p = vec3(v)
-            tc = Usd.TimeCode(start_frame + k) if len(verts) > 1 else Usd.TimeCode.Default()
+            tc = Usd.TimeCode(start_frame + k) if timed else Usd.TimeCode.Default()
             p_attr.Set(p, tc)
             e_attr.Set(UsdGeom.PointBased.ComputeExtent(p), tc)
     if camera is not None:

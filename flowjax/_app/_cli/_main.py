@@ -44,6 +44,25 @@ Exit codes: 0 success; 1 invalid scene or output error; 2 bad command line;
 """
 
 
+def _frames_arg(text: str) -> int | tuple[int, int]:
+    """`--frames`: a count `N`, or a range `A:B` of frame indices (`A < B`)."""
+    if ":" not in text:
+        try:
+            return int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected N or A:B, got {text!r}") from None
+    a, _, b = text.partition(":")
+    try:
+        a, b = int(a), int(b)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected A:B with integers A < B, got {text!r}"
+        ) from None
+    if not 0 <= a < b:
+        raise argparse.ArgumentTypeError(f"expected A:B with 0 <= A < B, got {text!r}")
+    return a, b
+
+
 def build_parser() -> argparse.ArgumentParser:
     fmt = argparse.RawDescriptionHelpFormatter
     parser = argparse.ArgumentParser(prog="flowjax", description=_DESCRIPTION, formatter_class=fmt)
@@ -171,17 +190,29 @@ def build_parser() -> argparse.ArgumentParser:
             "docs/scene-format.md, section [output].\n\n"
             "examples:\n"
             "  flowjax render out/hose/scene.toml --out out/hose-render\n"
-            "  flowjax render hose.toml --out out/usd --what usd cache"
+            "  flowjax render hose.toml --out out/usd --what usd cache\n"
+            "  flowjax render shot.toml --out parts/0 --frames 0:25   # a farm job's share\n"
+            "  flowjax render --merge parts/* --out shot              # the shares joined"
         ),
     )
-    render.add_argument("scene", help="the scene file (.toml)")
+    render.add_argument("scene", nargs="?", help="the scene file (.toml)")
     render.add_argument("--out", required=True, help="output directory")
     render.add_argument(
         "--frames",
-        type=int,
+        type=_frames_arg,
         default=None,
-        metavar="N",
-        help="frames to render (default: the scene's)",
+        metavar="N|A:B",
+        help="N: frames to render (default: the scene's); A:B: of the scene's animation "
+        "(frames 0 to N), write frames A <= k < B only, each file as the whole run writes "
+        "it (a render farm's share; see --merge)",
+    )
+    render.add_argument(
+        "--merge",
+        nargs="+",
+        default=None,
+        metavar="DIR",
+        help="instead of rendering, join the folders of --frames A:B runs of one scene into "
+        "--out: their frames, one USD file and one particle cache, as one run writes them",
     )
     render.add_argument(
         "--start-frame",

@@ -33,15 +33,32 @@ def _cmd_render(args: argparse.Namespace) -> int:
         write_scene_outputs,
     )
 
+    if args.merge is not None:
+        from ._merge import merge_renders
+
+        return merge_renders(args.merge, args.out, scene=args.scene)
+    if args.scene is None:
+        _error("render: a scene file is required (or --merge DIR ...)")
+        return EXIT_USAGE
     scene, code = _scene_or_exit(args.scene)
     if scene is None:
         return code
     o = scene.output
-    frames = o.frames if args.frames is None else args.frames
+    # `--frames A:B`: the scene's whole animation is simulated (the state at frame A, the
+    # camera and the colours are those of the whole run) and frames A <= k < B written.
+    frame_range = args.frames if isinstance(args.frames, tuple) else None
+    count = None if frame_range is not None else args.frames
+    frames = o.frames if count is None else count
     if not 1 <= frames <= LIMITS["output.frames"]:
         _error(f"--frames must be in [1, {LIMITS['output.frames']:,}], got {frames}")
         return EXIT_USAGE
-    if args.frames is not None:
+    if frame_range is not None and frame_range[1] > frames + 1:
+        _error(
+            f"--frames {frame_range[0]}:{frame_range[1]}: the scene's animation has frames "
+            f"0 to {frames} ([output] frames = {frames}): B must be at most {frames + 1}"
+        )
+        return EXIT_USAGE
+    if count is not None:
         from .._scene._read import Reader
         from .._scene._scene import scene_memory
 
@@ -66,6 +83,13 @@ def _cmd_render(args: argparse.Namespace) -> int:
         _error(f"--start-frame must be an integer >= 0, got {start_frame}")
         return EXIT_USAGE
     render = set(o.render) if args.what is None else set(args.what)
+    whole = sorted(render & {"trajectories", "animation"})
+    if frame_range is not None and whole:
+        _error(
+            f"--frames {frame_range[0]}:{frame_range[1]}: {', '.join(whole)} draw the whole "
+            "run in one file: render them without a range, or from the joined folder"
+        )
+        return EXIT_USAGE
     # Everything that can be known before advecting is checked first.
     if "velocity_exr" in render and o.velocity is None:
         _error(
@@ -121,7 +145,8 @@ def _cmd_render(args: argparse.Namespace) -> int:
         )
     frame_files: list[Path] = []
     if ("frames" in render or "animation" in render) and positions.shape[1]:
-        bar = Progress(positions.shape[0], "render frames")
+        n_written = positions.shape[0] if frame_range is None else frame_range[1] - frame_range[0]
+        bar = Progress(n_written, "render frames")
         try:
             frame_files = render_frames(
                 out / "frames",
@@ -133,6 +158,7 @@ def _cmd_render(args: argparse.Namespace) -> int:
                 dpi=o.dpi,
                 progress=bar.update,
                 start_frame=start_frame,
+                frame_range=frame_range,
             )
         finally:
             bar.close()
@@ -140,15 +166,24 @@ def _cmd_render(args: argparse.Namespace) -> int:
     if "animation" in render and frame_files:
         files.append(write_gif(out / "animation.gif", frame_files, 1.0 / o.dt))
     if render & {"exr", "motion_vectors"}:
-        bar = Progress(positions.shape[0], "render exr")
+        n_written = positions.shape[0] if frame_range is None else frame_range[1] - frame_range[0]
+        bar = Progress(n_written, "render exr")
         try:
             extra = write_scene_outputs(
-                scene, data, out, render, start_frame=start_frame, progress=bar.update
+                scene,
+                data,
+                out,
+                render,
+                start_frame=start_frame,
+                frame_range=frame_range,
+                progress=bar.update,
             )
         finally:
             bar.close()
     else:
-        extra = write_scene_outputs(scene, data, out, render, start_frame=start_frame)
+        extra = write_scene_outputs(
+            scene, data, out, render, start_frame=start_frame, frame_range=frame_range
+        )
     if render & BLENDER_OUTPUTS:
         # The Blender side: a script for Blender's Python that imports this folder.
         extra.append(write_blender_helper(out))
@@ -175,6 +210,8 @@ def _cmd_render(args: argparse.Namespace) -> int:
         # the USD's time code start_frame + k.
         "start_frame": int(start_frame),
         "end_frame": int(start_frame + frames),
+        # The frames written: all, or a --frames A:B share (k = A .. B - 1).
+        "frame_range": [0, int(frames) + 1] if frame_range is None else list(frame_range),
         "particles_alive_at_end": int(np.sum(alive[-1])),
         "particles_stopped": dict(data.stopped),
         "wall_seconds": time.perf_counter() - start,

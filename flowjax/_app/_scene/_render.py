@@ -237,12 +237,17 @@ def write_scene_outputs(
     what: set,
     *,
     start_frame: int | None = None,
+    frame_range: tuple[int, int] | None = None,
     progress: Callable[[int, str], None] | None = None,
 ) -> list[Path]:
     """Write the interchange outputs in `what` (every kind but the matplotlib plots).
 
     Frame `k` of `frames` is numbered `start_frame + k` (by default the scene's
-    `[output] start_frame`) in every file name, EXR header and USD time code.
+    `[output] start_frame`) in every file name, EXR header and USD time code. With
+    `frame_range = (a, b)` only the frames `a <= k < b` are written (a render farm's
+    share): every file of a frame is the one the whole run writes (the camera, colours
+    and motion vectors come from the whole animation), and the USD file and the cache
+    hold those frames only.
     """
     import jax.numpy as jnp
 
@@ -257,6 +262,7 @@ def write_scene_outputs(
     first = o.start_frame if start_frame is None else start_frame
     files: list[Path] = []
     T = frames.positions.shape[0]
+    a, b = (0, T) if frame_range is None else frame_range
     step = (lambda k, label: progress(k, label)) if progress else (lambda k, label: None)
     fps = 1.0 / float(frames.times[1] - frames.times[0]) if T > 1 else 1.0 / scene.dt
     camera = None
@@ -265,7 +271,7 @@ def write_scene_outputs(
     if "exr" in what or "motion_vectors" in what:
         colors = particle_rgb(o, frames)
         meta = {"flowjax.fps": float(fps)}
-        for k in range(T):
+        for k in range(a, b):
             bg = None
             for name, m in frames.meshes.items():
                 color = next(s.color for s in o.meshes if s.name == name)
@@ -326,11 +332,11 @@ def write_scene_outputs(
                         header=head,
                     )
                 )
-            step(k + 1, "exr")
+            step(k + 1 - a, "exr")
     if "velocity_exr" in what:
         v = o.velocity
         where = v.where()
-        for k in range(0, T, v.every):
+        for k in range(-(-a // v.every) * v.every, b, v.every):
             files += write_velocity_exr(
                 out / "velocity" / f"velocity_{first + k:04d}.exr",
                 scene.field,
@@ -340,6 +346,9 @@ def write_scene_outputs(
                 divergence=v.divergence,
                 layout=v.layout,
             )
+    if frame_range is not None:  # the frames of the range, for the files of many frames
+        frames = _frames_in(frames, a, b)
+        first += a
     if "usd" in what:
         from ..._io._usd import write_usd
 
@@ -391,6 +400,22 @@ def write_scene_outputs(
             )
         )
     return files
+
+
+def _frames_in(frames: SceneFrames, a: int, b: int) -> SceneFrames:
+    # Frames `a <= k < b` of `frames`.
+    from ..._mesh import Mesh
+
+    return dataclasses.replace(
+        frames,
+        times=frames.times[a:b],
+        positions=frames.positions[a:b],
+        velocities=frames.velocities[a:b],
+        ids=frames.ids[a:b],
+        alive=frames.alive[a:b],
+        ages=frames.ages[a:b],
+        meshes={n: Mesh(m.vertices[a:b], m.faces) for n, m in frames.meshes.items()},
+    )
 
 
 def _nearest(a, b):
