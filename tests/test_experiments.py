@@ -139,3 +139,26 @@ def test_jacobian_modes(tmp_path, monkeypatch):
     assert [r["jacobian"] for r in rows] == ["fwd", "bwd"]
     assert all(r["num_parameters"] == 24 and r["num_residuals"] == 36 for r in rows)
     assert all(r["step_seconds"] > 0 for r in rows)
+
+
+def test_scaling_processes(tmp_path):
+    # One and two processes of a tiny advection: the script's harness, not its figures.
+    report = load("scaling_processes").main(
+        [
+            "--out",
+            str(tmp_path),
+            "--particles",
+            "2000",
+            "--frames",
+            "2",
+            "--repeats",
+            "1",
+            "--processes",
+            "1",
+            "2",
+        ]
+    )
+    assert [r["processes"] for r in report["rows"]] == [1, 2]
+    assert all(r["strong_seconds"] > 0 and r["weak_seconds"] > 0 for r in report["rows"])
+    assert report["rows"][0]["strong_speedup"] == 1.0
+    assert json.loads((tmp_path / "scaling_processes.json").read_text())["rows"] == report["rows"]
