@@ -9,8 +9,9 @@ the robust ones.
 """
 
 import functools
+import statistics
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import jax
@@ -81,6 +82,22 @@ def best_time(fn: Callable[[], Any], repeats: int = 3, min_seconds: float = 0.0)
         if len(times) >= 50:
             break
     return min(times)
+
+
+def interleaved_times(runs: dict[str, Callable[[], Any]], rounds: int) -> dict[str, list[float]]:
+    """Wall-clock seconds of each of `runs` (functions that block) in each of `rounds`
+    rounds, every one run once per round in turn, so that a shared machine's load
+    changing over the run skews no ratio between them."""
+    times: dict[str, list[float]] = {k: [] for k in runs}
+    for _ in range(rounds):
+        for k, go in runs.items():
+            times[k].append(best_time(go, 1))
+    return times
+
+
+def spread(values: Sequence[float]) -> str:
+    """`"min / median / max"` of `values`, three significant digits each."""
+    return " / ".join(f"{v:.3g}" for v in (min(values), statistics.median(values), max(values)))
 
 
 @functools.cache

@@ -3,23 +3,49 @@
 100,000 particles in the unit box, among 256 vortices (radius 0.05-0.1) in the same box,
 or the same 256 plus 3,840 more far away. Culling keeps the cost per particle set by the
 vortices near it; the dense sum (every vortex at every particle) grows with all of them.
-The reference is the dense sum in vectorized NumPy.
+The baseline is the fastest NumPy formulation of the dense sum at the 256 vortices.
 
 And a population the other rows do not pick: 4,096 larger vortices (radius 0.1-0.25) at
 the density of 256 in the unit box, over a box of 16 times its volume that the particles
 fill. Beyond 1,024 slots a cell is the whole largest radius, so ~110 vortices list one
 cell; a table of 32 entries per cell (the fixed capacity of earlier releases) dropped
 half of them and summed every batch densely. The table is now sized to its population.
+
+**The NumPy formulations** of the dense sum (`FORMULATIONS`), float32 throughout:
+
+- `(chunk, vortices, 3)` with `np.cross`: the formula as written (`numpy_cross`);
+- per component, `(chunk, vortices)`, the cross product per pair: one array per
+  component, in place, as flowjax's kernel (`_blob_terms`) arranges it;
+- per component, the cross product out of the sum: `sum_j phi_j a_j x (x - p_j) = (sum_j
+  phi_j a_j) x x - sum_j phi_j (a_j x p_j)`, both sums one product of the `(chunk,
+  vortices)` profile with a `(vortices, 6)` matrix (`numpy_dense`, the fastest on one
+  core; the preview suite uses it too), which rounds to about 3e-6 of the largest
+  velocity rather than 2e-7 (the two terms cancel);
+- the same on two threads (two halves of the particles on the two cores).
+
+Each run measures all of them, interleaved with flowjax's rows in each round; the
+baseline is the one with the highest median rate in that run, and the notes of the dense
+256 row give each one's rate against it.
+
+**FLOPs per particle-vortex pair** (`FLOP_PER_PAIR`), counted from `_blob_terms` in
+`flowjax/_kernels/_cull.py` as written: the offset (3), `|r|^2` (5), times `1 / R^2`
+(1), the profile `max(1 - q, 0)^3` (4), the weight (1), the cross product (9), the
+profile times its three components (3) and the sum over vortices (3): 29. A culled row
+counts the same 29 per table entry its particles read (`cell_capacity` of them, plus
+the spilled vortices when there are any); the key test and the sum as a product with a
+vector of ones (three more multiplications) are not counted.
 """
+
+import concurrent.futures
+import statistics
 
 import numpy as np
 
-from ._common import best_time, block, peak_fraction, row
+from ._common import best_time, block, interleaved_times, peak_fraction, row, spread
 
 SUITE = "turbulence"
-# FLOPs per particle-vortex pair of the blob: offset (3), |r|^2 / R^2 (6), profile (4),
-# weight (1), cross product (9), accumulate (3).
-FLOP_PER_PAIR = 26
+FLOP_PER_PAIR = 29
+ROUNDS = 5
 
 
 def vortex_state(n_near: int, n_far: int = 0, seed: int = 0, radius=(0.05, 0.1), box: float = 1.0):
@@ -65,9 +91,10 @@ def numpy_vortices(state):
     return [np.asarray(v, np.float32) for v in _vortices(state, state.age, state.position)]
 
 
-def numpy_dense(x, vortices, chunk: int = 512):
-    """Every vortex at every point, straightforward vectorized NumPy."""
-    p, e, radius, w = vortices
+def numpy_cross(x, vortices, chunk: int = 512):
+    """Every vortex at every point, straightforward vectorized NumPy on `(chunk,
+    vortices, 3)` arrays."""
+    p, e, radius, w = (np.asarray(v, x.dtype) for v in vortices)
     out = np.empty_like(x)
     for s in range(0, x.shape[0], chunk):
         r = x[s : s + chunk, None, :] - p
@@ -77,35 +104,161 @@ def numpy_dense(x, vortices, chunk: int = 512):
     return out
 
 
+def _columns(vortices, dtype):
+    p, e, radius, w = (np.asarray(v, dtype) for v in vortices)
+    columns = [np.ascontiguousarray(c) for c in (*p.T, *e.T)]
+    # `[a, a x p]` for the sums of the cross product taken out of the sum over vortices.
+    sums = np.concatenate([e, np.cross(e, p)], axis=1)
+    return dict(p=columns[:3], a=columns[3:], ir2=1 / (radius * radius), w=w, sums=sums)
+
+
+def _profile(xs, c, phi, t):
+    # `w max(1 - |x - p|^2 / R^2, 0)^3` into `phi`, `(n, vortices)`, in place.
+    np.subtract(xs[:, 0:1], c["p"][0], out=t)
+    np.multiply(t, t, out=phi)
+    for i in (1, 2):
+        np.subtract(xs[:, i : i + 1], c["p"][i], out=t)
+        t *= t
+        phi += t
+    phi *= c["ir2"]
+    np.subtract(1, phi, out=phi)
+    np.maximum(phi, 0, out=phi)
+    np.multiply(phi, phi, out=t)
+    phi *= t
+    phi *= c["w"]
+    return phi
+
+
+def numpy_pairwise_cross(x, vortices, chunk: int = 256):
+    """Every vortex at every point on one `(chunk, vortices)` array per component, in
+    place, the cross product formed for every pair (as flowjax's kernel does)."""
+    c = _columns(vortices, x.dtype)
+    v = c["w"].shape[0]
+    ax, ay, az = c["a"]
+    out = np.empty_like(x)
+    bufs = [np.empty((chunk, v), x.dtype) for _ in range(6)]
+    for s in range(0, x.shape[0], chunk):
+        xs = x[s : s + chunk]
+        n = xs.shape[0]
+        rx, ry, rz, phi, t, u = (b[:n] for b in bufs)
+        _profile(xs, c, phi, t)
+        for r, i in ((rx, 0), (ry, 1), (rz, 2)):
+            np.subtract(xs[:, i : i + 1], c["p"][i], out=r)
+        for j, (r1, a1, r2, a2) in enumerate(
+            ((rz, ay, ry, az), (rx, az, rz, ax), (ry, ax, rx, ay))
+        ):
+            np.multiply(r1, a1, out=t)
+            t -= np.multiply(r2, a2, out=u)
+            t *= phi
+            out[s : s + n, j] = t.sum(axis=1)
+    return out
+
+
+def numpy_dense(x, vortices, chunk: int | None = None, columns=None):
+    """Every vortex at every point: the profile on one `(chunk, vortices)` array in
+    place, and the cross product out of the sum over vortices (see the module
+    docstring)."""
+    c = _columns(vortices, x.dtype) if columns is None else columns
+    v = c["w"].shape[0]
+    # The `(chunk, v) @ (v, 6)` product below the size at which OpenBLAS splits it over
+    # threads (see `_spline.COMPONENT_CHUNK`).
+    chunk = max(16, (1 << 19) // (6 * max(v, 1))) if chunk is None else chunk
+    out = np.empty_like(x)
+    phi_buf, t_buf = np.empty((chunk, v), x.dtype), np.empty((chunk, v), x.dtype)
+    for s in range(0, x.shape[0], chunk):
+        xs = x[s : s + chunk]
+        n = xs.shape[0]
+        m = _profile(xs, c, phi_buf[:n], t_buf[:n]) @ c["sums"]
+        out[s : s + n] = np.cross(m[:, :3], xs) - m[:, 3:]
+    return out
+
+
+def numpy_dense_threaded(x, vortices, threads: int = 2):
+    """`numpy_dense` on `threads` parts of the points at once."""
+    columns = _columns(vortices, x.dtype)
+    bounds = np.linspace(0, x.shape[0], threads + 1).astype(int)
+    with concurrent.futures.ThreadPoolExecutor(threads) as pool:
+        parts = pool.map(
+            lambda i: numpy_dense(x[bounds[i] : bounds[i + 1]], vortices, columns=columns),
+            range(threads),
+        )
+        return np.concatenate(list(parts))
+
+
+# Label -> `fn(points, vortices)`; see the module docstring.
+FORMULATIONS = {
+    "(chunk, vortices, 3), np.cross": numpy_cross,
+    "per component, cross per pair": numpy_pairwise_cross,
+    "per component, cross out of the sum": numpy_dense,
+    "per component, cross out of the sum, 2 threads": numpy_dense_threaded,
+}
+
+
+def pairs_per_particle(field, capacity: int, overflow: int) -> int:
+    """Vortex terms the field evaluates per particle: every slot when it sums densely,
+    else the table's window (plus the spilled vortices, or every slot if more than
+    `SPILL` of the `overflow` vortices left out of the table)."""
+    from flowjax._kernels._cull import SPILL
+    from flowjax._turbulence._population import _culls
+
+    if not _culls(field, capacity):
+        return capacity
+    if overflow > SPILL:
+        return capacity
+    return field.cell_capacity + (SPILL if overflow else 0)
+
+
 def run(*, quick: bool = False) -> list[dict]:
     import jax.numpy as jnp
 
     import flowjax
 
     n = 20_000 if quick else 100_000
+    rounds = 2 if quick else ROUNDS
+    n_np = 2_000 if quick else 20_000
     x = np.random.default_rng(2).uniform(0.0, 1.0, (n, 3)).astype(np.float32)
     xj = jnp.asarray(x)
     small, large = vortex_state(256), vortex_state(256, 3840, seed=1)
-    runs, overflow = {}, {}
+    runs, overflow, pairs, outputs = {}, {}, {}, {}
     for label, state in (("256", small), ("4096", large)):
+        overflow[label] = int(flowjax.TurbulentField(state, cull=True).grid_overflow())
         for cull in (True, False, None):
             field = flowjax.TurbulentField(state, cull=cull)
-            block(flowjax.sample(field, xj))
+            outputs[label, cull] = block(flowjax.sample(field, xj))
             runs[label, cull] = lambda f=field: block(flowjax.sample(f, xj))
-        overflow[label] = int(flowjax.TurbulentField(state, cull=True).grid_overflow())
-    # Interleaved rounds (every configuration once per round, best of the rounds), so
-    # that a shared machine's load changing over the run skews no ratio.
-    times = {k: float("inf") for k in runs}
-    for _ in range(3):
-        for k, go in runs.items():
-            times[k] = min(times[k], best_time(go, 1))
+            pairs[label, cull] = pairs_per_particle(field, state.capacity, overflow[label])
+    # Every configuration and every NumPy formulation (at the 256 vortices; the
+    # `np.cross` one, ten times slower, on fewer particles) once per round, in turn.
     vort = numpy_vortices(small)
-    n_np = min(n, 5_000)
-    t_np = best_time(lambda: numpy_dense(x[:n_np], vort), 2) * n / n_np
-    ref = numpy_dense(x[:2000], numpy_vortices(large))
-    got = np.asarray(flowjax.sample(flowjax.TurbulentField(large, cull=True), xj[:2000]))
+    sizes = {k: n_np // 10 if "np.cross" in k else n_np for k in FORMULATIONS}
+    runs |= {k: (lambda fn=fn, m=sizes[k]: fn(x[:m], vort)) for k, fn in FORMULATIONS.items()}
+    times = interleaved_times(runs, rounds)
+    rates = {k: [sizes[k] / t for t in times.pop(k)] for k in FORMULATIONS}
+    median_np = {k: statistics.median(v) for k, v in rates.items()}
+    best = max(median_np, key=median_np.__getitem__)
+    rate_np = median_np[best]
+    tried = "; ".join(
+        f"{k} {median_np[k]:.3g} "
+        + ("(the baseline)" if k == best else f"({median_np[k] / rate_np:.2f})")
+        for k in sorted(median_np, key=median_np.__getitem__, reverse=True)
+    )
+    median = {k: statistics.median(v) for k, v in times.items()}
+    fastest = {k: min(v) for k, v in times.items()}
+
+    # At the first particles, from the programs that are timed: every formulation
+    # against flowjax's dense sum, and the culled sum of all 4096 against NumPy.
+    check = x[:2000]
+    want = np.asarray(outputs["256", False])[:2000]
+    err_np = max(
+        float(np.max(np.abs(fn(check, vort) - want)) / np.max(np.abs(want)))
+        for fn in FORMULATIONS.values()
+    )
+    ref = numpy_pairwise_cross(check, numpy_vortices(large))
+    got = np.asarray(outputs["4096", True])[:2000]
     err = float(np.max(np.abs(got - ref)) / np.max(np.abs(ref)))
-    growth = times["4096", None] / times["256", None]
+    # The cost ratios from each configuration's fastest round, as before the rounds
+    # reported their spread; the ratio of the medians is in the notes.
+    growth = fastest["4096", None] / fastest["256", None]
     rows = [
         row(
             SUITE,
@@ -115,31 +268,43 @@ def run(*, quick: bool = False) -> list[dict]:
             goal="<= 2",
             met=growth <= 2.0,
             notes=(
-                f"{n} particles; 3840 of the 4096 far away; default culls both; "
-                f"table overflow {overflow['256']} / {overflow['4096']}; culled vs dense "
-                f"max rel. difference {err:.1e}; culled / dense at 256: "
-                f"{times['256', True] / times['256', False]:.2f}"
+                f"{n} particles; fastest of {rounds} rounds (of the medians: "
+                f"{median['4096', None] / median['256', None]:.2f}); 3840 of the 4096 far "
+                f"away; default culls both; table overflow {overflow['256']} / "
+                f"{overflow['4096']}; culled vs NumPy dense max rel. difference {err:.1e}; "
+                f"culled / dense at 256: {fastest['256', True] / fastest['256', False]:.2f}"
             ),
         )
     ]
     rows.append(_equal_density(n, quick))
     for label in ("256", "4096"):
         for cull, what in ((True, "culled"), (False, "dense"), (None, "default")):
-            t = times[label, cull]
-            pairs = n * int(label)
+            t = median[label, cull]
+            k = pairs[label, cull]
+            notes = (
+                f"{t * 1e3:.1f} ms for {n} particles, {k} vortex terms each, "
+                f"{FLOP_PER_PAIR} FLOP per term; median of {rounds} rounds, min / median / "
+                f"max {spread([n / s for s in times[label, cull]])} particle/s"
+            )
+            if (label, cull) == ("256", False):
+                notes += (
+                    f"; NumPy formulations at 256 vortices, median particle/s (share of the "
+                    f"fastest), each on {n_np} particles or a tenth: {tried}; NumPy "
+                    f"baseline at {peak_fraction(rate_np * 256 * FLOP_PER_PAIR):.2g} of "
+                    f"peak; max rel. difference of the NumPy formulations to flowjax "
+                    f"{err_np:.1e}"
+                )
             rows.append(
                 row(
                     SUITE,
                     f"{label} vortices, {what}",
                     n / t,
                     "particle/s",
-                    baseline="NumPy dense, 256 vortices",
-                    baseline_value=n / t_np,
-                    ratio=t_np / t,
-                    peak_fraction=peak_fraction(pairs * FLOP_PER_PAIR / t)
-                    if cull is False
-                    else None,
-                    notes=f"{t * 1e3:.1f} ms for {n} particles",
+                    baseline=f"NumPy dense, 256 vortices, {best}",
+                    baseline_value=rate_np,
+                    ratio=n / t / rate_np,
+                    peak_fraction=peak_fraction(n * k * FLOP_PER_PAIR / t),
+                    notes=notes,
                 )
             )
     return rows
