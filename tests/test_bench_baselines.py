@@ -20,7 +20,8 @@ def relative(got, want):
 
 @pytest.fixture(scope="module")
 def spline_case():
-    field = _spline.scene()
+    # Two of the suite's spline flows at a lower order: the same sum, a smaller program.
+    field = _spline.scene(n_splines=2, order=4)
     nodes = _spline.numpy_nodes(field)
     x = np.random.default_rng(0).uniform(-1.2, 1.2, (301, 3)).astype(np.float32)
     return nodes, x, np.asarray(flowjax.sample(field, x))
@@ -43,8 +44,8 @@ def test_spline_formulations_compute_flowjax_values(spline_case, name):
     assert relative(got64, _spline.numpy_reference(x64, nodes64)) < 1e-12
 
 
-def test_spline_node_constants_keep_the_points_dtype():
-    nodes = _spline.numpy_nodes(_spline.scene())
+def test_spline_node_constants_keep_the_points_dtype(spline_case):
+    nodes, _, _ = spline_case
     constants = _spline._node_constants([v.astype(np.float64) for v in nodes], np.float32)
     for value in constants.values():
         for array in value if isinstance(value, list) else [value]:

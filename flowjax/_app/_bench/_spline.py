@@ -69,7 +69,10 @@ def scene(n_splines: int = 8, order: int = 8):
 
 def numpy_nodes(field):
     """The merged quadrature nodes as float32 NumPy arrays (what both sides sum over)."""
-    parts = [f.nodes() for f in field.fields]
+    import equinox as eqx
+
+    # One program for every flow's nodes (eagerly, each operation would compile alone).
+    parts = eqx.filter_jit(lambda fs: [f.nodes() for f in fs])(field.fields)
     return [np.concatenate([np.asarray(p[i], np.float32) for p in parts]) for i in range(5)]
 
 
