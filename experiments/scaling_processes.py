@@ -11,7 +11,10 @@ cores than processes the processes share cores, which the report says.
     python experiments/scaling_processes.py --out out/scaling --particles 100000
 
 Writes `scaling_processes.json` (every time, the machine's cores and load) and prints
-the table.
+the table. One process alone already uses every core of its machine (XLA's CPU thread
+pool), so on one machine more processes only share the same cores; `--pin` gives each
+process one core, which measures what the processes themselves cost (start, collectives,
+the particles split) as on a farm of one-core hosts.
 """
 
 import argparse
@@ -24,9 +27,11 @@ import time
 from pathlib import Path
 
 WORKER = r"""
-import sys, time, json
+import os, sys, time, json
 pid, n, port = int(sys.argv[1]), int(sys.argv[2]), sys.argv[3]
-count, frames, repeats = (int(a) for a in sys.argv[4:7])
+count, frames, repeats, pin = (int(a) for a in sys.argv[4:8])
+if pin:  # one core per process (before JAX sizes its thread pools)
+    os.sched_setaffinity(0, {pid % os.cpu_count()})
 import jax
 jax.config.update("jax_cpu_collectives_implementation", "gloo")
 jax.distributed.initialize(coordinator_address=f"127.0.0.1:{port}", num_processes=n,
@@ -64,13 +69,16 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def run_group(n: int, count: int, frames: int, repeats: int, timeout: float = 600) -> float:
-    """The best wall time of `sharded_advect` of `count` particles over `n` processes."""
+def run_group(
+    n: int, count: int, frames: int, repeats: int, pin: bool = False, timeout: float = 600
+) -> float:
+    """The best wall time of `sharded_advect` of `count` particles over `n` processes
+    (each on a core of its own with `pin`)."""
     env = dict(os.environ, JAX_PLATFORMS="cpu")
     flags = env.get("XLA_FLAGS", "").split()
     env["XLA_FLAGS"] = " ".join(f for f in flags if "host_platform_device_count" not in f)
     port = str(_free_port())
-    args = [str(count), str(frames), str(repeats)]
+    args = [str(count), str(frames), str(repeats), str(int(pin))]
     procs = [
         subprocess.Popen(
             [sys.executable, "-c", WORKER, str(i), str(n), port, *args],
@@ -106,12 +114,18 @@ def main(argv=None) -> dict:
     parser.add_argument("--frames", type=int, default=10)
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--processes", type=int, nargs="+", default=[1, 2, 4])
+    parser.add_argument(
+        "--pin",
+        action="store_true",
+        help="one core per process (one process alone uses every core of its machine, "
+        "so only pinned runs show what more processes add on one machine)",
+    )
     args = parser.parse_args(argv)
     load_before = os.getloadavg()
     rows = []
     for n in args.processes:
-        strong = run_group(n, args.particles, args.frames, args.repeats)
-        weak = run_group(n, args.particles * n, args.frames, args.repeats)
+        strong = run_group(n, args.particles, args.frames, args.repeats, args.pin)
+        weak = run_group(n, args.particles * n, args.frames, args.repeats, args.pin)
         rows.append({"processes": n, "strong_seconds": strong, "weak_seconds": weak})
     base = rows[0]
     for r in rows:
@@ -122,6 +136,7 @@ def main(argv=None) -> dict:
         "particles": args.particles,
         "frames": args.frames,
         "cores": os.cpu_count(),
+        "pinned": args.pin,
         "load_before": load_before,
         "load_after": os.getloadavg(),
         "when": time.strftime("%Y-%m-%d %H:%M:%S"),
