@@ -500,7 +500,7 @@ def _usd_samples(path):
     return out, (stage.GetStartTimeCode(), stage.GetEndTimeCode())
 
 
-def _assert_same_render(whole, joined):
+def _assert_same_render(whole, joined, usd="anim.usda"):
     # A render farm's shares, joined, are the whole run: every frame's files byte for byte,
     # the particle cache array for array and the USD stage sample for sample.
     assert _frame_files(joined) == _frame_files(whole)
@@ -508,7 +508,7 @@ def _assert_same_render(whole, joined):
         assert sorted(a.files) == sorted(b.files)
         for k in a.files:
             np.testing.assert_array_equal(a[k], b[k], err_msg=k)
-    (want, want_range), (got, got_range) = (_usd_samples(f / "anim.usda") for f in (whole, joined))
+    (want, want_range), (got, got_range) = (_usd_samples(f / usd) for f in (whole, joined))
     assert got_range == want_range and sorted(got) == sorted(want)
     for path, (times, values) in want.items():
         assert got[path][0] == times, path
@@ -590,3 +590,23 @@ def test_frame_ranges_of_an_emitter_and_turbulence_join_into_the_whole_run(tmp_p
     joined = tmp_path / "joined"
     assert cli.main(["render", "--merge", *shares, "--out", str(joined)]) == 0
     _assert_same_render(whole, joined)
+
+
+@pytest.mark.slow
+def test_the_demo_scene_split_into_frame_ranges_is_the_whole_run(tmp_path):
+    # The built-in hose (`flowjax demo`'s scene, with its nozzle's stream), frames 0-100 as
+    # two farm jobs: its particle point clouds, USD and cache (the pictures of a frame are
+    # checked by the tests above; 101 of them would cost a minute here).
+    from flowjax._app._scene import example_scene
+
+    scene = str(example_scene("hose"))
+    what = ["--what", "ply", "usd", "cache"]
+    whole = tmp_path / "whole"
+    assert cli.main(["render", scene, "--out", str(whole), *what]) == 0
+    shares = [str(tmp_path / "a"), str(tmp_path / "b")]
+    for share, frames in zip(shares, ("0:40", "40:101")):
+        assert cli.main(["render", scene, "--out", share, "--frames", frames, *what]) == 0
+    joined = tmp_path / "joined"
+    assert cli.main(["render", "--merge", *shares, "--out", str(joined)]) == 0
+    assert len(list((joined / "particles").glob("particles_*.ply"))) == 101
+    _assert_same_render(whole, joined, usd="scene.usdc")
