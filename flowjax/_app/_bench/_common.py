@@ -8,6 +8,7 @@ work gives noisy absolute figures; the ratios to baselines measured in the same 
 the robust ones.
 """
 
+import concurrent.futures
 import functools
 import statistics
 import time
@@ -130,3 +131,13 @@ def machine() -> dict[str, Any]:
         jax=jax.__version__,
         load_average=list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
     )
+
+
+def on_threads(fn: Callable[[np.ndarray], np.ndarray], x: np.ndarray, threads: int = 2):
+    """`fn` of `threads` contiguous parts of the points `x` at once, concatenated (NumPy
+    releases the GIL in its array loops and matrix products, so the parts run in
+    parallel): the multi-threaded form of a NumPy baseline."""
+    bounds = np.linspace(0, x.shape[0], threads + 1).astype(int)
+    with concurrent.futures.ThreadPoolExecutor(threads) as pool:
+        parts = pool.map(lambda i: fn(x[bounds[i] : bounds[i + 1]]), range(threads))
+        return np.concatenate(list(parts))

@@ -32,12 +32,19 @@ w/a^2` (2), `c2 = E (w + arg w ln 2)` (3), and the weighted sums as products wit
 `(4, q)` and `(3, q)` node matrices (14): 52. With the exponential as one operation, 37.
 """
 
-import concurrent.futures
 import statistics
 
 import numpy as np
 
-from ._common import best_time, block, interleaved_times, peak_fraction, row, spread
+from ._common import (
+    best_time,
+    block,
+    interleaved_times,
+    on_threads,
+    peak_fraction,
+    row,
+    spread,
+)
 
 SUITE = "spline"
 FLOP_PER_PAIR = 52
@@ -172,13 +179,7 @@ def numpy_components(x, nodes, chunk: int = COMPONENT_CHUNK, constants=None):
 def numpy_components_threaded(x, nodes, threads: int = 2):
     """`numpy_components` on `threads` parts of the points at once."""
     constants = _node_constants(nodes, x.dtype)
-    bounds = np.linspace(0, x.shape[0], threads + 1).astype(int)
-    with concurrent.futures.ThreadPoolExecutor(threads) as pool:
-        parts = pool.map(
-            lambda i: numpy_components(x[bounds[i] : bounds[i + 1]], nodes, constants=constants),
-            range(threads),
-        )
-        return np.concatenate(list(parts))
+    return on_threads(lambda part: numpy_components(part, nodes, constants=constants), x, threads)
 
 
 # Label -> `fn(points, nodes)`; see the module docstring.

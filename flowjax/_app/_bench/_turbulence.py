@@ -36,12 +36,19 @@ the spilled vortices when there are any); the key test and the sum as a product 
 vector of ones (three more multiplications) are not counted.
 """
 
-import concurrent.futures
 import statistics
 
 import numpy as np
 
-from ._common import best_time, block, interleaved_times, peak_fraction, row, spread
+from ._common import (
+    best_time,
+    block,
+    interleaved_times,
+    on_threads,
+    peak_fraction,
+    row,
+    spread,
+)
 
 SUITE = "turbulence"
 FLOP_PER_PAIR = 29
@@ -176,13 +183,7 @@ def numpy_dense(x, vortices, chunk: int | None = None, columns=None):
 def numpy_dense_threaded(x, vortices, threads: int = 2):
     """`numpy_dense` on `threads` parts of the points at once."""
     columns = _columns(vortices, x.dtype)
-    bounds = np.linspace(0, x.shape[0], threads + 1).astype(int)
-    with concurrent.futures.ThreadPoolExecutor(threads) as pool:
-        parts = pool.map(
-            lambda i: numpy_dense(x[bounds[i] : bounds[i + 1]], vortices, columns=columns),
-            range(threads),
-        )
-        return np.concatenate(list(parts))
+    return on_threads(lambda part: numpy_dense(part, vortices, columns=columns), x, threads)
 
 
 # Label -> `fn(points, vortices)`; see the module docstring.
