@@ -82,12 +82,13 @@ def test_the_spline_and_turbulence_benchmarks_report_every_rate_against_peak():
 
     rows = _spline.run(quick=True) + _turbulence.run(quick=True)
     rates = [r for r in rows if r["unit"] in ("point-node/s", "particle/s")]
-    assert len(rates) == 2 + 6
+    assert len(rates) == 3 + 6
     for r in rows:
         assert set(ROW_KEYS) <= set(r)
     for r in rates:
         assert r["value"] > 0 and r["baseline_value"] > 0 and 0 < r["peak_fraction"]
-        assert r["baseline"].startswith("NumPy")
+        inside = "inside a user's jit" in r["name"]  # against `sample` at top level
+        assert r["baseline"].startswith("flowjax.sample at top level" if inside else "NumPy")
     # The headline rows give their spread and every formulation tried.
     assert "min / median / max" in rates[0]["notes"] and rates[0]["met"] is None
     for label in _spline.FORMULATIONS:

@@ -52,10 +52,13 @@ def run(*, quick: bool = False) -> list[dict]:
     turbulence = flowjax.TurbulentField(state)
     field = baked + turbulence
     x0 = jnp.asarray(np.random.default_rng(3).uniform(-1.0, 1.0, (n, 3)).astype(np.float32))
+    # The same number of particles filling the whole lattice box (not its central 30%).
+    x_full = np.random.default_rng(4).uniform(-1.5, 1.5, (n, 3)).astype(np.float32)
+    x_full = jnp.asarray(x_full)
 
-    def runner(f):
+    def runner(f, x=x0):
         def go():
-            return block(flowjax.advect(f, x0, 0.0, dt, frames, checkpoint=False))
+            return block(flowjax.advect(f, x, 0.0, dt, frames, checkpoint=False))
 
         go()
         return go
@@ -65,6 +68,7 @@ def run(*, quick: bool = False) -> list[dict]:
     # is measured under the same load.
     parts = {
         "both": runner(field),
+        "both, full box": runner(field, x_full),
         "baked": runner(baked),
         "turbulence": runner(turbulence),
         "turbulence, dense": runner(flowjax.TurbulentField(state, cull=False)),
@@ -108,6 +112,21 @@ def run(*, quick: bool = False) -> list[dict]:
             # A quick run's smaller problem does not measure the goal: no verdict.
             met=None if quick else fps >= 30,
             notes=f"{t / frames * 1e3:.0f} ms per frame",
+        ),
+        row(
+            SUITE,
+            f"preview, {n} particles over the whole {res}^3 box, RK4 + 256 vortices",
+            frames / times["both, full box"],
+            "frame/s",
+            baseline="NumPy (vectorized)",
+            baseline_value=1.0 / t_np,
+            ratio=frames / times["both, full box"] * t_np,
+            goal=">= 30 frame/s",
+            met=None if quick else frames / times["both, full box"] >= 30,
+            notes=(
+                f"{times['both, full box'] / frames * 1e3:.0f} ms per frame; the lattice's "
+                "gathers in random particle order miss the caches more than over its centre"
+            ),
         ),
         *[
             row(

@@ -217,11 +217,23 @@ def run(*, quick: bool = False) -> list[dict]:
     # flowjax and every NumPy formulation once per round, in turn (the straightforward
     # one, ten times slower, on fewer points).
     sizes = {k: n_np // 4 if "straightforward" in k else n_np for k in FORMULATIONS}
-    runs = {"flowjax": lambda: block(flowjax.sample(field, xj))}
+    # And `sample` inside a user's own `jit` (as in a notebook's or a fit's program), where
+    # the options `sample` compiles with at top level do not apply.
+    import equinox as eqx
+
+    inside = eqx.filter_jit(lambda f, p: flowjax.sample(f, p))
+    block(inside(field, xj))
+    runs = {
+        "flowjax": lambda: block(flowjax.sample(field, xj)),
+        "inside jit": lambda: block(inside(field, xj)),
+    }
     runs |= {k: (lambda fn=fn, m=sizes[k]: fn(x[:m], nodes)) for k, fn in FORMULATIONS.items()}
     times = interleaved_times(runs, rounds)
-    rates = {k: [(n if k == "flowjax" else sizes[k]) * q / t for t in v] for k, v in times.items()}
+    whole = ("flowjax", "inside jit")
+    rates = {k: [(n if k in whole else sizes[k]) * q / t for t in v] for k, v in times.items()}
     ours = rates.pop("flowjax")
+    in_jit = rates.pop("inside jit")
+    in_jit_share = [a / b for a, b in zip(in_jit, ours)]
     median = {k: statistics.median(v) for k, v in rates.items()}
     best = max(median, key=median.__getitem__)
     rate, rate_np = statistics.median(ours), median[best]
@@ -257,6 +269,22 @@ def run(*, quick: bool = False) -> list[dict]:
                 f"on {n_np} points or a quarter: {tried}; NumPy baseline at "
                 f"{peak_fraction(rate_np * FLOP_PER_PAIR):.2g} of peak; max rel. "
                 f"difference of the NumPy formulations to flowjax {err:.1e}"
+            ),
+        ),
+        row(
+            SUITE,
+            "spline field, flowjax.sample inside a user's jit",
+            statistics.median(in_jit),
+            "point-node/s",
+            baseline="flowjax.sample at top level",
+            baseline_value=rate,
+            ratio=statistics.median(in_jit_share),
+            peak_fraction=peak_fraction(statistics.median(in_jit) * FLOP_PER_PAIR),
+            goal=">= 0.95 of top level in every round",
+            met=None if quick else min(in_jit_share) >= 0.95,
+            notes=(
+                f"`eqx.filter_jit(lambda f, x: flowjax.sample(f, x))`, the same points, in "
+                f"the same rounds; share of top level per round {spread(in_jit_share)}"
             ),
         ),
         row(
