@@ -48,6 +48,56 @@ def checks_as_nan() -> contextlib.AbstractContextManager[None]:
     return _checks(True)
 
 
+# Tracing a check costs equinox one walk of the whole Python stack (to show the user's
+# frames when the check fails), and JAX's test of whether a frame is its own compares the
+# frame's file with each of ~40 excluded paths (`abspath`, `commonpath`, two `stat`s
+# each): about 1 ms per frame, 20-75 ms per check traced at the depth of a notebook or a
+# test, for an answer that only depends on the file name. While flowjax traces a check,
+# that test is answered once per file name (and per exclusion list: a path registered
+# later is honoured) and remembered. The frames kept and the message are unchanged.
+try:
+    import jax._src.traceback_util as _traceback_util
+
+    _ORIGINAL_INCLUDE_FRAME = _traceback_util.include_frame
+    _traceback_util.include_filename  # noqa: B018  # both must exist to be replaced
+    _traceback_util._exclude_paths  # noqa: B018
+except (ImportError, AttributeError):  # pragma: no cover - depends on the JAX version
+    _traceback_util = None
+
+
+_FRAME_FILTER_LOCK = threading.Lock()
+_frame_filter_depth = 0
+
+
+@functools.lru_cache(maxsize=8192)
+def _include_filename(filename: str, n_excluded: int) -> bool:
+    del n_excluded  # part of the key only
+    return _traceback_util.include_filename(filename)
+
+
+def _include_frame(frame: Any) -> bool:
+    return _include_filename(frame.f_code.co_filename, len(_traceback_util._exclude_paths))
+
+
+@contextlib.contextmanager
+def _remembered_frame_filter() -> Iterator[None]:
+    global _frame_filter_depth
+    if _traceback_util is None:  # pragma: no cover - depends on the JAX version
+        yield
+        return
+    with _FRAME_FILTER_LOCK:
+        if _frame_filter_depth == 0:
+            _traceback_util.include_frame = _include_frame
+        _frame_filter_depth += 1
+    try:
+        yield
+    finally:
+        with _FRAME_FILTER_LOCK:
+            _frame_filter_depth -= 1
+            if _frame_filter_depth == 0:
+                _traceback_util.include_frame = _ORIGINAL_INCLUDE_FRAME
+
+
 def filter_jit(fn: Callable | None = None, **jit_kwargs: Any) -> Any:
     """`eqx.filter_jit` whose trace depends on whether it is called inside
     `checks_as_nan`: a program traced one way is not reused the other.
@@ -58,7 +108,9 @@ def filter_jit(fn: Callable | None = None, **jit_kwargs: Any) -> Any:
         return functools.partial(filter_jit, **jit_kwargs)
 
     def traced(as_nan: bool, *args, **kwargs):
-        with _checks(as_nan):
+        # The frame filter covers the checks of the libraries below too (diffrax,
+        # optimistix), traced inside this program.
+        with _checks(as_nan), _remembered_frame_filter():
             return fn(*args, **kwargs)
 
     traced.__name__ = getattr(fn, "__name__", "traced")  # as JAX's logs name the program
@@ -88,14 +140,16 @@ def error_if(x: Any, pred: Any, msg: str) -> Any:
     """`eqx.error_if`, or NaN in `x` inside `checks_as_nan`."""
     if _as_nan():
         return _poison(x, pred)
-    return eqx.error_if(x, pred, msg)
+    with _remembered_frame_filter():
+        return eqx.error_if(x, pred, msg)
 
 
 def branched_error_if(x: Any, pred: Any, index: Any, msgs: Sequence[str]) -> Any:
     """`eqx.branched_error_if`, or NaN in `x` inside `checks_as_nan`."""
     if _as_nan():
         return _poison(x, pred)
-    return eqx.branched_error_if(x, pred, index, msgs)
+    with _remembered_frame_filter():
+        return eqx.branched_error_if(x, pred, index, msgs)
 
 
 def top_level() -> bool:

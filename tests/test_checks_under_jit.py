@@ -175,3 +175,35 @@ def test_prepared_evaluation_equals_plain_calls():
     two = flowjax.SplineFlow(_spline()) + 0.5 * flowjax.SplineFlow(_spline(), radius=0.3)
     batched = eqx.filter_jit(lambda f: prepare(f).evaluate_many(X))(two)
     np.testing.assert_allclose(batched, plain(two), rtol=1e-5, atol=1e-6)
+
+
+def test_tracing_checks_asks_about_each_file_once(monkeypatch):
+    """Each traced check records the user's frames for its message, and JAX's test of
+    whether a frame is its own (~40 path comparisons, with `stat`s) is asked once per
+    file, not once per frame per check: a field with several checks traces in
+    milliseconds at a notebook's stack depth, with the same frames kept."""
+    import jax._src.traceback_util as traceback_util  # the test JAX answers
+
+    original_frame_test = traceback_util.include_frame
+    asked: list[str] = []
+    original = traceback_util.include_filename
+    monkeypatch.setattr(
+        traceback_util, "include_filename", lambda f: asked.append(f) or original(f)
+    )
+    checks: list[str] = []
+    error_if = eqx.error_if
+    monkeypatch.setattr(eqx, "error_if", lambda x, p, m: checks.append(m) or error_if(x, p, m))
+    # Frames from a file no earlier test has traced from: it must be asked about once.
+    name = "<flowjax test: the caller's own file>"
+    source = "def run(f, x):\n    return jax.jit(f).trace(x)\n"
+    scope = {"jax": jax}
+    exec(compile(source, name, "exec"), scope)
+    curve = flowjax.BSpline(np.array([[0.0, 0, 0], [1, 0, 0], [2, 1, 0], [3, 1, 1]], np.float32))
+    field = flowjax.SplineFlow(curve, strength=1.0, radius=0.5) + flowjax.SplineFlow(
+        curve, strength=2.0, radius=0.3
+    )
+    scope["run"](lambda x: flowjax.sample(field, x), X)
+    assert len(checks) >= 2, checks
+    assert asked.count(name) == 1, asked.count(name)
+    assert len(asked) == len(set(asked))
+    assert traceback_util.include_frame is original_frame_test
