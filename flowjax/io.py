@@ -1,6 +1,6 @@
-"""Files flowjax exports for other programs: images and volumes (OpenEXR, PNG), scenes of
-particles, meshes and cameras (USD), particle caches and point clouds, and triangle meshes
-(OBJ, PLY).
+"""Files flowjax exports for other programs: images and volume slices (OpenEXR, PNG), sparse
+volumes (OpenVDB), scenes of particles, meshes and cameras (USD), particle caches and point
+clouds, and triangle meshes (OBJ, PLY).
 
 Every writer writes atomically: a reader never sees a partial file, and a failed write
 leaves none behind. The two readers, `load_particle_cache` and `load_mesh`, read such
@@ -22,6 +22,10 @@ from ._io._exr import (
     write_velocity_exr as write_velocity_exr,
 )
 from ._io._usd import write_usd as write_usd
+from ._io._vdb import (
+    write_vdb as write_vdb,
+    write_velocity_vdb as write_velocity_vdb,
+)
 from ._mesh import (
     load_mesh as load_mesh,
     write_mesh as write_mesh,

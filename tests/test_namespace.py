@@ -57,11 +57,12 @@ def test_no_name_is_exported_from_two_places():
 def test_every_moved_name_warns_and_resolves_to_the_same_object():
     moved = {n: f"{m}.{n}" for m, names in flowjax._MOVED.items() for n in names}
     # Every name of a sub-namespace was a top-level name before, except `write_figure`
-    # (the old `save_figure`) and `parallel.gather` (new in the sub-namespace).
+    # (the old `save_figure`) and the names new in the sub-namespaces.
     in_submodules = {
         f"{m.__name__.removeprefix('flowjax.')}.{n}" for m in SUBMODULES for n in _exported(m)
     }
-    assert set(moved.values()) | {"viz.write_figure", "parallel.gather"} == in_submodules
+    new = {"viz.write_figure", "parallel.gather", "io.write_vdb", "io.write_velocity_vdb"}
+    assert set(moved.values()) | new == in_submodules
     assert moved.items() <= flowjax._RENAMED.items()
     for old, new in moved.items():
         _check_renamed(old, new)

@@ -180,6 +180,8 @@ def build_parser() -> argparse.ArgumentParser:
             "  exr             renders/frame_0001.exr (R,G,B,A,Z) and .png (preview renderer)\n"
             "  motion_vectors  motion/frame_0001.exr (forward.u/v, backward.u/v; Vector.XYZW)\n"
             "  velocity_exr    velocity/velocity_0001.exr (vel.X/Y/Z, speed, div)\n"
+            "  vdb             volumes/frame_0001.vdb (OpenVDB: velocity, speed, divergence\n"
+            "                  on [output] volume's nodes)\n"
             "  usd             scene.usdc (time-sampled points, meshes, camera; needs usd-core)\n"
             "  obj, ply        meshes/<name>/<name>_0001.obj (Y up) | .ply (Z up), and\n"
             '                  particles/particles_0001.ply with "ply"\n'

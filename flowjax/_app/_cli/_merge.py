@@ -15,7 +15,7 @@ from pathlib import Path
 from ._common import EXIT_INVALID, EXIT_OK, _error, _prepare_out
 
 # The folders whose files each belong to one frame.
-FRAME_FOLDERS = ("frames", "renders", "motion", "velocity", "meshes", "particles")
+FRAME_FOLDERS = ("frames", "renders", "motion", "velocity", "volumes", "meshes", "particles")
 CACHE = "particles.npz"
 HELPER = "blender_import.py"
 # What every share of one scene's render must agree on.

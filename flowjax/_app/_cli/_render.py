@@ -29,6 +29,7 @@ def _cmd_render(args: argparse.Namespace) -> int:
     from .._scene._render import (
         nothing_to_write,
         scene_camera,
+        scene_volume,
         simulate_scene,
         write_scene_outputs,
     )
@@ -190,7 +191,7 @@ def _cmd_render(args: argparse.Namespace) -> int:
     seen = set(files)
     for f in map(Path, extra):
         # One line per folder of frames.
-        if f.parent.name in ("renders", "motion", "velocity"):
+        if f.parent.name in ("renders", "motion", "velocity", "volumes"):
             f = f.parent / f"*{f.suffix}"
         if f not in seen:
             seen.add(f)
@@ -217,6 +218,17 @@ def _cmd_render(args: argparse.Namespace) -> int:
         "wall_seconds": time.perf_counter() - start,
         "files": [str(f) for f in files],
     }
+    if "vdb" in render:  # the lattice of the volumes: voxel centres on its nodes
+        grid = scene_volume(scene, data)
+        summary["volume"] = {
+            "lower": np.asarray(grid.lower).tolist(),
+            "upper": np.asarray(grid.upper).tolist(),
+            "shape": list(grid.shape),
+            "voxel_size": (
+                (np.asarray(grid.upper, float) - np.asarray(grid.lower, float))
+                / (np.asarray(grid.shape) - 1)
+            ).tolist(),
+        }
     if render & BLENDER_OUTPUTS:  # the camera's image size, for Blender's render settings
         camera = scene_camera(scene, data)
         summary["resolution"] = [int(camera.width), int(camera.height)]

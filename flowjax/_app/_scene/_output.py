@@ -1,7 +1,7 @@
 """The output keys of a scene file that choose the preview camera and the interchange
 files: `[output.camera]` (or `[camera]`), `[output.velocity]`, `[output.usd]`,
-`[[output.meshes]]` and `[output] start_frame`. Read with the same checked readers as the
-rest of the file."""
+`[[output.meshes]]`, `[output] start_frame` and `[output] volume`. Read with the same
+checked readers as the rest of the file."""
 
 import dataclasses
 import warnings
@@ -28,6 +28,8 @@ COLORS = ("speed", "age", "id")
 COMPOSITES = ("weighted", "depth")
 PIXEL_TYPES = ("half", "float")
 UP_AXES = ("Z", "Y")
+# The nodes along the longest side of the default `vdb` lattice (`scene_volume`).
+DEFAULT_VOLUME_NODES = 64
 _VELOCITY_KEYS = ("plane", "grid", "every", "pixel_type", "divergence", "layout")
 _PLANE_KEYS = ("origin", "axes", "extent", "resolution")
 _GRID_KEYS = ("lower", "upper", "shape")
@@ -202,7 +204,8 @@ def _read_plane(r: Reader, v: Any, path: str):
     return (origin, axes, extent, tuple(res))
 
 
-def _read_grid(r: Reader, v: Any, path: str):
+def read_grid(r: Reader, v: Any, path: str):
+    """A `{lower, upper, shape}` table (a [`flowjax.Grid`][]), as `(lower, upper, shape)`."""
     n0 = len(r.problems)
     t = r.table(v, path, _GRID_KEYS, _GRID_KEYS, what="a grid table")
     if t is BAD:
@@ -235,7 +238,7 @@ def read_velocity(r: Reader, v: Any, path: str) -> VelocitySettings | Any:
     if ("plane" in t) == ("grid" in t):
         r.problem(path, "expected exactly one of `plane` and `grid`")
     plane = _read_plane(r, t["plane"], join(path, "plane")) if "plane" in t else None
-    grid = _read_grid(r, t["grid"], join(path, "grid")) if "grid" in t else None
+    grid = read_grid(r, t["grid"], join(path, "grid")) if "grid" in t else None
     d = VelocitySettings()
     every = r.integer(t.get("every", d.every), join(path, "every"), minimum=1)
     pixel_type = r.choice(t.get("pixel_type", d.pixel_type), join(path, "pixel_type"), PIXEL_TYPES)

@@ -165,6 +165,32 @@ def scene_camera(scene, frames: SceneFrames):
     return o.camera.to_camera() if o.camera is not None else auto_camera(frames)
 
 
+def scene_volume(scene, frames: SceneFrames):
+    """The [`flowjax.Grid`][] whose nodes the `vdb` output samples: `[output] volume`, else
+    `[output.velocity]`'s grid, else the box holding every live particle and mesh vertex
+    of the whole animation, widened by a tenth of its longest side on every side, with
+    cubic voxels and `DEFAULT_VOLUME_NODES` nodes along that side."""
+    from ..._grid._lattice import Grid
+    from ._output import DEFAULT_VOLUME_NODES
+
+    o = scene.output
+    given = o.volume or (o.velocity.grid if o.velocity is not None else None)
+    if given is not None:
+        lower, upper, shape = given
+        return Grid(np.asarray(lower), np.asarray(upper), shape)
+    pts = [frames.positions[frames.alive]]
+    pts += [np.asarray(m.vertices).reshape(-1, 3) for m in frames.meshes.values()]
+    allp = np.concatenate([p for p in pts if p.size] or [np.zeros((1, 3))])
+    allp = allp[np.all(np.isfinite(allp), axis=1)]
+    lo, hi = allp.min(axis=0), allp.max(axis=0)
+    side = max(float(np.max(hi - lo)), 1e-3)
+    h = 1.2 * side / (DEFAULT_VOLUME_NODES - 1)
+    shape = tuple(max(2, int(np.ceil((hi[i] - lo[i] + 0.2 * side) / h)) + 1) for i in range(3))
+    centre = (lo + hi) / 2
+    lower = centre - h * (np.asarray(shape) - 1) / 2
+    return Grid(lower, lower + h * (np.asarray(shape) - 1), shape)
+
+
 def particle_rgb(o, frames: SceneFrames):
     """The colours of every particle in every frame, shape `(T, N, 3)`, scene-linear."""
     import jax.numpy as jnp
@@ -346,6 +372,22 @@ def write_scene_outputs(
                 divergence=v.divergence,
                 layout=v.layout,
             )
+    if "vdb" in what:
+        from ..._io._vdb import write_velocity_vdb
+
+        grid = scene_volume(scene, frames)
+        for k in range(a, b):
+            n = first + k
+            files.append(
+                write_velocity_vdb(
+                    out / "volumes" / f"frame_{n:04d}.vdb",
+                    scene.field,
+                    grid,
+                    float(frames.times[k]),
+                    metadata={"flowjax.frame": n},
+                )
+            )
+            step(k + 1 - a, "vdb")
     if frame_range is not None:  # the frames of the range, for the files of many frames
         frames = _frames_in(frames, a, b)
         first += a

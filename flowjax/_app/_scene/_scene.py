@@ -30,12 +30,14 @@ from ._limits import LIMITS, MAX_DEPTH, Demand, check_memory, scene_demands, too
 from ._output import (
     COLORS,
     COMPOSITES,
+    DEFAULT_VOLUME_NODES,
     PIXEL_TYPES,
     CameraSettings,
     MeshSettings,
     UsdSettings,
     VelocitySettings,
     read_camera,
+    read_grid,
     read_meshes,
     read_start_frame,
     read_usd,
@@ -94,6 +96,7 @@ _OUTPUT_KEYS = (
     "usd",
     "meshes",
     "start_frame",
+    "volume",
 )
 RENDER = (
     "trajectories",
@@ -102,6 +105,7 @@ RENDER = (
     "exr",
     "velocity_exr",
     "motion_vectors",
+    "vdb",
     "usd",
     "obj",
     "ply",
@@ -161,7 +165,7 @@ class OutputSettings:
 
     The interchange outputs (the scene format documentation lists them): `render` may
     also hold `"exr"` (preview renders as EXR and PNG), `"velocity_exr"`,
-    `"motion_vectors"`, `"usd"`, `"obj"`, `"ply"` and `"cache"`.
+    `"motion_vectors"`, `"vdb"`, `"usd"`, `"obj"`, `"ply"` and `"cache"`.
 
     - `camera`: the preview camera (`[output.camera]` or `[camera]`), or `None` for
       one framing the particles.
@@ -169,6 +173,9 @@ class OutputSettings:
       `composite`: the particle splats of [`flowjax.render.splat_particles`][];
       `pixel_type`: `"half"` or `"float"` for the EXR colour channels.
     - `velocity`: where `velocity_exr` samples the flow (`[output.velocity]`), or `None`.
+    - `volume`: `(lower, upper, shape)`, the lattice whose nodes `vdb` samples
+      (`[output] volume`), or `None` for `[output.velocity]`'s grid, else one around
+      the animation (`scene_volume`).
     - `usd`: the `[output.usd]` settings. `meshes`: the `[[output.meshes]]`.
     - `start_frame`: the number of the first frame of every sequence `flowjax render`
       writes (`frames/frame_0001.png`, ...), and the USD's first time code: 1, as
@@ -192,6 +199,7 @@ class OutputSettings:
     usd: UsdSettings = UsdSettings()
     meshes: tuple[MeshSettings, ...] = ()
     start_frame: int = 1
+    volume: tuple | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -548,6 +556,8 @@ def _read_output_extras(r: Reader, t: dict, folder: Path, top_camera: Any, rende
     if "meshes" in t:
         out["meshes"] = read_meshes(r, t["meshes"], "output.meshes", folder)
     out["start_frame"] = read_start_frame(r, t)
+    if "volume" in t:
+        out["volume"] = read_grid(r, t["volume"], "output.volume")
     if len(r.problems) > n0 or is_bad(*out.values()):
         return BAD
     return out
@@ -668,6 +678,9 @@ def scene_memory(
     if o.velocity is not None and "velocity_exr" in o.render:
         v = o.velocity
         velocity_points = int(np.prod(v.plane[3] if v.plane is not None else v.grid[2]))
+    if "vdb" in o.render:
+        grid = o.volume or (o.velocity.grid if o.velocity is not None else None)
+        velocity_points += int(np.prod(grid[2])) if grid else DEFAULT_VOLUME_NODES**3
     return scene_demands(
         n_steps=n_steps,
         fitted_scalars=sum(_fitted_size(e) for e in entries),
