@@ -217,6 +217,10 @@ def test_clamped_matches_references_and_interpolates_ends(x64):
     )
 
 
+# Slow: the closed curve's seam; closed curves are checked by default through the flow
+# along them (tests/test_spline_flow.py, test_closed_spline_flow_circulates), and open
+# ones against references (test_uniform_matches_references).
+@pytest.mark.slow
 def test_closed_is_periodic_and_c2_across_the_seam(x64):
     rng = np.random.default_rng(4)
     n = 9  # as the closed curves below, so one compilation

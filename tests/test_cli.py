@@ -273,6 +273,10 @@ def test_fit_refuses_a_scene_with_nothing_to_fit(tmp_path, capsys):
     assert not (tmp_path / "o").exists()
 
 
+# Slow: the drawn plots of `flowjax render` (frames, animation); the command's files and
+# summary are checked by default (test_render_reports_particles_stopped_at_a_singular_core
+# renders this scene's simulation, tests/test_render_cli.py every renderer output).
+@pytest.mark.slow
 def test_render_writes_plots_and_frames(tmp_path, capsys):
     # The sink scene below (two seeds, an emitter, three frames: each drawn frame costs
     # its plot), asked for every output:

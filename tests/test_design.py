@@ -116,7 +116,9 @@ def test_solver_objects():
         flowjax.fit(field, [_timed_target()], dt=DT, solver=object())
 
 
-@pytest.mark.parametrize("jacobian", ["fwd", "bwd", "matrix-free"])
+# The matrix-free case is slow: its Jacobian-vector products are the forward and reverse
+# modes checked by default here.
+@parametrize("jacobian", ["fwd", "bwd", "matrix-free"], default=["fwd", "bwd"])
 def test_jacobian_strategies_agree(jacobian):
     field = flowjax.Uniform([0.0, 0.0, 0.0])
     sol = flowjax.fit(field, [_timed_target()], dt=DT, jacobian=jacobian, max_steps=50)

@@ -140,6 +140,10 @@ def test_overflow_and_leaving_bounds_are_counted_never_silent():
     assert int(buf.n_alive) == np.sum(ages <= 0.5)
 
 
+# Slow: the sampling statistics of every shape; the counts, ages and exact positions of a
+# stream are checked by default (test_stream_counts_ages_and_positions_are_exact,
+# test_lifetimes_spread_and_determinism).
+@pytest.mark.slow
 def test_emitter_shapes_are_sampled_uniformly():
     # One emit call for all four emitters (one compilation); each releases n particles.
     import trimesh

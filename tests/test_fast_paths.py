@@ -70,6 +70,10 @@ def splines(rng, n=2, offset=0.0, profile="smooth", order=6):
     ]
 
 
+# Slow: both profiles merged in one sum, in float64; the batched directed sum against the
+# per-point reference is checked by default (test_directed_flow_sum_and_prepare,
+# test_advect_matches_per_point_rk4).
+@pytest.mark.slow
 def test_spline_superposition_matches_per_point(x64):
     # Spline flows of both profiles, two of each (each profile's nodes merged into one
     # batched sum) of comparable weights, and a stream: one field, so one program per side

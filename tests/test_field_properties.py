@@ -216,7 +216,9 @@ def test_divergence_free_more_random_scenes(scene, other_seed, precision):
     _check_divergence_and_no_retrace(scene, other_seed, precision)
 
 
-@parametrize("group", list(GRADIENT_GROUPS), default=["primitives"])
+# Slow: every primitive's gradient against finite differences; the default suite checks
+# the gradients of random scenes of them (test_divergence_free_and_grads_random_scenes).
+@parametrize("group", list(GRADIENT_GROUPS), default=[])
 def test_grads_match_finite_differences_each_primitive(group, x64):
     names = GRADIENT_GROUPS[group]
     t = jnp.asarray(T, jnp.float64)

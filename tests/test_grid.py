@@ -229,6 +229,10 @@ def _orders(errors: list[float]) -> np.ndarray:
     return np.log2(np.asarray(errors[:-1]) / np.asarray(errors[1:]))
 
 
+# Slow: the orders under refinement; trilinear values are checked by default against
+# SciPy and exactly on affine fields (test_trilinear_matches_scipy,
+# test_trilinear_reproduces_affine_fields_exactly).
+@pytest.mark.slow
 def test_trilinear_error_is_second_order_and_divergence_first_order():
     # One vortex baked on three lattices (the finest error ~8e-3, far above float32
     # round-off): the interpolation error falls as h^2, and the divergence (not zero: a
@@ -275,6 +279,10 @@ def test_curl_is_divergence_free_to_round_off(request, precision):
     _assert_divergence_free(field, x, rtol=10 * DIV_RTOL[precision])
 
 
+# Slow: convergence under refinement; the curl lattice is checked by default on exact
+# flows and for divergence (test_curl_reproduces_uniform_and_linear_flow,
+# test_curl_of_random_coefficients_is_divergence_free_and_differentiable).
+@pytest.mark.slow
 def test_curl_error_converges_and_beats_trilinear():
     field = _vortex()
     x = _inside(64, seed=4)

@@ -384,15 +384,15 @@ def _lattice_checks(field, x, t, inside):
     return (*batched_per_point_and_sample(field, x, t), div)
 
 
-# Both lattices in every outside mode: each lattice and each mode by default, the other
-# four in the slow suite.
+# Both lattices in every outside mode: each lattice and three modes by default (the zero
+# mode outside is `test_outside_modes`'s in tests/test_grid.py), the other five in the slow
+# suite.
 @parametrize(
     "kind, outside",
     [(k, o) for k in ("trilinear", "curl") for o in ("clamp", "zero", "periodic", "fallback")],
     default=[
         ("trilinear", "clamp"),
         ("trilinear", "periodic"),
-        ("curl", "zero"),
         ("curl", "fallback"),
     ],
 )

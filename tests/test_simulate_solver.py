@@ -364,6 +364,10 @@ def _lid_simulation(viscosity=0.01, speed=1.0, advection="semi-lagrangian", pres
     )
 
 
+# Slow: schemes as objects (one's own is a new program); the built-in schemes' runs and
+# their projection are checked by default (test_projection_divergence,
+# test_values_do_not_retrace), and the names' errors by test_bad_input_errors.
+@pytest.mark.slow
 def test_advection_and_pressure_schemes_are_objects():
     # The names are shorthands for the objects, and a scheme of one's own is taken as a
     # built-in one: the same run, and a divergence-free projection.

@@ -196,7 +196,10 @@ def test_per_point_strength_sets_the_speed_locally(x64):
 # Quadrature order.
 
 
-@pytest.mark.parametrize("profile", ["smooth", pytest.param("gates", marks=pytest.mark.slow)])
+# Slow: convergence in the quadrature order; the default suite checks divergence at any
+# order (test_divergence_free_at_any_order) and the flow along a curve at the default one.
+@pytest.mark.slow
+@pytest.mark.parametrize("profile", ["smooth", "gates"])
 def test_field_converges_with_order(x64, profile):
     spline = flowjax.BSpline(_arc_points())
     rng = np.random.default_rng(5)
