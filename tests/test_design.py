@@ -632,6 +632,9 @@ def test_reverse_mode_checkpoints_only_what_would_store_much():
     assert _checkpoint_pays([*few, wide], N_STEPS)
 
 
+# Slow: a saving (shared seeds advected once); fits with several targets on the same
+# particles are checked by default (test_fit_recovers_uniform_velocity and the CLI's fits).
+@pytest.mark.slow
 def test_targets_sharing_seeds_are_advected_once():
     from flowjax._design._fit import _Problem, _seed_plan
 

@@ -261,6 +261,10 @@ def test_lifetimes_spread_and_determinism():
     assert _uniform(life - 1.5)
 
 
+# Slow: NaN in an emitter's stream; a NaN velocity freezing particles and being counted is
+# checked by default (tests/test_advect.py's
+# test_advect_particles_freezes_at_nan_and_keeps_gradients), the stream's other counts here.
+@pytest.mark.slow
 def test_nan_velocity_is_counted():
     field = NanBeyond(jnp.array(1.0), edge=1.02)
     em = flowjax.PointEmitter([0.0, 0.0, 0.0], rate=10.0)

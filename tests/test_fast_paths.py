@@ -249,6 +249,10 @@ def culled_and_dense(x, vortices, cell_capacity, table_size, dense=True):
     return got, overflow, dense_velocities(x, *vortices) if dense else None
 
 
+# Slow: vortices exactly on cell boundaries, in float64; the culled table against the
+# dense sum is checked by default (test_the_table_is_sized_to_its_population, and
+# tests/test_preview_fast.py's test_table_equals_every_vortex).
+@pytest.mark.slow
 def test_culled_equals_dense_at_cell_boundaries(x64):
     rng = np.random.default_rng(6)
     pos, axis, r, w = random_vortices(rng, 120)

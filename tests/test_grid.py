@@ -561,6 +561,11 @@ def test_new_values_do_not_retrace():
         evaluate.lower(flowjax.CurlGridField(grid, potential), x)
 
 
+# Slow: `bake` traced inside a user's `jit` and differentiated; the lattice's gradients
+# with respect to its values and points are checked by default
+# (test_gridfield_gradient_wrt_values_are_the_trilinear_weights,
+# test_gridfield_gradients_match_finite_differences).
+@pytest.mark.slow
 def test_bake_inside_jit_is_differentiable():
     # d/du of the baked uniform flow is the identity, through sampling and quadrature.
     grid = _grid(5)

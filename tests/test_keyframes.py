@@ -119,6 +119,10 @@ def test_a_single_key_is_constant():
     np.testing.assert_allclose(np.asarray(_at(keys, [-5.0, 1.0, 7.0])), [[1.0, 2, 3]] * 3)
 
 
+# Slow: keyframes in two places of one scene, in float64; keyframed weights and
+# strengths in a superposition are checked by default (tests/test_simulated_field.py's
+# test_sample_bake_and_superposition_with_keyframes), the curves themselves above.
+@pytest.mark.slow
 def test_as_source_strength_and_superposition_weight(x64):
     key_values = np.array([0.0, 2.0, 0.5])  # scaled in NumPy below (eagerly, a program)
     keys = flowjax.Keyframes([0.0, 1.0, 2.0], key_values)

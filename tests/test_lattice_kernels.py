@@ -8,6 +8,7 @@ lattice fields read one point with the same kernel as many (`__call__` is the ke
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 import scipy.interpolate
 
 import flowjax
@@ -50,6 +51,10 @@ def _cubic_bspline(s):
     return jnp.where(a < 1.0, inner, jnp.where(a < 2.0, outer, 0.0))
 
 
+# Slow: the curl kernel against autodiff of the potential in float64; the batched curl
+# against the per-point curl lattice is checked by default (tests/test_preview_fast.py's
+# test_lattice_batched_equals_per_point), and the curl on exact flows by tests/test_grid.py.
+@pytest.mark.slow
 def test_curl_matches_autodiff_of_the_potential(x64):
     rng = np.random.default_rng(1)
     shape = (5, 6, 4)

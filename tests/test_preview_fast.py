@@ -137,10 +137,10 @@ def test_reference_is_the_public_blob(x64):
 # default cells per radius: the program the other checks share), one cell per radius,
 # and a table too large for the packed key (a key and a payload sorted). Each setting is
 # a program of its own: one cell per radius (the same sum over a coarser table) is with
-# the slow checks; the default suite keeps the default table and the key-and-payload one
-# (whose other cells per radius also checks a setting other than the default).
+# the slow checks, as is the key-and-payload one; the default suite keeps the default
+# table.
 @parametrize(
-    "s, size", [(None, None), (1, None), (2, 1 << 19)], default=[(None, None), (2, 1 << 19)]
+    "s, size", [(None, None), (1, None), (2, 1 << 19)], default=[(None, None)]
 )
 def test_table_equals_every_vortex(x64, s, size):
     rng = np.random.default_rng(1)

@@ -258,10 +258,11 @@ def abc_flow(p, t):
     )
 
 
-# Every dimension and method by default: the 2D linear and the 3D curl interpolant (the
-# 3D linear and the 2D curl cases in the slow suite). The outside modes are incidental
-# here (the points are inside the box); clamping is checked by
-# test_outside_modes_and_finite_gradients.
+# The 2D linear interpolant by default, the other three cases in the slow suite (the curl
+# interpolant is checked by default in 3-D, test_curl_is_divergence_free_in_3d, and on
+# exact flows, tests/test_grid.py's test_curl_reproduces_uniform_and_linear_flow). The
+# outside modes are incidental here (the points are inside the box); clamping is checked
+# by test_outside_modes_and_finite_gradients.
 @parametrize(
     "dim, method, outside",
     [
@@ -270,7 +271,7 @@ def abc_flow(p, t):
         (3, "linear", "clamp"),
         (3, "curl", "zero"),
     ],
-    default=[(2, "linear", "periodic"), (3, "curl", "zero")],
+    default=[(2, "linear", "periodic")],
 )
 def test_second_order_under_refinement(x64, dim, method, outside):
     # Steady analytic fields sampled at the face centres: the error at random points of
