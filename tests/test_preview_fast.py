@@ -139,9 +139,7 @@ def test_reference_is_the_public_blob(x64):
 # a program of its own: one cell per radius (the same sum over a coarser table) is with
 # the slow checks, as is the key-and-payload one; the default suite keeps the default
 # table.
-@parametrize(
-    "s, size", [(None, None), (1, None), (2, 1 << 19)], default=[(None, None)]
-)
+@parametrize("s, size", [(None, None), (1, None), (2, 1 << 19)], default=[(None, None)])
 def test_table_equals_every_vortex(x64, s, size):
     rng = np.random.default_rng(1)
     pos, axis, r, w = vortices(rng)
