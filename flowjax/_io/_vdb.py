@@ -27,6 +27,7 @@ for cell-centred data (a simulation's density, on cells of `h` from `lower`) use
 """
 
 import hashlib
+import importlib.metadata
 import io
 import os
 import re
@@ -64,6 +65,14 @@ _LOG2 = (3, 4, 5)
 _NAME = re.compile(r"[A-Za-z_][A-Za-z0-9_.]*\Z")
 _HALF_MAX = float(np.finfo(np.float16).max)
 _MAX_INDEX = 2**30  # voxel coordinates are int32; far beyond any lattice flowjax writes
+
+
+def _version() -> str:
+    # As `flowjax.__version__`, without importing the namespace this module is part of.
+    try:
+        return importlib.metadata.version("flowjax-design")
+    except importlib.metadata.PackageNotFoundError:  # pragma: no cover - a source tree
+        return "0.0.0"
 
 
 def _string(s: str) -> bytes:
@@ -334,8 +343,6 @@ def write_vdb(
         _meta_value(owner, f"metadata {key!r}", extra[key])
     flags = COMPRESS_ACTIVE_MASK | (COMPRESS_ZIP if compression == "zip" else 0)
 
-    from .. import __version__
-
     blocks = []
     for name, a in arrays.items():
         vector = a.ndim == 4
@@ -359,7 +366,7 @@ def write_vdb(
         meta: dict[str, Any] = {
             **extra,
             "class": classes.get(name, "fog volume" if name == "density" else "unknown"),
-            "creator": f"flowjax {__version__}",
+            "creator": f"flowjax {_version()}",
             "name": name,
             "is_local_space": False,
             "is_saved_as_half_float": bool(half),
