@@ -1,9 +1,10 @@
 """What Blender and OpenImageIO read from a `flowjax render` folder, as JSON.
 
-Run in a Python with `bpy` (Blender as a Python module, 4.2 LTS), OpenImageIO and NumPy,
-not in flowjax's environment (Blender's Python has no JAX): tests/test_blender.py runs
+Run in a Python with `bpy` (Blender as a Python module, 4.2 or 4.5 LTS), OpenImageIO and
+NumPy, not in flowjax's environment (Blender's Python has no JAX): tests/test_blender.py runs
 
-    $FLOWJAX_BLENDER_PYTHON tests/blender_check.py OUT REPORT.json --obj-up Y --picture P.png
+    $FLOWJAX_BLENDER_PYTHON tests/blender_check.py OUT REPORT.json --obj-up Y --picture P.png \
+        --units CM_OUT
 
 It imports OUT with the helper `flowjax render` wrote there (`OUT/blender_import.py`), as a
 user would, and writes down what Blender made of it: the scene's frame rate, range and
@@ -11,8 +12,11 @@ camera; at the first, middle and last frame the points' positions, velocities, i
 radii and the meshes' world coordinates; the same meshes read from the OBJ and PLY
 sequences by Blender's own importers; Depth, colour and Vector of the EXR sequences read
 through the compositor (rendered to 32-bit EXR files); every EXR file as OpenImageIO
-reads it; and one small Cycles render of the imported scene (`--picture`). It asserts
-nothing: the test compares the report with what flowjax wrote.
+reads it; and one small Cycles render of the imported scene (`--picture`). `--units`
+imports a second folder, whose USD file has other units (`metersPerUnit`), twice: with the
+helper and with the USD importer's defaults, and reports where the points, meshes and
+camera land in world space. It asserts nothing: the test compares the report with what
+flowjax wrote.
 """
 
 import argparse
@@ -30,7 +34,10 @@ import OpenImageIO as oiio
 
 
 def encode(a) -> dict:
-    """An array as JSON, exactly: its dtype, shape and bytes."""
+    """An array as JSON, exactly: its dtype, shape and bytes (`None`, a missing attribute,
+    as `null`)."""
+    if a is None:
+        return None
     a = np.ascontiguousarray(a)
     return {"dtype": a.dtype.str, "shape": list(a.shape), "b64": base64.b64encode(a).decode()}
 
@@ -64,7 +71,15 @@ def world_vertices(ob, depsgraph) -> np.ndarray:
     return co @ m[:3, :3].T + m[:3, 3]
 
 
+def world_scale(ob) -> float:
+    """The object's uniform scale in world space (the importers scale uniformly)."""
+    m = np.array(ob.matrix_world, np.float64)
+    return float(np.cbrt(abs(np.linalg.det(m[:3, :3]))))
+
+
 def scene_frame(scene, frame: int) -> dict:
+    """At scene frame `frame`: the point clouds' attributes (`position` in world space, the
+    rest as stored, with the object's `scale`) and the meshes' world vertices."""
     scene.frame_set(frame)
     depsgraph = scene.view_layers[0].depsgraph
     depsgraph.update()
@@ -72,9 +87,12 @@ def scene_frame(scene, frame: int) -> dict:
     for ob in scene.objects:
         if ob.type == "POINTCLOUD":
             attrs = ob.evaluated_get(depsgraph).data.attributes
+            m = np.array(ob.matrix_world, np.float64)
+            local = attribute(attrs, "position", 3, np.float32).astype(np.float64)
             out["points"][ob.name] = {
                 "types": {a.name: [a.data_type, a.domain] for a in attrs},
-                "position": encode(attribute(attrs, "position", 3, np.float32)),
+                "scale": world_scale(ob),
+                "position": encode(local @ m[:3, :3].T + m[:3, 3]),
                 "velocity": encode(attribute(attrs, "velocity", 3, np.float32)),
                 "id": encode(attribute(attrs, "id", 1, np.int32)),
                 "radius": encode(attribute(attrs, "radius", 1, np.float32)),
@@ -180,6 +198,41 @@ def import_meshes(out: Path, frames, start: int, obj_up: str) -> dict:
     return result
 
 
+def camera_report(cam) -> dict | None:
+    if cam is None:
+        return None
+    return {
+        "name": cam.name,
+        "lens": cam.data.lens,
+        "sensor_width": cam.data.sensor_width,
+        "sensor_fit": cam.data.sensor_fit,
+        "clip": [cam.data.clip_start, cam.data.clip_end],
+        "matrix_world": [list(row) for row in cam.matrix_world],
+    }
+
+
+def units(folder: Path, helper) -> dict:
+    """`folder` imported with the helper, and with the USD importer's defaults (in a
+    scene of its own): at the first frame, the points, meshes and camera in world
+    space."""
+    scene = helper.import_render(folder, compositor=False)
+    (usd,) = [p for p in folder.iterdir() if p.suffix in (".usd", ".usda", ".usdc")]
+    raw = bpy.data.scenes.new("usd importer defaults")
+    with bpy.context.temp_override(scene=raw, view_layer=raw.view_layers[0]):
+        bpy.ops.wm.usd_import(filepath=str(usd))
+    cameras = [o for o in raw.objects if o.type == "CAMERA"]
+    raw.camera = cameras[0] if cameras else None
+    out = {}
+    for how, sc in (("helper", scene), ("importer", raw)):
+        make_current(sc)
+        out[how] = {
+            "frame": sc.frame_start,
+            **scene_frame(sc, sc.frame_start),
+            "camera": camera_report(sc.camera),
+        }
+    return out
+
+
 def picture(scene, path: Path, scale: int) -> dict:
     """One small Cycles frame (CPU) of the imported scene, the last frame: points
     coloured by speed, a sun and a grey sky. Blender renders the scene itself with the
@@ -240,6 +293,7 @@ def main(argv) -> None:
     p.add_argument("--obj-up", choices=("Y", "Z"), default="Y", help="the OBJ files' up axis")
     p.add_argument("--picture", type=Path, help="a PNG to render with Cycles")
     p.add_argument("--picture-scale", type=int, default=10, help="times the camera's size")
+    p.add_argument("--units", type=Path, help="a render folder whose USD has other units")
     args = p.parse_args(argv)
     out = args.out.resolve()
     times = {}
@@ -252,7 +306,10 @@ def main(argv) -> None:
     checked = sorted({start, (start + end) // 2, end})
     report = {
         "blender": bpy.app.version_string,
-        "oiio": oiio.__version__,
+        "version": list(bpy.app.version),
+        "usd_import_options": sorted(bpy.ops.wm.usd_import.get_rna_type().properties.keys()),
+        # OpenImageIO 3.0 (the one for bpy 4.5's NumPy 1.26) has no `__version__`.
+        "oiio": getattr(oiio, "__version__", None) or oiio.VERSION_STRING,
         "scene": {
             "name": scene.name,
             "fps": scene.render.fps,
@@ -262,16 +319,7 @@ def main(argv) -> None:
             "resolution": [scene.render.resolution_x, scene.render.resolution_y],
             "objects": {ob.name: ob.type for ob in scene.objects},
         },
-        "camera": None
-        if cam is None
-        else {
-            "name": cam.name,
-            "lens": cam.data.lens,
-            "sensor_width": cam.data.sensor_width,
-            "sensor_fit": cam.data.sensor_fit,
-            "clip": [cam.data.clip_start, cam.data.clip_end],
-            "matrix_world": [list(row) for row in cam.matrix_world],
-        },
+        "camera": camera_report(cam),
         "frames": {},
     }
     t = time.perf_counter()
@@ -355,6 +403,11 @@ def main(argv) -> None:
     report["addon"] = {"result": sorted(result), "new_scenes": len(bpy.data.scenes) - n}
     helper.unregister()
     times["entry_points"] = time.perf_counter() - t
+
+    if args.units is not None:
+        t = time.perf_counter()
+        report["units"] = units(args.units.resolve(), helper)
+        times["units"] = time.perf_counter() - t
 
     if args.picture is not None:
         report["picture"] = picture(scene, args.picture.resolve(), args.picture_scale)

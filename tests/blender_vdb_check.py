@@ -1,6 +1,6 @@
 """What Blender reads from `.vdb` files, as JSON.
 
-Run in a Python with `bpy` (Blender as a Python module, 4.2 LTS) and NumPy, not in
+Run in a Python with `bpy` (Blender as a Python module, 4.2 or 4.5 LTS) and NumPy, not in
 flowjax's environment: tests/test_vdb_readers.py runs
 
     $FLOWJAX_BLENDER_PYTHON tests/blender_vdb_check.py REPORT.json FILE.vdb ... \
@@ -8,7 +8,8 @@ flowjax's environment: tests/test_vdb_readers.py runs
 
 Each file is imported as a Volume object (as File > Import > OpenVDB does: a volume
 datablock with the file path), and the report holds its grids (name, data type,
-channels, index-to-object matrix) and its bounding box in world units. `--mesh` runs
+channels, index-to-object matrix, what `load()` returns and `is_loaded` after it) and
+its bounding box in world units. `--mesh` runs
 Blender's Volume to Mesh (the modifier, on a mesh object that points at the volume) on
 one grid at a threshold and reports the mesh's vertices in world units. `--sequence`
 imports a numbered sequence from its first file and reports the file Blender loads at
@@ -41,8 +42,9 @@ def grids(ob) -> dict:
     ok = vol.grids.load()
     out = {"loaded": bool(ok), "error": vol.grids.error_message, "grids": {}}
     for g in vol.grids:
-        g.load()
+        loaded = g.load()
         out["grids"][g.name] = {
+            "load": bool(loaded),
             "data_type": g.data_type,
             "channels": g.channels,
             "is_loaded": g.is_loaded,
@@ -86,7 +88,13 @@ def main() -> None:
     p.add_argument("--sequence", nargs=2)
     args = p.parse_args()
     bpy.ops.wm.read_factory_settings(use_empty=True)
-    report = {"blender": bpy.app.version_string, "files": {}, "meshes": [], "sequence": None}
+    report = {
+        "blender": bpy.app.version_string,
+        "version": list(bpy.app.version),
+        "files": {},
+        "meshes": [],
+        "sequence": None,
+    }
     objects = {}
     for i, f in enumerate(args.files):
         objects[f] = volume_object(f, f"vdb{i}")

@@ -1,5 +1,6 @@
-"""Blender 4.2 and OpenImageIO read what `flowjax render` writes: the contract of the Blender
-import helper (`blender_import.py` in every render folder) and of the EXR files.
+"""Blender (4.2 and 4.5 LTS) and OpenImageIO read what `flowjax render` writes: the
+contract of the Blender import helper (`blender_import.py` in every render folder) and of
+the EXR files.
 
 One small scene (a mesh carried by the flow, seeds, an emitter, a camera, a velocity plane
 and motion vectors; five frames of 48 x 32 pixels) is rendered once with `flowjax render`.
@@ -9,7 +10,10 @@ JSON, what Blender and OpenImageIO read. Every value is compared here with what 
 wrote, read back by flowjax's own readers or by usd-core and the OpenEXR bindings: the
 particle cache, the USD file, the EXR files and `render.json`. Frame numbers come from
 `render.json` and the files (the USD file's first time code, the sequences' first
-number), never from a fixed `_0000`.
+number), never from a fixed `_0000`. A second render of the scene, USD only at
+`metersPerUnit = 0.01`, is imported with the helper and with Blender's USD importer
+alone: the helper puts it at its size in metres in every Blender version, the importer
+alone does in 4.5 but not in 4.2 (the test knows which from `bpy.app.version`).
 
 That Python is `$FLOWJAX_BLENDER_PYTHON` (CI makes one: `.ci/run`). Without it the tests
 skip, saying so, unless `FLOWJAX_REQUIRE_BLENDER=1`, where they fail. The check also
@@ -93,6 +97,11 @@ lifetime = 0.3
 """
 CAMERA_POSITION = np.array([0.6, -1.7, 0.75])
 CAMERA_TARGET = np.array([0.6, 0.05, 0.1])
+# The second render's units: one scene unit is a centimetre.
+CM = 0.01
+SCENE_CM = SCENE.replace('file = "anim.usdc"\n', f'file = "anim.usdc"\nmeters_per_unit = {CM}\n')
+# The Blender versions whose behaviour the tests know.
+VERSIONS = {(4, 2), (4, 5)}
 
 
 def _blender_python() -> str:
@@ -100,7 +109,8 @@ def _blender_python() -> str:
     if path:
         return path
     reason = (
-        "FLOWJAX_BLENDER_PYTHON is not set: no Python with bpy 4.2, OpenImageIO and NumPy "
+        "FLOWJAX_BLENDER_PYTHON is not set: no Python with bpy (4.2 or 4.5), OpenImageIO and "
+        "NumPy "
         "to run tests/blender_check.py in (.ci/run makes one)"
     )
     if os.environ.get("FLOWJAX_REQUIRE_BLENDER") == "1":
@@ -132,10 +142,14 @@ def rendered(tmp_path_factory):
     (folder / "s.toml").write_text(SCENE)
     out = folder / "out"
     assert cli.main(["render", str(folder / "s.toml"), "--out", str(out)]) == 0
+    (folder / "cm.toml").write_text(SCENE_CM)
+    cm = folder / "cm"
+    assert cli.main(["render", str(folder / "cm.toml"), "--out", str(cm), "--what", "usd"]) == 0
     obj = sorted((out / "meshes" / "tet").glob("*.obj"))[0]
     report = folder / "report.json"
     picture = folder / "blender_import.png"
     command = [python, str(CHECK), str(out), str(report), "--obj-up", _obj_up(obj)]
+    command += ["--units", str(cm)]
     run = subprocess.run(
         [*command, "--picture", str(picture)], capture_output=True, text=True, timeout=600
     )
@@ -182,7 +196,7 @@ def test_the_helper_is_written_beside_the_outputs(rendered, info):
     assert helper.read_bytes() == HELPER.read_bytes()
     assert str(helper) in info["files"]
     assert info["fps"] == pytest.approx(12.5) and info["resolution"] == [48, 32]
-    assert report["blender"].startswith("4.2")
+    assert tuple(report["version"][:2]) in VERSIONS, report["blender"]
     # `blender --python blender_import.py -- OUT --save F.blend`, and File > Import.
     assert report["main"] == {"new_scenes": 1, "saved": True}
     assert report["addon"] == {"result": ["FINISHED"], "new_scenes": 1}
@@ -342,3 +356,76 @@ def test_cycles_renders_the_imported_scene(rendered):
     assert Path(pic["path"]).stat().st_size < 200_000
     if os.environ.get("FLOWJAX_UPDATE_DOCS_IMAGES") == "1":
         shutil.copyfile(pic["path"], DOCS_PICTURE)
+
+
+@pytest.fixture(scope="module")
+def cm_stage(rendered):
+    from pxr import Usd
+
+    return Usd.Stage.Open(str(rendered[0].parent / "cm" / "anim.usdc"))
+
+
+def _assert_placed(got: dict, stage, factor: float, where: str) -> None:
+    # Points, meshes and camera of the cm render's first frame in Blender's world space:
+    # the USD file's values (in scene units) times `factor`.
+    from pxr import Usd, UsdGeom
+
+    tc = Usd.TimeCode(got["frame"])
+    points = UsdGeom.Points(stage.GetPrimAtPath("/World/particles"))
+    (p,) = got["points"].values()
+    np.testing.assert_allclose(
+        _array(p["position"]),
+        np.asarray(points.GetPointsAttr().Get(tc)) * factor,
+        rtol=1e-6,
+        atol=1e-7 * factor,
+        err_msg=where,
+    )
+    # Radius and velocity are stored in the points' own space, which the object scales.
+    assert p["scale"] == pytest.approx(factor, rel=1e-6), where
+    np.testing.assert_allclose(_array(p["radius"]) * p["scale"], 0.03 * factor, rtol=1e-5)
+    np.testing.assert_allclose(
+        _array(p["velocity"]), np.asarray(points.GetVelocitiesAttr().Get(tc)), atol=1e-6
+    )
+    mesh = UsdGeom.Mesh(stage.GetPrimAtPath("/World/meshes/tet"))
+    (vertices,) = got["meshes"].values()  # `tet.001`: the first import took `tet`
+    np.testing.assert_allclose(
+        _array(vertices),
+        np.asarray(mesh.GetPointsAttr().Get(tc)) * factor,
+        rtol=1e-6,
+        atol=1e-7 * factor,
+        err_msg=where,
+    )
+    cam = got["camera"]
+    m = np.array(cam["matrix_world"])
+    np.testing.assert_allclose(m[:3, 3], CAMERA_POSITION * factor, rtol=1e-6, err_msg=where)
+    view = CAMERA_TARGET - CAMERA_POSITION
+    forward = -m[:3, 2] / np.linalg.norm(m[:3, 2])
+    np.testing.assert_allclose(forward, view / np.linalg.norm(view), atol=1e-6, err_msg=where)
+    # The lens stays in millimetres (USD's lens values are tenths of a scene unit, which
+    # both versions convert); the clipping distances are world lengths.
+    fov = 2 * math.degrees(math.atan(36.0 / (48 / 32) / 2 / cam["lens"]))
+    assert fov == pytest.approx(40.0, abs=1e-4), where
+    near, far = UsdGeom.Camera(stage.GetPrimAtPath("/World/camera")).GetClippingRangeAttr().Get()
+    np.testing.assert_allclose(cam["clip"], [near * factor, far * factor], rtol=1e-5)
+
+
+def test_meters_per_unit_the_helper_imports_at_the_size_in_metres(rendered, cm_stage):
+    from pxr import UsdGeom
+
+    out, report = rendered
+    info = json.loads((out.parent / "cm" / "render.json").read_text())
+    assert info["usd"] == {"meters_per_unit": CM, "up_axis": "Z"}
+    assert UsdGeom.GetStageMetersPerUnit(cm_stage) == pytest.approx(CM)
+    # The same size in every Blender version: one scene unit is 1 cm = 0.01 m.
+    _assert_placed(report["units"]["helper"], cm_stage, CM, report["blender"])
+
+
+def test_meters_per_unit_blenders_importer_alone(rendered, cm_stage):
+    _, report = rendered
+    version = tuple(report["version"][:2])
+    applies = "apply_unit_conversion_scale" in report["usd_import_options"]
+    # Blender 4.5's importer has *Apply Unit Conversion Scale* (on by default) and scales
+    # the root objects and the clipping distances by metersPerUnit; 4.2's has no such
+    # option and imports the scene units as metres, 100 times too big here.
+    assert applies == (version >= (4, 5)), report["blender"]
+    _assert_placed(report["units"]["importer"], cm_stage, CM if applies else 1.0, report["blender"])

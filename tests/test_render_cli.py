@@ -94,6 +94,8 @@ def test_every_output_is_written(rendered):
     assert summary["start_frame"] == 1 and summary["end_frame"] == 4
     assert summary["nothing_to_write"] == {}
     assert summary["fps"] == pytest.approx(10.0) and summary["resolution"] == [48, 32]
+    # The stage's units, for the Blender helper (Blender 4.2 ignores metersPerUnit).
+    assert summary["usd"] == {"meters_per_unit": 1.0, "up_axis": "Z"}
     # The Blender import script, a copy of the packaged one (tests/test_blender.py runs it).
     from flowjax._app._blender import HELPER
 

@@ -8,7 +8,7 @@ transform and metadata and every active voxel, compared here with the arrays wri
 Without them the tests skip, saying so, unless `FLOWJAX_REQUIRE_OPENVDB=1` (CI sets it:
 `.ci/run` installs them), where they fail.
 
-(b) Blender 4.2 (`bpy`, in `$FLOWJAX_BLENDER_PYTHON`, as tests/test_blender.py):
+(b) Blender 4.2 and 4.5 (`bpy`, in `$FLOWJAX_BLENDER_PYTHON`, as tests/test_blender.py):
 tests/blender_vdb_check.py imports the files as Volume objects; the grids' names, data
 types and channels, the bounding box, and a Volume to Mesh of an analytic density (a
 cone of a sphere: the surface at the threshold is a sphere of known radius) are compared
@@ -29,7 +29,7 @@ import pytest
 import flowjax
 import flowjax._app._cli as cli
 
-from .test_blender import _blender_python
+from .test_blender import VERSIONS, _blender_python
 
 pytestmark = pytest.mark.slow
 
@@ -263,7 +263,8 @@ def blender_report(written, tmp_path_factory):
 
 def test_blender_imports_the_grids(written, blender_report):
     _, files, _ = written
-    assert blender_report["blender"].startswith("4.2")
+    version = tuple(blender_report["version"][:2])
+    assert version in VERSIONS, blender_report["blender"]
     for path, w in files.items():
         got = blender_report["files"][path]
         assert got["loaded"] and not got["error"], got["error"]
@@ -271,7 +272,11 @@ def test_blender_imports_the_grids(written, blender_report):
         for name, values in w["grids"].items():
             g = got["grids"][name]
             vector = values.ndim == 4
-            assert g["is_loaded"], (path, name)
+            assert g["load"], (path, name)
+            # Blender 4.5 loads a grid's values when something reads them (Volume to
+            # Mesh, the renderer): `is_loaded` stays False after `load()`, as it is True
+            # in 4.2. The values are checked through Volume to Mesh below.
+            assert g["is_loaded"] is (version < (4, 5)), (path, name)
             assert (g["data_type"], g["channels"]) == (
                 ("VECTOR_FLOAT", 3) if vector else ("FLOAT", 1)
             ), (path, name)
@@ -281,8 +286,8 @@ def test_blender_imports_the_grids(written, blender_report):
 
 
 def test_blender_bounding_box_in_world_units(written, blender_report):
-    # Blender 4.2's box of a file: from the first to the last voxel centre of the leaves
-    # (8^3 blocks) holding an active voxel of any grid.
+    # Blender's box of a file (4.2 and 4.5 alike): from the first to the last voxel centre
+    # of the leaves (8^3 blocks) holding an active voxel of any grid.
     _, files, _ = written
     for path, w in files.items():
         active = np.zeros(next(iter(w["grids"].values())).shape[:3], bool)
@@ -302,10 +307,13 @@ def test_blender_volume_to_mesh_finds_the_analytic_surfaces(blender_report):
     assert len(co) > 500
     r = np.linalg.norm(co - CENTRE, axis=1)
     assert np.all(np.abs(r - RADIUS / 2) < H), (r.min(), r.max())
-    # Blender 4.2's Volume to Mesh puts the surface half a voxel along +x, +y, +z from
-    # where OpenVDB's own mesher (and the voxel-centre convention) puts it.
+    # Blender's Volume to Mesh (4.2.23 and 4.5.18 alike) puts the surface half a voxel
+    # along +x, +y, +z from where OpenVDB's own mesher (and the voxel-centre convention)
+    # puts it: the least-squares sphere through the vertices is centred at CENTRE + H / 2.
     r = np.linalg.norm(co - (CENTRE + H / 2), axis=1)
     assert np.all(np.abs(r - RADIUS / 2) < H / 5), (r.min(), r.max())
+    fit = np.linalg.lstsq(np.c_[2 * co, np.ones(len(co))], (co**2).sum(1), rcond=None)[0]
+    np.testing.assert_allclose((fit[:3] - CENTRE) / H, 0.5, atol=0.02)
     # Speed 0.5 (a rigid rotation): the cylinder 0.5 from the z axis through CENTRE.
     co = _array(speed["vertices"]) - (CENTRE + H / 2)
     inside = np.linalg.norm(co, axis=1) < 0.75  # away from where the rotation is cut off

@@ -20,7 +20,11 @@ open is changed:
 
 - The USD file through Blender's USD importer: particles as a point cloud with the
   attributes `velocity` and `id`, meshes, and the camera, which becomes the scene's
-  camera (36 mm horizontal sensor). A geometry-nodes modifier gives the points a
+  camera (36 mm horizontal sensor). At the size the file's `metersPerUnit` says, in
+  Blender's metres, in every version: Blender 4.5's importer scales the root objects by
+  it itself (*Apply Unit Conversion Scale*), Blender 4.2's ignores it, so there the
+  import is scaled by `render.json`'s `usd.meters_per_unit` and the camera's clipping
+  distances with it, as 4.5 does. A geometry-nodes modifier gives the points a
   material, `flowjax particles`, and a `speed` attribute for shaders (the USD cache
   modifier drops material slots, and shaders cannot read `velocity` in Cycles).
 - `scene.render.fps` and `fps_base` from `render.json`'s `fps` (or `1 / dt`), because
@@ -99,6 +103,22 @@ def _usd_file(folder: Path, info: dict) -> Path | None:
             return path
     found = sorted(p for p in folder.iterdir() if p.suffix in _USD_SUFFIXES)
     return found[0] if found else None
+
+
+def usd_import_scale(info: dict) -> tuple[dict, float]:
+    """The keywords for `bpy.ops.wm.usd_import` that put the file's geometry at its
+    size in metres, and the factor left for the camera's clipping distances.
+
+    An importer with `apply_unit_conversion_scale` (Blender 4.5) reads the stage's
+    `metersPerUnit` and scales the root objects and the clipping distances by it. Blender
+    4.2's has only `scale`, which scales the root objects but not the clipping
+    distances, and ignores `metersPerUnit`: there the factor is `render.json`'s
+    `usd.meters_per_unit` (1 when a folder does not record it)."""
+    options = bpy.ops.wm.usd_import.get_rna_type().properties.keys()
+    if "apply_unit_conversion_scale" in options:
+        return {"apply_unit_conversion_scale": True, "scale": 1.0}, 1.0
+    meters = float((info.get("usd") or {}).get("meters_per_unit", 1.0))
+    return {"scale": meters}, meters
 
 
 def particle_material(ob):
@@ -224,7 +244,9 @@ def import_render(folder, *, scene_name: str | None = None, compositor: bool = T
     if window is not None:
         window.scene = scene
     usd = _usd_file(folder, info)
+    clip_scale = 1.0
     if usd is not None:
+        units, clip_scale = usd_import_scale(info)
         with bpy.context.temp_override(scene=scene, view_layer=scene.view_layers[0]):
             bpy.ops.wm.usd_import(
                 filepath=str(usd),
@@ -233,6 +255,7 @@ def import_render(folder, *, scene_name: str | None = None, compositor: bool = T
                 import_meshes=True,
                 import_points=True,
                 create_collection=False,
+                **units,
             )
     renders = exr_sequence(folder / "renders")
     motion = exr_sequence(folder / "motion")
@@ -262,6 +285,10 @@ def import_render(folder, *, scene_name: str | None = None, compositor: bool = T
         scene.camera = cameras[0]
         # flowjax's aperture is 36 mm wide whatever the image's shape.
         cameras[0].data.sensor_fit = "HORIZONTAL"
+        if clip_scale != 1.0:
+            for cam in cameras:
+                cam.data.clip_start *= clip_scale
+                cam.data.clip_end *= clip_scale
     if info.get("resolution"):
         scene.render.resolution_x, scene.render.resolution_y = map(int, info["resolution"])
         scene.render.resolution_percentage = 100

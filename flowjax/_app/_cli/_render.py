@@ -229,6 +229,13 @@ def _cmd_render(args: argparse.Namespace) -> int:
                 / (np.asarray(grid.shape) - 1)
             ).tolist(),
         }
+    if "usd" in render and "usd" not in empty:
+        # The stage's units and axes, for importers that do not apply them (Blender 4.2
+        # ignores metersPerUnit; the import helper scales by it).
+        summary["usd"] = {
+            "meters_per_unit": float(o.usd.meters_per_unit),
+            "up_axis": o.usd.up_axis,
+        }
     if render & BLENDER_OUTPUTS:  # the camera's image size, for Blender's render settings
         camera = scene_camera(scene, data)
         summary["resolution"] = [int(camera.width), int(camera.height)]
