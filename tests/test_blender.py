@@ -46,7 +46,22 @@ ROOT = Path(__file__).resolve().parent.parent
 CHECK = Path(__file__).with_name("blender_check.py")
 DOCS_PICTURE = ROOT / "docs" / "images" / "blender_import.png"
 
-SCENE = """\
+# The scene's flow: a wind and a cored vortex (tests/test_vdb_readers.py writes it too).
+WIND_AND_SWIRL = """\
+[[primitives]]
+name = "wind"
+kind = "uniform"
+velocity = [0.5, 0.0, 0.2]
+[[primitives]]
+name = "swirl"
+kind = "line_vortex"
+position = [0.0, 0.0, 0.0]
+axis = [0.0, 0.0, 1.0]
+strength = 0.5
+core_radius = 0.3
+"""
+SCENE = (
+    """\
 schema_version = 1
 name = "blender-round-trip"
 [time]
@@ -70,18 +85,9 @@ file = "anim.usdc"
 [[output.meshes]]
 name = "tet"
 file = "tet.obj"
-[[primitives]]
-name = "wind"
-kind = "uniform"
-velocity = [0.5, 0.0, 0.2]
-[[primitives]]
-name = "swirl"
-kind = "line_vortex"
-position = [0.0, 0.0, 0.0]
-axis = [0.0, 0.0, 1.0]
-strength = 0.5
-core_radius = 0.3
-[[targets]]
+"""
+    + WIND_AND_SWIRL
+    + """[[targets]]
 kind = "path"
 name = "line"
 path = [[0.0, 0.0, 0.0], [1.0, 0.0, 0.2]]
@@ -95,6 +101,7 @@ radius = 0.3
 rate = 300.0
 lifetime = 0.3
 """
+)
 CAMERA_POSITION = np.array([0.6, -1.7, 0.75])
 CAMERA_TARGET = np.array([0.6, 0.05, 0.1])
 # The second render's units: one scene unit is a centimetre.

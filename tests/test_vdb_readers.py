@@ -29,7 +29,7 @@ import pytest
 import flowjax
 import flowjax._app._cli as cli
 
-from .test_blender import VERSIONS, _blender_python
+from .test_blender import VERSIONS, WIND_AND_SWIRL, _blender_python
 
 pytestmark = pytest.mark.slow
 
@@ -41,7 +41,8 @@ H = 0.05
 LOWER = np.array([-1.2, -1.0, -1.1])
 N = (48, 44, 46)
 
-SCENE = """\
+SCENE = (
+    """\
 schema_version = 1
 name = "vdb-round-trip"
 [time]
@@ -51,24 +52,16 @@ n_steps = 2
 render = ["vdb"]
 start_frame = 7
 volume = { lower = [-1, -1, -0.5], upper = [1, 1, 0.5], shape = [21, 21, 11] }
-[[primitives]]
-name = "wind"
-kind = "uniform"
-velocity = [0.5, 0.0, 0.2]
-[[primitives]]
-name = "swirl"
-kind = "line_vortex"
-position = [0.0, 0.0, 0.0]
-axis = [0.0, 0.0, 1.0]
-strength = 0.5
-core_radius = 0.3
-[[targets]]
+"""
+    + WIND_AND_SWIRL
+    + """[[targets]]
 kind = "path"
 name = "line"
 path = [[0.0, 0.0, 0.0], [1.0, 0.0, 0.2]]
 times = [0.0, 0.2]
 seeds = [[0.0, 0.0, 0.0]]
 """
+)
 
 
 def _array(d: dict) -> np.ndarray:

@@ -75,6 +75,13 @@ def _version() -> str:
         return "0.0.0"
 
 
+def _check_choice(owner: str, what: str, value: Any, choices: tuple[str, ...]) -> None:
+    if value not in choices:
+        raise ValueError(
+            f"{owner}: {what} must be one of {', '.join(map(repr, choices))}, got {value!r}."
+        )
+
+
 def _string(s: str) -> bytes:
     b = s.encode("utf-8")
     return struct.pack("<I", len(b)) + b
@@ -322,20 +329,12 @@ def write_vdb(
         raise ValueError(f"{owner}: `tolerance` must be finite and >= 0, got {tolerance!r}.")
     if compression not in ("zip", "none"):
         raise ValueError(f"{owner}: `compression` must be 'zip' or 'none', got {compression!r}.")
-    if vector_type not in VECTOR_TYPES:
-        raise ValueError(
-            f"{owner}: `vector_type` must be one of {', '.join(map(repr, VECTOR_TYPES))}, "
-            f"got {vector_type!r}."
-        )
+    _check_choice(owner, "`vector_type`", vector_type, VECTOR_TYPES)
     classes = dict(classes or {})
     for name, cls in classes.items():
         if name not in arrays:
             raise ValueError(f"{owner}: `classes` names grid {name!r}, which is not in `grids`.")
-        if cls not in GRID_CLASSES:
-            raise ValueError(
-                f"{owner}: grid {name!r}: class must be one of "
-                f"{', '.join(map(repr, GRID_CLASSES))}, got {cls!r}."
-            )
+        _check_choice(owner, f"grid {name!r}: class", cls, GRID_CLASSES)
     extra = dict(metadata or {})
     for key in extra:
         if not isinstance(key, str) or not key:
