@@ -5,10 +5,13 @@ give what one process gives.
 Each worker (tests/distributed_worker.py) is a separate Python process, as on a farm or a
 multi-GPU machine: it joins the run through a coordinator on 127.0.0.1, shards the scene
 of tests/distributed_scene.py over the global devices (one CPU device per process), and
-writes what it gathered. Slow: each process starts JAX and compiles its programs.
+writes what it gathered; or runs a data-parallel fit (with a checkpoint, then resumed from
+it), whose solution every process holds. Slow: each process starts JAX and compiles its
+programs.
 """
 
 import os
+import shutil
 import socket
 import subprocess
 import sys
@@ -18,8 +21,9 @@ import numpy as np
 import pytest
 
 import flowjax
+from flowjax._files._checkpoint import load_checkpoint
 
-from .distributed_scene import grid, scene
+from .distributed_scene import fit_record, fit_scene, grid, scene
 
 HERE = Path(__file__).parent
 # Every process must have joined and finished well within this (seconds).
@@ -32,17 +36,25 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _run(n: int, out: Path) -> list[subprocess.CompletedProcess]:
+def _run(n: int, out: Path, mode: str = "calls") -> list[str]:
     env = dict(os.environ, JAX_PLATFORMS="cpu")
     env["PYTHONPATH"] = os.pathsep.join([str(HERE.parent), env.get("PYTHONPATH", "")])
     # One CPU device per process, whatever this process was started with.
     flags = env.get("XLA_FLAGS", "").split()
     env["XLA_FLAGS"] = " ".join(f for f in flags if "host_platform_device_count" not in f)
     port = str(_free_port())
-    logs = [open(out / f"log_{i}.txt", "w+") for i in range(n)]
+    logs = [open(out / f"log_{mode}_{i}.txt", "w+") for i in range(n)]
     procs = [
         subprocess.Popen(
-            [sys.executable, str(HERE / "distributed_worker.py"), str(i), str(n), port, str(out)],
+            [
+                sys.executable,
+                str(HERE / "distributed_worker.py"),
+                str(i),
+                str(n),
+                port,
+                str(out),
+                mode,
+            ],
             stdout=logs[i],
             stderr=subprocess.STDOUT,
             env=env,
@@ -98,3 +110,49 @@ def test_sharded_calls_over_processes_equal_one_process(n, tmp_path):
                 np.testing.assert_allclose(got[name], want, rtol=0, atol=1e-6 * scale, err_msg=name)
             else:
                 np.testing.assert_array_equal(got[name], want, err_msg=f"{name}, process {i}")
+
+
+def _assert_same_fit(got, want, what: str) -> None:
+    # The same steps: only the order of the sums over particles (and over the processes'
+    # shares of them) differs.
+    for name, value in want.items():
+        if np.issubdtype(value.dtype, np.floating):
+            np.testing.assert_allclose(
+                got[name], value, rtol=1e-11, atol=1e-14, err_msg=f"{name}, {what}"
+            )
+        else:
+            np.testing.assert_array_equal(got[name], value, err_msg=f"{name}, {what}")
+
+
+@pytest.mark.slow
+def test_data_parallel_fit_over_processes_equals_one_process(x64, tmp_path):
+    # Two processes fit the scene with the particles split between them, checkpointing;
+    # then resume from the checkpoint with more steps. Each equals one process's fit.
+    _run(2, tmp_path, "fit")
+    field, targets, kwargs = fit_scene()
+    ref = flowjax.fit(field, targets, **kwargs)
+    want = fit_record(ref)
+    assert want["iterations"] == kwargs["max_steps"]
+    velocity = np.asarray(flowjax.sample(ref.field, np.zeros((2, 3))))
+    for i in range(2):  # every process holds the whole solution
+        got = np.load(tmp_path / f"fit_{i}.npz")
+        _assert_same_fit(got, want, f"process {i}")
+        np.testing.assert_allclose(got["velocity"], velocity, rtol=1e-11)
+        # Each process held half of the (padded) particles: 7 + 3 seeds as 8 + 4.
+        (n, _), (per_process, _) = got["seeds"]
+        assert (n, per_process) == (12, 6)
+        rows, rows_per_process = got["residuals"]
+        assert rows == 2 * rows_per_process and rows >= want["num_residuals"]
+    # Process 0 alone wrote the checkpoint, with the fit's progress.
+    assert not (tmp_path / "p1" / "checkpoint.npz").exists()
+    ck = load_checkpoint(tmp_path / "p0" / "checkpoint.npz")
+    assert ck["step"] == kwargs["max_steps"]
+    np.testing.assert_allclose(ck["history"], want["loss_history"], rtol=1e-11)
+
+    # Resumed (every process reads the checkpoint: on one host, a copy for process 1),
+    # the state split over the processes as the programs lay it out.
+    shutil.copy(tmp_path / "p0" / "checkpoint.npz", tmp_path / "p1" / "checkpoint.npz")
+    _run(2, tmp_path, "resume")
+    want = fit_record(flowjax.fit(field, targets, **{**kwargs, "max_steps": 7}))
+    for i in range(2):
+        _assert_same_fit(np.load(tmp_path / f"resume_{i}.npz"), want, f"resumed, process {i}")

@@ -162,3 +162,27 @@ def test_scaling_processes(tmp_path):
     assert all(r["strong_seconds"] > 0 and r["weak_seconds"] > 0 for r in report["rows"])
     assert report["rows"][0]["strong_speedup"] == 1.0
     assert json.loads((tmp_path / "scaling_processes.json").read_text())["rows"] == report["rows"]
+
+
+def test_scaling_fit(tmp_path):
+    # The fit without a mesh and over one process, tiny: the script's harness, not its
+    # figures (tests/test_distributed.py checks the fit over two processes).
+    report = load("scaling_fit").main(
+        [
+            "--out",
+            str(tmp_path),
+            "--particles",
+            "50",
+            "--frames",
+            "4",
+            "--steps",
+            "2",
+            "--processes",
+            "0",
+            "1",
+        ]
+    )
+    assert [r["processes"] for r in report["rows"]] == [0, 1]
+    assert all(r["steps_seconds"] > 0 and r["iterations"] == 2 for r in report["rows"])
+    assert report["rows"][1]["loss_rel_diff"] < 1e-5
+    assert json.loads((tmp_path / "scaling_fit.json").read_text())["rows"] == report["rows"]

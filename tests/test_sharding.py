@@ -1,4 +1,4 @@
-"""Sharded sampling, advection and baking over 4 CPU devices equal one device.
+"""Sharded sampling, advection, baking and fitting over 4 CPU devices equal one device.
 
 The device count is fixed when JAX starts, so the check runs in a subprocess with
 `XLA_FLAGS=--xla_force_host_platform_device_count=4`. Each particle's arithmetic is the
@@ -10,10 +10,16 @@ import os
 import subprocess
 import sys
 import textwrap
+from pathlib import Path
 
+import numpy as np
 import pytest
 
 import flowjax
+
+from .distributed_scene import fit_record, fit_scene, jacobian_programs, split_of
+
+HERE = Path(__file__).parent
 
 SCRIPT = textwrap.dedent(
     """
@@ -64,15 +70,23 @@ SCRIPT = textwrap.dedent(
 )
 
 
-@pytest.mark.slow
-def test_sharded_equals_one_device():
+def _four_devices() -> dict:
     env = dict(os.environ)
     env["XLA_FLAGS"] = (
         env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=4"
     ).strip()
     env["JAX_PLATFORMS"] = "cpu"
+    return env
+
+
+@pytest.mark.slow
+def test_sharded_equals_one_device():
     out = subprocess.run(
-        [sys.executable, "-c", SCRIPT], env=env, capture_output=True, text=True, timeout=600
+        [sys.executable, "-c", SCRIPT],
+        env=_four_devices(),
+        capture_output=True,
+        text=True,
+        timeout=600,
     )
     assert out.returncode == 0, out.stderr[-4000:]
     assert out.stdout.strip().endswith("OK")
@@ -103,3 +117,59 @@ def test_gather_is_numpy_on_one_process():
     assert isinstance(got["a"], np.ndarray) and isinstance(got["b"][1], np.ndarray)
     np.testing.assert_array_equal(got["a"], np.arange(6.0).reshape(2, 3))
     assert got["b"][0] == 3 and got["b"][1].dtype == bool
+
+
+FIT_SCRIPT = textwrap.dedent(
+    """
+    import sys
+    import jax
+    jax.config.update("jax_enable_x64", True)
+    import numpy as np
+    import flowjax
+    sys.path.insert(0, sys.argv[1])
+    from distributed_scene import fit_record, fit_scene, jacobian_programs, split_of
+
+    assert jax.device_count() == 4, jax.devices()
+    field, targets, kwargs = fit_scene()
+    sol = flowjax.fit(field, targets, mesh=flowjax.parallel.device_mesh(), **kwargs)
+    (program,) = jacobian_programs()
+    np.savez(sys.argv[2], **fit_record(sol), **split_of(program))
+    """
+)
+
+
+def test_data_parallel_fit_equals_one_device(x64, tmp_path):
+    # The fit over 4 devices runs in a subprocess (the device count is fixed when JAX
+    # starts) while this process runs it on one: the two compile side by side.
+    out = tmp_path / "split.npz"
+    proc = subprocess.Popen(
+        [sys.executable, "-c", FIT_SCRIPT, str(HERE), str(out)],
+        env=_four_devices(),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        before = {id(p) for p in jacobian_programs()}
+        field, targets, kwargs = fit_scene()
+        ref = flowjax.fit(field, targets, **kwargs)
+        (one,) = [p for p in jacobian_programs() if id(p) not in before]
+    finally:
+        _, stderr = proc.communicate(timeout=600)
+    assert proc.returncode == 0, stderr[-4000:]
+    got, want = np.load(out), fit_record(ref)
+    # The same steps: only the order of the sums over particles differs.
+    assert want["iterations"] >= 3 and want["loss_history"][-1] < 0.8 * want["loss_history"][0]
+    for name, value in want.items():
+        if np.issubdtype(value.dtype, np.floating):
+            np.testing.assert_allclose(got[name], value, rtol=1e-11, atol=1e-14, err_msg=name)
+        else:
+            np.testing.assert_array_equal(got[name], value, err_msg=name)
+    # The particles were split: 7 + 3 seeds padded to 8 + 4, a quarter on each device,
+    # and the residuals with them; and a device's share of the Jacobian's work is about
+    # a quarter of the whole (a fit that split nothing would run all of it on each).
+    (n, _), (per_device, _) = got["seeds"]
+    assert (n, per_device) == (12, 3)
+    rows, rows_per_device = got["residuals"]
+    assert rows == 4 * rows_per_device and rows >= ref.num_residuals
+    assert got["flops"] < 0.5 * split_of(one)["flops"]

@@ -20,6 +20,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec as P, SingleDeviceSharding
 from jaxtyping import Array, PyTree
 
 from .._compilation import (
@@ -34,6 +35,7 @@ from .._compilation import (
 )
 from .._field._base import AbstractField
 from .._misc import checks_as_nan, filter_jit
+from .._parallel import AXIS as _AXIS, gather
 from ._targets import AbstractRegularizer, AbstractTarget
 
 Solver = Literal[
@@ -361,7 +363,16 @@ class _Problem(eqx.Module):
     # path and a bucket for the same water), advected as one batch; `blocks[i]` is the
     # slice of target `i`.
     seeds: Array | None = None
-    blocks: tuple[tuple[int, int], ...] | None = eqx.field(static=True, default=None)
+    blocks: tuple[tuple[int, ...], ...] | None = eqx.field(static=True, default=None)
+    # With a mesh (a data-parallel fit, `_sharded_seed_plan`), `seeds` is split over its
+    # devices, each target's padded to a multiple of their count; `blocks[i]` is then
+    # `(column, per_device, n)`: target `i`'s `per_device` particles start at `column` of
+    # each device's share, and its first `n` (of `per_device` times the devices) are real.
+    mesh: Mesh | None = eqx.field(static=True, default=None)
+    # The residual-indexed leaves of a solver's state (leading dimension `rows`, the
+    # padded residual count) are split over the devices at the programs' boundaries, the
+    # rest replicated (`None`: all replicated; see `_rows_to_split`).
+    rows: int | None = eqx.field(static=True, default=None)
 
     def params(self, z: PyTree) -> PyTree:
         if not self.reparameterize:
@@ -417,6 +428,8 @@ class _Problem(eqx.Module):
         return _residuals_and_summary(self, z)
 
     def _residuals_and_summary(self, z: PyTree) -> tuple[Array, tuple]:
+        if self.mesh is not None:
+            return self._split_residuals_and_summary(z)
         field = self.field(z)
         offsets = self.offsets(field)
         parts = []
@@ -440,6 +453,146 @@ class _Problem(eqx.Module):
             loss = loss + reg.weight * jnp.sum(r * r) / max(r.size, 1)
         summary = (loss, jnp.stack(rms), jnp.stack(big), tuple(statuses), tuple(per_particle))
         return jnp.concatenate(parts), summary
+
+    def _split_residuals_and_summary(self, z: PyTree) -> tuple[Array, tuple]:
+        """`_residuals_and_summary` with the particles split over the devices of `mesh`.
+
+        The residuals are laid out device by device: each device's particles' rows, of
+        every target, then its share of the regularizers' (zero-padded) residuals, so the
+        vector splits evenly along the mesh and each device computes its own part, and
+        the sums over particles (the loss, `J^T r`, `J^T J`, Jacobian-vector products)
+        become reductions across devices. A padded particle's rows are zero. The loss,
+        the summary and the solver's steps are the unsplit ones, in another order of
+        summation.
+        """
+        from .._advect._advect import advect_with_status
+
+        mesh, parts = self.mesh, _AXIS
+        d = mesh.shape[parts]
+        field = self.field(z)
+        width = self.seeds.shape[0] // d
+        # Each device advects its own particles in a `shard_map`, as `flowjax.parallel`
+        # does. Left to XLA's partitioner (the rest of this function is), the advection
+        # of 4000 particles over 30 frames ran 27-31 times slower on two CPU processes
+        # than in a `shard_map`, and the fit's Jacobian 6 times (measured, gloo).
+        dyn, fixed = eqx.partition(field, eqx.is_array)
+
+        def advect_own(dyn, x):
+            f = eqx.combine(dyn, fixed)
+            return advect_with_status(
+                f, x, self.t0, self.dt, self.n_steps, checkpoint=self.checkpoint
+            )
+
+        traj, status = jax.shard_map(
+            advect_own,
+            mesh=mesh,
+            in_specs=(P(), P(parts)),
+            out_specs=(P(None, parts), P(parts)),
+            check_vma=False,
+        )(dyn, self.seeds)
+        frames = traj.shape[0]
+        times = self.frame_times(traj.dtype)
+        traj = _split(traj.reshape(frames, d, width, 3), mesh, P(None, parts))
+        status = _split(status.reshape(d, width), mesh, P(parts))
+        seeds = _split(self.seeds.reshape(d, width, 3), mesh, P(parts))
+        pieces = []
+        loss = jnp.zeros((), jax.tree.leaves(z)[0].dtype)
+        rms, big, statuses, per_particle = [], [], [], []
+        for tgt, (column, k, n) in zip(self.targets, self.blocks):
+            n_pad = d * k
+            own = slice(column, column + k)
+            # The target with its padded seeds (`particle_of_rows` counts them).
+            padded = eqx.tree_at(lambda t: t.seeds, tgt, seeds[:, own].reshape(n_pad, 3))
+            off = padded.offsets(traj[:, :, own].reshape(frames, n_pad, 3), times)
+            owners = np.asarray(padded.particle_of_rows(off.shape[0]))
+            per = off.shape[0] // n_pad
+            counts = np.bincount(owners, minlength=n_pad)
+            if per * n_pad != off.shape[0] or counts.shape != (n_pad,) or np.any(counts != per):
+                raise ValueError(
+                    f"fit: with `mesh`, every particle of target {tgt.name!r} must own as "
+                    "many rows of its offsets as the others (`particle_of_rows`)."
+                )
+            if np.array_equal(owners, np.arange(owners.size) % n_pad):  # particles fastest
+                by_particle = jnp.swapaxes(off.reshape(per, n_pad, -1), 0, 1)
+            else:
+                by_particle = off[np.argsort(owners, kind="stable")].reshape(n_pad, per, -1)
+            real = np.arange(n_pad) < n
+            by_particle = _split(jnp.where(real[:, None, None], by_particle, 0.0), mesh, P(parts))
+            d2 = jnp.sum(by_particle * by_particle, axis=-1)  # (n_pad, per)
+            count = per * n  # the real rows, as unsplit
+            total = jnp.sum(d2)
+            loss = loss + tgt.weight * total / count
+            rms.append(jnp.sqrt(total / count))
+            big.append(jnp.sqrt(jnp.max(d2)))
+            per_particle.append(jnp.sqrt(jnp.maximum(jnp.max(d2, axis=1), 0.0))[:n])
+            statuses.append(status[:, own].reshape(n_pad)[:n])
+            pieces.append((math.sqrt(tgt.weight / count) * by_particle).reshape(d, -1))
+        for reg in self.regularizers:
+            r = reg.residuals(field).reshape(-1)
+            size = max(r.size, 1)
+            loss = loss + reg.weight * jnp.sum(r * r) / size
+            r = math.sqrt(reg.weight / size) * r
+            r = jnp.concatenate([r, jnp.zeros((-r.size) % d, r.dtype)]).reshape(d, -1)
+            pieces.append(_split(r, mesh, P(parts)))
+        residuals = _split(jnp.concatenate(pieces, axis=1).reshape(-1), mesh, P(parts))
+        summary = (loss, jnp.stack(rms), jnp.stack(big), tuple(statuses), tuple(per_particle))
+        return residuals, self.layout.replicated(summary)
+
+    @property
+    def layout(self) -> "_Layout":
+        return _Layout(self.mesh, self.rows)
+
+
+class _Layout(eqx.Module):
+    """How a fit's programs lay out what crosses their boundaries over `mesh` (nothing
+    to do without one): see `_Problem.mesh` and `_Problem.rows`."""
+
+    mesh: Mesh | None = eqx.field(static=True, default=None)
+    rows: int | None = eqx.field(static=True, default=None)
+
+    def replicated(self, tree: PyTree) -> PyTree:
+        """`tree`'s arrays replicated over the mesh (as they leave a program)."""
+        if self.mesh is None:
+            return tree
+        return jax.tree.map(lambda x: _split(x, self.mesh, P()), tree)
+
+    def by_rows(self, tree: PyTree) -> PyTree:
+        """`tree`'s arrays split along their leading dimension (residuals, Jacobians)."""
+        if self.mesh is None:
+            return tree
+        return jax.tree.map(lambda x: _split(x, self.mesh, P(_AXIS)), tree)
+
+    def state_spec(self, x) -> P:
+        """How a solver state's leaf `x` is laid out between programs: split if it is
+        indexed by residual (its leading dimension is `rows`), else replicated."""
+        if self.rows is not None and x.ndim >= 1 and x.shape[0] == self.rows:
+            return P(_AXIS)
+        return P()
+
+    def state(self, leaves: list) -> list:
+        """A solver state's leaves laid out as `state_spec` says (as they leave a program)."""
+        if self.mesh is None:
+            return leaves
+        return [_split(x, self.mesh, self.state_spec(x)) for x in leaves]
+
+    def structs(self, tree: PyTree, spec: Callable[[Any], P]) -> PyTree:
+        """Shapes to lower a program for, with the layout `spec(leaf)` on the mesh."""
+        if self.mesh is None:
+            return tree
+        return jax.tree.map(
+            lambda x: jax.ShapeDtypeStruct(
+                x.shape, x.dtype, weak_type=x.weak_type, sharding=NamedSharding(self.mesh, spec(x))
+            ),
+            tree,
+        )
+
+
+def _split(x, mesh: Mesh, spec: P):
+    # Inside a trace: the layout XLA's partitioner keeps for `x` (a hint that fixes the
+    # layout where it leaves the program).
+    if not eqx.is_array(x):
+        return x
+    return jax.lax.with_sharding_constraint(x, NamedSharding(mesh, spec))
 
 
 @filter_jit
@@ -626,18 +779,22 @@ class _StoredPrograms:
     structure after the first step: the Jacobian's closed-over values), learned when a
     program is traced."""
 
-    def __init__(self, make_solver, problem, z0, parts: tuple):
+    def __init__(self, make_solver, problem, z0, parts: tuple, layout: "_Layout | None"):
         # The solver is built inside each trace: arrays it holds (a learning rate) are then
         # part of the program, not values it closes over (which a stored program cannot
         # keep), and a stored program needs none (building one runs a few small eager
         # computations, 0.2 s in a new process).
         self._make_solver = make_solver
         self.problem = problem
+        # With a mesh, the programs' inputs and outputs are laid out over it.
+        self.layout = _Layout() if layout is None else layout
         p_dyn, self.p_static = eqx.partition(problem, eqx.is_array)
         self.p_leaves, self.p_def = jax.tree.flatten(p_dyn)
         z_leaves, self.z_def = jax.tree.flatten(z0)
         parts = (*parts, problem, self.z_def, z_leaves)
-        self.key = structure_key(*parts)
+        # A data-parallel fit's programs are this process's only: they are compiled for
+        # its mesh, and every process of a multi-process run holds its own.
+        self.key = None if self.layout.mesh is not None else structure_key(*parts)
         self.programs_key = memory_key(*parts)
         self.programs = _PROGRAMS.setdefault(self.programs_key, {})
         self.state_parts: dict[str, tuple] = _STATE_PARTS.setdefault(self.programs_key, {})
@@ -666,9 +823,10 @@ class _StoredOptx(_StoredPrograms):
     The solver state is held as its array leaves; its structure lives in the programs.
     """
 
-    def __init__(self, config, make_solver, fn, problem, z0, options):
+    def __init__(self, config, make_solver, fn, problem, z0, options, layout=None):
         self.fn, self.options = fn, options
-        super().__init__(make_solver, problem, z0, ("fit-optimistix", config, fn.__name__, options))
+        parts = ("fit-optimistix", config, fn.__name__, options)
+        super().__init__(make_solver, problem, z0, parts, layout)
 
     def _init_flat(self, p_leaves, z_leaves):
         problem, z = self._problem_and_z(p_leaves, z_leaves)
@@ -678,7 +836,7 @@ class _StoredOptx(_StoredPrograms):
             # A Gauss-Newton solver's first step evaluates the starting parameters (and
             # returns them): the summary comes from it, and this program advects nothing.
             summary = None if self.fn in _LEAST_SQUARES_FNS else problem.summary(z)
-        return self._flat_state(state), summary
+        return self.layout.state(self._flat_state(state)), summary
 
     def _step_flat(self, p_leaves, z_leaves, s_leaves):
         problem, z = self._problem_and_z(p_leaves, z_leaves)
@@ -693,7 +851,13 @@ class _StoredOptx(_StoredPrograms):
             # parameters (`_residual_fn`: with the summary); a minimiser's does not.
             aux = getattr(state, "aux", None)
             summary = aux if fn in _LEAST_SQUARES_FNS and aux is not None else problem.summary(z)
-        return jax.tree.leaves(z), self._flat_state(state), done, summary
+        z_leaves, s_leaves = jax.tree.leaves(z), self._flat_state(state)
+        return (
+            self.layout.replicated(z_leaves),
+            self.layout.state(s_leaves),
+            self.layout.replicated(done),
+            self.layout.replicated(summary),
+        )
 
     def _learn_state(self, p_leaves, z_leaves, signature: str) -> None:
         # The structure of a state whose programs were loaded, not traced: trace (without
@@ -765,13 +929,14 @@ class _StoredGaussNewton(_StoredPrograms):
     Programs are kept as `_StoredOptx` keeps its own (`flowjax._compilation`).
     """
 
-    def __init__(self, config, make_solver, problem, z0, mode: str):
+    def __init__(self, config, make_solver, problem, z0, mode: str, layout=None):
         self.mode = mode
-        super().__init__(make_solver, problem, z0, ("fit-gauss-newton", config, mode))
+        parts = ("fit-gauss-newton", config, mode)
+        super().__init__(make_solver, problem, z0, parts, layout)
         # The Jacobian program depends on the problem and the mode, not on the solver:
         # Levenberg-Marquardt, Gauss-Newton and dogleg fits of one problem share it.
         parts = ("fit-jacobian", mode, problem, self.z_def, jax.tree.leaves(z0))
-        self.jac_key = structure_key(*parts)
+        self.jac_key = None if self.layout.mesh is not None else structure_key(*parts)
         self.jac_programs = _PROGRAMS.setdefault(memory_key(*parts), {})
         # Where the trial parameters sit among a state's leaves, per state signature.
         self.y_index: dict[str, list[int]] = {}
@@ -786,7 +951,7 @@ class _StoredGaussNewton(_StoredPrograms):
         transform = jax.jacfwd if self.mode == "fwd" else jax.jacrev
         with checks_as_nan():
             jac, (r, summary) = transform(with_aux, has_aux=True)(y)
-        return r, jax.tree.leaves(jac), summary
+        return self.layout.by_rows(r), self.layout.by_rows(jax.tree.leaves(jac)), summary
 
     def _init_flat(self, p_leaves, z_leaves, r, jac_leaves, summary):
         problem, z = self._problem_and_z(p_leaves, z_leaves)
@@ -794,7 +959,7 @@ class _StoredGaussNewton(_StoredPrograms):
         with checks_as_nan():
             f_struct, aux_struct = jax.eval_shape(lambda z: fn(z, problem), z)
             state = self.solver.init(fn, z, problem, {"jac": "fwd"}, f_struct, aux_struct, _TAGS)
-        return self._flat_state(state)
+        return self.layout.state(self._flat_state(state))
 
     def _step_flat(self, p_leaves, z_leaves, s_leaves, r, jac_leaves, summary):
         problem, z = self._problem_and_z(p_leaves, z_leaves)
@@ -806,15 +971,31 @@ class _StoredGaussNewton(_StoredPrograms):
             z, state, _ = solver.step(fn, z, problem, options, state, _TAGS)
             done, _ = solver.terminate(fn, z, problem, options, state, _TAGS)
         # The state keeps the summary of the parameters it accepted.
-        return jax.tree.leaves(z), self._flat_state(state), done, state.aux
+        z_leaves, s_leaves = jax.tree.leaves(z), self._flat_state(state)
+        return (
+            self.layout.replicated(z_leaves),
+            self.layout.state(s_leaves),
+            self.layout.replicated(done),
+            self.layout.replicated(state.aux),
+        )
 
     def _jac_out(self):
         """The shapes of the Jacobian program's outputs (stored with the program)."""
         jac_out = self._store("jac-out")["jac-out"]
-        return jax.tree.unflatten(
+        r, jac, summary = jax.tree.unflatten(
             jac_out[0],
             [jax.ShapeDtypeStruct(s, d, weak_type=w) for s, d, w in jac_out[1]],
         )
+        # With a mesh, laid out as `_jac_flat` leaves them.
+        structs = self.layout.structs
+        return (
+            structs(r, lambda x: P(_AXIS)),
+            structs(jac, lambda x: P(_AXIS)),
+            structs(summary, lambda x: P()),
+        )
+
+    def _state_structs(self, s_leaves):
+        return self.layout.structs(s_leaves, self.layout.state_spec)
 
     def _store(self, which: str) -> dict:
         return self.jac_programs if which in ("jac", "jac-out") else self.programs
@@ -881,6 +1062,7 @@ class _StoredGaussNewton(_StoredPrograms):
                     lowered = jax.jit(self._init_flat).lower(p_leaves, z_leaves, *jac_out)
                     self._compile("init", lowered)
                 s_struct = jax.eval_shape(self._init_flat, p_leaves, z_leaves, *jac_out)
+                s_struct = self._state_structs(s_struct)
                 which_step = f"step-{_signature(s_struct)}"
                 if which_step not in self.programs and self._load_into(which_step) is None:
                     lowered = jax.jit(self._step_flat).lower(p_leaves, z_leaves, s_struct, *jac_out)
@@ -1005,11 +1187,15 @@ class _Stepper:
             matrix_free = jacobian == "matrix-free"
             if choice.kind == "least_squares" and not matrix_free:
                 # The dense Jacobian as a program of its own (forward or reverse mode).
-                stored = _StoredGaussNewton(choice.key, choice.make, problem, z0, jacobian)
+                stored = _StoredGaussNewton(
+                    choice.key, choice.make, problem, z0, jacobian, problem.layout
+                )
             else:
                 least_squares = choice.kind == "least_squares"
                 fn, options = (_residual_fn, {"jac": "fwd"}) if least_squares else (_loss_fn, {})
-                stored = _StoredOptx(choice.key, choice.make, fn, problem, z0, options)
+                stored = _StoredOptx(
+                    choice.key, choice.make, fn, problem, z0, options, problem.layout
+                )
             self._init, self._step, self.summary = stored.init, stored.step, stored.summary
         else:
             # Module-level programs keyed by the problem's structure and the solver's
@@ -1081,6 +1267,97 @@ def _perturb(z: PyTree, key, scale: float) -> PyTree:
     return jax.tree.unflatten(treedef, out)
 
 
+# -- data-parallel fits: the particles split over a mesh's devices ------------------------
+
+
+def _check_mesh(mesh: Any) -> Mesh:
+    if not isinstance(mesh, Mesh) or _AXIS not in mesh.axis_names:
+        raise ValueError(
+            f"fit: `mesh` must be a jax.sharding.Mesh with an axis named {_AXIS!r} (see "
+            f"flowjax.parallel.device_mesh), got {type(mesh).__name__}."
+        )
+    return mesh
+
+
+def _put(x: Any, mesh: Mesh, spec: P = P()) -> Any:
+    """The array `x` as a global array laid out by `spec` over `mesh`: each process
+    places its devices' shares from its own copy (every process holds the same values,
+    as every process calls `fit` with the same arguments)."""
+    if not eqx.is_array(x):
+        return x
+    sharding = NamedSharding(mesh, spec)
+    if isinstance(x, jax.Array) and x.sharding.is_equivalent_to(sharding, x.ndim):
+        return x
+    host = gather(x)
+    return jax.make_array_from_callback(host.shape, sharding, lambda index: host[index])
+
+
+def _local(tree: Any) -> Any:
+    """`tree`'s arrays as this process's own (on its default device), for the fields a
+    data-parallel fit hands to its caller: usable with any other array of the process."""
+    return jax.tree.map(lambda x: jax.device_put(gather(x)) if eqx.is_array(x) else x, tree)
+
+
+def _sharded_seed_plan(targets: Sequence[AbstractTarget], mesh: Mesh) -> tuple[Array, tuple]:
+    """The distinct seed sets of `targets` split over the devices of `mesh`, and each
+    target's place in them (see `_Problem.blocks`).
+
+    Each set is padded, with copies of its first seed (finite), to a multiple of the
+    device count and cut into one contiguous share per device: device `j`'s part of the
+    array holds share `j` of every set, side by side, so that slicing a target out of
+    the trajectories needs no communication. A padded particle's rows are masked out.
+    """
+    from .._misc import is_concrete
+
+    seeds = [t.seeds for t in targets]
+    if not all(is_concrete(x) for x in seeds) or len({x.dtype for x in seeds}) != 1:
+        raise ValueError(
+            "fit: with `mesh`, every target's `seeds` must be concrete arrays of one dtype."
+        )
+    d = mesh.shape[_AXIS]
+    placed: list[tuple[np.ndarray, int, int]] = []
+    blocks = []
+    width = 0
+    for x in seeds:
+        xn = np.asarray(x)
+        n = xn.shape[0]
+        for arr, column, k in placed:
+            if arr.shape == xn.shape and np.array_equal(arr, xn):
+                blocks.append((column, k, n))
+                break
+        else:
+            k = -(-n // d)
+            placed.append((xn, width, k))
+            blocks.append((width, k, n))
+            width += k
+    host = np.empty((d, width, 3), jax.dtypes.canonicalize_dtype(seeds[0].dtype))
+    for xn, column, k in placed:
+        padded = np.concatenate([xn, np.broadcast_to(xn[:1], (d * k - xn.shape[0], 3))])
+        host[:, column : column + k] = padded.reshape(d, k, 3)
+    return _put(host.reshape(d * width, 3), mesh, P(_AXIS)), tuple(blocks)
+
+
+def _rows_to_split(problem: _Problem, z: PyTree) -> int | None:
+    """The length of a data-parallel problem's residual vector (padded, see
+    `_Problem._split_residuals_and_summary`), without tracing the advection; `None`
+    where a fitted array's leading dimension has that length too (a solver state's
+    leaves could not be told apart by shape: all are then replicated)."""
+    d = problem.mesh.shape[_AXIS]
+    rows = 0
+    for tgt, (_, k, _) in zip(problem.targets, problem.blocks):
+        dtype = tgt.seeds.dtype
+        traj = jax.ShapeDtypeStruct((problem.n_steps + 1, d * k, 3), dtype)
+        times = jax.ShapeDtypeStruct((problem.n_steps + 1,), dtype)
+        padded = eqx.tree_at(lambda t: t.seeds, tgt, jax.ShapeDtypeStruct((d * k, 3), dtype))
+        rows += int(np.prod(jax.eval_shape(padded.offsets, traj, times).shape))
+    for reg in problem.regularizers:
+        shape = jax.eval_shape(lambda z, reg=reg: reg.residuals(problem.field(z)), z).shape
+        rows += -(-int(np.prod(shape)) // d) * d
+    if any(x.ndim >= 1 and x.shape[0] == rows for x in jax.tree.leaves(z)):
+        return None
+    return rows
+
+
 def _num_distances(target: AbstractTarget, problem: _Problem) -> int:
     dtype = target.seeds.dtype
     traj = jax.ShapeDtypeStruct((problem.n_steps + 1, target.seeds.shape[0], 3), dtype)
@@ -1104,7 +1381,9 @@ def _num_residuals(problem: _Problem, z: PyTree) -> int:
 
 
 def _leaves(tree) -> list[np.ndarray]:
-    return [np.asarray(x) for x in jax.tree.leaves(eqx.filter(tree, eqx.is_array))]
+    # Whole on this process, wherever the shards of a data-parallel fit's arrays are
+    # (a collective there: every process calls it).
+    return [gather(x) for x in jax.tree.leaves(eqx.filter(tree, eqx.is_array))]
 
 
 # -- the fingerprint of a problem, stored in its checkpoints ------------------------------
@@ -1198,7 +1477,15 @@ def _restore(tree, leaves: list[np.ndarray], what: str):
     if len(old) != len(leaves) or any(a.shape != b.shape for a, b in zip(old, leaves)):
         raise ValueError(f"fit: the checkpoint's {what} does not match this problem.")
     treedef = jax.tree.structure(dyn)
-    new = jax.tree.unflatten(treedef, [jnp.asarray(b, a.dtype) for a, b in zip(old, leaves)])
+
+    def one(a, b):
+        b = np.asarray(b, a.dtype)
+        if isinstance(a, jax.Array) and not isinstance(a.sharding, SingleDeviceSharding):
+            # A data-parallel fit's: laid out over the mesh as the programs expect it.
+            return jax.make_array_from_callback(b.shape, a.sharding, lambda index: b[index])
+        return jnp.asarray(b, a.dtype)
+
+    new = jax.tree.unflatten(treedef, [one(a, b) for a, b in zip(old, leaves)])
     return eqx.combine(new, static)
 
 
@@ -1230,6 +1517,7 @@ def fit(
     stall_decrease: float = 0.02,
     restart_scale: float = 0.05,
     seed: int = 0,
+    mesh: Mesh | None = None,
 ) -> FitSolution:
     """Fit the chosen parameters of `field` so particles meet the animator's targets.
 
@@ -1308,6 +1596,28 @@ def fit(
       times each fitted array's rms value, from `jax.random.key(seed)` and the restart's
       number, so a run is reproducible and resumes bit for bit. The fit returns the best
       parameters found.
+    - `mesh`: a `jax.sharding.Mesh` with a `"particles"` axis
+      ([`flowjax.parallel.device_mesh`][]) for a data-parallel fit: the targets'
+      particles are split over its devices (each target's padded, with particles whose
+      residuals are zero, to a multiple of the device count, so any count works), the
+      parameters are replicated, and the solver runs as one program over the mesh: each
+      device advects its particles and forms their residuals and their rows of the
+      Jacobian (or its products with vectors), and the sums over particles (the loss,
+      `J^T r`, the normal equations, the line searches' and trust regions' norms) are
+      reductions across the devices. The result equals the fit on one device to
+      round-off (the sums are taken in another order): the same steps, parameters,
+      loss history and per-target errors. Across processes, call
+      `jax.distributed.initialize()` first and have every process call `fit` with the
+      same arguments; the returned solution is whole on each process (its field's
+      arrays are the process's own), and only process 0 writes the `checkpoint` (to
+      `resume`, every process reads it: put it on a shared file system). A
+      `callback` runs on every process, and an interrupt must stop all of them (one
+      process stopped alone leaves the others waiting in a collective). The
+      optimistix solvers run this way (`levenberg-marquardt`, `gauss-newton`,
+      `dogleg`, `bfgs`, `adam`, or a solver object); jaxopt's (`lbfgs`, `lbfgsb`,
+      `projected-gradient`) raise a `ValueError`. A data-parallel fit's programs are
+      not kept on disk (see [`flowjax.enable_compilation_cache`][]; JAX's own cache
+      still applies).
 
     Particles whose step cannot resolve the flow (they reach the singular core of a
     source, sink, dipole or vortex with `core_radius = 0`) are stopped there (see
@@ -1336,6 +1646,14 @@ def fit(
     on_step = _step_callback(callback)
     choice = _as_solver(solver, rtol, atol, learning_rate, jacobian)
     least_squares = choice.kind == "least_squares"
+    if mesh is not None:
+        _check_mesh(mesh)
+        if choice.kind == "jaxopt":
+            raise ValueError(
+                f"fit: `solver` {choice.name!r} (jaxopt) cannot run with `mesh`: a "
+                "data-parallel fit runs the optimistix solvers (levenberg-marquardt, "
+                "gauss-newton, dogleg, bfgs, adam, or an optimistix solver object)."
+            )
     if not (dt > 0 and math.isfinite(dt)):
         raise ValueError(f"fit: `dt` must be positive, got {dt}.")
     if max_steps < 0:
@@ -1369,22 +1687,19 @@ def fit(
     lower, upper = _bound_trees(dyn, bounds)
     reparameterize = bool(bounds) and choice.name not in BOUNDED_NATIVELY
 
-    def make_problem(checkpoint: bool) -> _Problem:
+    def make_problem(checkpoint: bool, rows: int | None = None) -> _Problem:
+        if mesh is None:
+            parts = (static, targets, tuple(regularizers), lower, upper)
+            return _Problem(*parts, t0, dt, int(n_steps), reparameterize, checkpoint, *seed_plan)
+        # Every array replicated over the mesh but the particles, which are split.
+        parts = jax.tree.map(
+            lambda x: _put(x, mesh), (static, targets, tuple(regularizers), lower, upper)
+        )
         return _Problem(
-            static,
-            targets,
-            tuple(regularizers),
-            lower,
-            upper,
-            t0,
-            dt,
-            int(n_steps),
-            reparameterize,
-            checkpoint,
-            *seed_plan,
+            *parts, t0, dt, int(n_steps), reparameterize, checkpoint, *seed_plan, mesh, rows
         )
 
-    seed_plan = _seed_plan(targets)
+    seed_plan = _seed_plan(targets) if mesh is None else _sharded_seed_plan(targets, mesh)
 
     # A checkpoint to resume from is checked before anything is compiled.
     fingerprint = problem_fingerprint(
@@ -1402,6 +1717,10 @@ def fit(
 
     problem = make_problem(checkpoint=False)
     z = jax.tree.map(_from_bounded, dyn, lower, upper) if reparameterize else dyn
+    rows = None
+    if mesh is not None:
+        z = jax.tree.map(lambda x: _put(x, mesh), z)
+        rows = _rows_to_split(problem, z)
 
     n_par = sum(x.size for x in jax.tree.leaves(z))
     n_res = None
@@ -1415,7 +1734,7 @@ def fit(
             jacobian = choose_jacobian(n_par, n_res, itemsize)
             choice = _as_solver(solver, rtol, atol, learning_rate, jacobian)
     forward = least_squares and jacobian in ("fwd", "matrix-free")
-    problem = make_problem(checkpoint=not forward and _checkpoint_pays(targets, n_steps))
+    problem = make_problem(not forward and _checkpoint_pays(targets, n_steps), rows)
     stepper = _Stepper(
         choice,
         problem,
@@ -1455,22 +1774,35 @@ def fit(
         n_restarts, run_start = ck["restarts"], ck["run_start"]
 
     def save():
-        if checkpoint is not None:
-            save_checkpoint(
-                checkpoint,
-                solver=choice.name,
-                step=step,
-                params=_leaves(z),
-                state=_leaves(state),
-                history=np.asarray(history),
-                fingerprint=fingerprint,
-                elapsed=earlier_seconds + time.perf_counter() - start,
-                done=bool(done),
-                best=_leaves(best_z),
-                best_loss=best_loss,
-                restarts=n_restarts,
-                run_start=run_start,
-            )
+        if checkpoint is None:
+            return
+        # Every process gathers the leaves (with a mesh over processes, a collective);
+        # process 0 alone writes them, once for the whole run.
+        params_, state_, best_ = _leaves(z), _leaves(state), _leaves(best_z)
+        if jax.process_index() != 0:
+            return
+        save_checkpoint(
+            checkpoint,
+            solver=choice.name,
+            step=step,
+            params=params_,
+            state=state_,
+            history=np.asarray(history),
+            fingerprint=fingerprint,
+            elapsed=earlier_seconds + time.perf_counter() - start,
+            done=bool(done),
+            best=best_,
+            best_loss=best_loss,
+            restarts=n_restarts,
+            run_start=run_start,
+        )
+
+    def user_field(z):
+        # With a mesh, the field's arrays as this process's own (the fixed parts as
+        # given), so the caller can use it with arrays of its own.
+        if mesh is None:
+            return problem.field(z)
+        return eqx.combine(_local(problem.params(z)), static)
 
     def stalled(converged: bool) -> bool:
         run = history[run_start:]
@@ -1508,7 +1840,11 @@ def fit(
                 if not math.isfinite(loss) or stalled(bool(done)):
                     n_restarts += 1
                     key = jax.random.fold_in(jax.random.key(seed), n_restarts)
-                    z = _perturb(best_z, key, restart_scale)
+                    if mesh is None:
+                        z = _perturb(best_z, key, restart_scale)
+                    else:  # the same noise on every process, from its own copy
+                        z = _perturb(_local(best_z), key, restart_scale)
+                        z = jax.tree.map(lambda x: _put(x, mesh), z)
                     state, summary = stepper.init(z)
                     run_start, done = len(history) - 1, False
                     history[-1] = float(summary[0])
@@ -1523,8 +1859,8 @@ def fit(
                         max_steps,
                         step_loss,
                         best_loss,
-                        problem.field(z),
-                        problem.field(best_z),
+                        user_field(z),
+                        user_field(best_z),
                         time.perf_counter() - start,
                     )
                 )
@@ -1539,7 +1875,7 @@ def fit(
 
     from .._advect import ParticleStatus
 
-    final = problem.field(z)
+    final = user_field(z)
     rms_t, max_t = np.asarray(summary[1], float), np.asarray(summary[2], float)
     errors = []
     for t, r, m, size, status, far in zip(targets, rms_t, max_t, sizes, *summary[3:]):
