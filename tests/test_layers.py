@@ -22,9 +22,10 @@ LAYERS = (
     ("geometry", ("_mesh",)),
     ("kernels", ("_kernels",)),
     ("fields", ("_field", "_spline", "_grid")),
-    ("motion", ("_advect", "_turbulence", "_simulate")),
+    # `_parallel` splits motion's bulk operations over devices; data-parallel fits use it.
+    ("motion", ("_advect", "_turbulence", "_simulate", "_parallel")),
     ("design", ("_design",)),
-    ("output", ("_io", "_viz", "_render", "_parallel")),
+    ("output", ("_io", "_viz", "_render")),
     # The application is one package, `_app`; its parts are told apart so that only the
     # entry points may use the public namespace. `_blender` holds a script for Blender's
     # Python, which imports nothing of flowjax.
