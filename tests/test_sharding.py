@@ -104,6 +104,12 @@ def test_bad_mesh_is_named():
         flowjax.parallel.sharded_sample(field, jnp.zeros((4, 3)), mesh=mesh)
     with pytest.raises(ValueError, match="positions"):
         flowjax.parallel.sharded_advect(field, jnp.zeros((4, 2)), 0.0, 0.1, 2)
+    # A fit's mesh, and a solver that cannot run over one, are named before anything runs.
+    target = flowjax.ReachTarget(flowjax.Sphere([1.0, 0.0, 0.0], 0.1), np.zeros((2, 3)), time=0.1)
+    with pytest.raises(ValueError, match="fit: `mesh` must be a jax.sharding.Mesh"):
+        flowjax.fit(field, [target], mesh=mesh)
+    with pytest.raises(ValueError, match="fit: `solver` 'lbfgsb' .*cannot run with `mesh`"):
+        flowjax.fit(field, [target], solver="lbfgsb", mesh=flowjax.parallel.device_mesh())
 
 
 def test_gather_is_numpy_on_one_process():
@@ -138,6 +144,10 @@ FIT_SCRIPT = textwrap.dedent(
 )
 
 
+# Slow, as test_sharded_equals_one_device above: a JAX of 4 devices started in a subprocess
+# (8-9 s). The mesh's errors are checked by default (test_bad_mesh_is_named), and the fit
+# over 2 processes, with a checkpoint and a resume, by tests/test_distributed.py.
+@pytest.mark.slow
 def test_data_parallel_fit_equals_one_device(x64, tmp_path):
     # The fit over 4 devices runs in a subprocess (the device count is fixed when JAX
     # starts) while this process runs it on one: the two compile side by side.
