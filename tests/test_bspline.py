@@ -14,6 +14,8 @@ from jaxtyping import Array
 
 import flowjax
 
+from .helpers import parametrize
+
 # The uniform cubic B-spline basis matrix, rows multiplying [t^3, t^2, t, 1] (eq. 4.8-4.9
 # with the sign of the first row's third entry corrected).
 M_CORRECT = np.array([[-1, 3, -3, 1], [3, -6, 3, 0], [-3, 0, 3, 0], [1, 4, 1, 0]]) / 6.0
@@ -319,7 +321,14 @@ def _spline_of_kind(rng, n: int, kind: str) -> flowjax.BSpline:
     return flowjax.BSpline(points, **{kind: True})
 
 
-@pytest.mark.parametrize("kind", ["uniform", "nonuniform", "repeated", "clamped", "closed"])
+# The closed curve's case is slow, with test_closed_is_periodic_and_c2_across_the_seam: its
+# programs are the closed curve's own (closed curves are checked by default through the
+# flow along them, tests/test_spline_flow.py's test_closed_spline_flow_circulates).
+@parametrize(
+    "kind",
+    ["uniform", "nonuniform", "repeated", "clamped", "closed"],
+    default=["uniform", "nonuniform", "repeated", "clamped"],
+)
 def test_partition_of_unity(x64, kind):
     rng = np.random.default_rng(8)
     n = 9
