@@ -21,11 +21,10 @@ every core of its machine; `--pin` gives each process one core.
 import argparse
 import json
 import os
-import socket
-import subprocess
-import sys
 import time
 from pathlib import Path
+
+from flowjax._app._bench._common import run_local_processes
 
 WORKER = r"""
 import os, sys, time, json
@@ -79,42 +78,13 @@ if n:
 """
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def run_group(
     n: int, count: int, frames: int, steps: int, pin: bool = False, timeout: float = 900
 ) -> dict:
     """One fit (twice) over `n` processes (`0`: one process, no mesh)."""
-    env = dict(os.environ, JAX_PLATFORMS="cpu")
-    flags = env.get("XLA_FLAGS", "").split()
-    env["XLA_FLAGS"] = " ".join(f for f in flags if "host_platform_device_count" not in f)
-    port = str(_free_port())
-    args = [str(count), str(frames), str(steps), str(int(pin))]
-    procs = [
-        subprocess.Popen(
-            [sys.executable, "-c", WORKER, str(i), str(n), port, *args],
-            stdout=subprocess.PIPE,
-            stderr=subprocess.STDOUT,
-            text=True,
-            env=env,
-        )
-        for i in range(max(n, 1))
-    ]
-    try:
-        outs = [p.communicate(timeout=timeout)[0] for p in procs]
-    finally:
-        for p in procs:
-            if p.poll() is None:
-                p.kill()
-    for i, (p, out) in enumerate(zip(procs, outs)):
-        if p.returncode != 0:
-            raise RuntimeError(f"process {i} of {n} exited {p.returncode}:\n{out[-2000:]}")
-    line = next(ln for ln in outs[0].splitlines() if ln.startswith("RESULT"))
-    return json.loads(line.split(" ", 1)[1])
+    return run_local_processes(
+        WORKER, n, [str(count), str(frames), str(steps), str(int(pin))], timeout
+    )
 
 
 def main(argv=None) -> dict:

@@ -20,11 +20,10 @@ the particles split) as on a farm of one-core hosts.
 import argparse
 import json
 import os
-import socket
-import subprocess
-import sys
 import time
 from pathlib import Path
+
+from flowjax._app._bench._common import run_local_processes
 
 WORKER = r"""
 import os, sys, time, json
@@ -63,43 +62,13 @@ jax.distributed.shutdown()
 """
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def run_group(
     n: int, count: int, frames: int, repeats: int, pin: bool = False, timeout: float = 600
 ) -> float:
     """The best wall time of `sharded_advect` of `count` particles over `n` processes
     (each on a core of its own with `pin`)."""
-    env = dict(os.environ, JAX_PLATFORMS="cpu")
-    flags = env.get("XLA_FLAGS", "").split()
-    env["XLA_FLAGS"] = " ".join(f for f in flags if "host_platform_device_count" not in f)
-    port = str(_free_port())
     args = [str(count), str(frames), str(repeats), str(int(pin))]
-    procs = [
-        subprocess.Popen(
-            [sys.executable, "-c", WORKER, str(i), str(n), port, *args],
-            stdout=subprocess.PIPE,
-            stderr=subprocess.STDOUT,
-            text=True,
-            env=env,
-        )
-        for i in range(n)
-    ]
-    try:
-        outs = [p.communicate(timeout=timeout)[0] for p in procs]
-    finally:
-        for p in procs:
-            if p.poll() is None:
-                p.kill()
-    for i, (p, out) in enumerate(zip(procs, outs)):
-        if p.returncode != 0:
-            raise RuntimeError(f"process {i} of {n} exited {p.returncode}:\n{out[-2000:]}")
-    line = next(ln for ln in outs[0].splitlines() if ln.startswith("RESULT"))
-    return json.loads(line.split(" ", 1)[1])["seconds"]
+    return run_local_processes(WORKER, n, args, timeout)["seconds"]
 
 
 def main(argv=None) -> dict:

@@ -141,3 +141,46 @@ def on_threads(fn: Callable[[np.ndarray], np.ndarray], x: np.ndarray, threads: i
     with concurrent.futures.ThreadPoolExecutor(threads) as pool:
         parts = pool.map(lambda i: fn(x[bounds[i] : bounds[i + 1]]), range(threads))
         return np.concatenate(list(parts))
+
+
+def run_local_processes(
+    worker: str, n: int, args: Sequence[str], timeout: float = 600
+) -> dict[str, Any]:
+    """Run the Python source `worker` in `n` local processes (one for `n = 0`), each
+    called as `worker <process id> <n> <port> *args` with a free coordinator port on
+    127.0.0.1 and one CPU device, as a `jax.distributed` run over processes; return the
+    JSON that process 0 printed on its line starting `RESULT `. Every process is stopped
+    at the end; one that failed is named with the tail of its output."""
+    import json
+    import os
+    import socket
+    import subprocess
+    import sys
+
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    flags = env.get("XLA_FLAGS", "").split()
+    env["XLA_FLAGS"] = " ".join(f for f in flags if "host_platform_device_count" not in f)
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = str(s.getsockname()[1])
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-c", worker, str(i), str(n), port, *args],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+            env=env,
+        )
+        for i in range(max(n, 1))
+    ]
+    try:
+        outs = [p.communicate(timeout=timeout)[0] for p in procs]
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+    for i, (p, out) in enumerate(zip(procs, outs)):
+        if p.returncode != 0:
+            raise RuntimeError(f"process {i} of {n} exited {p.returncode}:\n{out[-2000:]}")
+    line = next(ln for ln in outs[0].splitlines() if ln.startswith("RESULT "))
+    return json.loads(line.split(" ", 1)[1])
