@@ -334,6 +334,78 @@ def test_advect_particles_bounds(method):
     assert int(out.n_alive) == 0
 
 
+class _CountedStream(flowjax.AbstractField):
+    """NanBeyond's stream (NaN beyond `x > 1.02`), counting, as the program runs, how
+    many times it is evaluated (each batched evaluation appends to `calls`)."""
+
+    speed: Array
+    calls: list = eqx.field(static=True)
+
+    def __call__(self, x, t=0.0):
+        v = jnp.stack([self.speed, 0.0 * self.speed, 0.0 * self.speed])
+        return jnp.where(x[0] > 1.02, jnp.nan, v)
+
+    def evaluate_many(self, points, t=0.0):
+        jax.debug.callback(lambda: self.calls.append(1))
+        return jax.vmap(self.__call__, (0, None))(points, t)
+
+
+def test_particle_stepper_is_advect_particles_frame_by_frame(x64):
+    # One frame per call, the stepper gives advect_particles' frames (checked against
+    # exact flows above) with its statuses, at four evaluations of the field per frame
+    # where a loop of one-frame advect_particles calls makes five: the stage it carries
+    # is the last evaluation of the frame before.
+    calls = []
+    rest = flowjax.Sink([0.3, 0.6, 0.0], 0.02) + flowjax.Uniform([0.0, 0.0, 0.2])
+    field = _CountedStream(jnp.array(1.0), calls) + rest
+    # Into the NaN region; straight into the sink's core; out of the box; outside from
+    # the start; through to the end.
+    x0 = _device(
+        [[0.45, 0.0, 0.0], [0.0, 0.6, 0.0], [-0.5, -0.5, 0.8], [3.0, 0.0, 0.0], [-0.9, -0.9, 0]],
+        np.float64,
+    )
+    bounds = ([-1.0, -1.0, -1.0], [1.5, 1.0, 0.85])
+    ref = flowjax.advect_particles(field, x0, 0.1, 0.1, 8, bounds=bounds)
+    stepper = flowjax.ParticleStepper(field, 0.1, 0.1, bounds=bounds)
+    del calls[:]
+    state = stepper.init(x0)
+    jax.block_until_ready(state)
+    assert len(calls) == 1 and int(state.frame) == 0
+    for k in range(1, 9):
+        state = stepper.step(state)
+        np.testing.assert_allclose(state.positions, ref.positions[k], rtol=1e-13, atol=1e-13)
+        np.testing.assert_array_equal(state.alive, ref.alive[k])
+        assert int(state.frame) == k and float(state.time) == float(ref.times[k])
+    jax.block_until_ready(state)
+    assert len(calls) == 1 + 4 * 8
+    s = flowjax.ParticleStatus
+    expected = [s.NONFINITE, s.UNRESOLVED, s.OUT_OF_BOUNDS, s.OUT_OF_BOUNDS, s.ALIVE]
+    np.testing.assert_array_equal(state.status, expected)
+    np.testing.assert_array_equal(state.status, ref.status)
+    assert np.all(np.isfinite(np.asarray(state.positions)))
+    # The carried stage is the field at the positions at the frame's time.
+    alive = np.asarray(state.alive)
+    here = flowjax.sample(rest, state.positions[alive], state.time) + np.array([1.0, 0, 0])
+    np.testing.assert_allclose(np.asarray(state.stage)[alive], here, rtol=1e-12)
+    # Frame by frame through advect_particles: five evaluations a frame.
+    del calls[:]
+    jax.block_until_ready(flowjax.advect_particles(field, x0, 0.1, 0.1, 1, bounds=bounds))
+    assert len(calls) == 5
+    # Restarting from a frame: the time is t0 + k dt.
+    again = stepper.init(state.positions, 8)
+    assert float(again.time) == float(state.time)
+    with pytest.raises(ValueError, match="method"):
+        flowjax.ParticleStepper(field, 0.0, 0.1, "tsit5")
+    with pytest.raises(ValueError, match="dt"):
+        flowjax.ParticleStepper(field, 0.0, float("nan"))
+    with pytest.raises(ValueError, match="positions"):
+        stepper.init(jnp.zeros(3))
+    with pytest.raises(ValueError, match="frame"):
+        stepper.init(x0, 0.5)
+    with pytest.raises(ValueError, match="state"):
+        stepper.step(x0)
+
+
 # Slow: 10,000 frames; a step's accuracy and the bounds are checked by default
 # (test_order_of_convergence, test_advect_particles_bounds).
 @pytest.mark.slow
@@ -604,6 +676,9 @@ def _entry_points(field, x):
         "advect_mesh": lambda: flowjax.advect_mesh(
             field, flowjax.Mesh(x[:3], jnp.array([[0, 1, 2]])), 0.0, 0.1, 2
         ),
+        "ParticleStepper": lambda: (lambda stepper: stepper.step(stepper.init(x)))(
+            flowjax.ParticleStepper(field, 0.0, 0.1, bounds=box())
+        ),
         "advect tsit5": lambda: flowjax.advect(field, x, 0.0, 0.1, 2, method="tsit5"),
     }
 
@@ -626,6 +701,7 @@ _ENTRIES = [
     "simulate_turbulence",
     "streamlines",
     "advect_mesh",
+    "ParticleStepper",
     "advect tsit5",
 ]
 # One loop per public entry point runs in the default suite; the other variants of
@@ -641,6 +717,7 @@ _DEFAULT_ENTRIES = [
     "simulate_turbulence",
     "streamlines",
     "advect_mesh",
+    "ParticleStepper",
 ]
 
 

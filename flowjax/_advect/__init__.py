@@ -22,3 +22,4 @@ from ._step import (
     midpoint_step as midpoint_step,
     rk4_step as rk4_step,
 )
+from ._stepper import ParticleState as ParticleState, ParticleStepper as ParticleStepper

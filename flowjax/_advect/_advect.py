@@ -651,23 +651,36 @@ def step_status(alive, ok, unresolved, left) -> Int[Array, "..."]:
     )
 
 
+def particle_frame(v, method, step_bound, bounds, t0, dt, x, k1, status, k):
+    """Frame `k` of `advect_particles` (from `t0 + k dt` to `t0 + (k + 1) dt`) for every
+    particle at once: `(x, k1, status) -> (x, k1, status)`, where `k1` is the field at
+    `x` at the frame's start (`first_stage`; the last evaluation of the frame before).
+    Only particles whose `status` is `ALIVE` step; see `guarded_step`."""
+    step = checked_step(method, step_bound)
+    alive = status == int(ParticleStatus.ALIVE)
+    t = t0 + k.astype(dt.dtype) * dt
+    t_next = t0 + (k + 1).astype(dt.dtype) * dt
+    x, k1, ok, unresolved = guarded_step((v, x, k1, t, dt, t_next), step, alive, step_bound)
+    left = ok & ~inside(x, bounds)
+    status = jnp.where(alive, step_status(alive, ok, unresolved, left), status)
+    return x, k1, status.astype(jnp.int32)
+
+
+def initial_status(alive0: Bool[Array, " N"]) -> Int[Array, " N"]:
+    """`ALIVE` inside the bounds, `OUT_OF_BOUNDS` outside, at the first frame."""
+    status = jnp.where(alive0, int(ParticleStatus.ALIVE), int(ParticleStatus.OUT_OF_BOUNDS))
+    return status.astype(jnp.int32)
+
+
 @filter_jit
 def _particles_fixed(field, x0, t0, dt, n_steps, method, checkpoint, bounds, alive0, step_bound):
     v = velocities(prepare(field))
-    step = checked_step(method, step_bound)
 
     def body(carry, k):
-        x, k1, status = carry
-        alive = status == int(ParticleStatus.ALIVE)
-        t = t0 + k.astype(dt.dtype) * dt
-        t_next = t0 + (k + 1).astype(dt.dtype) * dt
-        x, k1, ok, unresolved = guarded_step((v, x, k1, t, dt, t_next), step, alive, step_bound)
-        left = ok & ~inside(x, bounds)
-        status = jnp.where(alive, step_status(alive, ok, unresolved, left), status)
+        x, k1, status = particle_frame(v, method, step_bound, bounds, t0, dt, *carry, k)
         return (x, k1, status), (x, status == int(ParticleStatus.ALIVE))
 
-    status0 = jnp.where(alive0, int(ParticleStatus.ALIVE), int(ParticleStatus.OUT_OF_BOUNDS))
-    status0 = status0.astype(jnp.int32)
+    status0 = initial_status(alive0)
     # The first stage of each step is the last evaluation of the step before.
     k0 = first_stage(v, x0, t0, method, step_bound)
     (_, _, status), (xs, alive) = scan_steps(body, (x0, k0, status0), n_steps, checkpoint)

@@ -66,8 +66,32 @@ def run(*, quick: bool = False) -> list[dict]:
     # The whole preview and its two parts alone, interleaved (best of 3 rounds: with 2,
     # repeats on a shared 2-core machine spread by 1.4x), so the split of a frame's cost
     # is measured under the same load.
+    def frame_by_frame(step_once):
+        # `frames` calls of one frame each, each drawn (read back) before the next, as an
+        # interactive loop does.
+        def go():
+            x = None
+            for k in range(frames):
+                x = step_once(k, x)
+                block(x)
+            return x
+
+        go()
+        return go
+
+    stepper = flowjax.ParticleStepper(field, 0.0, dt)
+
+    def stepper_frame(k, state):
+        return stepper.step(stepper.init(x0) if state is None else state)
+
+    def advect_frame(k, x):
+        x = x0 if x is None else x
+        return flowjax.advect(field, x, k * dt, dt, 1, checkpoint=False)[-1]
+
     parts = {
         "both": runner(field),
+        "per call: ParticleStepper": frame_by_frame(stepper_frame),
+        "per call: advect(n_steps=1)": frame_by_frame(advect_frame),
         "both, full box": runner(field, x_full),
         "baked": runner(baked),
         "turbulence": runner(turbulence),
@@ -126,6 +150,36 @@ def run(*, quick: bool = False) -> list[dict]:
             notes=(
                 f"{times['both, full box'] / frames * 1e3:.0f} ms per frame; the lattice's "
                 "gathers in random particle order miss the caches more than over its centre"
+            ),
+        ),
+        row(
+            SUITE,
+            "preview, one frame per call: ParticleStepper.step",
+            times["per call: ParticleStepper"] / frames * 1e3,
+            "ms/frame",
+            baseline=f"one {frames}-frame advect call",
+            baseline_value=t / frames * 1e3,
+            ratio=times["per call: ParticleStepper"] / t,
+            goal=f"<= 1.1x one {frames}-frame call",
+            met=None if quick else times["per call: ParticleStepper"] <= 1.1 * t,
+            notes=(
+                "each frame read back before the next (an interactive loop); the stepper "
+                "made (the field prepared) once, outside the timing, `init` inside it as "
+                "the many-frame call's first stage; the first RK4 stage of each frame "
+                "carried from the frame before: 4 evaluations per frame"
+            ),
+        ),
+        row(
+            SUITE,
+            "preview, one frame per call: advect(n_steps=1)",
+            times["per call: advect(n_steps=1)"] / frames * 1e3,
+            "ms/frame",
+            baseline=f"one {frames}-frame advect call",
+            baseline_value=t / frames * 1e3,
+            ratio=times["per call: advect(n_steps=1)"] / t,
+            notes=(
+                "each call prepares the field again (the turbulence table) and evaluates "
+                "the first stage again: 5 evaluations per frame; use ParticleStepper"
             ),
         ),
         *[
