@@ -54,14 +54,17 @@ def test_thesis_figures(tmp_path):
 
 
 def test_candle_smoke(tmp_path):
-    load("candle_smoke").main(["--out", str(tmp_path)])
+    # Two seconds of the eight-second animation (60 frames): the same script end to end,
+    # simulation, frames, strip and GIF, at a quarter of its cost.
+    load("candle_smoke").main(["--out", str(tmp_path), "--duration", "2"])
     files = written(tmp_path)
     assert {"strip.png", "candle_smoke.gif"} <= files
     assert len([f for f in files if f.startswith("frame_") and f.endswith(".png")]) == 4
 
 
 def test_rock_in_river(tmp_path):
-    load("rock_in_river").main(["--out", str(tmp_path)])
+    # Two seconds of the nine-second animation (60 frames), as for the candle above.
+    load("rock_in_river").main(["--out", str(tmp_path), "--duration", "2"])
     files = written(tmp_path)
     assert {"strip.png", "rock_in_river.gif"} <= files
     assert len([f for f in files if f.startswith("frame_") and f.endswith(".png")]) == 3

@@ -62,8 +62,8 @@ def test_simulate_bench_suite_rows():
     from flowjax._app._bench import _simulate
 
     rows = {r["name"]: r for r in _simulate.run(quick=True)}
-    assert rows["smoke_32"]["value"] > 0 and rows["smoke_32_semi_lagrangian"]["value"] > 0
-    for n in (64, 128):
+    assert rows["smoke_16"]["value"] > 0 and rows["smoke_16_semi_lagrangian"]["value"] > 0
+    for n in (32, 64):
         if f"taylor_green_{n}_equal_accuracy" not in rows:  # jax-cfd unavailable here
             assert "jax-cfd" in rows[f"taylor_green_{n}"]["notes"]
             continue

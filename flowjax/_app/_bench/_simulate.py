@@ -313,12 +313,13 @@ def _smoke_steps(n: int, repeats: int) -> dict[str, float]:
 def run(*, quick: bool = False) -> list[dict]:
     rows = []
     cfd, note = load_jax_cfd()
-    for n in (64, 128) if quick else (128, 256):
+    # A quick run (a smoke test of the suite) at a quarter of the sizes.
+    for n in (32, 64) if quick else (128, 256):
         new = _taylor_green_rows(cfd, n, quick)
         if cfd is None:
             new[0]["notes"] += "; " + note
         rows.extend(new)
-    n3 = 32 if quick else 64
+    n3 = 16 if quick else 64
     smoke = _smoke_steps(n3, 2 if quick else 3)
     seconds = smoke["maccormack"]
     goal = n3 == 64
