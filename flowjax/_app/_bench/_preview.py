@@ -6,13 +6,33 @@ second (one RK4 step per frame); the parts (the baked flow alone, the turbulence
 culled and dense) are timed in the same rounds so the split of a frame is visible. The
 reference is the same maths in vectorized NumPy (trilinear interpolation by fancy
 indexing, the dense vortex sum).
+
+**FLOPs per particle and frame** (`flop_per_frame`), counted as the kernels are written:
+four RK4 stages, each a trilinear lookup (`TRILINEAR_FLOP`: the cell coordinates, 9;
+the eight corner weights, 12; the eight weighted corners of three components, 48) and
+the turbulence table's window of vortex terms (`pairs_per_particle` of the turbulence
+suite: `cell_capacity` entries, whatever the vortices near the particle, at the
+turbulence suite's 29 FLOP each), and the RK4 combination (`RK4_FLOP`: the stage points
+and the weighted sum, 24 per stage). The fraction of peak of a preview row is that count
+per second against the float32 peak measured in the same run: a frame's gathers (the
+lattice's corners, the table's entries), not its arithmetic, set its time.
 """
 
 import numpy as np
 
-from ._common import best_time, block, row
+from ._common import best_time, block, peak_fraction, row
 
 SUITE = "preview"
+TRILINEAR_FLOP = 9 + 12 + 48
+RK4_FLOP = 24
+
+
+def flop_per_frame(pairs: int) -> int:
+    """FLOPs of one particle's RK4 frame through the baked flow plus `pairs` vortex
+    terms per evaluation."""
+    from ._turbulence import FLOP_PER_PAIR
+
+    return 4 * (TRILINEAR_FLOP + pairs * FLOP_PER_PAIR + RK4_FLOP)
 
 
 def _numpy_trilinear(values, lower, upper, x):
@@ -39,7 +59,7 @@ def run(*, quick: bool = False) -> list[dict]:
     import flowjax
 
     from ._spline import scene
-    from ._turbulence import numpy_dense, numpy_vortices, vortex_state
+    from ._turbulence import numpy_dense, numpy_vortices, pairs_per_particle, vortex_state
 
     n = 20_000 if quick else 100_000
     res = 48 if quick else 128
@@ -103,6 +123,11 @@ def run(*, quick: bool = False) -> list[dict]:
             times[k] = min(times[k], best_time(go, 1))
     t = times["both"]
     fps = frames / t
+    pairs = pairs_per_particle(turbulence, 256, int(turbulence.grid_overflow()))
+    flop = n * flop_per_frame(pairs)  # per frame, every particle
+
+    def of_peak(seconds_per_frame):
+        return peak_fraction(flop / seconds_per_frame)
 
     values = np.asarray(baked.values, np.float32)
     lo, hi = np.asarray(grid.lower), np.asarray(grid.upper)
@@ -132,10 +157,14 @@ def run(*, quick: bool = False) -> list[dict]:
             baseline="NumPy (vectorized)",
             baseline_value=1.0 / t_np,
             ratio=fps * t_np,
+            peak_fraction=of_peak(t / frames),
             goal=">= 30 frame/s",
             # A quick run's smaller problem does not measure the goal: no verdict.
             met=None if quick else fps >= 30,
-            notes=f"{t / frames * 1e3:.0f} ms per frame",
+            notes=(
+                f"{t / frames * 1e3:.0f} ms per frame; {flop_per_frame(pairs)} FLOP per "
+                f"particle and frame ({pairs} vortex terms per evaluation)"
+            ),
         ),
         row(
             SUITE,
@@ -145,6 +174,7 @@ def run(*, quick: bool = False) -> list[dict]:
             baseline="NumPy (vectorized)",
             baseline_value=1.0 / t_np,
             ratio=frames / times["both, full box"] * t_np,
+            peak_fraction=of_peak(times["both, full box"] / frames),
             goal=">= 30 frame/s",
             met=None if quick else frames / times["both, full box"] >= 30,
             notes=(
@@ -160,6 +190,7 @@ def run(*, quick: bool = False) -> list[dict]:
             baseline=f"one {frames}-frame advect call",
             baseline_value=t / frames * 1e3,
             ratio=times["per call: ParticleStepper"] / t,
+            peak_fraction=of_peak(times["per call: ParticleStepper"] / frames),
             goal=f"<= 1.1x one {frames}-frame call",
             met=None if quick else times["per call: ParticleStepper"] <= 1.1 * t,
             notes=(
@@ -177,6 +208,7 @@ def run(*, quick: bool = False) -> list[dict]:
             baseline=f"one {frames}-frame advect call",
             baseline_value=t / frames * 1e3,
             ratio=times["per call: advect(n_steps=1)"] / t,
+            peak_fraction=of_peak(times["per call: advect(n_steps=1)"] / frames),
             notes=(
                 "each call prepares the field again (the turbulence table) and evaluates "
                 "the first stage again: 5 evaluations per frame; use ParticleStepper"
