@@ -144,6 +144,22 @@ def run(*, quick: bool = False) -> list[dict]:
         k4 = v_np(x + dt * k3)
         return x + (dt / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)
 
+    def per_call(label, key, goal=None, notes=""):
+        # A frame-by-frame loop against the one many-frame call, per frame.
+        return row(
+            SUITE,
+            f"preview, one frame per call: {label}",
+            times[key] / frames * 1e3,
+            "ms/frame",
+            baseline=f"one {frames}-frame advect call",
+            baseline_value=t / frames * 1e3,
+            ratio=times[key] / t,
+            peak_fraction=of_peak(times[key] / frames),
+            goal=goal,
+            met=None if quick or goal is None else times[key] <= 1.1 * t,
+            notes=notes,
+        )
+
     n_np = min(n, 5000)
     xs = np.asarray(x0[:n_np])
     t_np = best_time(lambda: numpy_frame(xs), 1) * n / n_np
@@ -182,17 +198,10 @@ def run(*, quick: bool = False) -> list[dict]:
                 "gathers in random particle order miss the caches more than over its centre"
             ),
         ),
-        row(
-            SUITE,
-            "preview, one frame per call: ParticleStepper.step",
-            times["per call: ParticleStepper"] / frames * 1e3,
-            "ms/frame",
-            baseline=f"one {frames}-frame advect call",
-            baseline_value=t / frames * 1e3,
-            ratio=times["per call: ParticleStepper"] / t,
-            peak_fraction=of_peak(times["per call: ParticleStepper"] / frames),
+        per_call(
+            "ParticleStepper.step",
+            "per call: ParticleStepper",
             goal=f"<= 1.1x one {frames}-frame call",
-            met=None if quick else times["per call: ParticleStepper"] <= 1.1 * t,
             notes=(
                 "each frame read back before the next (an interactive loop); the stepper "
                 "made (the field prepared) once, outside the timing, `init` inside it as "
@@ -200,15 +209,9 @@ def run(*, quick: bool = False) -> list[dict]:
                 "carried from the frame before: 4 evaluations per frame"
             ),
         ),
-        row(
-            SUITE,
-            "preview, one frame per call: advect(n_steps=1)",
-            times["per call: advect(n_steps=1)"] / frames * 1e3,
-            "ms/frame",
-            baseline=f"one {frames}-frame advect call",
-            baseline_value=t / frames * 1e3,
-            ratio=times["per call: advect(n_steps=1)"] / t,
-            peak_fraction=of_peak(times["per call: advect(n_steps=1)"] / frames),
+        per_call(
+            "advect(n_steps=1)",
+            "per call: advect(n_steps=1)",
             notes=(
                 "each call prepares the field again (the turbulence table) and evaluates "
                 "the first stage again: 5 evaluations per frame; use ParticleStepper"
