@@ -10,8 +10,10 @@ import pytest
 import flowjax
 
 SUBMODULES = (flowjax.io, flowjax.parallel, flowjax.render, flowjax.viz)
-# The top level holds the core a reader learns first; a new name there should be one.
-MAX_TOP_LEVEL = 120
+# The top level holds the core a reader learns first; a new name there should be one
+# (120 until the frame-by-frame `ParticleStepper` and its `ParticleState` joined the
+# advection core).
+MAX_TOP_LEVEL = 122
 
 
 def _public(module) -> list[str]:

@@ -670,6 +670,26 @@ def step_particles(
     return _step_jit(buffer, field, t, dt, method, bounds, step_bound)
 
 
+def animation_frame(
+    field, emitters, key, t0, dt, method, bounds, max_per_step, step_bound, buffer, kk, k
+):
+    """Frame `k` of `simulate_particles` (from `t0 + k dt` to `t0 + (k + 1) dt`): the live
+    particles step, then the frame's new particles are released (with the key
+    `fold_in(key, k)`) and carried to the frame's end. `field` is prepared; `kk` is the
+    field at every slot's position at the frame's start (`first_stage`, or the frame
+    before's return). Returns the buffer and `kk` at the frame's end, so that a loop of
+    frames evaluates the field four times per particle per frame."""
+    t_a = t0 + k.astype(dt.dtype) * dt
+    t_b = t0 + (k + 1).astype(dt.dtype) * dt
+    buffer, kk = _step(buffer, field, t_a, dt, method, bounds, step_bound, kk, t_b)
+    k_emit = jax.random.fold_in(key, k)
+    buffer, kk = _emit(
+        buffer, emitters, k_emit, t_a, t_b, field, method, max_per_step, step_bound, kk
+    )
+    extra = _overflow_beyond_max(emitters, t_a, t_b, max_per_step)
+    return eqx.tree_at(lambda b: b.dropped, buffer, buffer.dropped + extra), kk
+
+
 @filter_jit
 def _simulate(
     field, emitters, key, buffer, t0, dt, n_steps, method, bounds, m, checkpoint, step_bound
@@ -679,15 +699,10 @@ def _simulate(
     field = prepare(field)
 
     def body(carry, k):
-        buf, kk = carry
-        t_a = t0 + k.astype(dt.dtype) * dt
-        t_b = t0 + (k + 1).astype(dt.dtype) * dt
-        buf, kk = _step(buf, field, t_a, dt, method, bounds, step_bound, kk, t_b)
-        k_emit = jax.random.fold_in(key, k)
-        buf, kk = _emit(buf, emitters, k_emit, t_a, t_b, field, method, m, step_bound, kk)
-        extra = _overflow_beyond_max(emitters, t_a, t_b, m)
-        buf = eqx.tree_at(lambda b: b.dropped, buf, buf.dropped + extra)
-        return (buf, kk), buf
+        carry = animation_frame(
+            field, emitters, key, t0, dt, method, bounds, m, step_bound, *carry, k
+        )
+        return carry, carry[0]
 
     kk0 = first_stage(field, buffer.positions, t0, method, step_bound)
     _, frames = scan_steps(body, (buffer, kk0), n_steps, checkpoint)

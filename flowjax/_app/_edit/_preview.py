@@ -16,8 +16,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..._advect._advect import advect
-from ..._advect._emitters import ParticleBuffer, emit, step_particles
+from ..._advect._advect import STEP_BOUND, advect, first_stage
+from ..._advect._emitters import ParticleBuffer, animation_frame
 from ..._compilation import StoredJit
 from ..._field._base import prepare
 from ..._misc import safe_normalize
@@ -111,27 +111,20 @@ def _inspect_impl(field, t, center, radius, length, origin, normal, size, seeds,
 
 
 def _advance_impl(field, emitters, buffer, key, k0, n, t0, dt, max_per_step):
-    # Frames k0 .. k0 + n - 1 of the animation `simulate_particles` runs: the same
-    # per-frame keys, so seeking to a frame gives what playing to it gives.
+    # Frames k0 .. k0 + n - 1 of the animation `simulate_particles` runs, through its own
+    # frame (the same per-frame keys, so seeking to a frame gives what playing to it
+    # gives): the field prepared once, each frame's first stage the frame before's last.
     field = prepare(field)
+    t_start = t0 + k0.astype(dt.dtype) * dt
+    kk0 = first_stage(field, buffer.positions, t_start, "rk4", STEP_BOUND)
 
-    def body(i, buf):
-        k = k0 + i
-        t_a = t0 + k.astype(dt.dtype) * dt
-        buf = step_particles(buf, field, t_a, dt)
-        if emitters:
-            buf = emit(
-                buf,
-                emitters,
-                jax.random.fold_in(key, k),
-                t_a,
-                dt,
-                field,
-                max_per_step=max_per_step,
-            )
-        return buf
+    def body(i, carry):
+        buf, kk = carry
+        return animation_frame(
+            field, emitters, key, t0, dt, "rk4", None, max_per_step, STEP_BOUND, buf, kk, k0 + i
+        )
 
-    return jax.lax.fori_loop(0, n, body, buffer)
+    return jax.lax.fori_loop(0, n, body, (buffer, kk0))[0]
 
 
 # The preview's programs are kept on disk (`flowjax._compilation.StoredJit`), so that the
