@@ -3,11 +3,12 @@
 20,000 particles, one RK4 frame through the 8 spline flows of the `spline` suite's scene
 (Gates 1994, eq. 4.17 after quadrature), timed through each entry point that steps
 particles: `flowjax.advect`, `advect_particles`, `advect` of the field under
-`flowjax.translate`, `step_particles` on a full buffer (the loop of `simulate_particles`
-and of `flowjax render` with an emitter), the vortices of `Turbulence.step` carried by
-the field, and `streamlines`. Every loop steps all its particles at once through the
-field's `evaluate_many`; the baseline of each row is the fastest entry point of the same
-run, and the goal is every one within 1.5x of it.
+`flowjax.translate`, `ParticleStepper.step` (a frame-by-frame loop), `step_particles` on
+a full buffer (the loop of `simulate_particles` and of `flowjax render` with an emitter),
+and the vortices of `Turbulence.step` carried by the field (`streamlines` takes the same
+step engine; `tests/test_advect.py` checks that every loop, streamlines included, asks
+the field for all its points at once). The baseline of each row is the fastest entry
+point of the same run, and the goal is every one within 1.5x of it.
 """
 
 import numpy as np
@@ -48,10 +49,14 @@ def run(*, quick: bool = False) -> list[dict]:
     state = turbulence.step(turbulence.init(0.0), None, dt, jax.random.key(0))
     step_vortices = jax.jit(lambda s: turbulence.step(s, field, dt, jax.random.key(1)))
 
+    stepper = flowjax.ParticleStepper(field, 0.0, dt)
+    stepper_state = stepper.init(x)
+
     entries = {
         "advect": lambda: flowjax.advect(field, x, 0.0, dt, 1),
         "advect_particles": lambda: flowjax.advect_particles(field, x, 0.0, dt, 1),
         "advect, field under translate": lambda: flowjax.advect(moved, x, 0.0, dt, 1),
+        "ParticleStepper.step": lambda: stepper.step(stepper_state),
         "step_particles (full buffer)": lambda: flowjax.step_particles(buffer, field, 0.0, dt),
         "Turbulence.step (vortices carried)": lambda: step_vortices(state),
     }
