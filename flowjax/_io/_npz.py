@@ -17,6 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .._files._npz import read_npz
+
 KEYS = ("lower", "upper", "velocity", "times")
 
 
@@ -35,39 +37,11 @@ def read_velocity_npz(path: str | Path) -> tuple[VelocityLattice | None, list[st
     raised, so the caller can report them with the other problems of a scene.
     """
     path = Path(path)
-    problems: list[str] = []
-    if not path.is_file():
-        return None, [f"expected an existing .npz file, but {path} does not exist"]
-    arrays: dict[str, np.ndarray] = {}
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            if not hasattr(z, "files"):
-                return None, [f"expected a .npz archive, but {path} holds a single array"]
-            for key in z.files:
-                if key not in KEYS:
-                    problems.append(
-                        f"{path.name} holds an unknown array {key!r} (expected: lower, "
-                        "upper, velocity and optionally times)"
-                    )
-                    continue
-                try:
-                    arrays[key] = z[key]
-                except ValueError as e:
-                    if "pickle" in str(e).lower():
-                        problems.append(
-                            f"{path.name}:{key} is an object array (pickled data), which is "
-                            "refused: store plain numeric arrays"
-                        )
-                    else:
-                        problems.append(f"{path.name}:{key} cannot be read: {e}")
-    except ValueError as e:
-        if "pickle" in str(e).lower():
-            return None, [f"{path} holds pickled data, which is refused"]
-        return None, [f"{path} is not a readable .npz file: {e}"]
-    except (OSError, EOFError) as e:
-        return None, [f"{path} is not a readable .npz file: {e}"]
+    arrays, problems = read_npz(path, KEYS, "lower, upper, velocity and optionally times")
+    if arrays is None:
+        return None, problems
     for key in ("lower", "upper", "velocity"):
-        if key not in arrays and not any(p.startswith(f"{path.name}:{key} ") for p in problems):
+        if key not in arrays and not any(p.startswith(f"{path.name}:{key}:") for p in problems):
             problems.append(f"{path.name} has no array {key!r} (required)")
     for key, a in arrays.items():
         if not (np.issubdtype(a.dtype, np.floating) or np.issubdtype(a.dtype, np.integer)):

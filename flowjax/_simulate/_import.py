@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .._files._npz import read_npz
 from ._field import METHODS, OUTSIDE_MODES, STAGGERINGS, TIME_INTERPOLATIONS, SimulatedField
 
 FORMAT_VERSION = 1
@@ -69,48 +70,7 @@ class StoredRun:
 
 
 def _read_arrays(path: Path) -> tuple[dict[str, np.ndarray] | None, list[str]]:
-    problems: list[str] = []
-    if not path.is_file():
-        return None, [f"{path}: expected an existing .npz file, but it does not exist"]
-    arrays: dict[str, np.ndarray] = {}
-    try:
-        with open(path, "rb") as f:
-            magic = f.read(6)
-    except OSError as e:
-        return None, [f"{path}: cannot be read: {e.strerror or e}"]
-    # NumPy takes any file that is neither a zip nor a .npy for a pickle; say what it is.
-    if magic == b"\x93NUMPY":
-        return None, [f"{path}: expected a .npz archive, but it holds a single array"]
-    if not magic.startswith(b"PK"):
-        return None, [f"{path}: not a .npz file (expected a zip archive of arrays)"]
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            if not hasattr(z, "files"):
-                return None, [f"{path}: expected a .npz archive, but it holds a single array"]
-            for key in z.files:
-                if key not in KEYS:
-                    problems.append(
-                        f"{path.name}:{key}: unknown array (expected the keys of the flowjax "
-                        f"simulation layout: {', '.join(KEYS)})"
-                    )
-                    continue
-                try:
-                    arrays[key] = z[key]
-                except ValueError as e:
-                    if "pickle" in str(e).lower():
-                        problems.append(
-                            f"{path.name}:{key}: an object array (pickled data), which is "
-                            "refused: store plain numeric arrays and strings"
-                        )
-                    else:
-                        problems.append(f"{path.name}:{key}: cannot be read: {e}")
-    except ValueError as e:
-        if "pickle" in str(e).lower():
-            return None, [f"{path}: holds pickled data, which is refused"]
-        return None, [f"{path}: not a readable .npz file: {e}"]
-    except (OSError, EOFError) as e:
-        return None, [f"{path}: not a readable .npz file: {e}"]
-    return arrays, problems
+    return read_npz(path, KEYS, f"the keys of the flowjax simulation layout: {', '.join(KEYS)}")
 
 
 def _string(arrays, key: str, name: str, problems: list[str]) -> str | None:
