@@ -20,7 +20,7 @@ lattice's corners, the table's entries), not its arithmetic, set its time.
 
 import numpy as np
 
-from ._common import best_time, block, peak_fraction, row
+from ._common import best_time, block, peak_fraction, row, spread
 
 SUITE = "preview"
 TRILINEAR_FLOP = 9 + 12 + 48
@@ -83,9 +83,6 @@ def run(*, quick: bool = False) -> list[dict]:
         go()
         return go
 
-    # The whole preview and its two parts alone, interleaved (best of 3 rounds: with 2,
-    # repeats on a shared 2-core machine spread by 1.4x), so the split of a frame's cost
-    # is measured under the same load.
     def frame_by_frame(step_once):
         # `frames` calls of one frame each, each drawn (read back) before the next, as an
         # interactive loop does.
@@ -108,6 +105,9 @@ def run(*, quick: bool = False) -> list[dict]:
         x = x0 if x is None else x
         return flowjax.advect(field, x, k * dt, dt, 1, checkpoint=False)[-1]
 
+    # The whole preview, its two parts alone and the frame-by-frame loops, interleaved in
+    # rounds (repeats on a shared 2-core machine spread by 1.4x), so that the split of a
+    # frame's cost and the loops' ratios are measured under the same load.
     parts = {
         "both": runner(field),
         "per call: ParticleStepper": frame_by_frame(stepper_frame),
@@ -117,10 +117,23 @@ def run(*, quick: bool = False) -> list[dict]:
         "turbulence": runner(turbulence),
         "turbulence, dense": runner(flowjax.TurbulentField(state, cull=False)),
     }
-    times = {k: float("inf") for k in parts}
-    for _ in range(3):
+    # Every goal is judged in every round (its slowest round, or its largest ratio within
+    # a round); the value is the fastest round, with the spread in the notes.
+    rounds = 2 if quick else 5
+    per_round = {k: [] for k in parts}
+    for _ in range(rounds):
         for k, go in parts.items():
-            times[k] = min(times[k], best_time(go, 1))
+            per_round[k].append(best_time(go, 1))
+    times = {k: min(v) for k, v in per_round.items()}
+
+    def fps_spread(key):
+        rates = [frames / s for s in per_round[key]]
+        return f"frame/s over {rounds} rounds, min / median / max {spread(rates)}"
+
+    def ratios(key):
+        # Per round, the loop's time over the many-frame call's in the same round.
+        return [a / b for a, b in zip(per_round[key], per_round["both"])]
+
     t = times["both"]
     fps = frames / t
     pairs = pairs_per_particle(turbulence, 256, int(turbulence.grid_overflow()))
@@ -156,8 +169,8 @@ def run(*, quick: bool = False) -> list[dict]:
             ratio=times[key] / t,
             peak_fraction=of_peak(times[key] / frames),
             goal=goal,
-            met=None if quick or goal is None else times[key] <= 1.1 * t,
-            notes=notes,
+            met=None if quick or goal is None else max(ratios(key)) <= 1.1,
+            notes=f"{notes}; ratio per round, min / median / max {spread(ratios(key))}",
         )
 
     n_np = min(n, 5000)
@@ -176,10 +189,11 @@ def run(*, quick: bool = False) -> list[dict]:
             peak_fraction=of_peak(t / frames),
             goal=">= 30 frame/s",
             # A quick run's smaller problem does not measure the goal: no verdict.
-            met=None if quick else fps >= 30,
+            met=None if quick else frames / max(per_round["both"]) >= 30,
             notes=(
                 f"{t / frames * 1e3:.0f} ms per frame; {flop_per_frame(pairs)} FLOP per "
-                f"particle and frame ({pairs} vortex terms per evaluation)"
+                f"particle and frame ({pairs} vortex terms per evaluation); "
+                f"{fps_spread('both')}"
             ),
         ),
         row(
@@ -192,10 +206,11 @@ def run(*, quick: bool = False) -> list[dict]:
             ratio=frames / times["both, full box"] * t_np,
             peak_fraction=of_peak(times["both, full box"] / frames),
             goal=">= 30 frame/s",
-            met=None if quick else frames / times["both, full box"] >= 30,
+            met=None if quick else frames / max(per_round["both, full box"]) >= 30,
             notes=(
                 f"{times['both, full box'] / frames * 1e3:.0f} ms per frame; the lattice's "
-                "gathers in random particle order miss the caches more than over its centre"
+                "gathers in random particle order miss the caches more than over its centre; "
+                f"{fps_spread('both, full box')}"
             ),
         ),
         per_call(
