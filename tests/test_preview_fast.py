@@ -27,8 +27,13 @@ import flowjax
 from flowjax._kernels._cull import (
     CELL_MARGIN,
     SPILL,
-    culled_velocities,
+    _group_slots,
+    _window_class,
+    build_table,
     default_cells_per_radius,
+    dense_velocities,
+    table_velocities,
+    window_widths,
 )
 
 from .helpers import parametrize
@@ -98,8 +103,7 @@ def blob_sum(position, axis, radius, weight, x):
 
 @functools.partial(jax.jit, static_argnames=("cells_per_radius", "table_size"))
 def _culled(x, position, axis, radius, weight, active, *, cells_per_radius, table_size):
-    return culled_velocities(
-        x,
+    table = build_table(
         position,
         axis,
         radius,
@@ -109,14 +113,22 @@ def _culled(x, position, axis, radius, weight, active, *, cells_per_radius, tabl
         cells_per_radius=cells_per_radius,
         active=active,
     )
+    return table_velocities(table, x), table.overflow, table.direct
 
 
-def culled(x, position, axis, radius, weight, active, cells_per_radius=None, table_size=None):
+def culled(
+    x, position, axis, radius, weight, active, cells_per_radius=None, table_size=None, direct=None
+):
     """The culled sum and the overflow: the table's build and its sum as one compiled
     program per table setting. `active` is always given (the default is `weight != 0`)
-    and the settings always passed, so that every check with the default ones shares it."""
+    and the settings always passed, so that every check with the default ones shares it.
+    `direct`: whether the cells must be numbered inside their box (True) or hashed."""
     args = (x, position, axis, radius, weight, active)
-    return _culled(*args, cells_per_radius=cells_per_radius, table_size=table_size)
+    settings = dict(cells_per_radius=cells_per_radius, table_size=table_size)
+    got, overflow, numbered = _culled(*args, **settings)
+    if direct is not None:
+        assert bool(numbered) == direct
+    return got, overflow
 
 
 def test_reference_is_the_public_blob(x64):
@@ -148,7 +160,10 @@ def test_table_equals_every_vortex(x64, s, size):
     pos[:10] = np.round(pos[:10] / h) * h
     pos[10:15, 0] = np.round(pos[10:15, 0] / h) * h
     x = hard_points(rng, pos, r, h)
-    got, overflow = culled(x, pos, axis, r, w, w != 0, cells_per_radius=s, table_size=size)
+    # The vortices' cells fit their table: numbered inside their box, one cell a bucket.
+    got, overflow = culled(
+        x, pos, axis, r, w, w != 0, cells_per_radius=s, table_size=size, direct=True
+    )
     assert int(overflow) == 0
     ref = blob_sum(pos, axis, r, w, x)
     assert np.abs(ref).max() > 1e-2
@@ -168,28 +183,32 @@ def test_far_vortices_and_negative_cells(x64):
             hard_points(rng, far[0][:20], far[2][:20], 0.1, n=N // 2),
         ]
     )
-    got, overflow = culled(x, pos, axis, r, w, w != 0)
+    # The box of their cells is far larger than the table: the cells are hashed, and
+    # cells of both groups share buckets.
+    got, overflow = culled(x, pos, axis, r, w, w != 0, direct=False)
     assert int(overflow) == 0
     np.testing.assert_allclose(got, blob_sum(pos, axis, r, w, x), rtol=0, atol=1e-13)
 
 
 # Active vortices, all overlapping the same cells: more than fit in them.
-@pytest.mark.parametrize("c", [12, C])
+@pytest.mark.parametrize("c", [40, C])
 def test_overflow_counted_and_exact(x64, c):
-    # All active vortices overlap the same cells, more than `CELLS` of them share one
-    # bucket: the rest are counted, and summed besides the table (up to SPILL of them,
-    # c = 12) or the batch is dense (more than SPILL, c = C).
+    # All active vortices overlap the same cells, more than `CELLS` of them: the rest
+    # are counted, and summed besides the table (up to SPILL of them: 40 vortices in
+    # cells numbered one per bucket leave 8 out) or the batch is dense (more than SPILL:
+    # 64 vortices hashed into a table of 64 buckets, where cells share buckets).
     rng = np.random.default_rng(3)
     pos, axis, r, w = vortices(rng, hi=0.05, radius=(0.2, 0.3))
     active = np.arange(C) < c
     w = np.where(active, w, 0.0)
     x = rng.uniform(-0.3, 0.4, (N, 3))
-    got, overflow = culled(x, pos, axis, r, w, active)
-    assert c - CELLS <= int(overflow) <= c
-    if c == 12:
-        assert 0 < int(overflow) <= SPILL  # the spilled vortices summed besides the table
+    if c == 40:
+        got, overflow = culled(x, pos, axis, r, w, active, direct=True)
+        assert int(overflow) == c - CELLS  # the spilled vortices summed besides the table
+        assert int(overflow) <= SPILL
     else:
-        assert int(overflow) > SPILL  # the dense sum
+        got, overflow = culled(x, pos, axis, r, w, active, table_size=64, direct=False)
+        assert SPILL < int(overflow) <= c  # the dense sum
     np.testing.assert_allclose(got, blob_sum(pos, axis, r, w, x), rtol=0, atol=1e-13)
 
 
@@ -333,8 +352,55 @@ def test_float32_far_from_origin():
     np.testing.assert_allclose(got, ref, rtol=0, atol=1e-5)
 
 
+def test_points_grouped_by_window(x64):
+    # More points than one chunk: they are grouped by the window their cell needs (a
+    # stable counting sort, the points of empty cells left out), summed chunk by chunk
+    # and put back. The values and their gradients (with respect to the points and the
+    # vortex weights, through the gathers of the grouping) equal the dense sum's, with
+    # points in crowded, sparse and empty cells, and in every order.
+    rng = np.random.default_rng(13)
+    pos, axis, r, w = vortices(rng, hi=0.55, radius=(0.1, 0.25))
+    x = np.concatenate(
+        [
+            rng.uniform(0.0, 0.55, (3000, 3)),  # among the vortices
+            rng.uniform(-3.0, 4.0, (2000, 3)),  # mostly far from all of them
+            hard_points(rng, pos, r, 0.1, n=N),
+        ]
+    )
+    x = x[rng.permutation(x.shape[0])]
+    active = w != 0
+
+    def loss(x, w, cull):
+        if cull:
+            table = build_table(pos, axis, r, w, cell_capacity=CELLS, active=active)
+            v = table_velocities(table, x)
+        else:
+            v = dense_velocities(x, pos, axis, r, w)
+        return jnp.sum(jnp.sin(3.0 * v)), v
+
+    grad = jax.jit(jax.value_and_grad(loss, argnums=(0, 1), has_aux=True), static_argnums=2)
+    (_, got), (gx, gw) = grad(x, w, True)
+    (_, want), (hx, hw) = grad(x, w, False)
+    np.testing.assert_allclose(got, blob_sum(pos, axis, r, w, x), rtol=0, atol=1e-13)
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-13)
+    np.testing.assert_allclose(gx, hx, rtol=0, atol=1e-11)
+    np.testing.assert_allclose(gw, hw, rtol=0, atol=1e-11)
+    table = build_table(pos, axis, r, w, cell_capacity=CELLS, active=active)
+    assert int(table.overflow) == 0 and bool(table.direct)  # the culled sum alone
+    _, cls = _window_class(table, jnp.asarray(x))
+    cls = np.asarray(cls)
+    # Every window is used, and some points are in empty cells.
+    assert set(np.unique(cls)) == set(range(len(window_widths(CELLS)) + 1))
+    # The grouping is numpy's stable sort by window, without the empty cells.
+    slot, _ = _group_slots(jnp.asarray(cls), len(window_widths(CELLS)))
+    slot = np.asarray(slot)
+    order = np.argsort(np.where(cls > 0, cls, 99), kind="stable")[: np.sum(cls > 0)]
+    np.testing.assert_array_equal(slot[order], np.arange(order.size))
+    assert np.all(slot[cls == 0] >= x.shape[0])
+
+
 # The baked mean flow: `GridField.evaluate_many` reads the lattice for all points at once
-# (8 gathers of node rows and a weighted sum), and must equal the per-point `__call__`
+# (one gather of each cell's 8 corners and a weighted sum), and must equal the per-point `__call__`
 # and an independent interpolation.
 
 LOWER, UPPER, SHAPE = np.array([-1.0, -0.5, 0.2]), np.array([1.0, 0.7, 2.0]), (9, 7, 11)
@@ -395,7 +461,7 @@ def _lattice_checks(field, x, t, inside):
     ],
 )
 def test_lattice_batched_equals_per_point(x64, kind, outside):
-    # The batched lookup (8 gathers of node rows and a weighted sum) and the batched curl
+    # The batched lookup (one gather of the corners and a weighted sum) and the batched curl
     # (stencils contracted slice by slice) against the per-point paths (the curl's by
     # `tensordot`), on random values and coefficients, at nodes, faces, corners and outside.
     rng = np.random.default_rng(10)

@@ -137,7 +137,8 @@ class GridField(_AbstractGridField):
     - `"fallback"`: `fallback(x, t)`, typically the analytic field that was baked.
 
     The interpolation is one kernel for any number of points (`flowjax/_kernels/_lattice.py`,
-    which says why it is arranged as it is): 8 gathers of node rows and a weighted sum.
+    which says why it is arranged as it is): one gather of the 8 corners of each point's
+    cell and a weighted sum.
     `__call__` reads one point with it, and [`flowjax.advect`][] and [`flowjax.sample`][]
     all of theirs at once (`evaluate_many`), so both give the same values.
 

@@ -7,25 +7,39 @@ largest radius, static). Every vortex is listed in each cell that its support sp
 overlaps (an exact sphere-box test with a small conservative margin), and the listing is
 sorted by cell, so a cell's vortices lie next to each other together with their
 attributes. A point then reads, from each attribute's column of the table, ONE contiguous
-window of `cell_capacity` entries starting at its own cell's first entry and sums those
-vortices: no neighbour cells, no indirection, and the cost per point is `cell_capacity`
-pairs whatever the number of vortices far away.
+window of entries starting at its own cell's first entry and sums those vortices: no
+neighbour cells, no indirection, and the cost per point is set by the vortices listed
+in its cell, whatever the number of vortices far away.
 
-Cells are found through a hash table of `table_size` buckets, so every shape is static
-(it works inside `jit`, `scan` and `grad`, and never retraces as vortices move), and the
-grid is unbounded. Each entry stores a key of its cell, so a point skips the entries of
-other cells that share its bucket: collisions cost slots, never correctness. Vortices
-that do not fit in some cell they overlap (more than `cell_capacity` entries in its
-bucket) are taken out of the table and, up to `SPILL` of them, summed at every point
-besides the culled sum; beyond that the whole batch is evaluated exactly by the dense sum
-instead: the result is never silently wrong.
+Cells are found through a table of `table_size` buckets, so every shape is static (it
+works inside `jit`, `scan` and `grad`, and never retraces as vortices move), and the
+grid is unbounded. When the box of cells the vortices overlap has at most `table_size`
+cells (the usual case), each cell is numbered inside that box: one cell per bucket, so a
+bucket lists exactly the vortices of its cell. Otherwise (vortices spread far apart) the
+cells are hashed into the buckets. Each entry stores a key of its cell, so a point skips
+the entries of other cells that share its bucket: collisions cost slots, never
+correctness. Vortices that do not fit in some cell they overlap (more than
+`cell_capacity` entries in its bucket) are taken out of the table and, up to `SPILL` of
+them, summed at every point besides the culled sum; beyond that the whole batch is
+evaluated exactly by the dense sum instead: the result is never silently wrong.
+
+`cell_capacity` is set by the most crowded cell, but most cells list fewer vortices, and
+many points have none near them. So the points are grouped, before they are summed, by
+the window their bucket needs (`window_widths`: the capacity and shorter ones, from 16
+entries up): a stable counting sort of the points by window, the points of empty buckets
+left out (their sum is exactly zero). Each chunk of grouped points reads the window of
+its most crowded point, and the values go back to the points' order. The result is the
+same sum whichever chunk a point lands in: a longer window only adds entries of other
+cells, which contribute exactly zero.
 """
+
+import functools as ft
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Float, Int
+from jaxtyping import Array, Bool, Float, Int
 
 from .._misc import filter_jit
 from ._chunks import chunk_size, map_chunks
@@ -97,6 +111,33 @@ def _hash(cells: Int[Array, "... 3"], table_size: int) -> Int[Array, "..."]:
     if bits == 0:
         return jnp.zeros(h.shape, jnp.int32)
     return (h >> jnp.uint32(32 - bits)).astype(jnp.int32)
+
+
+# The most cells along an axis of a box of cells indexed directly (`_cell_box`).
+_MAX_BOX_EXTENT = 1 << 10
+
+
+def _cell_box(lo, active, s: int, size: int, xp=jnp):
+    """The box of cells that the active vortices' stencils span (`lo` the first cell of
+    each stencil), its extent, and whether its cells fit in a table of `size` buckets:
+    then the cells are numbered directly inside the box (no two cells share a bucket,
+    so a bucket lists exactly the vortices of its cell), else hashed."""
+    far = _MAX_CELL
+    first = xp.min(xp.where(active[:, None], lo, far), axis=0)
+    last = xp.max(xp.where(active[:, None], lo + 2 * s, -far), axis=0)
+    span = last - first + 1
+    extent = xp.clip(span, 1, _MAX_BOX_EXTENT)
+    direct = xp.all(span <= _MAX_BOX_EXTENT) & (extent[0] * extent[1] * extent[2] <= size)
+    return first.astype(xp.int32), extent.astype(xp.int32), direct
+
+
+def _bucket(cells, first, extent, direct, size: int):
+    # The bucket of each cell: its number inside the box (`size`, an empty bucket, for
+    # a cell outside it) when the box is `direct`, else its hash.
+    d = cells - first
+    inside = jnp.all((d >= 0) & (d < extent), axis=-1)
+    number = (d[..., 0] * extent[1] + d[..., 1]) * extent[2] + d[..., 2]
+    return jnp.where(direct, jnp.where(inside, number, size), _hash(cells, size))
 
 
 def _cells(x: Float[Array, "... 3"], h: Float[Array, ""]) -> Int[Array, "... 3"]:
@@ -181,11 +222,16 @@ def table_occupancy(
     touch = (np.sum(gap * gap, axis=-1) < ((reach + 1e-3 * h) ** 2)[:, None]) | clipped
     touch &= active[:, None]
     vortex = np.broadcast_to(np.arange(c)[:, None], touch.shape)[touch]
-    bits = int(np.log2(size))
-    with np.errstate(over="ignore"):
-        k = cand[touch].astype(np.uint32) * _PRIMES
-        hashed = (k[:, 0] ^ k[:, 1] ^ k[:, 2]) * _GOLDEN
-    bucket = (hashed >> np.uint32(32 - bits)).astype(np.int64) if bits else hashed * 0
+    first, extent, direct = _cell_box(lo, active, s, size, xp=np)
+    if direct:
+        d = (cand[touch] - first).astype(np.int64)
+        bucket = (d[:, 0] * extent[1] + d[:, 1]) * extent[2] + d[:, 2]
+    else:
+        bits = int(np.log2(size))
+        with np.errstate(over="ignore"):
+            k = cand[touch].astype(np.uint32) * _PRIMES
+            hashed = (k[:, 0] ^ k[:, 1] ^ k[:, 2]) * _GOLDEN
+        bucket = (hashed >> np.uint32(32 - bits)).astype(np.int64) if bits else hashed * 0
     order = np.argsort(bucket, kind="stable")
     bucket, vortex = bucket[order], vortex[order]
     first = np.r_[True, bucket[1:] != bucket[:-1]]
@@ -218,7 +264,11 @@ class VortexTable(eqx.Module):
     """
 
     cell: Float[Array, ""]
+    first: Int[Array, "3"]
+    extent: Int[Array, "3"]
+    direct: Bool[Array, ""]
     start: Int[Array, " T+1"]
+    count: Int[Array, " T+1"]
     columns: Float[Array, "8 m+K"]
     spill: Float[Array, "S 8"]
     overflow: Int[Array, ""]
@@ -289,7 +339,9 @@ def build_table(
 
     # Candidate pairs sorted by bucket (unused pairs last, in bucket `size`), stably.
     m = c * m_per
-    bucket = jnp.where(touch, _hash(cand, size), size).reshape(-1)
+    first_cell, extent, direct = _cell_box(lo, active, s, size)
+    bucket = _bucket(cand, first_cell, extent, direct, size)
+    bucket = jnp.where(touch, bucket, size).reshape(-1)
     if size <= packed_table_size(c, s):
         # One 32-bit key (bucket, pair index): a single-operand sort.
         bits = _pair_bits(c, s)
@@ -304,15 +356,17 @@ def build_table(
     vortex = pair // m_per
     offset = pair - vortex * m_per
     i = jnp.arange(m, dtype=jnp.int32)
-    first = jnp.concatenate([jnp.ones(1, bool), sorted_bucket[1:] != sorted_bucket[:-1]])
-    rank = i - jax.lax.cummax(jnp.where(first, i, 0))
+    start = jnp.full(size + 1, m, jnp.int32).at[sorted_bucket].min(i)
+    rank = i - start[sorted_bucket]
     used = sorted_bucket < size
     late = used & (rank >= cell_capacity)
     # A vortex that misses any of its cells leaves the table altogether (zero weight
     # there) and is summed at every point instead: never counted twice, never dropped.
     spilled = jnp.zeros(c + 1, bool).at[jnp.where(late, vortex, c)].set(True)[:c]
     overflow = jnp.sum(spilled, dtype=jnp.int32)
-    start = jnp.full(size + 1, m, jnp.int32).at[sorted_bucket].min(i)
+    # Bucket `size` (the unused pairs; the cells outside a direct box) lists nothing.
+    start = start.at[size].set(m)
+    count = jnp.zeros(size + 1, jnp.int32).at[sorted_bucket].add(1).at[size].set(0)
 
     packed = _packed(position, axis, radius, weight)
     keep = used & ~spilled[vortex]
@@ -321,16 +375,16 @@ def build_table(
     # contiguous, so the sum runs at unit stride (a row per entry, read as one window of
     # `cell_capacity` rows, was 1.2-1.5x slower with the same sums, measured). The weight
     # is folded into the axis: one attribute fewer to read per entry (1.15x, measured).
-    weighted_axis = packed[vortex, 3:6] * jnp.where(keep, packed[vortex, 7], 0.0)[:, None]
+    attributes = packed.T[:, vortex]
+    kept = jnp.where(keep, attributes[7], 0.0)
     columns = jnp.concatenate(
         [
-            packed[vortex, :3],
-            weighted_axis,
-            packed[vortex, 6:7],
-            _cell_key(cell).astype(dtype)[:, None],
+            attributes[:3],
+            attributes[3:6] * kept,
+            attributes[6:7],
+            _cell_key(cell).astype(dtype)[None],
         ],
-        axis=1,
-    ).T
+    )
     # Inert entries (zero axis, unit 1 / radius^2, a key (0.5) that matches no cell) pad
     # the end, so a window starting at any entry stays in bounds.
     inert = jnp.asarray([0, 0, 0, 0, 0, 0, 1, 0.5], dtype)
@@ -343,7 +397,11 @@ def build_table(
     spill = packed[which]
     return VortexTable(
         h,
+        first_cell,
+        extent,
+        direct,
         start,
+        count,
         columns,
         spill,
         overflow,
@@ -381,26 +439,143 @@ def _window_sum(x, px, py, pz, ax, ay, az, inv_r2, w):
     return total.reshape(3, -1).T
 
 
-def _table_chunk(table: VortexTable, x):
-    k = table.cell_capacity
+def _window_sum_at(table: VortexTable, x, start, width: int):
+    # The table's sum at the points `x` whose buckets start at `start`, each reading the
+    # first `width` entries of its bucket: exact for every point whose bucket lists at
+    # most `width` entries. One slab of `(_ROW, width)` entries per point (every
+    # attribute's window at once) read by a single gather. Entries past the bucket's end
+    # need no mask: they belong to other cells, whose keys differ or which are 256 cells
+    # away (zero contribution); empty buckets start at the inert entries.
     size = table.columns.shape[1]
-    cells = _cells(x, table.cell)
-    start = jnp.minimum(table.start[_hash(cells, table.table_size)], size - k)
-    # One contiguous window of K entries per point and attribute, read from the flat
-    # columns by a single gather. Entries past the bucket's end need no mask: they belong
-    # to other cells, whose keys differ or which are 256 cells away (zero contribution);
-    # empty buckets start at the inert entries.
+    start = jnp.minimum(start, size - width)
     dims = jax.lax.GatherDimensionNumbers(
-        offset_dims=(2,), collapsed_slice_dims=(), start_index_map=(0,)
+        offset_dims=(1, 2), collapsed_slice_dims=(), start_index_map=(1,)
     )
-    first = start[:, None] + size * jnp.arange(_ROW, dtype=start.dtype)
     window = jax.lax.gather(
-        table.columns.reshape(-1), first[..., None], dims, (k,), mode="promise_in_bounds"
+        table.columns, start[:, None], dims, (_ROW, width), mode="promise_in_bounds"
     )
     cols = [window[:, j] for j in range(_ROW)]
-    mine = cols[7] == _cell_key(cells).astype(x.dtype)[:, None]
+    mine = cols[7] == _cell_key(_cells(x, table.cell)).astype(x.dtype)[:, None]
     # The weight is in the axis; a match of the key selects the entry.
     return _window_sum(x, *cols[:7], mine.astype(x.dtype))
+
+
+def _table_bucket(table: VortexTable, x):
+    return _bucket(_cells(x, table.cell), table.first, table.extent, table.direct, table.table_size)
+
+
+def _table_chunk(table: VortexTable, x, width: int | None = None):
+    # The table's sum at the points `x`, each reading `width` entries (default: all
+    # `cell_capacity`) of its bucket.
+    start = table.start[_table_bucket(table, x)]
+    return _window_sum_at(table, x, start, table.cell_capacity if width is None else width)
+
+
+# The windows a chunk of points may read: steps of about 1.5x from `MIN_WINDOW` entries
+# (a shorter window costs as much per point on CPU) up to the capacity, the largest
+# `MAX_WINDOWS` of them.
+MIN_WINDOW = 16
+MAX_WINDOWS = 6
+# Points ranked together when they are grouped by window (`_group_slots`): ranks within
+# a block fit 5 bits, so the ranks of six windows share one 32-bit integer.
+_RANK_BLOCK = 16
+_RANK_BITS = 5
+
+
+def window_widths(capacity: int) -> tuple[int, ...]:
+    """The window widths of a table of `cell_capacity` entries, shortest first."""
+    widths, w = [], MIN_WINDOW
+    while w < capacity:
+        widths.append(w)
+        w = w * 3 // 2 if w & (w - 1) == 0 else w * 4 // 3
+    return (*widths, capacity)[-MAX_WINDOWS:]
+
+
+def _window_class(table: VortexTable, x) -> tuple[Int[Array, " n"], Int[Array, " n"]]:
+    # Each point's bucket start, and the window it needs: 0 where its bucket is empty
+    # (the sum is zero), else `1 + j` for the shortest of `window_widths` that holds its
+    # bucket's entries.
+    bucket = _table_bucket(table, x)
+    start, need = table.start[bucket], table.count[bucket]
+    widths = window_widths(table.cell_capacity)
+    cls = (need > 0).astype(jnp.int32)
+    for w in widths[:-1]:
+        cls = cls + (need > w)
+    return start, cls
+
+
+def _group_slots(cls: Int[Array, " n"], classes: int) -> tuple[Int[Array, " n"], Array]:
+    # A stable counting sort of the points by class, the empty class (0) left out: the
+    # slot of each point (`n` or more, out of range, for class 0) and the first slot of
+    # each class `1..classes`. Ranks are counted in blocks of `_RANK_BLOCK` points, the
+    # counts of all classes packed in one integer (one scan for all of them).
+    n = cls.shape[0]
+    pad = (-n) % _RANK_BLOCK
+    c = jnp.concatenate([cls, jnp.zeros(pad, cls.dtype)]).reshape(-1, _RANK_BLOCK)
+    k = jnp.maximum(c - 1, 0)
+    shift = (_RANK_BITS * k).astype(jnp.uint32)
+    packed = jnp.where(c > 0, jnp.uint32(1) << shift, jnp.uint32(0))
+    inclusive = jax.lax.associative_scan(jnp.add, packed, axis=1)
+    mask = jnp.uint32((1 << _RANK_BITS) - 1)
+    fields = jnp.uint32(_RANK_BITS) * jnp.arange(classes, dtype=jnp.uint32)
+    # Points of each class per block, (blocks, classes); the first slot of each class,
+    # and of each class's points in each block.
+    per_block = ((inclusive[:, -1:] >> fields) & mask).astype(jnp.int32)
+    totals = jnp.sum(per_block, axis=0)
+    first = jnp.cumsum(totals) - totals
+    base = (first + jnp.cumsum(per_block, axis=0) - per_block).reshape(-1)
+    within = (((inclusive - packed) >> shift) & mask).astype(jnp.int32)
+    block = jnp.arange(c.shape[0], dtype=jnp.int32)[:, None]
+    slot = base[block * classes + k] + within
+    return jnp.where(c > 0, slot, n + pad).reshape(-1)[:n], first
+
+
+def _culled(table: VortexTable, points):
+    # The table's sum at every point, each chunk of points reading the shortest window
+    # that holds all its points' buckets: the points are grouped by the window they need
+    # (a stable counting sort; the points of empty buckets, exactly zero, left out), the
+    # groups evaluated chunk by chunk, and the values put back in the points' order.
+    n = points.shape[0]
+    chunk = chunk_size(POINT_CHUNK)
+    widths = window_widths(table.cell_capacity)
+    start, cls = _window_class(table, jax.lax.stop_gradient(points))
+    branches = [lambda p, s: jnp.zeros_like(p)] + [
+        ft.partial(_window_sum_at, table, width=w) for w in widths
+    ]
+    if n <= chunk:
+        return jax.lax.switch(jnp.max(cls), branches, points, start)
+    slot, first = _group_slots(cls, len(widths))
+    slots = -(-n // chunk) * chunk
+    which = jnp.zeros(slots, jnp.int32).at[slot].set(jnp.arange(n, dtype=jnp.int32), mode="drop")
+    # A chunk's window is that of the class of its last slot (classes are in increasing
+    # order), at most the largest present; chunks past the last grouped point read none.
+    last = jnp.arange(1, slots // chunk + 1, dtype=jnp.int32) * chunk - 1
+    grouped = jnp.sum(cls > 0)
+    chunk_class = jnp.minimum(jnp.sum(last[:, None] >= first[None, :], axis=1), jnp.max(cls))
+    chunk_class = jnp.where(last - chunk + 1 < grouped, chunk_class, 0)
+
+    def one(args):
+        p, s, k = args
+        return jax.lax.switch(k, branches, p, s)
+
+    args = (points[which].reshape(-1, chunk, 3), start[which].reshape(-1, chunk), chunk_class)
+    values = jax.lax.map(one, args).reshape(-1, 3)
+    mine = values.at[jnp.minimum(slot, slots - 1)].get(mode="promise_in_bounds")
+    return jnp.where((cls > 0)[:, None], mine, 0.0)
+
+
+def window_terms(table: VortexTable, points) -> float:
+    """The table entries that `table_velocities` reads per point at `points`, on average
+    (each grouped chunk's window; none at the points of empty buckets): the vortex terms
+    of the culled sum, counted on the host for a benchmark's FLOPs."""
+    cls = np.asarray(_window_class(table, jnp.asarray(points, table.columns.dtype))[1])
+    widths = np.asarray((0, *window_widths(table.cell_capacity)))
+    chunk = chunk_size(POINT_CHUNK)
+    if cls.size <= chunk:
+        return float(widths[cls.max(initial=0)])
+    grouped = np.sort(cls[cls > 0])
+    grouped = np.concatenate([grouped, np.zeros((-grouped.size) % chunk, grouped.dtype)])
+    return float(widths[grouped.reshape(-1, chunk).max(axis=1)].sum() * chunk / cls.size)
 
 
 def dense_velocities(points, position, axis, radius, weight) -> Float[Array, "n 3"]:
@@ -419,11 +594,11 @@ def table_velocities(table: VortexTable, points: Float[Array, "n 3"]) -> Float[A
     spill = [table.spill[:, j] for j in range(8)]
 
     def culled(x):
-        return map_chunks(lambda p: _table_chunk(table, p), x, chunk_size(POINT_CHUNK))
+        return _culled(table, x)
 
     def with_spill(x):
         chunk = chunk_size(POINT_CHUNK)
-        return map_chunks(lambda p: _table_chunk(table, p) + _blob_sum(p, *spill), x, chunk)
+        return _culled(table, x) + map_chunks(lambda p: _blob_sum(p, *spill), x, chunk)
 
     def dense(x):
         return dense_velocities(x, *table.vortices)

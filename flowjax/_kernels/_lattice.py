@@ -10,11 +10,14 @@ plain sum over all 64 B-splines of the potential for the curl.
 
 Why they are arranged so (CPU, measured in one process each):
 
-- Node values are read as one gather of a node *row* per stencil node, with the cell's
-  index computed once: on CPU this is markedly faster than `dynamic_slice` of the cell or
+- Node values are read with the cell's index computed once, by one gather per point of
+  the slab of the cell's 8 corners (the lattice seen as `(nx, ny, 3 nz)`: 2 x 2 rows of
+  6 numbers). On CPU that is markedly faster than `dynamic_slice` of the cell or
   `jax.scipy.ndimage.map_coordinates` (an RK4 step of 10^5 particles on a 128^3 lattice:
-  34 ms against 76 ms and 106 ms, per point under `vmap`; 8 row gathers and a weighted
-  sum for all points at once were about 4 times faster again).
+  34 ms against 76 ms and 106 ms, per point under `vmap`); 8 gathers of a node row each,
+  for all points at once, were about 4 times faster again, and the one slab gather is
+  1.3-1.6x faster than those 8 (10^5 points on a 128^3 lattice: 2.5 against 4.1 ms over
+  the whole box, 1.2 against 1.6 ms over its centre).
 - Contractions are written out as sums of weighted slices, which XLA fuses into
   elementwise passes over the points. Written as per-point `dot`/`tensordot` and batched
   by `vmap`, they become batched products of a few numbers each, which XLA's CPU backend
@@ -27,7 +30,6 @@ Why they are arranged so (CPU, measured in one process each):
 """
 
 import jax.numpy as jnp
-import numpy as np
 from jax import lax
 from jaxtyping import Array, Float, Int
 
@@ -52,35 +54,35 @@ def cell_and_fraction(
     return cell.astype(jnp.int32), frac
 
 
-def _corner_offsets(shape: tuple[int, int, int]) -> np.ndarray:
-    # Offsets, in a C-ordered flattening of an array of `shape`, of a cell's 8 corner
-    # nodes relative to its first, in the order (dx, dy, dz) = the bits of the index.
-    r = np.arange(2)
-    ny, nz = shape[1], shape[2]
-    return ((r[:, None, None] * ny + r[None, :, None]) * nz + r[None, None, :]).reshape(-1)
-
-
 def trilinear(
-    values: Float[Array, "nx ny nz 3"],
+    values: Float[Array, "nx ny nz c"],
     lower: Float[Array, "3"],
     upper: Float[Array, "3"],
     x: Float[Array, "n 3"],
-) -> Float[Array, "n 3"]:
+) -> Float[Array, "n c"]:
     """The trilinear interpolant of node `values` at points `x` of the closed box
     `[lower, upper]` (Gates 1994, section 4.6: a mean flow sampled on a lattice)."""
     shape = values.shape[:3]
+    comps = values.shape[3]
     x = materialize(x)
     cell, f = cell_and_fraction(lower, upper, shape, x)
-    base = (cell[:, 0] * shape[1] + cell[:, 1]) * shape[2] + cell[:, 2]
-    rows = values.reshape(-1, 3)
+    # Seen as (nx, ny, c nz), a cell's 8 corners are 2 x 2 rows of 2 c contiguous
+    # numbers: one gather of that slab per point. The cell is clipped into the lattice,
+    # so the slab is always in bounds.
+    flat = values.reshape(shape[0], shape[1], comps * shape[2])
+    starts = jnp.stack([cell[:, 0], cell[:, 1], comps * cell[:, 2]], axis=-1)
+    dims = lax.GatherDimensionNumbers(
+        offset_dims=(1, 2, 3), collapsed_slice_dims=(), start_index_map=(0, 1, 2)
+    )
+    corners = lax.gather(flat, starts, dims, (2, 2, 2 * comps), mode="promise_in_bounds")
+    corners = corners.reshape(-1, 2, 2, 2, comps)
     g = 1.0 - f
     wx, wy, wz = ((g[:, d : d + 1], f[:, d : d + 1]) for d in range(3))
-    out = jnp.zeros(x.shape, jnp.result_type(x, rows))
-    for k, offset in enumerate(_corner_offsets(shape)):
-        dx, dy, dz = (k >> 2) & 1, (k >> 1) & 1, k & 1
-        # `base + offset` is a node of the lattice: the cell is clipped into it.
-        node = rows.at[base + int(offset)].get(mode="promise_in_bounds")
-        out = out + (wx[dx] * wy[dy] * wz[dz]) * node
+    out = jnp.zeros((x.shape[0], comps), jnp.result_type(x, values))
+    for dx in range(2):
+        for dy in range(2):
+            for dz in range(2):
+                out = out + (wx[dx] * wy[dy] * wz[dz]) * corners[:, dx, dy, dz]
     return materialize(out)
 
 

@@ -10,12 +10,13 @@ indexing, the dense vortex sum).
 **FLOPs per particle and frame** (`flop_per_frame`), counted as the kernels are written:
 four RK4 stages, each a trilinear lookup (`TRILINEAR_FLOP`: the cell coordinates, 9;
 the eight corner weights, 12; the eight weighted corners of three components, 48) and
-the turbulence table's window of vortex terms (`pairs_per_particle` of the turbulence
-suite: `cell_capacity` entries, whatever the vortices near the particle, at the
-turbulence suite's 29 FLOP each), and the RK4 combination (`RK4_FLOP`: the stage points
-and the weighted sum, 24 per stage). The fraction of peak of a preview row is that count
-per second against the float32 peak measured in the same run: a frame's gathers (the
-lattice's corners, the table's entries), not its arithmetic, set its time.
+the turbulence table's entries read (`pairs_per_particle` of the turbulence suite: on
+average over the particles, each chunk of them reading the window its cells need and
+none where no vortex is near, at the turbulence suite's 29 FLOP each), and the RK4
+combination (`RK4_FLOP`: the stage points and the weighted sum, 24 per stage). The
+fraction of peak of a preview row is that count per second against the float32 peak
+measured in the same run: a frame's gathers (the lattice's corners, the table's
+entries), not its arithmetic, set its time.
 """
 
 import numpy as np
@@ -27,7 +28,7 @@ TRILINEAR_FLOP = 9 + 12 + 48
 RK4_FLOP = 24
 
 
-def flop_per_frame(pairs: int) -> int:
+def flop_per_frame(pairs: float) -> float:
     """FLOPs of one particle's RK4 frame through the baked flow plus `pairs` vortex
     terms per evaluation."""
     from ._turbulence import FLOP_PER_PAIR
@@ -136,11 +137,14 @@ def run(*, quick: bool = False) -> list[dict]:
 
     t = times["both"]
     fps = frames / t
-    pairs = pairs_per_particle(turbulence, 256, int(turbulence.grid_overflow()))
-    flop = n * flop_per_frame(pairs)  # per frame, every particle
+    overflow = int(turbulence.grid_overflow())
+    # Table entries read per particle and evaluation, at the first positions of each
+    # set of particles (they move little over the frames).
+    pairs = pairs_per_particle(turbulence, 256, overflow, x0)
+    pairs_full = pairs_per_particle(turbulence, 256, overflow, x_full)
 
-    def of_peak(seconds_per_frame):
-        return peak_fraction(flop / seconds_per_frame)
+    def of_peak(seconds_per_frame, terms=pairs):
+        return peak_fraction(n * flop_per_frame(terms) / seconds_per_frame)
 
     values = np.asarray(baked.values, np.float32)
     lo, hi = np.asarray(grid.lower), np.asarray(grid.upper)
@@ -191,8 +195,8 @@ def run(*, quick: bool = False) -> list[dict]:
             # A quick run's smaller problem does not measure the goal: no verdict.
             met=None if quick else frames / max(per_round["both"]) >= 30,
             notes=(
-                f"{t / frames * 1e3:.0f} ms per frame; {flop_per_frame(pairs)} FLOP per "
-                f"particle and frame ({pairs} vortex terms per evaluation); "
+                f"{t / frames * 1e3:.0f} ms per frame; {flop_per_frame(pairs):.0f} FLOP per "
+                f"particle and frame ({pairs:.3g} vortex terms per evaluation, on average); "
                 f"{fps_spread('both')}"
             ),
         ),
@@ -204,13 +208,15 @@ def run(*, quick: bool = False) -> list[dict]:
             baseline="NumPy (vectorized)",
             baseline_value=1.0 / t_np,
             ratio=frames / times["both, full box"] * t_np,
-            peak_fraction=of_peak(times["both, full box"] / frames),
+            peak_fraction=of_peak(times["both, full box"] / frames, pairs_full),
             goal=">= 30 frame/s",
             met=None if quick else frames / max(per_round["both, full box"]) >= 30,
             notes=(
-                f"{times['both, full box'] / frames * 1e3:.0f} ms per frame; the lattice's "
-                "gathers in random particle order miss the caches more than over its centre; "
-                f"{fps_spread('both, full box')}"
+                f"{times['both, full box'] / frames * 1e3:.0f} ms per frame; "
+                f"{flop_per_frame(pairs_full):.0f} FLOP per particle and frame "
+                f"({pairs_full:.3g} vortex terms per evaluation, on average: most particles "
+                "have no vortex near); the lattice's gathers in random particle order miss "
+                f"the caches more than over its centre; {fps_spread('both, full box')}"
             ),
         ),
         per_call(
@@ -239,8 +245,7 @@ def run(*, quick: bool = False) -> list[dict]:
                 times[k] / frames * 1e3,
                 "ms/frame",
                 notes=(
-                    f"{n} particles, 4 RK4 stages per frame; table overflow "
-                    f"{int(turbulence.grid_overflow())}"
+                    f"{n} particles, 4 RK4 stages per frame; table overflow {overflow}"
                     if k == "turbulence"
                     else f"{n} particles, 4 RK4 stages per frame"
                 ),

@@ -7,9 +7,13 @@ The baseline is the fastest NumPy formulation of the dense sum at the 256 vortic
 
 And a population the other rows do not pick: 4,096 larger vortices (radius 0.1-0.25) at
 the density of 256 in the unit box, over a box of 16 times its volume that the particles
-fill. Beyond 1,024 slots a cell is the whole largest radius, so ~110 vortices list one
-cell; a table of 32 entries per cell (the fixed capacity of earlier releases) dropped
-half of them and summed every batch densely. The table is now sized to its population.
+fill, timed as one `sample` (the table built and read once) and as one RK4 frame of
+`advect` (built once, read four times). Beyond 1,024 slots a cell is the whole largest
+radius, so about 40 vortices list a particle's cell (15 for the 256, two cells per
+radius): a table of 32 entries per cell (the fixed capacity of earlier releases) dropped
+some of them and summed every batch densely. The table is sized to its population, each
+chunk of particles reads only the window its cells need, and each goal is judged in
+every round.
 
 **The NumPy formulations** of the dense sum (`FORMULATIONS`), float32 throughout:
 
@@ -31,9 +35,10 @@ baseline is the one with the highest median rate in that run, and the notes of t
 `flowjax/_kernels/_cull.py` as written: the offset (3), `|r|^2` (5), times `1 / R^2`
 (1), the profile `max(1 - q, 0)^3` (4), the weight (1), the cross product (9), the
 profile times its three components (3) and the sum over vortices (3): 29. A culled row
-counts the same 29 per table entry its particles read (`cell_capacity` of them, plus
-the spilled vortices when there are any); the key test and the sum as a product with a
-vector of ones (three more multiplications) are not counted.
+counts the same 29 per table entry its particles read, on average (each chunk of
+particles reads the window that holds its particles' cells, none where a cell lists no
+vortex), plus the spilled vortices when there are any; the key test and the sum as a
+product with a vector of ones (three more multiplications) are not counted.
 """
 
 import statistics
@@ -195,18 +200,23 @@ FORMULATIONS = {
 }
 
 
-def pairs_per_particle(field, capacity: int, overflow: int) -> int:
-    """Vortex terms the field evaluates per particle: every slot when it sums densely,
-    else the table's window (plus the spilled vortices, or every slot if more than
-    `SPILL` of the `overflow` vortices left out of the table)."""
-    from flowjax._kernels._cull import SPILL
+def pairs_per_particle(field, capacity: int, overflow: int, points=None) -> float:
+    """Vortex terms the field evaluates per particle, on average: every slot when it
+    sums densely, else the table entries read at `points` (each chunk's window, none
+    where a particle's cell lists no vortex; the whole `cell_capacity` without
+    `points`), plus the spilled vortices, or every slot if more than `SPILL` of the
+    `overflow` vortices were left out of the table."""
+    from flowjax._kernels._cull import SPILL, window_terms
     from flowjax._turbulence._population import _culls
 
     if not _culls(field, capacity):
         return capacity
     if overflow > SPILL:
         return capacity
-    return field.cell_capacity + (SPILL if overflow else 0)
+    spill = SPILL if overflow else 0
+    if points is None:
+        return field.cell_capacity + spill
+    return window_terms(field.prepare().table, points) + spill
 
 
 def run(*, quick: bool = False) -> list[dict]:
@@ -227,7 +237,7 @@ def run(*, quick: bool = False) -> list[dict]:
             field = flowjax.TurbulentField(state, cull=cull)
             outputs[label, cull] = block(flowjax.sample(field, xj))
             runs[label, cull] = lambda f=field: block(flowjax.sample(f, xj))
-            pairs[label, cull] = pairs_per_particle(field, state.capacity, overflow[label])
+            pairs[label, cull] = pairs_per_particle(field, state.capacity, overflow[label], xj)
     # Every configuration and every NumPy formulation (at the 256 vortices; the
     # `np.cross` one, ten times slower, on fewer particles) once per round, in turn.
     vort = numpy_vortices(small)
@@ -257,33 +267,33 @@ def run(*, quick: bool = False) -> list[dict]:
     ref = numpy_pairwise_cross(check, numpy_vortices(large))
     got = np.asarray(outputs["4096", True])[:2000]
     err = float(np.max(np.abs(got - ref)) / np.max(np.abs(ref)))
-    # The cost ratios from each configuration's fastest round, as before the rounds
-    # reported their spread; the ratio of the medians is in the notes.
-    growth = fastest["4096", None] / fastest["256", None]
+    # The cost ratio in each round (the two timed a moment apart): the value is the
+    # median round's, the goal judged in every round.
+    growth = [a / b for a, b in zip(times["4096", None], times["256", None])]
     rows = [
         row(
             SUITE,
             "4096 / 256 vortices, cost ratio (default)",
-            growth,
+            statistics.median(growth),
             "x",
-            goal="<= 2",
-            met=growth <= 2.0,
+            goal="<= 2 in every round",
+            met=None if quick else max(growth) <= 2.0,
             notes=(
-                f"{n} particles; fastest of {rounds} rounds (of the medians: "
-                f"{median['4096', None] / median['256', None]:.2f}); 3840 of the 4096 far "
-                f"away; default culls both; table overflow {overflow['256']} / "
-                f"{overflow['4096']}; culled vs NumPy dense max rel. difference {err:.1e}; "
-                f"culled / dense at 256: {fastest['256', True] / fastest['256', False]:.2f}"
+                f"{n} particles; median of {rounds} rounds, ratio per round min / median / "
+                f"max {spread(growth)}; 3840 of the 4096 far away; default culls both; "
+                f"table overflow {overflow['256']} / {overflow['4096']}; culled vs NumPy "
+                f"dense max rel. difference {err:.1e}; culled / dense at 256: "
+                f"{fastest['256', True] / fastest['256', False]:.2f}"
             ),
         )
     ]
-    rows.append(_equal_density(n, quick))
+    rows.extend(_equal_density(n, quick))
     for label in ("256", "4096"):
         for cull, what in ((True, "culled"), (False, "dense"), (None, "default")):
             t = median[label, cull]
             k = pairs[label, cull]
             notes = (
-                f"{t * 1e3:.1f} ms for {n} particles, {k} vortex terms each, "
+                f"{t * 1e3:.1f} ms for {n} particles, {k:.3g} vortex terms each on average, "
                 f"{FLOP_PER_PAIR} FLOP per term; median of {rounds} rounds, min / median / "
                 f"max {spread([n / s for s in times[label, cull]])} particle/s"
             )
@@ -311,10 +321,11 @@ def run(*, quick: bool = False) -> list[dict]:
     return rows
 
 
-def _equal_density(n: int, quick: bool) -> dict:
+def _equal_density(n: int, quick: bool) -> list[dict]:
     """4,096 vortices at the density of 256 in the unit box (16 times its volume), against
-    those 256, each with the particles filling its box: the time per frame should grow
-    with the table's build only."""
+    those 256, each with the particles filling its box: the cost of a `sample` (the
+    table built and read once) and of an RK4 frame of `advect` (built once, read four
+    times) should grow by at most 2x."""
     import warnings
 
     import jax.numpy as jnp
@@ -333,31 +344,50 @@ def _equal_density(n: int, quick: bool) -> dict:
         warnings.filterwarnings("ignore", message="TurbulentField: .* do not fit")
         fixed = flowjax.TurbulentField(wide, cell_capacity=32)
     points = {"256": x_unit, "4096": x_wide}
-    runs = {k: (lambda f=f, x=points[k]: block(flowjax.sample(f, x))) for k, f in fields.items()}
+    runs = {}
+    for k, f in fields.items():
+        x = points[k]
+        runs["sample", k] = lambda f=f, x=x: block(flowjax.sample(f, x))
+        runs["frame", k] = lambda f=f, x=x: block(
+            flowjax.advect(f, x, 0.0, 1.0 / 30.0, 1, checkpoint=False)
+        )
     for go in runs.values():
         go()
-    times = {k: float("inf") for k in runs}
-    for _ in range(3):
-        for k, go in runs.items():
-            times[k] = min(times[k], best_time(go, 1))
+    times = interleaved_times(runs, 2 if quick else ROUNDS)
     n_fixed = min(n, 20_000)
     block(flowjax.sample(fixed, x_wide[:n_fixed]))
     t_fixed = best_time(lambda: block(flowjax.sample(fixed, x_wide[:n_fixed])), 1) * n / n_fixed
-    growth = times["4096"] / times["256"]
     overflow = {k: int(f.grid_overflow()) for k, f in fields.items()}
-    return row(
-        SUITE,
-        "4096 / 256 vortices at equal density, cost ratio (default)",
-        growth,
-        "x",
-        goal="<= 2",
-        met=growth <= 2.0,
-        notes=(
-            f"{n} particles filling each box; radius 0.1-0.25; cell_capacity "
-            f"{fields['256'].cell_capacity} / {fields['4096'].cell_capacity} (sized to the "
-            f"population), overflow {overflow['256']} / {overflow['4096']}; "
-            f"{times['256'] * 1e3:.1f} / {times['4096'] * 1e3:.1f} ms; with the fixed "
-            f"cell_capacity 32: overflow {int(fixed.grid_overflow())}, dense fallback, "
-            f"{t_fixed / times['256']:.0f}x"
-        ),
-    )
+    terms = {
+        k: pairs_per_particle(f, 4096 if k == "4096" else 256, overflow[k], points[k])
+        for k, f in fields.items()
+    }
+    rows = []
+    for what, label in (("sample", "flowjax.sample"), ("frame", "an RK4 frame of advect")):
+        growth = [a / b for a, b in zip(times[what, "4096"], times[what, "256"])]
+        t256, t4096 = (statistics.median(times[what, k]) for k in ("256", "4096"))
+        notes = (
+            f"{n} particles filling each box; radius 0.1-0.25; median of the per-round "
+            f"ratios, min / median / max {spread(growth)}; {t256 * 1e3:.1f} / "
+            f"{t4096 * 1e3:.1f} ms (medians); cell_capacity {fields['256'].cell_capacity} / "
+            f"{fields['4096'].cell_capacity} (sized to the population), overflow "
+            f"{overflow['256']} / {overflow['4096']}; table entries read per particle "
+            f"{terms['256']:.3g} / {terms['4096']:.3g}"
+        )
+        if what == "sample":
+            notes += (
+                f"; with the fixed cell_capacity 32: overflow {int(fixed.grid_overflow())}, "
+                f"dense fallback, {t_fixed / t256:.0f}x"
+            )
+        rows.append(
+            row(
+                SUITE,
+                f"4096 / 256 vortices at equal density, cost ratio of {label}",
+                statistics.median(growth),
+                "x",
+                goal="<= 2 in every round",
+                met=None if quick else max(growth) <= 2.0,
+                notes=notes,
+            )
+        )
+    return rows
