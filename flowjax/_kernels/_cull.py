@@ -135,7 +135,8 @@ def _bucket(cells, first, extent, direct, size: int):
     # The bucket of each cell: its number inside the box (`size`, an empty bucket, for
     # a cell outside it) when the box is `direct`, else its hash.
     d = cells - first
-    inside = jnp.all((d >= 0) & (d < extent), axis=-1)
+    ok = (d >= 0) & (d < extent)
+    inside = ok[..., 0] & ok[..., 1] & ok[..., 2]
     number = (d[..., 0] * extent[1] + d[..., 1]) * extent[2] + d[..., 2]
     return jnp.where(direct, jnp.where(inside, number, size), _hash(cells, size))
 
@@ -323,7 +324,11 @@ def build_table(
     # vortex was not listed in. The cells are sized by the largest reach, so the
     # stencil still spans every cell a support touches.
     eps = jnp.finfo(dtype).eps
-    reach = r * (1.0 + 1e-5) + 16 * eps * jnp.max(jnp.abs(p), axis=-1)
+    # (Sums and extrema over the three components are written out: as reductions over a
+    # minor axis of 3, XLA's CPU backend ran them as library calls, 3.6 ms for the
+    # stencils of 4,096 vortices against a fraction of that, measured.)
+    a = jnp.abs(p)
+    reach = r * (1.0 + 1e-5) + 16 * eps * jnp.maximum(jnp.maximum(a[:, 0], a[:, 1]), a[:, 2])
     rmax = jnp.max(jnp.where(active, reach, 0.0))
     h = jnp.maximum(rmax * CELL_MARGIN / s, jnp.finfo(dtype).tiny)
     lo = _cells(p - reach[:, None], h)
@@ -332,9 +337,11 @@ def build_table(
     cand = lo[:, None, :] + jnp.asarray(stencil)  # (c, M, 3)
     box = cand.astype(dtype) * h
     gap = jnp.maximum(0.0, jnp.maximum(box - p[:, None, :], p[:, None, :] - (box + h)))
+    gap2 = gap[..., 0] * gap[..., 0] + gap[..., 1] * gap[..., 1] + gap[..., 2] * gap[..., 2]
     margin = 1e-3 * h
-    clipped = jnp.any(jnp.abs(cand) >= _MAX_CELL, axis=-1)
-    touch = (jnp.sum(gap * gap, axis=-1) < ((reach + margin) ** 2)[:, None]) | clipped
+    far = jnp.abs(cand) >= _MAX_CELL
+    clipped = far[..., 0] | far[..., 1] | far[..., 2]
+    touch = (gap2 < ((reach + margin) ** 2)[:, None]) | clipped
     touch = touch & active[:, None]
 
     # Candidate pairs sorted by bucket (unused pairs last, in bucket `size`), stably.
@@ -375,16 +382,12 @@ def build_table(
     # contiguous, so the sum runs at unit stride (a row per entry, read as one window of
     # `cell_capacity` rows, was 1.2-1.5x slower with the same sums, measured). The weight
     # is folded into the axis: one attribute fewer to read per entry (1.15x, measured).
-    attributes = packed.T[:, vortex]
+    # Each attribute gathered on its own, into its row (a gather of whole entries,
+    # transposed into rows, cost 3.6 ms of the 9 ms of 4,096 vortices' table, measured).
+    attributes = [packed[:, j][vortex] for j in range(_ROW)]
     kept = jnp.where(keep, attributes[7], 0.0)
-    columns = jnp.concatenate(
-        [
-            attributes[:3],
-            attributes[3:6] * kept,
-            attributes[6:7],
-            _cell_key(cell).astype(dtype)[None],
-        ],
-    )
+    rows = [*attributes[:3], *(a * kept for a in attributes[3:6]), attributes[6]]
+    columns = jnp.stack([*rows, _cell_key(cell).astype(dtype)])
     # Inert entries (zero axis, unit 1 / radius^2, a key (0.5) that matches no cell) pad
     # the end, so a window starting at any entry stays in bounds.
     inert = jnp.asarray([0, 0, 0, 0, 0, 0, 1, 0.5], dtype)
