@@ -28,11 +28,13 @@ from flowjax._kernels._cull import (
     CELL_MARGIN,
     SPILL,
     _group_slots,
+    _table_bucket,
     _window_class,
     build_table,
     default_cells_per_radius,
     dense_velocities,
     table_velocities,
+    window_terms,
     window_widths,
 )
 
@@ -397,6 +399,11 @@ def test_points_grouped_by_window(x64):
     order = np.argsort(np.where(cls > 0, cls, 99), kind="stable")[: np.sum(cls > 0)]
     np.testing.assert_array_equal(slot[order], np.arange(order.size))
     assert np.all(slot[cls == 0] >= x.shape[0])
+    # The entries read per point (the benchmarks' FLOP count): at least every point's
+    # own cell's, at most the capacity in every chunk of grouped points (of 2,048).
+    need = np.asarray(table.count[_table_bucket(table, jnp.asarray(x))])
+    chunks = -(-np.sum(cls > 0) // 2048)
+    assert need.mean() <= window_terms(table, x) <= CELLS * chunks * 2048 / x.shape[0]
 
 
 # The baked mean flow: `GridField.evaluate_many` reads the lattice for all points at once

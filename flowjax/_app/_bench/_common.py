@@ -85,14 +85,23 @@ def best_time(fn: Callable[[], Any], repeats: int = 3, min_seconds: float = 0.0)
     return min(times)
 
 
-def interleaved_times(runs: dict[str, Callable[[], Any]], rounds: int) -> dict[str, list[float]]:
+# Calls back to back per round and run in the suites that judge a goal in every round
+# (the fastest of them is the round's figure).
+REPEATS = 3
+
+
+def interleaved_times(
+    runs: dict[str, Callable[[], Any]], rounds: int, repeats: int = 1
+) -> dict[str, list[float]]:
     """Wall-clock seconds of each of `runs` (functions that block) in each of `rounds`
-    rounds, every one run once per round in turn, so that a shared machine's load
-    changing over the run skews no ratio between them."""
+    rounds, every one run in turn in each round, so that a shared machine's load
+    changing over the run skews no ratio between them. A round's figure of a run is the
+    fastest of `repeats` calls back to back (on a shared host one call can take twice
+    as long as the next)."""
     times: dict[str, list[float]] = {k: [] for k in runs}
     for _ in range(rounds):
         for k, go in runs.items():
-            times[k].append(best_time(go, 1))
+            times[k].append(best_time(go, repeats))
     return times
 
 

@@ -3,7 +3,9 @@
 100,000 particles, RK4 at `dt = 1/30`, through a mean flow baked on a 128^3 lattice (8
 spline flows and a uniform stream) plus 256 vortex blobs. The figure is frames per
 second (one RK4 step per frame); the parts (the baked flow alone, the turbulence alone,
-culled and dense) are timed in the same rounds so the split of a frame is visible. The
+culled and dense) are timed in the same rounds so the split of a frame is visible (a
+round's figure of each is the fastest of `REPEATS` calls back to back, of the dense sum
+one call). The
 reference is the same maths in vectorized NumPy (trilinear interpolation by fancy
 indexing, the dense vortex sum).
 
@@ -21,7 +23,7 @@ entries), not its arithmetic, set its time.
 
 import numpy as np
 
-from ._common import best_time, block, peak_fraction, row, spread
+from ._common import REPEATS, best_time, block, peak_fraction, row, spread
 
 SUITE = "preview"
 TRILINEAR_FLOP = 9 + 12 + 48
@@ -124,12 +126,17 @@ def run(*, quick: bool = False) -> list[dict]:
     per_round = {k: [] for k in parts}
     for _ in range(rounds):
         for k, go in parts.items():
-            per_round[k].append(best_time(go, 1))
+            # The fastest of a few calls back to back (the dense sum, 50 times the cost,
+            # once).
+            per_round[k].append(best_time(go, 1 if quick or k == "turbulence, dense" else REPEATS))
     times = {k: min(v) for k, v in per_round.items()}
 
     def fps_spread(key):
         rates = [frames / s for s in per_round[key]]
-        return f"frame/s over {rounds} rounds, min / median / max {spread(rates)}"
+        return (
+            f"frame/s over {rounds} rounds (each the fastest of {1 if quick else REPEATS} "
+            f"calls), min / median / max {spread(rates)}"
+        )
 
     def ratios(key):
         # Per round, the loop's time over the many-frame call's in the same round.

@@ -17,7 +17,8 @@ point-node pairs per second.
 - the same on two threads (NumPy releases the GIL in its loops, so two halves of the
   points run on the two cores, as flowjax's do).
 
-Each run measures all of them, interleaved with flowjax in each of its rounds; the
+Each run measures all of them, interleaved with flowjax in each of its rounds (a
+round's figure of each is the fastest of `REPEATS` calls back to back); the
 baseline is the one with the highest median rate in that run, and the notes give each
 one's rate against it. Chunks of `COMPONENT_CHUNK` points were measured fastest
 (128-8192 tried, on a 2-core CPU): the `(chunk, nodes)` temporaries stay in the cache
@@ -37,6 +38,7 @@ import statistics
 import numpy as np
 
 from ._common import (
+    REPEATS,
     best_time,
     block,
     interleaved_times,
@@ -228,7 +230,7 @@ def run(*, quick: bool = False) -> list[dict]:
         "inside jit": lambda: block(inside(field, xj)),
     }
     runs |= {k: (lambda fn=fn, m=sizes[k]: fn(x[:m], nodes)) for k, fn in FORMULATIONS.items()}
-    times = interleaved_times(runs, rounds)
+    times = interleaved_times(runs, rounds, 1 if quick else REPEATS)
     whole = ("flowjax", "inside jit")
     rates = {k: [(n if k in whole else sizes[k]) * q / t for t in v] for k, v in times.items()}
     ours = rates.pop("flowjax")
@@ -263,7 +265,8 @@ def run(*, quick: bool = False) -> list[dict]:
             met=None if quick else min(ours) >= 1e9,
             notes=(
                 f"{n} points x {q} nodes, {FLOP_PER_PAIR} FLOP per pair; median of "
-                f"{rounds} rounds, min / median / max {spread(ours)} point-node/s; "
+                f"{rounds} rounds (each the fastest of {1 if quick else REPEATS} calls), min / "
+                f"median / max {spread(ours)} point-node/s; "
                 f"x NumPy per round {spread([a / b for a, b in zip(ours, rates[best])])}; "
                 f"NumPy formulations, median point-node/s (share of the fastest), each "
                 f"on {n_np} points or a quarter: {tried}; NumPy baseline at "

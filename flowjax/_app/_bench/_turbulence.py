@@ -27,7 +27,8 @@ every round.
   velocity rather than 2e-7 (the two terms cancel);
 - the same on two threads (two halves of the particles on the two cores).
 
-Each run measures all of them, interleaved with flowjax's rows in each round; the
+Each run measures all of them, interleaved with flowjax's rows in each round (a round's
+figure of each is the fastest of `REPEATS` calls back to back); the
 baseline is the one with the highest median rate in that run, and the notes of the dense
 256 row give each one's rate against it.
 
@@ -46,6 +47,7 @@ import statistics
 import numpy as np
 
 from ._common import (
+    REPEATS,
     best_time,
     block,
     interleaved_times,
@@ -243,7 +245,8 @@ def run(*, quick: bool = False) -> list[dict]:
     vort = numpy_vortices(small)
     sizes = {k: n_np // 10 if "np.cross" in k else n_np for k in FORMULATIONS}
     runs |= {k: (lambda fn=fn, m=sizes[k]: fn(x[:m], vort)) for k, fn in FORMULATIONS.items()}
-    times = interleaved_times(runs, rounds)
+    reps = 1 if quick else REPEATS
+    times = interleaved_times(runs, rounds, reps)
     rates = {k: [sizes[k] / t for t in times.pop(k)] for k in FORMULATIONS}
     median_np = {k: statistics.median(v) for k, v in rates.items()}
     best = max(median_np, key=median_np.__getitem__)
@@ -279,7 +282,8 @@ def run(*, quick: bool = False) -> list[dict]:
             goal="<= 2 in every round",
             met=None if quick else max(growth) <= 2.0,
             notes=(
-                f"{n} particles; median of {rounds} rounds, ratio per round min / median / "
+                f"{n} particles; median of {rounds} rounds (each the fastest of {reps} calls), "
+                "ratio per round min / median / "
                 f"max {spread(growth)}; 3840 of the 4096 far away; default culls both; "
                 f"table overflow {overflow['256']} / {overflow['4096']}; culled vs NumPy "
                 f"dense max rel. difference {err:.1e}; culled / dense at 256: "
@@ -353,7 +357,7 @@ def _equal_density(n: int, quick: bool) -> list[dict]:
         )
     for go in runs.values():
         go()
-    times = interleaved_times(runs, 2 if quick else ROUNDS)
+    times = interleaved_times(runs, 2 if quick else ROUNDS, 1 if quick else REPEATS)
     n_fixed = min(n, 20_000)
     block(flowjax.sample(fixed, x_wide[:n_fixed]))
     t_fixed = best_time(lambda: block(flowjax.sample(fixed, x_wide[:n_fixed])), 1) * n / n_fixed
