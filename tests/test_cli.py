@@ -378,7 +378,10 @@ def test_ctrl_c_while_the_first_fit_step_compiles_exits_130_and_resumes(tmp_path
     cmd = [sys.executable, "-m", "flowjax", "demo", "--out", str(out)]
     code, seconds, err = _interrupt_after(cmd, "flowjax demo: fitting", delay=1.0)
     assert code == 130 and seconds < 2.0, err
-    assert "Traceback" not in err and err.startswith("flowjax: interrupted")
+    # The fit's progress lines may come first (a fast machine reaches them within the
+    # delay); the command's last word is the interruption, with no traceback.
+    lines = err.splitlines()
+    assert "Traceback" not in err and lines and lines[-1].startswith("flowjax: interrupted"), err
     # Whatever was saved, --resume (or --force) continues from it to the goal.
     flag = "--resume" if (out / "checkpoint.npz").exists() else "--force"
     assert cli.main(["demo", "--out", str(out), flag]) == 0

@@ -252,7 +252,7 @@ def _cell_capacity(
 
 
 def _culls(field, capacity: int) -> bool:
-    # The table costs `cell_capacity` pairs per point, each about 3 times a pair of the
+    # The table costs at most `cell_capacity` pairs per point, each about 3 times a pair of the
     # dense sum (its attributes are gathered rather than broadcast; measured on CPU), plus
     # a sort of the vortices' cells: it pays from about 3 * cell_capacity slots on.
     if field.cull is not None:
@@ -310,11 +310,15 @@ class TurbulentField(AbstractField):
     uniform grid (cells of half the largest current radius, or the whole radius beyond
     1,024 slots) that its support sphere overlaps, sorted by cell with the vortices'
     attributes stored in the list itself. Each point reads one contiguous slab of
-    `cell_capacity` entries at its own cell and sums those vortices only: the cost per
-    point does not grow with the number of vortices far away, and the result equals the
-    sum over every vortex to round-off (each blob is exactly zero beyond its radius).
-    The cells are found through a hash table of `table_size` buckets, so the grid is
-    unbounded and every shape static. A vortex that does not fit in one of its cells
+    entries at its own cell and sums those vortices only: the cost per point does not
+    grow with the number of vortices far away, and the result equals the sum over every
+    vortex to round-off (each blob is exactly zero beyond its radius). The points are
+    grouped by the slab their cell needs (at most `cell_capacity` entries, shorter ones
+    from 16 up; none where the cell lists no vortex), so a chunk of points reads only
+    the entries its cells hold. The cells are found through a table of `table_size`
+    buckets: numbered inside the box of cells the vortices overlap when it has no more
+    cells than buckets (one cell per bucket), hashed otherwise, so the grid is unbounded
+    and every shape static. A vortex that does not fit in one of its cells
     (more than `cell_capacity` entries there) is taken out of the table; up to 32 such
     vortices are summed at every point besides, and beyond that the batch is evaluated
     by the exact dense sum instead (slower, never wrong);
@@ -332,8 +336,8 @@ class TurbulentField(AbstractField):
       (the default) uses it when the population has more than `3 * cell_capacity`
       slots (below that the dense sum is as fast: an entry of the table costs about 3
       pairs of the dense sum).
-    - `cell_capacity`: entries read per point, the most vortices one cell (one bucket)
-      can list (static). `None` (the default): sized from the population, the smallest
+    - `cell_capacity`: the most entries a point reads, the most vortices one cell (one
+      bucket) can list (static). `None` (the default): sized from the population, the smallest
       power of two from 32 on that holds its most crowded cell (32 holds 256 vortices of
       radius 0.1 to 0.25 in a unit box, at most 30 of which overlap one cell of side
       0.125; 1,500 of them in a box of side 1.5 take 128, since beyond 1,024 slots a
@@ -341,9 +345,9 @@ class TurbulentField(AbstractField):
       `jit`). The field's attribute holds the value chosen. A given value that leaves
       more than 32 vortices out of the table warns (a `UserWarning` naming the value that
       fits).
-    - `table_size`: buckets of the hash table, a power of two (static); default about
-      twice the number of candidate (vortex, cell) pairs, or fewer where that keeps the
-      build's sort to one 32-bit key.
+    - `table_size`: buckets of the table, a power of two (static); default about twice
+      the number of candidate (vortex, cell) pairs, or fewer where that keeps the build's
+      sort to one 32-bit key.
 
     ```python
     field = flowjax.TurbulentField(state)

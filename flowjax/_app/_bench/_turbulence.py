@@ -279,6 +279,12 @@ def run(*, quick: bool = False) -> list[dict]:
             "4096 / 256 vortices, cost ratio (default)",
             statistics.median(growth),
             "x",
+            baseline="the 256 vortices (ms)",
+            baseline_value=median["256", None] * 1e3,
+            ratio=statistics.median(growth),
+            peak_fraction=peak_fraction(
+                n * pairs["4096", None] * FLOP_PER_PAIR / median["4096", None]
+            ),
             goal="<= 2 in every round",
             met=None if quick else max(growth) <= 2.0,
             notes=(
@@ -383,12 +389,19 @@ def _equal_density(n: int, quick: bool) -> list[dict]:
                 f"; with the fixed cell_capacity 32: overflow {int(fixed.grid_overflow())}, "
                 f"dense fallback, {t_fixed / t256:.0f}x"
             )
+        # The table's vortex terms per second at the 4,096 (its build not counted).
+        evaluations = 1 if what == "sample" else 4
+        rate = n * terms["4096"] * FLOP_PER_PAIR * evaluations / t4096
         rows.append(
             row(
                 SUITE,
                 f"4096 / 256 vortices at equal density, cost ratio of {label}",
                 statistics.median(growth),
                 "x",
+                baseline=f"the 256 vortices, {label} (ms)",
+                baseline_value=t256 * 1e3,
+                ratio=statistics.median(growth),
+                peak_fraction=peak_fraction(rate),
                 goal="<= 2 in every round",
                 met=None if quick else max(growth) <= 2.0,
                 notes=notes,
