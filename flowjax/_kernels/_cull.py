@@ -467,13 +467,6 @@ def _table_bucket(table: VortexTable, x):
     return _bucket(_cells(x, table.cell), table.first, table.extent, table.direct, table.table_size)
 
 
-def _table_chunk(table: VortexTable, x, width: int | None = None):
-    # The table's sum at the points `x`, each reading `width` entries (default: all
-    # `cell_capacity`) of its bucket.
-    start = table.start[_table_bucket(table, x)]
-    return _window_sum_at(table, x, start, table.cell_capacity if width is None else width)
-
-
 # The windows a chunk of points may read: steps of about 1.5x from `MIN_WINDOW` entries
 # (a shorter window costs as much per point on CPU) up to the capacity, the largest
 # `MAX_WINDOWS` of them.
