@@ -13,10 +13,16 @@ can crash. Two pieces close that gap:
   signal itself (`signal.set_wakeup_fd`): if the main thread has not finished within
   `grace` seconds, the watcher prints what was saved and ends the process.
 
+A handler's `KeyboardInterrupt` that lands in code whose exceptions Python swallows (a
+garbage-collector callback such as JAX's, a `__del__`, a weakref callback) would print
+"Exception ignored in ..." with a traceback and be lost; [`Interrupts`][] catches it in
+`sys.unraisablehook` and raises it again in the main thread's own code.
+
 Only the command line uses this; importing flowjax in a notebook or a script changes no
 signal handling.
 """
 
+import _thread
 import os
 import signal
 import sys
@@ -25,6 +31,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 EXIT_INTERRUPTED = 130
+_REDELIVER_AFTER = 0.005  # seconds
 
 
 def _write_stderr(text: str) -> None:
@@ -93,11 +100,15 @@ class Interrupts:
         self._pipe: tuple[int, int] | None = None
         self._old_fd = -1
         self._old_handler = None
+        self._old_unraisable = None
+        self._raised: KeyboardInterrupt | None = None
 
     def __enter__(self) -> "Interrupts":
         if threading.current_thread() is not threading.main_thread():
             return self
         self._old_handler = signal.signal(signal.SIGINT, self._on_signal)
+        self._old_unraisable = sys.unraisablehook
+        sys.unraisablehook = self._on_unraisable
         r, w = os.pipe()
         os.set_blocking(w, False)
         try:
@@ -119,13 +130,34 @@ class Interrupts:
             os.close(w)  # wakes the watcher, which closes `r`
         if self._old_handler is not None:
             signal.signal(signal.SIGINT, self._old_handler)
+        if self._old_unraisable is not None:
+            sys.unraisablehook = self._old_unraisable
+            self._old_unraisable = None
 
     def _on_signal(self, signum, frame) -> None:
         if self.interrupted:
             _write_stderr("flowjax: interrupted again; stopping now\n")
             exit_now()
         self.interrupted = True
-        raise KeyboardInterrupt
+        self._raised = KeyboardInterrupt()
+        raise self._raised
+
+    def _on_unraisable(self, unraisable) -> None:
+        # Our `KeyboardInterrupt`, swallowed where Python cannot propagate it: deliver the
+        # same Ctrl-C once more from another thread, a few milliseconds later, when the
+        # main thread is back in its own code (a delivery that lands in swallowing code
+        # again comes back here). From this thread it would land in this very hook.
+        if self._raised is None or unraisable.exc_value is not self._raised:
+            (self._old_unraisable or sys.__unraisablehook__)(unraisable)
+            return
+        while True:
+            try:
+                self._raised = None
+                self.interrupted = False
+                threading.Timer(_REDELIVER_AFTER, _thread.interrupt_main, (signal.SIGINT,)).start()
+                return
+            except KeyboardInterrupt:  # an earlier delivery landed here: schedule it again
+                continue
 
     def _watch(self) -> None:
         assert self._pipe is not None

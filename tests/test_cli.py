@@ -364,6 +364,49 @@ def test_ctrl_c_inside_a_long_native_call_ends_the_command_within_two_seconds():
     assert err == "saved: step 3\n"
 
 
+def test_ctrl_c_inside_a_gc_callback_or_del_reaches_the_command():
+    # A Ctrl-C whose handler runs inside code Python cannot raise from (JAX's garbage-
+    # collector callback, a `__del__`) must not print "Exception ignored" with a traceback:
+    # it reaches the command's own code as `KeyboardInterrupt`, once.
+    script = textwrap.dedent(
+        f"""
+        import gc, importlib.util, signal, sys
+        spec = importlib.util.spec_from_file_location("i", {str(_INTERRUPT_MODULE)!r})
+        m = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(m)
+
+        class Dropped:
+            def __del__(self):
+                signal.raise_signal(signal.SIGINT)
+
+        def in_gc(phase, info):
+            if phase == "start":
+                signal.raise_signal(signal.SIGINT)
+
+        for where in ("del", "gc"):
+            with m.Interrupts(grace=60) as it:
+                try:
+                    if where == "del":
+                        Dropped()
+                    else:
+                        gc.callbacks.append(in_gc)
+                        gc.collect()
+                    for _ in range(10**6):
+                        pass
+                    print(where, "missed", flush=True)
+                except KeyboardInterrupt:
+                    print(where, "caught", it.interrupted, flush=True)
+                finally:
+                    if in_gc in gc.callbacks:
+                        gc.callbacks.remove(in_gc)
+            assert sys.unraisablehook is sys.__unraisablehook__
+        """
+    )
+    r = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0 and r.stderr == "", r.stderr
+    assert r.stdout.splitlines() == ["del caught True", "gc caught True"]
+
+
 def test_ctrl_c_while_the_libraries_load_prints_one_line(tmp_path):
     # Importing JAX takes over a second: a signal 0.6 s after the start arrives inside it.
     cmd = [sys.executable, "-m", "flowjax", "check", str(tiny(tmp_path))]
