@@ -10,6 +10,10 @@ equations of Gates (1994) to the functions that implement them.
 # First: in the `flowjax` command only, Ctrl-C while the libraries load prints one line.
 from . import _interrupt  # noqa: F401  # isort: skip
 
+# Then, before JAX starts a backend: wide CPU vectors for every program of the process
+# (`flowjax/_kernels/_backend.py` says why, and how to opt out).
+from ._kernels import _backend  # noqa: F401  # isort: skip
+
 import importlib.metadata as _metadata
 from typing import TYPE_CHECKING as _TYPE_CHECKING
 

@@ -242,7 +242,10 @@ def test_sample_gives_the_same_values_at_top_level_and_inside_a_trace():
     # Which fields get the option: closed-form parts only, and only outside a trace. (A
     # lattice of velocities is not closed-form; its values do not matter here, so it is
     # built directly rather than baked.)
-    assert _wide_vectors(field) == (jax.default_backend() == "cpu")
+    # (Per call only where the process-wide flag came too late: `flowjax/_kernels/_backend.py`.)
+    from flowjax._kernels import _backend
+
+    assert _wide_vectors(field) == (jax.default_backend() == "cpu" and _backend._per_call)
     grid = flowjax.Grid(lower=[-1.0] * 3, upper=[1.0] * 3, shape=(2, 2, 2))
     assert not _wide_vectors(flowjax.GridField(grid, np.zeros((2, 2, 2, 3), np.float32)) + field)
     assert not wide_inside

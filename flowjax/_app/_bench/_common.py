@@ -19,6 +19,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..._kernels import _backend
+
 ROW_KEYS = (
     "suite",
     "name",
@@ -139,6 +141,10 @@ def machine() -> dict[str, Any]:
         processor=platform.processor() or platform.machine(),
         jax=jax.__version__,
         load_average=list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
+        # Whether XLA compiled every program of the run with 16-lane CPU vectors
+        # (`flowjax/_kernels/_backend.py`), and the flags it read.
+        wide_vectors="process-wide" if _backend._process_wide else "top-level sample only",
+        xla_flags=os.environ.get("XLA_FLAGS", ""),
     )
 
 

@@ -37,6 +37,7 @@ import statistics
 
 import numpy as np
 
+from ..._kernels import _backend
 from ._common import (
     REPEATS,
     best_time,
@@ -287,7 +288,9 @@ def run(*, quick: bool = False) -> list[dict]:
             met=None if quick else min(in_jit_share) >= 0.95,
             notes=(
                 f"`eqx.filter_jit(lambda f, x: flowjax.sample(f, x))`, the same points, in "
-                f"the same rounds; share of top level per round {spread(in_jit_share)}"
+                f"the same rounds; share of top level per round {spread(in_jit_share)}; "
+                "16-lane CPU vectors "
+                + ("process-wide" if _backend._process_wide else "at top level only")
             ),
         ),
         row(
