@@ -312,6 +312,14 @@ def test_demo_meets_the_goal(tmp_path, capsys):
 # -- Ctrl-C ------------------------------------------------------------------------------------
 
 _INTERRUPT_MODULE = Path(flowjax.__file__).with_name("_interrupt.py")
+# The first lines of a script that imports `flowjax/_interrupt.py` alone, as `m` (not
+# flowjax, whose import would take seconds).
+_LOAD_INTERRUPTS = f"""
+import importlib.util
+spec = importlib.util.spec_from_file_location("i", {str(_INTERRUPT_MODULE)!r})
+m = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(m)
+"""
 
 
 def _interrupt_after(cmd, ready, delay=0.0, timeout=120):
@@ -347,12 +355,9 @@ def _interrupt_after(cmd, ready, delay=0.0, timeout=120):
 def test_ctrl_c_inside_a_long_native_call_ends_the_command_within_two_seconds():
     # A long call that releases the GIL and never looks at signals, as XLA's compiler does:
     # Python's handler cannot run until it returns, so the watcher thread must end it.
-    script = textwrap.dedent(
-        f"""
-        import hashlib, importlib.util
-        spec = importlib.util.spec_from_file_location("i", {str(_INTERRUPT_MODULE)!r})
-        m = importlib.util.module_from_spec(spec)
-        spec.loader.exec_module(m)
+    script = _LOAD_INTERRUPTS + textwrap.dedent(
+        """
+        import hashlib
         with m.Interrupts() as it:
             it.farewell = lambda: "saved: step 3\\n"
             print("ready", flush=True)
@@ -368,12 +373,9 @@ def test_ctrl_c_inside_a_gc_callback_or_del_reaches_the_command():
     # A Ctrl-C whose handler runs inside code Python cannot raise from (JAX's garbage-
     # collector callback, a `__del__`) must not print "Exception ignored" with a traceback:
     # it reaches the command's own code as `KeyboardInterrupt`, once.
-    script = textwrap.dedent(
-        f"""
-        import gc, importlib.util, signal, sys
-        spec = importlib.util.spec_from_file_location("i", {str(_INTERRUPT_MODULE)!r})
-        m = importlib.util.module_from_spec(spec)
-        spec.loader.exec_module(m)
+    script = _LOAD_INTERRUPTS + textwrap.dedent(
+        """
+        import gc, signal, sys
 
         class Dropped:
             def __del__(self):
