@@ -338,6 +338,7 @@ def _equal_density(n: int, quick: bool) -> list[dict]:
     times) should grow by at most 2x."""
     import warnings
 
+    import equinox as eqx
     import jax.numpy as jnp
 
     import flowjax
@@ -354,9 +355,13 @@ def _equal_density(n: int, quick: bool) -> list[dict]:
         warnings.filterwarnings("ignore", message="TurbulentField: .* do not fit")
         fixed = flowjax.TurbulentField(wide, cell_capacity=32)
     points = {"256": x_unit, "4096": x_wide}
+    # The table's build alone (what `sample` does before it reads the table), in the
+    # same rounds: how much of a `sample` the build is.
+    build = eqx.filter_jit(lambda f: f.prepare())
     runs = {}
     for k, f in fields.items():
         x = points[k]
+        runs["build", k] = lambda f=f: block(build(f))
         runs["sample", k] = lambda f=f, x=x: block(flowjax.sample(f, x))
         runs["frame", k] = lambda f=f, x=x: block(
             flowjax.advect(f, x, 0.0, 1.0 / 30.0, 1, checkpoint=False)
@@ -385,7 +390,10 @@ def _equal_density(n: int, quick: bool) -> list[dict]:
             f"{terms['256']:.3g} / {terms['4096']:.3g}"
         )
         if what == "sample":
+            b256, b4096 = (statistics.median(times["build", k]) for k in ("256", "4096"))
             notes += (
+                f"; the table's build alone {b256 * 1e3:.1f} / {b4096 * 1e3:.1f} ms "
+                f"(medians; {b4096 / t4096:.2f} of the 4096's sample)"
                 f"; with the fixed cell_capacity 32: overflow {int(fixed.grid_overflow())}, "
                 f"dense fallback, {t_fixed / t256:.0f}x"
             )
