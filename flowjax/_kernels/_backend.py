@@ -3,9 +3,10 @@
 XLA's CPU backend vectorizes float32 8 lanes wide unless asked for more. On the AVX-512
 CPU of the benchmarks (AMD EPYC, 2 cores), every program measured ran as fast or faster
 16 lanes wide, each compiled both ways in one process and timed interleaved (medians of
-4 rounds, `flowjax bench` scenes): the spline sum 0.68 of the time, 10 RK4 frames of the
-gradient's spline flow 0.76 and their gradient 0.92, a whole-box lattice lookup 0.91, a
-preview frame 0.80-0.99, culled turbulence 0.92-0.99.
+4 rounds, `flowjax bench` scenes, `experiments/bench_vector_width.py`): the spline sum
+0.68 of the time, 60 RK4 frames of 10,000 particles through the spline flows 0.76 and
+their gradient 0.92, a whole-box lattice lookup 0.91, a preview frame 0.80-0.99, culled
+turbulence 0.92-0.99.
 
 A compiler option given to one `jit` reaches only the program that `jit` compiles: not a
 user's own `jit`, `vmap` or `grad` around a call into flowjax, which is where notebooks
@@ -72,5 +73,6 @@ def wide_vectors_pay(arithmetic_bound: bool) -> bool:
     return arithmetic_bound and _per_call and jax.default_backend() == "cpu" and top_level()
 
 
-# On import (the first of flowjax's own, from `flowjax/__init__.py`): see the docstring.
+# On import: `flowjax/__init__.py` imports this module before anything that could start
+# a backend (see the docstring).
 prefer_wide_vectors()
