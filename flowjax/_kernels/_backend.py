@@ -1,12 +1,13 @@
 """Compiler options chosen per backend, and where they reach.
 
 XLA's CPU backend vectorizes float32 8 lanes wide unless asked for more. On the AVX-512
-CPU of the benchmarks (AMD EPYC, 2 cores), every program measured ran as fast or faster
-16 lanes wide, each compiled both ways in one process and timed interleaved (medians of
-4 rounds, `flowjax bench` scenes, `experiments/bench_vector_width.py`): the spline sum
-0.68 of the time, 60 RK4 frames of 10,000 particles through the spline flows 0.76 and
-their gradient 0.92, a whole-box lattice lookup 0.91, a preview frame 0.80-0.99, culled
-turbulence 0.92-0.99.
+CPU of the benchmarks (AMD EPYC, 2 cores), each program compiled both ways in one
+process and timed interleaved (`experiments/bench_vector_width.py`, the `flowjax bench`
+scenes), 16 lanes took: the spline sum 0.68-0.72 of the time, 60 RK4 frames of 10,000
+particles through the spline flows 0.71-0.76 and their gradient 0.91-0.92, in every run;
+the gather-bound work (lattice lookups, culled vortices, preview frames) 0.80-0.99 while
+the host was idle, 0.92-1.16 while it was busy (the spline sum itself twice as slow). The
+closed-form fields gain a third; the gathers lose at most a sixth, and only sometimes.
 
 A compiler option given to one `jit` reaches only the program that `jit` compiles: not a
 user's own `jit`, `vmap` or `grad` around a call into flowjax, which is where notebooks
