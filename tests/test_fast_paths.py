@@ -342,7 +342,7 @@ def _crowded_state(rng, c, box, radius):
 
 def test_the_table_is_sized_to_its_population():
     # 1,500 vortices of radius 0.1-0.25 in a box of side 1.5: up to ~100 of them list one
-    # cell (the whole largest radius per cell beyond 1,024 slots), where a table of 32
+    # cell (the whole largest radius per cell beyond 512 slots), where a table of 32
     # entries per cell, the fixed capacity of earlier releases, dropped most of them and
     # summed the whole batch densely.
     from flowjax._kernels._cull import table_occupancy

@@ -5,8 +5,13 @@ section 4.5; see `VortexBlob`), so a point only needs the vortices whose support
 reaches it. Space is cut into uniform cells of side `h = max radius / s` (`s` cells per
 largest radius, static). Every vortex is listed in each cell that its support sphere
 overlaps (an exact sphere-box test with a small conservative margin), and the listing is
-sorted by cell, so a cell's vortices lie next to each other together with their
-attributes. A point then reads, from each attribute's column of the table, ONE contiguous
+ordered by cell, so a cell's vortices lie next to each other together with their
+attributes. The listing is counted, not sorted (`_list_entries`): the vortices are
+sorted by the cell where their stencil starts (one key per vortex, not per pair), and
+because both numberings of the cells (in a box, or hashed) are linear in the cell's
+coordinates, the pairs of one stencil offset that share a bucket all come from one such
+group, so a running count per bucket over the stencil's offsets gives every pair its
+slot. A point then reads, from each attribute's column of the table, ONE contiguous
 window of entries starting at its own cell's first entry and sums those vortices: no
 neighbour cells, no indirection, and the cost per point is set by the vortices listed
 in its cell, whatever the number of vortices far away.
@@ -16,12 +21,13 @@ works inside `jit`, `scan` and `grad`, and never retraces as vortices move), and
 grid is unbounded. When the box of cells the vortices overlap has at most `table_size`
 cells (the usual case), each cell is numbered inside that box: one cell per bucket, so a
 bucket lists exactly the vortices of its cell. Otherwise (vortices spread far apart) the
-cells are hashed into the buckets. Each entry stores a key of its cell, so a point skips
-the entries of other cells that share its bucket: collisions cost slots, never
-correctness. Vortices that do not fit in some cell they overlap (more than
-`cell_capacity` entries in its bucket) are taken out of the table and, up to `SPILL` of
-them, summed at every point besides the culled sum; beyond that the whole batch is
-evaluated exactly by the dense sum instead: the result is never silently wrong.
+cells are hashed into the buckets by a linear hash (`_linear_multipliers`). Each entry
+stores a key of its cell, so a point skips the entries of other cells that share its
+bucket: collisions cost slots, never correctness. Vortices that do not fit in some cell
+they overlap (more than `cell_capacity` entries in its bucket) are taken out of the
+table and, up to `SPILL` of them, summed at every point besides the culled sum; beyond
+that the whole batch is evaluated exactly by the dense sum instead: the result is never
+silently wrong.
 
 `cell_capacity` is set by the most crowded cell, but most cells list fewer vortices, and
 many points have none near them. So the points are grouped, before they are summed, by
@@ -52,11 +58,6 @@ CELL_MARGIN = 1.0 + 1e-4
 # points and vortices farther than this many cells from the origin share border cells
 # (which only adds candidates: a candidate cell at the clip is listed untested).
 _MAX_CELL = 1 << 20
-_PRIMES = np.array([73856093, 19349663, 83492791], dtype=np.uint32)
-# Fibonacci hashing: the top bits of a product with 2^32 / golden ratio spread nearby
-# cells over the table (the low bits of the XOR alone collided often: up to 47 entries in
-# a bucket whose cells held at most 25, measured).
-_GOLDEN = np.uint32(2654435769)
 # Points evaluated together on the CPU: 2048 points' windows stay in cache (on a 2-core
 # CPU, 512 to 16384 measured the same to within the noise; with rows of attributes, 512
 # or 8192 were 1.5x slower). Other backends take larger chunks (`chunk_size`).
@@ -69,10 +70,13 @@ _ROW = 8
 
 
 def default_cells_per_radius(capacity: int) -> int:
-    """Cells per largest radius: 2 (a stencil of 5^3 candidate cells per vortex, about a
-    third of the slots of 1 cell per radius for dense populations) while the stencils of
-    all slots are cheap to sort, 1 (3^3) beyond 1,024 slots."""
-    return 2 if capacity <= 1024 else 1
+    """Cells per largest radius: 2 (a stencil of 5^3 candidate cells per vortex, about
+    half the entries per cell of 1 cell per radius for dense populations) up to 512
+    slots, 1 (3^3) beyond: there the build of 125 candidates per vortex costs more than
+    the shorter windows save (100,000 points filling a box at the density of 256
+    vortices of radius 0.1-0.25 per unit volume, `sample` with 2 cells against 1 per
+    radius: 1.05x the time at 512 slots, 1.23x at 1,024, 1.62x at 2,048, measured)."""
+    return 2 if capacity <= 512 else 1
 
 
 def _pair_bits(capacity: int, s: int) -> int:
@@ -85,8 +89,10 @@ MAX_TABLE_SIZE = 1 << 30
 
 def packed_table_size(capacity: int, s: int) -> int:
     """The largest table whose bucket index and (vortex, stencil cell) pair index share
-    one 32-bit sort key; larger tables sort a key and a payload (about 7 times slower
-    on CPU, measured)."""
+    one 32-bit integer: the cap of `default_table_size` (the build sorted that key
+    once; counted now, it took the same time from 4,096 to 262,144 buckets for 4,096
+    vortices, measured, so the cap keeps the tables, and their compiled programs, as
+    they were)."""
     return 1 << (31 - _pair_bits(capacity, s))
 
 
@@ -104,13 +110,18 @@ def default_table_size(capacity: int, s: int | None = None) -> int:
     return min(want, packed) if packed >= pairs // 8 else want
 
 
+def _linear_multipliers(size: int) -> np.ndarray:
+    # `(1, e, e^2)`, `e` the odd integer nearest the cube root of `size`: the hash of a
+    # cell is linear in its coordinates, and two cells share a bucket only when they
+    # are about `e` cells apart or more (the lattice of colliding offsets has no shorter
+    # vector), so the cells of one neighbourhood never collide.
+    e = int(round(size ** (1.0 / 3.0))) | 1
+    return np.array([1, e, e * e], np.uint32)
+
+
 def _hash(cells: Int[Array, "... 3"], table_size: int) -> Int[Array, "..."]:
-    c = cells.astype(jnp.uint32) * jnp.asarray(_PRIMES)
-    h = (c[..., 0] ^ c[..., 1] ^ c[..., 2]) * _GOLDEN
-    bits = int(np.log2(table_size))
-    if bits == 0:
-        return jnp.zeros(h.shape, jnp.int32)
-    return (h >> jnp.uint32(32 - bits)).astype(jnp.int32)
+    k = cells.astype(jnp.uint32) * jnp.asarray(_linear_multipliers(table_size))
+    return ((k[..., 0] + k[..., 1] + k[..., 2]) & jnp.uint32(table_size - 1)).astype(jnp.int32)
 
 
 # The most cells along an axis of a box of cells indexed directly (`_cell_box`).
@@ -222,19 +233,22 @@ def table_occupancy(
     clipped = np.any(np.abs(cand) >= _MAX_CELL, axis=-1)
     touch = (np.sum(gap * gap, axis=-1) < ((reach + 1e-3 * h) ** 2)[:, None]) | clipped
     touch &= active[:, None]
-    vortex = np.broadcast_to(np.arange(c)[:, None], touch.shape)[touch]
     first, extent, direct = _cell_box(lo, active, s, size, xp=np)
     if direct:
-        d = (cand[touch] - first).astype(np.int64)
-        bucket = (d[:, 0] * extent[1] + d[:, 1]) * extent[2] + d[:, 2]
+        d = (cand - first).astype(np.int64)
+        bucket = (d[..., 0] * extent[1] + d[..., 1]) * extent[2] + d[..., 2]
     else:
-        bits = int(np.log2(size))
         with np.errstate(over="ignore"):
-            k = cand[touch].astype(np.uint32) * _PRIMES
-            hashed = (k[:, 0] ^ k[:, 1] ^ k[:, 2]) * _GOLDEN
-        bucket = (hashed >> np.uint32(32 - bits)).astype(np.int64) if bits else hashed * 0
-    order = np.argsort(bucket, kind="stable")
-    bucket, vortex = bucket[order], vortex[order]
+            k = cand.astype(np.uint32) * _linear_multipliers(size)
+        bucket = ((k[..., 0] + k[..., 1] + k[..., 2]) & np.uint32(size - 1)).astype(np.int64)
+    # In `build_table`'s order: by bucket, then stencil cell (decreasing), then the
+    # vortex's group (the bucket of its first cell) and index.
+    offset = np.broadcast_to(np.arange(cand.shape[1]), touch.shape)
+    vortex = np.broadcast_to(np.arange(c)[:, None], touch.shape)
+    group = np.broadcast_to(bucket[:, :1], touch.shape)
+    keys = [k[touch] for k in (vortex, group, -offset, bucket)]
+    order = np.lexsort(keys)
+    bucket, vortex = keys[3][order], keys[0][order]
     first = np.r_[True, bucket[1:] != bucket[:-1]]
     i = np.arange(bucket.size)
     rank = i - np.maximum.accumulate(np.where(first, i, 0))
@@ -285,6 +299,88 @@ def _packed(position, axis, radius, weight) -> Float[Array, "c 8"]:
     )
 
 
+def _group_and_shift(lo, first_cell, extent, direct, size: int, stencil: np.ndarray):
+    # Both numberings of the cells are linear: the bucket of cell `lo + o` of a vortex's
+    # stencil is `group + shift[o]` (numbered inside the box, which the stencils never
+    # leave) or that modulo `size` (hashed), `group` the bucket of its first cell `lo`.
+    st = jnp.asarray(stencil)
+    d = lo - first_cell
+    number = (d[:, 0] * extent[1] + d[:, 1]) * extent[2] + d[:, 2]
+    shift = (st[:, 0] * extent[1] + st[:, 1]) * extent[2] + st[:, 2]
+    a = jnp.asarray(_linear_multipliers(size))
+    mask = jnp.uint32(size - 1)
+    h = lo.astype(jnp.uint32) * a
+    k = st.astype(jnp.uint32) * a
+    hashed = ((h[:, 0] + h[:, 1] + h[:, 2]) & mask).astype(jnp.int32)
+    hashed_shift = ((k[:, 0] + k[:, 1] + k[:, 2]) & mask).astype(jnp.int32)
+    return jnp.where(direct, number, hashed), jnp.where(direct, shift, hashed_shift)
+
+
+def _list_entries(lo, touch, first_cell, extent, direct, size: int, capacity: int, stencil):
+    # Every touching (vortex, stencil cell) pair listed by bucket, without sorting the
+    # pairs: the vortices are sorted by the bucket of their first cell (their group),
+    # and the stencil's cells are visited in decreasing order, each visit adding its
+    # pairs to a running count per bucket. All pairs of one visit that share a bucket
+    # come from one group (the numbering is linear), so a pair's rank in its bucket is
+    # the count before the visit plus the touching pairs of its group ahead of it. Within
+    # every bucket the entries then follow one order of the vortices (by group, then
+    # index; in decreasing stencil order where hashing wraps), so the vortices that do
+    # not fit in a crowded cell are the same ones in every cell they overlap.
+    # Returns, per slot of the table (`c * M + capacity`: every pair, then inert slots),
+    # its vortex (`c`, the inert one, in free slots) and its cell's key (0.5, matching no
+    # cell); the first slot and the number of entries of each bucket; and which vortices
+    # do not fit (more than `capacity` entries ahead of them in some bucket).
+    c, m_per = touch.shape
+    m = c * m_per
+    group, shift = _group_and_shift(lo, first_cell, extent, direct, size, stencil)
+    i = jnp.arange(c, dtype=jnp.int32)
+    gbits, cbits = int(size).bit_length(), max(1, (c - 1).bit_length())
+    if gbits + cbits <= 32:  # one 32-bit key (group, index): a single-operand sort
+        key = jnp.sort((group.astype(jnp.uint32) << cbits) | i.astype(jnp.uint32))
+        sorted_group = (key >> cbits).astype(jnp.int32)
+        order = (key & jnp.uint32((1 << cbits) - 1)).astype(jnp.int32)
+    else:
+        sorted_group, order = jax.lax.sort((group, i), num_keys=1, is_stable=True)
+    t = touch[order].T.astype(jnp.int32)  # (M, c): stencil cell, vortex in group order
+    # The touching pairs of each vortex's group from it on (itself included), per cell.
+    last = jnp.append(sorted_group[1:] != sorted_group[:-1], True)
+    after = jax.lax.cummin(jnp.where(last, i + 1, c), reverse=True)
+    ahead = jax.lax.associative_scan(jnp.add, t, axis=1) - t
+    ahead = jnp.concatenate([ahead, ahead[:, -1:] + t[:, -1:]], axis=1)
+    behind = jnp.take_along_axis(ahead, jnp.broadcast_to(after, t.shape), axis=1) - ahead[:, :c]
+    bucket = sorted_group[None, :] + shift[:, None]
+    bucket = jnp.where(direct, bucket, bucket & (size - 1))
+
+    def visit(count, pairs):
+        # The count is read after it is added to (read before, XLA copies the whole
+        # count at every visit: 10x slower for 65,536 buckets, measured).
+        b, add = pairs
+        count = count.at[b].add(add)
+        return count, count[b]
+
+    count, filled = jax.lax.scan(visit, jnp.zeros(size + 1, jnp.int32), (bucket, t), reverse=True)
+    rank = filled - behind
+    start = jax.lax.associative_scan(jnp.add, count) - count
+    touching = t > 0
+    slot = jnp.where(touching, start[bucket] + rank, m + capacity)
+    cell = lo[order][None, :, :] + jnp.asarray(stencil)[:, None, :]
+    vortex = (
+        jnp.full(m + capacity, c, jnp.int32)
+        .at[slot]
+        .set(jnp.broadcast_to(order, slot.shape), mode="drop", unique_indices=True)
+    )
+    key = (
+        jnp.full(m + capacity, 0.5, jnp.float32)
+        .at[slot]
+        .set(_cell_key(cell).astype(jnp.float32), mode="drop", unique_indices=True)
+    )
+    late = touching & (rank >= capacity)
+    spilled = jnp.zeros(c + 1, bool).at[jnp.where(late, order[None, :], c)].set(True)[:c]
+    # An empty bucket starts at the inert slots after the last entry.
+    start = jnp.where(count > 0, start, m).at[size].set(m)
+    return vortex, key, start, count.at[size].set(0), spilled
+
+
 # Jitted: called eagerly (outside `jit`), its many small operations would each be
 # dispatched and compiled on their own (7 s against 1.6 s for one table, measured).
 @filter_jit
@@ -299,7 +395,8 @@ def build_table(
     cells_per_radius: int | None = None,
     active: Array | None = None,
 ) -> VortexTable:
-    """List every `active` vortex in each cell its support overlaps (one sort, no loops).
+    """List every `active` vortex in each cell its support overlaps (counted, see
+    `_list_entries`; one sort of the vortices, none of the pairs).
 
     See the module docstring. The table's structure (which vortex is in which cell) is
     built from the values of `position` and `radius` with gradients stopped; the columns
@@ -333,7 +430,6 @@ def build_table(
     h = jnp.maximum(rmax * CELL_MARGIN / s, jnp.finfo(dtype).tiny)
     lo = _cells(p - reach[:, None], h)
     stencil = np.asarray(_stencil(s), np.int32)
-    m_per = stencil.shape[0]
     cand = lo[:, None, :] + jnp.asarray(stencil)  # (c, M, 3)
     box = cand.astype(dtype) * h
     gap = jnp.maximum(0.0, jnp.maximum(box - p[:, None, :], p[:, None, :] - (box + h)))
@@ -344,59 +440,27 @@ def build_table(
     touch = (gap2 < ((reach + margin) ** 2)[:, None]) | clipped
     touch = touch & active[:, None]
 
-    # Candidate pairs sorted by bucket (unused pairs last, in bucket `size`), stably.
-    m = c * m_per
     first_cell, extent, direct = _cell_box(lo, active, s, size)
-    bucket = _bucket(cand, first_cell, extent, direct, size)
-    bucket = jnp.where(touch, bucket, size).reshape(-1)
-    if size <= packed_table_size(c, s):
-        # One 32-bit key (bucket, pair index): a single-operand sort.
-        bits = _pair_bits(c, s)
-        key = (bucket.astype(jnp.uint32) << bits) | jnp.arange(m, dtype=jnp.uint32)
-        key = jnp.sort(key)
-        sorted_bucket = (key >> bits).astype(jnp.int32)
-        pair = (key & jnp.uint32((1 << bits) - 1)).astype(jnp.int32)
-    else:
-        sorted_bucket, pair = jax.lax.sort(
-            (bucket, jnp.arange(m, dtype=jnp.int32)), num_keys=1, is_stable=True
-        )
-    vortex = pair // m_per
-    offset = pair - vortex * m_per
-    i = jnp.arange(m, dtype=jnp.int32)
-    start = jnp.full(size + 1, m, jnp.int32).at[sorted_bucket].min(i)
-    rank = i - start[sorted_bucket]
-    used = sorted_bucket < size
-    late = used & (rank >= cell_capacity)
-    # A vortex that misses any of its cells leaves the table altogether (zero weight
-    # there) and is summed at every point instead: never counted twice, never dropped.
-    spilled = jnp.zeros(c + 1, bool).at[jnp.where(late, vortex, c)].set(True)[:c]
+    vortex, key, start, count, spilled = _list_entries(
+        lo, touch, first_cell, extent, direct, size, cell_capacity, stencil
+    )
     overflow = jnp.sum(spilled, dtype=jnp.int32)
-    # Bucket `size` (the unused pairs; the cells outside a direct box) lists nothing.
-    start = start.at[size].set(m)
-    count = jnp.zeros(size + 1, jnp.int32).at[sorted_bucket].add(1).at[size].set(0)
-
-    packed = _packed(position, axis, radius, weight)
-    keep = used & ~spilled[vortex]
-    cell = lo[vortex] + jnp.asarray(stencil)[offset]
     # One row per attribute (struct of arrays): a point's window of each attribute is
     # contiguous, so the sum runs at unit stride (a row per entry, read as one window of
     # `cell_capacity` rows, was 1.2-1.5x slower with the same sums, measured). The weight
-    # is folded into the axis: one attribute fewer to read per entry (1.15x, measured).
-    # Each attribute gathered on its own, into its row (a gather of whole entries,
-    # transposed into rows, cost 3.6 ms of the 9 ms of 4,096 vortices' table, measured).
-    attributes = [packed[:, j][vortex] for j in range(_ROW)]
-    kept = jnp.where(keep, attributes[7], 0.0)
-    rows = [*attributes[:3], *(a * kept for a in attributes[3:6]), attributes[6]]
-    columns = jnp.stack([*rows, _cell_key(cell).astype(dtype)])
-    # Inert entries (zero axis, unit 1 / radius^2, a key (0.5) that matches no cell) pad
-    # the end, so a window starting at any entry stays in bounds.
-    inert = jnp.asarray([0, 0, 0, 0, 0, 0, 1, 0.5], dtype)
-    columns = jnp.concatenate(
-        [columns, jnp.broadcast_to(inert[:, None], (_ROW, cell_capacity))], axis=1
-    )
+    # is folded into the axis: one attribute fewer to read per entry (1.15x, measured);
+    # a vortex that misses any of its cells leaves the table altogether (zero weight
+    # there) and is summed at every point instead: never counted twice, never dropped.
+    # Each attribute is gathered on its own, into its row, from one row per vortex and
+    # an inert last vortex (zero axis, unit 1 / radius^2) that the free slots list.
+    kept = jnp.where(spilled, 0.0, weight)
+    per_vortex = [*position.T, *(axis * kept[:, None]).T, 1.0 / (radius * radius)]
+    inert = (0, 0, 0, 0, 0, 0, 1)
+    rows = [jnp.append(v, jnp.asarray(i, dtype))[vortex] for v, i in zip(per_vortex, inert)]
+    columns = jnp.stack([*rows, key.astype(dtype)])
     (which,) = jnp.nonzero(spilled, size=SPILL, fill_value=c)
     inert_vortex = jnp.asarray([0, 0, 0, 0, 0, 0, 1, 0], dtype)
-    packed = jnp.concatenate([packed, inert_vortex[None]])
+    packed = jnp.concatenate([_packed(position, axis, radius, weight), inert_vortex[None]])
     spill = packed[which]
     return VortexTable(
         h,

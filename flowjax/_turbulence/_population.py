@@ -308,7 +308,7 @@ class TurbulentField(AbstractField):
     **Culling.** Evaluating many points at once ([`flowjax.sample`][], [`flowjax.advect`][],
     [`flowjax.TurbulentField.evaluate_many`][]) lists every vortex in each cell of a
     uniform grid (cells of half the largest current radius, or the whole radius beyond
-    1,024 slots) that its support sphere overlaps, sorted by cell with the vortices'
+    512 slots) that its support sphere overlaps, ordered by cell with the vortices'
     attributes stored in the list itself. Each point reads one contiguous slab of
     entries at its own cell and sums those vortices only: the cost per point does not
     grow with the number of vortices far away, and the result equals the sum over every
@@ -340,7 +340,7 @@ class TurbulentField(AbstractField):
       bucket) can list (static). `None` (the default): sized from the population, the smallest
       power of two from 32 on that holds its most crowded cell (32 holds 256 vortices of
       radius 0.1 to 0.25 in a unit box, at most 30 of which overlap one cell of side
-      0.125; 1,500 of them in a box of side 1.5 take 128, since beyond 1,024 slots a
+      0.125; 1,500 of them in a box of side 1.5 take 128, since beyond 512 slots a
       cell is the whole largest radius), or 32 where the state is traced (made inside
       `jit`). The field's attribute holds the value chosen. A given value that leaves
       more than 32 vortices out of the table warns (a `UserWarning` naming the value that

@@ -8,7 +8,7 @@ The baseline is the fastest NumPy formulation of the dense sum at the 256 vortic
 And a population the other rows do not pick: 4,096 larger vortices (radius 0.1-0.25) at
 the density of 256 in the unit box, over a box of 16 times its volume that the particles
 fill, timed as one `sample` (the table built and read once) and as one RK4 frame of
-`advect` (built once, read four times). Beyond 1,024 slots a cell is the whole largest
+`advect` (built once, read four times). Beyond 512 slots a cell is the whole largest
 radius, so about 40 vortices list a particle's cell (15 for the 256, two cells per
 radius): a table of 32 entries per cell (the fixed capacity of earlier releases) dropped
 some of them and summed every batch densely. The table is sized to its population, each
