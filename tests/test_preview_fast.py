@@ -28,6 +28,8 @@ from flowjax._kernels._cull import (
     CELL_MARGIN,
     SPILL,
     _group_slots,
+    _hash,
+    _linear_multipliers,
     _table_bucket,
     _window_class,
     build_table,
@@ -190,6 +192,30 @@ def test_far_vortices_and_negative_cells(x64):
     got, overflow = culled(x, pos, axis, r, w, w != 0, direct=False)
     assert int(overflow) == 0
     np.testing.assert_allclose(got, blob_sum(pos, axis, r, w, x), rtol=0, atol=1e-13)
+
+
+@pytest.mark.parametrize("bits", [6, 10, 14, 20])
+def test_hash_is_linear_and_spreads_neighbourhoods(bits):
+    # Hashed cells: the bucket is linear in the cell (the build lists a vortex's stencil
+    # as its first cell's bucket plus one shift per stencil cell, so it must hold for
+    # every cell and offset, negative ones included), and the cells of any cube of 0.7 e
+    # cells on a side (e the odd integer nearest the table's cube root) have distinct
+    # buckets, so that the cells of one neighbourhood never share one.
+    size = 1 << bits
+    rng = np.random.default_rng(bits)
+    base = rng.integers(-(1 << 20), 1 << 20, (200, 3))
+    shift = rng.integers(-8, 9, (200, 3))
+
+    def bucket(cells):
+        return np.asarray(_hash(jnp.asarray(cells, jnp.int32), size)).astype(np.int64)
+
+    np.testing.assert_array_equal((bucket(base) + bucket(shift)) % size, bucket(base + shift))
+    side = int(0.7 * int(_linear_multipliers(size)[1]))
+    r = np.arange(side)
+    cube = np.stack(np.meshgrid(r, r, r, indexing="ij"), axis=-1).reshape(-1, 3)
+    got = bucket(rng.integers(-1000, 1000, 3) + cube)
+    assert got.min() >= 0 and got.max() < size
+    assert np.unique(got).size == cube.shape[0]
 
 
 # Active vortices, all overlapping the same cells: more than fit in them.
