@@ -362,7 +362,10 @@ def _list_entries(lo, touch, first_cell, extent, direct, size: int, capacity: in
     rank = filled - behind
     start = jax.lax.associative_scan(jnp.add, count) - count
     touching = t > 0
-    slot = jnp.where(touching, start[bucket] + rank, m + capacity)
+    # The pairs that touch nothing go to distinct slots past the table's end (dropped),
+    # so that every slot index is unique.
+    past = m + capacity + jnp.arange(m, dtype=jnp.int32).reshape(t.shape)
+    slot = jnp.where(touching, start[bucket] + rank, past)
     cell = lo[order][None, :, :] + jnp.asarray(stencil)[:, None, :]
     vortex = (
         jnp.full(m + capacity, c, jnp.int32)
